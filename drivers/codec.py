@@ -21,7 +21,7 @@ from operator import add, itemgetter, mul
 from typing import NamedTuple
 
 from drivers.crc8 import RESIDUE_REGISTER, TABLE
-from drivers.errors import FrameRejectedError, FrameValueError
+from drivers.errors import FrameRejectedError, FrameSetError, FrameValueError
 from drivers.frameset import FrameKind, FrameSet, MessageLayout, load_frame_set
 from drivers.status import FrameStatus
 
@@ -177,6 +177,13 @@ class FrameCodec:
     def layout_of(self, can_id: int) -> MessageLayout | None:
         compiled = self._by_id.get(can_id)
         return None if compiled is None else compiled.layout
+
+    def encoder_resolution(self) -> tuple[float, float]:
+        """One LSB of the encoder frame's position (motor rad) and velocity (motor rad/s)."""
+        layout = self.layout_of(self.encoder_ids[0])
+        if layout is None:  # the frame set always has encoder frames; a broken DBC does not
+            raise FrameSetError("the frame set has no encoder frame layout")
+        return abs(layout.values[0].scale), abs(layout.values[1].scale)
 
     # ------------------------------------------------------------------ encode
 

@@ -19,7 +19,7 @@ import numpy as np
 
 from drivers import BusConfigError, open_bus
 from rtdaemon.config import ConfigError, load_config
-from rtdaemon.dynamics import DynamicsError
+from rtdaemon.core.dynamics import DynamicsError
 from sim_bus.contact import ContactError
 from sim_bus.node import SimNode
 from sim_bus.scenario import load_scenario

@@ -41,7 +41,7 @@ import numpy as np
 import pinocchio as pin
 
 from rtdaemon.config import Config
-from rtdaemon.dynamics import build_model
+from rtdaemon.core.dynamics import build_model
 
 __all__ = ["BRAKE_DECEL_RAD_S2", "INTEGRAL_BAND_RAD", "ControlMode", "PidGravityController"]
 

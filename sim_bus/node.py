@@ -32,7 +32,7 @@ Heartbeats (CiA 301, state OPERATIONAL): every :data:`HEARTBEAT_PERIOD_CYCLES` c
 
 Drive-side supervision of the daemon (CiA 301 heartbeat consumer, "life guarding"): the drives
 never depend on the daemon to stop. They consume the daemon's heartbeat (``HEARTBEAT_DAEMON``,
-produced every 10 ms, ``rtdaemon.loop.HEARTBEAT_PERIOD_S``) with a consumer time of
+produced every 10 ms, ``rtdaemon.cycle.loop.HEARTBEAT_PERIOD_S``) with a consumer time of
 :data:`DAEMON_HEARTBEAT_CONSUMER_S` = 30 ms, and brake (category 1, as on STOP, whatever
 ``obey_stop`` says: this is the drives' own reaction, not the daemon's decision) when it expires.
 For the README: *the simulated drives brake on their own when the daemon goes silent for 30 ms:
@@ -98,7 +98,7 @@ CONTACT_FORCE_THRESHOLD_N = 1.0
 EPISODE_GAP_S = 0.010
 #: Stop category a drive applies on STOP (see module docstring).
 STOP_CATEGORY = 1
-#: The daemon's heartbeat producer period, s: ``rtdaemon.loop.HEARTBEAT_PERIOD_S``, restated
+#: The daemon's heartbeat producer period, s: ``rtdaemon.cycle.loop.HEARTBEAT_PERIOD_S``, restated
 #: because sim_bus never imports the daemon's loop (a test checks that the two agree).
 DAEMON_HEARTBEAT_PERIOD_S = 0.010
 #: The drives' heartbeat consumer time for the daemon (and their SYNC-loss timeout), s: three

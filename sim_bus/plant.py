@@ -41,7 +41,7 @@ import numpy as np
 import pinocchio as pin
 
 from rtdaemon.config import Config
-from rtdaemon.dynamics import DynamicsError, model_from_config
+from rtdaemon.core.dynamics import DynamicsError, model_from_config
 
 __all__ = ["COULOMB_SMOOTHING_RAD_S", "ExternalTorqueFn", "FlexibleJointPlant"]
 

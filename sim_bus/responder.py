@@ -25,7 +25,7 @@ from drivers import (
     next_counter,
 )
 from rtdaemon.config import Config
-from rtdaemon.dynamics import RigidBodyModel
+from rtdaemon.core.dynamics import RigidBodyModel
 
 __all__ = ["HoldingArm", "Tamper"]
 

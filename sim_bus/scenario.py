@@ -74,7 +74,7 @@ from rtdaemon.config import (
     opt,
     read_yaml_file,
 )
-from rtdaemon.dynamics import DynamicsError, build_model
+from rtdaemon.core.dynamics import DynamicsError, build_model
 from sim_bus.contact import ContactSpec, ObstacleSpec, ProfileSpec
 
 __all__ = ["ExpectSpec", "MoveSpec", "Scenario", "ScenarioReference", "load_scenario",

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from rtdaemon.cli import main
+from rtdaemon.tools.cli import main
 
 
 @pytest.fixture(scope="module")

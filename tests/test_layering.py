@@ -1,5 +1,6 @@
-"""One direction of dependence (DESIGN.md section 3): drivers knows bytes and python-can;
-sim_bus never imports the daemon's loop; the observers know nothing of buses or clocks."""
+"""One direction of dependence: drivers knows bytes and python-can; sim_bus never imports the
+daemon's cycle; the numeric core knows no bus, clock or cycle; nothing on the cycle's path imports
+a tool; the rtdaemon package has no import cycle."""
 
 import ast
 from pathlib import Path
@@ -7,6 +8,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+ROOMS = ("core", "cycle", "fieldbus", "audit", "tools")
 
 
 def _imports(path: Path) -> set[str]:
@@ -15,19 +17,73 @@ def _imports(path: Path) -> set[str]:
         if isinstance(node, ast.Import):
             names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
-            names.add(node.module)
+            if node.level:
+                pkg = ".".join(path.relative_to(ROOT).with_suffix("").parts[:-node.level])
+                names.add(f"{pkg}.{node.module}")
+            else:
+                names.add(node.module)
     return names
 
 
+def _module_name(path: Path) -> str:
+    parts = path.relative_to(ROOT).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
 @pytest.mark.parametrize("path", sorted((ROOT / "sim_bus").glob("*.py")), ids=lambda p: p.name)
-def test_sim_bus_never_imports_the_daemon_loop(path):
-    daemon_side = {"rtdaemon.loop", "rtdaemon.cli", "rtdaemon.service", "rtdaemon.simulate",
-                   "rtdaemon.collect", "rtdaemon.faults", "rtdaemon.clock"}
-    assert not (_imports(path) & daemon_side)
+def test_sim_bus_never_imports_the_daemon_cycle(path):
+    assert not {m for m in _imports(path) if m.startswith(("rtdaemon.cycle", "rtdaemon.tools",
+                                                            "rtdaemon.fieldbus"))}
 
 
-@pytest.mark.parametrize("module", ["observers", "dynamics", "detect", "joint_state"])
-def test_the_numeric_core_knows_no_bus_or_clock(module):
-    imported = _imports(ROOT / "rtdaemon" / f"{module}.py")
+@pytest.mark.parametrize("path", sorted((ROOT / "rtdaemon" / "core").glob("*.py")),
+                         ids=lambda p: p.name)
+def test_the_numeric_core_knows_no_bus_clock_or_cycle(path):
+    imported = _imports(path)
     assert not {m for m in imported if m.split(".")[0] in ("can", "drivers", "sim_bus")}
-    assert "rtdaemon.clock" not in imported and "rtdaemon.loop" not in imported
+    assert not {m for m in imported if m.startswith(("rtdaemon.cycle", "rtdaemon.fieldbus",
+                                                      "rtdaemon.audit", "rtdaemon.tools"))}
+
+
+@pytest.mark.parametrize("room", ["core", "cycle", "fieldbus", "audit"])
+def test_nothing_on_the_cycles_path_imports_a_tool(room):
+    for path in (ROOT / "rtdaemon" / room).glob("*.py"):
+        assert not {m for m in _imports(path) if m.startswith("rtdaemon.tools")}, path
+
+
+def test_rtdaemon_is_grouped_into_rooms():
+    flat = sorted(p.name for p in (ROOT / "rtdaemon").glob("*.py"))
+    assert flat == ["__init__.py", "config.py", "jsonsafe.py"]
+    for room in ROOMS:
+        assert (ROOT / "rtdaemon" / room / "__init__.py").exists()
+
+
+def test_no_import_cycle_in_rtdaemon():
+    graph = {}
+    for path in (ROOT / "rtdaemon").rglob("*.py"):
+        mod = _module_name(path)
+        graph[mod] = {m for m in _imports(path) if m.startswith("rtdaemon")} - {mod}
+
+    def resolve(name):  # "rtdaemon.audit" means its __init__; a missing name is not ours
+        return name if name in graph else None
+
+    state: dict[str, int] = {}
+
+    def visit(node, stack):
+        state[node] = 1
+        for dep in sorted(graph[node]):
+            dep = resolve(dep)
+            if dep is None or dep == node:
+                continue
+            # a package's __init__ re-exporting its own modules is not a cycle
+            if dep.startswith(node + ".") or node.startswith(dep + "."):
+                continue
+            if state.get(dep) == 1:
+                raise AssertionError("import cycle: " + " -> ".join([*stack, node, dep]))
+            if dep not in state:
+                visit(dep, [*stack, node])
+        state[node] = 2
+
+    for mod in sorted(graph):
+        if mod not in state:
+            visit(mod, [])

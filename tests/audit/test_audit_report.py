@@ -3,7 +3,7 @@
 import numpy as np
 
 from rtdaemon.audit import AuditTrail, read_trace, sim_truth_dtype
-from rtdaemon.report import build_report, write_report
+from rtdaemon.tools.report import build_report, write_report
 
 N = 3000
 ONSET, COLLISION = 1500, 1520

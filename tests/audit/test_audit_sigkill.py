@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from rtdaemon.audit import read_events, read_frames, read_trace
-from rtdaemon.report import build_report, write_report
+from rtdaemon.tools.report import build_report, write_report
 
 FLUSH_S = 0.2
 # Scheduling slack on a loaded CI box: the writer's tick, its write, and the kill's delivery.

@@ -11,10 +11,10 @@ import can
 import numpy as np
 
 from drivers import default_codec, open_bus
-from rtdaemon.clock import LockstepClock
 from rtdaemon.config import Config, load_config
-from rtdaemon.loop import CycleLoop
-from rtdaemon.service import open_trail
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.loop import CycleLoop
+from rtdaemon.cycle.service import open_trail
 from sim_bus.responder import HoldingArm, Tamper
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"

@@ -14,14 +14,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from faultrig import FakeErrFilterSocket  # noqa: E402
 
 from drivers import default_codec  # noqa: E402
-from rtdaemon.bus_errors import (  # noqa: E402
+from rtdaemon.cycle.collect import FrameCollector  # noqa: E402
+from rtdaemon.cycle.loop import State  # noqa: E402
+from rtdaemon.fieldbus.bus_errors import (  # noqa: E402
     CAN_ERR,
     CAN_ERR_CRTL,
     decode_error_frame,
     error_frame_self_test,
 )
-from rtdaemon.collect import FrameCollector  # noqa: E402
-from rtdaemon.loop import State  # noqa: E402
 
 
 def test_class_table_is_linux_can_error_h():

@@ -25,10 +25,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # faultrig, also as a 
 
 from drivers import DaqStatus, DriveStatus, StopReason, default_codec, make_message  # noqa: E402
 from rtdaemon.audit import read_events  # noqa: E402
-from rtdaemon.bus_errors import CAN_ERR, CAN_ERR_CRTL  # noqa: E402
-from rtdaemon.clock import LockstepClock  # noqa: E402
 from rtdaemon.config import load_config  # noqa: E402
-from rtdaemon.loop import State  # noqa: E402
+from rtdaemon.cycle.clock import LockstepClock  # noqa: E402
+from rtdaemon.cycle.loop import State  # noqa: E402
+from rtdaemon.fieldbus.bus_errors import CAN_ERR, CAN_ERR_CRTL  # noqa: E402
 
 CODEC = default_codec()
 N = 100  #: the cycle a fault is injected in (the daemon armed at cycle 0)
@@ -412,7 +412,7 @@ def _check_row_details(name: str, events: list[dict], hit: dict, loop: Any) -> N
 
 
 def test_matrix_covers_every_fault_code_the_daemon_raises():
-    from rtdaemon.faults import FaultCode
+    from rtdaemon.cycle.faults import FaultCode
 
     codes = {row[1] for row in MATRIX}
     assert codes == {c.name for c in FaultCode if c is not FaultCode.NONE} | {"COLLISION"}

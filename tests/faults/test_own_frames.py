@@ -9,7 +9,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from drivers import default_codec, make_message  # noqa: E402
-from rtdaemon.loop import State, local_frames_policy  # noqa: E402
+from rtdaemon.cycle.loop import State, local_frames_policy  # noqa: E402
 
 CODEC = default_codec()
 

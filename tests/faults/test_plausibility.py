@@ -5,13 +5,13 @@ from pathlib import Path
 import pytest
 
 from drivers import default_codec
-from rtdaemon.collect import FrameCollector
 from rtdaemon.config import load_config
-from rtdaemon.plausibility import ENCODER_NOISE_MARGIN_RAD, PlausibilityBounds
+from rtdaemon.core.plausibility import ENCODER_NOISE_MARGIN_RAD, PlausibilityBounds
+from rtdaemon.cycle.collect import FrameCollector
 
 CFG = load_config(Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml")
 CODEC = default_codec()
-B = PlausibilityBounds.from_config(CFG, CODEC)
+B = PlausibilityBounds.from_config(CFG, CODEC.encoder_resolution())
 
 
 def test_bounds_for_dcra7():

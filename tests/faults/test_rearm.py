@@ -15,10 +15,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from drivers import DaqStatus, DriveStatus, default_codec  # noqa: E402
 from rtdaemon.audit import read_events  # noqa: E402
-from rtdaemon.bus_errors import CAN_ERR  # noqa: E402
-from rtdaemon.clock import LockstepClock  # noqa: E402
-from rtdaemon.faults import REARM_CLEAN_S, FaultCode  # noqa: E402
-from rtdaemon.loop import State  # noqa: E402
+from rtdaemon.cycle.clock import LockstepClock  # noqa: E402
+from rtdaemon.cycle.faults import REARM_CLEAN_S, FaultCode  # noqa: E402
+from rtdaemon.cycle.loop import State  # noqa: E402
+from rtdaemon.fieldbus.bus_errors import CAN_ERR  # noqa: E402
 
 CODEC = default_codec()
 

@@ -47,7 +47,7 @@ COMMAND_TIMEOUT_S = 120.0
 
 def _rtdaemon() -> list[str]:
     exe = Path(sys.executable).with_name("rtdaemon")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "rtdaemon.cli"]
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "rtdaemon.tools.cli"]
 
 
 def _config(tmp: Path) -> tuple[Path, dict]:

@@ -7,10 +7,10 @@ import json
 
 from faultrig import CONFIG_DIR, FaultRig
 
-from rtdaemon.clock import LockstepClock
 from rtdaemon.config import load_config, replace
-from rtdaemon.faults import FaultCode
-from rtdaemon.loop import ARM_ON_TIME_CYCLES, State
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.faults import FaultCode
+from rtdaemon.cycle.loop import ARM_ON_TIME_CYCLES, State
 
 LATE_UNTIL = 40
 

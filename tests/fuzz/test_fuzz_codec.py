@@ -29,7 +29,7 @@ from hypothesis import strategies as st
 
 from drivers import FrameKind, FrameStatus, default_codec
 from drivers.e2e import e2e_p01_crc
-from rtdaemon.collect import FrameCollector
+from rtdaemon.cycle.collect import FrameCollector
 
 CODEC = default_codec()
 N_JOINTS = CODEC.n_joints

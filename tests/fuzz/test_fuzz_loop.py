@@ -21,11 +21,11 @@ from hypothesis import strategies as st
 
 from drivers import default_codec, open_bus
 from rtdaemon.audit import read_trace
-from rtdaemon.clock import LockstepClock
 from rtdaemon.config import load_config
-from rtdaemon.faults import FaultCode
-from rtdaemon.loop import CycleLoop, State
-from rtdaemon.service import open_trail
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.faults import FaultCode
+from rtdaemon.cycle.loop import CycleLoop, State
+from rtdaemon.cycle.service import open_trail
 from sim_bus.responder import HoldingArm
 
 CFG = load_config(Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml")

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from drivers import open_bus
-from rtdaemon.clock import LockstepClock
 from rtdaemon.config import load_config
-from rtdaemon.loop import CycleLoop
-from rtdaemon.service import open_trail
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.loop import CycleLoop
+from rtdaemon.cycle.service import open_trail
 from sim_bus.responder import HoldingArm
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"

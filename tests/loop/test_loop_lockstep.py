@@ -5,8 +5,8 @@ import numpy as np
 
 from drivers import StopReason, default_codec
 from rtdaemon.audit import read_events, read_frames, read_trace
-from rtdaemon.faults import FaultCode
-from rtdaemon.loop import State
+from rtdaemon.cycle.faults import FaultCode
+from rtdaemon.cycle.loop import State
 from sim_bus.responder import torque_offset
 
 CODEC = default_codec()

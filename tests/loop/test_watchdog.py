@@ -7,7 +7,7 @@ import time
 
 import pytest
 
-from rtdaemon.sd_notify import Notifier
+from rtdaemon.cycle.sd_notify import Notifier
 
 
 @pytest.fixture

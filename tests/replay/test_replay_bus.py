@@ -11,7 +11,7 @@ import pytest
 from replay_rig import CODEC, CONFIG_DIR, add_torque, error_frame
 
 from drivers import make_message
-from rtdaemon.replay import LogReadError, LogReplayBus, cmd_replay, read_log
+from rtdaemon.tools.replay import LogReadError, LogReplayBus, cmd_replay, read_log
 
 SYNC, STOP = CODEC.sync_id, CODEC.stop_id
 DAEMON_HB = CODEC.heartbeat_ids[CODEC.daemon_node_id]

@@ -12,8 +12,8 @@ from replay_rig import CFG, CODEC, CONFIG_DIR, add_torque, corrupt, error_frame,
 
 from rtdaemon.audit import read_trace
 from rtdaemon.audit.framelog import write_blf
-from rtdaemon.loop import State
-from rtdaemon.replay import LogReplayBus, read_log, replay_log, run_replay
+from rtdaemon.cycle.loop import State
+from rtdaemon.tools.replay import LogReplayBus, read_log, replay_log, run_replay
 
 SOURCES = ["run_dir", "blf"]
 
@@ -153,9 +153,9 @@ def test_cycles_map_by_order_across_the_16_bit_wrap(record):
 
 def test_a_demo_scenario_log_replays(tmp_path):
     from drivers import open_bus
-    from rtdaemon.clock import LockstepClock
-    from rtdaemon.loop import CycleLoop
-    from rtdaemon.service import open_trail
+    from rtdaemon.cycle.clock import LockstepClock
+    from rtdaemon.cycle.loop import CycleLoop
+    from rtdaemon.cycle.service import open_trail
     from sim_bus.node import SimNode
     from sim_bus.scenario import scenario_from_mapping
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from rtdaemon.config import load_config
-from rtdaemon.dynamics import DynamicsError, RigidBodyModel, Terms, build_model
+from rtdaemon.core.dynamics import DynamicsError, RigidBodyModel, Terms, build_model
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 

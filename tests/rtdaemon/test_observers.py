@@ -14,8 +14,8 @@ import pinocchio as pin
 import pytest
 
 from rtdaemon.config import load_config
-from rtdaemon.dynamics import RigidBodyModel, Terms, build_model
-from rtdaemon.observers import GM, MESO, RESO, make_observer
+from rtdaemon.core.dynamics import RigidBodyModel, Terms, build_model
+from rtdaemon.core.observers import GM, MESO, RESO, make_observer
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 

@@ -4,7 +4,7 @@ import json
 
 import pytest
 
-from rtdaemon.cli import main
+from rtdaemon.tools.cli import main
 
 
 @pytest.fixture(scope="module")

@@ -1,6 +1,6 @@
 """The drives' own reaction to a silent daemon: heartbeat consumer (life guarding), SYNC loss.
 
-Lockstep: the real daemon (:class:`rtdaemon.loop.CycleLoop`) against :class:`SimNode` on a
+Lockstep: the real daemon (:class:`rtdaemon.cycle.loop.CycleLoop`) against :class:`SimNode` on a
 private virtual channel, with the daemon's heartbeats dropped on the way to the drives after
 daemon cycle N: the drives must brake on an exact cycle. Standalone (``run_standalone``): wall
 time, where the daemon's frames simply stop.
@@ -26,9 +26,9 @@ from drivers import (
     next_counter,
     open_bus,
 )
-from rtdaemon.clock import LockstepClock
 from rtdaemon.config import load_config
-from rtdaemon.loop import HEARTBEAT_PERIOD_S, CycleLoop, State
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.loop import HEARTBEAT_PERIOD_S, CycleLoop, State
 from sim_bus.node import (
     DAEMON_HEARTBEAT_CONSUMER_S,
     DAEMON_HEARTBEAT_PERIOD_S,

@@ -1,6 +1,6 @@
 """Soak: the daemon on the realtime clock at 1 kHz on ``virtual`` against a HoldingArm.
 
-The same set-up as :func:`rtdaemon.bench.realtime_run` (SCHED_FIFO, mlockall and the frozen,
+The same set-up as :func:`rtdaemon.tools.bench.realtime_run` (SCHED_FIFO, mlockall and the frozen,
 disabled collector asked for as in production; the drives answer inside the cycle as a peer of
 the clock), with the process's memory sampled once a second from the loop thread, in the idle
 part of a period, after the cycle's record:
@@ -43,11 +43,11 @@ import numpy as np
 import pytest
 
 from rtdaemon.audit import read_events, read_trace
-from rtdaemon.bench import holding_arm_on_virtual
-from rtdaemon.clock import RealtimeClock
 from rtdaemon.config import load_config, replace
-from rtdaemon.loop import CycleLoop
-from rtdaemon.service import open_trail
+from rtdaemon.cycle.clock import RealtimeClock
+from rtdaemon.cycle.loop import CycleLoop
+from rtdaemon.cycle.service import open_trail
+from rtdaemon.tools.bench import holding_arm_on_virtual
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml"
 PERIOD_S = 0.001

@@ -30,7 +30,7 @@ import pytest
 import yaml
 
 from rtdaemon.audit import read_events, read_trace
-from rtdaemon.report import build_report
+from rtdaemon.tools.report import build_report
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "dcra7.yaml"

@@ -1,8 +1,8 @@
 """Replay a recorded bus log through the daemon's own cycle and reproduce its decisions.
 
 A log (a run directory's ``frames.bin``, a ``.blf``, or anything ``can.LogReader`` reads) is
-played into an unchanged :class:`~rtdaemon.loop.CycleLoop` on a :class:`LogReplayBus` under a
-:class:`~rtdaemon.clock.LockstepClock`: the same collector, fault monitor, θ→q, observers and
+played into an unchanged :class:`~rtdaemon.cycle.loop.CycleLoop` on a :class:`LogReplayBus` under a
+:class:`~rtdaemon.cycle.clock.LockstepClock`: the same collector, fault monitor, θ→q, observers and
 detector as the live run, so a lockstep-recorded run trips in the same cycle with the same
 joints and link, and sends byte-identical STOP frames.
 
@@ -50,10 +50,10 @@ from typing import Any, Literal
 import can
 
 from drivers import FrameCodec, FrameStatus, StopReason, default_codec
-from rtdaemon.clock import LockstepClock
 from rtdaemon.config import Config
-from rtdaemon.faults import FaultCode
-from rtdaemon.loop import CycleLoop
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.faults import FaultCode
+from rtdaemon.cycle.loop import CycleLoop
 
 __all__ = [
     "LogReadError",
@@ -311,7 +311,7 @@ def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
     clock = LockstepClock(cfg.cycle.period_s)
     trail = None
     if out_dir is not None:
-        from rtdaemon.service import open_trail
+        from rtdaemon.cycle.service import open_trail
 
         trail = open_trail(cfg, name, out_dir)
     loop = CycleLoop(cfg, bus, clock, trail, codec=codec, start_latched=start_latched)
@@ -460,8 +460,8 @@ def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
 
 def cmd_replay(args: argparse.Namespace) -> int:
     """Print a short summary; 0 when replayed, 2 for an unreadable log (one line, the file)."""
-    from rtdaemon.cli import EXIT_BAD_INPUT, EXIT_OK, write_json
     from rtdaemon.config import load_config
+    from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_OK, write_json
 
     cfg = load_config(args.config)  # ConfigError: the CLI's main turns it into exit 2
     try:

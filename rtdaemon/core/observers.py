@@ -53,7 +53,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from rtdaemon.dynamics import RigidBodyModel, Terms
+from rtdaemon.core.dynamics import RigidBodyModel, Terms
 
 __all__ = [
     "Observer",

@@ -12,15 +12,15 @@ decides what that means. Every rejection is counted by reason.
 
 Three kinds of input are judged here before any value is used:
 
-* **Error frames** (:mod:`rtdaemon.bus_errors`): decoded and counted by class; bus-off,
+* **Error frames** (:mod:`rtdaemon.fieldbus.bus_errors`): decoded and counted by class; bus-off,
   error-passive and no-ACK set :attr:`FrameCollector.bus_error` (the fault monitor trips at
   once), every error frame counts as a rejection toward the bad-frame rate.
 * **Own frames**: a frame this host sent (:meth:`FrameCollector.accept_own_frame`) is dropped
   before decoding, whatever id it claims. Echoes of the daemon's own SYNC, STOP and heartbeat
   are only counted (``own_echoes``); anything else (a frame claiming to be a sensor frame) is a
-  rejection, ``own_frame``. See :class:`rtdaemon.loop.CycleLoop` for how a frame is known to be
-  local on each interface.
-* **Implausible values** (:mod:`rtdaemon.plausibility`): a torque beyond the sensor range, a
+  rejection, ``own_frame``. See :class:`rtdaemon.cycle.loop.CycleLoop` for how a frame
+  is known to be local on each interface.
+* **Implausible values** (:mod:`rtdaemon.core.plausibility`): a torque beyond the sensor range, a
   position jump, a velocity that disagrees with the position change. The frame is rejected
   (``implausible``) and :attr:`FrameCollector.implausible` names the first violation.
 """
@@ -32,8 +32,8 @@ from collections import Counter
 import numpy as np
 
 from drivers import Decoded, E2EP01Receiver, E2EP01Status, FrameCodec, FrameKind, FrameStatus
-from rtdaemon.bus_errors import ErrorFrame, decode_error_frame
-from rtdaemon.plausibility import PlausibilityBounds, Quantity, compile_range_check
+from rtdaemon.core.plausibility import PlausibilityBounds, Quantity, compile_range_check
+from rtdaemon.fieldbus.bus_errors import ErrorFrame, decode_error_frame
 
 __all__ = ["FrameCollector", "SourceKind", "Rejection"]
 
@@ -282,7 +282,7 @@ class FrameCollector:
         nibble = d.status_nibble
         if source < self.n:
             pos, vel = values
-            # plausibility as float comparisons (see rtdaemon.plausibility): a jump beyond
+            # plausibility as float comparisons (see rtdaemon.core.plausibility): a jump beyond
             # what the joint can do in one cycle, a velocity that is not the position change;
             # squared, so one comparison each (and NaN, no previous cycle, passes)
             step = pos - self._prev_pos[source]

@@ -1,6 +1,6 @@
 """The daemon against the simulated arm, in one process, on ``virtual``, in lockstep.
 
-The daemon (:class:`rtdaemon.loop.CycleLoop`) and the simulated drives
+The daemon (:class:`rtdaemon.cycle.loop.CycleLoop`) and the simulated drives
 (:class:`sim_bus.node.SimNode`) each open their own python-can ``virtual`` bus on a private
 channel and talk only through frames; the lockstep clock lets the node answer each SYNC before
 the daemon collects. Detection delays are therefore exact, in simulated time, measured through
@@ -25,17 +25,17 @@ import numpy as np
 from drivers import StopReason, open_bus
 from rtdaemon.audit import sim_truth_dtype
 from rtdaemon.audit.records import read_trace
-from rtdaemon.clock import LockstepClock
 from rtdaemon.config import Config, replace
-from rtdaemon.loop import CycleLoop
-from rtdaemon.report import write_report
-from rtdaemon.service import open_trail
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.loop import CycleLoop
+from rtdaemon.cycle.service import open_trail
+from rtdaemon.tools.report import write_report
 from sim_bus.node import SimNode
 from sim_bus.scenario import Scenario, load_scenario
 
 __all__ = ["DEMO_SCENARIOS", "simulate", "scenario_path", "check_expectations"]
 
-SCENARIO_DIR = Path(__file__).resolve().parent.parent / "config" / "scenarios"
+SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 DEMO_SCENARIOS = ("free_motion", "impact_fast", "impact_outstretched", "clamp")
 _channels = itertools.count()
 

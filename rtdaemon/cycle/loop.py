@@ -2,14 +2,14 @@
 
 The daemon owns the cycle, as a CANopen master does. Every cycle it
 
-1. waits for the cycle's start (:mod:`rtdaemon.clock`) and sends SYNC with the cycle counter;
+1. waits for the cycle's start (:mod:`rtdaemon.cycle.clock`) and sends SYNC with the cycle counter;
 2. drains its receive queue *in this thread* (``recv(timeout=0)``, no Notifier thread) until
    every expected frame of the cycle is in or the collection deadline passes;
-3. checks length, CRC and alive counter of every frame (:mod:`rtdaemon.collect`) and judges the
-   cycle (:mod:`rtdaemon.faults`);
-4. turns motor-side θ into link q, q̇ (:mod:`rtdaemon.joint_state`), computes the rigid-body
-   terms (:mod:`rtdaemon.dynamics`) and runs the primary observer (MESO) and the shadow (GM);
-5. decides (:mod:`rtdaemon.detect`) and, on a crossing or a fault, sends STOP in this same
+3. checks length, CRC and alive counter of every frame (:mod:`rtdaemon.cycle.collect`) and
+   judges the cycle (:mod:`rtdaemon.cycle.faults`);
+4. turns motor-side θ into link q, q̇ (:mod:`rtdaemon.core.joint_state`), computes the rigid-body
+   terms (:mod:`rtdaemon.core.dynamics`) and runs the primary observer (MESO) and the shadow (GM);
+5. decides (:mod:`rtdaemon.core.detect`) and, on a crossing or a fault, sends STOP in this same
    cycle — latched: STOP goes out again every cycle until an explicit re-arm;
 6. records the cycle into the audit trail (a memcpy; the writer thread does the I/O).
 
@@ -23,10 +23,11 @@ interpolated: after a gap the strain-gauge differencing restarts.
 
 Hostile and broken input, judged before any value is used:
 
-* **Error frames** are counted by class (:mod:`rtdaemon.bus_errors`); bus-off, error-passive and
-  no-ACK trip at once (BUS_ERROR). A send the bus refuses (``can.CanError``/``OSError``:
-  interface down, buffer full) is a BUS_ERROR in the same cycle if it was the SYNC, else the
-  next; when the STOP itself cannot go out, the event says that the drives' heartbeat-loss
+* **Error frames** are counted by class (:mod:`rtdaemon.fieldbus.bus_errors`); bus-off,
+  error-passive and no-ACK trip at once (BUS_ERROR). A send the bus refuses
+  (``can.CanError``/``OSError``: interface down, buffer full) is a BUS_ERROR in the same cycle
+  if it was the SYNC, else the next; when the STOP itself cannot go out, the event says that
+  the drives' heartbeat-loss
   reaction is the safe state. At :meth:`CycleLoop.start` a self-test refuses to arm on
   ``socketcan`` unless the socket has error frames enabled.
 * **Own frames**: a frame this host sent is dropped before decoding (see
@@ -48,17 +49,17 @@ import can
 import numpy as np
 
 from drivers import FrameCodec, NmtState, StopReason, default_codec, make_message, next_counter
-from rtdaemon.bus_errors import error_frame_self_test
-from rtdaemon.clock import Clock
-from rtdaemon.collect import FrameCollector
 from rtdaemon.config import Config
-from rtdaemon.detect import Detector
-from rtdaemon.dynamics import RigidBodyModel, Terms
-from rtdaemon.faults import FAULT_STOP_REASON, HEARTBEAT_LOSS_NOTE, FaultCode, FaultMonitor
-from rtdaemon.joint_state import LinkStateEstimator
-from rtdaemon.observers import make_observer
-from rtdaemon.plausibility import PlausibilityBounds
-from rtdaemon.sd_notify import Notifier
+from rtdaemon.core.detect import Detector
+from rtdaemon.core.dynamics import RigidBodyModel, Terms
+from rtdaemon.core.joint_state import LinkStateEstimator
+from rtdaemon.core.observers import make_observer
+from rtdaemon.core.plausibility import PlausibilityBounds
+from rtdaemon.cycle.clock import Clock
+from rtdaemon.cycle.collect import FrameCollector
+from rtdaemon.cycle.faults import FAULT_STOP_REASON, HEARTBEAT_LOSS_NOTE, FaultCode, FaultMonitor
+from rtdaemon.cycle.sd_notify import Notifier
+from rtdaemon.fieldbus.bus_errors import error_frame_self_test
 
 __all__ = ["State", "CycleLoop", "Trip", "TRACE_EXTRA_FIELDS", "HEARTBEAT_PERIOD_S",
            "bus_interface", "local_frames_policy"]
@@ -170,7 +171,7 @@ class CycleLoop:
         self.estimator = LinkStateEstimator(cfg.joint_array("gear_ratio"),
                                             cfg.joint_array("stiffness_nm_rad"), period)
         est = self.estimator
-        self.plausibility = PlausibilityBounds.from_config(cfg, self.codec)
+        self.plausibility = PlausibilityBounds.from_config(cfg, self.codec.encoder_resolution())
         self.collector = FrameCollector(self.codec, n, fd=self.fd,
                                         motor_position_rad=est.motor_position_rad,
                                         motor_velocity_rad_s=est.motor_velocity_rad_s,
@@ -276,7 +277,7 @@ class CycleLoop:
 
         Always: every source delivered a valid frame in the last cycle, none is counting
         missing cycles, every residual is below its threshold. Then the latched trip's own
-        cause (:meth:`rtdaemon.faults.FaultMonitor.rearm_blocker`): the drives back in
+        cause (:meth:`rtdaemon.cycle.faults.FaultMonitor.rearm_blocker`): the drives back in
         OPERATION_ENABLED, the DAQ OK, no rejected frame / error frame / failed send /
         implausible value / deadline miss for ``REARM_CLEAN_S``, error frames enabled.
         """

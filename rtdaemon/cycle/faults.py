@@ -26,8 +26,8 @@ from typing import Any
 import numpy as np
 
 from drivers import DaqStatus, DriveStatus, StopReason
-from rtdaemon.collect import FrameCollector
 from rtdaemon.config import FaultSection
+from rtdaemon.cycle.collect import FrameCollector
 
 __all__ = ["FaultCode", "FAULT_STOP_REASON", "FaultMonitor", "REARM_CLEAN_S",
            "HEARTBEAT_LOSS_NOTE"]

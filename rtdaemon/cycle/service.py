@@ -19,9 +19,9 @@ from pathlib import Path
 
 from drivers import open_bus
 from rtdaemon.audit import AuditTrail
-from rtdaemon.clock import RealtimeClock
 from rtdaemon.config import Config
-from rtdaemon.loop import TRACE_EXTRA_FIELDS, CycleLoop
+from rtdaemon.cycle.clock import RealtimeClock
+from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
 
 __all__ = ["RunOutcome", "run_daemon", "marker_path"]
 

@@ -12,7 +12,7 @@ stop the arm at once:
   (or our transceiver is not), so a STOP we send would not be heard either.
 
 Every other class (protocol violations, lost arbitration, warnings, restarts...) counts toward
-the bad-frame rate of :class:`rtdaemon.faults.FaultMonitor`: one is noise, many are a doubt.
+the bad-frame rate of :class:`rtdaemon.cycle.faults.FaultMonitor`: one is noise, many are a doubt.
 
 The start-up self-test (:func:`error_frame_self_test`) refuses to arm on ``socketcan`` unless
 error frames are actually requested on the socket, and says plainly that the simulation

@@ -1,41 +1,28 @@
 """``rtdaemon`` command line: thin; every subcommand calls one function elsewhere.
 
-Exit codes: 0 success, 1 the command ran but its check failed (a config that does not fit, a
-demo whose expectations were not met), 2 bad input (config, scenario, arguments).
+Exit codes: see :mod:`rtdaemon.tools.output`.
 """
 
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 from typing import Any
 
 from drivers import DriversError
 from rtdaemon.config import ConfigError
-from rtdaemon.dynamics import DynamicsError
-from rtdaemon.jsonsafe import json_default, plain
+from rtdaemon.core.dynamics import DynamicsError
+from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_OK, write_json
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
-
-EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
-
-
-def write_json(path: str | Path, data: Any) -> None:
-    text = json.dumps(plain(data, drop_private=True), indent=2, default=json_default,
-                      allow_nan=False)
-    if str(path) == "-":
-        print(text)
-    else:
-        Path(path).write_text(text + "\n")
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 
 # --------------------------------------------------------------------------- subcommands
 
 
 def cmd_paper_table1(args: argparse.Namespace) -> int:
-    from rtdaemon.paper import format_table1, plot_table1, run_table1
+    from rtdaemon.tools.paper import format_table1, plot_table1, run_table1
 
     result = run_table1(n_bench_calls=args.bench_calls)
     print(format_table1(result))
@@ -49,7 +36,7 @@ def cmd_paper_table1(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from rtdaemon.bench import cycle_us, machine_info, observer_table, realtime_run
+    from rtdaemon.tools.bench import cycle_us, machine_info, observer_table, realtime_run
 
     m = machine_info()
     print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy "
@@ -114,8 +101,8 @@ def _load(path: str, period_s: float | None = None) -> Any:
 
 
 def cmd_check_config(args: argparse.Namespace) -> int:
-    from rtdaemon.budget import bus_budget
-    from rtdaemon.dynamics import RigidBodyModel
+    from rtdaemon.core.dynamics import RigidBodyModel
+    from rtdaemon.fieldbus.budget import bus_budget
 
     cfg = _load(args.config)
     RigidBodyModel.from_config(cfg)  # the URDF matches the joints
@@ -127,8 +114,8 @@ def cmd_check_config(args: argparse.Namespace) -> int:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    from rtdaemon.budget import bus_budget
-    from rtdaemon.service import run_daemon
+    from rtdaemon.cycle.service import run_daemon
+    from rtdaemon.fieldbus.budget import bus_budget
 
     cfg = _load(args.config, args.period_s)
     budget = bus_budget(cfg)
@@ -143,7 +130,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from rtdaemon.report import write_report
+    from rtdaemon.tools.report import write_report
 
     if not Path(args.dir).is_dir():
         print(f"rtdaemon: report: {args.dir}: not a directory", file=sys.stderr)
@@ -179,7 +166,7 @@ def _print_table(rows: list[list[str]]) -> None:
 
 
 def _run_scenarios(cfg: Any, names: list[str], out: str, json_path: str | None) -> int:
-    from rtdaemon.simulate import simulate
+    from rtdaemon.tools.simulate import simulate
 
     entries = []
     for name in names:
@@ -201,7 +188,7 @@ def _run_scenarios(cfg: Any, names: list[str], out: str, json_path: str | None) 
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from rtdaemon.simulate import DEMO_SCENARIOS
+    from rtdaemon.tools.simulate import DEMO_SCENARIOS
 
     cfg = _load(args.config)
     print(f"rtdaemon demo: simulated {cfg.robot.name} and the daemon in one process on "
@@ -276,7 +263,7 @@ def build_parser() -> argparse.ArgumentParser:
                      "(default: the config's audit.directory)")
     run.set_defaults(func=cmd_run)
 
-    from rtdaemon.replay import add_replay_parser
+    from rtdaemon.tools.replay import add_replay_parser
 
     add_replay_parser(sub)
 

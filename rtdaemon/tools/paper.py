@@ -4,7 +4,7 @@ The flexible-joint plant of ``sim_bus`` runs under PID + gravity compensation th
 paper's square-wave references (hard accelerations at t = 1, 3, 5, 7 s); external torques act
 on the joints; the four observers run side by side on what a real arm measures (motor-side
 θ, θ̇ differenced by the drive, strain-gauge τ), with q and q̇ derived by
-:class:`rtdaemon.joint_state.LinkStateEstimator` exactly as the daemon derives them.
+:class:`rtdaemon.core.joint_state.LinkStateEstimator` exactly as the daemon derives them.
 
 Which joint gets which external torque: the paper's text says "square wave and triangle wave
 respectively" for "the two joints", i.e. square on joint 1; its Fig. 3 caption and Table 1
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import numpy as np
 
-from rtdaemon.bench import machine_info, observer_step_us
 from rtdaemon.config import Config, load_config, replace
-from rtdaemon.dynamics import RigidBodyModel, Terms
-from rtdaemon.joint_state import LinkStateEstimator
-from rtdaemon.observers import OBSERVER_KINDS, make_observer
+from rtdaemon.core.dynamics import RigidBodyModel, Terms
+from rtdaemon.core.joint_state import LinkStateEstimator
+from rtdaemon.core.observers import OBSERVER_KINDS, make_observer
+from rtdaemon.tools.bench import machine_info, observer_step_us
 from sim_bus.controller import PidGravityController
 from sim_bus.plant import FlexibleJointPlant
 from sim_bus.sensors import JointSensors
@@ -38,7 +38,7 @@ from sim_bus.trajectory import paper_square_wave
 __all__ = ["Table1Setup", "Table1Run", "simulate_table1", "table1_metrics", "run_table1",
            "format_table1", "plot_table1", "PAPER_TABLE1", "THEORY_TABLE1"]
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "config"
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 #: Table 1 of the paper: (delay in J1 ms, rising time in J2 ms, computational time µs)
 PAPER_TABLE1 = {"GM": (24.0, 55.0, 11.6), "RESO": (10.0, 16.0, 26.6), "MESO": (10.0, 16.0, 15.5),

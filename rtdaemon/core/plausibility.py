@@ -2,7 +2,7 @@
 
 A frame with a valid CRC and alive counter can still carry a value no joint produces (a
 drive's firmware fault, an encoder glitch, a DAQ channel gone wild, a forger who knows the
-CRC). The collector (:mod:`rtdaemon.collect`) tests every decoded frame against the bounds
+CRC). The collector (:mod:`rtdaemon.cycle.collect`) tests every decoded frame against the bounds
 built here, as plain float comparisons on the values it has just unpacked (no numpy on the hot
 path); only a value outside a bound is looked at closer, by :meth:`PlausibilityBounds.explain`.
 
@@ -48,7 +48,6 @@ from typing import Any
 
 import numpy as np
 
-from drivers import FrameCodec
 from rtdaemon.config import Config
 
 __all__ = ["ENCODER_NOISE_MARGIN_RAD", "PlausibilityBounds", "Quantity", "compile_range_check"]
@@ -103,13 +102,13 @@ class PlausibilityBounds:
     period_s: float
 
     @classmethod
-    def from_config(cls, cfg: Config, codec: FrameCodec) -> PlausibilityBounds:
+    def from_config(cls, cfg: Config, encoder_resolution: tuple[float, float]
+                    ) -> PlausibilityBounds:
+        """``encoder_resolution``: one LSB of position (motor rad) and velocity (motor rad/s)
+        as the frame set carries them (``FrameCodec.encoder_resolution()``)."""
         period = cfg.cycle.period_s
         ratio = cfg.joint_array("gear_ratio")
-        layout = codec.layout_of(codec.encoder_ids[0])
-        assert layout is not None
-        pos_lsb_motor = abs(layout.values[0].scale)
-        vel_lsb_motor = abs(layout.values[1].scale)
+        pos_lsb_motor, vel_lsb_motor = encoder_resolution
         margin_motor = ENCODER_NOISE_MARGIN_RAD * ratio
         vmax_motor = cfg.joint_array("max_velocity_rad_s") * ratio
         jump = SAMPLE_INTERVAL_PERIODS * vmax_motor * period + 2.0 * margin_motor

@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 
 from rtdaemon.config import Config, load_config
-from rtdaemon.dynamics import RigidBodyModel
-from rtdaemon.observers import OBSERVER_KINDS, make_observer
+from rtdaemon.core.dynamics import RigidBodyModel
+from rtdaemon.core.observers import OBSERVER_KINDS, make_observer
 
 __all__ = ["machine_info", "time_calls", "observer_step_us", "Percentiles"]
 
@@ -142,10 +142,10 @@ def cycle_us(cfg: Config, n_cycles: int = 20_000, audit_dir: str | Path | None =
     import dataclasses
     import tempfile
 
-    from rtdaemon.clock import LockstepClock
     from rtdaemon.config import replace
-    from rtdaemon.loop import CycleLoop
-    from rtdaemon.service import open_trail
+    from rtdaemon.cycle.clock import LockstepClock
+    from rtdaemon.cycle.loop import CycleLoop
+    from rtdaemon.cycle.service import open_trail
 
     if not shadow:
         cfg = replace(cfg, observer=dataclasses.replace(cfg.observer, shadow=None))
@@ -220,10 +220,10 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
     import tempfile
 
     from rtdaemon.audit import read_events, read_trace
-    from rtdaemon.clock import RealtimeClock
     from rtdaemon.config import replace
-    from rtdaemon.loop import CycleLoop
-    from rtdaemon.service import open_trail
+    from rtdaemon.cycle.clock import RealtimeClock
+    from rtdaemon.cycle.loop import CycleLoop
+    from rtdaemon.cycle.service import open_trail
 
     cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, period_s=period_s, clock="realtime"),
                   audit=dataclasses.replace(cfg.audit, raw_bus_log=raw_bus_log))

@@ -1,0 +1,28 @@
+"""What every tool shares with the terminal: exit codes and JSON files.
+
+Exit codes: 0 success, 1 the command ran but its check failed (a config that does not fit, a
+demo whose expectations were not met, a run that ended latched), 2 bad input (config, scenario,
+arguments, an unusable audit directory).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+from rtdaemon.jsonsafe import json_default, plain
+
+__all__ = ["EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT", "write_json"]
+
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+
+
+def write_json(path: str | Path, data: Any) -> None:
+    """``data`` as JSON to ``path`` ("-": stdout); NaN is refused, never written as a token."""
+    text = json.dumps(plain(data, drop_private=True), indent=2, default=json_default,
+                      allow_nan=False)
+    if str(path) == "-":
+        print(text)
+    else:
+        Path(path).write_text(text + "\n")
