@@ -206,6 +206,9 @@ class AuditSection:
     trace_flush_s: float = num(0.01, 10.0, default=0.2,
                                doc="the trace writer flushes at least this often")
     raw_bus_log: bool = opt(True, doc="record every frame to a BLF file")
+    state_directory: str = opt(
+        "state", doc="where the two safety facts (running, latched) persist across restarts and "
+        "power loss; systemd's $STATE_DIRECTORY wins; never a tmpfs")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -225,6 +228,9 @@ class FaultSection:
                                    doc="consecutive deadline misses that trip")
     lateness_max_s: float = num(0.0, 1.0, lo_open=True, default=0.002,
                                 doc="wake-up lateness that counts as a miss")
+    heartbeat_consumer_s: float = num(0.0, 60.0, lo_open=True, default=0.3,
+                                      doc="a drive's or the DAQ's heartbeat silent this long "
+                                          "(3 of its 100 ms periods) is a DRIVE_FAULT")
 
 
 @dataclass(frozen=True, kw_only=True)
