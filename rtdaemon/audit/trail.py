@@ -119,8 +119,13 @@ class AuditTrail:
     @classmethod
     def from_config(cls, cfg: Config, run_name: str | None = None, *,
                     parent_dir: str | Path | None = None, lossless: bool | None = None,
-                    clock: Callable[[], float] | None = None) -> AuditTrail:
-        """A trail set up from the config, with its trace already open."""
+                    clock: Callable[[], float] | None = None,
+                    extra_fields: Iterable[tuple[Any, ...]] = ()) -> AuditTrail:
+        """A trail set up from the config, with its trace already open.
+
+        ``extra_fields``: trace columns beyond the common ones (the loop passes its
+        ``TRACE_EXTRA_FIELDS``; the audit package does not import the cycle).
+        """
         trail = cls.create(
             parent_dir if parent_dir is not None else cfg.audit.directory,
             run_name or cfg.robot.name,
@@ -132,7 +137,7 @@ class AuditTrail:
             clock=clock,
         )
         trail.open_trace([j.name for j in cfg.joints], cfg.detection.thresholds_nm,
-                         cfg.cycle.period_s,
+                         cfg.cycle.period_s, extra_fields=extra_fields,
                          meta={"config_sha256": cfg.sha256, "config_path": cfg.source_path,
                                "robot": cfg.robot.name, "clock": cfg.cycle.clock,
                                "observer": cfg.observer.primary,
