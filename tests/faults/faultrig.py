@@ -3,24 +3,21 @@ sniffer on the same private virtual channel that sees what actually went out on 
 
 from __future__ import annotations
 
-import itertools
 from collections.abc import Callable
 from pathlib import Path
 
 import can
 import numpy as np
 
-from drivers import default_codec, open_bus
+from drivers import default_codec
 from rtdaemon.config import Config, load_config
 from rtdaemon.cycle.clock import LockstepClock
-from rtdaemon.cycle.loop import CycleLoop
-from rtdaemon.cycle.service import open_trail
-from sim_bus.responder import HoldingArm, Tamper
+from rtdaemon.tools.rig import Rig
+from sim_bus.responder import Tamper
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 CODEC = default_codec()
 Q_HOLD = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
-_channels = itertools.count()
 
 
 class TapBus(can.BusABC):
@@ -71,8 +68,10 @@ class SocketcanBus(TapBus):
         self.socket = FakeErrFilterSocket(mask)
 
 
-class FaultRig:
-    """``injectors`` run as in-process peers every settle, after the drives answered."""
+class FaultRig(Rig):
+    """The shared rig (:class:`rtdaemon.tools.rig.Rig`) holding ``Q_HOLD``, with a sniffer and
+    (``tap``) a :class:`TapBus` between the loop and its bus. ``injectors`` run as in-process
+    peers every settle, after the drives answered; ``setup`` runs before the loop starts."""
 
     def __init__(self, tmp_path: Path, *, tamper: Tamper | None = None, cfg: Config | None = None,
                  clock: type[LockstepClock] = LockstepClock, clock_kw: dict | None = None,
@@ -81,36 +80,38 @@ class FaultRig:
                  tap: bool = True,
                  injectors: tuple[Callable[[FaultRig], bool], ...] = (),
                  setup: Callable[[FaultRig], None] | None = None) -> None:
-        self.cfg = cfg or load_config(CONFIG_DIR / "dcra7.yaml")
-        fd = self.cfg.bus.fd
-        channel = f"fault-test-{next(_channels)}"
-        self.raw_daemon_bus = open_bus("virtual", channel, fd=fd,
-                                       receive_own_messages=receive_own_messages)
-        self.arm_bus = open_bus("virtual", channel, fd=fd)
-        self.sniffer = open_bus("virtual", channel, fd=fd)
-        self.arm = HoldingArm(self.cfg, self.arm_bus, Q_HOLD, tamper=tamper)
-        peers = [self.arm.service] + [(lambda inj=inj: inj(self)) for inj in injectors]
-        self.clock = clock(self.cfg.cycle.period_s, peers, **(clock_kw or {}))
         self.tap: TapBus | None = None
-        self.daemon_bus: can.BusABC = self.raw_daemon_bus
-        if err_filter_mask is not None:
-            self.tap = SocketcanBus(self.raw_daemon_bus, err_filter_mask)
-        elif tap:
-            self.tap = TapBus(self.raw_daemon_bus,
-                              None if fail_send is None else (lambda m: fail_send(self, m)))
-        if self.tap is not None:
+
+        def wrap(raw: can.BusABC) -> can.BusABC:
+            if err_filter_mask is not None:
+                self.tap = SocketcanBus(raw, err_filter_mask)
+            elif tap:
+                self.tap = TapBus(raw, None if fail_send is None
+                                  else (lambda m: fail_send(self, m)))
+            if self.tap is None:
+                return raw
             self.tap.clock = self.clock
-            self.daemon_bus = self.tap
-        self.trail = open_trail(self.cfg, "fault", tmp_path)
-        self.loop = CycleLoop(self.cfg, self.daemon_bus, self.clock, self.trail)
+            return self.tap
+
+        super().__init__(cfg or load_config(CONFIG_DIR / "dcra7.yaml"), hold_q=Q_HOLD,
+                         tamper=tamper, receive_own_messages=receive_own_messages, sniffer=True,
+                         wrap_bus=wrap,
+                         clock=lambda period_s, peers: clock(period_s, peers, **(clock_kw or {})),
+                         peers=injectors, audit_parent=tmp_path, run_name="fault")
+        self.on_bus: list[can.Message] = []
         if setup is not None:
             setup(self)
-        self.loop.start()
-        self.on_bus: list[can.Message] = []
-        self._closed = False
+        self.start()
+
+    # the names the fault tests use
+    arm = property(lambda self: self.node)
+    arm_bus = property(lambda self: self.bus_sim)
+    raw_daemon_bus = property(lambda self: self.bus_daemon)
+    daemon_bus = property(lambda self: self.bus)
+    sniffer = property(lambda self: self.bus_sniffer)
 
     def run(self, n: int) -> None:
-        self.loop.run(n)
+        super().run(n)
         self.drain_sniffer()
 
     def drain_sniffer(self) -> None:
@@ -136,15 +137,3 @@ class FaultRig:
         """Frames the daemon got onto the bus after ``cycle``."""
         assert self.tap is not None
         return sum(1 for c, _ in self.tap.sent if c > cycle)
-
-    def close(self) -> None:
-        if self._closed:
-            return
-        self._closed = True
-        self.loop.close()
-        self.trail.close()
-        buses = [self.raw_daemon_bus, self.arm_bus, self.sniffer]
-        if self.tap is not None:
-            buses.insert(0, self.tap)
-        for b in buses:
-            b.shutdown()

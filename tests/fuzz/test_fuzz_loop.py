@@ -9,7 +9,6 @@ the fault bounds allow, counted from what the tamper itself garbled.
 
 from __future__ import annotations
 
-import itertools
 import time
 from collections import Counter
 from pathlib import Path
@@ -19,14 +18,13 @@ from fuzz_report import FUZZ_CYCLES, write_report
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from drivers import default_codec, open_bus
+from drivers import default_codec
 from rtdaemon.audit import read_trace
 from rtdaemon.config import load_config
 from rtdaemon.cycle.clock import LockstepClock
 from rtdaemon.cycle.faults import FaultCode
-from rtdaemon.cycle.loop import CycleLoop, State
-from rtdaemon.cycle.service import open_trail
-from sim_bus.responder import HoldingArm
+from rtdaemon.cycle.loop import State
+from rtdaemon.tools.rig import Rig
 
 CFG = load_config(Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml")
 CODEC = default_codec()
@@ -34,7 +32,6 @@ Q_HOLD = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
 CYCLES_PER_RUN = 1_500
 _ids = sorted(m.frame_id for m in CODEC.frame_set.messages)
 ID_RANGE = (max(0, _ids[0] - 16), min(0x7FF, _ids[-1] + 16))
-_channels = itertools.count()
 
 
 class Garbler:
@@ -81,20 +78,10 @@ class Garbler:
 
 def run_fuzzed(tmp: Path, seed: int, start: int, rate: float, n_cycles: int) -> dict:
     garbler = Garbler(seed, start, rate)
-    channel = f"fuzz-loop-{next(_channels)}"
-    daemon_bus = open_bus("virtual", channel, fd=True)
-    arm_bus = open_bus("virtual", channel, fd=True)
-    arm = HoldingArm(CFG, arm_bus, Q_HOLD, tamper=garbler)
-    trail = open_trail(CFG, f"fuzz-{seed}", tmp)
-    loop = CycleLoop(CFG, daemon_bus, LockstepClock(CFG.cycle.period_s, [arm.service]), trail)
-    try:
-        loop.start()
-        loop.run(n_cycles)  # an exception here fails the test: none may escape
-    finally:
-        loop.close()
-        trail.close()
-        daemon_bus.shutdown()
-        arm_bus.shutdown()
+    with Rig(CFG, hold_q=Q_HOLD, tamper=garbler, clock=LockstepClock, audit_parent=tmp,
+             run_name=f"fuzz-{seed}") as rig:
+        rig.run(n_cycles)  # an exception here fails the test: none may escape
+    loop, trail = rig.loop, rig.trail
     trace, _ = read_trace(trail.run_dir)
     assert len(trace) == n_cycles
     np.testing.assert_array_equal(trace["cycle"], np.arange(n_cycles))

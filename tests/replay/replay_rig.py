@@ -4,18 +4,16 @@ cycles (tests import this module by name: two ``conftest`` modules would shadow 
 
 from __future__ import annotations
 
-import itertools
 from pathlib import Path
 
 import can
 import numpy as np
 
-from drivers import default_codec, open_bus
+from drivers import default_codec
 from rtdaemon.config import load_config
 from rtdaemon.cycle.clock import LockstepClock
-from rtdaemon.cycle.loop import CycleLoop
-from rtdaemon.cycle.service import open_trail
-from sim_bus.responder import HoldingArm, torque_offset
+from rtdaemon.tools.rig import Rig
+from sim_bus.responder import torque_offset
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 CFG = load_config(CONFIG_DIR / "dcra7.yaml")
@@ -23,7 +21,6 @@ CODEC = default_codec()
 Q_HOLD = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
 #: SocketCAN's CAN_ERR_BUSERROR class is 0x080, the SYNC id: error frames must not split cycles
 ERROR_FRAME_ID = 0x080
-_channels = itertools.count()
 
 
 def error_frame() -> can.Message:
@@ -55,34 +52,25 @@ class Recorded:
     def __init__(self, tmp_path: Path, n_cycles: int, tamper=None,
                  error_frames: dict[int, int] | None = None) -> None:
         self.cfg = CFG
-        channel = f"replay-test-{next(_channels)}"
-        daemon_bus = open_bus("virtual", channel, fd=True)
-        arm_bus = open_bus("virtual", channel, fd=True)
-        arm = HoldingArm(CFG, arm_bus, Q_HOLD, tamper=tamper)
         plan = dict(error_frames or {})
         done: set[int] = set()
 
-        def inject() -> bool:
+        def inject(rig: Rig) -> bool:
             # after the drives answered SYNC k, the bus reports errors in cycle k
-            k = arm.cycle
+            k = rig.node.cycle
             if k in plan and k not in done:
                 done.add(k)
                 for _ in range(plan[k]):
-                    arm_bus.send(error_frame())
+                    rig.bus_sim.send(error_frame())
                 return True
             return False
 
-        clock = LockstepClock(CFG.cycle.period_s, [arm.service, inject])
-        self.trail = open_trail(CFG, "live", tmp_path / "live")
-        self.loop = CycleLoop(CFG, daemon_bus, clock, self.trail)
-        try:
-            self.loop.start()
-            self.loop.run(n_cycles)
-        finally:
-            self.loop.close()
-            self.trail.close()
-            daemon_bus.shutdown()
-            arm_bus.shutdown()
+        rig = Rig(CFG, hold_q=Q_HOLD, tamper=tamper, clock=LockstepClock, peers=[inject],
+                  audit_parent=tmp_path / "live", run_name="live")
+        self.trail = rig.trail
+        self.loop = rig.loop
+        with rig:
+            rig.run(n_cycles)
         self.run_dir = self.trail.run_dir
         self.trips = [trip_key(t) for t in self.loop.trips]
 

@@ -152,30 +152,17 @@ def test_cycles_map_by_order_across_the_16_bit_wrap(record):
 
 
 def test_a_demo_scenario_log_replays(tmp_path):
-    from drivers import open_bus
     from rtdaemon.cycle.clock import LockstepClock
-    from rtdaemon.cycle.loop import CycleLoop
-    from rtdaemon.cycle.service import open_trail
-    from sim_bus.node import SimNode
+    from rtdaemon.tools.rig import Rig
     from sim_bus.scenario import scenario_from_mapping
 
     # impact_fast (paper Sec. 6.1, the forearm hit) cut to 1 s: the hit comes at ~0.87 s
     data = yaml.safe_load((CONFIG_DIR / "scenarios" / "impact_fast.yaml").read_text())
     data["duration_s"] = 1.0
     scenario = scenario_from_mapping(data, CFG)
-    daemon_bus = open_bus("virtual", "replay-demo", fd=True)
-    robot_bus = open_bus("virtual", "replay-demo", fd=True)
-    node = SimNode(CFG, scenario, robot_bus)
-    trail = open_trail(CFG, "impact_fast", tmp_path)
-    loop = CycleLoop(CFG, daemon_bus, LockstepClock(CFG.cycle.period_s, [node.service]), trail)
-    try:
-        loop.start()
-        loop.run(duration_s=scenario.duration_s)
-    finally:
-        loop.close()
-        trail.close()
-        daemon_bus.shutdown()
-        robot_bus.shutdown()
+    with Rig(CFG, scenario=scenario, clock=LockstepClock, audit_parent=tmp_path) as rig:
+        rig.run(duration_s=scenario.duration_s)
+    loop, trail = rig.loop, rig.trail
     assert loop.trips and loop.trips[0].fields["link"] == 1
     result = replay_log(trail.run_dir, CFG)
     s = result["scenarios"][0]
