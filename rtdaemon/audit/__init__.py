@@ -23,9 +23,10 @@ from .records import (
     sim_truth_dtype,
     trace_dtype,
 )
-from .trail import AuditTrail
+from .trail import AuditError, AuditTrail
 
 __all__ = [
+    "AuditError",
     "AuditTrail",
     "RecordStream",
     "blf_status",

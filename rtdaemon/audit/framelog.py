@@ -21,6 +21,14 @@ BLFWriter's stop() having run. Flushing BLFWriter's containers early would need 
 The loop passes the Message objects it already has (no copy); it must not mutate a Message
 after handing it over (the writer reads it up to ``trace_flush_s`` later). A loop that reuses
 one Message object for every SYNC must hand over a fresh one or a copy.
+
+The daemon's own frames (SYNC, STOP, heartbeat) go in the same log with ``is_rx=False`` (the
+``RX`` flag clear; BLF's direction bit set), ``timestamp = time.time()`` taken right after the
+send and the same ``channel`` as the frames received on that bus. ``frames.bin`` keeps the order
+the loop handed frames over, which is not quite time order (a frame received before a SYNC may
+be read after it); every BLF made from it (:func:`write_blf`, at close and by
+:func:`recover_blf`) is sorted by timestamp, stably, so its time line is monotonic and
+``python -m can.player`` plays it as recorded.
 """
 
 from __future__ import annotations
@@ -140,14 +148,23 @@ class FrameLog:
     def write(self, msgs: list[can.Message]) -> None:
         if not msgs:
             return
-        self.file.append(messages_to_records(msgs, self.file.dtype).tobytes())
+        self.write_records(messages_to_records(msgs, self.file.dtype))
         if self.blf is not None:
             for m in msgs:
                 self.blf.on_message_received(m)
-        self.written += len(msgs)
+
+    def write_records(self, records: np.ndarray) -> None:
+        """Append frame records to ``frames.bin``: all of them or none (raises ``OSError``)."""
+        self.file.append(records.tobytes())
+        self.written += len(records)
 
     def close(self) -> None:
-        self.file.close()
+        try:
+            self.file.close()
+        finally:
+            self._close_blf()
+
+    def _close_blf(self) -> None:
         if self.blf is not None:
             self.blf.stop()  # writes the header: size, object count, start and stop times
             self.blf = None
@@ -184,14 +201,25 @@ def blf_status(path: str | Path) -> dict[str, Any]:
             "finished": file_size == size and object_count > 0}
 
 
-def write_blf(msgs: Iterable[can.Message], path: str | Path) -> int:
-    """Write ``msgs`` to a complete BLF file; returns the count."""
+def write_blf(msgs: Iterable[can.Message], path: str | Path, *, sort: bool = True) -> int:
+    """Write ``msgs`` to a complete BLF file; returns the count.
+
+    ``sort``: in timestamp order (stable: frames of equal time keep their order). BLF stores
+    offsets from the first object, and python-can clamps a negative one to zero, so an
+    unsorted log would have a time line that jumps back and forth.
+    """
+    if sort:
+        msgs = sorted(msgs, key=_timestamp)
     n = 0
     with can.BLFWriter(path) as writer:
         for m in msgs:
             writer.on_message_received(m)
             n += 1
     return n
+
+
+def _timestamp(msg: can.Message) -> float:
+    return msg.timestamp
 
 
 def recover_blf(run_dir: str | Path) -> Path:

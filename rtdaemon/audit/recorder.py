@@ -43,34 +43,66 @@ class FlightRecorder:
         self.trace: RecordStream | None = None
         self._pending: collections.deque[tuple[Any, ...]] = collections.deque()
         self.dumps_written = 0
+        self.dumps_failed = 0  # dropped because they could not be converted (not the disk)
 
     def dump(self, reason: str, cycle: int) -> None:
         """Loop thread: snapshot the last N cycles for the writer. No disk I/O, O(N)."""
         records = self.trace.last_rows(self.cycles) if self.trace is not None else None
         self._pending.append((reason, cycle, time.monotonic(), records, list(self.frames)))
 
+    @property
+    def pending(self) -> int:
+        """Dumps queued and not yet written."""
+        return len(self._pending)
+
+    def write_next(self) -> dict[str, Any] | None:
+        """Writer thread: write the oldest queued dump; its event fields, or None if none.
+
+        A dump the disk refuses (``OSError``) leaves no file behind and stays queued, first,
+        for the next call; the error is raised.
+        """
+        try:
+            item = self._pending[0]
+        except IndexError:
+            return None
+        try:
+            info = self._write_one(*item)
+        except OSError:
+            raise  # the disk: keep the dump for the next try
+        except Exception:
+            self._pending.popleft()  # the dump itself is bad: retrying cannot help
+            self.dumps_failed += 1
+            raise
+        self._pending.popleft()
+        return info
+
     def write_pending(self) -> list[dict[str, Any]]:
-        """Writer thread: write queued dumps; returns event fields for each file written."""
+        """Writer thread: write every queued dump; returns event fields for each file written."""
         written = []
-        while True:
-            try:
-                reason, cycle, t_mono, records, frames = self._pending.popleft()
-            except IndexError:
-                return written
-            safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(reason))[:64] or "unknown"
-            path = self.run_dir / f"flight_{int(cycle)}_{safe}.npz"
-            fr = messages_to_records(frames, self.frame_dtype)
-            meta = {"reason": str(reason), "cycle": int(cycle), "t_mono_s": t_mono,
-                    "n_records": 0 if records is None else len(records), "n_frames": len(fr)}
-            tmp = path.with_suffix(".tmp")
+        while (info := self.write_next()) is not None:
+            written.append(info)
+        return written
+
+    def _write_one(self, reason: str, cycle: int, t_mono: float, records: Any,
+                   frames: list[can.Message]) -> dict[str, Any]:
+        safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(reason))[:64] or "unknown"
+        path = self.run_dir / f"flight_{int(cycle)}_{safe}.npz"
+        fr = messages_to_records(frames, self.frame_dtype)
+        meta = {"reason": str(reason), "cycle": int(cycle), "t_mono_s": t_mono,
+                "n_records": 0 if records is None else len(records), "n_frames": len(fr)}
+        tmp = path.with_suffix(".tmp")
+        try:
             with open(tmp, "wb") as f:
                 np.savez(f, records=records if records is not None else np.zeros(0),
                          frame_t_s=fr["t_s"], frame_id=fr["arbitration_id"],
                          frame_dlc=fr["dlc"], frame_data=fr["data"], frame_flags=fr["flags"],
                          frame_channel=fr["channel"], meta=np.array(json.dumps(meta)))
             os.replace(tmp, path)
-            self.dumps_written += 1
-            written.append({"file": path.name, **meta})
+        except BaseException:
+            tmp.unlink(missing_ok=True)
+            raise
+        self.dumps_written += 1
+        return {"file": path.name, **meta}
 
 
 def read_flight(path: str | Path) -> dict[str, Any]:

@@ -33,6 +33,7 @@ about half that), and at most one torn record at the end, which the reader drops
 
 from __future__ import annotations
 
+import errno
 import json
 import math
 import os
@@ -56,8 +57,9 @@ TRACE_SCALAR_FIELDS: tuple[tuple[str, str], ...] = (
     ("t_compute_done_s", "<f8"),  # observers and decision done
     ("t_stop_sent_s", "<f8"),  # NaN if no STOP this cycle
     ("lateness_s", "<f8"),  # wake-up lateness against the cycle's deadline
-    ("frames_ok", "<u2"),
-    ("frames_bad", "<u2"),
+    # <u4: a flood of rejected frames in one cycle can exceed 65535 (the loop saturates too)
+    ("frames_ok", "<u4"),
+    ("frames_bad", "<u4"),
     ("state", "u1"),  # daemon state code
     ("fault_code", "<u2"),
 )
@@ -107,8 +109,55 @@ def _dtype_from_json(descr: list[list[Any]]) -> np.dtype:
     return np.dtype([(d[0], d[1], tuple(d[2])) if len(d) == 3 else (d[0], d[1]) for d in descr])
 
 
+def write_whole(fd: int, data: bytes | memoryview, size: int) -> int:
+    """Append all of ``data`` to ``fd`` (opened ``O_APPEND``, ``size`` bytes long) or nothing.
+
+    A short write is continued; if a later piece fails (``ENOSPC`` half-way through a batch,
+    ``EIO``), the file is truncated back to ``size`` before the error is re-raised, so a reader
+    never finds a torn record in the middle of a file. Returns the new size. If the truncate
+    fails too, :class:`TornWrite` is raised: the caller must call :func:`truncate_back` before
+    its next append.
+    """
+    view = memoryview(data).cast("B")
+    total = len(view)
+    done = 0
+    try:
+        while done < total:
+            n = os.write(fd, view[done:])
+            if n <= 0:  # a regular file never does this short of a full disk
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            done += n
+    except BaseException as exc:
+        if done:
+            try:
+                os.ftruncate(fd, size)
+            except OSError as trunc_exc:
+                raise TornWrite(size, exc) from trunc_exc
+        raise
+    return size + total
+
+
+class TornWrite(OSError):
+    """A failed append left part of a record behind and truncating it back failed too."""
+
+    def __init__(self, size: int, cause: BaseException) -> None:
+        super().__init__(getattr(cause, "errno", None) or errno.EIO,
+                         f"partial write not truncated back to {size} bytes ({cause})")
+        self.size = size
+
+
+def truncate_back(fd: int, size: int) -> None:
+    """Cut ``fd`` back to ``size`` bytes if a failed append left more (no-op otherwise)."""
+    if os.fstat(fd).st_size != size:
+        os.ftruncate(fd, size)
+
+
 class RecordFile:
-    """Writer side of ``<name>.bin`` + ``<name>.dtype.json``; used by the writer thread only."""
+    """Writer side of ``<name>.bin`` + ``<name>.dtype.json``; used by the writer thread only.
+
+    :meth:`append` is all or nothing (see :func:`write_whole`): ``rows_written`` is always
+    exactly the number of records in the file.
+    """
 
     def __init__(self, run_dir: Path, name: str, dtype: np.dtype,
                  meta: Mapping[str, Any] | None = None) -> None:
@@ -123,21 +172,35 @@ class RecordFile:
         # Unbuffered: every write() reaches the kernel at once, which is what makes the
         # SIGKILL bound hold (Python-side buffers die with the process, the page cache doesn't).
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
-        self.rows_written = 0
+        self.size = os.fstat(self._fd).st_size
+        self.rows_written = self.size // self.dtype.itemsize
+        self._torn = False
 
     def append(self, data: bytes | memoryview) -> None:
-        view = memoryview(data).cast("B")
-        while view:
-            n = os.write(self._fd, view)
-            view = view[n:]
-        self.rows_written += len(data) // self.dtype.itemsize
+        """Append whole records, or nothing (raises ``OSError``; retry with the same rows)."""
+        nbytes = memoryview(data).nbytes
+        if nbytes % self.dtype.itemsize:
+            raise ValueError(f"{self.name}: {nbytes} bytes is not a whole number of records")
+        if self._torn:
+            truncate_back(self._fd, self.size)
+            self._torn = False
+        try:
+            self.size = write_whole(self._fd, data, self.size)
+        except TornWrite:
+            self._torn = True
+            raise
+        self.rows_written += nbytes // self.dtype.itemsize
 
     def close(self, fsync: bool = True) -> None:
         if self._fd >= 0:
-            if fsync:
-                os.fsync(self._fd)
-            os.close(self._fd)
-            self._fd = -1
+            fd, self._fd = self._fd, -1
+            try:
+                if self._torn:
+                    truncate_back(fd, self.size)
+                if fsync:
+                    os.fsync(fd)
+            finally:
+                os.close(fd)
 
 
 class _Row:
@@ -203,7 +266,7 @@ class RecordStream:
 
     def _backlog(self, n: int) -> None:
         # Rare path: the writer is half a ring behind. Wake it; in lossless mode wait for it.
-        if self._wake is not None:
+        if self._wake is not None and not self._wake.is_set():
             self._wake.set()
         if self.lossless:
             while n - self._n_written >= self.capacity_rows and self._writer_alive():
@@ -233,6 +296,7 @@ class RecordStream:
             # Already lapped: those rows are gone; say so rather than write garbage.
             self.dropped_rows += end - cap - start
             start = end - cap
+            self._n_written = start
         if end == start:
             return 0
         i0, i1 = start % cap, end % cap
@@ -248,10 +312,27 @@ class RecordStream:
             lost = min(after - cap - start, end - start)
             self.dropped_rows += lost
             data = data[lost * self._isz:]
+            self._n_written = start + lost
         if data:
+            # Raises on a refused write (full disk, EIO): nothing of it is in the file and the
+            # rows stay pending in the ring for the next tick, until the loop laps them.
             self.file.append(data)
         self._n_written = end
         return len(data) // self._isz
+
+    def loss(self) -> dict[str, int]:
+        """Rows committed, in the file, overwritten unwritten, and still pending (any thread).
+
+        ``dropped_rows`` here includes a lap the writer has not yet seen (rows overwritten since
+        its last drain), so the figure is final as soon as the loop stops committing;
+        ``committed == written + dropped_rows + unwritten_rows`` always.
+        """
+        n, done, cap = self._n, self._n_written, self.capacity_rows
+        unseen = max(0, n - done - cap)
+        written = self.file.rows_written
+        dropped = self.dropped_rows + unseen
+        return {"committed": n, "written": written, "dropped_rows": dropped,
+                "unwritten_rows": max(0, n - written - dropped), "lost_rows": n - written}
 
 
 # ---------------------------------------------------------------------- reading

@@ -11,8 +11,23 @@ Layout of ``<parent>/<UTC yyyymmddThhmmssZ>-<name>/``::
 
 Threads: the loop thread calls ``event``, ``frame``, ``dump`` and its streams' ``next_record``
 / ``commit``; each is a deque append or a memcpy. The writer thread owns every file. It ticks
-every ``min(trace_flush_s / 2, 50 ms)`` (sooner when a ring is half full) and at each tick
+every ``min(trace_flush_s / 2, 50 ms)`` (sooner when a ring is half full, at once when a trip's
+event -- ``fault``, ``collision``, ``stop_sent`` -- or a dump is queued) and at each tick
 writes everything pending with plain ``write()`` calls, yielding the GIL between batches.
+Events go first, and again between every stream, every frame batch and before every flight
+dump: a SIGKILL right after a trip finds the trip's events on disk even when the dump (the
+slowest write) is not. :meth:`AuditTrail.set_writer_priority` puts the writer at SCHED_FIFO
+just below the loop.
+
+A disk that refuses writes (ENOSPC, EIO, EROFS) never stops the loop nor the writer: each
+target (a stream, ``frames``, ``events``, ``flight_dump``) says so once per failure onset with
+an ``audit_degraded`` event (kept in memory until events.jsonl takes writes again) and a line
+on stderr, and ``audit_recovered`` when it writes again. Appends are all-or-nothing (no torn
+record mid-file). Rows wait in their ring and frames in a bounded backlog until the disk is
+back; what is lost is counted exactly (:meth:`AuditTrail.stats`: per stream ``lost_rows`` =
+committed - rows in the file, ``frames_lost`` = frames logged - frames in frames.bin), and
+those counts are final in the ``shutdown`` event (rendered after the streams are drained) and
+in ``audit_closed`` (after the very last write).
 
 Loss bound on SIGKILL: whatever was committed/queued more than ``trace_flush_s`` before the
 kill is in the files (the kernel keeps written data; no fsync is needed for that). Not covered:
@@ -23,7 +38,10 @@ from __future__ import annotations
 
 import atexit
 import collections
+import errno
+import os
 import re
+import sys
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -35,7 +53,7 @@ import can
 import numpy as np
 
 from .events import EventLog
-from .framelog import FrameLog, frame_dtype
+from .framelog import FrameLog, frame_dtype, messages_to_records
 from .recorder import FlightRecorder
 from .records import RecordFile, RecordStream, ring_capacity, trace_dtype
 
@@ -48,20 +66,57 @@ _FRAMES_PER_BATCH = 32
 #: Frames the writer may fall behind before the oldest are dropped (and counted): ~10 s of a
 #: 7-joint arm at 1 kHz. Bounds memory if the disk stalls.
 _FRAME_QUEUE_MAX = 100_000
+#: Events that wake the writer at once: the trip's record must not wait for a tick.
+URGENT_EVENTS = frozenset({"fault", "collision", "stop_sent"})
+#: SCHED_FIFO priorities the writer stays below the loop (see set_writer_priority).
+WRITER_PRIORITY_MARGIN = 10
+
+
+class AuditError(Exception):
+    """The audit directory cannot be used: one line naming the path and the OS reason."""
+
+
+def _os_reason(exc: OSError) -> str:
+    e = exc.errno
+    if e in (errno.EACCES, errno.EPERM, errno.EROFS):
+        what = "not writable"
+    elif e in (errno.ENOTDIR, errno.EEXIST):
+        what = "not a directory"
+    elif e == errno.ENOENT:
+        what = "cannot be created"
+    elif e in (errno.ENOSPC, errno.EDQUOT):
+        what = "no space left"
+    else:
+        what = "unusable"
+    return f"{what} ({exc.strerror or exc})"
 
 
 def _run_dir(parent: Path, run_name: str | None) -> Path:
     name = re.sub(r"[^A-Za-z0-9_.-]+", "_", run_name or "run").strip("._") or "run"
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
-    parent.mkdir(parents=True, exist_ok=True)
-    for k in range(1, 10_000):
-        path = parent / (f"{stamp}-{name}" if k == 1 else f"{stamp}-{name}-{k}")
-        try:
-            path.mkdir()
-            return path
-        except FileExistsError:
-            continue
-    raise FileExistsError(f"no free run directory name under {parent}")
+    try:
+        if parent.exists() and not parent.is_dir():
+            raise NotADirectoryError(errno.ENOTDIR, os.strerror(errno.ENOTDIR))
+        parent.mkdir(parents=True, exist_ok=True)
+        for k in range(1, 10_000):
+            path = parent / (f"{stamp}-{name}" if k == 1 else f"{stamp}-{name}-{k}")
+            try:
+                path.mkdir()
+                return path
+            except FileExistsError:
+                continue
+    except OSError as exc:
+        raise AuditError(f"audit directory {parent}: {_os_reason(exc)}") from exc
+    raise AuditError(f"audit directory {parent}: no free run directory name")
+
+
+def _say(text: str) -> None:
+    """One line on stderr at once (the journal reads it); never raises."""
+    try:
+        sys.stderr.write(f"rtdaemon audit: {text}\n")
+        sys.stderr.flush()
+    except Exception:  # noqa: BLE001, S110 - a closed stderr must not cost the writer
+        pass
 
 
 class AuditTrail:
@@ -77,14 +132,22 @@ class AuditTrail:
         self.raw_bus_log = raw_bus_log
         self._tick_s = min(self.trace_flush_s / 2.0, 0.05)
         self._events = EventLog(run_dir, clock)
+        try:
+            self._framelog = (FrameLog(run_dir, frame_data_bytes, blf=False, blf_at_close=True)
+                              if raw_bus_log else None)
+        except BaseException:
+            self._events.close()
+            raise
         self._events.shutdown_extra = self.stats
-        self._framelog = (FrameLog(run_dir, frame_data_bytes, blf=False, blf_at_close=True)
-                          if raw_bus_log else None)
+        self._events.before_shutdown = self._drain_data
         # maxlen=0 when not logging: the append is still O(1) and keeps frame() branch-free.
         self._frame_q: collections.deque[can.Message] = collections.deque(
             maxlen=_FRAME_QUEUE_MAX if raw_bus_log else 0)
-        self._frames_in = 0
-        self._frames_out = 0
+        self._frames_in = 0  # loop side: frames handed over
+        self._frames_out = 0  # writer: frames in frames.bin
+        # writer: converted frames frames.bin refused so far (retried each tick, bounded)
+        self._frame_pending: collections.deque[np.ndarray] = collections.deque()
+        self._frame_pending_n = 0
         self.flight = FlightRecorder(run_dir, flight_recorder_cycles, frames_per_cycle,
                                      frame_dtype(frame_data_bytes))
         self._flight_ring = self.flight.frames
@@ -92,6 +155,10 @@ class AuditTrail:
         self.trace: RecordStream | None = None
         self._errors = 0
         self._last_error = ""
+        #: target -> monotonic time of the failure onset, for every target now refusing writes
+        self._failing: dict[str, float] = {}
+        self._degraded_onsets = 0
+        self._writer_sched: dict[str, Any] = {}
         self._closed = False
         self._close_lock = threading.Lock()
         self._wake = threading.Event()
@@ -113,8 +180,15 @@ class AuditTrail:
         ring = cycles x this), ``lossless`` (streams wait for the writer instead of dropping
         rows; for lockstep runs only), ``clock`` (the daemon's clock, stamped on events as
         ``t_clock_s``).
+
+        Raises :class:`AuditError` (one line: the path and the OS reason) when the directory
+        cannot be created or written.
         """
-        return cls(_run_dir(Path(parent_dir), run_name), **options)
+        run_dir = _run_dir(Path(parent_dir), run_name)
+        try:
+            return cls(run_dir, **options)
+        except OSError as exc:
+            raise AuditError(f"audit directory {run_dir}: {_os_reason(exc)}") from exc
 
     @classmethod
     def from_config(cls, cfg: Config, run_name: str | None = None, *,
@@ -151,9 +225,12 @@ class AuditTrail:
         if any(s.name == name for s in self._streams) or not re.fullmatch(r"[A-Za-z0-9_]+",
                                                                            name):
             raise ValueError(f"bad or duplicate stream name {name!r}")
-        file = RecordFile(self.run_dir, name, dtype,
-                          {"period_s": period_s, "trace_flush_s": self.trace_flush_s,
-                           **dict(meta or {})})
+        try:
+            file = RecordFile(self.run_dir, name, dtype,
+                              {"period_s": period_s, "trace_flush_s": self.trace_flush_s,
+                               **dict(meta or {})})
+        except OSError as exc:
+            raise AuditError(f"audit directory {self.run_dir}: {_os_reason(exc)}") from exc
         cap = capacity_rows or ring_capacity(period_s, self.trace_flush_s, keep_rows)
         stream = RecordStream(file, cap, lossless=self.lossless)
         stream._wake = self._wake
@@ -178,37 +255,110 @@ class AuditTrail:
     # ------------------------------------------------------------------ hot path (loop thread)
 
     def event(self, kind: str, cycle: int | None = None, **fields: Any) -> None:
-        """Queue a structured event; the writer renders it. Arrays are copied here."""
+        """Queue a structured event; the writer renders it. Arrays are copied here.
+
+        A trip's events (:data:`URGENT_EVENTS`) also wake the writer, which writes them
+        before anything else."""
         self._events.put(kind, cycle, fields)
+        if kind in URGENT_EVENTS:
+            self._wake.set()
 
     def frame(self, msg: can.Message) -> None:
-        """Log a frame sent or received. ``msg`` must not be mutated afterwards."""
+        """Log a frame sent or received. ``msg`` must not be mutated afterwards.
+
+        The daemon's own frames: ``is_rx=False``, ``timestamp=time.time()`` right after the
+        send, ``channel`` as on the frames received from that bus."""
         self._frame_q.append(msg)
         self._flight_ring.append(msg)
         self._frames_in += 1
 
     def dump(self, reason: str, cycle: int) -> None:
-        """Flight-recorder dump of the last N cycles; the writer writes the file."""
+        """Flight-recorder dump of the last N cycles; the writer writes the file (after the
+        events queued so far)."""
         self.flight.dump(reason, cycle)
         self._wake.set()
+
+    def urgent(self) -> None:
+        """Wake the writer now: whatever is queued (events first) goes to disk at once."""
+        self._wake.set()
+
+    # ------------------------------------------------------------------ setup (service)
+
+    def set_writer_priority(self, rt_priority: int,
+                            margin: int = WRITER_PRIORITY_MARGIN) -> dict[str, Any]:
+        """Put the writer thread at SCHED_FIFO ``max(1, rt_priority - margin)``, below the loop.
+
+        ``rt_priority`` is the loop's SCHED_FIFO priority (0: the loop is not realtime; the
+        writer is then left alone). A writer at normal priority can be starved for seconds
+        by other realtime work on the box, and a starved writer is what loses rows; below the
+        loop it never delays a cycle (the loop preempts it; the GIL is yielded between
+        batches). Failure is not fatal: the result says what was granted, for the ``start``
+        event: ``writer_tid``, ``writer_sched_fifo`` (the priority, or False) and, on failure,
+        ``writer_sched_error``.
+        """
+        tid = self._thread.native_id
+        out: dict[str, Any] = {"writer_tid": tid, "writer_sched_fifo": False}
+        loop = int(rt_priority)
+        prio = max(1, loop - int(margin))
+        if loop <= 0:
+            out["writer_sched_error"] = "not requested (loop rt_priority 0)"
+        elif prio >= loop:
+            out["writer_sched_error"] = (f"loop priority {loop} leaves no SCHED_FIFO priority "
+                                         "below it (>= 1)")
+        elif tid is None or not self._thread.is_alive():
+            out["writer_sched_error"] = "writer thread not running"
+        else:
+            try:
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+                out["writer_sched_fifo"] = prio
+            except (OSError, AttributeError, ValueError) as exc:
+                out["writer_sched_error"] = f"{type(exc).__name__}: {exc}"
+        self._writer_sched = out
+        return dict(out)
 
     # ------------------------------------------------------------------ status and shutdown
 
     def stats(self) -> dict[str, Any]:
-        """The audit's own counters (also merged into the ``shutdown`` event as ``audit``)."""
-        streams = {s.name: {"committed": s.committed_rows, "written": s.file.rows_written,
-                            "dropped_rows": s.dropped_rows} for s in self._streams}
+        """The audit's own counters (merged into the ``shutdown`` event as ``audit``, and the
+        ``audit_closed`` event's fields).
+
+        Exact, not estimates: per stream ``lost_rows`` = committed rows not in the file
+        (``dropped_rows`` overwritten in the ring before the writer could write them, plus
+        ``unwritten_rows`` still waiting); ``frames_lost`` = frames logged and not in
+        frames.bin (``frames_dropped`` shed by a full queue or backlog, ``frames_unwritten``
+        still waiting). ``complete`` is True when nothing handed to the trail is missing.
+        """
+        streams = {s.name: s.loss() for s in self._streams}
         logged = self._frames_in if self.raw_bus_log else 0
+        written = self._frames_out
+        unwritten = min(logged - written, len(self._frame_q) + self._frame_pending_n)
+        lost = logged - written
+        events_unwritten = self._events.pending
+        events_lost = self._events.lost
+        dumps_unwritten = self.flight.pending
+        complete = (not any(s["lost_rows"] for s in streams.values()) and lost == 0
+                    and events_lost == 0 and dumps_unwritten == 0
+                    and self.flight.dumps_failed == 0)
         return {
+            "complete": complete,
             "streams": streams,
             "frames_seen": self._frames_in,
-            "frames_written": self._frames_out,
-            "frames_dropped": max(0, logged - self._frames_out - len(self._frame_q)),
+            "frames_written": written,
+            "frames_dropped": lost - unwritten,
+            "frames_unwritten": unwritten,
+            "frames_lost": lost,
             "raw_bus_log": self.raw_bus_log,
             "events_written": self._events.written,
+            "events_unwritten": events_unwritten,
+            "events_lost": events_lost,
             "flight_dumps": self.flight.dumps_written,
+            "flight_dumps_unwritten": dumps_unwritten,
+            "flight_dumps_failed": self.flight.dumps_failed,
             "writer_errors": self._errors,
             "last_writer_error": self._last_error,
+            "degraded_onsets": self._degraded_onsets,
+            "degraded_now": sorted(self._failing),
+            **({"writer_sched": dict(self._writer_sched)} if self._writer_sched else {}),
         }
 
     def close(self, timeout_s: float = 10.0) -> None:
@@ -232,35 +382,85 @@ class AuditTrail:
 
     def _run(self) -> None:
         while not self._stopping.is_set():
-            self._wake.wait(self._tick_s)
+            if self._failing:
+                # A disk refusing writes: retry at the tick, not at every wake (a stream half
+                # a ring behind wakes the writer at every commit).
+                self._stopping.wait(self._tick_s)
+            else:
+                self._wake.wait(self._tick_s)
             self._wake.clear()
             self._tick()
-        self._tick()
-        self._guard(lambda: self._events.put("audit_closed", None, self.stats()))
-        self._guard(self._events.drain)
+        self._tick()  # the shutdown event, if queued, is rendered after its own drain
+        self._drain_data()
+        self._write_dumps()
+        self._events.put("audit_closed", None, self.stats())
+        self._write_events()
         for s in self._streams:
-            self._guard(s.file.close)
+            self._attempt(f"{s.name} close", s.file.close)
         if self._framelog is not None:
-            self._guard(self._framelog.close)
-        self._guard(self._events.close)
+            self._attempt("frames close", self._framelog.close)
+        self._attempt("events close", self._events.close)
+        final = self.stats()
+        if not final["complete"] or self._failing:
+            _say(f"{self.run_dir}: closed INCOMPLETE: {_loss_text(final)}")
 
-    def _guard(self, fn: Callable[[], Any]) -> None:
-        # A full disk must not kill the writer (nor the loop): count it, keep going.
+    def _attempt(self, target: str, fn: Callable[..., Any], *args: Any) -> bool:
+        """Run one write; on failure count it, and say so once per failure onset of ``target``
+        (stderr at once, an ``audit_degraded`` event when events.jsonl takes it). A full disk
+        must not kill the writer, nor the loop."""
         try:
-            fn()
+            fn(*args)
         except Exception as exc:  # noqa: BLE001
             self._errors += 1
-            self._last_error = repr(exc)
+            self._last_error = f"{target}: {exc!r}"
+            if target not in self._failing:
+                self._failing[target] = time.monotonic()
+                self._degraded_onsets += 1
+                err = errno.errorcode.get(getattr(exc, "errno", None) or -1, "")
+                _say(f"{self.run_dir}: DEGRADED: writing {target} failed: {exc!r}; "
+                     "counting what is lost until it writes again")
+                self._events.put("audit_degraded", None,
+                                 {"target": target, "error": repr(exc), "errno": err,
+                                  "lost_so_far": _loss_brief(self.stats())})
+            return False
+        t0 = self._failing.pop(target, None)
+        if t0 is not None:
+            dt = time.monotonic() - t0
+            brief = _loss_brief(self.stats())
+            _say(f"{self.run_dir}: recovered: {target} written again after {dt:.3f} s; "
+                 f"lost so far: {brief or 'nothing'}")
+            self._events.put("audit_recovered", None,
+                             {"target": target, "degraded_s": dt, "lost_so_far": brief})
+        return True
+
+    def _write_events(self) -> None:
+        self._attempt("events", self._events.drain)
+
+    def _events_between(self) -> None:
+        # Between bulk writes: a trip's events never wait behind rows, frames or a dump.
+        if self._events.pending and "events" not in self._failing:
+            self._write_events()
 
     def _tick(self) -> None:
+        self._write_events()
         for stream in self._streams:
-            self._guard(stream._drain)
+            self._attempt(stream.name, stream._drain)
+            self._events_between()
             time.sleep(0)  # let the loop thread have the GIL between pieces of work
-        self._guard(self._write_frames)
-        self._guard(self._write_dumps)
-        self._guard(self._events.drain)
+        self._write_frames(events_between=True)
+        self._write_dumps()
+        self._write_events()
 
-    def _write_frames(self) -> None:
+    def _drain_data(self) -> None:
+        """Streams and frames, no events (runs from inside the ``shutdown`` event's render)."""
+        for stream in self._streams:
+            self._attempt(stream.name, stream._drain)
+        self._write_frames(events_between=False)
+
+    def _write_frames(self, events_between: bool) -> None:
+        fl = self._framelog
+        if fl is None:
+            return
         q = self._frame_q
         while q:
             batch = []
@@ -269,13 +469,73 @@ class AuditTrail:
                     batch.append(q.popleft())
             except IndexError:
                 pass
-            if self._framelog is not None:
-                self._framelog.write(batch)
-            self._frames_out += len(batch)
+            self._attempt("frame conversion", self._convert_frames, batch, fl.file.dtype)
+            if "frames" not in self._failing:
+                self._attempt("frames", self._flush_frames)
+            if events_between:
+                self._events_between()
             time.sleep(0)
+        pend = self._frame_pending
+        while self._frame_pending_n > _FRAME_QUEUE_MAX and pend:
+            self._frame_pending_n -= len(pend.popleft())  # shed the oldest: counted as lost
+        if pend:
+            self._attempt("frames", self._flush_frames)
+
+    def _convert_frames(self, batch: list[can.Message], dtype: np.dtype) -> None:
+        records = messages_to_records(batch, dtype)
+        self._frame_pending.append(records)
+        self._frame_pending_n += len(records)
+
+    def _flush_frames(self) -> None:
+        pend = self._frame_pending
+        fl = self._framelog
+        while pend:
+            records = pend[0]
+            fl.write_records(records)  # all or nothing; raises when the disk refuses
+            pend.popleft()
+            self._frame_pending_n -= len(records)
+            self._frames_out += len(records)
 
     def _write_dumps(self) -> None:
-        for info in self.flight.write_pending():
+        written: list[dict[str, Any]] = []
+        while self.flight.pending:
+            self._events_between()
+            if not self._attempt("flight_dump",
+                                 lambda: written.append(self.flight.write_next())):
+                if "flight_dump" in self._failing and self.flight.pending:
+                    break  # the disk refused it: it stays queued for the next tick
+                continue  # a bad dump was dropped (counted); the next one may be fine
+            info = written.pop() if written else None
+            if info is None:
+                break
             cycle = info.pop("cycle")
             info["t_dump_mono_s"] = info.pop("t_mono_s")  # when dump() was called, not written
             self._events.put("flight_dump", cycle, info)
+            self._events_between()
+
+
+def _loss_brief(stats: Mapping[str, Any]) -> dict[str, int]:
+    """The non-zero loss counts of :meth:`AuditTrail.stats`, flat."""
+    out = {f"{name}_rows": s["lost_rows"] for name, s in stats["streams"].items()
+           if s["lost_rows"]}
+    for key in ("frames_lost", "events_lost", "flight_dumps_unwritten", "flight_dumps_failed"):
+        if stats.get(key):
+            out[key] = stats[key]
+    return out
+
+
+def _loss_text(stats: Mapping[str, Any]) -> str:
+    parts = [f"{name}: {s['lost_rows']} of {s['committed']} rows not on disk"
+             for name, s in stats["streams"].items() if s["lost_rows"]]
+    if stats.get("frames_lost"):
+        parts.append(f"frames: {stats['frames_lost']} of {stats['frames_seen']} not in "
+                     "frames.bin")
+    if stats.get("events_lost") or stats.get("events_unwritten"):
+        parts.append(f"events: {stats['events_lost'] + stats['events_unwritten']} not in "
+                     "events.jsonl")
+    if stats.get("flight_dumps_unwritten") or stats.get("flight_dumps_failed"):
+        n = stats["flight_dumps_unwritten"] + stats["flight_dumps_failed"]
+        parts.append(f"flight dumps: {n} not written")
+    if stats.get("degraded_now"):
+        parts.append(f"still failing: {', '.join(stats['degraded_now'])}")
+    return "; ".join(parts) or "nothing lost"
