@@ -5,6 +5,11 @@ python-can's config files), answers SYNCs in real time until the scenario's dura
 time has passed or SIGTERM/SIGINT arrives, then writes ``DIR/sim_truth.npz`` (the per-cycle
 ground truth) and ``DIR/sim_summary.json`` (:meth:`SimNode.truth_summary`).
 
+Bus errors while running (an undecodable datagram, an interface going down) never end the
+process: the node counts them, reports each onset on stderr and keeps answering SYNCs
+(:mod:`sim_bus.node`); the totals are in ``sim_summary.json`` (``bus_errors``) and in one
+closing stderr line.
+
 Exit codes: 0 done; 2 bad config, scenario or bus (one line on stderr naming file and key).
 """
 
@@ -63,7 +68,14 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_USAGE
         node.run_standalone(args.duration_s)
     finally:
-        bus.shutdown()
+        try:
+            bus.shutdown()
+        except Exception as exc:  # noqa: BLE001  (the run is over; its results still count)
+            print(f"sim_bus: bus shutdown failed: {type(exc).__name__}: {exc}", file=sys.stderr)
+    if node.bus_errors:
+        print(f"sim_bus: {sum(node.bus_errors.values())} bus error(s) survived "
+              f"({dict(node.bus_errors)}, {node.bus_error_onsets} onset(s)); last: "
+              f"{node.bus_error_last}", file=sys.stderr)
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -52,6 +52,15 @@ brakes too. :attr:`SimNode.brake_reason` and the truth summary (``heartbeat_lost
 The plant's time starts at 0 with the first SYNC; SYNC k therefore reports the state at
 ``k * period`` — the daemon's lockstep clock's time of cycle k when it sends SYNC from cycle 0.
 
+Bus errors: the node survives any input. python-can's ``udp_multicast`` raises
+``can.CanOperationError`` from ``recv`` for a datagram it cannot unpack (not msgpack, a standard
+id >= 0x800, a classical frame longer than 8 bytes); SocketCAN raises ``OSError`` (ENETDOWN)
+from ``recv`` and ``send`` when the interface goes down. Every exception from ``recv`` or
+``send`` is caught, counted per operation (:attr:`SimNode.bus_errors`), reported on stderr once
+per onset (:data:`BUS_ERROR_QUIET_S`) and in the truth summary (``bus_errors``,
+``bus_error_onsets``, ``bus_error_last``); the node keeps serving. A failed send loses that one
+frame (the daemon sees it missing, as on a real bus); the plant still advances on the SYNC.
+
 Ground truth is recorded per cycle into preallocated arrays (capacity for the scenario's
 duration; doubled if a run goes on longer): :meth:`truth_arrays`, :meth:`truth_summary`.
 """
@@ -60,6 +69,7 @@ from __future__ import annotations
 
 import math
 import signal
+import sys
 import threading
 import time
 from collections import Counter
@@ -87,8 +97,9 @@ from sim_bus.plant import FlexibleJointPlant
 from sim_bus.scenario import Scenario, ScenarioReference
 from sim_bus.sensors import JointSensors
 
-__all__ = ["BRAKE_REASONS", "CONTACT_FORCE_THRESHOLD_N", "DAEMON_HEARTBEAT_CONSUMER_S",
-           "DAEMON_HEARTBEAT_PERIOD_S", "EPISODE_GAP_S", "HEARTBEAT_PERIOD_CYCLES", "SimNode"]
+__all__ = ["BRAKE_REASONS", "BUS_ERROR_QUIET_S", "CONTACT_FORCE_THRESHOLD_N",
+           "DAEMON_HEARTBEAT_CONSUMER_S", "DAEMON_HEARTBEAT_PERIOD_S", "EPISODE_GAP_S",
+           "HEARTBEAT_PERIOD_CYCLES", "RECV_ERROR_BACKOFF_AFTER", "SimNode"]
 
 #: Heartbeat producer period of every node, in cycles.
 HEARTBEAT_PERIOD_CYCLES = 100
@@ -107,6 +118,16 @@ DAEMON_HEARTBEAT_CONSUMER_S = 3 * DAEMON_HEARTBEAT_PERIOD_S
 #: Why the drives brake (:attr:`SimNode.brake_reason`): a valid STOP, the daemon's heartbeat
 #: missing for the consumer time, or (``run_standalone``, wall time) the SYNCs missing for it.
 BRAKE_REASONS = ("stop", "daemon_heartbeat_lost", "sync_lost")
+#: A bus error (any exception from ``bus.recv`` or ``bus.send``) after this long without one of
+#: the same operation is a new onset: one stderr line per onset, every error counted.
+BUS_ERROR_QUIET_S = 1.0
+#: Consecutive failing ``recv`` calls (no frame in between) after which the node waits 1 ms
+#: before each retry: a dead interface (ENETDOWN) must not spin a CPU the daemon needs, while
+#: a burst of undecodable datagrams (each one a failing ``recv`` that consumed it) is still
+#: drained at full speed.
+RECV_ERROR_BACKOFF_AFTER = 100
+#: The back-off wait, s.
+RECV_ERROR_BACKOFF_S = 0.001
 
 
 class SimNode:
@@ -180,6 +201,12 @@ class SimNode:
         self.heartbeat_lost_s: float | None = None
         self.invalid_frames: Counter[str] = Counter()
         self.frames_sent = 0
+        #: exceptions from the bus, by operation ("recv", "send"); see the module docstring
+        self.bus_errors: Counter[str] = Counter()
+        self.bus_error_onsets = 0  #: stderr reports (onsets), all operations
+        self.bus_error_last: str | None = None  #: "<op>: <type>: <message>" of the latest
+        self._bus_error_wall: dict[str, float] = {}  # op -> time.monotonic() of its latest
+        self._recv_error_streak = 0
         self._stop_flag = threading.Event()
 
         m = len(scenario.contacts)
@@ -205,11 +232,48 @@ class SimNode:
             return False
         did = False
         while True:
-            msg = bus.recv(timeout=0)
+            try:
+                msg = bus.recv(timeout=0)
+            except Exception as exc:  # noqa: BLE001  (any bus failure: count, keep serving)
+                self._bus_error("recv", exc)
+                if self._recv_error_streak >= RECV_ERROR_BACKOFF_AFTER:
+                    return did  # a bus that only fails: try again on the next call
+                continue
+            self._recv_error_streak = 0
             if msg is None:
                 return did
             did = True
             self.handle(msg)
+
+    def _bus_error(self, op: str, exc: BaseException) -> None:
+        """An exception from ``bus.<op>``: count it; one stderr line per onset."""
+        now = time.monotonic()
+        self.bus_errors[op] += 1
+        if op == "recv":
+            self._recv_error_streak += 1
+        desc = f"{type(exc).__name__}: {exc}"
+        cause = exc.__cause__ or exc.__context__
+        if cause is not None:
+            desc += f" ({type(cause).__name__}: {cause})"
+        desc = desc.replace("\n", " ")[:300]
+        self.bus_error_last = f"{op}: {desc}"
+        last = self._bus_error_wall.get(op)
+        self._bus_error_wall[op] = now
+        if last is None or now - last >= BUS_ERROR_QUIET_S:
+            self.bus_error_onsets += 1
+            print(f"sim_bus: bus {op} error at plant t={self.plant.t_s:.3f} s (cycle "
+                  f"{self.cycle}): {desc}; counted ({self.bus_errors[op]} {op} error(s) so far), "
+                  f"still serving; repeats less than {BUS_ERROR_QUIET_S:g} s apart are only "
+                  "counted", file=sys.stderr, flush=True)
+
+    def _send(self, msg: can.Message) -> bool:
+        """``bus.send`` that never raises: a failure is counted and the frame is lost."""
+        try:
+            self.bus.send(msg)  # type: ignore[union-attr]
+        except Exception as exc:  # noqa: BLE001  (any bus failure: count, keep serving)
+            self._bus_error("send", exc)
+            return False
+        return True
 
     def handle(self, msg: can.Message) -> None:
         """One received frame: SYNC runs a cycle, a valid STOP brakes, the rest is ignored."""
@@ -303,10 +367,12 @@ class SimNode:
             vel = reading.motor_velocity_rad_s.tolist()
             alive = self._encoder_alive
             encode = codec.encode_encoder
+            send = self._send
+            sent = 0
             for j, can_id in enumerate(self._encoder_ids):
                 # A real encoder frame saturates rather than refusing to send: clip.
                 data = encode(j, pos[j], vel[j], status, alive[j], allow_clipping=True)
-                bus.send(make_message(can_id, data, fd=fd))
+                sent += send(make_message(can_id, data, fd=fd))
                 alive[j] = next_counter(alive[j])
             gauge = reading.joint_torque_nm
             np.abs(gauge, out=self._abs_gauge)
@@ -315,9 +381,9 @@ class SimNode:
             daq = int(DaqStatus.OVERRANGE if over else DaqStatus.OK)
             for can_id, data in codec.encode_torques(gauge.tolist(), daq, self._torque_alive,
                                                      fd=fd, allow_clipping=True):
-                bus.send(make_message(can_id, data, fd=fd))
+                sent += send(make_message(can_id, data, fd=fd))
             self._torque_alive = next_counter(self._torque_alive)
-            self.frames_sent += len(self._encoder_ids) + (1 if fd else len(codec.torque_ids))
+            self.frames_sent += sent
             self._heartbeats()
 
         self.step(reading.theta_rad, reading.thetad_rad_s)
@@ -330,9 +396,8 @@ class SimNode:
         for k in range(slot, len(self._hb_nodes), period):
             data = self.codec.encode_heartbeat(self._hb_nodes[k], int(NmtState.OPERATIONAL),
                                                self._hb_alive[k])
-            self.bus.send(make_message(self._hb_ids[k], data, fd=self.fd))  # type: ignore[union-attr]
+            self.frames_sent += self._send(make_message(self._hb_ids[k], data, fd=self.fd))
             self._hb_alive[k] = next_counter(self._hb_alive[k])
-            self.frames_sent += 1
 
     # ------------------------------------------------------------------ plant side
 
@@ -420,7 +485,21 @@ class SimNode:
                 deadline = None if self.brake_applied_s is not None else self._wall_deadline()
                 if deadline is not None:
                     timeout = min(timeout, max(0.0, deadline - time.monotonic()))
-                msg = self.bus.recv(timeout=timeout)
+                try:
+                    msg = self.bus.recv(timeout=timeout)
+                except Exception as exc:  # noqa: BLE001  (any bus failure: count, keep serving)
+                    self._bus_error("recv", exc)
+                    if self._recv_error_streak < RECV_ERROR_BACKOFF_AFTER:
+                        continue  # one bad datagram, consumed: read on at once
+                    # A bus that only fails: nothing heard from the daemon either, so the
+                    # watches are judged (the drives brake in time); then wait a little.
+                    if deadline is not None:
+                        reason = self._wall_expired(time.monotonic())
+                        if reason is not None:
+                            self._lose_daemon(reason)
+                    time.sleep(RECV_ERROR_BACKOFF_S)
+                    continue
+                self._recv_error_streak = 0
                 if msg is not None:
                     self.handle(msg)
                 elif deadline is not None:
@@ -473,6 +552,8 @@ class SimNode:
             "stop_received_s": self.stop_received_s,
             "stops_received": self.stops_received,
             "invalid_frames": dict(self.invalid_frames), "obey_stop": self.scenario.obey_stop,
+            "bus_errors": {op: int(self.bus_errors[op]) for op in ("recv", "send")},
+            "bus_error_onsets": self.bus_error_onsets, "bus_error_last": self.bus_error_last,
             "episodes": [],
         }
         force = self._force[:k].max(axis=1) if self._force.shape[1] else np.zeros(k)

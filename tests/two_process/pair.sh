@@ -17,31 +17,9 @@ log() { echo "pair.sh: $*" >&2; }
 
 if [ "$NETNS" = 1 ]; then
     : "${GROUP:?}" "${GROUP_HEX:?}" "${PARENT_NETNS:?}"
-    # Isolation first, before anything can send: a new network namespace whose only
-    # interface is lo. /sys/class/net would show the host's (sysfs is not remounted): ask
-    # netlink (`ip`), which answers for this namespace.
-    here=$(readlink /proc/self/ns/net)
-    if [ "$here" = "$PARENT_NETNS" ]; then
-        log "still in the parent network namespace ($here)"; exit 90
-    fi
-    links=$(ip -o link show | awk -F': ' '{print $2}' | sed 's/@.*//' | sort | tr '\n' ' ')
-    if [ "$links" != "lo " ]; then
-        log "interfaces other than lo in this namespace: $links"; exit 91
-    fi
-    ip link set lo up
-    # A fresh namespace has no route at all; multicast goes out (and is looped back) on lo only.
-    ip route add 224.0.0.0/4 dev lo
-    route=$(ip route get "$GROUP" | head -n 1)
-    case "$route" in
-        *" dev lo "*) ;;
-        *) log "the group $GROUP does not route to lo: $route"; exit 92 ;;
-    esac
-    links=$(ip -o link show | awk -F': ' '{print $2}' | sed 's/@.*//' | sort | tr '\n' ' ')
-    if [ "$links" != "lo " ]; then
-        log "interfaces other than lo in this namespace: $links"; exit 93
-    fi
-    echo "netns: $here (parent $PARENT_NETNS); links: $links; route: $route" \
-        > "$LOG_DIR/netns.txt"
+    # Isolation first, before anything can send (exits 90-93 if the namespace is wrong).
+    # shellcheck source=netns_lo.sh
+    source "$(dirname "$0")/netns_lo.sh"
 fi
 
 sim=""

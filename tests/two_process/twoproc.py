@@ -1,0 +1,87 @@
+"""Shared by the tests of tests/two_process: paths, the test config, the namespace check."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+from pathlib import Path
+
+import yaml
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parents[1]
+CONFIG = ROOT / "config" / "dcra7.yaml"
+SCENARIO = ROOT / "config" / "scenarios" / "impact_fast.yaml"
+PAIR_SH = HERE / "pair.sh"
+#: a group in the organization-local scope (239/8); only ever sent inside the namespace
+GROUP = "239.74.163.2"
+
+
+def group_hex(group: str) -> str:
+    """The group as /proc/net/igmp lists it."""
+    return f"{struct.unpack('<I', socket.inet_aton(group))[0]:08X}"
+
+
+def write_config(path: Path, *, interface: str, channel: str, audit_dir: Path,
+                 profile: str | None = "noisy_host") -> Path:
+    """A copy of config/dcra7.yaml for the two-process runs (the loader is strict: only keys
+    it knows)."""
+    data = yaml.safe_load(CONFIG.read_text())
+    # relative to the config file: make absolute, the copy lives elsewhere
+    data["robot"]["urdf"] = str((CONFIG.parent / data["robot"]["urdf"]).resolve())
+    data["bus"]["dbc"] = str((CONFIG.parent / data["bus"]["dbc"]).resolve())
+    data["bus"]["interface"] = interface
+    # udp_multicast: the channel is the multicast group; `fd` only says whether CAN FD frames
+    # may be sent and received (no bitrates exist there: drivers.open_bus passes none).
+    data["bus"]["channel"] = channel
+    data["cycle"]["clock"] = "realtime"
+    data["audit"]["directory"] = str(audit_dir)  # also where the run marker goes
+    data["audit"]["state_directory"] = str(audit_dir / "state")
+    # This VM pauses for tens of ms at times: the timing bounds are the named noisy_host
+    # profile (rtdaemon/config.py FAULT_PROFILES, every value with its reason). The integrity
+    # bounds (duplicates, second sender, CRC, counter, length) are the shipped ones: they
+    # cannot be set from a file.
+    if profile is not None:
+        data.setdefault("faults", {})["profile"] = profile
+    # The simulator must answer each SYNC within the 1 ms cycle, in real time: at the shipped
+    # RK4 sub-step of 50 us one cycle of the plant takes ~1.4 ms of CPU on this VM, so it falls
+    # behind, its socket overflows and SYNCs are lost. 100 us: ~0.6 ms (dcra7.yaml's comment:
+    # 0.04 Nm torque error, against 15 Nm on J1). The daemon ignores the sim section.
+    data["sim"]["substep_s"] = 1e-4
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def kill_group(proc: subprocess.Popen) -> None:
+    """SIGKILL the process group this test started (and only it)."""
+    if proc.poll() is None:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            pass
+
+
+def netns_reason() -> str | None:
+    """None when an isolated namespace with udp_multicast can be had here, else why not."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "unshare or ip (iproute2) not installed"
+    try:
+        p = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"],
+                           capture_output=True, text=True, timeout=10)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return f"unshare -n failed: {exc}"
+    if p.returncode != 0:
+        return f"unshare -n not permitted here: {p.stderr.strip()}"
+    try:
+        import msgpack  # noqa: F401  (python-can's udp_multicast packs frames with it)
+    except ImportError:
+        return "udp_multicast needs msgpack: pip install 'python-can[multicast]'"
+    return None
