@@ -80,9 +80,7 @@ def _os_reason(exc: OSError) -> str:
     e = exc.errno
     if e in (errno.EACCES, errno.EPERM, errno.EROFS):
         what = "not writable"
-    elif e in (errno.ENOTDIR, errno.EEXIST):
-        what = "not a directory"
-    elif e == errno.ENOENT:
+    elif e in (errno.ENOTDIR, errno.EEXIST, errno.ENOENT):
         what = "cannot be created"
     elif e in (errno.ENOSPC, errno.EDQUOT):
         what = "no space left"

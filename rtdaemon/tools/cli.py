@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers import DriversError
+from rtdaemon.audit import AuditError
 from rtdaemon.config import ConfigError
 from rtdaemon.core.dynamics import DynamicsError
 from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_OK, write_json
@@ -282,6 +283,9 @@ def main(argv: list[str] | None = None) -> int:
         print(f"rtdaemon: config error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except (DriversError, DynamicsError) as err:
+        print(f"rtdaemon: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    except AuditError as err:  # the audit directory cannot be created or written
         print(f"rtdaemon: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except KeyboardInterrupt:

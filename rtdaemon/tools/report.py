@@ -87,6 +87,10 @@ class Report:
     detection: dict[str, Any] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
     n_frames: int | None = None
+    #: the audit's final counters (AuditTrail.stats()) and which event they came from;
+    #: None: unknown, the run did not end cleanly
+    audit: dict[str, Any] | None = field(default=None, repr=False)
+    audit_source: str | None = None
     trace: np.ndarray | None = field(default=None, repr=False)
     trace_meta: dict[str, Any] = field(default_factory=dict, repr=False)
     sim_truth: np.ndarray | None = field(default=None, repr=False)
@@ -141,6 +145,103 @@ def _short(ev: dict[str, Any]) -> str:
     return text if len(text) <= 160 else text[:157] + "..."
 
 
+_EVENT_KEYS = frozenset({"event", "ts_wall", "t_mono_s", "cycle", "t_clock_s"})
+
+
+def final_audit_counts(events: list[dict[str, Any]]) -> tuple[dict[str, Any] | None, str | None]:
+    """The audit's final counters and where they came from: the ``audit_closed`` event (taken
+    after the trail's last write), else the ``shutdown`` event's ``audit`` (taken after the
+    streams were drained for it), else ``(None, None)``: unknown, the run did not end
+    cleanly."""
+    closed = [e for e in events if e.get("event") == "audit_closed"]
+    if closed:
+        return {k: v for k, v in closed[-1].items() if k not in _EVENT_KEYS}, "audit_closed"
+    shut = [e for e in events if e.get("event") == "shutdown" and isinstance(e.get("audit"),
+                                                                            dict)]
+    if shut:
+        return dict(shut[-1]["audit"]), "shutdown"
+    return None, None
+
+
+def frames_completeness(audit: dict[str, Any] | None) -> str:
+    """One phrase: what frames.bin holds of the frames logged, from the final counters."""
+    if audit is None or "frames_seen" not in audit:
+        return ("frames.bin's completeness is unknown, run did not end cleanly (no `shutdown` "
+                "event; up to audit.trace_flush_s before the end may be missing)")
+    if not audit.get("raw_bus_log", True):
+        return "the raw bus log was off"
+    seen = int(audit.get("frames_seen") or 0)
+    lost = audit.get("frames_lost")
+    if lost is None:  # a trail from before frames_lost was counted
+        lost = int(audit.get("frames_dropped") or 0)
+    if lost:
+        return f"frames.bin is missing {lost} of the {seen} frames logged"
+    return f"frames.bin holds all {seen} frames logged"
+
+
+def audit_loss_notes(events: list[dict[str, Any]], audit: dict[str, Any] | None) -> list[str]:
+    """Exactly what the audit trail lost, from its final counters and its failure events."""
+    notes: list[str] = []
+    onsets: dict[str, list[dict[str, Any]]] = {}
+    for e in events:
+        if e.get("event") == "audit_degraded":
+            onsets.setdefault(str(e.get("target")), []).append(e)
+    for target, evs in onsets.items():
+        notes.append(f"audit: writing {target} failed ({len(evs)} failure onset(s); first: "
+                     f"{evs[0].get('error')}); what was lost is counted below")
+    if audit is None:
+        return notes
+    for name, st in (audit.get("streams") or {}).items():
+        lost = st.get("lost_rows")
+        if lost is None:  # older trail: only the ring's dropped rows were counted
+            if st.get("dropped_rows"):
+                notes.append(f"{name}: writer fell behind, {st['dropped_rows']} rows dropped")
+            continue
+        if lost:
+            notes.append(
+                f"{name}.bin: {lost} of {st.get('committed')} committed rows are not on disk "
+                f"({st.get('dropped_rows', 0)} overwritten in the ring before the writer could "
+                f"write them, {st.get('unwritten_rows', 0)} still unwritten at close)")
+    if audit.get("raw_bus_log", True):
+        lost = audit.get("frames_lost")
+        if lost:
+            notes.append(
+                f"frames.bin: {lost} of {audit.get('frames_seen')} frames logged are not in it "
+                f"({audit.get('frames_dropped', 0)} shed while the writer was behind or the "
+                f"disk refused writes, {audit.get('frames_unwritten', 0)} still unwritten at "
+                "close)")
+        elif lost is None and audit.get("frames_dropped"):
+            notes.append(f"frames: {audit['frames_dropped']} frames dropped by the writer")
+    n_ev = int(audit.get("events_lost") or 0) + int(audit.get("events_unwritten") or 0)
+    if n_ev:
+        notes.append(f"events.jsonl: {n_ev} event(s) never written (the disk refused them)")
+    n_fd = int(audit.get("flight_dumps_unwritten") or 0) + int(
+        audit.get("flight_dumps_failed") or 0)
+    if n_fd:
+        notes.append(f"flight recorder: {n_fd} dump(s) never written")
+    if audit.get("degraded_now"):
+        notes.append("audit: still failing at close: " + ", ".join(audit["degraded_now"]))
+    if audit.get("writer_errors") and not onsets:
+        notes.append(f"audit writer errors: {audit['writer_errors']} "
+                     f"(last: {audit.get('last_writer_error')})")
+    return notes
+
+
+def _on_disk_mismatch(rep: Report) -> list[str]:
+    """Files shorter or longer than the writer's final count say (edited or truncated since)."""
+    audit = rep.audit or {}
+    out = []
+    trace_written = ((audit.get("streams") or {}).get("trace") or {}).get("written")
+    if trace_written is not None and rep.trace is not None and len(rep.trace) != trace_written:
+        out.append(f"trace.bin holds {len(rep.trace)} rows but the writer wrote "
+                   f"{trace_written}")
+    fw = audit.get("frames_written")
+    if fw is not None and rep.n_frames is not None and audit.get("raw_bus_log", True) \
+            and rep.n_frames != fw:
+        out.append(f"frames.bin holds {rep.n_frames} frames but the writer wrote {fw}")
+    return out
+
+
 def build_report(run_dir: str | Path) -> Report:
     """Read a run directory into a :class:`Report`; never raises for missing or torn parts."""
     run_dir = Path(run_dir)
@@ -159,16 +260,8 @@ def build_report(run_dir: str | Path) -> Report:
     if "shutdown" not in kinds:
         rep.notes.append("no `shutdown` event: the run did not end cleanly (killed or crashed);"
                          " up to audit.trace_flush_s before the end may be missing")
-    for e in events:
-        audit = e.get("audit") if e.get("event") == "shutdown" else None
-        for name, s in ((audit or {}).get("streams") or {}).items():
-            if s.get("dropped_rows"):
-                rep.notes.append(f"{name}: writer fell behind, {s['dropped_rows']} rows dropped")
-        if audit and audit.get("frames_dropped"):
-            rep.notes.append(f"frames: {audit['frames_dropped']} frames dropped by the writer")
-        if audit and audit.get("writer_errors"):
-            rep.notes.append(f"audit writer errors: {audit['writer_errors']} "
-                             f"(last: {audit.get('last_writer_error')})")
+    rep.audit, rep.audit_source = final_audit_counts(events)
+    rep.notes += audit_loss_notes(events, rep.audit)
 
     trace = None
     if (run_dir / "trace.dtype.json").exists():
@@ -204,17 +297,19 @@ def build_report(run_dir: str | Path) -> Report:
             rep.n_frames = len(read_frames(run_dir))
         except (OSError, ValueError, KeyError) as exc:
             rep.notes.append(f"frames.bin unreadable: {exc!r}")
+    rep.notes += _on_disk_mismatch(rep)
+    frames_state = frames_completeness(rep.audit)
     blf = blf_status(run_dir / BLF_FILE)
     if not blf["exists"] and rep.n_frames:
         rep.notes.append(
             "frames.blf was not written (the run never closed its trail, or it logged more "
-            "frames than are converted at close); frames.bin is complete to the crash bound and "
-            "`rtdaemon report` writes frames.recovered.blf from it")
+            f"frames than are converted at close); {frames_state}, and `rtdaemon report` "
+            "writes frames.recovered.blf from it")
     if blf["exists"] and not blf["finished"] and (rep.n_frames or blf["size_bytes"] > 144):
         fixed = (run_dir / RECOVERED_BLF_FILE).exists()
         rep.notes.append(
             "frames.blf is unfinished (the writer never stopped: header counts unset, last "
-            "container lost); frames.bin is complete to the crash bound"
+            f"container lost); {frames_state}"
             + ("; frames.recovered.blf exists" if fixed else
                "; `rtdaemon.audit.recover_blf(run_dir)` rebuilds a replayable BLF from it"))
 
@@ -396,6 +491,12 @@ def _render(rep: Report) -> str:
                      + (f", period {rep.period_s * 1e3:g} ms" if rep.period_s else ""))
     if rep.n_frames is not None:
         lines.append(f"- frames logged: {rep.n_frames}")
+    if rep.audit is None:
+        lines.append("- audit completeness: unknown, run did not end cleanly")
+    elif rep.audit.get("complete") is not None:
+        lines.append("- audit completeness: " + (
+            "complete (nothing handed to the trail is missing)" if rep.audit["complete"]
+            else "INCOMPLETE (see below)") + f", from the `{rep.audit_source}` event")
     lines.append("")
     if rep.notes:
         lines += ["## What is missing or suspect", ""] + [f"- {n}" for n in rep.notes] + [""]
