@@ -12,7 +12,6 @@ import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -109,22 +108,6 @@ def observer_table(config_paths: dict[str, Path], n_calls: int = 20_000) -> dict
     return table
 
 
-def holding_arm_on_virtual(cfg: Config, tag: str) -> tuple[Any, Any]:
-    """The daemon's bus and drives holding the arm still, on a private ``virtual`` channel.
-
-    The pose is mid-range + 0.3 rad on every joint (gravity loads every joint, no limit near).
-    Returns ``(daemon_bus, arm)``; the caller shuts down ``daemon_bus`` and ``arm.bus``.
-    """
-    from drivers import open_bus
-    from sim_bus.responder import HoldingArm
-
-    channel = f"{tag}-{os.getpid()}"
-    daemon_bus = open_bus("virtual", channel, fd=cfg.bus.fd)
-    arm_bus = open_bus("virtual", channel, fd=cfg.bus.fd)
-    q0 = (cfg.joint_array("position_min_rad") + cfg.joint_array("position_max_rad")) / 2 + 0.3
-    return daemon_bus, HoldingArm(cfg, arm_bus, q0)
-
-
 def cycle_us(cfg: Config, n_cycles: int = 20_000, audit_dir: str | Path | None = None,
              shadow: bool = True, raw_bus_log: bool = True, audit: bool = True) -> dict:
     """One full daemon cycle on ``virtual`` in lockstep against drives holding the arm still.
@@ -144,55 +127,51 @@ def cycle_us(cfg: Config, n_cycles: int = 20_000, audit_dir: str | Path | None =
 
     from rtdaemon.config import replace
     from rtdaemon.cycle.clock import LockstepClock
-    from rtdaemon.cycle.loop import CycleLoop
-    from rtdaemon.cycle.service import open_trail
+    from rtdaemon.tools.rig import Rig
 
     if not shadow:
         cfg = replace(cfg, observer=dataclasses.replace(cfg.observer, shadow=None))
     if not raw_bus_log:
         cfg = replace(cfg, audit=dataclasses.replace(cfg.audit, raw_bus_log=False))
-    daemon_bus, arm = holding_arm_on_virtual(cfg, "bench-cycle")
     thread_ns = time.thread_time_ns
     settle_cpu = [0]
 
-    def drives() -> bool:
-        t0 = thread_ns()
-        did = arm.service()
-        settle_cpu[0] += thread_ns() - t0
-        return did
+    def clock(period_s: float, peers: list[Callable[[], bool]]) -> LockstepClock:
+        (arm_service,) = peers
 
-    clock = LockstepClock(cfg.cycle.period_s, [drives])
+        def drives() -> bool:
+            t0 = thread_ns()
+            did = arm_service()
+            settle_cpu[0] += thread_ns() - t0
+            return did
+
+        return LockstepClock(period_s, [drives])
+
     wall = np.empty(n_cycles)
     cpu = np.empty(n_cycles)
-    with tempfile.TemporaryDirectory() as tmp:
-        trail = open_trail(cfg, "bench", audit_dir or tmp, lossless=False) if audit else None
-        loop = CycleLoop(cfg, daemon_bus, clock, trail)
-        loop.start()
+    with tempfile.TemporaryDirectory() as tmp, \
+            Rig(cfg, clock=clock, audit=audit, audit_parent=audit_dir or tmp, run_name="bench",
+                lossless=False) as rig:
+        loop = rig.loop
+        rig.start()
+        for _ in range(500):
+            loop.run_cycle()
+        clk = time.perf_counter_ns
+        was = gc.isenabled()
+        gc.collect()
+        gc.disable()
         try:
-            for _ in range(500):
+            for i in range(n_cycles):
+                settle_cpu[0] = 0
+                t0, c0 = clk(), thread_ns()
                 loop.run_cycle()
-            clk = time.perf_counter_ns
-            was = gc.isenabled()
-            gc.collect()
-            gc.disable()
-            try:
-                for i in range(n_cycles):
-                    settle_cpu[0] = 0
-                    t0, c0 = clk(), thread_ns()
-                    loop.run_cycle()
-                    c1, t1 = thread_ns(), clk()
-                    cpu[i] = c1 - c0 - settle_cpu[0]
-                    wall[i] = t1 - t0 - loop.last_settle_s * 1e9
-            finally:
-                if was:
-                    gc.enable()
-            state = loop.state.name
+                c1, t1 = thread_ns(), clk()
+                cpu[i] = c1 - c0 - settle_cpu[0]
+                wall[i] = t1 - t0 - loop.last_settle_s * 1e9
         finally:
-            loop.close()
-            if trail is not None:
-                trail.close()
-            daemon_bus.shutdown()
-            arm.bus.shutdown()
+            if was:
+                gc.enable()
+        state = loop.state.name
 
     def pct(x: np.ndarray) -> Percentiles:
         us = x / 1e3
@@ -221,32 +200,21 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
 
     from rtdaemon.audit import read_events, read_trace
     from rtdaemon.config import replace
-    from rtdaemon.cycle.clock import RealtimeClock
-    from rtdaemon.cycle.loop import CycleLoop
-    from rtdaemon.cycle.service import open_trail
+    from rtdaemon.tools.rig import Rig
 
     cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, period_s=period_s, clock="realtime"),
                   audit=dataclasses.replace(cfg.audit, raw_bus_log=raw_bus_log))
-    daemon_bus, arm = holding_arm_on_virtual(cfg, "bench-rt")
-    clock = RealtimeClock(period_s, cfg.cycle.spin_s, cfg.cycle.rt_priority,
-                          peers=[arm.service])
     keep = audit_dir is not None
     tmp = None if keep else tempfile.TemporaryDirectory()
     parent = audit_dir if keep else tmp.name
-    trail = open_trail(cfg, "bench-rt", parent, lossless=False, clock=clock.now)
-    loop = CycleLoop(cfg, daemon_bus, clock, trail)
-    try:
-        loop.start()
+    with Rig(cfg, audit_parent=parent, run_name="bench-rt", lossless=False) as rig:
+        loop, clock, trail = rig.loop, rig.clock, rig.trail
+        rig.start()
         n = int(round(duration_s / period_s))
         t0 = time.monotonic()
         while clock.cycle + 1 < n:
             loop.run_cycle()
         wall = time.monotonic() - t0
-        loop.close()
-    finally:
-        trail.close()
-        daemon_bus.shutdown()
-        arm.bus.shutdown()
     trace, _ = read_trace(trail.run_dir)
     events, _ = read_events(trail.run_dir)
     granted = next((e.get("granted_rt") for e in events if e["event"] == "start"), {})

@@ -50,10 +50,11 @@ from typing import Any, Literal
 import can
 
 from drivers import FrameCodec, FrameStatus, StopReason, default_codec
+from rtdaemon.audit import AuditTrail
 from rtdaemon.config import Config
 from rtdaemon.cycle.clock import LockstepClock
 from rtdaemon.cycle.faults import FaultCode
-from rtdaemon.cycle.loop import CycleLoop
+from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
 
 __all__ = [
     "LogReadError",
@@ -311,9 +312,8 @@ def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
     clock = LockstepClock(cfg.cycle.period_s)
     trail = None
     if out_dir is not None:
-        from rtdaemon.cycle.service import open_trail
-
-        trail = open_trail(cfg, name, out_dir)
+        trail = AuditTrail.from_config(cfg, name, parent_dir=out_dir,
+                                       extra_fields=TRACE_EXTRA_FIELDS)
     loop = CycleLoop(cfg, bus, clock, trail, codec=codec, start_latched=start_latched)
     try:
         loop.start()

@@ -1,10 +1,10 @@
 """The daemon against the simulated arm, in one process, on ``virtual``, in lockstep.
 
 The daemon (:class:`rtdaemon.cycle.loop.CycleLoop`) and the simulated drives
-(:class:`sim_bus.node.SimNode`) each open their own python-can ``virtual`` bus on a private
-channel and talk only through frames; the lockstep clock lets the node answer each SYNC before
-the daemon collects. Detection delays are therefore exact, in simulated time, measured through
-the real bus objects and the real codecs.
+(:class:`sim_bus.node.SimNode`), wired by :class:`rtdaemon.tools.rig.Rig`, each open their own
+python-can ``virtual`` bus on a private channel and talk only through frames; the lockstep
+clock lets the node answer each SYNC before the daemon collects. Detection delays are therefore
+exact, in simulated time, measured through the real bus objects and the real codecs.
 
 What one scenario yields (the ``simulate`` / ``demo`` JSON entry): ground truth from the node
 (contact onset, peak force, how long the force lasted, the link eq. 31 should name) beside the
@@ -15,29 +15,24 @@ STOP went out).
 from __future__ import annotations
 
 import dataclasses
-import itertools
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from drivers import StopReason, open_bus
+from drivers import StopReason
 from rtdaemon.audit import sim_truth_dtype
 from rtdaemon.audit.records import read_trace
 from rtdaemon.config import Config, replace
-from rtdaemon.cycle.clock import LockstepClock
 from rtdaemon.cycle.loop import CycleLoop
-from rtdaemon.cycle.service import open_trail
 from rtdaemon.tools.report import write_report
-from sim_bus.node import SimNode
+from rtdaemon.tools.rig import Rig
 from sim_bus.scenario import Scenario, load_scenario
 
 __all__ = ["DEMO_SCENARIOS", "simulate", "scenario_path", "check_expectations"]
 
 SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
 DEMO_SCENARIOS = ("free_motion", "impact_fast", "impact_outstretched", "clamp")
-_channels = itertools.count()
 
 
 def scenario_path(name_or_path: str) -> Path:
@@ -55,20 +50,15 @@ def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str 
         scenario = load_scenario(scenario_path(str(scenario)), cfg)
     if cfg.cycle.clock != "lockstep":
         cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, clock="lockstep"))
-    channel = f"rtdaemon-sim-{os.getpid()}-{next(_channels)}"
-    daemon_bus = open_bus("virtual", channel, fd=cfg.bus.fd)
-    sim_bus = open_bus("virtual", channel, fd=cfg.bus.fd)
-    node = SimNode(cfg, scenario, sim_bus)
-    clock = LockstepClock(cfg.cycle.period_s, [node.service])
-    trail = open_trail(cfg, scenario.name, audit_parent, lossless=True, clock=clock.now)
-    loop = CycleLoop(cfg, daemon_bus, clock, trail)
+    rig = Rig(cfg, scenario=scenario, audit_parent=audit_parent, lossless=True)
+    loop, node, trail = rig.loop, rig.node, rig.trail
     n_cycles = int(round(scenario.duration_s / cfg.cycle.period_s))
-    try:
-        loop.start()
+    with rig:
+        rig.start()
         trail.event("scenario", name=scenario.name, description=scenario.description,
                     duration_s=scenario.duration_s, obey_stop=scenario.obey_stop,
                     source=str(scenario.source_path))
-        loop.run(n_cycles)
+        rig.run(n_cycles)
         node.service()  # the last cycle's STOP reaches the drives too
         truth = node.truth_summary()
         arrays = node.truth_arrays()
@@ -77,11 +67,6 @@ def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str 
             # onset_s is a sampled plant time: the SYNC of that cycle first sees the contact
             trail.event("contact", cycle=int(round(ep["onset_s"] / cfg.cycle.period_s)),
                         episode=i, **{k: v for k, v in ep.items() if k != "peak_tau_ext_nm"})
-        loop.close()
-    finally:
-        trail.close()
-        daemon_bus.shutdown()
-        sim_bus.shutdown()
     entry = _entry(scenario, cfg, loop, truth, trail.run_dir)
     entry["force_at_detection_n"] = None
     if entry["detected_cycle"] is not None and len(arrays["t_s"]):

@@ -44,10 +44,7 @@ import pytest
 
 from rtdaemon.audit import read_events, read_trace
 from rtdaemon.config import load_config, replace
-from rtdaemon.cycle.clock import RealtimeClock
-from rtdaemon.cycle.loop import CycleLoop
-from rtdaemon.cycle.service import open_trail
-from rtdaemon.tools.bench import holding_arm_on_virtual
+from rtdaemon.tools.rig import Rig
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml"
 PERIOD_S = 0.001
@@ -110,10 +107,8 @@ def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
     cfg = load_config(CONFIG)
     cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, period_s=PERIOD_S, clock="realtime"))
     trace_tm = os.environ.get("RTDAEMON_SOAK_TRACEMALLOC") == "1"
-    daemon_bus, arm = holding_arm_on_virtual(cfg, f"soak-{duration_s:g}")
-    clock = RealtimeClock(PERIOD_S, cfg.cycle.spin_s, cfg.cycle.rt_priority, peers=[arm.service])
-    trail = open_trail(cfg, "soak", audit_parent, lossless=False, clock=clock.now)
-    loop = CycleLoop(cfg, daemon_bus, clock, trail)
+    rig = Rig(cfg, audit_parent=audit_parent, run_name="soak", lossless=False)
+    loop, clock, trail, arm = rig.loop, rig.clock, rig.trail, rig.node
     if trace_tm:
         tracemalloc.start(1)
     n = int(round(duration_s / PERIOD_S))
@@ -124,7 +119,7 @@ def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
     rows = np.full((n // every + 2, len(SAMPLE_FIELDS)), np.nan)
     k = 0
     try:
-        loop.start()
+        rig.start()
         t0 = time.monotonic()
         next_sample = warm
         dumped = False
@@ -144,11 +139,8 @@ def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
         _sample(rows[k], t0, trace_tm)
         k += 1
         wall = time.monotonic() - t0
-        loop.close()
     finally:
-        trail.close()
-        daemon_bus.shutdown()
-        arm.bus.shutdown()
+        rig.close()
         if trace_tm:
             tracemalloc.stop()
     assert k >= 2, "the run ended before the warm-up: nothing to compare"
