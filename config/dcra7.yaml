@@ -79,6 +79,14 @@ audit:
   directory: runs
   flight_recorder_cycles: 2000
 
+faults:
+  # Timing bounds (lateness, deadline misses, missing frames, stale data, start-up and drive
+  # heartbeat timeouts) come from a named profile, values and reasons in rtdaemon/config.py
+  # FAULT_PROFILES: `standard` on a robot; `noisy_host` only for test rigs on a shared VM.
+  # The integrity bounds (duplicate frames, second sender, CRC, counter, length) are fixed
+  # everywhere and cannot be set here.
+  profile: standard
+
 sim:
   substep_s: 0.00005         # RK4; the stiffest mode (j7 link on its spring) is 4100-5400 rad/s:
                              # omega h = 0.27, 7.5e-4 Nm torque error vs h = 6 us (0.04 Nm at 100 us)

@@ -47,6 +47,14 @@ detection:
 cycle:
   period_s: 0.001         # assumed 1 kHz observer rate (the paper does not state Simulink's step)
 
+faults:
+  # Timing bounds (lateness, deadline misses, missing frames, stale data, start-up and drive
+  # heartbeat timeouts) come from a named profile, values and reasons in rtdaemon/config.py
+  # FAULT_PROFILES: `standard` on a robot; `noisy_host` only for test rigs on a shared VM.
+  # The integrity bounds (duplicate frames, second sender, CRC, counter, length) are fixed
+  # everywhere and cannot be set here.
+  profile: standard
+
 sim:
   substep_s: 0.0001       # RK4; the stiffest mode (j2 link on its spring) is ~530 rad/s: omega h = 0.05;
                           # halving it changes q by < 1e-8 rad after 0.5 s (tests/sim_bus)

@@ -12,6 +12,11 @@ what was wrong (never a traceback from deep inside):
 * per-joint lists of the wrong length;
 * cross-field inconsistencies (see :func:`_cross_check`).
 
+The ``faults`` section is the exception to "one key per field": it takes one key, ``profile``
+(:data:`FAULT_PROFILES`), and the loader resolves it into a frozen :class:`FaultSection` carrying
+every bound. Timing bounds may be widened only through a named profile; integrity bounds are
+fixed (:data:`INTEGRITY_VALUES`). Either named on its own in a file is a :class:`ConfigError`.
+
 A per-joint field accepts a scalar, broadcast to every joint, or a list with one value per
 joint. SI units throughout; the unit is in every key's name.
 """
@@ -40,6 +45,10 @@ __all__ = [
     "BusSection",
     "AuditSection",
     "FaultSection",
+    "FAULT_PROFILES",
+    "INTEGRITY_BOUNDS",
+    "INTEGRITY_VALUES",
+    "TIMING_BOUNDS",
     "SimSection",
     "load_config",
     "config_from_mapping",
@@ -211,26 +220,125 @@ class AuditSection:
         "power loss; systemd's $STATE_DIRECTORY wins; never a tmpfs")
 
 
+#: The TIMING bounds of :class:`FaultSection`: how late a wake-up, how long a silence before
+#: doubt becomes a STOP. A host's scheduling noise moves these, so they have named profiles
+#: (:data:`FAULT_PROFILES`); nothing else may widen them.
+TIMING_BOUNDS: tuple[str, ...] = (
+    "lateness_max_s", "deadline_misses_max", "missing_frame_cycles", "stale_s",
+    "startup_frame_timeout_s", "heartbeat_consumer_s")
+#: The INTEGRITY bounds of :class:`FaultSection`: how many rejected frames (a duplicate in a
+#: cycle, a second sender on an id, a bad CRC, a bad alive counter, a wrong length) before a
+#: STOP. No host makes a frame corrupt or a second sender appear, so no host needs them wider:
+#: they are the shipped values in every configuration and cannot be set from a file.
+INTEGRITY_BOUNDS: tuple[str, ...] = (
+    "bad_frame_consecutive", "bad_frame_window_cycles", "bad_frame_max_in_window")
+
+FaultProfileName = Literal["standard", "noisy_host"]
+
+#: The one place timing bounds are chosen: ``faults.profile`` names a row, the loader copies
+#: its values into the frozen :class:`FaultSection`. Each value is ``(value, reason)``.
+FAULT_PROFILES: dict[str, dict[str, tuple[float, str]]] = {
+    # The production bounds, for a host with a real-time kernel and isolated CPUs.
+    "standard": {
+        "lateness_max_s": (0.002, "two periods at 1 kHz: a wake-up later than that has lost a "
+                                  "cycle's frames"),
+        "deadline_misses_max": (5, "five late cycles in a row (5 ms at 1 kHz): one or two late "
+                                   "wake-ups are noise, five are a host that cannot keep the "
+                                   "cycle"),
+        "missing_frame_cycles": (3, "three cycles (3 ms) without a joint's frame: at 0.9 m/s "
+                                    "the TCP moves 2.7 mm unobserved"),
+        "stale_s": (0.005, "the newest frame older than 5 ms (monotonic receive time): the "
+                           "observer would run on a state 5 periods old"),
+        "startup_frame_timeout_s": (0.5, "every source must have sent within 0.5 s of the "
+                                         "start: drives answer the first SYNC in one period"),
+        "heartbeat_consumer_s": (0.3, "three of a drive's or the DAQ's 100 ms heartbeat "
+                                      "periods (CiA 301 consumer time)"),
+    },
+    # Test rigs and CI only, NOT FOR A ROBOT: a shared VM without a real-time kernel, where the
+    # simulator and the daemon are two processes on two CPUs and the hypervisor pauses the
+    # guest for tens of ms at times (the two-process tests measured pauses of 50-100 ms).
+    "noisy_host": {
+        "lateness_max_s": (0.2, "a wake-up up to 200 ms late is a hypervisor pause, not a lost "
+                                "loop: the pauses measured on the CI VM reach 100 ms"),
+        "deadline_misses_max": (1000, "the realtime clock skips the periods a pause swallowed "
+                                      "and counts them as misses; a 100 ms pause is 100 at "
+                                      "1 kHz, and bursts of pauses come in a second"),
+        "missing_frame_cycles": (200, "the simulator, paused like the daemon, answers the SYNCs "
+                                      "of a 100 ms pause late: 200 cycles is twice that"),
+        "stale_s": (0.5, "frames received before a pause are that old when the loop resumes: "
+                         "0.5 s is five of the longest pauses"),
+        "startup_frame_timeout_s": (5.0, "the simulator's first answers wait for its Python "
+                                         "start-up and page faults on a loaded VM"),
+        "heartbeat_consumer_s": (1.0, "the simulated drives' 100 ms heartbeats are late by a "
+                                      "pause too: ten periods"),
+    },
+}
+
+
+def _shipped(name: str) -> Any:
+    return FAULT_PROFILES["standard"][name][0]
+
+
+#: The integrity bounds' values, everywhere: ``(value, reason)``.
+INTEGRITY_VALUES: dict[str, tuple[int, str]] = {
+    "bad_frame_consecutive": (3, "three rejected frames in a row: one is line noise, three are "
+                                 "a broken sender or a second one"),
+    "bad_frame_window_cycles": (1000, "the rate is judged over one second at 1 kHz"),
+    "bad_frame_max_in_window": (10, "more than 10 rejected frames in that second: far above a "
+                                    "healthy bus's error rate (< 1 in 10^6 frames)"),
+}
+
+
 @dataclass(frozen=True, kw_only=True)
 class FaultSection:
-    """Bounds past which doubt becomes a latched STOP."""
+    """Bounds past which doubt becomes a latched STOP.
 
-    missing_frame_cycles: int = num(1, 1000, default=3,
+    In YAML the section has one key, ``profile`` (:data:`FAULT_PROFILES`); the loader resolves
+    it, so every bound is an attribute here with its value from the profile. The integrity
+    bounds (:data:`INTEGRITY_BOUNDS`) are the same in every profile and cannot be changed at
+    all: constructing a section with other values raises ``ValueError``.
+    """
+
+    profile: FaultProfileName = opt("standard", doc="named timing profile: standard (a robot) "
+                                                    "or noisy_host (test rigs on a shared VM)")
+    missing_frame_cycles: int = num(1, 1000, default=_shipped("missing_frame_cycles"),
                                     doc="consecutive cycles without a joint's frame")
-    startup_frame_timeout_s: float = num(0.001, 60.0, default=0.5,
+    startup_frame_timeout_s: float = num(0.001, 60.0, default=_shipped("startup_frame_timeout_s"),
                                          doc="every source must have sent by then")
-    bad_frame_consecutive: int = num(1, 1000, default=3, doc="consecutive rejected frames")
-    bad_frame_window_cycles: int = num(10, 1_000_000, default=1000, doc="window for the rate")
-    bad_frame_max_in_window: int = num(1, 1_000_000, default=10, doc="rejected frames per window")
-    stale_s: float = num(0.0, 10.0, lo_open=True, default=0.005,
+    bad_frame_consecutive: int = num(1, 1000, default=INTEGRITY_VALUES["bad_frame_consecutive"][0],
+                                     doc="consecutive rejected frames")
+    bad_frame_window_cycles: int = num(10, 1_000_000,
+                                       default=INTEGRITY_VALUES["bad_frame_window_cycles"][0],
+                                       doc="window for the rate")
+    bad_frame_max_in_window: int = num(1, 1_000_000,
+                                       default=INTEGRITY_VALUES["bad_frame_max_in_window"][0],
+                                       doc="rejected frames per window")
+    stale_s: float = num(0.0, 10.0, lo_open=True, default=_shipped("stale_s"),
                          doc="newest frame older than this (monotonic receive time)")
-    deadline_misses_max: int = num(1, 1_000_000, default=5,
+    deadline_misses_max: int = num(1, 1_000_000, default=_shipped("deadline_misses_max"),
                                    doc="consecutive deadline misses that trip")
-    lateness_max_s: float = num(0.0, 1.0, lo_open=True, default=0.002,
+    lateness_max_s: float = num(0.0, 1.0, lo_open=True, default=_shipped("lateness_max_s"),
                                 doc="wake-up lateness that counts as a miss")
-    heartbeat_consumer_s: float = num(0.0, 60.0, lo_open=True, default=0.3,
+    heartbeat_consumer_s: float = num(0.0, 60.0, lo_open=True,
+                                      default=_shipped("heartbeat_consumer_s"),
                                       doc="a drive's or the DAQ's heartbeat silent this long "
                                           "(3 of its 100 ms periods) is a DRIVE_FAULT")
+
+    def __post_init__(self) -> None:
+        for name in INTEGRITY_BOUNDS:
+            fixed = INTEGRITY_VALUES[name][0]
+            if getattr(self, name) != fixed:
+                raise ValueError(f"faults.{name} is an integrity bound, fixed at {fixed}: "
+                                 f"{INTEGRITY_VALUES[name][1]}")
+
+    @classmethod
+    def from_profile(cls, profile: str) -> FaultSection:
+        """The section of a named profile (:data:`FAULT_PROFILES`)."""
+        if profile not in FAULT_PROFILES:
+            raise ValueError(f"unknown fault profile {profile!r} "
+                             f"(profiles: {', '.join(FAULT_PROFILES)})")
+        values = {k: v for k, (v, _) in FAULT_PROFILES[profile].items()}
+        return cls(profile=profile, **values)  # type: ignore[arg-type]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -340,7 +448,10 @@ def config_from_mapping(data: Any, *, source_path: str = "<memory>", sha256: str
         raise ConfigError(source_path, "joints", "must be a non-empty list of joint mappings")
     builder.n_joints = len(joints_raw)
     values = dict(data)
-    cfg = builder.build(Config, values, "", extra={"source_path": source_path, "sha256": sha256})
+    extra: dict[str, Any] = {"source_path": source_path, "sha256": sha256}
+    if "faults" in values:
+        extra["faults"] = _fault_section(builder, values.pop("faults"))
+    cfg = builder.build(Config, values, "", extra=extra)
     _cross_check(cfg)
     return cfg
 
@@ -440,6 +551,35 @@ class SchemaBuilder:
             self.fail(key, f"must be {'>' if meta.get('lo_open') else '>='} {lo:g}, got {v:g}")
         if hi is not None and (v >= hi if meta.get("hi_open") else v > hi):
             self.fail(key, f"must be {'<' if meta.get('hi_open') else '<='} {hi:g}, got {v:g}")
+
+
+def _fault_section(builder: SchemaBuilder, data: Any) -> FaultSection:
+    """``faults:`` in YAML: only ``profile``; every bound comes from the profile.
+
+    A timing bound named on its own is refused (it may be widened only through a named,
+    documented profile); an integrity bound is refused (it is fixed everywhere).
+    """
+    if not isinstance(data, dict):
+        builder.fail("faults", f"must be a mapping, got {describe_kind(data)}")
+    for key in sorted(map(str, data)):
+        if key == "profile":
+            continue
+        if key in INTEGRITY_BOUNDS:
+            fixed, why = INTEGRITY_VALUES[key]
+            builder.fail(f"faults.{key}",
+                         f"is an integrity bound, fixed at {fixed} in every configuration and "
+                         f"not settable from a file: {why}. Duplicate frames in a cycle, a "
+                         "second sender, CRC, counter and length faults are never the host's "
+                         "timing, so no profile widens them")
+        if key in TIMING_BOUNDS:
+            builder.fail(f"faults.{key}",
+                         "is a timing bound, set only through the named profile: use "
+                         f"faults.profile ({' | '.join(FAULT_PROFILES)}; values and reasons in "
+                         "rtdaemon/config.py FAULT_PROFILES)")
+        builder.fail(f"faults.{key}", "unknown key (known keys: profile)")
+    profile = builder.value(FaultProfileName, data.get("profile", "standard"), "faults.profile",
+                            {})
+    return FaultSection.from_profile(profile)
 
 
 def _cross_check(cfg: Config) -> None:

@@ -143,3 +143,126 @@ def test_top_level_not_mapping():
 def test_substep_must_divide_period(tmp_path, dcra7):
     dcra7["sim"]["substep_s"] = 0.0003
     assert "whole sub-steps" in _error(tmp_path, dcra7).message
+
+
+# --------------------------------------------------------------------------- fault bounds
+
+
+def test_fault_bounds_are_split_into_timing_and_integrity():
+    import dataclasses
+
+    from rtdaemon.config import INTEGRITY_BOUNDS, TIMING_BOUNDS, FaultSection
+
+    bounds = {f.name for f in dataclasses.fields(FaultSection)} - {"profile"}
+    assert set(TIMING_BOUNDS) | set(INTEGRITY_BOUNDS) == bounds
+    assert not set(TIMING_BOUNDS) & set(INTEGRITY_BOUNDS)
+    assert set(INTEGRITY_BOUNDS) == {"bad_frame_consecutive", "bad_frame_window_cycles",
+                                     "bad_frame_max_in_window"}
+
+
+@pytest.mark.parametrize("profile", ["standard", "noisy_host"])
+def test_every_profile_value_has_a_reason_and_fits_its_field(profile):
+    import dataclasses
+
+    from rtdaemon.config import FAULT_PROFILES, TIMING_BOUNDS, FaultSection, SchemaBuilder
+
+    table = FAULT_PROFILES[profile]
+    assert set(table) == set(TIMING_BOUNDS)  # a profile sets every timing bound, nothing else
+    meta = {f.name: f.metadata for f in dataclasses.fields(FaultSection)}
+    for name, (value, reason) in table.items():
+        assert len(reason) > 20, (name, reason)
+        SchemaBuilder("FAULT_PROFILES").check_range(value, name, meta[name])
+
+
+def test_shipped_configs_use_the_standard_profile():
+    from rtdaemon.config import FAULT_PROFILES, INTEGRITY_VALUES
+
+    for name in ("dcra7.yaml", "planar2.yaml"):
+        f = load_config(CONFIG_DIR / name).faults
+        assert f.profile == "standard"
+        for key, (value, _) in FAULT_PROFILES["standard"].items():
+            assert getattr(f, key) == value
+        for key, (value, _) in INTEGRITY_VALUES.items():
+            assert getattr(f, key) == value
+    # the judge reads these attributes
+    f = load_config(CONFIG_DIR / "dcra7.yaml").faults
+    assert (f.missing_frame_cycles, f.stale_s, f.deadline_misses_max, f.lateness_max_s) == \
+        (3, 0.005, 5, 0.002)
+
+
+def test_noisy_host_widens_timing_only(tmp_path, dcra7):
+    from rtdaemon.config import FAULT_PROFILES, INTEGRITY_VALUES
+
+    dcra7["faults"] = {"profile": "noisy_host"}
+    f = load_config(_write(tmp_path, dcra7)).faults
+    assert f.profile == "noisy_host"
+    for key, (value, _) in FAULT_PROFILES["noisy_host"].items():
+        assert getattr(f, key) == value
+        assert value >= FAULT_PROFILES["standard"][key][0]  # wider, never tighter
+    for key, (value, _) in INTEGRITY_VALUES.items():
+        assert getattr(f, key) == value  # the shipped values
+
+
+def test_no_faults_section_is_standard(tmp_path, dcra7):
+    dcra7.pop("faults", None)
+    assert load_config(_write(tmp_path, dcra7)).faults.profile == "standard"
+    dcra7["faults"] = {}
+    assert load_config(_write(tmp_path, dcra7)).faults.profile == "standard"
+
+
+def test_unknown_profile(tmp_path, dcra7):
+    dcra7["faults"] = {"profile": "relaxed"}
+    err = _error(tmp_path, dcra7)
+    assert err.key == "faults.profile"
+    assert "'standard', 'noisy_host'" in err.message
+
+
+@pytest.mark.parametrize("key,value", [("bad_frame_consecutive", 1000),
+                                       ("bad_frame_window_cycles", 1000),
+                                       ("bad_frame_max_in_window", 100000)])
+def test_integrity_bound_in_yaml_is_refused_as_fixed(tmp_path, dcra7, key, value):
+    # even the shipped value: the key itself is not settable
+    dcra7["faults"] = {"profile": "noisy_host", key: value}
+    err = _error(tmp_path, dcra7)
+    assert err.key == f"faults.{key}"
+    assert "integrity bound, fixed at" in err.message
+    assert "not settable from a file" in err.message
+    assert "second sender" in err.message  # why
+
+
+@pytest.mark.parametrize("key,value", [("lateness_max_s", 0.2), ("deadline_misses_max", 1000),
+                                       ("missing_frame_cycles", 200), ("stale_s", 0.5),
+                                       ("startup_frame_timeout_s", 5.0),
+                                       ("heartbeat_consumer_s", 1.0)])
+def test_timing_bound_in_yaml_names_the_profile(tmp_path, dcra7, key, value):
+    dcra7["faults"] = {key: value}
+    err = _error(tmp_path, dcra7)
+    assert err.key == f"faults.{key}"
+    assert "timing bound" in err.message and "faults.profile" in err.message
+    assert "noisy_host" in err.message
+
+
+def test_unknown_fault_key(tmp_path, dcra7):
+    dcra7["faults"] = {"profil": "standard"}
+    err = _error(tmp_path, dcra7)
+    assert err.key == "faults.profil" and "unknown key (known keys: profile)" in err.message
+
+
+def test_faults_must_be_a_mapping(tmp_path, dcra7):
+    dcra7["faults"] = "noisy_host"
+    err = _error(tmp_path, dcra7)
+    assert err.key == "faults" and "must be a mapping" in err.message
+
+
+def test_integrity_bounds_cannot_be_changed_in_code_either():
+    import dataclasses
+
+    from rtdaemon.config import FaultSection
+
+    with pytest.raises(ValueError, match="integrity bound, fixed at 3"):
+        FaultSection(bad_frame_consecutive=1000)
+    f = FaultSection.from_profile("noisy_host")
+    with pytest.raises(ValueError, match="integrity bound"):
+        dataclasses.replace(f, bad_frame_max_in_window=100000)
+    # timing bounds may be set in code (tests of the judge do)
+    assert dataclasses.replace(f, missing_frame_cycles=10).missing_frame_cycles == 10

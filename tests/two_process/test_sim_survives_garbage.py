@@ -52,7 +52,7 @@ def test_sim_bus_survives_garbage_datagrams(tmp_path):
     logs, out = tmp_path / "logs", tmp_path / "sim"
     logs.mkdir()
     cfg = write_config(tmp_path / "dcra7.yaml", interface="udp_multicast", channel=GROUP,
-                       audit_dir=tmp_path / "audit", profile=None)
+                       audit_dir=tmp_path / "audit")
     plan = [{"t": 0.0, "do": "probe", "syncs": 5, "timeout_s": 2.0},
             {"t": 1.0, "do": "garbage", "n": N_GARBAGE, "period_s": GARBAGE_PERIOD_S},
             {"t": 1.5, "do": "probe", "syncs": 30, "first_cycle": 5, "timeout_s": 1.0}]

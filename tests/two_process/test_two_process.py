@@ -17,28 +17,18 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
-import signal
 import socket
-import struct
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import pytest
-import yaml
+from twoproc import GROUP, PAIR_SH, SCENARIO, group_hex, kill_group, netns_reason, write_config
 
 from rtdaemon.audit import read_events, read_trace
 from rtdaemon.tools.report import build_report
 
-ROOT = Path(__file__).resolve().parents[2]
-CONFIG = ROOT / "config" / "dcra7.yaml"
-SCENARIO = ROOT / "config" / "scenarios" / "impact_fast.yaml"
-PAIR_SH = Path(__file__).resolve().parent / "pair.sh"
-
-#: a group in the organization-local scope (239/8); only ever sent inside the namespace
-GROUP = "239.74.163.2"
 #: `rtdaemon run --duration-s`: longer than the scenario's 1.5 s of plant time, so the
 #: simulator ends by itself after its 1500th SYNC
 DAEMON_DURATION_S = 2.5
@@ -46,7 +36,7 @@ DAEMON_DURATION_S = 2.5
 PAIR_TIMEOUT_S = 45.0
 #: SCHED_FIFO priority of the simulator (the daemon asks for cycle.rt_priority, 80); see pair.sh
 SIM_RT_PRIORITY = 70
-# Test config only, like the loosened `faults` block: the drives' heartbeat consumer time.
+# Test config only, like `faults.profile: noisy_host`: the drives' heartbeat consumer time.
 # Shipped 30 ms; host pauses of 50-100 ms happen on this VM and would brake the arm before the
 # contact (the drives doing their job), so the test gives the daemon 0.5 s.
 SIM_HEARTBEAT_CONSUMER_S = 0.5
@@ -63,52 +53,7 @@ def _rtdaemon_cmd() -> str:
     return str(exe)
 
 
-def write_config(path: Path, *, interface: str, channel: str, audit_dir: Path) -> Path:
-    """A copy of config/dcra7.yaml for the two-process run (the loader is strict: only keys
-    it knows)."""
-    data = yaml.safe_load(CONFIG.read_text())
-    # relative to the config file: make absolute, the copy lives elsewhere
-    data["robot"]["urdf"] = str((CONFIG.parent / data["robot"]["urdf"]).resolve())
-    data["bus"]["dbc"] = str((CONFIG.parent / data["bus"]["dbc"]).resolve())
-    data["bus"]["interface"] = interface
-    # udp_multicast: the channel is the multicast group; `fd` only says whether CAN FD frames
-    # may be sent and received (no bitrates exist there: drivers.open_bus passes none).
-    data["bus"]["channel"] = channel
-    data["cycle"]["clock"] = "realtime"
-    data["audit"]["directory"] = str(audit_dir)  # also where the run marker goes
-    # TEST CONFIG ONLY, NOT FOR A ROBOT: this VM pauses for tens of ms at times. With the
-    # production bounds (5 late wake-ups of 2 ms, 3 missing cycles, 5 ms stale, 3 cycles of
-    # rejected frames: late frames of a paused cycle land as duplicates in the next) such a
-    # pause trips a fault STOP before the contact, and the test asserts a COLLISION STOP.
-    data.setdefault("faults", {}).update({
-        "deadline_misses_max": 1000,
-        "lateness_max_s": 0.2,
-        "missing_frame_cycles": 200,
-        "stale_s": 0.5,
-        "bad_frame_consecutive": 1000,
-        "bad_frame_max_in_window": 100000,
-        "startup_frame_timeout_s": 5.0,
-    })
-    # The simulator must answer each SYNC within the 1 ms cycle, in real time: at the shipped
-    # RK4 sub-step of 50 us one cycle of the plant takes ~1.4 ms of CPU on this VM, so it falls
-    # behind, its socket overflows and SYNCs are lost. 100 us: ~0.6 ms (dcra7.yaml's comment:
-    # 0.04 Nm torque error, against 15 Nm on J1). The daemon ignores the sim section.
-    data["sim"]["substep_s"] = 1e-4
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path
-
-
-def _kill_group(proc: subprocess.Popen) -> None:
-    """SIGKILL the process group this test started (pair.sh, the sim, the daemon)."""
-    if proc.poll() is None:
-        try:
-            os.killpg(proc.pid, signal.SIGKILL)
-        except ProcessLookupError:
-            pass
-        try:
-            proc.wait(timeout=5)
-        except subprocess.TimeoutExpired:
-            pass
+_kill_group = kill_group
 
 
 def run_pair(tmp: Path, *, interface: str, channel: str, netns: bool) -> dict:
@@ -128,7 +73,7 @@ def run_pair(tmp: Path, *, interface: str, channel: str, netns: bool) -> dict:
                SIM_HEARTBEAT_CONSUMER_S=str(SIM_HEARTBEAT_CONSUMER_S))
     if netns:
         env.update(GROUP=channel, PARENT_NETNS=os.readlink("/proc/self/ns/net"),
-                   GROUP_HEX=f"{struct.unpack('<I', socket.inet_aton(channel))[0]:08X}")
+                   GROUP_HEX=group_hex(channel))
     cmd = (["unshare", "-n"] if netns else []) + ["bash", str(PAIR_SH)]
     t0 = time.monotonic()
     proc = subprocess.Popen(cmd, env=env, cwd=tmp, stdout=subprocess.PIPE,
@@ -297,17 +242,7 @@ def test_two_process_vcan0(tmp_path):
                            timeout=10)
 
 
-def _netns_reason() -> str | None:
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare or ip (iproute2) not installed"
-    try:
-        p = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"],
-                           capture_output=True, text=True, timeout=10)
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return f"unshare -n failed: {exc}"
-    if p.returncode != 0:
-        return f"unshare -n not permitted here: {p.stderr.strip()}"
-    return None
+_netns_reason = netns_reason
 
 
 @pytest.mark.netns
@@ -316,10 +251,6 @@ def test_two_process_udp_multicast_netns(tmp_path):
     why = _netns_reason()
     if why:
         pytest.skip(why)
-    try:
-        import msgpack  # noqa: F401  (python-can's udp_multicast packs frames with it)
-    except ImportError:
-        pytest.skip("udp_multicast needs msgpack: pip install 'python-can[multicast]'")
     r = run_pair(tmp_path, interface="udp_multicast", channel=GROUP, netns=True)
     netns_txt = (r["logs"] / "netns.txt")
     assert netns_txt.exists(), r["out"] + _logs(r["logs"])
