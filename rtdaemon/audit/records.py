@@ -243,6 +243,7 @@ class RecordStream:
         self._row = row
         self._n = 0  # rows committed (monotonic); written only by the loop thread
         self._n_written = 0  # rows consumed by the writer; written only by the writer thread
+        self._n_copied = 0  # rows copied out of the ring for the write in progress (writer)
         self._kick_rows = self.capacity_rows // 2
         self._wake: Any = None  # threading.Event of the writer, set by AuditTrail
         self._writer_alive: Any = lambda: False
@@ -316,8 +317,13 @@ class RecordStream:
         if data:
             # Raises on a refused write (full disk, EIO): nothing of it is in the file and the
             # rows stay pending in the ring for the next tick, until the loop laps them.
-            self.file.append(data)
-        self._n_written = end
+            self._n_copied = end  # out of the ring: a lap can no longer take them
+            try:
+                self.file.append(data)
+            except BaseException:
+                self._n_copied = self._n_written
+                raise
+        self._n_written = self._n_copied = end
         return len(data) // self._isz
 
     def loss(self) -> dict[str, int]:
@@ -327,7 +333,8 @@ class RecordStream:
         its last drain), so the figure is final as soon as the loop stops committing;
         ``committed == written + dropped_rows + unwritten_rows`` always.
         """
-        n, done, cap = self._n, self._n_written, self.capacity_rows
+        n, cap = self._n, self.capacity_rows
+        done = max(self._n_written, self._n_copied)
         unseen = max(0, n - done - cap)
         written = self.file.rows_written
         dropped = self.dropped_rows + unseen
