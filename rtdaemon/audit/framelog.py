@@ -26,7 +26,7 @@ The daemon's own frames (SYNC, STOP, heartbeat) go in the same log with ``is_rx=
 ``RX`` flag clear; BLF's direction bit set), ``timestamp = time.time()`` taken right after the
 send and the same ``channel`` as the frames received on that bus. ``frames.bin`` keeps the order
 the loop handed frames over, which is not quite time order (a frame received before a SYNC may
-be read after it); every BLF made from it (:func:`write_blf`, at close and by
+be read after it); every BLF made from it (:func:`blf_from_records`, at close and by
 :func:`recover_blf`) is sorted by timestamp, stably, so its time line is monotonic and
 ``python -m can.player`` plays it as recorded.
 """
@@ -172,8 +172,8 @@ class FrameLog:
             # The live run wrote only frames.bin; the BLF is made from it now, off the loop.
             # Past the cap (minutes of frames) that would outlast a service stop timeout:
             # `rtdaemon report` builds it from frames.bin instead.
-            write_blf(records_to_messages(read_frames(self.file.path.parent)),
-                      self.file.path.parent / BLF_FILE)
+            blf_from_records(read_frames(self.file.path.parent),
+                             self.file.path.parent / BLF_FILE)
 
 
 def read_frames(run_dir: str | Path) -> np.ndarray:
@@ -201,12 +201,13 @@ def blf_status(path: str | Path) -> dict[str, Any]:
             "finished": file_size == size and object_count > 0}
 
 
-def write_blf(msgs: Iterable[can.Message], path: str | Path, *, sort: bool = True) -> int:
-    """Write ``msgs`` to a complete BLF file; returns the count.
+def write_blf(msgs: Iterable[can.Message], path: str | Path, *, sort: bool = False) -> int:
+    """Write ``msgs`` to a complete BLF file, in the order given; returns the count.
 
-    ``sort``: in timestamp order (stable: frames of equal time keep their order). BLF stores
-    offsets from the first object, and python-can clamps a negative one to zero, so an
-    unsorted log would have a time line that jumps back and forth.
+    ``sort``: in timestamp order instead (stable: frames of equal time keep their order). BLF
+    stores offsets from the first object, and python-can clamps a negative one to zero, so an
+    unsorted log has a time line that jumps back and forth. The trail's BLFs are made from
+    ``frames.bin`` with :func:`blf_from_records`, which sorts.
     """
     if sort:
         msgs = sorted(msgs, key=_timestamp)
@@ -222,9 +223,15 @@ def _timestamp(msg: can.Message) -> float:
     return msg.timestamp
 
 
+def blf_from_records(records: np.ndarray, path: str | Path) -> int:
+    """A complete BLF of frame records, sorted by timestamp (stable); returns the count."""
+    order = np.argsort(records["t_s"], kind="stable")
+    return write_blf(records_to_messages(records[order]), path)
+
+
 def recover_blf(run_dir: str | Path) -> Path:
     """Rebuild a replayable ``frames.recovered.blf`` from ``frames.bin`` (after a crash)."""
     run_dir = Path(run_dir)
     out = run_dir / RECOVERED_BLF_FILE
-    write_blf(records_to_messages(read_frames(run_dir)), out)
+    blf_from_records(read_frames(run_dir), out)
     return out
