@@ -20,6 +20,7 @@ from drivers import (
     FrameCodec,
     FrameKind,
     FrameStatus,
+    NmtState,
     default_codec,
     make_message,
     next_counter,
@@ -31,6 +32,10 @@ __all__ = ["HoldingArm", "Tamper"]
 
 #: ``tamper(cycle, can_id, data) -> list of (can_id, data)``: what to send instead of one frame
 Tamper = Callable[[int, int, bytes], list[tuple[int, bytes]]]
+
+#: each drive and the DAQ send a heartbeat (OPERATIONAL) every this many cycles, staggered, as
+#: :class:`sim_bus.node.SimNode` does
+HEARTBEAT_EVERY_CYCLES = 100
 
 
 class HoldingArm:
@@ -61,6 +66,11 @@ class HoldingArm:
         self.stops_seen = 0
         self.syncs_seen = 0
         self.silent = False
+        #: NMT state each node reports in its heartbeat (a test may make one BOOT_UP)
+        self.nmt_state = int(NmtState.OPERATIONAL)
+        self.heartbeats = True
+        self._hb_nodes = list(range(1, n + 1)) + [self.codec.daq_node_id]
+        self._hb_counter = [0] * len(self._hb_nodes)
 
     def service(self) -> bool:
         """Answer whatever is queued; True if anything was."""
@@ -109,7 +119,18 @@ class HoldingArm:
         self.counters[:] = next_counter(k)
         return self._cached[k]
 
+    def _heartbeat(self, cycle: int) -> None:
+        slot = cycle % HEARTBEAT_EVERY_CYCLES
+        if not self.heartbeats or slot >= len(self._hb_nodes):
+            return
+        node = self._hb_nodes[slot]
+        c = self.codec
+        self.bus.send(make_message(c.heartbeat_ids[node], c.encode_heartbeat(
+            node, self.nmt_state, self._hb_counter[slot]), fd=self.fd))
+        self._hb_counter[slot] = next_counter(self._hb_counter[slot])
+
     def answer(self, cycle: int) -> None:
+        self._heartbeat(cycle)
         if self.tamper is None:
             send = self.bus.send
             for msg in self._ready_messages():

@@ -128,6 +128,9 @@ class FrameCollector:
         self.accepted = 0
         self.heartbeat_state: dict[int, int] = {}
         self.heartbeat_t_rx_s: dict[int, float] = {}
+        #: a heartbeat arrived since the fault judge last looked (it clears this)
+        self.heartbeat_news = False
+        self._daemon_node = codec.daemon_node_id
         self.last_rejection: tuple[str, int] | None = None
         # --- error frames and own frames
         #: a trip-class error frame this cycle (bus-off, error-passive, no ACK), else None
@@ -257,8 +260,13 @@ class FrameCollector:
         if source is None:
             kind = d.kind
             if kind is FrameKind.HEARTBEAT:
+                if d.index == self._daemon_node:
+                    # a second producer of the daemon's own heartbeat: two masters
+                    self._reject(Rejection.FOREIGN_MASTER, can_id, None)
+                    return False
                 self.heartbeat_state[d.index] = d.values[0]
                 self.heartbeat_t_rx_s[d.index] = t_rx_s
+                self.heartbeat_news = True
                 return False
             if kind is FrameKind.SYNC or kind is FrameKind.STOP:
                 # another node is acting as master: never ignore that silently

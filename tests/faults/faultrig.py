@@ -24,10 +24,11 @@ class TapBus(can.BusABC):
     """The daemon's bus: records the cycle of every frame the bus accepted, and raises in
     ``send`` (interface down, buffer full) when ``fail`` says so."""
 
-    def __init__(self, inner: can.BusABC, fail: Callable[[can.Message], bool] | None = None
-                 ) -> None:
+    def __init__(self, inner: can.BusABC, fail: Callable[[can.Message], bool] | None = None,
+                 fail_recv: Callable[[], bool] | None = None) -> None:
         self.inner = inner
         self.fail = fail
+        self.fail_recv = fail_recv
         self.clock: LockstepClock | None = None
         self.sent: list[tuple[int, can.Message]] = []
         self._can_protocol = inner.protocol
@@ -41,6 +42,9 @@ class TapBus(can.BusABC):
         self.sent.append((self.clock.cycle if self.clock is not None else -1, msg))
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        if self.fail_recv is not None and self.fail_recv():
+            # what python-can's udp_multicast raises for a datagram it cannot unpack
+            raise can.CanOperationError("could not unpack received message (injected)")
         return self.inner.recv(timeout), False
 
     def shutdown(self) -> None:
@@ -76,6 +80,8 @@ class FaultRig(Rig):
     def __init__(self, tmp_path: Path, *, tamper: Tamper | None = None, cfg: Config | None = None,
                  clock: type[LockstepClock] = LockstepClock, clock_kw: dict | None = None,
                  fail_send: Callable[[FaultRig, can.Message], bool] | None = None,
+                 fail_recv: Callable[[FaultRig], bool] | None = None,
+                 start_latched: bool | str = False,
                  receive_own_messages: bool = False, err_filter_mask: int | None = None,
                  tap: bool = True,
                  injectors: tuple[Callable[[FaultRig], bool], ...] = (),
@@ -87,7 +93,8 @@ class FaultRig(Rig):
                 self.tap = SocketcanBus(raw, err_filter_mask)
             elif tap:
                 self.tap = TapBus(raw, None if fail_send is None
-                                  else (lambda m: fail_send(self, m)))
+                                  else (lambda m: fail_send(self, m)),
+                                  None if fail_recv is None else (lambda: fail_recv(self)))
             if self.tap is None:
                 return raw
             self.tap.clock = self.clock
@@ -97,7 +104,8 @@ class FaultRig(Rig):
                          tamper=tamper, receive_own_messages=receive_own_messages, sniffer=True,
                          wrap_bus=wrap,
                          clock=lambda period_s, peers: clock(period_s, peers, **(clock_kw or {})),
-                         peers=injectors, audit_parent=tmp_path, run_name="fault")
+                         peers=injectors, audit_parent=tmp_path, run_name="fault",
+                         start_latched=start_latched)
         self.on_bus: list[can.Message] = []
         if setup is not None:
             setup(self)

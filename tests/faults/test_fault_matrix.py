@@ -87,6 +87,24 @@ MATRIX: list[tuple[str, str, str, str, int | None, str]] = [
      "fault {joint: 2, quantity: velocity_vs_position_change_rad_s}, flight dump"),
     ("internal_error", "INTERNAL_ERROR", "the primary observer's step raises at N",
      "INTERNAL_ERROR", 0, "fault {error: FloatingPointError}, flight dump"),
+    ("receive_raises", "BUS_ERROR", "bus.recv raises CanOperationError (an undecodable "
+     "datagram) once at N", "E2E_FAULT", 0,
+     "fault {error_class: receive_failed, error}, flight dump; the loop keeps cycling"),
+    ("flood", "BAD_FRAMES", "5000 unknown-id frames queued in cycle N", "E2E_FAULT", 0,
+     "fault {reason: flood, frames_over_budget: 64}; the rest left unread, flight dump"),
+    ("foreign_heartbeat", "FOREIGN_MASTER", "a second producer of the daemon's heartbeat "
+     "(0x77F) at N", "E2E_FAULT", 0, "fault {last: foreign_master_frame}, flight dump"),
+    ("node_boot_up", "DRIVE_FAULT", "drive j3 heartbeat BOOT_UP at N (it restarted)",
+     "DRIVE_FAULT", 0, "fault {node: 3, nmt_state: BOOT_UP}, flight dump"),
+    ("heartbeat_silent", "DRIVE_FAULT", "no drive or DAQ heartbeat from N (node 1 last at 0; "
+     "consumer time 0.3 s)", "DRIVE_FAULT", 201,
+     "fault {node: 1, heartbeat: silent, consumer_s: 0.3}, flight dump"),
+    ("foreign_quick_stop", "DRIVE_FAULT", "drive j2 status QUICK_STOP_ACTIVE from N (someone "
+     "else stopped it)", "DRIVE_FAULT", 0,
+     "fault {joint: 2, drive_status: QUICK_STOP_ACTIVE}, flight dump"),
+    ("latched_at_start", "LATCHED_AT_START", "start latched (a persisted latch, an unclean "
+     "exit, an unreadable state file; N = 0)", "INTERNAL_ERROR", 0,
+     "latched_at_start {reason}, no arm event, STOP every cycle, flight dump"),
 ]
 
 COLUMNS = ("fault", "how injected", "reaction (STOP reason_code)", "cycles to STOP",
@@ -178,12 +196,45 @@ def _own_sensor_frame(rig: Any) -> bool:
     return False
 
 
+def _flood(rig: Any) -> bool:
+    if rig.arm.cycle == N and not getattr(rig, "_flooded", False):
+        rig._flooded = True
+        for k in range(5000):
+            rig.arm_bus.send(make_message(0x5A0 + k % 16, bytes(8), fd=True))
+    return False
+
+
+def _foreign_heartbeat(rig: Any) -> bool:
+    if rig.arm.cycle == N and not getattr(rig, "_hb_forged", False):
+        rig._hb_forged = True
+        node = CODEC.daemon_node_id
+        rig.arm_bus.send(make_message(CODEC.heartbeat_ids[node],
+                                      CODEC.encode_heartbeat(node, 5, 0), fd=True))
+    return False
+
+
+def _boot_up(rig: Any) -> bool:
+    if rig.arm.cycle == N and not getattr(rig, "_booted", False):
+        rig._booted = True
+        rig.arm_bus.send(make_message(CODEC.heartbeat_ids[3],
+                                      CODEC.encode_heartbeat(3, 0, 0), fd=True))
+    return False
+
+
+def _heartbeats_off(rig: Any) -> bool:
+    if rig.arm.cycle == N - 1:
+        rig.arm.heartbeats = False
+    return False
+
+
 def _set_status(what: str, value: int) -> Callable[[Any], bool]:
     def inject(rig: Any) -> bool:
         if rig.arm.cycle == N - 1:
             # the arm answers cycle N with this status (its frames are built at the SYNC)
             if what == "drive":
                 rig.arm.drive_status[2] = value
+            elif what == "drive_j2":
+                rig.arm.drive_status[1] = value
             else:
                 rig.arm.daq_status = value
             rig.arm._cached = None
@@ -290,6 +341,17 @@ INJECT: dict[str, Injection] = {
     "implausible_velocity": Injection({"tamper": _tamper_encoder(
         1, lambda p, v: (p, 10.0), lambda c: c >= N)}),
     "internal_error": Injection({"setup": _raise_in_observer}),
+    "receive_raises": Injection({"fail_recv": lambda rig: (
+        rig.clock.cycle == N and not rig.__dict__.setdefault("_recv_failed", []).append(1)
+        and len(rig._recv_failed) == 1)}),
+    "flood": Injection({"injectors": (_flood,)}),
+    "foreign_heartbeat": Injection({"injectors": (_foreign_heartbeat,)}),
+    "node_boot_up": Injection({"injectors": (_boot_up,)}),
+    "heartbeat_silent": Injection({"injectors": (_heartbeats_off,)}),
+    "foreign_quick_stop": Injection({"injectors": (
+        _set_status("drive_j2", DriveStatus.QUICK_STOP_ACTIVE),)}),
+    "latched_at_start": Injection({"start_latched": "a persisted latch (test)"},
+                                  inject_cycle=0),
 }
 
 _AFTER = 30  #: cycles run after the expected STOP, to see it stay latched
@@ -337,12 +399,18 @@ def test_fault_matrix(fault_rig, row):
     run_dir = r.trail.run_dir
     events, _ = read_events(run_dir)
     kinds = [e["event"] for e in events]
-    ev_kind = "collision" if code == "COLLISION" else "fault"
-    hits = [e for e in events if e["event"] == ev_kind]
+    ev_kind = {"COLLISION": "collision", "LATCHED_AT_START": "latched_at_start"}.get(
+        code, "fault")
+    # the trip's event; what happens while latched is recorded too, marked while_stopped
+    hits = [e for e in events if e["event"] == ev_kind and not e.get("while_stopped")]
     assert len(hits) == 1 and hits[0]["cycle"] == trip.cycle
-    if ev_kind == "fault":
+    if ev_kind != "collision":
         assert hits[0]["code"] == code and hits[0]["reason_code"] == int(trip.reason)
-    assert kinds.index(ev_kind) < kinds.index("stop_sent")
+    if cycles is None:
+        # stop_sent is logged once the STOP is on the bus: never, here
+        assert "stop_sent" not in kinds
+    else:
+        assert kinds.index(ev_kind) < kinds.index("stop_sent")
     dumps = sorted(run_dir.glob("flight_*.npz"))
     assert len(dumps) == 1 and dumps[0].name.startswith(f"flight_{trip.cycle}_")
     with np.load(dumps[0], allow_pickle=False) as z:
@@ -407,6 +475,23 @@ def _check_row_details(name: str, events: list[dict], hit: dict, loop: Any) -> N
         assert abs(hit["value"]) > hit["bound"]
     elif name == "internal_error":
         assert hit["error"].startswith("FloatingPointError")
+    elif name == "receive_raises":
+        assert hit["error_class"] == "receive_failed"
+        assert hit["error"].startswith("CanOperationError")
+        assert loop.cycles_run == loop.clock.cycle + 1  # kept cycling
+    elif name == "flood":
+        assert hit["reason"] == "flood" and hit["frames_over_budget"] == 64
+    elif name == "foreign_heartbeat":
+        assert hit["last"] == ["foreign_master_frame", CODEC.heartbeat_ids[CODEC.daemon_node_id]]
+    elif name == "node_boot_up":
+        assert hit["node"] == 3 and hit["nmt_state"] == "BOOT_UP"
+    elif name == "heartbeat_silent":
+        assert hit["node"] == 1 and hit["heartbeat"] == "silent"
+    elif name == "foreign_quick_stop":
+        assert hit["joint"] == 2 and hit["drive_status"] == "QUICK_STOP_ACTIVE"
+    elif name == "latched_at_start":
+        assert start["start_latched"] is True and "arm" not in kinds
+        assert hit["reason"] == "a persisted latch (test)"
     if name not in ("startup_timeout", "self_test"):
         assert start["error_frames"] == "not available on TapBus (simulation)"
 

@@ -98,7 +98,7 @@ CAUSES = [
     ("DRIVE_FAULT", "drive j5 reports FAULT, not OPERATION_ENABLED"),
     ("SENSOR_FAULT", "DAQ status 3, not OK"),
     ("BAD_FRAMES", "BAD_FRAMES: a rejected frame 0 cycles ago"),
-    ("BUS_ERROR", "BUS_ERROR: an error frame or a failed send 0 cycles ago"),
+    ("BUS_ERROR", "BUS_ERROR: a bus error (error frame, failed send or receive) 0 cycles ago"),
     ("IMPLAUSIBLE", "not every source delivered a valid frame"),
     ("FRAME_MISSING", "not every source delivered a valid frame"),
     ("DEADLINE_MISS", "DEADLINE_MISS: a deadline miss 0 cycles ago"),

@@ -10,9 +10,10 @@ atexit, no flush). Then:
 * ``rtdaemon report DIR`` exits 0 and says the ``shutdown`` event is missing;
 * the trace reaches to within ``audit.trace_flush_s`` + slack of the kill, unbroken, and the
   ``start``, ``fault`` and ``stop_sent`` events are there;
-* the run marker (``$RUNTIME_DIRECTORY/rtdaemon-<robot>.running``) survives the kill, so the next
-  ``rtdaemon run`` with the same config comes up latched (``latched_at_start``), and, ending
-  cleanly, removes the marker.
+* the two persisted safety facts (``$STATE_DIRECTORY/<robot>.running`` and ``.latched``, from
+  the STARTUP_TIMEOUT trip) survive the kill, so the next ``rtdaemon run`` with the same config
+  comes up latched (``latched_at_start``) and sends STOP every cycle with the latched trip's
+  reason; ending cleanly, it clears *running* but keeps *latched*: only a re-arm clears that.
 
 Every wait is bounded; the daemon is killed in a ``finally`` whatever happens.
 """
@@ -96,11 +97,11 @@ def _kill(proc: subprocess.Popen) -> None:
 def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     cfg_path, cfg = _config(tmp_path)
     audit = tmp_path / "audit"
-    runtime = tmp_path / "runtime"
+    state = tmp_path / "state"
     audit.mkdir()
-    runtime.mkdir()
-    marker = runtime / f"rtdaemon-{cfg['robot']['name']}.running"
-    env = dict(os.environ, RUNTIME_DIRECTORY=str(runtime), PYTHONUNBUFFERED="1")
+    marker = state / f"{cfg['robot']['name']}.running"
+    latched = state / f"{cfg['robot']['name']}.latched"
+    env = dict(os.environ, STATE_DIRECTORY=str(state), PYTHONUNBUFFERED="1")
     flush_s = float(cfg.get("audit", {}).get("trace_flush_s", 0.2))
 
     proc = subprocess.Popen([*_rtdaemon(), "run", "--config", str(cfg_path), "--audit-dir",
@@ -112,7 +113,7 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
         start = _wait_for(lambda: next((e for e in _events(run_dir) if e["event"] == "start"),
                                        None), START_TIMEOUT_S, "the start event", proc)
         assert start["start_latched"] is False
-        assert marker.read_text().strip() == str(proc.pid)
+        assert f'"pid": {proc.pid}' in marker.read_text()
         # the start event's t_clock_s is the daemon's monotonic clock (the same as ours)
         t_start = float(start.get("t_clock_s", time.monotonic()))
         time.sleep(max(0.0, t_start + RUN_BEFORE_KILL_S - time.monotonic()))
@@ -153,8 +154,8 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     assert "STARTUP_TIMEOUT" in rep.stdout, rep.stdout
     assert (run_dir / "report.md").exists()
 
-    # --- the marker survived the kill: the next start comes up latched
-    assert marker.exists()
+    # --- the facts survived the kill: the next start comes up latched
+    assert marker.exists() and latched.exists()
     again = subprocess.run([*_rtdaemon(), "run", "--config", str(cfg_path), "--audit-dir",
                             str(audit), "--duration-s", "0.3"], capture_output=True, text=True,
                            timeout=COMMAND_TIMEOUT_S, env=env, cwd=tmp_path)
@@ -166,6 +167,14 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     kinds2 = [e["event"] for e in ev2]
     assert kinds2[:2] == ["start", "latched_at_start"], kinds2
     assert ev2[0]["start_latched"] is True
+    assert ev2[1]["code"] == "LATCHED_AT_START" and "did not end cleanly" in ev2[1]["reason"]
     assert "arm" not in kinds2  # nothing re-arms by itself
     assert "shutdown" in kinds2
-    assert not marker.exists()  # a clean end removes it: the start after that is not latched
+    # STOPPED does what STOPPED does: a STOP every cycle, with the latched trip's reason
+    frames = read_frames(runs[0])
+    trace2, _ = read_trace(runs[0])
+    stops = frames[frames["arbitration_id"] == 0x010]
+    assert len(stops) >= len(trace2) - 1 > 100, (len(stops), len(trace2))
+    assert {int(b) for b in stops["data"][:, 0]} == {3}  # FRAME_TIMEOUT
+    assert not marker.exists()  # a clean end clears *running* ...
+    assert latched.exists()  # ... but only a re-arm clears the latch

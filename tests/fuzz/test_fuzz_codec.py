@@ -6,7 +6,8 @@ Properties, checked on every frame:
 * nothing raises out of ``FrameCodec.decode``, ``FrameCollector.accept`` or
   ``accept_error_frame``;
 * every frame fed to a collector is accounted for: accepted, or rejected and counted under a
-  reason (valid heartbeats are the one kind neither: the collector keeps their state);
+  reason (valid heartbeats of the drives and the DAQ are the one kind neither: the collector
+  keeps their state);
 * a rejection is the right one (unknown id, length, CRC, counter) and carries no values;
 * a frame the decoder passes has the layout's number of values, finite and inside the codec's
   ranges, a Profile 1 counter (0..14) and a 4-bit status; a sample is decoded by cantools too
@@ -195,7 +196,8 @@ def run_batch(seed: int, valid_share: float, tally: Tally, cantools_budget: int)
         tally.status[d.status.name] += 1
         _check_decoded(d, cid, data, tally)
         if d.status is FrameStatus.OK:
-            if d.kind is FrameKind.HEARTBEAT:
+            if d.kind is FrameKind.HEARTBEAT and d.index != CODEC.daemon_node_id:
+                # (the daemon's own heartbeat from another node is a foreign master: rejected)
                 heartbeats += 1
             if checked < cantools_budget:
                 _cantools_agrees(d, cid, data)
