@@ -73,15 +73,20 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
     latched_reason = StopReason.INTERNAL_ERROR
     if record is not None and record.get("reason") in StopReason.__members__:
         latched_reason = StopReason[record["reason"]]
-    if writable:
-        ok, err = facts.set_running()
-        if not ok:
-            latched_why = f"{latched_why}; {err}" if latched_why else err
     bus = open_bus(cfg.bus.interface, cfg.bus.channel, fd=cfg.bus.fd, bitrate=cfg.bus.bitrate,
                    data_bitrate=cfg.bus.data_bitrate,
                    receive_own_messages=cfg.bus.receive_own_messages)
     clock = RealtimeClock(cfg.cycle.period_s, cfg.cycle.spin_s, cfg.cycle.rt_priority)
-    trail = open_trail(cfg, "run", audit_dir, lossless=False, clock=clock.now)
+    try:
+        trail = open_trail(cfg, "run", audit_dir, lossless=False, clock=clock.now)
+    except BaseException:
+        bus.shutdown()
+        raise
+    # from here on the run is supervising: *running* until a clean exit
+    if writable:
+        ok, err = facts.set_running()
+        if not ok:
+            latched_why = f"{latched_why}; {err}" if latched_why else err
     loop = CycleLoop(cfg, bus, clock, trail, start_latched=latched_why or False, facts=facts,
                      latched_reason=latched_reason)
     rearm_requested = False

@@ -45,6 +45,9 @@ ARM_ON_TIME_CYCLES = 20
 SHUTDOWN_STOP_MIN_CYCLES = 3
 #: ... and until every drive reports QUICK_STOP_ACTIVE, or this long at most, s
 SHUTDOWN_STOP_MAX_S = 0.05
+#: while STOPPED, a crossing (or a fault) is recorded again only after it was absent this many
+#: cycles in a row: a residual hovering at its threshold cannot flood the audit trail
+QUIET_CYCLES_BEFORE_NEW_EVENT = 20
 
 
 class State(IntEnum):
@@ -99,7 +102,8 @@ class Supervisor:
         self.start_latched = latched_why is not None
         self._latched_why = latched_why
         self._latched_reason = latched_reason
-        self._crossing_before = False
+        self._quiet_crossing = QUIET_CYCLES_BEFORE_NEW_EVENT
+        self._quiet_fault = QUIET_CYCLES_BEFORE_NEW_EVENT
         self._fault_before = _NO_FAULT
         #: history of every fault seen (first cycle of each onset), for the shutdown event
         self.fault_onsets: dict[str, int] = {}
@@ -149,17 +153,24 @@ class Supervisor:
             elif crossed:
                 self._trip_collision(cycle, t_s, collision_fields(), joint_mask())
         else:
-            # STOPPED: keep saying what happens (rising edges only, so nothing floods)
-            if crossed and not self._crossing_before:
-                self._emit("collision", cycle, t_s=t_s, while_stopped=True,
-                           **collision_fields())
-            if (fault is not _NO_FAULT and fault is not self._fault_before
-                    and not verdict.expected_when_stopped):
-                self.fault_onsets.setdefault(fault.name, cycle)
-                self._emit("fault", cycle, t_s=t_s, code=fault.name, while_stopped=True,
-                           **verdict.detail)
-        self._crossing_before = crossed
-        self._fault_before = fault
+            # STOPPED: keep saying what happens (onsets only, so nothing floods)
+            if crossed:
+                if self._quiet_crossing >= QUIET_CYCLES_BEFORE_NEW_EVENT:
+                    self._emit("collision", cycle, t_s=t_s, while_stopped=True,
+                               **collision_fields())
+                self._quiet_crossing = 0
+            else:
+                self._quiet_crossing += 1
+            if fault is not _NO_FAULT and not verdict.expected_when_stopped:
+                if fault is not self._fault_before or \
+                        self._quiet_fault >= QUIET_CYCLES_BEFORE_NEW_EVENT:
+                    self.fault_onsets.setdefault(fault.name, cycle)
+                    self._emit("fault", cycle, t_s=t_s, code=fault.name, while_stopped=True,
+                               **verdict.detail)
+                    self._fault_before = fault
+                self._quiet_fault = 0
+            else:
+                self._quiet_fault += 1
         if self.shutdown_requested:
             self._shutdown_step(cycle, t_s, drives_quick_stopped)
 
@@ -212,6 +223,12 @@ class Supervisor:
         self.trip = Trip(cycle, t_s, reason, fault, mask, fields)
         self.trips.append(self.trip)
         self.state = _STOPPED
+        # the trip's own crossing or fault was just said: its continuation is not news
+        if reason is StopReason.COLLISION:
+            self._quiet_crossing = 0
+        if fault is not _NO_FAULT:
+            self._fault_before = fault
+            self._quiet_fault = 0
         self.stop_args = (int(reason), mask, cycle)
         if persist and self.facts is not None:
             ok, why = self.facts.set_latched(reason=reason.name, fault=fault.name, cycle=cycle)
@@ -240,6 +257,7 @@ class Supervisor:
         self.trip = None
         self.stop_args = None
         self._fault_before = _NO_FAULT
+        self._quiet_crossing = self._quiet_fault = QUIET_CYCLES_BEFORE_NEW_EVENT
         self._emit("rearm", cycle, who=who,
                    cleared=None if was is None else {"cycle": was.cycle,
                                                      "reason": was.reason.name,

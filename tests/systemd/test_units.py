@@ -48,3 +48,12 @@ def test_link_unit_is_oneshot_before_the_daemon():
     assert link["Service"]["Type"] == "oneshot"
     assert link["Unit"]["Before"] == "rtdaemon.service"
     assert "rtdaemon-can-link.service" in _unit("rtdaemon.service")["Unit"]["Requires"]
+
+
+def test_the_latch_lives_on_disk_not_on_tmpfs():
+    """The safety facts go to $STATE_DIRECTORY (/var/lib/rtdaemon): a power loss keeps them;
+    RuntimeDirectory (a tmpfs under /run) would not, so the unit has none."""
+    s = _unit("rtdaemon.service")["Service"]
+    assert s["StateDirectory"] == "rtdaemon"
+    assert "RuntimeDirectory" not in s
+    assert s["KillSignal"] == "SIGTERM"

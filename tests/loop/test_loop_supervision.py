@@ -1,0 +1,148 @@
+"""What STOPPED does on the bus, a clean shutdown, and bounds on the cycle's own path, in
+lockstep through the real bus objects (each fails on a loop where STOPPED is only a flag)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import can
+import numpy as np
+
+from drivers import FrameKind, StopReason, default_codec, make_message
+from rtdaemon.audit import read_events, read_trace
+from rtdaemon.config import load_config
+from rtdaemon.cycle.clock import LockstepClock
+from rtdaemon.cycle.loop import CycleLoop, State, frame_budget_per_cycle
+from rtdaemon.tools.rig import Rig
+from sim_bus.responder import torque_offset
+
+CODEC = default_codec()
+CONFIG = Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml"
+Q_HOLD = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
+
+
+def _stops(frames: list[can.Message]) -> list[tuple[int, int]]:
+    out = []
+    for m in frames:
+        d = CODEC.decode(m.arbitration_id, m.data)
+        if d.kind is FrameKind.STOP:
+            out.append((int(d.values[0]), int(d.values[2])))
+    return out
+
+
+def _sniff(rig):
+    sniffer = can.Bus(interface="virtual", channel=rig.channel)
+    return sniffer, lambda: list(iter(lambda: sniffer.recv(timeout=0), None))
+
+
+def test_a_latched_start_sends_stop_every_cycle_and_records_a_crossing(rig):
+    # a contact while latched: j4 reads 20 Nm more from cycle 50 (threshold 8 Nm)
+    r = rig(start_latched=True, tamper=torque_offset(3, 50, -20.0))
+    sniffer, drain = _sniff(r)
+    try:
+        r.run(120)
+        stops = _stops(drain())
+    finally:
+        sniffer.shutdown()
+    assert r.loop.state is State.STOPPED
+    assert len(stops) == 120  # every cycle, from the first
+    assert {reason for reason, _ in stops} == {int(StopReason.INTERNAL_ERROR)}
+    assert r.loop.trips[0].cycle == 0
+    r.close()
+    events, _ = read_events(r.trail.run_dir)
+    kinds = [e["event"] for e in events]
+    assert kinds[:3] == ["start", "latched_at_start", "stop_sent"]
+    hit = [e for e in events if e["event"] == "collision"]
+    assert len(hit) == 1 and hit[0]["while_stopped"] is True and 4 in hit[0]["joints"]
+    assert 50 <= hit[0]["cycle"] <= 60
+    trace, _ = read_trace(r.trail.run_dir)
+    assert (trace["state"] == int(State.STOPPED)).all()
+    assert np.isfinite(trace["t_stop_sent_s"]).all()
+
+
+def test_request_stop_from_armed_sends_stop_shutdown_then_returns(rig):
+    r = rig()
+    sniffer, drain = _sniff(r)
+    try:
+        r.run(50)
+        assert r.loop.state is State.ARMED
+        r.loop.request_stop("test")
+        r.run(10_000)  # returns by itself once the shutdown's STOPs went out
+        stops = _stops(drain())
+    finally:
+        sniffer.shutdown()
+    assert r.loop.done and r.loop.cycles_run < 50 + 100
+    assert stops and {reason for reason, _ in stops} == {int(StopReason.SHUTDOWN)}
+    assert r.loop.trips == []  # a clean stop is not a trip
+    r.close()
+    kinds = [e["event"] for e in read_events(r.trail.run_dir)[0]]
+    assert "shutdown_stop" in kinds and "fault" not in kinds
+    shutdown = [e for e in read_events(r.trail.run_dir)[0] if e["event"] == "shutdown"][0]
+    assert shutdown["latched"] is False
+
+
+def test_the_cycle_number_past_the_trace_fields_width_does_not_overflow(tmp_path):
+    """At 4 kHz a uint32 cycle number wraps after 12 days: the trace wraps it, the loop and
+    the STOP frame's 16-bit cycle field never raise."""
+
+    class LateStart(LockstepClock):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.cycle = 2**32 - 3
+
+    with Rig(load_config(CONFIG), hold_q=Q_HOLD, clock=LateStart, audit_parent=tmp_path) as r:
+        r.run(10)
+        assert r.loop.cycles_run == 10 and r.loop.state is State.ARMED
+        r.loop.request_stop("test")
+        r.run(100)
+        assert r.loop.done
+    trace, _ = read_trace(r.trail.run_dir)
+    assert list(trace["cycle"][:5]) == [2**32 - 2, 2**32 - 1, 0, 1, 2]
+
+
+class FloodBus(can.BusABC):
+    """A receive queue that never empties: every recv returns another frame."""
+
+    def __init__(self):
+        super().__init__("flood")
+        self.sent = []
+        self.read = 0
+
+    def send(self, msg, timeout=None):
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout):
+        self.read += 1
+        return make_message(0x5A5, bytes(8), fd=True), False
+
+
+class TickingClock(LockstepClock):
+    """Each reading of the clock is 50 µs after the last: time passes while frames come."""
+
+    def now(self):
+        self._t += 50e-6
+        return self._t
+
+    def wait_next_cycle(self):
+        self.cycle += 1
+        self._t = self.cycle * self.period_s
+        return 0.0
+
+
+def test_a_flood_costs_at_most_the_collection_deadline_and_trips(tmp_path):
+    import dataclasses
+
+    cfg = load_config(CONFIG)
+    cfg = dataclasses.replace(cfg, cycle=dataclasses.replace(cfg.cycle, clock="realtime"))
+    bus = FloodBus()
+    clock = TickingClock(cfg.cycle.period_s)
+    loop = CycleLoop(cfg, bus, clock)
+    loop.start()
+    for _ in range(5):
+        before = bus.read
+        loop.run_cycle()
+        # the deadline (60 % of 1 ms) at 50 µs per frame: ~12 frames, far below the budget
+        assert bus.read - before <= int(0.6e-3 / 50e-6) + 2
+    assert bus.read < frame_budget_per_cycle(loop.collector.n_sources) * 5
+    assert loop.state is State.STOPPED  # unknown ids every cycle: BAD_FRAMES
+    assert loop.cycles_run == 5
