@@ -107,7 +107,7 @@ class Rig:
                  peers: Iterable[Callable[[Rig], bool]] = (),
                  audit: bool = True, audit_parent: str | Path | None = None,
                  run_name: str | None = None, lossless: bool | None = None,
-                 codec: FrameCodec | None = None, start_latched: bool = False,
+                 codec: FrameCodec | None = None, start_latched: bool | str = False,
                  notifier: Notifier | None = None) -> None:
         self.cfg = cfg
         self.channel = bus_channel or f"rtdaemon-rig-{os.getpid()}-{next(_channels)}"
