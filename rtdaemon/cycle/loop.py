@@ -111,7 +111,8 @@ class CycleLoop:
     def __init__(self, cfg: Config, bus: can.BusABC, clock: Clock, trail: Any = None, *,
                  codec: FrameCodec | None = None, start_latched: bool | str = False,
                  notifier: Notifier | None = None, facts: Any = None,
-                 latched_reason: StopReason = StopReason.INTERNAL_ERROR) -> None:
+                 latched_reason: StopReason = StopReason.INTERNAL_ERROR,
+                 latched_record_kept: bool = False) -> None:
         self.cfg = cfg
         self.bus = bus
         self.clock = clock
@@ -169,7 +170,8 @@ class CycleLoop:
         self.supervisor = Supervisor(
             period_s=period, arm_after_on_time=1 if lockstep else ARM_ON_TIME_CYCLES,
             startup_timeout_s=cfg.faults.startup_frame_timeout_s, emit=self._event,
-            facts=facts, latched_why=latched_why, latched_reason=latched_reason)
+            facts=facts, latched_why=latched_why, latched_reason=latched_reason,
+            latched_record_kept=latched_record_kept)
         #: the STOP whose first successful send was logged (``stop_sent``)
         self._stop_said: tuple[int, int, int] | None = None
         self._trips_dumped = 0

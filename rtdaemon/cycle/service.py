@@ -88,7 +88,7 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
         if not ok:
             latched_why = f"{latched_why}; {err}" if latched_why else err
     loop = CycleLoop(cfg, bus, clock, trail, start_latched=latched_why or False, facts=facts,
-                     latched_reason=latched_reason)
+                     latched_reason=latched_reason, latched_record_kept=record is not None)
     rearm_requested = False
 
     def on_term(signum: int, frame: object) -> None:
@@ -109,6 +109,11 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
     clean = False
     try:
         loop.start()
+        # the audit writer at a realtime priority below the loop's: the trip's events reach
+        # disk even with another realtime task on the CPU
+        prio = loop.clock.granted.get("sched_fifo")
+        trail.event("audit_writer", 0, **trail.set_writer_priority(
+            prio if isinstance(prio, int) and not isinstance(prio, bool) else 0))
         _say(f"started ({cfg.robot.name}, {cfg.n_joints} joints, {cfg.cycle.period_s * 1e3:g} ms"
              f" cycle, state {loop.state.name}"
              + (f": latched, {latched_why}" if latched_why else "") + f"); audit {trail.run_dir}")

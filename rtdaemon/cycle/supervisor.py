@@ -86,7 +86,10 @@ class Supervisor:
 
     def __init__(self, *, period_s: float, arm_after_on_time: int, startup_timeout_s: float,
                  emit: Emit, facts: Any = None, latched_why: str | None = None,
-                 latched_reason: StopReason = StopReason.INTERNAL_ERROR) -> None:
+                 latched_reason: StopReason = StopReason.INTERNAL_ERROR,
+                 latched_record_kept: bool = False) -> None:
+        """``latched_record_kept``: the persisted latch of an earlier trip is still there (a
+        latched start then keeps that record rather than writing its own over it)."""
         self.period_s = period_s
         self.arm_after_on_time = int(arm_after_on_time)
         self.startup_timeout_s = float(startup_timeout_s)
@@ -102,6 +105,7 @@ class Supervisor:
         self.start_latched = latched_why is not None
         self._latched_why = latched_why
         self._latched_reason = latched_reason
+        self._latched_record_kept = latched_record_kept
         self._quiet_crossing = QUIET_CYCLES_BEFORE_NEW_EVENT
         self._quiet_fault = QUIET_CYCLES_BEFORE_NEW_EVENT
         self._fault_before = _NO_FAULT
@@ -126,7 +130,8 @@ class Supervisor:
                       "rearm": "explicit re-arm required (SIGUSR1)"}
             self._emit("latched_at_start", cycle, t_s=t_s, **fields)
             self.fault_onsets.setdefault(FaultCode.LATCHED_AT_START.name, cycle)
-            self._enter_stopped(cycle, t_s, FaultCode.LATCHED_AT_START, reason, 0, fields)
+            self._enter_stopped(cycle, t_s, FaultCode.LATCHED_AT_START, reason, 0, fields,
+                                persist=not self._latched_record_kept)
 
     # ------------------------------------------------------------------ per cycle
 

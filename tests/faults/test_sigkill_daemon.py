@@ -23,79 +23,30 @@ from __future__ import annotations
 import os
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
-import pytest
-import yaml
+from daemonproc import (
+    COMMAND_TIMEOUT_S,
+    START_TIMEOUT_S,
+    daemon_config,
+    events_of,
+    kill,
+    rtdaemon_cmd,
+    wait_for,
+)
 
-from rtdaemon.audit import read_events, read_frames, read_trace
+from rtdaemon.audit import read_frames, read_trace
 
-ROOT = Path(__file__).resolve().parents[2]
-CONFIG = ROOT / "config" / "dcra7.yaml"
 #: cycles to let run after the start event before the kill
 RUN_BEFORE_KILL_S = 1.5
-#: the daemon's start-up (Python, numpy, pinocchio, the URDF) until its start event is on disk
-START_TIMEOUT_S = 60.0
 #: scheduling slack on a loaded box over trace_flush_s: the writer's tick, its write, the kill's
 #: delivery (as tests/audit/test_audit_sigkill.py), plus a host pause
 SLACK_S = 0.25
-#: `rtdaemon report` of a ~2 s run (plots included) and a short second run, each
-COMMAND_TIMEOUT_S = 120.0
-
-
-def _rtdaemon() -> list[str]:
-    exe = Path(sys.executable).with_name("rtdaemon")
-    return [str(exe)] if exe.exists() else [sys.executable, "-m", "rtdaemon.tools.cli"]
-
-
-def _config(tmp: Path) -> tuple[Path, dict]:
-    data = yaml.safe_load(CONFIG.read_text())
-    # relative to the config file: make absolute, the copy lives elsewhere
-    data["robot"]["urdf"] = str((CONFIG.parent / data["robot"]["urdf"]).resolve())
-    data["bus"]["dbc"] = str((CONFIG.parent / data["bus"]["dbc"]).resolve())
-    data["bus"]["interface"] = "virtual"
-    data["bus"]["channel"] = f"sigkill-{os.getpid()}"
-    data["cycle"]["clock"] = "realtime"
-    data["audit"]["directory"] = str(tmp / "audit-default")  # unused: --audit-dir is given
-    path = tmp / "dcra7.yaml"
-    path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return path, data
-
-
-def _events(run_dir: Path) -> list[dict]:
-    try:
-        return read_events(run_dir)[0]
-    except (OSError, ValueError):
-        return []
-
-
-def _wait_for(pred, timeout_s: float, what: str, proc: subprocess.Popen | None = None):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        got = pred()
-        if got:
-            return got
-        if proc is not None and proc.poll() is not None:
-            err = proc.stderr.read() if proc.stderr else ""
-            pytest.fail(f"the daemon exited ({proc.returncode}) while waiting for {what}\n{err}")
-        time.sleep(0.02)
-    pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
-
-
-def _kill(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        proc.kill()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            pass
 
 
 def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
-    cfg_path, cfg = _config(tmp_path)
+    cfg_path, cfg = daemon_config(tmp_path)
     audit = tmp_path / "audit"
     state = tmp_path / "state"
     audit.mkdir()
@@ -104,13 +55,13 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     env = dict(os.environ, STATE_DIRECTORY=str(state), PYTHONUNBUFFERED="1")
     flush_s = float(cfg.get("audit", {}).get("trace_flush_s", 0.2))
 
-    proc = subprocess.Popen([*_rtdaemon(), "run", "--config", str(cfg_path), "--audit-dir",
+    proc = subprocess.Popen([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
                              str(audit)], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     try:
-        run_dir = _wait_for(lambda: next((p for p in audit.iterdir() if p.is_dir()), None),
+        run_dir = wait_for(lambda: next((p for p in audit.iterdir() if p.is_dir()), None),
                             START_TIMEOUT_S, "the run directory", proc)
-        start = _wait_for(lambda: next((e for e in _events(run_dir) if e["event"] == "start"),
+        start = wait_for(lambda: next((e for e in events_of(run_dir) if e["event"] == "start"),
                                        None), START_TIMEOUT_S, "the start event", proc)
         assert start["start_latched"] is False
         assert f'"pid": {proc.pid}' in marker.read_text()
@@ -122,7 +73,7 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
         proc.send_signal(signal.SIGKILL)
         proc.wait(timeout=10)
     finally:
-        _kill(proc)
+        kill(proc)
     assert proc.returncode == -signal.SIGKILL
 
     # --- what the killed run left
@@ -137,7 +88,7 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     assert 0 <= lost_s <= flush_s + SLACK_S, lost_s
     assert len(read_frames(run_dir)["t_s"]) > 500  # the SYNCs and STOPs it sent
 
-    events = _events(run_dir)
+    events = events_of(run_dir)
     kinds = [e["event"] for e in events]
     assert kinds[0] == "start"
     assert "shutdown" not in kinds and "audit_closed" not in kinds
@@ -147,7 +98,7 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     assert stop["reason"] == "FRAME_TIMEOUT", stop
     assert (trace["state"][cycles >= fault["cycle"]] == 2).all()  # STOPPED, latched to the end
 
-    rep = subprocess.run([*_rtdaemon(), "report", str(run_dir)], capture_output=True, text=True,
+    rep = subprocess.run([*rtdaemon_cmd(), "report", str(run_dir)], capture_output=True, text=True,
                          timeout=COMMAND_TIMEOUT_S, env=env)
     assert rep.returncode == 0, rep.stderr
     assert "no `shutdown` event" in rep.stdout, rep.stdout
@@ -156,14 +107,14 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
 
     # --- the facts survived the kill: the next start comes up latched
     assert marker.exists() and latched.exists()
-    again = subprocess.run([*_rtdaemon(), "run", "--config", str(cfg_path), "--audit-dir",
+    again = subprocess.run([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
                             str(audit), "--duration-s", "0.3"], capture_output=True, text=True,
                            timeout=COMMAND_TIMEOUT_S, env=env, cwd=tmp_path)
     assert again.returncode == 0, again.stderr
     assert "(started latched)" in again.stdout, again.stdout
     runs = sorted(p for p in audit.iterdir() if p.is_dir() and p != run_dir)
     assert len(runs) == 1, runs
-    ev2 = _events(runs[0])
+    ev2 = events_of(runs[0])
     kinds2 = [e["event"] for e in ev2]
     assert kinds2[:2] == ["start", "latched_at_start"], kinds2
     assert ev2[0]["start_latched"] is True
