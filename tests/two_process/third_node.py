@@ -102,9 +102,11 @@ class ThirdNode:
         self.bus = open_bus("udp_multicast", group, fd=fd)
         self.raw = garbage_socket(group)
         self.t0 = time.monotonic()
+        self.t0_wall = time.time()  #: wall clock of t0 (the plan's time 0)
         self.frames_by_id: Counter[str] = Counter()
         self.stops: list[dict] = []
         self.syncs_heard = 0
+        self.sync_log: list[tuple[float, int]] = []  # (t_s, cycle), bounded
         self.recv_errors = 0
         self.encoders_heard = 0
         self.torques_heard = 0
@@ -137,10 +139,13 @@ class ThirdNode:
                         name = StopReason(reason).name
                     except ValueError:
                         name = str(reason)
-                    self.stops.append({"t_s": round(now, 6), "reason": name, "joint_mask": mask,
-                                       "cycle": cycle})
+                    if len(self.stops) < 50_000:
+                        self.stops.append({"t_s": round(now, 6), "reason": name, "joint_mask": mask,
+                                           "cycle": cycle})
                 elif dec.kind is FrameKind.SYNC:
                     self.syncs_heard += 1
+                    if len(self.sync_log) < 50_000:
+                        self.sync_log.append((round(now, 6), int(dec.values[0])))
                 elif dec.kind is FrameKind.ENCODER:
                     self.encoders_heard += 1
                 elif dec.kind in (FrameKind.TORQUE, FrameKind.TORQUE_FD):
@@ -223,9 +228,21 @@ class ThirdNode:
 
     # ------------------------------------------------------------------ the plan
 
-    def run(self, plan: list[dict], duration_s: float) -> dict:
+    def run(self, plan: list[dict], duration_s: float, wait_first_sync_s: float = 0.0) -> dict:
         listener = threading.Thread(target=self.listen, daemon=True)
         listener.start()
+        if wait_first_sync_s > 0:
+            # the plan's times count from the daemon's first SYNC (bounded wait)
+            end = time.monotonic() + wait_first_sync_s
+            while self.syncs_heard == 0 and time.monotonic() < end:
+                time.sleep(0.002)
+            with self._lock:
+                shift = time.monotonic() - self.t0
+                self.t0 += shift
+                for s in self.stops:
+                    s["t_s"] = round(s["t_s"] - shift, 6)
+                self.sync_log = [(round(t - shift, 6), c) for t, c in self.sync_log]
+        self.t0_wall = time.time() - (time.monotonic() - self.t0)
         for step in sorted(plan, key=lambda s: s.get("t", 0.0)):
             step = dict(step)
             t = float(step.pop("t", 0.0))
@@ -244,8 +261,10 @@ class ThirdNode:
         self._stop.set()
         listener.join(timeout=2)
         with self._lock:
-            return {"frames_by_id": dict(self.frames_by_id), "stops": list(self.stops),
-                    "syncs_heard": self.syncs_heard, "recv_errors": self.recv_errors,
+            return {"t0_wall": self.t0_wall, "frames_by_id": dict(self.frames_by_id),
+                    "stops": list(self.stops),
+                    "syncs_heard": self.syncs_heard, "sync_log": self.sync_log,
+                    "recv_errors": self.recv_errors,
                     "actions": self.actions, "probes": self.probes}
 
 
@@ -256,10 +275,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration-s", type=float, required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--classical", action="store_true", help="CAN FD off")
+    p.add_argument("--wait-first-sync", type=float, default=0.0, metavar="S",
+                   help="count the plan's times from the first SYNC heard (wait at most S s)")
     args = p.parse_args(argv)
     node = ThirdNode(args.group, fd=not args.classical)
     try:
-        result = node.run(json.loads(args.plan), min(args.duration_s, 120.0))
+        result = node.run(json.loads(args.plan), min(args.duration_s, 120.0),
+                          wait_first_sync_s=min(args.wait_first_sync, 60.0))
     finally:
         node.bus.shutdown()
         node.raw.close()

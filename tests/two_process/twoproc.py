@@ -40,7 +40,8 @@ def write_config(path: Path, *, interface: str, channel: str, audit_dir: Path,
     data["bus"]["channel"] = channel
     data["cycle"]["clock"] = "realtime"
     data["audit"]["directory"] = str(audit_dir)  # also where the run marker goes
-    data["audit"]["state_directory"] = str(audit_dir / "state")
+    # the persisted latch, beside the audit dir (a restart with this config finds it)
+    data["audit"]["state_directory"] = str(audit_dir.parent / "state")
     # This VM pauses for tens of ms at times: the timing bounds are the named noisy_host
     # profile (rtdaemon/config.py FAULT_PROFILES, every value with its reason). The integrity
     # bounds (duplicates, second sender, CRC, counter, length) are the shipped ones: they
@@ -85,3 +86,71 @@ def netns_reason() -> str | None:
     except ImportError:
         return "udp_multicast needs msgpack: pip install 'python-can[multicast]'"
     return None
+
+
+#: SCHED_FIFO priority of the simulator (the daemon asks for cycle.rt_priority, 80); see pair.sh
+SIM_RT_PRIORITY = 70
+
+
+def rtdaemon_cmd() -> str | None:
+    import sys
+
+    exe = Path(sys.executable).with_name("rtdaemon")
+    return str(exe) if exe.exists() else None
+
+
+def pair_run(tmp: Path, *, duration_s: float, timeout_s: float, profile: str = "noisy_host",
+             scenario: Path = SCENARIO, sim_heartbeat_consumer_s: float = 0.5,
+             env_extra: dict[str, str] | None = None) -> dict:
+    """One ``unshare -n bash pair.sh`` run on udp_multicast (no pytest here: the benchmark
+    uses it too). Returns rc, output, paths and the processes' exit codes; never raises on a
+    failed run, and kills its process group whatever happens."""
+    import sys
+    import time
+
+    audit, sim_out, logs = tmp / "audit", tmp / "sim", tmp / "logs"
+    for d in (audit, sim_out, logs):
+        d.mkdir(parents=True, exist_ok=True)
+    cfg = write_config(tmp / "dcra7.yaml", interface="udp_multicast", channel=GROUP,
+                       audit_dir=audit, profile=profile)
+    env = dict(os.environ)
+    env.update(PY=sys.executable, RTDAEMON=rtdaemon_cmd() or "rtdaemon", SIM_CFG=str(cfg),
+               DAEMON_CFG=str(cfg), SCENARIO=str(scenario), SIM_OUT=str(sim_out),
+               AUDIT_DIR=str(audit), DURATION_S=str(duration_s), LOG_DIR=str(logs), NETNS="1",
+               PYTHONUNBUFFERED="1", SIM_RT_PRIORITY=str(SIM_RT_PRIORITY),
+               SIM_HEARTBEAT_CONSUMER_S=str(sim_heartbeat_consumer_s), GROUP=GROUP,
+               PARENT_NETNS=os.readlink("/proc/self/ns/net"), GROUP_HEX=group_hex(GROUP),
+               HERE=str(HERE))
+    env.update(env_extra or {})
+    t0 = time.monotonic()
+    proc = subprocess.Popen(["unshare", "-n", "bash", str(PAIR_SH)], env=env, cwd=tmp,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True)
+    timed_out = False
+    try:
+        out, _ = proc.communicate(timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        out = ""
+    finally:
+        kill_group(proc)
+
+    def rc(name: str) -> int | None:
+        p = logs / f"{name}.rc"
+        try:
+            return int(p.read_text())
+        except (OSError, ValueError):
+            return None
+
+    runs = sorted(p for p in audit.iterdir() if p.is_dir() and p.name != "state")
+    return {"rc": proc.returncode, "timed_out": timed_out, "out": out,
+            "wall_s": time.monotonic() - t0, "logs": logs, "audit": audit, "sim_out": sim_out,
+            "cfg": cfg, "run_dirs": runs, "sim_rc": rc("sim"), "daemon_rc": rc("daemon"),
+            "third_rc": rc("third"), "daemon2_rc": rc("daemon2")}
+
+
+def logs_text(logs: Path, tail: int = 3000) -> str:
+    parts = []
+    for p in sorted(logs.glob("*")):
+        parts.append(f"--- {p.name}\n{p.read_text(errors='replace')[-tail:]}")
+    return "\n".join(parts)
