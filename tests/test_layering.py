@@ -87,3 +87,14 @@ def test_no_import_cycle_in_rtdaemon():
     for mod in sorted(graph):
         if mod not in state:
             visit(mod, [])
+
+
+def test_one_factory_for_the_audit_trail():
+    """Every run's trail comes from AuditTrail.from_config (the audit package's own create()
+    behind it): nobody else builds one by hand."""
+    for path in (ROOT / "rtdaemon").rglob("*.py"):
+        if path.parent.name == "audit":
+            continue
+        text = path.read_text()
+        assert "AuditTrail.create(" not in text and "AuditTrail(" not in text, path
+        assert "def open_trail" not in text, path

@@ -239,7 +239,9 @@ class CycleLoop:
                     local_frames=self._local_policy,
                     plausibility_bounds=self.plausibility.as_fields(),
                     fault_bounds=_bounds(self.cfg), frame_budget_per_cycle=self._frame_budget,
-                    start_latched=self.start_latched)
+                    start_latched=self.start_latched,
+                    latched_reason=(self.supervisor.latched_reason.name if self.start_latched
+                                    else None))
         self.supervisor.begin(0, t0)
         self.notifier.ready(f"rtdaemon {self.state.name}")
 

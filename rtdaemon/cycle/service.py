@@ -27,7 +27,7 @@ from rtdaemon.cycle.clock import RealtimeClock
 from rtdaemon.cycle.latch import SafetyFacts, state_directory
 from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
 
-__all__ = ["RunOutcome", "run_daemon", "safety_facts", "open_trail"]
+__all__ = ["RunOutcome", "run_daemon", "safety_facts"]
 
 
 @dataclass
@@ -44,14 +44,6 @@ class RunOutcome:
 def safety_facts(cfg: Config) -> SafetyFacts:
     """Where this robot's *running* and *latched* facts persist."""
     return SafetyFacts(state_directory(cfg.audit.state_directory), cfg.robot.name)
-
-
-def open_trail(cfg: Config, run_name: str, parent_dir: str | Path | None = None,
-               lossless: bool | None = None, clock: object = None) -> AuditTrail:
-    """The audit trail of a run, with the loop's trace fields (one factory:
-    :meth:`AuditTrail.from_config`)."""
-    return AuditTrail.from_config(cfg, run_name, parent_dir=parent_dir, lossless=lossless,
-                                  clock=clock, extra_fields=TRACE_EXTRA_FIELDS)
 
 
 def _say(line: str) -> None:
@@ -78,7 +70,8 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
                    receive_own_messages=cfg.bus.receive_own_messages)
     clock = RealtimeClock(cfg.cycle.period_s, cfg.cycle.spin_s, cfg.cycle.rt_priority)
     try:
-        trail = open_trail(cfg, "run", audit_dir, lossless=False, clock=clock.now)
+        trail = AuditTrail.from_config(cfg, "run", parent_dir=audit_dir, lossless=False,
+                                       clock=clock.now, extra_fields=TRACE_EXTRA_FIELDS)
     except BaseException:
         bus.shutdown()
         raise

@@ -270,6 +270,11 @@ class Supervisor:
         return True, "armed"
 
     @property
+    def latched_reason(self) -> StopReason:
+        """The STOP reason a latched start sends (the persisted trip's, else INTERNAL_ERROR)."""
+        return self._latched_reason
+
+    @property
     def latched_fault(self) -> FaultCode:
         return self.trip.fault if self.trip is not None else _NO_FAULT
 

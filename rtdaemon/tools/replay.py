@@ -291,7 +291,8 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
 
 def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
                out_dir: str | Path | None = None, name: str = "replay",
-               direction: Direction = "auto", start_latched: bool = False) -> ReplayRun:
+               direction: Direction = "auto", start_latched: bool | str = False,
+               latched_reason: StopReason = StopReason.INTERNAL_ERROR) -> ReplayRun:
     """Replay a log (its messages, or a :class:`LogReplayBus` made of them) through a
     :class:`CycleLoop` in lockstep, one cycle per recorded SYNC.
 
@@ -299,7 +300,8 @@ def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
     :param direction: how to find the daemon's own frames (:class:`LogReplayBus`); ignored
         when ``log`` is already a bus.
     :param start_latched: start STOPPED, as a live run that came up latched did (its start
-        event says so; :func:`replay_log` reads it).
+        event says so, and with which STOP reason: ``latched_reason``; :func:`replay_log`
+        reads both).
     """
     from rtdaemon.config import replace
 
@@ -314,7 +316,8 @@ def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
     if out_dir is not None:
         trail = AuditTrail.from_config(cfg, name, parent_dir=out_dir,
                                        extra_fields=TRACE_EXTRA_FIELDS)
-    loop = CycleLoop(cfg, bus, clock, trail, codec=codec, start_latched=start_latched)
+    loop = CycleLoop(cfg, bus, clock, trail, codec=codec, start_latched=start_latched,
+                     latched_reason=latched_reason)
     try:
         loop.start()
         loop.run(n_cycles=bus.n_cycles)
@@ -399,6 +402,8 @@ def _run_dir_facts(path: Path) -> dict[str, Any]:
         kind = e.get("event")
         if kind == "start":
             facts["start_latched"] = bool(e.get("start_latched", False))
+            if e.get("latched_reason") in StopReason.__members__:
+                facts["latched_reason"] = StopReason[e["latched_reason"]]
             facts["config_sha256"] = e.get("config_sha256")
         elif kind == "rearm":
             facts["rearms"] = facts.get("rearms", 0) + 1
@@ -425,7 +430,8 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
     name = (path.name if path.is_dir() else
             path.parent.name if path.stem.startswith("frames") else path.stem)
     run = run_replay(bus, cfg, out_dir=out_dir, name=name,
-                     start_latched=facts.get("start_latched", False))
+                     start_latched=facts.get("start_latched", False),
+                     latched_reason=facts.get("latched_reason", StopReason.INTERNAL_ERROR))
     result = run.result
     result["log"] = str(path)
     if run.run_dir is not None:

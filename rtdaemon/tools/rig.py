@@ -36,7 +36,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
-from drivers import FrameCodec, open_bus
+from drivers import FrameCodec, StopReason, open_bus
 from rtdaemon.audit import AuditTrail
 from rtdaemon.config import Config
 from rtdaemon.cycle.clock import Clock, LockstepClock, RealtimeClock
@@ -94,7 +94,7 @@ class Rig:
     :param audit_parent: the trail's parent directory (default ``cfg.audit.directory``).
     :param run_name: the run directory's name (default the scenario's, else ``"rig"``).
     :param lossless: the trail's streams wait for the writer (default: in lockstep).
-    :param codec, start_latched, notifier: for :class:`CycleLoop`.
+    :param codec, start_latched, latched_reason, notifier: for :class:`CycleLoop`.
     """
 
     def __init__(self, cfg: Config, *, scenario: Scenario | None = None,
@@ -108,6 +108,7 @@ class Rig:
                  audit: bool = True, audit_parent: str | Path | None = None,
                  run_name: str | None = None, lossless: bool | None = None,
                  codec: FrameCodec | None = None, start_latched: bool | str = False,
+                 latched_reason: StopReason = StopReason.INTERNAL_ERROR,
                  notifier: Notifier | None = None) -> None:
         self.cfg = cfg
         self.channel = bus_channel or f"rtdaemon-rig-{os.getpid()}-{next(_channels)}"
@@ -137,7 +138,8 @@ class Rig:
                     cfg, name, parent_dir=audit_parent, lossless=lossless,
                     clock=self.clock.now, extra_fields=TRACE_EXTRA_FIELDS)
             self.loop = CycleLoop(cfg, self.bus, self.clock, self.trail, codec=codec,
-                                  start_latched=start_latched, notifier=notifier)
+                                  start_latched=start_latched, notifier=notifier,
+                                  latched_reason=latched_reason)
         except BaseException:
             self.close()
             raise

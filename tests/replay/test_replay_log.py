@@ -170,3 +170,23 @@ def test_a_demo_scenario_log_replays(tmp_path):
     assert s["joints"] == list(loop.trips[0].fields["joints"]) and s["link"] == 1
     assert result["agreement"]["same"] and result["cycles"] == 1000
     assert result["notes"] == []
+
+
+def test_a_run_that_started_latched_replays_as_latched_with_its_stop_reason(tmp_path):
+    """A latched start is a trip of its own (LATCHED_AT_START, the persisted trip's STOP
+    reason): its replay says so and agrees with the original, instead of "no trip"."""
+    from replay_rig import Q_HOLD
+
+    from drivers import StopReason
+    from rtdaemon.tools.replay import replay_log
+    from rtdaemon.tools.rig import Rig
+
+    with Rig(CFG, hold_q=Q_HOLD, audit_parent=tmp_path, run_name="latched",
+             start_latched="a persisted latch (test)",
+             latched_reason=StopReason.COLLISION) as r:  # as the persisted trip said
+        r.run(200)
+        run_dir = r.trail.run_dir
+    result = replay_log(run_dir, CFG)
+    assert [(t["cycle"], t["fault"], t["reason"]) for t in result["trips"]] == [
+        (0, "LATCHED_AT_START", "COLLISION")]
+    assert result["agreement"]["same"] is True
