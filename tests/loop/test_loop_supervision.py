@@ -146,3 +146,24 @@ def test_a_flood_costs_at_most_the_collection_deadline_and_trips(tmp_path):
     assert bus.read < frame_budget_per_cycle(loop.collector.n_sources) * 5
     assert loop.state is State.STOPPED  # unknown ids every cycle: BAD_FRAMES
     assert loop.cycles_run == 5
+
+
+def test_the_bus_log_is_one_monotonic_time_line_on_one_channel(tmp_path):
+    """The daemon's own frames (SYNC, STOP, heartbeat) carry the time they were handed to the
+    bus and the channel received frames carry: the log's time line never steps back, and the
+    STOP's time is when it went out."""
+    from rtdaemon.audit import read_frames
+    from rtdaemon.audit.framelog import RX
+
+    with Rig(load_config(CONFIG), hold_q=Q_HOLD, audit_parent=tmp_path,
+             tamper=torque_offset(3, 100, -20.0)) as r:
+        r.run(300)
+        assert r.loop.state is State.STOPPED
+    frames = read_frames(r.trail.run_dir)
+    own = (frames["flags"] & RX) == 0
+    assert own.any() and (~own).any()
+    assert (frames["t_s"] > 1e9).all()  # wall-clock stamps, none left at 0.0
+    assert (np.diff(frames["t_s"]) >= 0).all()
+    assert len(set(frames["channel"].tolist())) == 1
+    stops = frames[frames["arbitration_id"] == CODEC.stop_id]
+    assert len(stops) == 300 - r.loop.trips[0].cycle
