@@ -254,23 +254,31 @@ FAULT_PROFILES: dict[str, dict[str, tuple[float, str]]] = {
         "heartbeat_consumer_s": (0.3, "three of a drive's or the DAQ's 100 ms heartbeat "
                                       "periods (CiA 301 consumer time)"),
     },
-    # Test rigs and CI only, NOT FOR A ROBOT: a shared VM without a real-time kernel, where the
-    # simulator and the daemon are two processes on two CPUs and the hypervisor pauses the
-    # guest for tens of ms at times (the two-process tests measured pauses of 50-100 ms).
+    # Test rigs and CI only, NOT FOR A ROBOT: a shared 2-CPU VM without a real-time kernel,
+    # where the simulator and the daemon are two processes and the hypervisor (and whatever
+    # else runs) pauses them for tens of ms at times. Figures from
+    # `python benchmarks/two_process_impact.py --runs 10` on the CI VM: worst wake-up lateness
+    # 44-90 ms per 10-run set at load ~2.5, 380 ms with other test suites running (load ~5);
+    # longest streak of late-or-skipped cycles 50 (load 2.5) to 381 (load 5).
     "noisy_host": {
-        "lateness_max_s": (0.2, "a wake-up up to 200 ms late is a hypervisor pause, not a lost "
-                                "loop: the pauses measured on the CI VM reach 100 ms"),
+        "lateness_max_s": (0.2, "a wake-up up to 200 ms late is a host pause, not a lost loop: "
+                                "the measured pauses reach 90 ms at load 2.5 (380 ms at load 5 "
+                                "count as misses and fall to deadline_misses_max)"),
         "deadline_misses_max": (1000, "the realtime clock skips the periods a pause swallowed "
-                                      "and counts them as misses; a 100 ms pause is 100 at "
-                                      "1 kHz, and bursts of pauses come in a second"),
-        "missing_frame_cycles": (200, "the simulator, paused like the daemon, answers the SYNCs "
-                                      "of a 100 ms pause late: 200 cycles is twice that"),
+                                      "and counts each as a miss: the longest measured streak "
+                                      "was 381 (a 380 ms pause); 1000 (1 s without a cycle) "
+                                      "leaves room, and the drives' own heartbeat watch still "
+                                      "brakes a hung daemon"),
+        "missing_frame_cycles": (200, "the simulator, paused while the daemon (at a higher "
+                                      "SCHED_FIFO priority) cycles on, leaves the cycles of its "
+                                      "pause without frames: 200 is twice a 100 ms pause (the "
+                                      "measured streaks were 2-10 cycles)"),
         "stale_s": (0.5, "frames received before a pause are that old when the loop resumes: "
-                         "0.5 s is five of the longest pauses"),
+                         "0.5 s is above the longest pause measured (380 ms)"),
         "startup_frame_timeout_s": (5.0, "the simulator's first answers wait for its Python "
-                                         "start-up and page faults on a loaded VM"),
-        "heartbeat_consumer_s": (1.0, "the simulated drives' 100 ms heartbeats are late by a "
-                                      "pause too: ten periods"),
+                                         "start-up and page faults on a loaded VM (1-3 s)"),
+        "heartbeat_consumer_s": (1.0, "the simulated drives' 100 ms heartbeats come late by a "
+                                      "pause too: ten periods, above the 380 ms pause"),
     },
 }
 
