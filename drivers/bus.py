@@ -16,7 +16,7 @@ Backends:
   the option cannot be set). Bitrates belong to the link (``ip link set can0 type can bitrate
   1000000 dbitrate 5000000 fd on``, the systemd link-setup unit), not to the socket.
 * ``udp_multicast``: ``channel`` is the multicast group address; only inside an isolated
-  network namespace (DESIGN.md section 6). It never delivers its own messages: the kernel's
+  network namespace (README, "Two processes"). It never delivers its own messages: the kernel's
   multicast loopback echo is filtered out (:func:`_without_own_echo`).
 
 ``bitrate`` / ``data_bitrate`` are validated here and passed to none of these backends: each

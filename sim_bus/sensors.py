@@ -9,7 +9,7 @@
   amplified by ``1 / period`` (uniform noise of bound ``a`` gives a triangular velocity noise of
   bound ``2 a / period`` and standard deviation ``a sqrt(2/3) / period``), and the velocity lags
   the true one by half a period. Exact integrator velocities would make every observer look
-  quieter than it is on a real arm (DESIGN.md section 2).
+  quieter than it is on a real arm (README, "The paper's simulation").
 * Strain gauge: ``K (theta - q)`` plus uniform noise, clipped to the gauge's full scale (a
   real bridge amplifier saturates there).
 

@@ -22,7 +22,7 @@ The checks, per joint j, with T the cycle period and everything link-side unless
    carries its own noise.
 4. **Velocity vs position change**: ``|θ̇ − Δθ/T| > VELOCITY_TOLERANCE`` between two
    consecutive cycles. A drive computes θ̇ by differencing its own encoder over its nominal
-   period (DESIGN.md section 2, as ``sim_bus`` does), so the two agree up to the frame's
+   period (as ``sim_bus.sensors`` does), so the two agree up to the frame's
    quantization: half a velocity LSB, plus one position LSB over T (each of the two positions
    is rounded by half an LSB), plus the encoder noise of the two samples, ``2 · margin / T``,
    in case the drive's velocity does not come from the very samples it sends. This also catches
