@@ -91,7 +91,7 @@ class Table1Setup:
         """(time, +1 rising / -1 falling, clean) of every square-wave edge.
 
         An edge is not clean when it falls on a reference step: the residuals ring there from
-        the actuator coupling and a rise time measured on it is meaningless (the README explains the edge at 7 s).
+        the actuator coupling and a rise time measured on it is meaningless (see the README).
         """
         edges = []
         for lo, hi in self.square_intervals_s:
