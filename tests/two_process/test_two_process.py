@@ -117,7 +117,9 @@ def check_run(r: dict) -> None:
     events, bad = read_events(run_dir)
     assert bad == 0
     kinds = [e["event"] for e in events]
-    faults = [e for e in events if e["event"] == "fault"]
+    # Faults the daemon logs while already STOPPED after the COLLISION (the simulator ends its
+    # scenario at 1500 SYNCs, the daemon's run goes on: FRAME_MISSING) are not trips.
+    faults = [e for e in events if e["event"] == "fault" and not e.get("while_stopped")]
     own_sync = any(f.get("code") == "FOREIGN_MASTER" for f in faults)
     assert not faults, (
         "the daemon took its own SYNC, looped back by udp_multicast (IP_MULTICAST_LOOP), for "
