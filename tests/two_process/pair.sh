@@ -124,7 +124,8 @@ if [ -n "${DAEMON_SIGNALS:-}" ]; then
             sleep "$wait_s"
             child=$(cat "/proc/$daemon/task/$daemon/children" 2>/dev/null | awk '{print $1}')
             if [ -n "$child" ]; then
-                kill -"$sig" "$child" 2>/dev/null && echo "$(date +%s.%N) $sig $child" \
+                t_sig=$(date +%s.%N)  # taken before the kill: the daemon may be done at once
+                kill -"$sig" "$child" 2>/dev/null && echo "$t_sig $sig $child" \
                     >> "$LOG_DIR/signals.txt"
             fi
         done

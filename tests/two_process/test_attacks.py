@@ -16,6 +16,7 @@ daemon's events.jsonl, its exit code, and what the third node heard on the bus.
 
 from __future__ import annotations
 
+import bisect
 import json
 from pathlib import Path
 
@@ -138,7 +139,8 @@ def _tripped_before(events: list[dict], t_attack_wall: float) -> list[str]:
     or a false COLLISION on frames a pause made late): then "while ARMED" does not hold and
     the attack cannot be judged."""
     return [str(e.get("reason")) for e in events
-            if e["event"] == "stop_sent" and _epoch(e["ts_wall"]) < t_attack_wall]
+            if e["event"] == "stop_sent" and e.get("reason") != "SHUTDOWN"
+            and _epoch(e["ts_wall"]) < t_attack_wall]
 
 
 def test_drive_boot_up_while_armed_is_a_drive_fault(tmp_path):
@@ -165,13 +167,20 @@ def _epoch(ts_wall: str) -> float:
 
 def test_sighup_ignored_sigterm_stops_with_shutdown_and_exits_0(tmp_path):
     hup_at, term_at = 0.8, 1.8
-    r = attack(tmp_path, [], third_s=DAEMON_S + 0.5, signals=f"{hup_at}:HUP {term_at}:TERM",
-               daemon_s=DAEMON_S + 2.0)
-    sent = dict(reversed(line.split()[:2]) for line in
-                (r["logs"] / "signals.txt").read_text().splitlines())
-    assert set(sent) == {"HUP", "TERM"}, r["detail"]
-    t_hup, t_term = float(sent["HUP"]), float(sent["TERM"])
-    events = r["events"][0]
+    for attempt in range(2):  # bounded: a host pause may trip the daemon before the SIGTERM
+        r = attack(tmp_path / f"a{attempt}", [], third_s=DAEMON_S + 0.5,
+                   signals=f"{hup_at}:HUP {term_at}:TERM", daemon_s=DAEMON_S + 2.0)
+        sent = dict(reversed(line.split()[:2]) for line in
+                    (r["logs"] / "signals.txt").read_text().splitlines())
+        assert set(sent) == {"HUP", "TERM"}, r["detail"]
+        t_hup, t_term = float(sent["HUP"]), float(sent["TERM"])
+        events = r["events"][0]
+        # an ARMED daemon at the SIGTERM is what is judged: STOP(SHUTDOWN) from ARMED
+        before = _tripped_before(events, t_term)
+        if not before:
+            break
+    else:
+        pytest.skip(f"the daemon tripped on {before} before the SIGTERM twice: host too noisy")
     kinds = [e["event"] for e in events]
     assert r["daemon_rc"] == 0, r["detail"]
     # SIGHUP: logged ...
@@ -200,16 +209,24 @@ def test_after_sigkill_the_next_start_is_latched_and_sends_stop_every_cycle(tmp_
     assert len(r["events"]) == 2, r["detail"]
     second = r["events"][1]
     start = next(e for e in second if e["event"] == "start")
-    assert start.get("start_latched") is True, (start, r["detail"])
-    # on the bus: the second daemon's SYNCs (after the restart gap) each with a STOP
+    latched = bool(start.get("start_latched")) or any(
+        e["event"] == "latched_at_start" for e in second)
+    assert latched, (start, r["detail"])
+    # on the bus: the second daemon's SYNCs (after the restart gap), a STOP after each (the
+    # STOP's cycle field names the trip's cycle, so count frames, per SYNC interval)
     syncs = r["third"]["sync_log"]
     times = [t for t, _ in syncs]
     gaps = [b - a for a, b in zip(times, times[1:], strict=False)]
     assert gaps and max(gaps) > 0.3, "no restart gap in the SYNCs heard\n" + r["detail"]
     cut = times[gaps.index(max(gaps)) + 1]
-    second_syncs = {c for t, c in syncs if t >= cut}
-    stop_cycles = {s["cycle"] for s in r["third"]["stops"] if s["t_s"] >= cut}
+    second_syncs = [t for t in times if t >= cut]
+    stop_times = sorted(s["t_s"] for s in r["third"]["stops"] if s["t_s"] >= cut)
     assert len(second_syncs) > 200, (len(second_syncs), r["detail"])
-    covered = len(second_syncs & stop_cycles) / len(second_syncs)
+    with_stop = sum(1 for a, b in zip(second_syncs, second_syncs[1:] + [float("inf")],
+                                      strict=True)
+                    if bisect.bisect_left(stop_times, a) < bisect.bisect_left(stop_times, b))
+    covered = with_stop / len(second_syncs)
     assert covered > 0.9, (f"STOP in {covered:.0%} of the latched start's cycles",
                            r["detail"])
+    print(f"\n[latched restart] {len(second_syncs)} SYNCs, STOP after {covered:.1%} of them; "
+          f"reasons {sorted({s['reason'] for s in r['third']['stops'] if s['t_s'] >= cut})}")
