@@ -96,7 +96,10 @@ def one_run(tmp: Path, profile: str) -> dict:
     faults = [e for e in events if e["event"] == "fault"]
     stops = [e for e in events if e["event"] == "stop_sent"]
     shutdown = next((e for e in events if e["event"] == "shutdown"), {})
-    row["faults"] = [e.get("code") for e in faults]
+    # trips only: faults logged while already STOPPED (FRAME_MISSING once the simulator's
+    # scenario has ended, ...) are counted apart
+    row["faults"] = [e.get("code") for e in faults if not e.get("while_stopped")]
+    row["after_stop"] = sum(1 for e in faults if e.get("while_stopped"))
     row["host"] = host_figures(r["run_dirs"][-1])
     row["misses"] = shutdown.get("deadline_misses")
     if stops:
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     base = Path(tempfile.mkdtemp(prefix="two_process_impact_"))
     print(f"profile {args.profile}; runs in {base}")
     print(f"{'run':>3} {'load':>4}  {'outcome':28} {'delay ms':>8}  {'brake':6} {'misses':>6}  "
-          f"{'late ms':>7} {'pause ms':>8} {'streak':>6} {'short':>5}  faults")
+          f"{'late ms':>7} {'pause ms':>8} {'streak':>6} {'short':>5}  fault trips")
     worst: dict[str, float] = {}
     for i in range(args.runs):
         row = one_run(base / f"run{i:02d}", args.profile)
@@ -150,7 +153,8 @@ def main(argv: list[str] | None = None) -> int:
         d = row["delay_ms"]
         if row["outcome"] == "COLLISION" and d is not None:
             delays.append(d)
-        faults = ",".join(map(str, row["faults"])) or "—"
+        faults = (",".join(map(str, row["faults"])) or "—") + \
+            (f" (+{row['after_stop']} while stopped)" if row.get("after_stop") else "")
         h = row.get("host") or {}
         for k in ("late_max_ms", "pause_max_ms", "miss_streak", "short_streak"):
             if k in h:
