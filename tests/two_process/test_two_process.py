@@ -1,4 +1,4 @@
-"""The simulator and the daemon as two processes on a cross-process bus (DESIGN.md section 6).
+"""The simulator and the daemon as two processes on a cross-process bus (README, "Two processes").
 
 ``python -m sim_bus`` is started first (it answers SYNCs as they come; its plant time starts at
 the first SYNC), then ``rtdaemon run`` on the realtime clock; the daemon must see the
