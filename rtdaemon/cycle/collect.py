@@ -32,6 +32,7 @@ from collections import Counter
 import numpy as np
 
 from drivers import Decoded, E2EP01Receiver, E2EP01Status, FrameCodec, FrameKind, FrameStatus
+from drivers.e2e import delta_counter
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity, compile_range_check
 from rtdaemon.fieldbus.bus_errors import ErrorFrame, decode_error_frame
 
@@ -126,6 +127,9 @@ class FrameCollector:
         self.rejected_per_source = np.zeros(self.n_sources, dtype=np.int64)
         self.rejected_this_cycle = 0
         self.accepted = 0
+        #: frames that superseded their source's earlier frame in the same cycle (a backlog
+        #: caught up), accepted
+        self.superseded = 0
         self.heartbeat_state: dict[int, int] = {}
         self.heartbeat_t_rx_s: dict[int, float] = {}
         #: a heartbeat arrived since the fault judge last looked (it clears this)
@@ -276,12 +280,21 @@ class FrameCollector:
             self._reject(Rejection.UNKNOWN_ID, can_id, None)
             return False
         got = self._got
+        receiver = self._receivers[source]
         if got[source]:
-            # a second frame from one source in one cycle: a late frame of the previous cycle
-            # or a babbling node; keep the first, count the rest
-            self._reject(Rejection.DUPLICATE, can_id, source)
-            return False
-        e2e = self._receivers[source].check(d.alive_counter)
+            # A second frame from one source in one cycle. The source's next frame (alive
+            # counter +1) is a backlog being caught up (the first was the previous cycle's,
+            # read late): it supersedes the first. Anything else (the same counter again, a
+            # jump) is a babbling node or a second sender: kept out and counted. A second
+            # sender cannot hide behind this: the real sender's next frame then repeats a
+            # counter and is rejected.
+            if delta_counter(receiver.last_valid_counter, d.alive_counter) != 1:
+                self._reject(Rejection.DUPLICATE, can_id, source)
+                return False
+            self.superseded += 1
+            self.n_got -= 1  # counted again below
+            got[source] = False
+        e2e = receiver.check(d.alive_counter)
         if e2e is not _E2E_OK and e2e not in _FRESH:
             self._reject(Rejection.REPEATED if e2e is E2EP01Status.REPEATED
                          else Rejection.WRONG_SEQUENCE, can_id, source)

@@ -4,8 +4,9 @@ The daemon owns the cycle, as a CANopen master does. Every cycle it
 
 1. waits for the cycle's start (:mod:`rtdaemon.cycle.clock`) and sends SYNC with the counter;
 2. **reads**: drains its receive queue *in this thread* (no Notifier thread) until every
-   expected frame is in, the collection deadline passes, or more frames came than the bus can
-   carry in a period (a flood: the rest is left unread, and counted); every frame is checked
+   expected frame is in or, waiting for more, the collection deadline passes; whatever arrives,
+   it stops after the frame budget or at the next cycle's start (a flood: the rest is left
+   unread, and the cycle trips BAD_FRAMES); every frame is checked
    for length, CRC and alive counter (:mod:`rtdaemon.cycle.collect`);
 3. **computes**: θ → q, q̇ (:mod:`rtdaemon.core.joint_state`), the rigid-body terms and the
    observers (MESO primary, GM shadow);
@@ -218,6 +219,12 @@ class CycleLoop:
     def start(self) -> None:
         """Clock set-up (RT priority etc.), the error-frame self-test and the start event."""
         self.clock.start()
+        # the audit writer at a realtime priority below the loop's, whenever the loop got one:
+        # the trip's events reach disk even with another realtime task on the CPU
+        prio = self.clock.granted.get("sched_fifo")
+        writer = None
+        if self.trail is not None and isinstance(prio, int) and not isinstance(prio, bool):
+            writer = self.trail.set_writer_priority(prio)
         t0 = self.clock.now()
         self._wd_last = time.monotonic()
         if self._has_skip:
@@ -229,6 +236,7 @@ class CycleLoop:
         self._event("start", config_sha256=self.cfg.sha256, config_path=self.cfg.source_path,
                     robot=self.cfg.robot.name, n_joints=self.n, period_s=self.period_s,
                     clock=self.cfg.cycle.clock, granted_rt=self.clock.granted,
+                    audit_writer=writer,
                     observer=self.primary.name,
                     shadow_observer=self.shadow.name if self.shadow else None,
                     thresholds_nm=list(self.cfg.detection.thresholds_nm),
@@ -438,7 +446,15 @@ class CycleLoop:
         trail = self.trail
         lockstep = self._lockstep
         drop_local = self._drop_local
+        # Two time bounds: waiting for frames still to come ends at the collection deadline;
+        # reading frames already queued ends one period after the collection began at the
+        # latest (a flood costs at most the period; the frame budget usually ends it sooner).
+        # Frames already queued are all read, even once the cycle's set is complete: after a
+        # hiccup the daemon catches up in one cycle (the collector lets a source's next frame
+        # supersede its previous one) instead of staying a cycle behind for good.
         deadline = t_cycle + self._deadline_fraction * self.period_s
+        read_until = clock.now() + self.period_s
+        expected = collector.n_sources + 2
         budget = self._frame_budget
         n_read = 0
         t_last = np.nan
@@ -483,13 +499,13 @@ class CycleLoop:
                 fresh = collector.accept(msg.arbitration_id, msg.data, t_rx)
             if fresh:
                 t_last = time.perf_counter()
-                if collector.complete and not lockstep:
-                    break
             if n_read >= budget:
                 # a flood: what the bus cannot carry in a period is not read in this one
                 ev.frames_over_budget = n_read
                 break
-            if not lockstep and t_rx >= deadline:
+            if not lockstep and t_rx >= read_until:
+                if n_read > expected:  # a period of reading more than the cycle's frames
+                    ev.frames_over_budget = n_read
                 break
         if idle_since is not None:
             wait += clock.now() - idle_since

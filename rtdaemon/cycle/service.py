@@ -102,11 +102,6 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
     clean = False
     try:
         loop.start()
-        # the audit writer at a realtime priority below the loop's: the trip's events reach
-        # disk even with another realtime task on the CPU
-        prio = loop.clock.granted.get("sched_fifo")
-        trail.event("audit_writer", 0, **trail.set_writer_priority(
-            prio if isinstance(prio, int) and not isinstance(prio, bool) else 0))
         _say(f"started ({cfg.robot.name}, {cfg.n_joints} joints, {cfg.cycle.period_s * 1e3:g} ms"
              f" cycle, state {loop.state.name}"
              + (f": latched, {latched_why}" if latched_why else "") + f"); audit {trail.run_dir}")

@@ -1,5 +1,6 @@
 """What STOPPED does on the bus, a clean shutdown, and bounds on the cycle's own path, in
-lockstep through the real bus objects (each fails on a loop where STOPPED is only a flag)."""
+lockstep through the real bus objects (each fails on a loop where STOPPED is only a flag), and
+how a backlog of frames is caught up."""
 
 from __future__ import annotations
 
@@ -129,7 +130,7 @@ class TickingClock(LockstepClock):
         return 0.0
 
 
-def test_a_flood_costs_at_most_the_collection_deadline_and_trips(tmp_path):
+def test_a_flood_costs_at_most_a_period_of_reading_and_trips(tmp_path):
     import dataclasses
 
     cfg = load_config(CONFIG)
@@ -141,8 +142,8 @@ def test_a_flood_costs_at_most_the_collection_deadline_and_trips(tmp_path):
     for _ in range(5):
         before = bus.read
         loop.run_cycle()
-        # the deadline (60 % of 1 ms) at 50 µs per frame: ~12 frames, far below the budget
-        assert bus.read - before <= int(0.6e-3 / 50e-6) + 2
+        # a period of reading (1 ms) at 50 µs per frame: ~20 frames, below the budget of 64
+        assert bus.read - before <= int(1e-3 / 50e-6) + 2
     assert bus.read < frame_budget_per_cycle(loop.collector.n_sources) * 5
     assert loop.state is State.STOPPED  # unknown ids every cycle: BAD_FRAMES
     assert loop.cycles_run == 5
@@ -167,3 +168,21 @@ def test_the_bus_log_is_one_monotonic_time_line_on_one_channel(tmp_path):
     assert len(set(frames["channel"].tolist())) == 1
     stops = frames[frames["arbitration_id"] == CODEC.stop_id]
     assert len(stops) == 300 - r.loop.trips[0].cycle
+
+
+def test_a_backlog_is_caught_up_in_one_cycle_not_carried_for_good(tmp_path):
+    """After a hiccup leaves the previous cycle's frames queued, the next cycle reads them and
+    its own: each source's newer frame (alive counter +1) supersedes the older, nothing is
+    rejected, and the queue is empty again (the loop of old stayed a cycle behind for good)."""
+    with Rig(load_config(CONFIG), hold_q=Q_HOLD, audit_parent=tmp_path) as r:
+        r.run(20)
+        assert r.loop.state is State.ARMED
+        # the drives answer a SYNC the daemon never collected: one set of frames left queued
+        r.node.answer(r.node.cycle + 1)
+        assert r.bus_daemon.queue.qsize() >= 8
+        r.run(1)
+        assert r.bus_daemon.queue.qsize() == 0
+        assert r.loop.collector.superseded == 8
+        assert r.loop.collector.rejected_this_cycle == 0
+        r.run(50)
+        assert r.loop.state is State.ARMED and r.loop.trips == []
