@@ -454,7 +454,6 @@ class CycleLoop:
         # supersede its previous one) instead of staying a cycle behind for good.
         deadline = t_cycle + self._deadline_fraction * self.period_s
         read_until = clock.now() + self.period_s
-        expected = collector.n_sources + 2
         budget = self._frame_budget
         n_read = 0
         t_last = np.nan
@@ -504,8 +503,8 @@ class CycleLoop:
                 ev.frames_over_budget = n_read
                 break
             if not lockstep and t_rx >= read_until:
-                if n_read > expected:  # a period of reading more than the cycle's frames
-                    ev.frames_over_budget = n_read
+                # a whole period spent reading: a timing matter (this cycle overruns, and the
+                # next one counts the miss), not an integrity one; only the count is a flood
                 break
         if idle_since is not None:
             wait += clock.now() - idle_since
