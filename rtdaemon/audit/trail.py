@@ -157,6 +157,10 @@ class AuditTrail:
         self._failing: dict[str, float] = {}
         self._degraded_onsets = 0
         self._writer_sched: dict[str, Any] = {}
+        self._boost_prio = 0  # SCHED_FIFO priority of the writer while urgent events wait
+        self._boosted = False
+        #: times the writer was raised for a trip's events
+        self.boosts = 0
         self._closed = False
         self._close_lock = threading.Lock()
         self._wake = threading.Event()
@@ -259,6 +263,7 @@ class AuditTrail:
         before anything else."""
         self._events.put(kind, cycle, fields)
         if kind in URGENT_EVENTS:
+            self._boost()
             self._wake.set()
 
     def frame(self, msg: can.Message) -> None:
@@ -284,18 +289,24 @@ class AuditTrail:
 
     def set_writer_priority(self, rt_priority: int,
                             margin: int = WRITER_PRIORITY_MARGIN) -> dict[str, Any]:
-        """Put the writer thread at SCHED_FIFO ``max(1, rt_priority - margin)``, below the loop.
+        """Let the writer thread run at SCHED_FIFO ``max(1, rt_priority - margin)``, below the
+        loop, whenever a trip's events (:data:`URGENT_EVENTS`) are to be written.
 
         ``rt_priority`` is the loop's SCHED_FIFO priority (0: the loop is not realtime; the
-        writer is then left alone). A writer at normal priority can be starved for seconds
-        by other realtime work on the box, and a starved writer is what loses rows; below the
-        loop it never delays a cycle (the loop preempts it; the GIL is yielded between
-        batches). Failure is not fatal: the result says what was granted, for the ``start``
-        event: ``writer_tid``, ``writer_sched_fifo`` (the priority, or False) and, on failure,
-        ``writer_sched_error``.
+        writer is then left alone). A writer at normal priority can be starved for seconds by
+        other realtime work on the box, and a starved writer is what loses a trip's events; a
+        writer at a realtime priority *all the time*, though, competes with the loop for the
+        CPU and the GIL on every tick (measured on a 2-core VM: the loop's wake-up lateness p99
+        doubled, 270 → 580-730 µs, and its deadline misses 2-4x). So the boost is on demand:
+        queuing a trip's event raises the writer (one syscall in the trip's cycle), and the
+        writer drops back to normal once those events are on disk. The priority is tried once
+        here, so the start event says whether the boost is granted. Failure is not fatal:
+        ``writer_tid``, ``writer_sched_fifo`` (the boost priority, or False), ``writer_boost``
+        and, on failure, ``writer_sched_error``.
         """
         tid = self._thread.native_id
-        out: dict[str, Any] = {"writer_tid": tid, "writer_sched_fifo": False}
+        out: dict[str, Any] = {"writer_tid": tid, "writer_sched_fifo": False,
+                               "writer_boost": "while a trip's events are written"}
         loop = int(rt_priority)
         prio = max(1, loop - int(margin))
         if loop <= 0:
@@ -308,11 +319,33 @@ class AuditTrail:
         else:
             try:
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(prio))
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
                 out["writer_sched_fifo"] = prio
+                self._boost_prio = prio
             except (OSError, AttributeError, ValueError) as exc:
                 out["writer_sched_error"] = f"{type(exc).__name__}: {exc}"
         self._writer_sched = out
         return dict(out)
+
+    def _boost(self) -> None:
+        """Loop thread, on a trip's event: the writer to its realtime priority now."""
+        if self._boost_prio and not self._boosted:
+            try:
+                os.sched_setscheduler(self._thread.native_id, os.SCHED_FIFO,
+                                      os.sched_param(self._boost_prio))
+                self._boosted = True
+                self.boosts += 1
+            except (OSError, ValueError, TypeError):
+                pass
+
+    def _unboost(self) -> None:
+        """Writer thread, after a tick: back to normal once the urgent events are written."""
+        if self._boosted and not self._events.pending:
+            self._boosted = False
+            try:
+                os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                pass
 
     # ------------------------------------------------------------------ status and shutdown
 
@@ -388,6 +421,7 @@ class AuditTrail:
                 self._wake.wait(self._tick_s)
             self._wake.clear()
             self._tick()
+            self._unboost()
         self._tick()  # the shutdown event, if queued, is rendered after its own drain
         self._drain_data()
         self._write_dumps()

@@ -116,8 +116,11 @@ def test_set_writer_priority(tmp_path, monkeypatch):
                             lambda tid, policy, param: calls.append(
                                 (tid, policy, param.sched_priority)))
         got = trail.set_writer_priority(80)
-        assert calls == [(trail._thread.native_id, os.SCHED_FIFO, 70)]
-        assert got == {"writer_tid": trail._thread.native_id, "writer_sched_fifo": 70}
+        tid = trail._thread.native_id
+        # tried once (so the start event says whether it is granted), then back to normal
+        assert calls == [(tid, os.SCHED_FIFO, 70), (tid, os.SCHED_OTHER, 0)]
+        assert got == {"writer_tid": tid, "writer_sched_fifo": 70,
+                       "writer_boost": "while a trip's events are written"}
         assert trail.set_writer_priority(5)["writer_sched_fifo"] == 1  # >= 1, still below
         calls.clear()
         assert "not requested" in trail.set_writer_priority(0)["writer_sched_error"]
@@ -138,18 +141,31 @@ def test_set_writer_priority(tmp_path, monkeypatch):
 
 
 def test_set_writer_priority_for_real(tmp_path):
+    """The writer runs at normal priority, is raised to SCHED_FIFO below the loop the moment
+    a trip's event is queued (in the caller's cycle, one syscall), and drops back once that
+    event is on disk: it never competes with the loop for the CPU the rest of the time."""
     trail = AuditTrail.create(tmp_path, "prio")
     try:
         got = trail.set_writer_priority(30)
         tid = trail._thread.native_id
         if got["writer_sched_fifo"]:
-            assert os.sched_getscheduler(tid) == os.SCHED_FIFO
-            assert os.sched_getparam(tid).sched_priority == 20
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER
+            trail.event("fault", 7, code="TEST")
+            boosted = os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority
+            # raised at once (unless the writer already wrote it and dropped back)
+            assert trail.boosts == 1
+            assert boosted == (os.SCHED_FIFO, 20) or not trail._boosted
             assert os.sched_getscheduler(0) != os.SCHED_FIFO  # the caller's thread untouched
+            deadline = time.monotonic() + 5
+            while (trail._boosted or os.sched_getscheduler(tid) != os.SCHED_OTHER) \
+                    and time.monotonic() < deadline:
+                time.sleep(0.005)
+            assert os.sched_getscheduler(tid) == os.SCHED_OTHER and trail.boosts == 1
         else:
             assert got["writer_sched_error"]
         trail.frame(can.Message(timestamp=1.7e9, arbitration_id=1))
         trail.event("start", writer=got)
     finally:
         trail.close()
-    assert read_events(trail.run_dir)[0][0]["writer"] == got
+    events = read_events(trail.run_dir)[0]
+    assert [e for e in events if e["event"] == "start"][0]["writer"] == got
