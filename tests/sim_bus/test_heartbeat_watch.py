@@ -28,7 +28,8 @@ from drivers import (
 )
 from rtdaemon.config import load_config
 from rtdaemon.cycle.clock import LockstepClock
-from rtdaemon.cycle.loop import HEARTBEAT_PERIOD_S, CycleLoop, State
+from rtdaemon.cycle.loop import HEARTBEAT_PERIOD_S, State
+from rtdaemon.tools.rig import Rig
 from sim_bus.node import (
     DAEMON_HEARTBEAT_CONSUMER_S,
     DAEMON_HEARTBEAT_PERIOD_S,
@@ -71,13 +72,12 @@ class DroppingBus:
         self.bus.send(msg, timeout)
 
 
-class LockstepRig:
-    """Daemon and simulated drives in lockstep; daemon heartbeats after ``drop_after`` lost."""
+class LockstepRig(Rig):
+    """The shared rig (:class:`rtdaemon.tools.rig.Rig`): daemon and simulated drives in
+    lockstep, no audit trail; the drives' end of the bus loses the daemon's heartbeats after
+    ``drop_after``."""
 
     def __init__(self, drop_after: int | None = None) -> None:
-        channel = f"hb-watch-{next(_channels)}"
-        self.daemon_bus = open_bus("virtual", channel, fd=CFG.bus.fd)
-        self.node_bus = open_bus("virtual", channel, fd=CFG.bus.fd)
         node_ref: list[SimNode] = []
 
         def drop(msg: can.Message) -> bool:
@@ -89,17 +89,17 @@ class LockstepRig:
                     and last is not None and last > drop_after
                     and CODEC.decode(msg.arbitration_id, msg.data).status is FrameStatus.OK)
 
-        self.link = DroppingBus(self.node_bus, drop)
-        self.node = SimNode(CFG, scenario_from_mapping(MOVING, CFG), self.link)  # type: ignore[arg-type]
-        node_ref.append(self.node)
-        self.clock = LockstepClock(PERIOD_S, [self.node.service])
-        self.loop = CycleLoop(CFG, self.daemon_bus, self.clock, None)
-        self.loop.start()
+        def drives(cfg, bus: can.BusABC) -> SimNode:
+            self.link = DroppingBus(bus, drop)
+            node = SimNode(cfg, scenario_from_mapping(MOVING, cfg), self.link)  # type: ignore[arg-type]
+            node_ref.append(node)
+            return node
 
-    def close(self) -> None:
-        self.loop.close()
-        self.daemon_bus.shutdown()
-        self.node_bus.shutdown()
+        super().__init__(CFG, responder=drives, clock=LockstepClock, audit=False,
+                         bus_channel=f"hb-watch-{next(_channels)}")
+        self.daemon_bus = self.bus_daemon
+        self.node_bus = self.bus_sim
+        self.start()
 
 
 @pytest.fixture
