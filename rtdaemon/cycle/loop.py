@@ -102,6 +102,17 @@ _STOPPED = State.STOPPED
 _QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
 
 
+class _CycleTimes:
+    """The current cycle's timestamps and CPU readings, passed between its steps."""
+
+    __slots__ = ("t_cycle", "lateness", "t_sync", "t_last", "t_done", "t_stop",
+                 "cpu_before_wait", "cpu1", "thr0", "thr_sync", "thr1")
+
+    def __init__(self) -> None:
+        for name in self.__slots__:
+            setattr(self, name, 0)
+
+
 class CycleLoop:
     """The daemon's cycle on one bus, under one clock, recording into one audit trail.
 
@@ -139,6 +150,7 @@ class CycleLoop:
         nodes = tuple(range(1, n + 1)) + (self.codec.daq_node_id,)
         self.faults = FaultMonitor(cfg.faults, self.collector, period, node_ids=nodes)
         self.evidence = CycleEvidence()
+        self._times = _CycleTimes()
         self._frame_budget = frame_budget_per_cycle(self.collector.n_sources)
         self._drop_local, self._local_policy = local_frames_policy(bus)
         # the realtime clock counts the periods it skipped; the lockstep clock has none
@@ -307,14 +319,23 @@ class CycleLoop:
     # ------------------------------------------------------------------ the cycle
 
     def run_cycle(self) -> None:
+        """One cycle: read → compute → decide → write → record."""
+        ev = self._begin()  # wait for the cycle's start, SYNC out, in-process peers answer
+        self._collect(ev)  # read: the cycle's frames, checked
+        ran = self._compute(ev)  # compute: θ → q, dynamics, observers
+        code = self._decide(ev, ran)  # decide: the judge's verdict, the supervisor's state
+        self._write(ev.cycle)  # write: STOP while STOPPED (every cycle), the heartbeat
+        self._record_cycle(code)  # record: the trace row; the watchdog
+
+    def _begin(self) -> CycleEvidence:
         clock = self.clock
         ev = self.evidence
         ev.clear()
+        tm = self._times
         self._failed_this_cycle = False
-        lateness = clock.wait_next_cycle()
-        cycle = clock.cycle
-        t_cycle = clock.now()
-        ev.cycle = cycle
+        tm.lateness = lateness = clock.wait_next_cycle()
+        ev.cycle = cycle = clock.cycle
+        tm.t_cycle = clock.now()
         ev.lateness_s = lateness
         ev.overrun = self._overrun
         if self._carry_send_error is not None:  # a send after the last cycle's decision
@@ -325,42 +346,45 @@ class CycleLoop:
             self._skipped_seen += ev.skipped
             self.collector.forget_previous()
         cpu0 = time.perf_counter()
-        thr0 = _thread_ns()
-        fb = self.fieldbus
-        if not fb.send_sync(cycle):
+        tm.thr0 = _thread_ns()
+        if not self.fieldbus.send_sync(cycle):
             self._send_failed(ev)
-        t_sync = time.perf_counter()
-        cpu_before_wait = t_sync - cpu0
-        thr_sync = _thread_ns()
+        tm.t_sync = t_sync = time.perf_counter()
+        tm.cpu_before_wait = t_sync - cpu0
+        tm.thr_sync = _thread_ns()
         clock.settle()
-        cpu1 = time.perf_counter()
-        thr1 = _thread_ns()
-        self.last_settle_s = cpu1 - t_sync
-        # --- read
-        t_last = self._collect(t_cycle, ev)
+        tm.cpu1 = time.perf_counter()
+        tm.thr1 = _thread_ns()
+        self.last_settle_s = tm.cpu1 - t_sync
+        return ev
+
+    def _decide(self, ev: CycleEvidence, ran: bool) -> FaultCode:
         collector = self.collector
-        # --- compute
-        ran = self._compute(ev)
-        # --- decide
-        ev.t_s = clock.now()
+        cycle = ev.cycle
+        ev.t_s = self.clock.now()
         verdict = self.faults.check(ev)
         if collector.rejected_this_cycle and cycle - self._rejection_logged >= \
                 REJECTION_EVENT_EVERY_CYCLES:
             self._log_rejections(cycle)
         crossed = ran and self.detector.crossed(self.primary.residual)
         sup = self.supervisor
-        sup.decide(cycle, t_cycle, verdict, crossed, self._collision_fields,
+        sup.decide(cycle, self._times.t_cycle, verdict, crossed, self._collision_fields,
                    self.detector.joint_mask, collector.all_ever_got,
                    sup.shutdown_requested and self._drives_quick_stopped())
-        t_done = time.perf_counter()
-        # --- write: STOPPED sends STOP, every cycle
-        t_stop = np.nan
+        self._times.t_done = time.perf_counter()
+        return verdict.code
+
+    def _write(self, cycle: int) -> None:
+        sup = self.supervisor
+        fb = self.fieldbus
+        tm = self._times
+        tm.t_stop = np.nan
         stop = sup.stop_args
         if stop is not None:
             if fb.send_stop(*stop):
-                t_stop = time.perf_counter()
+                tm.t_stop = time.perf_counter()
                 if stop != self._stop_said:
-                    self._stop_sent(cycle, t_cycle, stop)
+                    self._stop_sent(cycle, tm.t_cycle, stop)
             else:
                 self._send_failed(None)
         if len(sup.trips) != self._trips_dumped:
@@ -371,18 +395,21 @@ class CycleLoop:
             state = NmtState.OPERATIONAL if sup.state is _ARMED else NmtState.PRE_OPERATIONAL
             if not fb.send_heartbeat(int(state)):
                 self._send_failed(None)
+
+    def _record_cycle(self, code: FaultCode) -> None:
+        tm = self._times
+        clock = self.clock
         # overrun: this cycle's work ended after the next cycle's start (judged next cycle).
         # A cycle already counted late is not counted again: one miss per cycle gone wrong.
-        self._overrun = (lateness <= self._lateness_max_s
-                         and clock.now() > t_cycle - lateness + self.period_s)
+        self._overrun = (tm.lateness <= self._lateness_max_s
+                         and clock.now() > tm.t_cycle - tm.lateness + self.period_s)
         if self._overrun:
             self.overruns += 1
-        # --- record
         wait = self.last_wait_s  # spinning on an empty queue: CPU burnt, but no work
-        work = (time.perf_counter() - cpu1) + cpu_before_wait - wait
-        cpu_ns = (_thread_ns() - thr1) + (thr_sync - thr0) - int(wait * 1e9)
-        self._record(cycle, t_cycle, t_sync, t_last, t_done, t_stop, lateness, verdict.code,
-                     work, cpu_ns)
+        work = (time.perf_counter() - tm.cpu1) + tm.cpu_before_wait - wait
+        cpu_ns = (_thread_ns() - tm.thr1) + (tm.thr_sync - tm.thr0) - int(wait * 1e9)
+        self._record(clock.cycle, tm.t_cycle, tm.t_sync, tm.t_last, tm.t_done, tm.t_stop,
+                     tm.lateness, code, work, cpu_ns)
         self.cycles_run += 1
         if self._wd_interval is not None:
             now = time.monotonic()
@@ -436,11 +463,12 @@ class CycleLoop:
                     totals=dict(c.rejected))
         self._rejection_logged = cycle
 
-    def _collect(self, t_cycle: float, ev: CycleEvidence) -> float:
+    def _collect(self, ev: CycleEvidence) -> None:
         """Drain the receive queue until the cycle's frames are in, the deadline passes, or
         the frame budget is spent; bus exceptions become evidence."""
         collector = self.collector
         collector.begin_cycle()
+        t_cycle = self._times.t_cycle
         read = self.fieldbus.read
         clock = self.clock
         trail = self.trail
@@ -510,7 +538,7 @@ class CycleLoop:
             wait += clock.now() - idle_since
         self.last_wait_s = wait
         collector.end_cycle()
-        return t_last
+        self._times.t_last = t_last
 
     def _send_failed(self, ev: CycleEvidence | None) -> None:
         """The bus refused a frame: evidence now (SYNC, before the decision) or next cycle.
