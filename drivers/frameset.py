@@ -27,6 +27,7 @@ import struct
 from dataclasses import dataclass
 from enum import IntEnum
 from functools import lru_cache
+from importlib import resources
 from pathlib import Path
 
 import cantools
@@ -44,8 +45,9 @@ __all__ = [
     "load_frame_set",
 ]
 
-#: The repository's DBC; the package sits next to ``config/``.
-DEFAULT_DBC_PATH: Path = Path(__file__).resolve().parent.parent / "config" / "dcra7.dbc"
+#: The shipped DBC: ``config/dcra7.dbc`` of the repository, installed as the package data of
+#: ``rtdaemon_config`` (found through importlib.resources, so a wheel works from any directory).
+DEFAULT_DBC_PATH: Path = Path(str(resources.files("rtdaemon_config").joinpath("dcra7.dbc")))
 
 #: struct format letter by (bit length, signed).
 _STRUCT_CODE = {
@@ -165,7 +167,7 @@ class FrameSet:
 
 
 def load_frame_set(path: str | Path | None = None) -> FrameSet:
-    """Parse and compile a DBC (default: the repository's ``config/dcra7.dbc``).
+    """Parse and compile a DBC (default: the shipped ``dcra7.dbc``, :data:`DEFAULT_DBC_PATH`).
 
     The default is compiled once and cached; an explicit path is compiled on every call.
 

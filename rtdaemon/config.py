@@ -1,16 +1,21 @@
 """Strict loading of a robot/daemon configuration file into one frozen object.
 
-A configuration is a YAML file (``yaml.safe_load``) whose every section maps onto a frozen
-dataclass below. The loader is declarative: each field's type, range and unit come from the
-dataclass and its ``metadata``, so adding a key is one line, and every key is checked the same
-way. What is rejected, always with a :class:`ConfigError` naming the file, the key path and
-what was wrong (never a traceback from deep inside):
+A configuration is a YAML file (read strictly by :func:`read_yaml_file`) whose every section
+maps onto a frozen dataclass below. The loader is declarative: each field's type, range and unit
+come from the dataclass and its ``metadata``, so adding a key is one line, and every key is
+checked the same way. What is rejected, always with a :class:`ConfigError` naming the file, the
+key path and what was wrong (never a traceback from deep inside):
 
 * keys the schema does not know (a typo must not silently fall back to a default);
 * wrong types (a string where a number belongs, a bool where an int belongs);
 * numbers out of their documented range, NaN and infinities;
 * per-joint lists of the wrong length;
-* cross-field inconsistencies (see :func:`_cross_check`).
+* cross-field inconsistencies (see :func:`_cross_check`);
+* a key named twice in one mapping (YAML's "last wins" would hide a pasted second section);
+* a file named by a key (``robot.urdf``, ``bus.dbc``) that does not exist.
+
+Numbers follow YAML 1.2: ``6e4`` and ``1e-3`` are floats (PyYAML's YAML 1.1 resolver would
+read them as strings).
 
 The ``faults`` section is the exception to "one key per field": it takes one key, ``profile``
 (:data:`FAULT_PROFILES`), and the loader resolves it into a frozen :class:`FaultSection` carrying
@@ -26,9 +31,11 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
@@ -37,6 +44,8 @@ import yaml
 __all__ = [
     "ConfigError",
     "Config",
+    "SHIPPED_CONFIG_DIR",
+    "StrictLoader",
     "RobotSection",
     "JointConfig",
     "ObserverSection",
@@ -53,11 +62,17 @@ __all__ = [
     "load_config",
     "config_from_mapping",
     "read_yaml_file",
+    "check_named_files",
     "SchemaBuilder",
     "describe_kind",
     "num",
     "opt",
 ]
+
+
+#: The shipped configs, URDFs, DBC and scenarios: the repository's top-level ``config/``,
+#: installed as the package ``rtdaemon_config`` (a checkout, an editable install, a wheel).
+SHIPPED_CONFIG_DIR: Path = Path(str(resources.files("rtdaemon_config")))
 
 
 class ConfigError(ValueError):
@@ -202,7 +217,8 @@ class BusSection:
                               doc="nominal bitrate, bit/s (none on virtual/vcan)")
     data_bitrate: int | None = num(10_000, 12_000_000, default=None, doc="CAN FD data bitrate")
     receive_own_messages: bool = opt(False, doc="must stay false in production")
-    dbc: str = opt("dcra7.dbc", doc="frame set, relative to the config file")
+    dbc: str | None = opt(None, doc="frame set (DBC), relative to the config file; unset: the "
+                          "shipped dcra7.dbc")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -404,6 +420,9 @@ class Config:
 
     @property
     def dbc_path(self) -> Path:
+        """``bus.dbc`` resolved; unset: the shipped ``dcra7.dbc``."""
+        if self.bus.dbc is None:
+            return SHIPPED_CONFIG_DIR / "dcra7.dbc"
         return self.resolve(self.bus.dbc)
 
     def joint_array(self, attr: str) -> Any:
@@ -417,22 +436,93 @@ class Config:
 
 
 def load_config(path: str | Path) -> Config:
-    """Load and validate a config file; raises :class:`ConfigError` only."""
+    """Load and validate a config file; raises :class:`ConfigError` only.
+
+    The files the config names (``robot.urdf``, ``bus.dbc``, relative to the config file) must
+    exist: a missing one is a :class:`ConfigError` naming the key, before anything reads it.
+    """
     data, raw = read_yaml_file(path)
-    return config_from_mapping(data, source_path=str(path),
-                               sha256=hashlib.sha256(raw).hexdigest())
+    cfg = config_from_mapping(data, source_path=str(path),
+                              sha256=hashlib.sha256(raw).hexdigest())
+    check_named_files(cfg)
+    return cfg
+
+
+def check_named_files(cfg: Config) -> None:
+    """Every file a key names exists: ``robot.urdf`` and ``bus.dbc``, else :class:`ConfigError`."""
+    for key, p in (("robot.urdf", cfg.urdf_path), ("bus.dbc", cfg.dbc_path)):
+        if not p.is_file():
+            what = "is a directory, not a file" if p.is_dir() else "not found"
+            raise ConfigError(cfg.source_path, key, f"{p}: {what}")
+
+
+class StrictLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` plus YAML 1.2 floats: ``6e4``, ``1e-3``, ``+2.5E3`` are numbers.
+
+    YAML 1.1 (PyYAML's resolver) needs a dot in a float, so ``6e4`` would be the string
+    ``"6e4"``. Integers keep PyYAML's resolver (it is tried first). Duplicate keys are found
+    by :func:`read_yaml_file` on the composed node tree, where both line numbers are known.
+    """
+
+
+StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
+    list("-+0123456789."))
+
+
+def _reject_duplicate_keys(node: yaml.Node, path: str, file: str, seen: set[int]) -> None:
+    """Walk the composed YAML: a key twice in one mapping is a :class:`ConfigError`."""
+    if id(node) in seen:  # an alias: already walked
+        return
+    seen.add(id(node))
+    if isinstance(node, yaml.MappingNode):
+        first: dict[str, int] = {}
+        for key_node, value_node in node.value:
+            if isinstance(key_node, yaml.ScalarNode):
+                key = str(key_node.value)
+                line = key_node.start_mark.line + 1
+                if key in first and key_node.tag != "tag:yaml.org,2002:merge":
+                    raise ConfigError(file, _join(path, key),
+                                      f"duplicate key: first at line {first[key]}, again at "
+                                      f"line {line} (YAML would silently keep the last)")
+                first.setdefault(key, line)
+            else:
+                key = "?"
+            _reject_duplicate_keys(value_node, _join(path, key), file, seen)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, item in enumerate(node.value):
+            _reject_duplicate_keys(item, f"{path}[{i}]", file, seen)
+
+
+def _strict_load(text: str, file: str) -> Any:
+    loader = StrictLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _reject_duplicate_keys(node, "", file, set())
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
 
 
 def read_yaml_file(path: str | Path) -> tuple[Any, bytes]:
-    """``yaml.safe_load`` of a file, and its bytes; every failure a :class:`ConfigError`."""
+    """A file read strictly (:class:`StrictLoader`, duplicate keys refused), and its bytes.
+
+    Every failure is a :class:`ConfigError`: unreadable, not UTF-8, not YAML, a duplicate key
+    (naming its key path and both lines).
+    """
     path = Path(path)
     name = str(path)
     try:
         raw = path.read_bytes()
+    except FileNotFoundError:
+        raise ConfigError(name, "", "not found") from None
     except OSError as exc:
         raise ConfigError(name, "", f"cannot read: {exc.strerror or exc}") from None
     try:
-        data = yaml.safe_load(raw.decode("utf-8"))
+        data = _strict_load(raw.decode("utf-8"), name)
     except UnicodeDecodeError as exc:
         raise ConfigError(name, "", f"not UTF-8 text ({exc.reason} at byte {exc.start})") from None
     except yaml.YAMLError as exc:

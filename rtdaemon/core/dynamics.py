@@ -42,7 +42,12 @@ class Terms(enum.Flag):
 
 def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0.0, -9.81),
                 payload_kg: float = 0.0) -> pin.Model:
-    """A Pinocchio model from a URDF, with gravity set and an optional payload point mass."""
+    """A Pinocchio model from a URDF, with gravity set and an optional payload point mass.
+
+    A missing file is said here ("not found"), before urdfdom would print its own C++ line.
+    """
+    if not Path(urdf_path).is_file():
+        raise DynamicsError(f"{urdf_path}: URDF not found")
     try:
         model = pin.buildModelFromUrdf(str(urdf_path))
     except (RuntimeError, ValueError) as exc:

@@ -64,6 +64,7 @@ from rtdaemon.cycle.sd_notify import Notifier
 from rtdaemon.cycle.supervisor import ARM_ON_TIME_CYCLES, State, Supervisor, Trip
 from rtdaemon.fieldbus.bus_errors import error_frame_self_test
 from rtdaemon.fieldbus.native import NativeFieldbus, bus_interface, local_frames_policy
+from rtdaemon.identity import software_identity
 
 __all__ = ["State", "CycleLoop", "Trip", "TRACE_EXTRA_FIELDS", "HEARTBEAT_PERIOD_S",
            "ARM_ON_TIME_CYCLES", "bus_interface", "local_frames_policy",
@@ -261,7 +262,8 @@ class CycleLoop:
                     fault_bounds=_bounds(self.cfg), frame_budget_per_cycle=self._frame_budget,
                     start_latched=self.start_latched,
                     latched_reason=(self.supervisor.latched_reason.name if self.start_latched
-                                    else None))
+                                    else None),
+                    software=software_identity(self.cfg, self.codec.frame_set.path))
         self.supervisor.begin(0, t0)
         self.notifier.ready(f"rtdaemon {self.state.name}")
 

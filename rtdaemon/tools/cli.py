@@ -12,11 +12,13 @@ from typing import Any
 
 from drivers import DriversError
 from rtdaemon.audit import AuditError
-from rtdaemon.config import ConfigError
+from rtdaemon.config import SHIPPED_CONFIG_DIR, ConfigError
 from rtdaemon.core.dynamics import DynamicsError
+from rtdaemon.identity import software_version
 from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_OK, write_json
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+#: the shipped configs (package data of rtdaemon_config), the default of every --config
+CONFIG_DIR = SHIPPED_CONFIG_DIR
 
 
 # --------------------------------------------------------------------------- subcommands
@@ -208,6 +210,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtdaemon", description="Real-time collision detection for collaborative robot "
         "arms: MESO observer on CAN, with a simulated arm to run against.")
+    parser.add_argument("--version", action="version",
+                        version=f"%(prog)s {software_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     paper = sub.add_parser("paper", help="reproduce the paper's simulation results")

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from rtdaemon.config import Config, load_config, replace
+from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, load_config, replace
 from rtdaemon.core.dynamics import RigidBodyModel, Terms
 from rtdaemon.core.joint_state import LinkStateEstimator
 from rtdaemon.core.observers import OBSERVER_KINDS, make_observer
@@ -38,7 +38,7 @@ from sim_bus.trajectory import paper_square_wave
 __all__ = ["Table1Setup", "Table1Run", "simulate_table1", "table1_metrics", "run_table1",
            "format_table1", "plot_table1", "PAPER_TABLE1", "THEORY_TABLE1"]
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+CONFIG_DIR = SHIPPED_CONFIG_DIR
 
 #: Table 1 of the paper: (delay in J1 ms, rising time in J2 ms, computational time µs)
 PAPER_TABLE1 = {"GM": (24.0, 55.0, 11.6), "RESO": (10.0, 16.0, 26.6), "MESO": (10.0, 16.0, 15.5),

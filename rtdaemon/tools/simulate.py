@@ -23,7 +23,7 @@ import numpy as np
 from drivers import StopReason
 from rtdaemon.audit import sim_truth_dtype
 from rtdaemon.audit.records import read_trace
-from rtdaemon.config import Config, replace
+from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, replace
 from rtdaemon.cycle.loop import CycleLoop
 from rtdaemon.tools.report import write_report
 from rtdaemon.tools.rig import Rig
@@ -31,12 +31,12 @@ from sim_bus.scenario import Scenario, load_scenario
 
 __all__ = ["DEMO_SCENARIOS", "simulate", "scenario_path", "check_expectations"]
 
-SCENARIO_DIR = Path(__file__).resolve().parents[2] / "config" / "scenarios"
+SCENARIO_DIR = SHIPPED_CONFIG_DIR / "scenarios"
 DEMO_SCENARIOS = ("free_motion", "impact_fast", "impact_outstretched", "clamp")
 
 
 def scenario_path(name_or_path: str) -> Path:
-    """A scenario by file path, or by name under ``config/scenarios``."""
+    """A scenario by file path, or by name under the shipped ``config/scenarios``."""
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") or p.exists():
         return p

@@ -5,14 +5,24 @@ from pathlib import Path
 import pytest
 import yaml
 
-from rtdaemon.config import ConfigError, config_from_mapping, load_config
+from rtdaemon.config import (
+    SHIPPED_CONFIG_DIR,
+    ConfigError,
+    config_from_mapping,
+    load_config,
+    read_yaml_file,
+)
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 
 
 @pytest.fixture
 def dcra7():
-    return yaml.safe_load((CONFIG_DIR / "dcra7.yaml").read_text())
+    data = yaml.safe_load((CONFIG_DIR / "dcra7.yaml").read_text())
+    # the named files exist where the test writes the config
+    data["robot"]["urdf"] = str(CONFIG_DIR / data["robot"]["urdf"])
+    data["bus"]["dbc"] = str(CONFIG_DIR / data["bus"]["dbc"])
+    return data
 
 
 def _write(tmp_path, data, name="robot.yaml"):
@@ -132,7 +142,7 @@ def test_not_yaml(tmp_path):
 def test_missing_file(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_config(tmp_path / "nope.yaml")
-    assert "cannot read" in str(info.value)
+    assert "not found" in str(info.value)
 
 
 def test_top_level_not_mapping():
@@ -266,3 +276,103 @@ def test_integrity_bounds_cannot_be_changed_in_code_either():
         dataclasses.replace(f, bad_frame_max_in_window=100000)
     # timing bounds may be set in code (tests of the judge do)
     assert dataclasses.replace(f, missing_frame_cycles=10).missing_frame_cycles == 10
+
+
+# --------------------------------------------------------------------------- strict YAML (issue 9)
+
+
+def _shipped_text(name="dcra7.yaml"):
+    text = (CONFIG_DIR / name).read_text()
+    # the named files exist where the test writes the config
+    return (text.replace("urdf: dcra7.urdf", f"urdf: {CONFIG_DIR / 'dcra7.urdf'}")
+            .replace("dbc: dcra7.dbc", f"dbc: {CONFIG_DIR / 'dcra7.dbc'}"))
+
+
+def _text_error(tmp_path, text) -> ConfigError:
+    path = tmp_path / "robot.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    assert str(path) in str(info.value)
+    return info.value
+
+
+def _line_of(text, needle):
+    return next(i for i, line in enumerate(text.splitlines(), 1) if line.startswith(needle))
+
+
+def test_duplicate_section_names_both_lines(tmp_path):
+    text = _shipped_text()
+    first = _line_of(text, "cycle:")
+    text += "\ncycle:\n  period_s: 0.002\n"  # a pasted second section: last would win
+    second = len(text.splitlines()) - 1
+    err = _text_error(tmp_path, text)
+    assert err.key == "cycle"
+    assert f"line {first}" in err.message and f"line {second}" in err.message
+    assert "duplicate key" in err.message
+
+
+def test_duplicate_key_in_a_joint_names_its_path(tmp_path):
+    text = "joints:\n  - name: j1\n    gear_ratio: 100\n    gear_ratio: 50\n"
+    err = _text_error(tmp_path, text)
+    assert err.key == "joints[0].gear_ratio"
+    assert "line 3" in err.message and "line 4" in err.message
+
+
+def _read_text(tmp_path, text):
+    p = tmp_path / "f.yaml"
+    p.write_text(text)
+    return read_yaml_file(p)[0]
+
+
+def test_the_same_key_in_two_mappings_is_not_a_duplicate(tmp_path):
+    assert _read_text(tmp_path, "a: {x: 1}\nb: {x: 2}\n") == {"a": {"x": 1}, "b": {"x": 2}}
+
+
+@pytest.mark.parametrize("text, value", [
+    ("6e4", 6e4), ("1e-3", 1e-3), ("-2.5E+3", -2500.0), ("+1e2", 100.0), (".5e1", 5.0),
+    ("1.5", 1.5), ("12", 12), ("0x1F", 31), ("1_000", 1000), ("e4", "e4"), ("6e", "6e"),
+    ("'6e4'", "6e4"),
+])
+def test_yaml_12_numbers(tmp_path, text, value):
+    got = _read_text(tmp_path, f"v: {text}\n")["v"]
+    assert got == value and type(got) is type(value)
+
+
+def test_exponent_float_in_a_config(tmp_path, dcra7):
+    dcra7["joints"][0]["stiffness_nm_rad"] = "REPLACE"
+    path = _write(tmp_path, dcra7)
+    path.write_text(path.read_text().replace("REPLACE", "6e4"))
+    assert load_config(path).joints[0].stiffness_nm_rad == 6e4
+
+
+def test_missing_urdf_names_the_key(tmp_path, dcra7, capfd):
+    dcra7["robot"]["urdf"] = "no_such_robot.urdf"
+    err = _error(tmp_path, dcra7)
+    assert err.key == "robot.urdf"
+    assert "not found" in err.message and "no_such_robot.urdf" in err.message
+    assert capfd.readouterr() == ("", "")  # nothing from urdfdom
+
+
+def test_missing_dbc_names_the_key(tmp_path, dcra7):
+    dcra7["bus"]["dbc"] = "no_such.dbc"
+    err = _error(tmp_path, dcra7)
+    assert err.key == "bus.dbc" and "not found" in err.message and "no_such.dbc" in err.message
+
+
+def test_dbc_unset_is_the_shipped_one(tmp_path, dcra7):
+    del dcra7["bus"]["dbc"]
+    cfg = load_config(_write(tmp_path, dcra7))
+    assert cfg.dbc_path == SHIPPED_CONFIG_DIR / "dcra7.dbc" and cfg.dbc_path.is_file()
+
+
+def test_build_model_on_a_missing_urdf_says_not_found(tmp_path, capfd):
+    from rtdaemon.core.dynamics import DynamicsError, build_model
+
+    with pytest.raises(DynamicsError, match="not found"):
+        build_model(tmp_path / "gone.urdf")
+    assert capfd.readouterr() == ("", "")
+
+
+def test_shipped_dir_is_the_repositorys_config():
+    assert SHIPPED_CONFIG_DIR.resolve() == CONFIG_DIR.resolve()
