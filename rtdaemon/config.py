@@ -518,7 +518,7 @@ def read_yaml_file(path: str | Path) -> tuple[Any, bytes]:
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
-        raise ConfigError(name, "", "not found") from None
+        raise ConfigError(name, "", "cannot read: not found") from None
     except OSError as exc:
         raise ConfigError(name, "", f"cannot read: {exc.strerror or exc}") from None
     try:

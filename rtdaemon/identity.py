@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import subprocess
 from functools import lru_cache
 from importlib import metadata
 from pathlib import Path
@@ -30,22 +29,57 @@ def software_version() -> str:
         return rtdaemon.__version__
 
 
+_HEX = frozenset("0123456789abcdef")
+
+
+def _is_sha(text: str) -> bool:
+    return len(text) in (40, 64) and set(text) <= _HEX
+
+
+def _read_head(src: Path) -> str | None:
+    """HEAD's commit read from the files of ``src/.git`` (no subprocess: the daemon may run at
+    a realtime priority, and a forked ``git`` would inherit it)."""
+    git = src / ".git"
+    if git.is_file():  # a worktree or submodule: "gitdir: <path>"
+        text = git.read_text().strip()
+        if not text.startswith("gitdir:"):
+            return None
+        git = (src / text[len("gitdir:"):].strip()).resolve()
+    common = git
+    if (git / "commondir").is_file():
+        common = (git / (git / "commondir").read_text().strip()).resolve()
+    head = (git / "HEAD").read_text().strip()
+    if not head.startswith("ref:"):
+        return head if _is_sha(head) else None  # detached
+    ref = head[len("ref:"):].strip()
+    for base in (git, common):
+        if (base / ref).is_file():
+            commit = (base / ref).read_text().strip()
+            return commit if _is_sha(commit) else None
+    packed = common / "packed-refs"
+    if packed.is_file():
+        for line in packed.read_text().splitlines():
+            parts = line.split()
+            if len(parts) == 2 and parts[1] == ref and _is_sha(parts[0]):
+                return parts[0]
+    return None
+
+
 @lru_cache(maxsize=1)
 def _checkout_commit() -> str | None:
+    """The commit of the source checkout this package was imported from; None if it is not a
+    checkout (an installed copy) or anything about it cannot be read."""
     src = Path(rtdaemon.__file__).resolve().parents[1]
-    if not (src / ".git").exists():  # an installed copy, not a checkout
+    if not (src / ".git").exists():
         return None
     try:
-        out = subprocess.run(["git", "-C", str(src), "rev-parse", "HEAD"], capture_output=True,
-                             text=True, timeout=5, check=False)
-    except (OSError, subprocess.SubprocessError):
+        return _read_head(src)
+    except (OSError, UnicodeDecodeError, ValueError):
         return None
-    commit = out.stdout.strip()
-    return commit if out.returncode == 0 and commit else None
 
 
 def git_commit() -> str | None:
-    """``$RTDAEMON_GIT_COMMIT``, else ``git rev-parse HEAD`` of the source checkout, else None."""
+    """``$RTDAEMON_GIT_COMMIT``, else HEAD of the source checkout, else None."""
     return os.environ.get(GIT_COMMIT_ENV) or _checkout_commit()
 
 
