@@ -107,6 +107,11 @@ class SafetyFacts:
                                                    **trip})
 
     def clear_latched(self) -> tuple[bool, str]:
+        """Clear the latch (a granted re-arm): refused unless the directory takes writes now,
+        so a re-arm never leaves a latch the next start could not keep."""
+        ok, why = self.check_writable()
+        if not ok:
+            return False, why
         return self._try_unlink(self.latched_path)
 
     def _try_write(self, path: Path, body: dict[str, Any]) -> tuple[bool, str]:

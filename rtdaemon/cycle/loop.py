@@ -327,6 +327,7 @@ class CycleLoop:
         ran = self._compute(ev)  # compute: θ → q, dynamics, observers
         code = self._decide(ev, ran)  # decide: the judge's verdict, the supervisor's state
         self._write(ev.cycle)  # write: STOP while STOPPED (every cycle), the heartbeat
+        self.supervisor.after_write(ev.cycle)  # a new latch persisted, once the STOP is out
         self._record_cycle(code)  # record: the trace row; the watchdog
 
     def _begin(self) -> CycleEvidence:

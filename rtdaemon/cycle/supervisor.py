@@ -117,6 +117,7 @@ class Supervisor:
         self._shutdown_t_s = 0.0
         #: the loop may end: the shutdown's STOPs went out
         self.done = False
+        self._latch_pending: dict[str, Any] | None = None
 
     # ------------------------------------------------------------------ start
 
@@ -236,7 +237,16 @@ class Supervisor:
             self._quiet_fault = 0
         self.stop_args = (int(reason), mask, cycle)
         if persist and self.facts is not None:
-            ok, why = self.facts.set_latched(reason=reason.name, fault=fault.name, cycle=cycle)
+            # written after this cycle's STOP is on the bus (:meth:`after_write`): an fsync
+            # must never delay the stop
+            self._latch_pending = {"reason": reason.name, "fault": fault.name, "cycle": cycle}
+
+    def after_write(self, cycle: int) -> None:
+        """The cycle's frames are out: persist a new latch now (fsync'd; the trip's cycle)."""
+        pending = self._latch_pending
+        if pending is not None:
+            self._latch_pending = None
+            ok, why = self.facts.set_latched(**pending)
             if not ok:
                 self._emit("latch_persist_failed", cycle, error=why)
 
@@ -251,6 +261,7 @@ class Supervisor:
         if why is None and self.shutdown_requested:
             why = "shutting down"
         if why is None and self.facts is not None:
+            self._latch_pending = None
             ok, err = self.facts.clear_latched()
             if not ok:
                 why = f"the cleared latch cannot be persisted: {err}"

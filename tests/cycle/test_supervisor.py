@@ -64,6 +64,7 @@ class Run:
                     may_wait=may_wait, expected_when_stopped=expected_when_stopped)
         self.sup.decide(self.cycle, self.cycle * T, v, crossed,
                         lambda: {"joints": [4], "link": 4}, lambda: 0b1000, seen, quick_stopped)
+        self.sup.after_write(self.cycle)
         return self.sup.state
 
     def kinds(self) -> list[str]:
@@ -146,7 +147,10 @@ def test_a_trip_persists_the_latch_and_only_a_granted_rearm_clears_it():
     facts = Facts()
     r = Run(arm_after=1, facts=facts)
     r.step()
-    r.step(FaultCode.IMPLAUSIBLE)
+    r.sup.decide(1, T, Verdict(code=FaultCode.IMPLAUSIBLE), False, dict, int, True, False)
+    assert r.sup.state is State.STOPPED and r.sup.stop_args is not None
+    assert facts.latched is None  # not before the cycle's STOP is on the bus ...
+    r.sup.after_write(1)
     assert facts.latched == {"reason": "E2E_FAULT", "fault": "IMPLAUSIBLE", "cycle": 1}
     ok, why = r.sup.rearm(2, "test", "IMPLAUSIBLE: an implausible value 0 cycles ago")
     assert not ok and "implausible" in why and facts.latched is not None
@@ -188,6 +192,7 @@ def test_a_latched_start_is_stopped_from_the_first_cycle_and_never_arms_by_itsel
     assert r.sup.state is State.STOPPED and r.sup.start_latched
     assert r.sup.stop_args == (int(StopReason.FRAME_TIMEOUT), 0, 0)
     assert r.kinds() == ["latched_at_start"]
+    r.sup.after_write(0)
     assert facts.latched is not None  # a clean exit from here keeps it latched
     for _ in range(50):
         assert r.step() is State.STOPPED

@@ -186,3 +186,27 @@ def test_a_backlog_is_caught_up_in_one_cycle_not_carried_for_good(tmp_path):
         assert r.loop.collector.rejected_this_cycle == 0
         r.run(50)
         assert r.loop.state is State.ARMED and r.loop.trips == []
+
+
+def test_the_latch_is_persisted_after_the_trips_stop_is_on_the_bus(rig):
+    """An fsync never delays the stop: the trip cycle's STOP is on the bus before the latch is
+    written (in that same cycle)."""
+    r = rig(tamper=torque_offset(3, 40, -20.0))
+    sniffer, drain = _sniff(r)
+    seen: list[tuple[int, int]] = []
+
+    class Facts:
+        def set_latched(self, **trip):
+            seen.append((trip["cycle"], len(_stops(drain()))))
+            return True, "ok"
+
+        def clear_latched(self):
+            return True, "ok"
+
+    r.loop.supervisor.facts = Facts()
+    try:
+        r.run(80)
+    finally:
+        sniffer.shutdown()
+    trip = r.loop.trips[0]
+    assert seen == [(trip.cycle, 1)]  # written once, with the first STOP already out
