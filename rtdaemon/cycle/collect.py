@@ -31,7 +31,15 @@ from collections import Counter
 
 import numpy as np
 
-from drivers import Decoded, E2EP01Receiver, E2EP01Status, FrameCodec, FrameKind, FrameStatus
+from drivers import (
+    Decoded,
+    E2EP01Receiver,
+    E2EP01Status,
+    FrameCodec,
+    FrameKind,
+    FrameStatus,
+    NmtState,
+)
 from drivers.e2e import delta_counter
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity, compile_range_check
 from rtdaemon.fieldbus.bus_errors import ErrorFrame, decode_error_frame
@@ -42,6 +50,7 @@ __all__ = ["FrameCollector", "SourceKind", "Rejection"]
 _FRESH = (E2EP01Status.OK, E2EP01Status.OKSOMELOST, E2EP01Status.INITIAL)
 _E2E_OK = E2EP01Status.OK
 _OK = FrameStatus.OK
+_OPERATIONAL = int(NmtState.OPERATIONAL)
 
 
 class SourceKind:
@@ -134,6 +143,8 @@ class FrameCollector:
         self.heartbeat_t_rx_s: dict[int, float] = {}
         #: a heartbeat arrived since the fault judge last looked (it clears this)
         self.heartbeat_news = False
+        #: the first heartbeat this cycle whose NMT state is not OPERATIONAL: (node, state)
+        self.heartbeat_alarm: tuple[int, int] | None = None
         self._daemon_node = codec.daemon_node_id
         self.last_rejection: tuple[str, int] | None = None
         # --- error frames and own frames
@@ -193,6 +204,7 @@ class FrameCollector:
         self.status_alarm = False
         self.bus_error = None
         self.implausible = None
+        self.heartbeat_alarm = None
 
     def end_cycle(self) -> None:
         """Tell the E2E receivers of silent sources that this cycle brought nothing."""
@@ -268,9 +280,14 @@ class FrameCollector:
                     # a second producer of the daemon's own heartbeat: two masters
                     self._reject(Rejection.FOREIGN_MASTER, can_id, None)
                     return False
-                self.heartbeat_state[d.index] = d.values[0]
+                state = d.values[0]
+                self.heartbeat_state[d.index] = state
                 self.heartbeat_t_rx_s[d.index] = t_rx_s
                 self.heartbeat_news = True
+                if state != _OPERATIONAL and self.heartbeat_alarm is None:
+                    # kept for the cycle: a later OPERATIONAL heartbeat read in the same
+                    # collection (a backlog) must not hide a BOOT_UP
+                    self.heartbeat_alarm = (d.index, state)
                 return False
             if kind is FrameKind.SYNC or kind is FrameKind.STOP:
                 # another node is acting as master: never ignore that silently

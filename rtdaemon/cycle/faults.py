@@ -345,8 +345,11 @@ class FaultMonitor:
         # until a fault is gone, judge again every cycle
         self._hb_deadline_s = -math.inf
         earliest = math.inf
+        alarm = c.heartbeat_alarm
         for node in self.node_ids:
             state = c.heartbeat_state.get(node)
+            if alarm is not None and alarm[0] == node:
+                state = alarm[1]  # what it said this cycle, whatever it said after
             since = max(c.heartbeat_t_rx_s.get(node, t0), t0)
             if ev.t_s - since > consumer:
                 v.detail = {"node": node, "heartbeat": "silent",

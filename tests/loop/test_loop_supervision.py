@@ -210,3 +210,18 @@ def test_the_latch_is_persisted_after_the_trips_stop_is_on_the_bus(rig):
         sniffer.shutdown()
     trip = r.loop.trips[0]
     assert seen == [(trip.cycle, 1)]  # written once, with the first STOP already out
+
+
+def test_a_boot_up_is_not_hidden_by_a_later_heartbeat_in_the_same_collection(rig):
+    """A backlog can hold a drive's BOOT_UP and, after it, an OPERATIONAL heartbeat of the
+    same node (someone restarted it, or forged it): the cycle still judges the BOOT_UP."""
+    r = rig()
+    r.run(20)
+    assert r.loop.state is State.ARMED
+    hb = CODEC.heartbeat_ids[3]
+    r.bus_sim.send(make_message(hb, CODEC.encode_heartbeat(3, 0, 0), fd=True))  # BOOT_UP
+    r.bus_sim.send(make_message(hb, CODEC.encode_heartbeat(3, 5, 1), fd=True))  # OPERATIONAL
+    r.run(1)
+    assert r.loop.state is State.STOPPED
+    assert r.loop.trip.fault.name == "DRIVE_FAULT"
+    assert r.loop.trip.fields["nmt_state"] == "BOOT_UP" and r.loop.trip.fields["node"] == 3
