@@ -61,7 +61,7 @@ def run_pair(tmp: Path, *, interface: str, channel: str, netns: bool) -> dict:
     sim_out = tmp / "sim"
     logs = tmp / "logs"
     for d in (audit, sim_out, logs):
-        d.mkdir()
+        d.mkdir(parents=True)
     cfg = write_config(tmp / "dcra7.yaml", interface=interface, channel=channel,
                        audit_dir=audit)
     env = dict(os.environ)
@@ -205,6 +205,25 @@ def check_run(r: dict) -> None:
         print(f"report notes: {notes}")
 
 
+#: faults a host pause causes (the noisy_host profile's timing bounds), as opposed to
+#: integrity faults, which a retry never excuses
+HOST_TIMING_FAULTS = ("DEADLINE_MISS", "FRAME_MISSING", "STALE_DATA")
+
+
+def host_timing_trip(r: dict) -> str | None:
+    """The timing fault the daemon tripped on before any collision, else None."""
+    runs = sorted(p for p in r["audit"].iterdir() if p.is_dir()) if r["audit"].exists() else []
+    if len(runs) != 1:
+        return None
+    events, _ = read_events(runs[0])
+    for e in events:
+        if e["event"] == "collision":
+            return None
+        if e["event"] == "fault" and not e.get("while_stopped"):
+            return e.get("code") if e.get("code") in HOST_TIMING_FAULTS else None
+    return None
+
+
 # --------------------------------------------------------------------------- the variants
 
 
@@ -253,7 +272,14 @@ def test_two_process_udp_multicast_netns(tmp_path):
     why = _netns_reason()
     if why:
         pytest.skip(why)
-    r = run_pair(tmp_path, interface="udp_multicast", channel=GROUP, netns=True)
+    r = run_pair(tmp_path / "a0", interface="udp_multicast", channel=GROUP, netns=True)
+    why = host_timing_trip(r)
+    if why:
+        # Bounded, and only for a timing trip before the contact: on this shared VM a host
+        # pause can stop the daemon first, which is its correct reaction, not a missed
+        # detection. Integrity faults and a missed or late collision fail at once.
+        print(f"\n[two-process] first run stopped on {why} before the contact: run again")
+        r = run_pair(tmp_path / "a1", interface="udp_multicast", channel=GROUP, netns=True)
     netns_txt = (r["logs"] / "netns.txt")
     assert netns_txt.exists(), r["out"] + _logs(r["logs"])
     assert "links: lo " in netns_txt.read_text()
