@@ -29,6 +29,16 @@ from drivers import StopReason
 from rtdaemon.audit import read_frames
 
 
+def _setup(tmp_path):
+    """The daemon's config, its audit parent, its state directory and environment."""
+    cfg_path, _ = daemon_config(tmp_path)
+    audit = tmp_path / "audit"
+    audit.mkdir()
+    state = tmp_path / "state"
+    return cfg_path, audit, state, dict(os.environ, STATE_DIRECTORY=str(state),
+                                        PYTHONUNBUFFERED="1")
+
+
 def _start(cfg_path, audit, env, cwd):
     return subprocess.Popen([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
                              str(audit)], env=env, cwd=cwd, stdout=subprocess.PIPE,
@@ -47,11 +57,7 @@ def _stop_reasons(run_dir):
 
 
 def test_sighup_is_ignored_and_sigterm_sends_stop_shutdown_and_exits_0(tmp_path):
-    cfg_path, cfg = daemon_config(tmp_path)
-    audit = tmp_path / "audit"
-    audit.mkdir()
-    state = tmp_path / "state"
-    env = dict(os.environ, STATE_DIRECTORY=str(state), PYTHONUNBUFFERED="1")
+    cfg_path, audit, state, env = _setup(tmp_path)
     proc = _start(cfg_path, audit, env, tmp_path)
     try:
         run_dir = _run_dir(audit, proc)
@@ -80,11 +86,7 @@ def test_sighup_is_ignored_and_sigterm_sends_stop_shutdown_and_exits_0(tmp_path)
 
 
 def test_the_latch_survives_sigterm_and_a_clean_restart(tmp_path):
-    cfg_path, cfg = daemon_config(tmp_path)
-    audit = tmp_path / "audit"
-    audit.mkdir()
-    state = tmp_path / "state"
-    env = dict(os.environ, STATE_DIRECTORY=str(state), PYTHONUNBUFFERED="1")
+    cfg_path, audit, state, env = _setup(tmp_path)
     runs = []
     for k in range(3):
         proc = _start(cfg_path, audit, env, tmp_path)
