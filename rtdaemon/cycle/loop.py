@@ -152,6 +152,7 @@ class CycleLoop:
         self.faults = FaultMonitor(cfg.faults, self.collector, period, node_ids=nodes)
         self.evidence = CycleEvidence()
         self._times = _CycleTimes()
+        self._t0: float | None = None  # set by start(); the supervisor begins in cycle one
         self._frame_budget = frame_budget_per_cycle(self.collector.n_sources)
         self._drop_local, self._local_policy = local_frames_policy(bus)
         # the realtime clock counts the periods it skipped; the lockstep clock has none
@@ -264,8 +265,9 @@ class CycleLoop:
                     latched_reason=(self.supervisor.latched_reason.name if self.start_latched
                                     else None),
                     software=software_identity(self.cfg, self.codec.frame_set.path))
-        self.supervisor.begin(0, t0)
-        self.notifier.ready(f"rtdaemon {self.state.name}")
+        self._t0 = t0
+        self.notifier.ready("rtdaemon " + ("STOPPED (latched)" if self.start_latched
+                                           else self.state.name))
 
     def run(self, n_cycles: int | None = None, duration_s: float | None = None) -> None:
         """Run cycles until ``n_cycles``, ``duration_s`` of clock time, or a requested
@@ -339,6 +341,9 @@ class CycleLoop:
         tm.lateness = lateness = clock.wait_next_cycle()
         ev.cycle = cycle = clock.cycle
         tm.t_cycle = clock.now()
+        if self._t0 is not None:  # the first cycle: the supervisor starts (latched or not)
+            self.supervisor.begin(cycle, self._t0)
+            self._t0 = None
         ev.lateness_s = lateness
         ev.overrun = self._overrun
         if self._carry_send_error is not None:  # a send after the last cycle's decision
