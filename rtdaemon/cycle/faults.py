@@ -56,21 +56,24 @@ class FaultCode(IntEnum):
     NONE = 0
     #: a source's frames stopped for ``faults.missing_frame_cycles`` consecutive cycles
     FRAME_MISSING = 1
-    #: a source never sent its first valid frame within ``faults.startup_frame_timeout_s``
+    #: not armed within ``faults.startup_frame_timeout_s``: a source never sent a valid frame,
+    #: or the cycle's timing (or a drive) never settled; raised by the supervisor alone
     STARTUP_TIMEOUT = 2
     #: rejected frames (CRC, length, counter, unknown id) past the consecutive/rate bound
     BAD_FRAMES = 3
     #: frames arrive but the newest is older than ``faults.stale_s`` (monotonic receive time)
     STALE_DATA = 4
-    #: a drive reports fault / fault reaction / STO in its status nibble
+    #: a drive reports fault / fault reaction / STO / a quick stop it was not sent in its status
+    #: nibble, or a drive's or the DAQ's heartbeat is silent, BOOT_UP or not OPERATIONAL
     DRIVE_FAULT = 5
     #: the DAQ reports a sensor fault or overrange
     SENSOR_FAULT = 6
     #: ``faults.deadline_misses_max`` consecutive late, overrun or skipped cycles
     DEADLINE_MISS = 7
-    #: another node sends SYNC or STOP: two masters on one bus
+    #: another node sends SYNC, STOP or the daemon's heartbeat: two masters on one bus
     FOREIGN_MASTER = 8
-    #: bus-off, error-passive or no-ACK error frame; a send that failed; error frames not enabled
+    #: bus-off, error-passive or no-ACK error frame; a send or a receive that raised; error
+    #: frames not enabled
     BUS_ERROR = 9
     #: a value the joint cannot physically produce
     IMPLAUSIBLE = 10
