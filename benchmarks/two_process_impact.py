@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests" / "two_process"))
 
 import numpy as np  # noqa: E402
-from twoproc import logs_text, netns_reason, pair_run  # noqa: E402
+from twoproc import EXIT_LATCHED, logs_text, netns_reason, pair_run  # noqa: E402
 
 from rtdaemon.audit import read_events, read_trace  # noqa: E402
 
@@ -119,7 +119,8 @@ def one_run(tmp: Path, profile: str) -> dict:
             # a COLLISION STOP before the contact (the arm braked short of it): a false trip
             row["outcome"] = "COLLISION_BEFORE_CONTACT"
             row["delay_ms"] = None
-    if r["rc"] != 0 or r["daemon_rc"] != 0 or r["sim_rc"] != 0:
+    # the daemon exits EXIT_LATCHED after a trip (it ends STOPPED), 0 after a clean stop
+    if r["rc"] != 0 or r["daemon_rc"] not in (0, EXIT_LATCHED) or r["sim_rc"] != 0:
         row["outcome"] += " [rc]"
         row["detail"] = logs_text(r["logs"], 800)
     return row

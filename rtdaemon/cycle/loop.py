@@ -125,8 +125,12 @@ class CycleLoop:
                  codec: FrameCodec | None = None, start_latched: bool | str = False,
                  notifier: Notifier | None = None, facts: Any = None,
                  latched_reason: StopReason = StopReason.INTERNAL_ERROR,
-                 latched_record_kept: bool = False) -> None:
+                 latched_record_kept: bool = False,
+                 on_event: Any = None) -> None:
         self.cfg = cfg
+        #: ``on_event(kind, cycle, fields)`` after every event is recorded (the service's
+        #: journal lines and STATUS; it must only queue, never block)
+        self._on_event = on_event
         self.bus = bus
         self.clock = clock
         self.trail = trail
@@ -612,6 +616,8 @@ class CycleLoop:
     def _event(self, kind: str, cycle: int | None = None, **fields: Any) -> None:
         if self.trail is not None:
             self.trail.event(kind, cycle, **fields)
+        if self._on_event is not None:
+            self._on_event(kind, cycle, fields)
 
 
 def _bounds(cfg: Config) -> dict[str, Any]:

@@ -15,7 +15,13 @@ from rtdaemon.audit import AuditError
 from rtdaemon.config import SHIPPED_CONFIG_DIR, ConfigError
 from rtdaemon.core.dynamics import DynamicsError
 from rtdaemon.identity import software_version
-from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_OK, write_json
+from rtdaemon.tools.output import (
+    EXIT_BAD_INPUT,
+    EXIT_CHECK_FAILED,
+    EXIT_LATCHED,
+    EXIT_OK,
+    write_json,
+)
 
 #: the shipped configs (package data of rtdaemon_config), the default of every --config
 CONFIG_DIR = SHIPPED_CONFIG_DIR
@@ -128,8 +134,64 @@ def cmd_run(args: argparse.Namespace) -> int:
         return EXIT_CHECK_FAILED
     out = run_daemon(cfg, duration_s=args.duration_s, audit_dir=args.audit_dir)
     print(f"rtdaemon: {out.cycles} cycles, state {out.state}, {out.trips} trip(s)"
-          f"{' (started latched)' if out.start_latched else ''}; audit: {out.run_dir}")
+          f"{' (started latched)' if out.start_latched else ''}"
+          f"{'; ended latched' if out.latched else ''}; audit: {out.run_dir}")
+    return EXIT_LATCHED if out.latched else EXIT_OK
+
+
+def _control_request(args: argparse.Namespace, cmd: str) -> dict | None:
+    from rtdaemon.cycle.control import control_socket_path, request
+    from rtdaemon.cycle.latch import state_directory
+
+    path = args.socket
+    if path is None:
+        cfg = _load(args.config)
+        path = control_socket_path(cfg.robot.name, state_directory(cfg.audit.state_directory))
+    try:
+        return request(path, cmd, timeout_s=args.timeout_s)
+    except (OSError, ValueError) as err:
+        print(f"rtdaemon: {cmd}: no answer on {path}: {err}", file=sys.stderr)
+        return None
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    r = _control_request(args, "status")
+    if r is None:
+        return EXIT_BAD_INPUT
+    if args.json:
+        write_json("-", r)
+    if not r.get("ok"):
+        print(f"rtdaemon: status: {r.get('error')}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.json:
+        return EXIT_OK
+    print(f"{r['robot']}: {r['state']}{' (latched)' if r['latched'] else ''}, cycle "
+          f"{r['cycle']}, {r['trips']} trip(s){', shutting down' if r['shutting_down'] else ''}")
+    t = r.get("last_trip")
+    if t:
+        print(f"  last trip: cycle {t['cycle']}, {t['reason']} ({t['fault']})")
+    c = r["counters"]
+    print("  counters: " + ", ".join(f"{k} {v}" for k, v in c.items()
+                                     if not isinstance(v, dict)))
+    a = r["audit"]
+    print(f"  audit: {'complete' if a['complete'] else 'INCOMPLETE'}"
+          f"{', degraded: ' + ', '.join(a['degraded_now']) if a['degraded_now'] else ''}; "
+          f"{r['run_dir']}")
     return EXIT_OK
+
+
+def cmd_rearm(args: argparse.Namespace) -> int:
+    r = _control_request(args, "rearm")
+    if r is None:
+        return EXIT_BAD_INPUT
+    if not r.get("ok"):
+        print(f"rtdaemon: rearm: {r.get('error')}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if r["granted"]:
+        print(f"re-armed at cycle {r['cycle']}: {r['state']}")
+        return EXIT_OK
+    print(f"re-arm refused: {r['why']}")
+    return EXIT_CHECK_FAILED
 
 
 def cmd_report(args: argparse.Namespace) -> int:
@@ -267,6 +329,21 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--audit-dir", default=None, help="parent of the run directory "
                      "(default: the config's audit.directory)")
     run.set_defaults(func=cmd_run)
+
+    for name, fn, text in (("status", cmd_status, "ask a running daemon for its state, latch, "
+                            "cycle, last trip, counters and audit health"),
+                           ("rearm", cmd_rearm, "ask a running daemon to re-arm (the same "
+                            "checks as SIGUSR1); exit 1 with the reason when refused")):
+        c = sub.add_parser(name, help=text)
+        c.add_argument("--socket", default=None, help="the daemon's control socket (default: "
+                       "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)")
+        c.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
+                       help="the daemon's config, for the default socket path")
+        c.add_argument("--timeout-s", type=float, default=5.0, help="wait this long for the "
+                       "answer")
+        if name == "status":
+            c.add_argument("--json", action="store_true", help="the reply as JSON on stdout")
+        c.set_defaults(func=fn)
 
     from rtdaemon.tools.replay import add_replay_parser
 

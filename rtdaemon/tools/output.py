@@ -1,8 +1,10 @@
 """What every tool shares with the terminal: exit codes and JSON files.
 
-Exit codes: 0 success, 1 the command ran but its check failed (a config that does not fit, a
-demo whose expectations were not met, a run that ended latched), 2 bad input (config, scenario,
-arguments, an unusable audit directory).
+Exit codes: 0 success (``rtdaemon run``: a clean stop with nothing latched), 1 the command ran
+but its check failed (a config that does not fit, a demo whose expectations were not met, a
+re-arm the daemon refused), 2 bad input (config, scenario, arguments, an unusable audit
+directory, a control socket that does not answer), 3 ``rtdaemon run`` ended latched (STOPPED by
+a trip or a latched start: the next start comes up latched until a re-arm).
 """
 
 from __future__ import annotations
@@ -13,9 +15,9 @@ from typing import Any
 
 from rtdaemon.jsonsafe import json_default, plain
 
-__all__ = ["EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT", "write_json"]
+__all__ = ["EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT", "EXIT_LATCHED", "write_json"]
 
-EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_LATCHED = 0, 1, 2, 3
 
 
 def write_json(path: str | Path, data: Any) -> None:

@@ -37,6 +37,7 @@ from daemonproc import (
 )
 
 from rtdaemon.audit import read_frames, read_trace
+from rtdaemon.tools.output import EXIT_LATCHED
 
 #: cycles to let run after the start event before the kill
 RUN_BEFORE_KILL_S = 1.5
@@ -110,7 +111,7 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     again = subprocess.run([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
                             str(audit), "--duration-s", "0.3"], capture_output=True, text=True,
                            timeout=COMMAND_TIMEOUT_S, env=env, cwd=tmp_path)
-    assert again.returncode == 0, again.stderr
+    assert again.returncode == EXIT_LATCHED, again.stderr  # it ended latched, as it began
     assert "(started latched)" in again.stdout, again.stdout
     runs = sorted(p for p in audit.iterdir() if p.is_dir() and p != run_dir)
     assert len(runs) == 1, runs

@@ -5,7 +5,8 @@
   event and exits 0; a clean stop before any trip leaves neither safety fact, so the next start
   is not latched.
 * SIGTERM after a trip keeps the latch: the next start comes up latched, and a SIGTERM to that
-  one (clean) still keeps it; only a granted re-arm clears it.
+  one (clean) still keeps it; only a granted re-arm clears it. A run that ends latched exits 3
+  (EXIT_LATCHED), a clean stop with nothing latched 0.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from daemonproc import (
 
 from drivers import StopReason
 from rtdaemon.audit import read_frames
+from rtdaemon.tools.output import EXIT_LATCHED
 
 
 def _setup(tmp_path):
@@ -103,7 +105,7 @@ def test_the_latch_survives_sigterm_and_a_clean_restart(tmp_path):
             out, err = proc.communicate(timeout=COMMAND_TIMEOUT_S)
         finally:
             kill(proc)
-        assert proc.returncode == 0, err
+        assert proc.returncode == EXIT_LATCHED, err
         assert (state / "dcra7.latched").exists() and not (state / "dcra7.running").exists()
         events = events_of(run_dir)
         kinds = [e["event"] for e in events]

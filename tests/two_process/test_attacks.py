@@ -21,7 +21,15 @@ import json
 from pathlib import Path
 
 import pytest
-from twoproc import ROOT, logs_text, netns_reason, pair_run, rtdaemon_cmd
+from twoproc import (
+    EXIT_LATCHED,
+    ROOT,
+    expected_daemon_rc,
+    logs_text,
+    netns_reason,
+    pair_run,
+    rtdaemon_cmd,
+)
 
 from rtdaemon.audit import read_events, read_trace
 
@@ -77,7 +85,7 @@ def assert_tripped(r: dict, code: str, *, after_s: float = ATTACK_AT_S) -> None:
     """A ``fault`` event with ``code``; the daemon STOPPED (a ``stop_sent``: for this fault, or
     for an earlier trip if the host's timing already stopped it, then the fault is logged
     ``while_stopped``); STOP frames on the bus after the attack, seen by the third node; the
-    daemon alive to the end of its run (exit 0, a shutdown event)."""
+    daemon alive to the end of its run (a shutdown event; exit 3, latched)."""
     events = r["events"][0]
     hit = faults(events, code)
     kinds = [e["event"] for e in events]
@@ -88,7 +96,7 @@ def assert_tripped(r: dict, code: str, *, after_s: float = ATTACK_AT_S) -> None:
         assert "stop_sent" in kinds[:i], r["detail"]
     else:
         assert "stop_sent" in kinds[i:], r["detail"]
-    assert r["daemon_rc"] == 0, r["detail"]  # the loop survived the attack
+    assert r["daemon_rc"] == EXIT_LATCHED, r["detail"]  # survived the attack, ended latched
     assert "shutdown" in kinds, r["detail"]
     stops = [s for s in r["third"].get("stops", []) if s["t_s"] >= after_s + 0.2]
     assert stops, "the third node saw no STOP frame after the attack\n" + r["detail"]
@@ -108,8 +116,9 @@ def test_flood_is_bounded_per_cycle(tmp_path):
     flood_s = 0.5
     r = attack(tmp_path, [{"t": ATTACK_AT_S, "do": "flood", "duration_s": flood_s,
                            "rate_hz": 20000, "can_id": 0x555}])
-    assert r["daemon_rc"] == 0, r["detail"]
     events = r["events"][0]
+    # 0, or 3 when the flood tripped it (its shutdown event says latched)
+    assert r["daemon_rc"] == expected_daemon_rc(events), r["detail"]
     assert "shutdown" in [e["event"] for e in events], r["detail"]
     flood = next(a for a in r["third"]["actions"] if a["do"] == "flood")
     assert flood["sent"] > 1000, flood  # >= 2 foreign frames per cycle on average
@@ -182,7 +191,7 @@ def test_sighup_ignored_sigterm_stops_with_shutdown_and_exits_0(tmp_path):
     else:
         pytest.skip(f"the daemon tripped on {before} before the SIGTERM twice: host too noisy")
     kinds = [e["event"] for e in events]
-    assert r["daemon_rc"] == 0, r["detail"]
+    assert r["daemon_rc"] == expected_daemon_rc(events) == 0, r["detail"]
     # SIGHUP: logged ...
     assert any("HUP" in json.dumps(e) for e in events), ("SIGHUP not logged", kinds, r["detail"])
     # ... and ignored: the run went on until the SIGTERM (t_hup < t_term by the plan)
@@ -205,7 +214,7 @@ def test_after_sigkill_the_next_start_is_latched_and_sends_stop_every_cycle(tmp_
     kill_at, second_s = 1.5, 2.0
     r = attack(tmp_path, [], third_s=kill_at + 3.0 + second_s, signals=f"{kill_at}:KILL",
                restart_s=second_s)
-    assert r["daemon2_rc"] == 0, r["detail"]
+    assert r["daemon2_rc"] == EXIT_LATCHED, r["detail"]  # came up latched, ended latched
     assert len(r["events"]) == 2, r["detail"]
     second = r["events"][1]
     start = next(e for e in second if e["event"] == "start")

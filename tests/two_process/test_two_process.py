@@ -24,7 +24,16 @@ import time
 from pathlib import Path
 
 import pytest
-from twoproc import GROUP, PAIR_SH, SCENARIO, group_hex, kill_group, netns_reason, write_config
+from twoproc import (
+    EXIT_LATCHED,
+    GROUP,
+    PAIR_SH,
+    SCENARIO,
+    group_hex,
+    kill_group,
+    netns_reason,
+    write_config,
+)
 
 from rtdaemon.audit import read_events, read_trace
 from rtdaemon.tools.report import build_report
@@ -109,7 +118,8 @@ def check_run(r: dict) -> None:
     detail = f"pair.sh rc {r['rc']}\n{r['out']}\n{_logs(r['logs'])}"
     assert r["rc"] == 0, detail
     assert r["sim_rc"] == 0, detail
-    assert r["daemon_rc"] == 0, detail
+    # STOPPED by the COLLISION to the end of its run: it exits latched
+    assert r["daemon_rc"] == EXIT_LATCHED, detail
 
     runs = sorted(p for p in r["audit"].iterdir() if p.is_dir())
     assert len(runs) == 1, f"expected one run directory in {r['audit']}: {runs}\n{detail}"

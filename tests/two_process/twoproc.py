@@ -12,6 +12,19 @@ from pathlib import Path
 
 import yaml
 
+#: `rtdaemon run`'s exit code when the run ended latched (rtdaemon.tools.output.EXIT_LATCHED)
+EXIT_LATCHED = 3
+
+
+def expected_daemon_rc(events: list[dict]) -> int:
+    """What the daemon's exit code must be, from its own ``shutdown`` event: 3 when it ended
+    latched (STOPPED by a trip), else 0 (-1: no shutdown event, no exit code matches)."""
+    shutdown = next((e for e in events if e.get("event") == "shutdown"), None)
+    if shutdown is None:
+        return -1
+    return EXIT_LATCHED if shutdown.get("latched") else 0
+
+
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]
 CONFIG = ROOT / "config" / "dcra7.yaml"
