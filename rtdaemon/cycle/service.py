@@ -165,6 +165,12 @@ def status_fields(loop: CycleLoop, trail: Any, control: ControlServer | None) ->
                          "control_requests": control.requests if control else 0,
                          "control_errors": control.errors if control else 0},
             "audit": {"complete": audit.get("complete"),
+                      # lost for good so far (rows overwritten, frames shed, events lost), as
+                      # opposed to what is merely still on its way to disk in a live run
+                      "lost_so_far": sum(int(st.get("dropped_rows", 0) or 0) for st in
+                                         (audit.get("streams") or {}).values())
+                      + int(audit.get("frames_dropped", 0) or 0)
+                      + int(audit.get("events_lost", 0) or 0),
                       "degraded_now": audit.get("degraded_now"),
                       "degraded_onsets": audit.get("degraded_onsets"),
                       "frames_lost": audit.get("frames_lost"),

@@ -174,7 +174,11 @@ def cmd_status(args: argparse.Namespace) -> int:
     print("  counters: " + ", ".join(f"{k} {v}" for k, v in c.items()
                                      if not isinstance(v, dict)))
     a = r["audit"]
-    print(f"  audit: {'complete' if a['complete'] else 'INCOMPLETE'}"
+    # a live run always has rows and frames on their way to disk: judge what is lost for good
+    lost = a.get("lost_so_far")
+    health = ("writing, nothing lost" if not lost and not a["degraded_now"]
+              else f"LOSING: {lost} lost so far" if lost else "DEGRADED")
+    print(f"  audit: {health}"
           f"{', degraded: ' + ', '.join(a['degraded_now']) if a['degraded_now'] else ''}; "
           f"{r['run_dir']}")
     return EXIT_OK
