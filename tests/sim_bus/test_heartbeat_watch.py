@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import can
 import pytest
+from moving import MOVING
 
 from drivers import (
     FrameKind,
@@ -46,12 +47,6 @@ CONSUMER_CYCLES = round(DAEMON_HEARTBEAT_CONSUMER_S / PERIOD_S)
 OPERATIONAL = int(NmtState.OPERATIONAL)
 _channels = itertools.count()
 
-#: J1 turning at 75 deg/s, no contact: the daemon stays ARMED and never sends STOP.
-MOVING = {"name": "moving", "description": "J1 turns", "duration_s": 1.0,
-          "initial_q_deg": [-30, 35, 0, 0, 0, 0, 0],
-          "trajectory": [{"joint": 1, "to_deg": 60, "velocity_deg_s": 75,
-                          "acceleration_deg_s2": 560, "start_s": 0.0}],
-          "obey_stop": True, "expect": {"detect": False}}
 
 
 class DroppingBus:

@@ -9,6 +9,7 @@ import time
 
 import numpy as np
 import pytest
+from moving import MOVING
 
 from drivers import (
     DriveStatus,
@@ -28,12 +29,6 @@ CFG = load_config("config/dcra7.yaml")
 CODEC = default_codec()
 _channels = itertools.count()
 
-#: J1 cruising at 75 deg/s from t = 0.05 s on (no contact).
-MOVING = {"name": "moving", "description": "J1 turns", "duration_s": 1.0,
-          "initial_q_deg": [-30, 35, 0, 0, 0, 0, 0],
-          "trajectory": [{"joint": 1, "to_deg": 60, "velocity_deg_s": 75,
-                          "acceleration_deg_s2": 560, "start_s": 0.0}],
-          "obey_stop": True, "expect": {"detect": False}}
 
 
 @pytest.fixture

@@ -15,6 +15,7 @@ import time
 
 import can
 import pytest
+from moving import MOVING
 
 from drivers import FrameKind, default_codec, make_message, open_bus
 from rtdaemon.config import load_config
@@ -26,11 +27,6 @@ CFG = load_config("config/dcra7.yaml")
 CODEC = default_codec()
 _channels = itertools.count()
 
-MOVING = {"name": "moving", "description": "J1 turns", "duration_s": 1.0,
-          "initial_q_deg": [-30, 35, 0, 0, 0, 0, 0],
-          "trajectory": [{"joint": 1, "to_deg": 60, "velocity_deg_s": 75,
-                          "acceleration_deg_s2": 560, "start_s": 0.0}],
-          "obey_stop": True, "expect": {"detect": False}}
 
 UNPACK = can.CanOperationError("could not unpack received message")
 DOWN = OSError(errno.ENETDOWN, "Network is down")
