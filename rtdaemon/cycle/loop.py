@@ -38,6 +38,7 @@ after ``faults.missing_frame_cycles`` such cycles. A missing cycle is not interp
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from typing import Any
 
@@ -622,6 +623,4 @@ class CycleLoop:
 
 def _bounds(cfg: Config) -> dict[str, Any]:
     """The fault bounds in force, for the start event."""
-    import dataclasses
-
     return {f.name: getattr(cfg.faults, f.name) for f in dataclasses.fields(cfg.faults)}
