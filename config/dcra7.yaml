@@ -6,7 +6,12 @@ robot:
   name: dcra7
   urdf: dcra7.urdf
   gravity_m_s2: [0.0, 0.0, -9.81]
-  payload_kg: 0.0            # the experiments run without payload; 7 kg is the rated maximum
+  payload_kg: 0.0            # the experiments run without payload (or robot.payload: below)
+  # A payload at start-up, instead of payload_kg (a run-time PAYLOAD frame or `rtdaemon
+  # payload` replaces it):  payload: {mass_kg: 2.0, com_m: [0, 0, 0.08],
+  #                                   inertia_kgm2: [0.004, 0.004, 0.002]}
+  rated_payload_kg: 7.0      # the DCRA's rated payload; heavier requests are refused
+  payload_max_com_m: 0.3     # a gripper and its part sit within 0.3 m of the flange
 
 # B, D, K link-side (reflected through the gear). Joint 4 and joint 6 are the paper's values
 # (Sec. 4 takes them from DCRA [37]). The others are scaled from these by peak torque:

@@ -4,6 +4,9 @@ robot:
   name: planar2
   urdf: planar2.urdf          # 0.4 m rods, point masses 3.1 / 2.1 kg at the rod ends
   gravity_m_s2: [0.0, -9.81, 0.0]   # the arm turns about z; -y is down: a vertical plane
+  # Assumed (the paper gives none): 2.1 kg, the second link's own point mass. At the rod end
+  # it adds 16.5 Nm on J1 (own gravity 28.6, peak 150 Nm) and 8.2 Nm on J2 (8.2, peak 80 Nm).
+  rated_payload_kg: 2.1
 
 # Actuators (eq. 2): the paper takes them from DCRA's joint 4 and joint 6 [37].
 # B, D and K are link-side (reflected through the gear); the gear ratio only scales the

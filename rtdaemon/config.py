@@ -47,6 +47,7 @@ __all__ = [
     "SHIPPED_CONFIG_DIR",
     "StrictLoader",
     "RobotSection",
+    "PayloadSection",
     "JointConfig",
     "ObserverSection",
     "DetectionSection",
@@ -134,15 +135,32 @@ def section(cls: type) -> Any:
 
 
 @dataclass(frozen=True, kw_only=True)
+class PayloadSection:
+    """A rigid body at the flange (the URDF's last body frame), principal axes along its axes."""
+
+    mass_kg: float = num(0.0, 50.0, doc="payload mass")
+    com_m: tuple[float, ...] = num(-1.0, 1.0, default=(0.0, 0.0, 0.0),
+                                   doc="centre of mass in the flange frame, 3 values")
+    inertia_kgm2: tuple[float, ...] = num(0.0, 10.0, default=(0.0, 0.0, 0.0),
+                                          doc="3 principal moments about the centre of mass")
+
+
+@dataclass(frozen=True, kw_only=True)
 class RobotSection:
-    """The rigid-body model: where the URDF is and which way gravity points."""
+    """The rigid-body model: where the URDF is, which way gravity points, what it carries."""
 
     name: str = opt(doc="robot name, used in events and reports")
     urdf: str = opt(doc="URDF path, relative to the config file")
     gravity_m_s2: tuple[float, ...] = num(-20.0, 20.0, default=(0.0, 0.0, -9.81),
                                           doc="gravity in the URDF base frame, 3 values")
     payload_kg: float = num(0.0, 50.0, default=0.0,
-                            doc="point mass at the flange (the last body frame of the URDF)")
+                            doc="point mass at the flange origin (or robot.payload, not both)")
+    payload: PayloadSection | None = opt(None, doc="the payload at start-up (a run-time "
+                                         "PAYLOAD frame or `rtdaemon payload` replaces it)")
+    rated_payload_kg: float = num(0.0, 50.0, lo_open=True,
+                                  doc="the arm's rated payload: the heaviest one accepted")
+    payload_max_com_m: float = num(0.0, 2.0, lo_open=True, default=0.3,
+                                   doc="farthest payload CoM from the flange origin accepted")
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -680,12 +698,34 @@ def _fault_section(builder: SchemaBuilder, data: Any) -> FaultSection:
     return FaultSection.from_profile(profile)
 
 
+def _check_robot_payload(cfg: Config) -> None:
+    """The start-up payload passes the same plausibility check a run-time request does."""
+    f, r = cfg.source_path, cfg.robot
+    if r.payload is not None and r.payload_kg > 0.0:
+        raise ConfigError(f, "robot.payload", "robot.payload_kg is set too: one payload only "
+                          "(payload_kg is a point mass at the flange origin)")
+    for key in ("com_m", "inertia_kgm2"):
+        if r.payload is not None and len(getattr(r.payload, key)) != 3:
+            raise ConfigError(f, f"robot.payload.{key}",
+                              f"needs 3 values, got {len(getattr(r.payload, key))}")
+    from rtdaemon.core.payload import check_payload  # core imports config: import when used
+
+    p = r.payload
+    mass, com, inertia = ((p.mass_kg, p.com_m, p.inertia_kgm2) if p is not None
+                          else (r.payload_kg, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
+    why = check_payload(mass, com, inertia, rated_kg=r.rated_payload_kg,
+                        max_com_m=r.payload_max_com_m)
+    if why is not None:
+        raise ConfigError(f, "robot.payload" if p is not None else "robot.payload_kg", why)
+
+
 def _cross_check(cfg: Config) -> None:
     """Checks that need more than one key."""
     f = cfg.source_path
     if len(cfg.robot.gravity_m_s2) != 3:
         raise ConfigError(f, "robot.gravity_m_s2",
                           f"needs 3 values, got {len(cfg.robot.gravity_m_s2)}")
+    _check_robot_payload(cfg)
     names = [j.name for j in cfg.joints]
     for i, j in enumerate(cfg.joints):
         key = f"joints[{i}]"

@@ -20,8 +20,10 @@ import numpy as np
 import pinocchio as pin
 
 from rtdaemon.config import Config
+from rtdaemon.core.payload import Payload
 
-__all__ = ["Terms", "RigidBodyModel", "DynamicsError", "build_model", "model_from_config"]
+__all__ = ["Terms", "RigidBodyModel", "DynamicsError", "build_model", "model_from_config",
+           "config_payload", "flange_frame_id", "PAYLOAD_FRAME"]
 
 _crba = pin.crba
 _coriolis = pin.computeCoriolisMatrix
@@ -40,9 +42,39 @@ class Terms(enum.Flag):
     ALL = MOMENTUM | INVERSE
 
 
+#: Name of the frame :func:`build_model` adds at the flange for the payload; its ``inertia``
+#: holds the payload in flange coordinates (mass 0 when none).
+PAYLOAD_FRAME = "payload"
+#: Name of the frame that keeps the URDF's own last-link inertia, so that a payload can be
+#: replaced at run time without re-reading the URDF (``RigidBodyModel.set_payload``).
+LINK_INERTIA_FRAME = "payload_carrier_link"
+
+
+def flange_frame_id(model: pin.Model) -> int:
+    """The flange: the URDF's last body frame on the last joint (the payload frame excluded)."""
+    last = model.njoints - 1
+    found = 0
+    for i, f in enumerate(model.frames):
+        if f.parentJoint == last and f.type == pin.FrameType.BODY and f.name != PAYLOAD_FRAME:
+            found = i
+    if not found:
+        raise DynamicsError(f"no body frame on the last joint {model.names[last]!r}")
+    return found
+
+
+def payload_inertia(payload: Payload) -> pin.Inertia:
+    """The payload in flange coordinates: CoM lever, principal axes parallel to the flange."""
+    return pin.Inertia(float(payload.mass_kg), np.asarray(payload.com_m, dtype=float),
+                       np.diag(np.asarray(payload.inertia_kgm2, dtype=float)))
+
+
 def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0.0, -9.81),
-                payload_kg: float = 0.0) -> pin.Model:
-    """A Pinocchio model from a URDF, with gravity set and an optional payload point mass.
+                payload_kg: float = 0.0, *, payload: Payload | None = None) -> pin.Model:
+    """A Pinocchio model from a URDF, with gravity set and a payload body at the flange.
+
+    The payload body is always there (mass 0 when none), so a payload can be set at run time
+    by rewriting one inertia (:meth:`RigidBodyModel.set_payload`). ``payload_kg`` is the old
+    point mass at the flange origin; ``payload`` the full body; not both.
 
     A missing file is said here ("not found"), before urdfdom would print its own C++ line.
     """
@@ -53,22 +85,48 @@ def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0
     except (RuntimeError, ValueError) as exc:
         raise DynamicsError(f"{urdf_path}: cannot build a model: {exc}") from None
     model.gravity.linear = np.asarray(gravity_m_s2, dtype=float)
-    if payload_kg > 0.0:
-        last = model.njoints - 1
-        frame_placement = pin.SE3.Identity()
-        # Attach at the flange if the URDF names a frame on the last joint; the payload's COM
-        # at the flange origin is the worst case for the shoulder torques.
-        for f in model.frames:
-            if f.parentJoint == last and f.type == pin.FrameType.BODY:
-                frame_placement = f.placement
-        model.appendBodyToJoint(last, pin.Inertia(payload_kg, frame_placement.translation,
-                                                  np.eye(3) * 1e-6), pin.SE3.Identity())
+    if payload is not None and payload_kg > 0.0:
+        raise DynamicsError("payload_kg and payload given both: one payload only")
+    if payload is None:
+        payload = Payload(float(payload_kg))
+    last = model.njoints - 1
+    flange = flange_frame_id(model)
+    placement = model.frames[flange].placement
+    # Frames carry the two inertias set_payload needs; append_inertia=False: the joint's
+    # inertia is written below, once, so a zero payload leaves it bit-identical to the URDF's.
+    model.addFrame(pin.Frame(LINK_INERTIA_FRAME, last, flange, pin.SE3.Identity(),
+                             pin.FrameType.OP_FRAME, pin.Inertia(model.inertias[last])), False)
+    model.addFrame(pin.Frame(PAYLOAD_FRAME, last, flange, placement, pin.FrameType.BODY,
+                             payload_inertia(payload)), False)
+    _write_last_inertia(model, payload)
     return model
+
+
+def _write_last_inertia(model: pin.Model, payload: Payload) -> None:
+    last = model.njoints - 1
+    link = model.frames[model.getFrameId(LINK_INERTIA_FRAME)].inertia
+    pay = model.frames[model.getFrameId(PAYLOAD_FRAME)]
+    pay.inertia = payload_inertia(payload)
+    model.frames[model.getFrameId(PAYLOAD_FRAME)] = pay
+    if payload.mass_kg == 0.0:
+        # Inertia's + rescales the lever by m (1/m), not bit-exact: copy, so no payload is
+        # exactly the URDF's model.
+        model.inertias[last] = pin.Inertia(link)
+    else:
+        model.inertias[last] = link + pay.placement.act(pay.inertia)
+
+
+def config_payload(cfg: Config) -> Payload:
+    """The payload the config names: ``robot.payload`` or the point mass ``robot.payload_kg``."""
+    p = cfg.robot.payload
+    if p is None:
+        return Payload(cfg.robot.payload_kg)
+    return Payload(p.mass_kg, tuple(p.com_m), tuple(p.inertia_kgm2))
 
 
 def model_from_config(cfg: Config) -> pin.Model:
     """The config's URDF as a model, checked to have the config's joints in its order."""
-    model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2, cfg.robot.payload_kg)
+    model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2, payload=config_payload(cfg))
     names = [model.names[i] for i in range(1, model.njoints)]
     want = [j.name for j in cfg.joints]
     if names != want:
@@ -111,6 +169,25 @@ class RigidBodyModel:
         self.m_inv = np.zeros((n, n))
         self.g = np.zeros(n)
         self._ctq = np.zeros(n)
+        self.flange_frame_id = flange_frame_id(model)
+        if not model.existFrame(PAYLOAD_FRAME):
+            raise DynamicsError("model has no payload frame: build it with build_model")
+        pay = model.frames[model.getFrameId(PAYLOAD_FRAME)].inertia
+        self.payload = Payload(float(pay.mass), tuple(float(v) for v in pay.lever),
+                               tuple(float(v) for v in np.diag(pay.inertia)))
+
+    def set_payload(self, mass_kg: float, com_m: tuple[float, float, float] | np.ndarray,
+                    inertia_kgm2: tuple[float, float, float] | np.ndarray) -> None:
+        """Carry this payload from the next step on: rewrites the last link's inertia only.
+
+        Nothing is rebuilt: ``model.inertias[last]`` becomes the URDF's last-link inertia plus
+        the payload's, and ``data`` stays valid (every algorithm reads the model's inertias
+        afresh). The caller checks plausibility first (``rtdaemon.core.payload.check_payload``).
+        """
+        payload = Payload(float(mass_kg), tuple(float(v) for v in com_m),
+                          tuple(float(v) for v in inertia_kgm2))
+        _write_last_inertia(self.model, payload)
+        self.payload = payload
 
     @classmethod
     def from_config(cls, cfg: Config, terms: Terms = Terms.MOMENTUM, *,

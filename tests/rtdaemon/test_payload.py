@@ -1,0 +1,212 @@
+"""The payload: in the model at run time, checked for plausibility, estimated at rest."""
+
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import yaml
+
+from rtdaemon.config import ConfigError, load_config
+from rtdaemon.core.dynamics import RigidBodyModel, Terms, build_model, flange_frame_id
+from rtdaemon.core.payload import (
+    Payload,
+    RestingPayloadEstimator,
+    check_payload,
+    payload_gravity_regressor,
+)
+
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
+DCRA7 = load_config(CONFIG_DIR / "dcra7.yaml")
+G = DCRA7.robot.gravity_m_s2
+
+
+def _plain_model() -> pin.Model:
+    """Today's model without a payload body: the URDF as Pinocchio reads it."""
+    model = pin.buildModelFromUrdf(str(DCRA7.urdf_path))
+    model.gravity.linear = np.asarray(G, dtype=float)
+    return model
+
+
+def _terms(model: pin.Model, q, qd, qdd):
+    data = model.createData()
+    return [pin.crba(model, data, q).copy(),
+            pin.computeCoriolisMatrix(model, data, q, qd).copy(),
+            pin.computeGeneralizedGravity(model, data, q).copy(),
+            pin.rnea(model, data, q, qd, qdd).copy(),
+            pin.computeMinverse(model, data, q).copy()]
+
+
+def test_zero_payload_is_bit_identical_to_the_urdf_model():
+    rng = np.random.default_rng(1)
+    plain = _plain_model()
+    dyn = RigidBodyModel(build_model(DCRA7.urdf_path, G), Terms.ALL)
+    for _ in range(20):
+        q, qd, qdd = (rng.uniform(-2, 2, 7) for _ in range(3))
+        for a, b in zip(_terms(plain, q, qd, qdd), _terms(dyn.model, q, qd, qdd), strict=True):
+            assert np.array_equal(a, b)
+    # and again after a payload came and went
+    dyn.set_payload(2.0, (0.01, 0.0, 0.08), (0.004, 0.004, 0.002))
+    dyn.set_payload(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    q, qd, qdd = (rng.uniform(-2, 2, 7) for _ in range(3))
+    for a, b in zip(_terms(plain, q, qd, qdd), _terms(dyn.model, q, qd, qdd), strict=True):
+        assert np.array_equal(a, b)
+
+
+def test_set_payload_in_place_equals_a_model_built_with_it():
+    payload = Payload(2.0, (0.02, -0.01, 0.08), (0.004, 0.005, 0.003))
+    built = RigidBodyModel(build_model(DCRA7.urdf_path, G, payload=payload), Terms.ALL)
+    live = RigidBodyModel(build_model(DCRA7.urdf_path, G), Terms.ALL)
+    data_before = live.data
+    live.set_payload(payload.mass_kg, payload.com_m, payload.inertia_kgm2)
+    assert live.data is data_before and live.payload == payload == built.payload
+    rng = np.random.default_rng(2)
+    for _ in range(10):
+        q, qd, tau = (rng.uniform(-2, 2, 7) for _ in range(3))
+        built.step(q, qd, tau)
+        live.step(q, qd, tau)
+        for name in ("p", "tau_p", "tau_a", "M", "m_inv"):
+            np.testing.assert_allclose(getattr(live, name), getattr(built, name), atol=1e-12)
+
+
+def test_point_mass_at_the_flange_origin_as_before():
+    q = np.zeros(7)
+    q[1] = np.pi / 2  # arm horizontal
+    dyn = RigidBodyModel(build_model(DCRA7.urdf_path, G))
+    bare = dyn.gravity(q)[1]
+    dyn.set_payload(2.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert abs(dyn.gravity(q)[1]) - abs(bare) == pytest.approx(2 * 9.81 * 1.2, rel=1e-6)
+    # the CoM 0.08 m further out along the flange z (outward when stretched) adds its lever
+    dyn.set_payload(2.0, (0.0, 0.0, 0.08), (0.0, 0.0, 0.0))
+    assert abs(dyn.gravity(q)[1]) - abs(bare) == pytest.approx(2 * 9.81 * 1.28, rel=1e-6)
+
+
+@pytest.mark.parametrize("args, why", [
+    ((float("nan"), (0, 0, 0), (0, 0, 0)), "finite"),
+    ((1.0, (0, 0, float("inf")), (0, 0, 0)), "finite"),
+    ((-0.1, (0, 0, 0), (0, 0, 0)), "negative"),
+    ((7.5, (0, 0, 0), (0, 0, 0)), "above the rated"),
+    ((2.0, (0.2, 0.2, 0.2), (0, 0, 0)), "farther than"),
+    ((2.0, (0, 0, 0), (-0.01, 0.01, 0.01)), "negative"),
+    ((2.0, (0, 0, 0), (0.001, 0.001, 0.01)), "triangle"),
+    ((2.0, (0, 0), (0, 0, 0)), "3 values"),
+])
+def test_implausible_payloads_are_refused_with_the_reason(args, why):
+    reason = check_payload(*args, rated_kg=7.0, max_com_m=0.3)
+    assert reason is not None and why in reason
+
+
+def test_plausible_payloads_pass():
+    assert check_payload(7.0, (0, 0, 0.3), (0.01, 0.01, 0.02), rated_kg=7.0, max_com_m=0.3) is None
+    assert check_payload(0.0, (0, 0, 0), (0, 0, 0), rated_kg=7.0, max_com_m=0.3) is None
+
+
+def _dcra7_data():
+    data = yaml.safe_load((CONFIG_DIR / "dcra7.yaml").read_text())
+    data["robot"]["urdf"] = str(CONFIG_DIR / data["robot"]["urdf"])
+    data["bus"]["dbc"] = str(CONFIG_DIR / data["bus"]["dbc"])
+    return data
+
+
+def _load(tmp_path, data):
+    path = tmp_path / "robot.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return load_config(path)
+
+
+def test_config_payload_reaches_the_model(tmp_path):
+    data = _dcra7_data()
+    data["robot"]["payload"] = {"mass_kg": 2.0, "com_m": [0.0, 0.0, 0.08],
+                                "inertia_kgm2": [0.004, 0.004, 0.002]}
+    dyn = RigidBodyModel.from_config(_load(tmp_path, data))
+    assert dyn.payload == Payload(2.0, (0.0, 0.0, 0.08), (0.004, 0.004, 0.002))
+
+
+@pytest.mark.parametrize("robot, key, why", [
+    ({"payload_kg": 1.0, "payload": {"mass_kg": 2.0}}, "robot.payload", "one payload only"),
+    ({"payload": {"mass_kg": 8.0}}, "robot.payload", "above the rated"),
+    ({"payload": {"mass_kg": 2.0, "com_m": [0, 0]}}, "robot.payload.com_m", "3 values"),
+    ({"payload": {"mass_kg": 2.0, "inertia_kgm2": [0.001, 0.001, 0.01]}}, "robot.payload",
+     "triangle"),
+    ({"payload": {"mass_kg": 2.0, "colour": "red"}}, "robot.payload.colour", "unknown key"),
+    ({"payload_kg": 9.0}, "robot.payload_kg", "above the rated"),
+    ({"rated_payload_kg": None}, "robot.rated_payload_kg", ""),
+])
+def test_bad_payload_config_names_file_and_key(tmp_path, robot, key, why):
+    data = _dcra7_data()
+    data["robot"].update(robot)
+    if data["robot"]["rated_payload_kg"] is None:
+        del data["robot"]["rated_payload_kg"]
+    with pytest.raises(ConfigError) as err:
+        _load(tmp_path, data)
+    assert err.value.key == key and str(tmp_path / "robot.yaml") in str(err.value)
+    assert why in str(err.value)
+
+
+def test_regressor_is_the_gravity_difference_of_two_models():
+    rng = np.random.default_rng(4)
+    payload = Payload(2.0, (0.03, -0.02, 0.08), (0.004, 0.004, 0.002))
+    bare = build_model(DCRA7.urdf_path, G)
+    loaded = build_model(DCRA7.urdf_path, G, payload=payload)
+    y = np.zeros((7, 4))
+    theta = np.array([payload.mass_kg, *(payload.mass_kg * np.array(payload.com_m))])
+    for _ in range(10):
+        q = rng.uniform(-2, 2, 7)
+        diff = (pin.computeGeneralizedGravity(loaded, loaded.createData(), q)
+                - pin.computeGeneralizedGravity(bare, bare.createData(), q))
+        payload_gravity_regressor(bare, bare.createData(), q, flange_frame_id(bare), y)
+        np.testing.assert_allclose(y @ theta, diff, atol=1e-10)
+
+
+POSTURES = [np.array([0.0, 0.6, 0.0, -0.9, 0.0, 0.5, 0.0]),
+            np.array([0.5, 1.0, 0.3, -0.5, 0.8, -0.7, 0.4]),
+            np.array([-0.4, 0.3, -0.6, -1.4, -0.9, 1.1, -0.5])]
+
+
+def _rest(est, truth_model, q, noise_nm, rng, cycles):
+    """The residual a resting arm shows: the model's gravity minus the true arm's, plus noise."""
+    g_model = pin.computeGeneralizedGravity(est.model, est.model.createData(), q).copy()
+    g_true = pin.computeGeneralizedGravity(truth_model, truth_model.createData(), q).copy()
+    qd = np.zeros(7)
+    for _ in range(cycles):
+        est.update(q, qd, g_model - g_true + rng.normal(0.0, noise_nm, 7))
+
+
+def test_estimate_at_rest_recovers_a_2kg_payload_over_three_postures():
+    truth = Payload(2.0, (0.02, -0.01, 0.08), (0.004, 0.004, 0.002))
+    truth_model = build_model(DCRA7.urdf_path, G, payload=truth)
+    model = build_model(DCRA7.urdf_path, G)
+    est = RestingPayloadEstimator(model, flange_frame_id(model), rest_cycles=200)
+    rng = np.random.default_rng(5)
+    assert est.estimate() is None
+    _rest(est, truth_model, POSTURES[0], 0.3, rng, 1000)
+    one = est.estimate()
+    # One posture: the CoM component along gravity is unseen, the rank says so.
+    assert one.postures == 1 and one.rank < 4 and one.unobservable and not one.complete
+    for q in POSTURES[1:]:
+        _rest(est, truth_model, q, 0.3, rng, 1000)
+    e = est.estimate()
+    assert e.postures == 3 and e.rank == 4 and e.complete and e.samples == 15
+    assert e.mass_kg == pytest.approx(truth.mass_kg, rel=0.05)
+    assert np.linalg.norm(np.subtract(e.com_m, truth.com_m)) < 0.01
+    assert 0 < e.mass_se_kg < 0.05 and all(0 < s < 0.01 for s in e.com_se_m)
+
+
+def test_estimate_ignores_motion_and_adds_to_the_model_payload():
+    truth = Payload(2.0, (0.0, 0.02, 0.06))
+    assumed = Payload(1.0, (0.0, 0.0, 0.1))
+    truth_model = build_model(DCRA7.urdf_path, G, payload=truth)
+    model = build_model(DCRA7.urdf_path, G, payload=assumed)
+    est = RestingPayloadEstimator(model, flange_frame_id(model), rest_cycles=50,
+                                  model_payload=assumed)
+    rng = np.random.default_rng(6)
+    moving = np.full(7, 0.5)
+    for _ in range(500):  # moving: nothing accumulates
+        est.update(POSTURES[0], moving, rng.normal(0.0, 5.0, 7))
+    assert est.estimate() is None
+    for q in POSTURES:
+        _rest(est, truth_model, q, 0.0, rng, 60)  # one window each; the rest is dropped
+    e = est.estimate()
+    assert e.samples == 3 and e.postures == 3
+    assert e.mass_kg == pytest.approx(2.0, abs=1e-9)
+    np.testing.assert_allclose(e.com_m, truth.com_m, atol=1e-9)
