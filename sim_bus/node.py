@@ -61,6 +61,16 @@ per onset (:data:`BUS_ERROR_QUIET_S`) and in the truth summary (``bus_errors``,
 ``bus_error_onsets``, ``bus_error_last``); the node keeps serving. A failed send loses that one
 frame (the daemon sees it missing, as on a real bus); the plant still advances on the SYNC.
 
+A scenario's ``plant:`` section (:mod:`sim_bus.plant_spec`) makes the arm a "true robot" that
+is not the daemon's model (:mod:`sim_bus.true_arm`: link errors, a payload changed at run time,
+link-side friction; sensor errors in :mod:`sim_bus.sensors`); the controller keeps the config's
+model. Its ``lost_frames`` drop each per-cycle encoder or torque frame with the given
+probability (not sent that cycle; the source's alive counter still advances, as for a frame
+lost on the bus), counted per cycle in the ground truth. A payload with ``announce: true`` is
+published as the codec's PAYLOAD frame (when the codec has ``encode_payload``): at the first
+SYNC for the initial payload, at the SYNC after each announced change, then every
+:data:`PAYLOAD_PERIOD_S` while announced; a change without ``announce`` stops it.
+
 Ground truth is recorded per cycle into preallocated arrays (capacity for the scenario's
 duration; doubled if a run goes on longer): :meth:`truth_arrays`, :meth:`truth_summary`.
 """
@@ -96,11 +106,15 @@ from sim_bus.controller import ControlMode, PidGravityController
 from sim_bus.plant import FlexibleJointPlant
 from sim_bus.scenario import Scenario, ScenarioReference
 from sim_bus.sensors import JointSensors
+from sim_bus.true_arm import TrueArm, link_friction
 
 __all__ = ["BRAKE_REASONS", "BUS_ERROR_QUIET_S", "CONTACT_FORCE_THRESHOLD_N",
            "DAEMON_HEARTBEAT_CONSUMER_S", "DAEMON_HEARTBEAT_PERIOD_S", "EPISODE_GAP_S",
-           "HEARTBEAT_PERIOD_CYCLES", "RECV_ERROR_BACKOFF_AFTER", "SimNode"]
+           "HEARTBEAT_PERIOD_CYCLES", "PAYLOAD_PERIOD_S", "RECV_ERROR_BACKOFF_AFTER", "SimNode"]
 
+#: The robot controller's tool-data (PAYLOAD frame) period while a payload is announced: robot
+#: controllers publish their tool data cyclically; 100 ms like the heartbeats.
+PAYLOAD_PERIOD_S = 0.100
 #: Heartbeat producer period of every node, in cycles.
 HEARTBEAT_PERIOD_CYCLES = 100
 #: Force above which a contact counts as pressing, for ``force_duration_ms``.
@@ -148,8 +162,16 @@ class SimNode:
         self.n = cfg.n_joints
         self.period_s = cfg.cycle.period_s
         self.fd = cfg.bus.fd
-        self.plant = FlexibleJointPlant.from_config(cfg, scenario.initial_q_rad)
-        self.sensors = JointSensors.from_config(cfg)
+        spec = scenario.plant
+        #: the true robot (None: the config's exact arm, today's default)
+        self.arm = None if spec is None else TrueArm(cfg, spec)
+        if self.arm is None:
+            self.plant = FlexibleJointPlant.from_config(cfg, scenario.initial_q_rad)
+        else:
+            self.plant = FlexibleJointPlant.from_config(cfg, scenario.initial_q_rad,
+                                                        model=self.arm.model,
+                                                        link_friction=link_friction(spec))
+        self.sensors = JointSensors.from_config(cfg, spec)
         self.controller = PidGravityController.from_config(cfg)
         self.reference = ScenarioReference(scenario)
         self.contacts = ContactModel(self.plant.model, scenario.contacts,
@@ -173,6 +195,25 @@ class SimNode:
         self._encoder_ids = ids.encoder_ids[:n]
         self._encoder_alive = [0] * n
         self._torque_alive = 0
+        # Lost frames (plant.lost_frames): one draw per per-cycle frame slot every cycle (7
+        # encoders + up to 3 torque frames), from a generator of their own, so the sensor noise
+        # stays draw for draw what it is without losses.
+        lost = None if spec is None else spec.lost_frames
+        self._loss_p = 0.0 if lost is None else lost.probability
+        self._loss_rng = np.random.default_rng(0 if lost is None else lost.seed)
+        self._loss_u = np.zeros(n + 3)
+        self._loss_draw = np.zeros(n + 3, dtype=bool)
+        self.frames_lost = 0  #: per-cycle frames not sent (plant.lost_frames)
+        self._cycle_lost = 0
+        # Payload announcement (PAYLOAD frame, when the codec has it): what the robot
+        # controller publishes, and when next (every PAYLOAD_PERIOD_CYCLES while announced).
+        self._payload_period = max(1, int(round(PAYLOAD_PERIOD_S / self.period_s)))
+        self._announce = None
+        self._announce_next = 0
+        self._payload_alive = 0
+        self.payload_frames_sent = 0
+        if self.arm is not None and self.arm.payload.announce:
+            self._announce = self.arm.payload
         self._hb_nodes = list(range(1, n + 1)) + [ids.daq_node_id]
         self._hb_ids = [ids.heartbeat_ids[node] for node in self._hb_nodes]
         self._hb_alive = [0] * len(self._hb_nodes)
@@ -220,6 +261,9 @@ class SimNode:
         self._brake = np.zeros(cap, dtype=bool)
         self._tcp_speed = np.zeros(cap)
         self._q = np.zeros((cap, n))
+        self._link_friction = np.zeros((cap, n))
+        self._payload_mass = np.zeros(cap)
+        self._lost = np.zeros(cap, dtype=np.int16)
         self._thresholds = np.asarray(cfg.detection.thresholds_nm, dtype=float)
         self._isolation = cfg.detection.isolation_fraction
 
@@ -363,6 +407,10 @@ class SimNode:
                    or self.brake_applied_s is not None)
         status = int(DriveStatus.QUICK_STOP_ACTIVE if braking else DriveStatus.OPERATION_ENABLED)
         if bus is not None:
+            lose = self._loss_draw
+            if self._loss_p > 0.0:
+                self._loss_rng.random(out=self._loss_u)
+                np.less(self._loss_u, self._loss_p, out=lose)
             pos = reading.motor_position_rad.tolist()
             vel = reading.motor_velocity_rad_s.tolist()
             alive = self._encoder_alive
@@ -372,21 +420,46 @@ class SimNode:
             for j, can_id in enumerate(self._encoder_ids):
                 # A real encoder frame saturates rather than refusing to send: clip.
                 data = encode(j, pos[j], vel[j], status, alive[j], allow_clipping=True)
-                sent += send(make_message(can_id, data, fd=fd))
+                # A lost frame still counted up the drive's alive counter: it was sent and
+                # then lost on the bus (the daemon sees the gap).
+                if lose[j]:
+                    self._cycle_lost += 1
+                else:
+                    sent += send(make_message(can_id, data, fd=fd))
                 alive[j] = next_counter(alive[j])
             gauge = reading.joint_torque_nm
             np.abs(gauge, out=self._abs_gauge)
             np.greater_equal(self._abs_gauge, self._range, out=self._clipped)
             over = bool(self._clipped.any())
             daq = int(DaqStatus.OVERRANGE if over else DaqStatus.OK)
+            slot = self.n
             for can_id, data in codec.encode_torques(gauge.tolist(), daq, self._torque_alive,
                                                      fd=fd, allow_clipping=True):
-                sent += send(make_message(can_id, data, fd=fd))
+                if lose[slot]:
+                    self._cycle_lost += 1
+                else:
+                    sent += send(make_message(can_id, data, fd=fd))
+                slot += 1
             self._torque_alive = next_counter(self._torque_alive)
             self.frames_sent += sent
             self._heartbeats()
+            if self._announce is not None and self.cycle >= self._announce_next:
+                self._send_payload()
 
         self.step(reading.theta_rad, reading.thetad_rad_s)
+
+    def _send_payload(self) -> None:
+        """The robot controller's cyclic tool data (PAYLOAD frame), when the codec has it."""
+        encode = getattr(self.codec, "encode_payload", None)
+        p = self._announce
+        if encode is None or p is None:
+            return
+        msg = encode(p.mass_kg, p.com_m, self._payload_alive)
+        if self._send(msg):
+            self.payload_frames_sent += 1
+            self.frames_sent += 1
+        self._payload_alive = next_counter(self._payload_alive)
+        self._announce_next = self.cycle + self._payload_period
 
     def _heartbeats(self) -> None:
         period = self.heartbeat_period_cycles
@@ -409,6 +482,12 @@ class SimNode:
         """
         plant = self.plant
         t = plant.t_s
+        if self.arm is not None:
+            changed = self.arm.update(t)
+            if changed is not None and self.cycle > 0:
+                # announced from the next SYNC on (at once), or no longer published
+                self._announce = changed if changed.announce else None
+                self._announce_next = self.cycle + 1
         self.reference.sample_into(t, self._q_d, self._qd_d)
         tau_m = self.controller.update(self._q_d, self._qd_d, theta_rad, thetad_rad_s,
                                        self.period_s)
@@ -441,6 +520,11 @@ class SimNode:
         self._penetration[k] = c.penetration_m
         self._brake[k] = self.controller.mode is not ControlMode.FOLLOW
         self._q[k] = plant.q
+        self._link_friction[k] = plant.link_friction_nm()
+        self._payload_mass[k] = 0.0 if self.arm is None else self.arm.payload.mass_kg
+        self._lost[k] = self._cycle_lost
+        self.frames_lost += self._cycle_lost
+        self._cycle_lost = 0
         jac = pin.computeFrameJacobian(self._tcp_model, self._tcp_data, plant.q,
                                        self._tcp_frame, pin.LOCAL_WORLD_ALIGNED)
         v = jac[:3] @ plant.qd
@@ -450,7 +534,7 @@ class SimNode:
         # Rare (a run past the scenario's duration): double every buffer once.
         self._cap *= 2
         for name in ("_t", "_tau_ext", "_force", "_active", "_penetration", "_brake",
-                     "_tcp_speed", "_q"):
+                     "_tcp_speed", "_q", "_link_friction", "_payload_mass", "_lost"):
             old = getattr(self, name)
             new = np.zeros((self._cap,) + old.shape[1:], dtype=old.dtype)
             new[: old.shape[0]] = old
@@ -517,8 +601,10 @@ class SimNode:
 
         ``t_s`` (cycles), ``tau_ext_nm`` (cycles x n), ``contact_force_n``,
         ``contact_active``, ``contact_penetration_m`` (cycles x contacts, scenario order),
-        ``brake`` (the drives braking or holding), ``tcp_speed_m_s``, ``q_rad``, and
-        ``contact_names``.
+        ``brake`` (the drives braking or holding), ``tcp_speed_m_s``, ``q_rad``,
+        ``link_friction_nm`` (the true link-side friction, cycles x n: not part of
+        ``tau_ext_nm``, which is the contacts' only), ``payload_mass_kg`` (the true payload),
+        ``frames_lost`` (per-cycle frames not sent that cycle) and ``contact_names``.
         """
         k = self.cycle
         return {"t_s": self._t[:k].copy(), "tau_ext_nm": self._tau_ext[:k].copy(),
@@ -527,6 +613,9 @@ class SimNode:
                 "contact_penetration_m": self._penetration[:k].copy(),
                 "brake": self._brake[:k].copy(), "tcp_speed_m_s": self._tcp_speed[:k].copy(),
                 "q_rad": self._q[:k].copy(),
+                "link_friction_nm": self._link_friction[:k].copy(),
+                "payload_mass_kg": self._payload_mass[:k].copy(),
+                "frames_lost": self._lost[:k].copy(),
                 "contact_names": np.array(self.contacts.names, dtype=str)}
 
     def truth_summary(self) -> dict[str, Any]:
@@ -554,6 +643,9 @@ class SimNode:
             "invalid_frames": dict(self.invalid_frames), "obey_stop": self.scenario.obey_stop,
             "bus_errors": {op: int(self.bus_errors[op]) for op in ("recv", "send")},
             "bus_error_onsets": self.bus_error_onsets, "bus_error_last": self.bus_error_last,
+            "frames_lost": int(self.frames_lost),
+            "payload_frames_sent": self.payload_frames_sent,
+            "true_plant": self.scenario.plant is not None,
             "episodes": [],
         }
         force = self._force[:k].max(axis=1) if self._force.shape[1] else np.zeros(k)

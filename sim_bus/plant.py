@@ -18,6 +18,10 @@ reaches 76 % of ``F_c`` at 1 mrad/s and 99.9 % at 4 mrad/s; the stiffness it add
 stability bound (2.78 / h). What the smoothing loses is stiction: a joint at rest under a
 torque below ``F_c`` creeps slowly instead of sticking. The controller's integrator holds it.
 
+A "true robot" (:mod:`sim_bus.true_arm`) may add **link-side** friction
+(:class:`LinkFriction`: after the gauge, so the observers see it), with a load-dependent part
+growing with ``|K (theta - q)|``; it is evaluated at every RK stage from the stage's state.
+
 Integration is classical RK4 at a fixed sub-step. The stiff part of the system is the spring K
 between motor and link; the fastest modes (see ``tests/sim_bus/test_plant.py``) are the light
 wrist links against their springs: ~530 rad/s for planar2 and ~4100-5400 rad/s for dcra7
@@ -35,7 +39,9 @@ preallocated ``4n x 4n`` matrix times ``x``, and only ``pin.aba`` runs per stage
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
@@ -43,7 +49,7 @@ import pinocchio as pin
 from rtdaemon.config import Config
 from rtdaemon.core.dynamics import DynamicsError, model_from_config
 
-__all__ = ["COULOMB_SMOOTHING_RAD_S", "ExternalTorqueFn", "FlexibleJointPlant"]
+__all__ = ["COULOMB_SMOOTHING_RAD_S", "ExternalTorqueFn", "FlexibleJointPlant", "LinkFriction"]
 
 #: Velocity scale eps of the smoothed Coulomb friction ``F_c tanh(theta' / eps)``, link side.
 COULOMB_SMOOTHING_RAD_S = 1e-3
@@ -52,6 +58,35 @@ COULOMB_SMOOTHING_RAD_S = 1e-3
 #: link state. ``q`` and ``qd`` are views into the integrator's buffers, valid during the call
 #: only: read them, do not keep or modify them. Must return an array of n joint torques (N m).
 ExternalTorqueFn = Callable[[float, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclass(frozen=True)
+class LinkFriction:
+    """Link-side joint friction, after the strain gauge (output bearing, seals, cable harness),
+    per joint::
+
+        tau_f = (Fc + Fs exp(-(qd / vs)^2) + mu |tau|) tanh(qd / eps) + Fv qd
+
+    with ``tau = K (theta - q)`` the joint (gauge) torque and eps = :data:`COULOMB_SMOOTHING_RAD_S`
+    (smoothed for the same reason as the motor-side Coulomb term). It opposes the link's motion:
+    the link side of eq. (1) is driven by ``tau - tau_f``. The gauge measures ``tau``, so an
+    observer trusting it sees ``-tau_f`` as an external torque: this is the friction it cannot
+    tell from a contact.
+    """
+
+    coulomb_nm: np.ndarray
+    viscous_nms_rad: np.ndarray
+    stribeck_nm: np.ndarray
+    stribeck_velocity_rad_s: np.ndarray
+    load_coefficient: np.ndarray
+
+    def torque_nm(self, qd: np.ndarray, joint_torque_nm: np.ndarray) -> np.ndarray:
+        """``tau_f`` (a new array; tests and ground truth, not the integrator's path)."""
+        qd = np.asarray(qd, dtype=float)
+        level = (self.coulomb_nm
+                 + self.stribeck_nm * np.exp(-(qd / self.stribeck_velocity_rad_s) ** 2)
+                 + self.load_coefficient * np.abs(joint_torque_nm))
+        return level * np.tanh(qd / COULOMB_SMOOTHING_RAD_S) + self.viscous_nms_rad * qd
 
 
 class FlexibleJointPlant:
@@ -68,7 +103,8 @@ class FlexibleJointPlant:
                  motor_inertia_kgm2: np.ndarray, motor_damping_nms_rad: np.ndarray,
                  coulomb_friction_nm: np.ndarray | None = None,
                  viscous_friction_nms_rad: np.ndarray | None = None,
-                 substep_s: float = 1e-4) -> None:
+                 substep_s: float = 1e-4,
+                 link_friction: LinkFriction | None = None) -> None:
         if model.nq != model.nv:
             raise DynamicsError(f"model has nq={model.nq} != nv={model.nv}: only revolute and "
                                 "prismatic joints are supported")
@@ -97,6 +133,20 @@ class FlexibleJointPlant:
             a.flags.writeable = False
         self._has_coulomb = bool(np.any(self.Fc != 0.0))
         self._fc_over_b = self.Fc / self.B
+        #: link-side friction (after the gauge), or None (the config's exact arm has none)
+        self.link_friction = link_friction
+        lf = link_friction
+        if lf is not None:
+            lf = LinkFriction(*(per_joint(getattr(lf, f.name), f"link_friction.{f.name}")
+                                for f in dataclasses.fields(LinkFriction)))
+            if np.any(lf.stribeck_velocity_rad_s <= 0):
+                raise ValueError("link_friction.stribeck_velocity_rad_s must be > 0")
+            self.link_friction = lf
+        self._link_fc = None if lf is None else lf.coulomb_nm
+        self._link_fs = (None if lf is None or not np.any(lf.stribeck_nm) else lf.stribeck_nm)
+        self._link_mu = (None if lf is None or not np.any(lf.load_coefficient)
+                         else lf.load_coefficient)
+        self._link_f_out = np.zeros(n)
 
         # State x = [q, qd, theta, thetad, 1]; the public arrays are views of it. The trailing
         # constant 1 lets the matrix product below add the held input tau_m / B for free.
@@ -111,7 +161,11 @@ class FlexibleJointPlant:
         # theta'' = (K q - K theta - (D + F_v) thetad + tau_m) / B, (1)' = 0. The q'' rows get the
         # spring torque K (theta - q) instead, which aba turns into q'' in place; n extra rows
         # past the slope hold thetad / eps, the argument of the friction's tanh.
-        A = np.zeros((5 * n + 1, m))
+        # With link friction, 3 n more scratch rows: qd / eps (the link tanh's argument),
+        # qd / vs (Stribeck) and K (theta - q) (its load term); its viscous part is linear and
+        # goes straight into the q'' rows.
+        rows = 5 * n + 1 + (3 * n if lf is not None else 0)
+        A = np.zeros((rows, m))
         i = np.arange(n)
         A[s[0], s[1]] = np.eye(n)
         A[s[2], s[3]] = np.eye(n)
@@ -121,13 +175,19 @@ class FlexibleJointPlant:
         A[i + 3 * n, i + 2 * n] = -self.K / self.B
         A[i + 3 * n, i + 3 * n] = -(self.D + self.Fv) / self.B
         A[i + 4 * n + 1, i + 3 * n] = 1.0 / COULOMB_SMOOTHING_RAD_S
+        if lf is not None:
+            A[i + n, i + n] = -lf.viscous_nms_rad
+            A[i + 5 * n + 1, i + n] = 1.0 / COULOMB_SMOOTHING_RAD_S
+            A[i + 6 * n + 1, i + n] = 1.0 / lf.stribeck_velocity_rad_s
+            A[i + 7 * n + 1, i] = -self.K
+            A[i + 7 * n + 1, i + 2 * n] = self.K
         self._A = A
         self._A_input = A[s[3], 4 * n]  # column of the constant: tau_m / B, set per advance
 
         # RK4 work arrays, allocated once: the stage state, the four slopes and their views.
         xs = np.zeros(m)
         self._xs = xs
-        self._k = np.zeros((4, 5 * n + 1))
+        self._k = np.zeros((4, rows))
         self._w = np.zeros(4)
         self._dx = np.zeros(m)
         self._tau_link = np.zeros(n)
@@ -137,23 +197,28 @@ class FlexibleJointPlant:
         # q'' rows, theta'' rows, tanh scratch).
         self._stages = tuple(
             (link_x if j == 0 else link_xs)
-            + (k, k[:m], k[s[1]], k[s[3]], k[4 * n + 1:])
+            + (k, k[:m], k[s[1]], k[s[3]], k[4 * n + 1:5 * n + 1],
+               k[5 * n + 1:6 * n + 1], k[6 * n + 1:7 * n + 1], k[7 * n + 1:8 * n + 1])
             for j, k in enumerate(self._k))
 
     @classmethod
-    def from_config(cls, cfg: Config, q0: np.ndarray | None = None) -> FlexibleJointPlant:
+    def from_config(cls, cfg: Config, q0: np.ndarray | None = None, *,
+                    model: pin.Model | None = None,
+                    link_friction: LinkFriction | None = None) -> FlexibleJointPlant:
         """The config's arm, at rest in static equilibrium at ``q0`` (default: all zeros).
 
+        ``model`` replaces the config's URDF model (a "true robot" that differs from the
+        daemon's, :mod:`sim_bus.true_arm`); ``link_friction`` adds friction after the gauge.
         Equilibrium means ``theta = q0 + K^-1 g(q0)``: the springs already carry gravity, so a
         motor torque of :meth:`gravity_nm` ``(q0)`` holds the arm still from t = 0.
         """
-        plant = cls(model_from_config(cfg),
+        plant = cls(model_from_config(cfg) if model is None else model,
                     stiffness_nm_rad=cfg.joint_array("stiffness_nm_rad"),
                     motor_inertia_kgm2=cfg.joint_array("motor_inertia_kgm2"),
                     motor_damping_nms_rad=cfg.joint_array("motor_damping_nms_rad"),
                     coulomb_friction_nm=cfg.joint_array("coulomb_friction_nm"),
                     viscous_friction_nms_rad=cfg.joint_array("viscous_friction_nms_rad"),
-                    substep_s=cfg.sim.substep_s)
+                    substep_s=cfg.sim.substep_s, link_friction=link_friction)
         plant.reset_to_equilibrium(np.zeros(plant.n) if q0 is None else q0)
         return plant
 
@@ -228,6 +293,7 @@ class FlexibleJointPlant:
         A, model, data, tau_link = self._A, self.model, self.data, self._tau_link
         fc_over_b = self._fc_over_b
         coulomb = self._has_coulomb
+        link_fc, link_fs, link_mu = self._link_fc, self._link_fs, self._link_mu
         k_all = self._k[:, :x.shape[0]]
         half_h = 0.5 * h
         plan = tuple(zip(self._stages, (0.0, half_h, half_h, h), (half_h, half_h, h, 0.0),
@@ -235,12 +301,31 @@ class FlexibleJointPlant:
         t0 = self.t_s
         for i in range(steps):
             t = t0 + i * h
-            for (x_in, q, qd, k, k_slope, k_qdd, k_thdd, k_scr), c, a_next in plan:
+            for ((x_in, q, qd, k, k_slope, k_qdd, k_thdd, k_scr, l_tanh, l_str, l_tau), c,
+                 a_next) in plan:
                 np.dot(A, x_in, out=k)  # k_qdd now holds the spring torque K (theta - q)
                 if coulomb:
                     np.tanh(k_scr, out=k_scr)
                     np.multiply(k_scr, fc_over_b, out=k_scr)
                     np.subtract(k_thdd, k_scr, out=k_thdd)
+                if link_fc is not None:
+                    # k_qdd is K (theta - q) - Fv qd here; subtract the nonlinear rest of tau_f
+                    # (in place in the scratch rows: l_str becomes the friction level).
+                    if link_fs is not None:
+                        np.multiply(l_str, l_str, out=l_str)
+                        np.negative(l_str, out=l_str)
+                        np.exp(l_str, out=l_str)
+                        np.multiply(l_str, link_fs, out=l_str)
+                        np.add(l_str, link_fc, out=l_str)
+                    else:
+                        np.copyto(l_str, link_fc)
+                    if link_mu is not None:
+                        np.abs(l_tau, out=l_tau)
+                        np.multiply(l_tau, link_mu, out=l_tau)
+                        np.add(l_str, l_tau, out=l_str)
+                    np.tanh(l_tanh, out=l_tanh)
+                    np.multiply(l_str, l_tanh, out=l_str)
+                    np.subtract(k_qdd, l_str, out=k_qdd)
                 if tau_ext_fn is None:
                     k_qdd[:] = pin.aba(model, data, q, qd, k_qdd)
                 else:
@@ -252,3 +337,12 @@ class FlexibleJointPlant:
             np.dot(w, k_all, out=dx)
             np.add(x, dx, out=x)
         self.t_s = t0 + steps * h
+
+    def link_friction_nm(self) -> np.ndarray:
+        """The link-side friction torque ``tau_f`` at the current state (zeros without link
+        friction); overwritten in place by the next call."""
+        out = self._link_f_out
+        if self.link_friction is None:
+            return out
+        np.copyto(out, self.link_friction.torque_nm(self.qd, self.joint_torque_nm))
+        return out

@@ -46,6 +46,8 @@ Schema::
         end_s: null                # ... until (default: always)
     obey_stop: true                # required: brake (category 1) on a valid STOP frame;
                                    # false replays an experiment that takes no reaction
+    plant: {base: as_built}        # optional: the "true robot" (sim_bus.plant_spec); absent:
+                                   # the config's exact arm
     expect:                        # required: what a demo run must show
       detect: true                 # the daemon must (or must not) detect a collision
       link: 1                      # joint number the daemon must name (eq. 31), or null
@@ -76,6 +78,7 @@ from rtdaemon.config import (
 )
 from rtdaemon.core.dynamics import DynamicsError, build_model
 from sim_bus.contact import ContactSpec, ObstacleSpec, ProfileSpec
+from sim_bus.plant_spec import PlantSpec, build_plant_spec
 
 __all__ = ["ExpectSpec", "MoveSpec", "Scenario", "ScenarioReference", "load_scenario",
            "scenario_from_mapping"]
@@ -118,6 +121,8 @@ class Scenario:
     expect: ExpectSpec = opt(doc="verdict")
     # Built separately (a list of differently shaped items), then passed in.
     contacts: tuple[ContactSpec, ...] = field(default=(), metadata={"internal": True})
+    #: the true robot (None: the config's exact arm)
+    plant: PlantSpec | None = field(default=None, metadata={"internal": True})
     source_path: str = field(default="<memory>", metadata={"internal": True})
 
     @property
@@ -152,8 +157,13 @@ def scenario_from_mapping(data: Any, cfg: Config, *, source_path: str = "<memory
                           f"must be a list, got {describe_kind(contacts_raw)}")
     contacts = tuple(_build_contact(builder, item, f"contacts[{i}]")
                      for i, item in enumerate(contacts_raw))
+    plant = None
+    if "plant" in values:
+        plant = build_plant_spec(values.pop("plant"), n_joints=cfg.n_joints,
+                                 robot_name=cfg.robot.name, source_path=source_path)
     sc = builder.build(Scenario, values, "",
-                       extra={"contacts": contacts, "source_path": source_path})
+                       extra={"contacts": contacts, "plant": plant,
+                              "source_path": source_path})
     _cross_check(sc, cfg)
     return sc
 

@@ -13,6 +13,11 @@
 * Strain gauge: ``K (theta - q)`` plus uniform noise, clipped to the gauge's full scale (a
   real bridge amplifier saturates there).
 
+A scenario's ``plant:`` section (:mod:`sim_bus.plant_spec`) gives the gauge the errors of a
+real one, per joint: ``reading = (1 + gain_error) tau + offset + drift t + noise`` (``t`` the
+simulated time, drift in N m per minute), then clipped; and may override the noise bound and
+the encoder's resolution. Without it the gauge is exact but for the config's noise.
+
 Noise comes from one seeded :class:`numpy.random.Generator` (``cfg.sim.seed``), so a run is
 reproducible draw for draw; a reading allocates nothing.
 """
@@ -25,6 +30,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from rtdaemon.config import Config
+from sim_bus.plant_spec import PlantSpec
 
 __all__ = ["SensorReading", "JointSensors"]
 
@@ -52,7 +58,9 @@ class JointSensors:
     def __init__(self, *, gear_ratio: np.ndarray, period_s: float,
                  encoder_noise_rad: float = 0.0, encoder_counts_per_rev: int = 0,
                  torque_noise_nm: float = 0.0, torque_range_nm: np.ndarray | None = None,
-                 seed: int = 1) -> None:
+                 seed: int = 1, torque_offset_nm: np.ndarray | float = 0.0,
+                 torque_gain_error: np.ndarray | float = 0.0,
+                 torque_drift_nm_per_min: np.ndarray | float = 0.0) -> None:
         self.gear_ratio = np.array(gear_ratio, dtype=float).reshape(-1)
         n = self.gear_ratio.size
         self.n = n
@@ -69,6 +77,17 @@ class JointSensors:
                                 else np.array(torque_range_nm, dtype=float).reshape(-1))
         self._encoder_width = 2.0 * self.encoder_noise_motor_rad
         self._torque_width = np.full(n, 2.0 * self.torque_noise_nm)
+
+        def per_joint(v: np.ndarray | float) -> np.ndarray:
+            return np.broadcast_to(np.asarray(v, dtype=float), (n,)).copy()
+
+        #: gauge errors (see the module docstring)
+        self.torque_offset_nm = per_joint(torque_offset_nm)
+        self.torque_gain = 1.0 + per_joint(torque_gain_error)
+        self.torque_drift_nm_s = per_joint(torque_drift_nm_per_min) / 60.0
+        self._gauge_errors = bool(self.torque_offset_nm.any() or (self.torque_gain != 1.0).any()
+                                  or self.torque_drift_nm_s.any())
+        self._bias = np.zeros(n)
         self._rng = np.random.default_rng(seed)
         self._u = np.zeros(n)
         self._pos = np.zeros(n)
@@ -80,14 +99,28 @@ class JointSensors:
             gear_ratio=self.gear_ratio)
 
     @classmethod
-    def from_config(cls, cfg: Config) -> JointSensors:
-        """Sensors as ``cfg`` describes them, sampled every ``cfg.cycle.period_s``."""
+    def from_config(cls, cfg: Config, plant: PlantSpec | None = None) -> JointSensors:
+        """Sensors as ``cfg`` describes them, sampled every ``cfg.cycle.period_s``, with the
+        errors of a scenario's ``plant:`` section when given."""
+        counts = cfg.sim.encoder_counts_per_rev
+        noise = cfg.sim.torque_noise_nm
+        errors: dict[str, object] = {}
+        if plant is not None:
+            if plant.encoder is not None and plant.encoder.counts_per_rev is not None:
+                counts = plant.encoder.counts_per_rev
+            ts = plant.torque_sensor
+            if ts is not None:
+                if ts.noise_nm is not None:
+                    noise = ts.noise_nm
+                errors = {"torque_offset_nm": np.asarray(ts.offset_nm, dtype=float),
+                          "torque_gain_error": np.asarray(ts.gain_error, dtype=float),
+                          "torque_drift_nm_per_min": np.asarray(ts.drift_nm_per_min,
+                                                                dtype=float)}
         return cls(gear_ratio=cfg.joint_array("gear_ratio"), period_s=cfg.cycle.period_s,
                    encoder_noise_rad=cfg.sim.encoder_noise_rad,
-                   encoder_counts_per_rev=cfg.sim.encoder_counts_per_rev,
-                   torque_noise_nm=cfg.sim.torque_noise_nm,
+                   encoder_counts_per_rev=counts, torque_noise_nm=noise,
                    torque_range_nm=cfg.joint_array("torque_sensor_range_nm"),
-                   seed=cfg.sim.seed)
+                   seed=cfg.sim.seed, **errors)  # type: ignore[arg-type]
 
     def _uniform(self, width: np.ndarray) -> np.ndarray:
         """Uniform noise in [-width/2, width/2] into the shared scratch array."""
@@ -130,6 +163,14 @@ class JointSensors:
             np.add(joint_torque_nm, self._uniform(self._torque_width), out=tau)
         else:
             np.copyto(tau, joint_torque_nm)
+        if self._gauge_errors:
+            # gain on the true torque (the noise is the amplifier's, after the bridge: its
+            # scale error is the noise's too, a second-order difference), then the offset
+            # with its drift at this time
+            np.multiply(tau, self.torque_gain, out=tau)
+            np.multiply(self.torque_drift_nm_s, float(t_s), out=self._bias)
+            np.add(self._bias, self.torque_offset_nm, out=self._bias)
+            np.add(tau, self._bias, out=tau)
         np.clip(tau, -self.torque_range_nm, self.torque_range_nm, out=tau)
         r.t_s = float(t_s)
         return r

@@ -23,6 +23,7 @@ contacts:
     normal: [0.0, 0.0, 1.0]
     stiffness_n_m: 30000.0
     damping_ns_m: 100.0
+plant: {base: as_built}   # the arm as built (config/plants), not the daemon's exact model
 obey_stop: true
 expect:
   detect: true

@@ -45,6 +45,7 @@ contacts:
     mount_damping_ns_m: 30.0
     start_s: 1.65                          # held in after the forward move has passed
     end_s: 1.9
+plant: {base: as_built}   # the arm as built (config/plants), not the daemon's exact model
 obey_stop: false
 expect:
   detect: true

@@ -13,6 +13,7 @@ trajectory:
   - {joint: 4, to_deg: 0.0, velocity_deg_s: 80.0, acceleration_deg_s2: 280.0, start_s: 0.2}
   - {joint: 1, to_deg: 40.0, velocity_deg_s: 75.0, acceleration_deg_s2: 280.0, start_s: 1.95}
 contacts: []
+plant: {base: as_built}   # the arm as built (config/plants), not the daemon's exact model
 obey_stop: true
 expect:
   detect: false

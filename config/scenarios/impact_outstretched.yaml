@@ -28,6 +28,7 @@ contacts:
     body_mass_kg: 2.0
     mount_stiffness_n_m: 200.0
     mount_damping_ns_m: 30.0
+plant: {base: as_built}   # the arm as built (config/plants), not the daemon's exact model
 obey_stop: true
 expect:
   detect: true

@@ -88,7 +88,12 @@ def sim_truth_dtype(n_joints: int, n_contacts: int) -> np.dtype:
         ("contact_force_n", "<f4", (n_contacts,)),
         ("contact_active", "u1", (n_contacts,)),
         ("brake_applied", "u1"),
-        ("tau_ext_nm", "<f4", (n_joints,)),
+        ("tau_ext_nm", "<f4", (n_joints,)),  # the contacts' only (not friction or payload)
+        # Added with the "true robot" (sim_bus.plant_spec), zero on the exact arm: what a
+        # residual is judged against besides contacts.
+        ("link_friction_nm", "<f4", (n_joints,)),  # true link-side friction (after the gauge)
+        ("payload_mass_kg", "<f4"),  # true payload at the flange
+        ("frames_lost", "<u2"),  # per-cycle frames lost on the bus that cycle
     ])
 
 

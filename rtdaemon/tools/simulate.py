@@ -107,6 +107,9 @@ def _write_truth(trail: Any, cfg: Config, arrays: dict[str, np.ndarray]) -> None
             rec.contact_active[:] = 0
         rec.brake_applied[0] = arrays["brake"][k]
         rec.tau_ext_nm[:] = arrays["tau_ext_nm"][k]
+        rec.link_friction_nm[:] = arrays["link_friction_nm"][k]
+        rec.payload_mass_kg[0] = arrays["payload_mass_kg"][k]
+        rec.frames_lost[0] = arrays["frames_lost"][k]
         stream.commit()
 
 
