@@ -22,7 +22,7 @@ from drivers.errors import (
 )
 from drivers.frameset import FrameKind, FrameSet, MessageLayout, load_frame_set
 from drivers.status import FrameStatus
-from drivers.tables import DaqStatus, DriveStatus, NmtState, StopReason
+from drivers.tables import DaqStatus, DriveStatus, NmtState, SpeedRequestLevel, StopReason
 
 __all__ = [
     "SUPPORTED_INTERFACES",
@@ -44,6 +44,7 @@ __all__ = [
     "FrameValueError",
     "MessageLayout",
     "NmtState",
+    "SpeedRequestLevel",
     "StopReason",
     "cycle_bus_time_s",
     "cycle_frames",

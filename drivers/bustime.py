@@ -38,6 +38,8 @@ from drivers.frameset import FrameKind, FrameSet, load_frame_set
 __all__ = [
     "CAN_FD_LENGTHS",
     "FrameLoad",
+    "PAYLOAD_PERIOD_S",
+    "SPEED_REQUEST_MIN_INTERVAL_CYCLES",
     "cycle_bus_time_s",
     "cycle_frames",
     "fd_padded_length",
@@ -123,6 +125,17 @@ def cycle_bus_time_s(
     return total_s
 
 
+#: The daemon sends at most one SPEED_REQUEST per this many cycles (``NativeFieldbus``): a
+#: slow-down request is a soft measure (STOP is the safety one), the robot controller holds
+#: the last one, and 10 cycles (10 ms at 1 kHz) are within a controller's interpolation
+#: period; sent every cycle it would take a frame per cycle from the budget.
+SPEED_REQUEST_MIN_INTERVAL_CYCLES = 10
+
+#: The robot controller sends PAYLOAD at 10 Hz (config/dcra7.dbc says so): a payload changes
+#: with a tool change or a grip, never within a cycle.
+PAYLOAD_PERIOD_S = 0.1
+
+
 class FrameLoad(NamedTuple):
     """One frame of the cycle budget, usable directly as ``cycle_bus_time_s`` input.
 
@@ -142,10 +155,15 @@ def cycle_frames(
     cycle_period_s: float,
     heartbeat_period_s: float,
     frame_set: FrameSet | None = None,
+    payload_period_s: float = PAYLOAD_PERIOD_S,
 ) -> tuple[FrameLoad, ...]:
-    """The frames of one cycle: SYNC, n encoders, the torque set, STOP, heartbeats.
+    """The frames of one cycle: SYNC, n encoders, the torque set, STOP, heartbeats, and the
+    robot controller's frames when the frame set has them.
 
-    STOP is counted every cycle (the budget must hold in the cycle that stops). Heartbeats
+    STOP is counted every cycle (the budget must hold in the cycle that stops); SPEED_REQUEST
+    once per :data:`SPEED_REQUEST_MIN_INTERVAL_CYCLES` (the daemon's rate limit). PAYLOAD is
+    amortised at ``payload_period_s`` and counted on an FD bus only: its 12 bytes need CAN FD,
+    a classical bus does not carry it. Heartbeats
     (n drives, DAQ, daemon) are amortised: ``cycle_period_s / heartbeat_period_s`` each per
     cycle; pass ``heartbeat_period_s=cycle_period_s`` for the cycle in which all of them fall
     together. With ``fd`` every frame is sent as an FD frame (with BRS) and the torques travel
@@ -170,6 +188,13 @@ def cycle_frames(
             if m.index < n_joints
         ]
     loads.append(FrameLoad(fs.of_kind(FrameKind.STOP)[0].length, fd, 1.0, "STOP"))
+    loads += [FrameLoad(m.length, fd, 1.0 / SPEED_REQUEST_MIN_INTERVAL_CYCLES, m.name)
+              for m in fs.of_kind(FrameKind.SPEED_REQUEST)]
+    if fd:
+        if payload_period_s <= 0:
+            raise ValueError("periods must be positive")
+        share = min(1.0, cycle_period_s / payload_period_s)
+        loads += [FrameLoad(m.length, True, share, m.name) for m in fs.of_kind(FrameKind.PAYLOAD)]
     heartbeats = fs.of_kind(FrameKind.HEARTBEAT)
     drives = [m for m in heartbeats if 1 <= m.index <= n_joints]
     others = [m for m in heartbeats if m.name in ("HEARTBEAT_DAQ", "HEARTBEAT_DAEMON")]

@@ -20,6 +20,9 @@ from functools import lru_cache
 from operator import add, itemgetter, mul
 from typing import NamedTuple
 
+import can
+
+from drivers.bus import make_message
 from drivers.crc8 import RESIDUE_REGISTER, TABLE
 from drivers.errors import FrameRejectedError, FrameSetError, FrameValueError
 from drivers.frameset import FrameKind, FrameSet, MessageLayout, load_frame_set
@@ -117,6 +120,8 @@ class FrameCodec:
     :ivar torque_ids: ids of the classical torque frames, in joint order.
     :ivar heartbeat_ids: heartbeat id by node id.
     :ivar daq_node_id, daemon_node_id: node ids of HEARTBEAT_DAQ and HEARTBEAT_DAEMON.
+    :ivar payload_id, speed_request_id: ids of PAYLOAD and SPEED_REQUEST; None when the frame
+        set has no such message (their encoders then raise :class:`FrameValueError`).
     """
 
     def __init__(self, frame_set: FrameSet) -> None:
@@ -137,6 +142,12 @@ class FrameCodec:
         self.heartbeat_ids = {node: m.frame_id for node, m in self._heartbeats.items()}
         self.daq_node_id = frame_set.by_name("HEARTBEAT_DAQ").index
         self.daemon_node_id = frame_set.by_name("HEARTBEAT_DAEMON").index
+        payload = frame_set.of_kind(FrameKind.PAYLOAD)
+        speed = frame_set.of_kind(FrameKind.SPEED_REQUEST)
+        self._payload = payload[0] if payload else None
+        self._speed_request = speed[0] if speed else None
+        self.payload_id = self._payload.frame_id if self._payload else None
+        self.speed_request_id = self._speed_request.frame_id if self._speed_request else None
 
     # ------------------------------------------------------------------ decode (hot path)
 
@@ -294,6 +305,41 @@ class FrameCodec:
                 f"{node_id} has no heartbeat (nodes {sorted(self._heartbeats)})",
             )
         return _encode(layout, (state,), 0, alive_counter, False)
+
+
+    def encode_payload(self, mass_kg: float, com_m: Sequence[float], counter: int, *,
+                       allow_clipping: bool = False) -> can.Message:
+        """PAYLOAD (robot controller -> daemon) as a ready frame: mass (1 g), CoM in the flange
+        frame (0.1 mm, signed). Always an FD frame: its 12 bytes need CAN FD."""
+        layout = _require(self._payload, "PAYLOAD")
+        if len(com_m) != 3:
+            raise FrameValueError("PAYLOAD", "com_m", f"has {len(com_m)} values, expected 3")
+        data = _encode(layout, (mass_kg, *com_m), 0, counter, allow_clipping)
+        return make_message(layout.frame_id, data, fd=True)
+
+    def decode_payload(self, data: bytes | bytearray | memoryview) -> Decoded:
+        """PAYLOAD checked and decoded; ``values`` = (mass_kg, com_x_m, com_y_m, com_z_m)."""
+        return self.decode(_require(self._payload, "PAYLOAD").frame_id, data)
+
+    def encode_speed_request(self, speed_scale: float, joint_mask: int, level: int,
+                             cycle: int, alive_counter: int, *,
+                             allow_clipping: bool = False) -> bytes:
+        """SPEED_REQUEST (daemon -> robot controller): ``speed_scale`` 0..1 in 1/255 steps,
+        ``joint_mask`` bit i = joint i+1, ``level`` a SpeedRequestLevel, ``cycle`` mod 2^16."""
+        layout = _require(self._speed_request, "SPEED_REQUEST")
+        return _encode(layout, (speed_scale, joint_mask, level, cycle), 0, alive_counter,
+                       allow_clipping)
+
+    def decode_speed_request(self, data: bytes | bytearray | memoryview) -> Decoded:
+        """SPEED_REQUEST checked and decoded; ``values`` = (speed_scale, joint_mask, level,
+        cycle)."""
+        return self.decode(_require(self._speed_request, "SPEED_REQUEST").frame_id, data)
+
+
+def _require(layout: MessageLayout | None, name: str) -> MessageLayout:
+    if layout is None:
+        raise FrameValueError(name, "frame set", "has no such message")
+    return layout
 
 
 def _pick(layouts: tuple[MessageLayout, ...], i: int, what: str, arg: str) -> MessageLayout:

@@ -17,7 +17,9 @@ Layout rules (the DBC's file comment states them for DBC readers):
 * signals named ``reserved*`` are sent as zero and not returned by the decoder.
 
 Messages are recognised by name (``STOP``, ``SYNC``, ``ENCODER_J<n>``, ``TORQUE_<A..>``,
-``TORQUE_FD``, ``HEARTBEAT_*``), and each kind must carry the signals its fast encoder takes.
+``TORQUE_FD``, ``HEARTBEAT_*``, ``PAYLOAD``, ``SPEED_REQUEST``), and each kind must carry the
+signals its fast encoder takes. PAYLOAD and SPEED_REQUEST (the robot controller's frames) are
+optional: a frame set without them runs, without a run-time payload or slow-down request.
 """
 
 from __future__ import annotations
@@ -75,6 +77,8 @@ class FrameKind(IntEnum):
     TORQUE = 3  # classical set, several frames
     TORQUE_FD = 4  # one CAN FD frame
     HEARTBEAT = 5
+    PAYLOAD = 6  # robot controller -> daemon, not per cycle
+    SPEED_REQUEST = 7  # daemon -> robot controller
 
 
 #: Value signals each kind must carry, in payload order (torque frames: see _torque_joints).
@@ -83,6 +87,8 @@ _EXPECTED_VALUES: dict[FrameKind, tuple[str, ...]] = {
     FrameKind.SYNC: ("cycle",),
     FrameKind.ENCODER: ("motor_position_rad", "motor_velocity_rad_s"),
     FrameKind.HEARTBEAT: ("state",),
+    FrameKind.PAYLOAD: ("mass_kg", "com_x_m", "com_y_m", "com_z_m"),
+    FrameKind.SPEED_REQUEST: ("speed_scale", "joint_mask", "level", "cycle"),
 }
 _EXPECTED_STATUS: dict[FrameKind, str | None] = {
     FrameKind.STOP: None,
@@ -91,6 +97,8 @@ _EXPECTED_STATUS: dict[FrameKind, str | None] = {
     FrameKind.TORQUE: "daq_status",
     FrameKind.TORQUE_FD: "daq_status",
     FrameKind.HEARTBEAT: None,
+    FrameKind.PAYLOAD: None,
+    FrameKind.SPEED_REQUEST: None,
 }
 _TORQUE_SIGNAL = re.compile(r"torque_j(\d+)_nm")
 
@@ -200,6 +208,10 @@ def _classify(message: cantools.database.can.Message) -> tuple[FrameKind, int]:
         return FrameKind.STOP, 0
     if name == "SYNC":
         return FrameKind.SYNC, 0
+    if name == "PAYLOAD":
+        return FrameKind.PAYLOAD, 0
+    if name == "SPEED_REQUEST":
+        return FrameKind.SPEED_REQUEST, 0
     if name == "TORQUE_FD":
         return FrameKind.TORQUE_FD, _torque_joints(message)[0]
     if match := re.fullmatch(r"ENCODER_J(\d+)", name):
@@ -371,6 +383,9 @@ def _check_complete(frame_set: FrameSet) -> None:
     for kind in (FrameKind.STOP, FrameKind.SYNC):
         if len(frame_set.of_kind(kind)) != 1:
             raise FrameSetError(f"{frame_set.path}: needs exactly one {kind.name} message")
+    for kind in (FrameKind.PAYLOAD, FrameKind.SPEED_REQUEST):
+        if len(frame_set.of_kind(kind)) > 1:
+            raise FrameSetError(f"{frame_set.path}: more than one {kind.name} message")
     encoders = frame_set.of_kind(FrameKind.ENCODER)
     n_joints = len(encoders)
     if n_joints == 0 or [m.index for m in encoders] != list(range(n_joints)):

@@ -10,6 +10,7 @@ __all__ = [
     "DaqStatus",
     "DriveStatus",
     "NmtState",
+    "SpeedRequestLevel",
     "StopReason",
 ]
 
@@ -91,3 +92,12 @@ class StopReason(IntEnum):
     OPERATOR = 7
     SHUTDOWN = 8
     INTERNAL_ERROR = 9
+
+
+class SpeedRequestLevel(IntEnum):
+    """``level`` of the SPEED_REQUEST frame (this project's table)."""
+
+    #: No request: the robot controller returns to the programmed speed.
+    NONE = 0
+    #: A residual reached its contact level (below the stop threshold): slow down.
+    CONTACT = 1

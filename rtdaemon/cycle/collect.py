@@ -23,6 +23,15 @@ Three kinds of input are judged here before any value is used:
 * **Implausible values** (:mod:`rtdaemon.core.plausibility`): a torque beyond the sensor range, a
   position jump, a velocity that disagrees with the position change. The frame is rejected
   (``implausible``) and :attr:`FrameCollector.implausible` names the first violation.
+
+The robot controller's PAYLOAD frame (10 Hz) is not a source: nothing waits for it and a
+cycle without one is complete. It is checked like every frame (length, CRC, its own alive
+counter, rejections counted under the same reasons) and the newest valid one of the cycle is
+:attr:`FrameCollector.payload_announced`, ``(mass_kg, (x, y, z) m)``, cleared each cycle; whether
+the payload is plausible is the loop's question (``check_payload``), not the collector's. Two in
+one cycle (a backlog) are not duplicates of a source: the later one wins if its counter is the
+next. A SPEED_REQUEST is the daemon's own frame: an echo is counted, anyone else's is a
+foreign master.
 """
 
 from __future__ import annotations
@@ -154,7 +163,16 @@ class FrameCollector:
         self.error_classes: Counter[str] = Counter()
         self.own_echoes = 0
         self._daemon_ids = frozenset({codec.sync_id, codec.stop_id,
-                                      codec.heartbeat_ids[codec.daemon_node_id]})
+                                      codec.heartbeat_ids[codec.daemon_node_id],
+                                      *((codec.speed_request_id,)
+                                        if codec.speed_request_id is not None else ())})
+        # --- the robot controller's PAYLOAD: its own counter; up to 2 frames lost in a row
+        # (0.2 s at 10 Hz) still pass as OKSOMELOST, the values being CRC-protected anyway
+        self._payload_receiver = E2EP01Receiver(max_delta_counter_init=3)
+        #: the newest valid PAYLOAD of this cycle: (mass_kg, (x, y, z) m), else None
+        self.payload_announced: tuple[float, tuple[float, float, float]] | None = None
+        #: valid PAYLOAD frames so far
+        self.payload_frames = 0
         # --- plausibility: bounds as plain lists (hot path); infinite when not judged
         self.plausibility = plausibility
         inf = float("inf")
@@ -205,6 +223,7 @@ class FrameCollector:
         self.bus_error = None
         self.implausible = None
         self.heartbeat_alarm = None
+        self.payload_announced = None
 
     def end_cycle(self) -> None:
         """Tell the E2E receivers of silent sources that this cycle brought nothing."""
@@ -264,6 +283,18 @@ class FrameCollector:
         i = next(i for i, (v, r) in enumerate(zip(values, ranges, strict=True)) if v > r or v < -r)
         return self._implausible(can_id, source, first + i, Quantity.TORQUE, values[i])
 
+    def _accept_payload(self, can_id: int, d: Decoded) -> bool:
+        e2e = self._payload_receiver.check(d.alive_counter)
+        if e2e not in _FRESH:
+            self._reject(Rejection.REPEATED if e2e is E2EP01Status.REPEATED
+                         else Rejection.WRONG_SEQUENCE, can_id, None)
+            return False
+        v = d.values
+        self.payload_announced = (v[0], (v[1], v[2], v[3]))
+        self.payload_frames += 1
+        self.accepted += 1  # every frame is accepted or counted under a rejection reason
+        return False  # not a source: the cycle's completeness does not depend on it
+
     def accept(self, can_id: int, data: bytes | bytearray, t_rx_s: float) -> bool:
         """Take one received frame; True when it brought fresh values for a source."""
         d: Decoded = self._decode(can_id, data)
@@ -289,7 +320,10 @@ class FrameCollector:
                     # collection (a backlog) must not hide a BOOT_UP
                     self.heartbeat_alarm = (d.index, state)
                 return False
-            if kind is FrameKind.SYNC or kind is FrameKind.STOP:
+            if kind is FrameKind.PAYLOAD:
+                return self._accept_payload(can_id, d)
+            if kind is FrameKind.SYNC or kind is FrameKind.STOP or kind is \
+                    FrameKind.SPEED_REQUEST:
                 # another node is acting as master: never ignore that silently
                 self._reject(Rejection.FOREIGN_MASTER, can_id, None)
                 return False

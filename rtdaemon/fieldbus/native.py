@@ -2,7 +2,8 @@
 
 The cycle talks to the bus only through :class:`NativeFieldbus`: :meth:`~NativeFieldbus.read`
 one frame, :meth:`~NativeFieldbus.send_sync`, :meth:`~NativeFieldbus.send_stop`,
-:meth:`~NativeFieldbus.send_heartbeat`, :meth:`~NativeFieldbus.shutdown`. Nothing the bus raises
+:meth:`~NativeFieldbus.send_heartbeat`, :meth:`~NativeFieldbus.send_speed_request` (to the robot
+controller), :meth:`~NativeFieldbus.shutdown`. Nothing the bus raises
 leaves this class: a receive that raises (python-can's ``CanOperationError`` for a udp datagram
 it cannot unpack, ``OSError`` ENETDOWN from SocketCAN, anything else a driver throws) is
 returned as an error text the fault judge turns into BUS_ERROR; a refused send returns False and
@@ -22,7 +23,8 @@ from typing import Any
 
 import can
 
-from drivers import FrameCodec, make_message, next_counter
+from drivers import FrameCodec, SpeedRequestLevel, make_message, next_counter
+from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
 
 __all__ = ["NativeFieldbus", "bus_interface", "local_frames_policy"]
 
@@ -88,6 +90,11 @@ class NativeFieldbus:
         self._sync_counter = 0
         self._stop_counter = 0
         self._hb_counter = 0
+        self._speed_counter = 0
+        self._cycle = 0  # SYNCs sent: the speed request's rate limit counts cycles
+        self._speed_sent_cycle: int | None = None
+        #: speed requests held back by the rate limit (not failures: the bus was not asked)
+        self.speed_requests_held = 0
         self._hb_id = codec.heartbeat_ids[codec.daemon_node_id]
         self._hb_node = codec.daemon_node_id
         #: totals: frames the bus refused, receive calls that raised (saturating not needed:
@@ -129,6 +136,36 @@ class NativeFieldbus:
         ok = self._put(self.codec.sync_id,
                        self.codec.encode_sync(cycle & 0xFFFF, self._sync_counter))
         self._sync_counter = next_counter(self._sync_counter)
+        self._cycle = cycle
+        return ok
+
+    def send_speed_request(self, scale: float, joint_mask: int) -> bool:
+        """Ask the robot controller to scale its speed (0 hold .. 1 programmed speed) for a
+        contact-level residual on the joints of ``joint_mask``; ``scale`` 1 with an empty mask
+        withdraws the request (level NONE). False only when the bus refused the frame (or the
+        frame set has none): that is evidence, like a refused STOP.
+
+        At most one goes out per ``SPEED_REQUEST_MIN_INTERVAL_CYCLES`` SYNCs (the bus budget
+        counts it so): a call inside that window sends nothing, is counted in
+        :attr:`speed_requests_held` and returns True; the loop's next call carries the
+        newest request. The value is clipped into 0..1 (a scale is a request, not data)."""
+        sent = self._speed_sent_cycle
+        if sent is not None and self._cycle - sent < SPEED_REQUEST_MIN_INTERVAL_CYCLES:
+            self.speed_requests_held += 1
+            return True
+        level = (SpeedRequestLevel.NONE if joint_mask == 0 and scale >= 1.0
+                 else SpeedRequestLevel.CONTACT)
+        try:
+            data = self.codec.encode_speed_request(scale, joint_mask & 0x7F, level,
+                                                   self._cycle & 0xFFFF, self._speed_counter,
+                                                   allow_clipping=True)
+        except Exception as exc:  # noqa: BLE001 - a frame set without it, a NaN: evidence
+            self.send_failures += 1
+            self.last_send_error = (self.codec.speed_request_id or -1, _error_text(exc))
+            return False
+        ok = self._put(self.codec.speed_request_id, data)
+        self._speed_counter = next_counter(self._speed_counter)
+        self._speed_sent_cycle = self._cycle
         return ok
 
     def send_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
@@ -158,4 +195,5 @@ class NativeFieldbus:
         return None
 
     def counters(self) -> dict[str, int]:
-        return {"send_failures": self.send_failures, "receive_errors": self.receive_errors}
+        return {"send_failures": self.send_failures, "receive_errors": self.receive_errors,
+                "speed_requests_held": self.speed_requests_held}

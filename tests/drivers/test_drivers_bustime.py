@@ -72,6 +72,9 @@ def test_cycle_budget_classical_does_not_fit_1_ms_fd_does():
     names = [f.name for f in classical]
     assert names[:1] == ["SYNC"] and "STOP" in names and "TORQUE_C" in names
     assert sum(1 for f in classical if f.per_cycle == 1.0) == 1 + 7 + 3 + 1
+    # SPEED_REQUEST at its rate limit; no PAYLOAD (12 bytes: FD only)
+    assert [f.per_cycle for f in classical if f.name == "SPEED_REQUEST"] == [0.1]
+    assert "PAYLOAD" not in names
     t_classical = cycle_bus_time_s(classical, 1_000_000)
     assert t_classical > 1e-3  # DESIGN 5: ~8 eight-byte frames per ms
     fd = cycle_frames(7, fd=True, cycle_period_s=1e-3, heartbeat_period_s=0.1)
@@ -87,3 +90,15 @@ def test_heartbeats_amortised_or_peak():
     extra = cycle_bus_time_s(peak, 1_000_000) - cycle_bus_time_s(avg, 1_000_000)
     # a 3-byte classical frame: 47 + 24 + floor(57 / 4) = 85 bits
     assert extra == pytest.approx(9 * 0.99 * 85e-6)
+
+
+def test_payload_is_amortised_at_10_hz_on_fd():
+    fd = cycle_frames(7, fd=True, cycle_period_s=1e-3, heartbeat_period_s=0.1)
+    (payload,) = [f for f in fd if f.name == "PAYLOAD"]
+    assert (payload.dlc_bytes, payload.is_fd, payload.per_cycle) == (12, True, pytest.approx(0.01))
+    slow = cycle_frames(7, fd=True, cycle_period_s=1e-3, heartbeat_period_s=0.1,
+                        payload_period_s=1e-3)
+    extra = cycle_bus_time_s(slow, 1_000_000, 5_000_000) - cycle_bus_time_s(fd, 1_000_000,
+                                                                            5_000_000)
+    nominal, data = frame_bits_worst_case(12, fd=True)
+    assert extra == pytest.approx(0.99 * (nominal / 1e6 + data / 5e6))

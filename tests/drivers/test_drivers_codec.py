@@ -169,6 +169,10 @@ def _encode(layout, values, status, alive):
         return C.encode_stop(*values, alive)
     if kind is FrameKind.SYNC:
         return C.encode_sync(*values, alive)
+    if kind is FrameKind.PAYLOAD:
+        return bytes(C.encode_payload(values[0], values[1:], alive).data)
+    if kind is FrameKind.SPEED_REQUEST:
+        return C.encode_speed_request(*values, alive)
     return C.encode_heartbeat(layout.index, *values, alive)
 
 

@@ -70,6 +70,29 @@ GOLDEN = [
         0,
         2,
     ),
+    # SPEED_REQUEST 0.5 -> 127.5 / 255 steps -> 128 = 0x80 (round half even: 127.50000000000001),
+    # joint 4 (bit 3), CONTACT (1), cycle 0x1234, alive 5
+    (
+        0x020,
+        lambda: C.encode_speed_request(0.5, 0x08, 1, 0x1234, 5),
+        "80 08 01 34 12 00 05 D2",
+        (128 / 255, 0x08, 1, 0x1234),
+        0,
+        5,
+    ),
+    # SPEED_REQUEST withdrawn: scale 1 = 255 = 0xFF, no joints, NONE, cycle 0, alive 14
+    (0x020, lambda: C.encode_speed_request(1.0, 0, 0, 0, 14), "FF 00 00 00 00 00 0E 13",
+     (1.0, 0, 0, 0), 0, 14),
+    # PAYLOAD 2 kg = 2000 g = 0x07D0; CoM 12.3 mm = 123 = 0x007B, -4.5 mm = -45 = 0xFFD3,
+    # 80 mm = 800 = 0x0320 (0.1 mm steps); reserved 0; alive 3
+    (
+        0x289,
+        lambda: bytes(C.encode_payload(2.0, (0.0123, -0.0045, 0.08), 3).data),
+        "D0 07 7B 00 D3 FF 20 03 00 00 03 FB",
+        (2.0, 0.0123, -0.0045, 0.08),
+        0,
+        3,
+    ),
     (0x703, lambda: C.encode_heartbeat(3, 5, 10), "05 0A DA", (5,), 0, 10),
     (0x708, lambda: C.encode_heartbeat(8, 127, 0), "7F 00 C7", (127,), 0, 0),
     (0x77F, lambda: C.encode_heartbeat(127, 0, 0), "00 00 40", (0,), 0, 0),
@@ -108,3 +131,26 @@ def test_ids_and_indices():
     assert C.decode(0x185, C.encode_encoder(4, 0.0, 0.0, 0, 0)).index == 4
     assert C.decode(0x192, C.encode_torque(1, [0, 0, 0], 0, 0)).index == 3
     assert C.decode(0x705, C.encode_heartbeat(5, 5, 0)).index == 5
+
+
+def test_payload_is_a_ready_fd_frame_and_refuses_what_it_cannot_carry():
+    from drivers.errors import FrameValueError
+
+    msg = C.encode_payload(7.0, (0.0, 0.0, 0.3), 0)
+    assert (msg.arbitration_id, msg.is_fd, msg.is_extended_id, len(msg.data)) == (
+        C.payload_id, True, False, 12)
+    assert C.decode_payload(msg.data).values == pytest.approx((7.0, 0.0, 0.0, 0.3), abs=1e-12)
+    for mass, com in ((-0.001, (0, 0, 0)), (66.0, (0, 0, 0)), (1.0, (0, 0, 3.3)),
+                      (float("nan"), (0, 0, 0))):
+        with pytest.raises(FrameValueError):
+            C.encode_payload(mass, com, 0)
+    with pytest.raises(FrameValueError, match="com_m"):
+        C.encode_payload(1.0, (0, 0), 0)
+    with pytest.raises(FrameValueError):
+        C.encode_speed_request(1.2, 0, 0, 0, 0)
+    bad = bytearray(msg.data)
+    bad[0] ^= 1
+    assert C.decode_payload(bad).status is FrameStatus.BAD_CRC
+    assert C.decode_payload(bytes(msg.data)[:8]).status is FrameStatus.WRONG_LENGTH
+    assert C.decode_speed_request(C.encode_speed_request(0.0, 0x7F, 1, 7, 2)).values == (
+        0.0, 0x7F, 1, 7)

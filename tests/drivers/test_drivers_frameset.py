@@ -11,6 +11,7 @@ from drivers.tables import DaqStatus, DriveStatus, NmtState, StopReason
 #: name: (id, length, is_fd, struct format) -- the frame set at a glance
 LAYOUTS = {
     "STOP": (0x010, 8, False, "<BBHHBB"),
+    "SPEED_REQUEST": (0x020, 8, False, "<BBBHBBB"),
     "SYNC": (0x080, 4, False, "<HBB"),
     **{f"ENCODER_J{j}": (0x180 + j, 8, False, "<ihBB") for j in range(1, 8)},
     "TORQUE_A": (0x191, 8, False, "<hhhBB"),
@@ -18,6 +19,7 @@ LAYOUTS = {
     "TORQUE_C": (0x193, 4, False, "<hBB"),
     "TORQUE_FD": (0x198, 16, True, "<hhhhhhhBB"),
     **{f"HEARTBEAT_J{j}": (0x700 + j, 3, False, "<BBB") for j in range(1, 8)},
+    "PAYLOAD": (0x289, 12, True, "<HhhhHBB"),
     "HEARTBEAT_DAQ": (0x708, 3, False, "<BBB"),
     "HEARTBEAT_DAEMON": (0x77F, 3, False, "<BBB"),
 }
@@ -40,6 +42,35 @@ def test_priority_order_stop_sync_sensors_heartbeats():
     ]
     beats = [m.frame_id for m in fs.of_kind(FrameKind.HEARTBEAT)]
     assert stop < sync < min(sensors) and max(sensors) < min(beats)
+
+
+def test_robot_controller_frames_sit_in_the_priority_plan():
+    """SPEED_REQUEST right below STOP (a stop still wins, a slow-down is not held behind the
+    cycle's traffic); PAYLOAD (10 Hz, not per cycle) below every sensor frame, so it never
+    delays the observers' inputs, and above the supervised heartbeats only by one frame."""
+    fs = load_frame_set()
+    stop, sync = fs.by_name("STOP").frame_id, fs.by_name("SYNC").frame_id
+    speed, payload = fs.by_name("SPEED_REQUEST").frame_id, fs.by_name("PAYLOAD").frame_id
+    sensors = [m.frame_id for m in fs.messages
+               if m.kind in (FrameKind.ENCODER, FrameKind.TORQUE, FrameKind.TORQUE_FD)]
+    beats = [m.frame_id for m in fs.of_kind(FrameKind.HEARTBEAT)]
+    assert stop < speed < sync < min(sensors)
+    assert max(sensors) < payload < min(beats)
+    # CANopen TPDO2 of the robot controller as node 9, after the DAQ's node 8
+    assert payload == 0x280 + 9 and fs.by_name("HEARTBEAT_DAQ").index == 8
+    p = fs.by_name("PAYLOAD")
+    assert [(v.name, v.scale) for v in p.values] == [
+        ("mass_kg", 0.001), ("com_x_m", 0.0001), ("com_y_m", 0.0001), ("com_z_m", 0.0001)]
+    assert fs.by_name("SPEED_REQUEST").values[0].raw_max == 255
+
+
+def test_speed_request_level_table_matches_the_dbc():
+    from drivers.tables import SpeedRequestLevel
+
+    choices = load_frame_set().database.get_message_by_name("SPEED_REQUEST") \
+        .get_signal_by_name("level").choices
+    assert {int(k): str(v) for k, v in choices.items()} == {
+        int(m): m.name for m in SpeedRequestLevel}
 
 
 def test_default_is_cached_and_path_accepted():

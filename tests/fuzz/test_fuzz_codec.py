@@ -46,8 +46,11 @@ CANTOOLS_CHECKS = 2_000
 #: Fields whose DBC range is narrower than their integer type, and which the decoder does not
 #: range-check (it checks length, CRC and counter only). A valid-CRC frame can carry e.g. a
 #: STOP joint_mask of 255: counted and reported, not failed (see the report's
-#: ``ok_beyond_dbc_range``).
-BEYOND_DBC_RANGE_ALLOWED = {(FrameKind.STOP, "joint_mask"), (FrameKind.HEARTBEAT, "state")}
+#: ``ok_beyond_dbc_range``). SPEED_REQUEST's mask and level likewise (the daemon only sends it;
+#: received, it is a foreign master whatever it carries).
+BEYOND_DBC_RANGE_ALLOWED = {(FrameKind.STOP, "joint_mask"), (FrameKind.HEARTBEAT, "state"),
+                            (FrameKind.SPEED_REQUEST, "joint_mask"),
+                            (FrameKind.SPEED_REQUEST, "level")}
 
 _TYPE_RANGE = {"b": (-(1 << 7), (1 << 7) - 1), "B": (0, (1 << 8) - 1),
                "h": (-(1 << 15), (1 << 15) - 1), "H": (0, (1 << 16) - 1),

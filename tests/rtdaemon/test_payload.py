@@ -210,3 +210,110 @@ def test_estimate_ignores_motion_and_adds_to_the_model_payload():
     assert e.samples == 3 and e.postures == 3
     assert e.mass_kg == pytest.approx(2.0, abs=1e-9)
     np.testing.assert_allclose(e.com_m, truth.com_m, atol=1e-9)
+
+
+# ---------------------------------------------------------------- the frames on the daemon's side
+
+
+def _collector():
+    from drivers import default_codec
+    from rtdaemon.cycle.collect import FrameCollector
+
+    return FrameCollector(default_codec(), 7, fd=True)
+
+
+def test_collector_exposes_the_cycles_newest_valid_payload_and_clears_it():
+    from drivers import default_codec
+
+    codec = default_codec()
+    c = _collector()
+    c.begin_cycle()
+    assert c.payload_announced is None
+    for counter, mass in ((0, 1.0), (1, 2.0)):  # two in one cycle: a backlog, not a duplicate
+        msg = codec.encode_payload(mass, (0.0, 0.001, 0.08), counter)
+        assert c.accept(msg.arbitration_id, bytes(msg.data), 0.0) is False  # not a source
+    mass, com = c.payload_announced
+    assert mass == 2.0 and com == pytest.approx((0.0, 0.001, 0.08)) and c.payload_frames == 2
+    assert not c.rejected and c.n_got == 0 and c.n_sources == 8
+    c.end_cycle()
+    c.begin_cycle()
+    assert c.payload_announced is None  # cleared each cycle
+
+
+@pytest.mark.parametrize("spoil, reason", [
+    (lambda d: d[:-1] + bytes((d[-1] ^ 0xFF,)), "bad_crc"),
+    (lambda d: d[:8], "wrong_length"),
+])
+def test_collector_rejects_a_bad_payload_frame_by_the_usual_reasons(spoil, reason):
+    from drivers import default_codec
+
+    codec = default_codec()
+    c = _collector()
+    c.begin_cycle()
+    msg = codec.encode_payload(2.0, (0.0, 0.0, 0.08), 0)
+    c.accept(msg.arbitration_id, spoil(bytes(msg.data)), 0.0)
+    assert c.payload_announced is None and c.rejected == {reason: 1}
+    assert c.rejected_this_cycle == 1
+
+
+def test_collector_rejects_a_repeated_payload_counter_and_a_foreign_speed_request():
+    from drivers import default_codec
+
+    codec = default_codec()
+    c = _collector()
+    c.begin_cycle()
+    msg = codec.encode_payload(2.0, (0.0, 0.0, 0.08), 4)
+    c.accept(msg.arbitration_id, bytes(msg.data), 0.0)
+    c.end_cycle()
+    c.begin_cycle()
+    c.accept(msg.arbitration_id, bytes(msg.data), 0.0)  # the same counter again: a replay
+    assert c.payload_announced is None and c.rejected == {"counter_repeated": 1}
+    # a SPEED_REQUEST is the daemon's own: from anyone else it is a second master
+    c.accept(codec.speed_request_id, codec.encode_speed_request(0.5, 1, 1, 0, 0), 0.0)
+    assert c.rejected["foreign_master_frame"] == 1
+    c.accept_own_frame(codec.speed_request_id)  # our own echo: counted, not rejected
+    assert c.own_echoes == 1 and sum(c.rejected.values()) == 2
+
+
+class _Bus:
+    def __init__(self, fail: bool = False) -> None:
+        self.sent: list = []
+        self.fail = fail
+
+    def recv(self, timeout=None):  # noqa: ANN001, ANN201
+        return None
+
+    def send(self, msg) -> None:  # noqa: ANN001
+        if self.fail:
+            raise OSError(100, "Network is down")
+        self.sent.append(msg)
+
+
+def test_send_speed_request_encodes_rate_limits_and_turns_errors_into_evidence():
+    from drivers import default_codec
+    from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
+    from rtdaemon.fieldbus.native import NativeFieldbus
+
+    codec = default_codec()
+    bus = _Bus()
+    fb = NativeFieldbus(bus, codec, fd=True)
+    fb.send_sync(100)
+    assert fb.send_speed_request(0.25, 0x08) is True
+    (msg,) = bus.sent[1:]
+    d = codec.decode_speed_request(bytes(msg.data))
+    assert d.values == (64 / 255, 0x08, 1, 100)  # 0.25 * 255 = 63.75 -> 64; CONTACT; the cycle
+    # inside the window: held, not sent, not a failure
+    for k in range(1, SPEED_REQUEST_MIN_INTERVAL_CYCLES):
+        fb.send_sync(100 + k)
+        assert fb.send_speed_request(0.2, 0x08) is True
+    assert len(bus.sent) == 1 + SPEED_REQUEST_MIN_INTERVAL_CYCLES
+    assert fb.speed_requests_held == SPEED_REQUEST_MIN_INTERVAL_CYCLES - 1
+    fb.send_sync(100 + SPEED_REQUEST_MIN_INTERVAL_CYCLES)
+    assert fb.send_speed_request(1.0, 0) is True  # withdrawn: level NONE
+    assert codec.decode_speed_request(bytes(bus.sent[-1].data)).values == (1.0, 0, 0, 110)
+    assert codec.decode_speed_request(bytes(bus.sent[-1].data)).alive_counter == 1
+    assert fb.send_failures == 0
+    down = NativeFieldbus(_Bus(fail=True), codec, fd=True)
+    assert down.send_speed_request(0.5, 1) is False
+    assert down.send_failures == 1 and "Network is down" in down.last_send_error[1]
+    assert down.last_send_error[0] == codec.speed_request_id
