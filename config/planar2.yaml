@@ -46,6 +46,28 @@ observer:
 
 detection:
   thresholds_nm: [15.0, 8.0]   # assumed: 10 % of the assumed peak torques
+  # The collision level follows the state (rtdaemon/core/thresholds.py): thresholds_nm
+  # + velocity_gain * |qd| + min(acceleration_gain * |qdd filtered|, acceleration_term_max).
+  # Zero gains: the fixed thresholds above, as measured in the README (`rtdaemon calibrate`
+  # proposes values for an arm whose model is not exact).
+  velocity_gain_nms_rad: [0.0, 0.0]
+  acceleration_gain_nms2_rad: [0.0, 0.0]
+  acceleration_filter_hz: 20.0
+  acceleration_term_max_nm: [0.0, 0.0]
+  # Above this fraction of the collision level: a `contact` event and a reduced-speed request
+  # (no stop); 1.0 would mean no separate contact level.
+  contact_fraction: 0.6
+
+compensation:
+  # Link-side friction (after the strain gauge, so the gauge does not see it), subtracted
+  # from the model's torque: tau_f = (Fc + Fs exp(-(qd/vs)^2)) tanh(qd/eps) + Fv qd
+  # (rtdaemon/core/friction.py). Zero: not compensated, as the simulated arm has none.
+  friction:
+    coulomb_nm: [0.0, 0.0]
+    stribeck_nm: [0.0, 0.0]
+    stribeck_velocity_rad_s: 0.1
+    viscous_nms_rad: [0.0, 0.0]
+    smoothing_velocity_rad_s: 0.01
 
 cycle:
   period_s: 0.001         # assumed 1 kHz observer rate (the paper does not state Simulink's step)

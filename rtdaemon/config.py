@@ -51,6 +51,8 @@ __all__ = [
     "JointConfig",
     "ObserverSection",
     "DetectionSection",
+    "CompensationSection",
+    "FrictionSection",
     "CycleSection",
     "BusSection",
     "AuditSection",
@@ -209,6 +211,47 @@ class DetectionSection:
     isolation_fraction: float = num(0.0, 1.0, lo_open=True, default=0.5,
                                     doc="a joint counts for isolation when its |residual| "
                                         "exceeds this fraction of its threshold")
+    # The collision level follows the state: model error grows with speed and acceleration
+    # (rtdaemon/core/thresholds.py). All zero: the fixed thresholds above.
+    velocity_gain_nms_rad: tuple[float, ...] = num(0.0, 1e4, default=(0.0,), per_joint=True,
+                                                   doc="collision level added per rad/s of "
+                                                       "|qd|")
+    acceleration_gain_nms2_rad: tuple[float, ...] = num(0.0, 1e4, default=(0.0,),
+                                                        per_joint=True,
+                                                        doc="collision level added per rad/s^2 "
+                                                            "of the filtered |qdd|")
+    acceleration_filter_hz: float = num(0.0, 1e4, lo_open=True, default=20.0,
+                                        doc="cutoff of the low-pass on the differenced qd")
+    acceleration_term_max_nm: tuple[float, ...] = num(0.0, 5000.0, default=(0.0,),
+                                                      per_joint=True,
+                                                      doc="cap of the acceleration term")
+    contact_fraction: float = num(0.0, 1.0, lo_open=True, default=1.0,
+                                  doc="contact (reduced-speed) level as a fraction of the "
+                                      "collision level; 1: no separate contact level")
+
+
+@dataclass(frozen=True, kw_only=True)
+class FrictionSection:
+    """Link-side friction, subtracted from the model's torque (rtdaemon/core/friction.py)."""
+
+    coulomb_nm: tuple[float, ...] = num(0.0, 5000.0, default=(0.0,), per_joint=True,
+                                        doc="Coulomb friction Fc")
+    stribeck_nm: tuple[float, ...] = num(0.0, 5000.0, default=(0.0,), per_joint=True,
+                                         doc="Stribeck excess Fs over Coulomb at rest")
+    stribeck_velocity_rad_s: tuple[float, ...] = num(0.0, 100.0, lo_open=True, default=(0.1,),
+                                                     per_joint=True,
+                                                     doc="Stribeck velocity vs")
+    viscous_nms_rad: tuple[float, ...] = num(0.0, 1e4, default=(0.0,), per_joint=True,
+                                             doc="viscous coefficient Fv")
+    smoothing_velocity_rad_s: float = num(0.0, 10.0, lo_open=True, default=0.01,
+                                          doc="eps of tanh(qd/eps) in place of sign(qd)")
+
+
+@dataclass(frozen=True, kw_only=True)
+class CompensationSection:
+    """What the pipeline subtracts from the model's torque before the observers."""
+
+    friction: FrictionSection = section(FrictionSection)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -410,6 +453,7 @@ class Config:
     joints: tuple[JointConfig, ...] = opt()
     observer: ObserverSection = section(ObserverSection)
     detection: DetectionSection = section(DetectionSection)
+    compensation: CompensationSection = section(CompensationSection)
     cycle: CycleSection = section(CycleSection)
     bus: BusSection = section(BusSection)
     audit: AuditSection = section(AuditSection)

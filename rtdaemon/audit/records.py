@@ -65,6 +65,7 @@ TRACE_SCALAR_FIELDS: tuple[tuple[str, str], ...] = (
 )
 TRACE_JOINT_FIELDS: tuple[tuple[str, str], ...] = (
     ("residual_nm", "<f4"),  # primary observer
+    ("collision_threshold_nm", "<f4"),  # the collision (STOP) level in force
     ("shadow_residual_nm", "<f4"),
     ("torque_nm", "<f4"),
     ("q_rad", "<f4"),

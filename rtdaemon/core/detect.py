@@ -8,8 +8,14 @@ paper Sec. 6.1, so half a threshold is still well above it). The link so named i
 contact is, or a later link whose contact force happens to pass through the axes of the
 joints after it (then their residuals stay zero too: eq. 31 cannot tell the two apart).
 
-The hot path (:meth:`Detector.crossed`) allocates nothing; :meth:`Detector.isolate` runs once,
-when a crossing is found.
+Two levels (:meth:`Detector.level`): above the collision threshold of any joint is a collision
+(2: the supervisor stops the arm); else above the contact threshold of any joint is a contact
+(1: the loop asks the controller to slow down); else 0. The thresholds may follow the state
+(:mod:`rtdaemon.core.thresholds`): the detector then holds the caller's arrays, which the
+caller overwrites in place each cycle, and isolation is judged against the thresholds in force.
+
+The hot path (:meth:`Detector.crossed`, :meth:`Detector.level`) allocates nothing;
+:meth:`Detector.isolate` runs once, when a crossing is found.
 """
 
 from __future__ import annotations
@@ -47,23 +53,53 @@ class Isolation:
 
 
 class Detector:
-    """Per-joint thresholds on a residual vector."""
+    """Per-joint thresholds on a residual vector.
 
-    def __init__(self, thresholds_nm: np.ndarray, isolation_fraction: float = 0.5) -> None:
-        self.thresholds_nm = np.asarray(thresholds_nm, dtype=float).copy()
+    ``contact_nm``: the contact level per joint (default: the collision thresholds, i.e. no
+    separate contact level). ``share``: keep the given float arrays themselves (the caller
+    updates them in place) instead of copies.
+    """
+
+    def __init__(self, thresholds_nm: np.ndarray, isolation_fraction: float = 0.5, *,
+                 contact_nm: np.ndarray | None = None, share: bool = False) -> None:
+        self.thresholds_nm = (thresholds_nm if share else
+                              np.asarray(thresholds_nm, dtype=float).copy())
         if np.any(self.thresholds_nm <= 0):
             raise ValueError("thresholds must be > 0")
         if not 0.0 < isolation_fraction <= 1.0:
             raise ValueError("isolation_fraction must be in (0, 1]")
         self.isolation_fraction = float(isolation_fraction)
+        if contact_nm is None:
+            self.contact_nm = self.thresholds_nm
+        else:
+            self.contact_nm = contact_nm if share else np.asarray(contact_nm, dtype=float).copy()
         self._abs = np.zeros_like(self.thresholds_nm)
         self._over = np.zeros(self.thresholds_nm.shape, dtype=bool)
+        self._over_contact = np.zeros(self.thresholds_nm.shape, dtype=bool)
 
     def crossed(self, residual_nm: np.ndarray) -> bool:
         """True when any joint's |residual| exceeds its threshold."""
         np.abs(residual_nm, out=self._abs)
         np.greater(self._abs, self.thresholds_nm, out=self._over)
         return bool(self._over.any())
+
+    def level(self, residual_nm: np.ndarray) -> int:
+        """2 when any joint is over its collision threshold, 1 when any is over its contact
+        level, else 0 (after it, :meth:`joint_mask` names the collision joints and
+        :meth:`contact_mask` the contact ones)."""
+        np.abs(residual_nm, out=self._abs)
+        np.greater(self._abs, self.thresholds_nm, out=self._over)
+        np.greater(self._abs, self.contact_nm, out=self._over_contact)
+        if self._over.any():
+            return 2
+        return 1 if self._over_contact.any() else 0
+
+    def contact_mask(self) -> int:
+        """Bit i set for joint i+1 over its contact level (after :meth:`level`)."""
+        mask = 0
+        for i in np.flatnonzero(self._over_contact):
+            mask |= 1 << int(i)
+        return mask
 
     def joint_mask(self) -> int:
         """Bit i set for joint i+1 over its threshold (after :meth:`crossed`)."""

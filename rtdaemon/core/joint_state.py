@@ -8,6 +8,12 @@ angle. As the paper does on DCRA, the observers get
 * ``qd = theta_dot - tau_dot / K``, with ``tau_dot`` differenced from consecutive strain-gauge
   samples over the cycle period (the drives send ``theta_dot``; nobody sends ``tau_dot``).
 
+After cycles without a reading (:meth:`LinkStateEstimator.skip`), ``tau_dot`` is the difference
+to the last torque sample over the real elapsed time, not over one period (which would
+multiply it by the number of periods) and not zero (:meth:`LinkStateEstimator.reset`, which
+drops the ``tau_dot / K`` term of ``qd`` for one cycle: in fast motion that is a step in the
+momentum the observers see).
+
 Everything is written into arrays allocated once; ``update`` allocates nothing.
 """
 
@@ -51,6 +57,8 @@ class LinkStateEstimator:
             [0 * eye, eye * inv_n, -eye * inv_k / period_s, eye * inv_k / period_s],
         ])
         self._first = True
+        self._gap_cycles = 0
+        self._scratch = np.zeros(n)
 
     @property
     def theta_rad(self) -> np.ndarray:
@@ -71,9 +79,22 @@ class LinkStateEstimator:
             # no previous torque sample: take tau_dot = 0 rather than a jump from zero
             self._tau_prev[:] = self.torque_nm
             self._first = False
+        elif self._gap_cycles:
+            # the last sample is (gap + 1) periods old: move it towards this one so that the
+            # one-period difference the matrix takes is the difference over the elapsed time
+            w = 1.0 / (self._gap_cycles + 1)
+            np.multiply(self.torque_nm, 1.0 - w, out=self._scratch)
+            np.multiply(self._tau_prev, w, out=self._tau_prev)
+            np.add(self._tau_prev, self._scratch, out=self._tau_prev)
+        self._gap_cycles = 0
         np.dot(self._a, self._s, out=self._out)
         self._tau_prev[:] = self.torque_nm
 
+    def skip(self) -> None:
+        """A cycle without a reading: the next ``tau_dot`` spans the real elapsed time."""
+        self._gap_cycles += 1
+
     def reset(self) -> None:
-        """Forget the previous torque sample (after a gap, differencing it would be wrong)."""
+        """Forget the previous torque sample: the next cycle takes ``tau_dot = 0``."""
         self._first = True
+        self._gap_cycles = 0

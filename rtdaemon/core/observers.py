@@ -43,6 +43,15 @@ The tests measure both rates against the continuous-time theory.
 
 Per step an observer does one matrix-vector product over a stacked ``[x; y; u]`` buffer and,
 for ESO/RESO, one more with ``M``: nothing is allocated.
+
+A cycle without a measurement (a lost frame) is :meth:`Observer.predict`: the state is carried
+one period through the observer's own model with the last input and no correction, the exact
+discretization's ``x+ = Phi x + Gamma u`` (the disturbance estimate held). Holding the state
+instead would leave it a period behind the arm: the next measurement then shows the whole
+period's momentum change as a residual step. A change of the rigid-body model between two
+cycles (a payload) changes the measured momentum ``p = M qd`` at once;
+:meth:`Observer.rebase_momentum` moves the momentum state by the same amount so the change
+leaves no residual step.
 """
 
 from __future__ import annotations
@@ -167,6 +176,30 @@ class Observer(abc.ABC):
             self._output(dyn)
         return self.residual
 
+    def predict(self, dyn: RigidBodyModel) -> np.ndarray:
+        """A cycle without a measurement: carry the state one period with the last input and
+        no correction (the residual is the disturbance estimate so carried). Before the
+        first step there is nothing to carry: a no-op."""
+        if not self._started:
+            return self.residual
+        self._predicted_measurement()  # zero innovation: the correction drops out
+        np.dot(self._g, self._s, out=self._out)
+        self._x[:] = self._x_next
+        if not self._residual_is_estimate:
+            self._output(dyn)
+        return self.residual
+
+    def _predicted_measurement(self) -> None:
+        """y := what the state predicts it to be (state 0 for the integrator chains)."""
+        self._y[:] = self._x[: self.n]
+
+    def rebase_momentum(self, delta_p: np.ndarray) -> None:
+        """The model changed between cycles and the momentum it computes moved by ``delta_p``
+        at the same (q, qd): move the momentum state with it. ESO and RESO estimate q and qd,
+        which a model change does not move: nothing to do."""
+        if self.needs & Terms.MOMENTUM and self._started:
+            self._x[: self.n] += delta_p
+
     def reset(self) -> None:
         """Forget all state: the next step starts again from its measurements."""
         self._s[:] = 0.0
@@ -199,6 +232,13 @@ class GM(Observer):
                  discretization: str = "exact") -> None:
         self.gain_1_s = _per_joint(gain_1_s, n, "GM gain")
         super().__init__(n, period_s, discretization)
+        self._inv_kd = 1.0 / np.array([-self._blocks(j)[0][0] for j in range(n)])
+
+    def _predicted_measurement(self) -> None:
+        # GM's state holds no disturbance: the measurement that keeps r at its last value
+        # (p = p_hat + r / K_d) carries p_hat with tau_p + r, as the plant would move
+        np.multiply(self.residual, self._inv_kd, out=self._y)
+        np.add(self._y, self._x, out=self._y)
 
     def _blocks(self, j: int) -> tuple[np.ndarray, np.ndarray]:
         t, k = self.period_s, self.gain_1_s[j]

@@ -8,8 +8,9 @@ The daemon owns the cycle, as a CANopen master does. Every cycle it
    it stops after the frame budget or at the next cycle's start (a flood: the rest is left
    unread, and the cycle trips BAD_FRAMES); every frame is checked
    for length, CRC and alive counter (:mod:`rtdaemon.cycle.collect`);
-3. **computes**: θ → q, q̇ (:mod:`rtdaemon.core.joint_state`), the rigid-body terms and the
-   observers (MESO primary, GM shadow);
+3. **computes**: θ → q, q̇ (:mod:`rtdaemon.core.joint_state`), then the residual pipeline
+   (:mod:`rtdaemon.core.pipeline`: the rigid-body terms, friction compensation, the observers —
+   MESO primary, GM shadow — and the detection levels that follow the state);
 4. **decides**: the fault judge (:mod:`rtdaemon.cycle.faults`) turns the cycle's evidence into a
    verdict, and the supervisor (:mod:`rtdaemon.cycle.supervisor`), the one owner of the safety
    state, decides STARTING / ARMED / STOPPED;
@@ -23,8 +24,19 @@ keeps trying to send STOP. An exception in the cycle's own computation is INTERN
 counter on the cycle's path can overflow: Python integers are unbounded, and what goes into the
 trace's fixed-width fields is saturated (counts) or wrapped (the cycle number, documented).
 
-When observers cannot run (a frame missing this cycle), they hold their state; the judge trips
-after ``faults.missing_frame_cycles`` such cycles. A missing cycle is not interpolated.
+When observers cannot run (a frame missing this cycle), they carry their state one period on
+their own model (:meth:`rtdaemon.core.pipeline.ResidualPipeline.step_missing`), the cycle decides
+nothing (level 0), and the judge trips after ``faults.missing_frame_cycles`` such cycles.
+
+**Two levels.** The collision level crossed is the supervisor's ``crossed``: STOP, latched. The
+contact level (a fraction of it, ``detection.contact_fraction``) opens a *contact episode*: one
+``contact`` event with the joints, residuals and contact levels, counted, and a reduced-speed
+request to the robot controller (when the fieldbus can send one); the episode ends, and full
+speed is allowed again, after :data:`CONTACT_EPISODE_END_CYCLES` cycles at level 0.
+
+**Payload.** :meth:`CycleLoop.request_payload` (and a payload the collector decoded from the
+bus) is checked, then applied at the start of the next cycle, between two steps, with a
+``payload_changed`` event.
 
 * **Error frames** are counted by class (:mod:`rtdaemon.fieldbus.bus_errors`); bus-off,
   error-passive and no-ACK trip at once (BUS_ERROR). At :meth:`CycleLoop.start` a self-test
@@ -47,10 +59,8 @@ import numpy as np
 
 from drivers import DriveStatus, FrameCodec, NmtState, StopReason, default_codec
 from rtdaemon.config import Config
-from rtdaemon.core.detect import Detector
-from rtdaemon.core.dynamics import RigidBodyModel, Terms
 from rtdaemon.core.joint_state import LinkStateEstimator
-from rtdaemon.core.observers import make_observer
+from rtdaemon.core.pipeline import LEVEL_COLLISION, LEVEL_CONTACT, ResidualPipeline
 from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.cycle.clock import Clock
 from rtdaemon.cycle.collect import FrameCollector
@@ -83,7 +93,17 @@ TRACE_EXTRA_FIELDS = (
     # in-process simulator: as wall time (holds GIL waits) and as this thread's CPU time
     ("work_us", "<f4"),
     ("cpu_us", "<f4"),
+    ("level", "u1"),  # the pipeline's decision: 0 none, 1 contact, 2 collision
 )
+
+#: a contact episode ends after this many cycles at level 0 in a row (a contact that
+#: flickers around its level is one episode, one event, one speed request)
+CONTACT_EPISODE_END_CYCLES = 50
+
+#: the speed scale asked of the robot controller during a contact episode. ISO/TS 15066's
+#: transient-contact limits are met by slowing the arm, not by stopping it; a third of the
+#: programmed speed is a conservative default until the cell's risk assessment sets one.
+CONTACT_SPEED_SCALE = 0.3
 
 #: rejected frames are logged as an event at most this often (all are counted, every cycle)
 REJECTION_EVENT_EVERY_CYCLES = 100
@@ -169,19 +189,21 @@ class CycleLoop:
         self._sending_failed = False
         self._failed_this_cycle = False
         self._stop_failed_said = False
-        obs = cfg.observer
-        kinds = [obs.primary] + ([obs.shadow] if obs.shadow else [])
-        self.observers = [make_observer(k, n, period, omega_o_rad_s=obs.omega_o_rad_s,
-                                        gm_gain_1_s=obs.gm_gain_1_s,
-                                        discretization=obs.discretization) for k in kinds]
-        self.primary = self.observers[0]
-        self.shadow = self.observers[1] if len(self.observers) > 1 else None
-        needs = Terms(0)
-        for ob in self.observers:
-            needs |= ob.needs
-        self.dynamics = RigidBodyModel.from_config(cfg, needs)
-        self.detector = Detector(np.array(cfg.detection.thresholds_nm),
-                                 cfg.detection.isolation_fraction)
+        self.pipeline = pipe = ResidualPipeline.from_config(cfg)
+        # the pipeline's parts under the names the loop's users (tests, replay) know
+        self.observers = pipe.observers
+        self.primary = pipe.primary
+        self.shadow = pipe.shadow
+        self.dynamics = pipe.dynamics
+        self.detector = pipe.detector
+        self._predict_gaps = pipe.gap_policy == "predict"
+        #: contact episodes so far (each one ``contact`` event)
+        self.contacts = 0
+        self._in_contact = False
+        self._quiet_cycles = 0
+        self._speed_request = getattr(self.fieldbus, "send_speed_request", None)
+        self._payload_pending: tuple[Any, ...] | None = None
+        self._payload_now: tuple[Any, ...] | None = None
         lockstep = cfg.cycle.clock == "lockstep"
         latched_why = (start_latched if isinstance(start_latched, str)
                        else "previous run did not end cleanly; re-arm explicitly"
@@ -259,6 +281,8 @@ class CycleLoop:
                     observer=self.primary.name,
                     shadow_observer=self.shadow.name if self.shadow else None,
                     thresholds_nm=list(self.cfg.detection.thresholds_nm),
+                    detection=dataclasses.asdict(self.cfg.detection),
+                    friction_compensated=self.pipeline.friction.enabled,
                     bus={"interface": self.cfg.bus.interface, "channel": self.cfg.bus.channel,
                          "fd": self.fd,
                          "receive_own_messages": self.cfg.bus.receive_own_messages},
@@ -379,11 +403,14 @@ class CycleLoop:
         if collector.rejected_this_cycle and cycle - self._rejection_logged >= \
                 REJECTION_EVENT_EVERY_CYCLES:
             self._log_rejections(cycle)
-        crossed = ran and self.detector.crossed(self.primary.residual)
+        level = self.pipeline.level if ran else 0
+        crossed = level == LEVEL_COLLISION
         sup = self.supervisor
         sup.decide(cycle, self._times.t_cycle, verdict, crossed, self._collision_fields,
                    self.detector.joint_mask, collector.all_ever_got,
                    sup.shutdown_requested and self._drives_quick_stopped())
+        if level or self._in_contact:
+            self._contact_episode(cycle, level)
         self._times.t_done = time.perf_counter()
         return verdict.code
 
@@ -431,22 +458,115 @@ class CycleLoop:
                 self._wd_last = now
 
     def _compute(self, ev: CycleEvidence) -> bool:
-        """θ → q, the dynamics and the observers, when every source answered."""
+        """θ → q and the residual pipeline, when every source answered; else the pipeline's
+        missing cycle (level 0, the observers carried a period)."""
         est = self.estimator
+        announced = getattr(self.collector, "payload_announced", None)
+        if announced is not None:
+            self._payload_from_bus(announced)
+        if self._payload_pending is not None:
+            self._apply_payload()
         if not self.collector.complete:
-            est.reset()
+            if self._predict_gaps:
+                est.skip()  # the next tau_dot spans the real elapsed time
+            else:
+                est.reset()
+            self.pipeline.step_missing()
             return False
         try:
             est.update()  # the collector decoded into its buffer
-            self.dynamics.step(est.q_rad, est.qd_rad_s, self.collector.torque_nm)
-            for ob in self.observers:
-                ob.step(self.dynamics, est.q_rad, est.qd_rad_s)
+            self.pipeline.step(est.q_rad, est.qd_rad_s, self.collector.torque_nm)
         except Exception as exc:  # noqa: BLE001 - any doubt about our own numbers stops
             ev.internal_error = f"{type(exc).__name__}: {exc}"[:300]
             est.reset()
             return False
         self.observer_cycles += 1
         return True
+
+    def _contact_episode(self, cycle: int, level: int) -> None:
+        """A contact episode opens at the first contact-level cycle while ARMED (event, count,
+        reduced-speed request) and closes after CONTACT_EPISODE_END_CYCLES quiet cycles."""
+        if level:
+            self._quiet_cycles = 0
+            if not self._in_contact and level == LEVEL_CONTACT and \
+                    self.supervisor.state is _ARMED:
+                self._in_contact = True
+                self.contacts += 1
+                det = self.detector
+                mask = det.contact_mask()
+                sent = None
+                if self._speed_request is not None:
+                    sent = bool(self._speed_request(CONTACT_SPEED_SCALE, mask))
+                self._event("contact", cycle, episode=self.contacts,
+                            joints=[i + 1 for i in range(self.n) if mask >> i & 1],
+                            residual_nm=[round(float(r), 4) for r in self.pipeline.residual_nm],
+                            contact_threshold_nm=[round(float(t), 4) for t in det.contact_nm],
+                            collision_threshold_nm=[round(float(t), 4)
+                                                    for t in det.thresholds_nm],
+                            speed_scale=CONTACT_SPEED_SCALE, speed_request_sent=sent)
+            return
+        self._quiet_cycles += 1
+        if self._quiet_cycles >= CONTACT_EPISODE_END_CYCLES:
+            self._in_contact = False
+            sent = None
+            if self._speed_request is not None:
+                sent = bool(self._speed_request(1.0, 0))
+            self._event("contact_ended", cycle, episode=self.contacts,
+                        quiet_cycles=self._quiet_cycles, speed_request_sent=sent)
+
+    # ------------------------------------------------------------------ payload
+
+    def request_payload(self, mass_kg: float, com_m: Any, inertia_kgm2: Any,
+                        who: str) -> tuple[bool, str]:
+        """Ask for a new payload in the model; checked now, applied at the start of the next
+        cycle (between two pipeline steps). Returns (accepted, why)."""
+        why = self._payload_refusal(mass_kg, com_m, inertia_kgm2)
+        if why is not None:
+            self._event("payload_refused", self.clock.cycle, who=who, mass_kg=mass_kg,
+                        com_m=_plain_list(com_m), inertia_kgm2=_plain_list(inertia_kgm2),
+                        why=why)
+            return False, why
+        self._payload_pending = (float(mass_kg), _plain_list(com_m), _plain_list(inertia_kgm2),
+                                 who)
+        return True, "applied at the start of the next cycle"
+
+    def _payload_refusal(self, mass_kg: float, com_m: Any, inertia_kgm2: Any) -> str | None:
+        if not hasattr(self.dynamics, "set_payload"):
+            return "the model cannot change its payload at run time"
+        try:
+            from rtdaemon.core.payload import check_payload
+        except ImportError:
+            return None
+        robot = self.cfg.robot
+        return check_payload(mass_kg, com_m, inertia_kgm2,
+                             rated_kg=getattr(robot, "rated_payload_kg", 0.0),
+                             max_com_m=getattr(robot, "payload_max_com_m", 0.3))
+
+    def _payload_from_bus(self, announced: Any) -> None:
+        """A PAYLOAD announcement the collector decoded: the same path as a request."""
+        try:
+            mass, com, inertia = announced
+        except (TypeError, ValueError):
+            mass = getattr(announced, "mass_kg", None)
+            com = getattr(announced, "com_m", None)
+            inertia = getattr(announced, "inertia_kgm2", None)
+        self.request_payload(mass, com, inertia, who="bus")
+
+    def _apply_payload(self) -> None:
+        mass, com, inertia, who = self._payload_pending  # type: ignore[misc]
+        self._payload_pending = None
+        old = self._payload_now
+        try:
+            self.pipeline.set_payload(mass, com, inertia)
+        except Exception as exc:  # noqa: BLE001 - a model that cannot take it keeps the old
+            self._event("payload_refused", self.clock.cycle, who=who, mass_kg=mass, com_m=com,
+                        inertia_kgm2=inertia, why=f"{type(exc).__name__}: {exc}"[:300])
+            return
+        self._payload_now = (mass, com, inertia)
+        self._event("payload_changed", self.clock.cycle, who=who,
+                    old=None if old is None else {"mass_kg": old[0], "com_m": old[1],
+                                                  "inertia_kgm2": old[2]},
+                    new={"mass_kg": mass, "com_m": com, "inertia_kgm2": inertia})
 
     def _collision_fields(self) -> dict[str, Any]:
         fields = self.detector.isolate(self.primary.residual).as_fields()
@@ -607,6 +727,8 @@ class CycleLoop:
         rec.work_us[0] = work_s * 1e6
         rec.cpu_us[0] = cpu_ns * 1e-3
         rec.residual_nm[:] = self.primary.residual
+        rec.collision_threshold_nm[:] = self.detector.thresholds_nm
+        rec.level[0] = self.pipeline.level
         if self.shadow is not None:
             rec.shadow_residual_nm[:] = self.shadow.residual
         rec.torque_nm[:] = c.torque_nm
@@ -619,6 +741,13 @@ class CycleLoop:
             self.trail.event(kind, cycle, **fields)
         if self._on_event is not None:
             self._on_event(kind, cycle, fields)
+
+
+def _plain_list(values: Any) -> list[float] | None:
+    try:
+        return [float(v) for v in values]
+    except (TypeError, ValueError):
+        return None
 
 
 def _bounds(cfg: Config) -> dict[str, Any]:

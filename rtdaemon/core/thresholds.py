@@ -1,0 +1,150 @@
+"""Detection levels that follow the arm's state: a collision (STOP) level and a contact level.
+
+A fixed threshold must sit above the largest model error of the whole workspace, and model error
+(inertia, payload, friction left over after compensation) grows with speed and acceleration,
+so a threshold set for fast motion is blind at rest and one set at rest false-alarms in fast
+motion. The adaptive bands of published detectors add those terms; per joint j::
+
+    collision_j = static_j + velocity_gain_j |qd_j| + min(acceleration_gain_j |qdd_j|, cap_j)
+    contact_j   = contact_fraction * collision_j
+
+``qdd`` is not measured: it is the difference of consecutive ``qd`` over the real elapsed time,
+through a first-order low-pass (``acceleration_filter_hz``; the difference of a differenced
+encoder is noise without it).
+
+An impact decelerates the link, so it makes ``qdd`` too and would raise the level it has to
+cross. Two guards keep the acceleration term from masking an impact:
+
+* the term is capped (``acceleration_term_max_nm``), so the level can never rise by more;
+* while a joint's ``|residual|`` stands above its contact level, that joint's state-dependent
+  part may fall but not rise: the level stays at (or below) the value it had before the
+  excursion began. A real contact is judged against the level of the motion before it.
+
+With all gains zero (the default) the levels are the static thresholds, exactly, and
+:meth:`StateThresholds.update` does nothing but keep the acceleration estimate current.
+Every array is allocated once; :meth:`update` allocates nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+
+from rtdaemon.config import Config
+
+__all__ = ["StateThresholds"]
+
+
+def _per_joint(value: float | Sequence[float] | np.ndarray, n: int) -> np.ndarray:
+    return np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
+
+
+class StateThresholds:
+    """Per-joint collision and contact levels, Nm, updated each cycle from ``qd``."""
+
+    def __init__(self, static_nm: float | Sequence[float] | np.ndarray, period_s: float, *,
+                 n: int | None = None,
+                 velocity_gain_nms_rad: float | Sequence[float] = 0.0,
+                 acceleration_gain_nms2_rad: float | Sequence[float] = 0.0,
+                 acceleration_filter_hz: float = 20.0,
+                 acceleration_term_max_nm: float | Sequence[float] = 0.0,
+                 contact_fraction: float = 1.0) -> None:
+        n = n if n is not None else int(np.size(static_nm))
+        self.n = n
+        self.period_s = float(period_s)
+        self.static_nm = _per_joint(static_nm, n)
+        if np.any(self.static_nm <= 0):
+            raise ValueError("static thresholds must be > 0")
+        self.velocity_gain_nms_rad = _per_joint(velocity_gain_nms_rad, n)
+        self.acceleration_gain_nms2_rad = _per_joint(acceleration_gain_nms2_rad, n)
+        self.acceleration_term_max_nm = _per_joint(acceleration_term_max_nm, n)
+        if (np.any(self.velocity_gain_nms_rad < 0) or np.any(self.acceleration_gain_nms2_rad < 0)
+                or np.any(self.acceleration_term_max_nm < 0)):
+            raise ValueError("gains and the acceleration cap must be >= 0")
+        if not 0.0 < contact_fraction <= 1.0:
+            raise ValueError("contact_fraction must be in (0, 1]")
+        if not acceleration_filter_hz > 0:
+            raise ValueError("acceleration_filter_hz must be > 0")
+        self.contact_fraction = float(contact_fraction)
+        self.acceleration_filter_hz = float(acceleration_filter_hz)
+        self.fixed = not (np.any(self.velocity_gain_nms_rad)
+                          or np.any(self.acceleration_gain_nms2_rad))
+        #: the levels, overwritten in place each update (start: the static thresholds)
+        self.collision_nm = self.static_nm.copy()
+        self.contact_nm = self.static_nm * self.contact_fraction
+        #: the filtered acceleration estimate, rad/s^2
+        self.qdd_estimate_rad_s2 = np.zeros(n)
+        self._qd_prev = np.zeros(n)
+        self._dyn = np.zeros(n)  # the state-dependent part in force
+        self._new = np.zeros(n)
+        self._tmp = np.zeros(n)
+        self._above = np.zeros(n, dtype=bool)
+        self._started = False
+        self._gap_cycles = 0
+        self._alpha_by_gap: list[float] = []
+        self._raw_scale_by_gap: list[float] = []
+
+    @classmethod
+    def from_config(cls, cfg: Config) -> StateThresholds:
+        d = cfg.detection
+        return cls(d.thresholds_nm, cfg.cycle.period_s, n=cfg.n_joints,
+                   velocity_gain_nms_rad=d.velocity_gain_nms_rad,
+                   acceleration_gain_nms2_rad=d.acceleration_gain_nms2_rad,
+                   acceleration_filter_hz=d.acceleration_filter_hz,
+                   acceleration_term_max_nm=d.acceleration_term_max_nm,
+                   contact_fraction=d.contact_fraction)
+
+    def _coefficients(self, gap: int) -> tuple[float, float]:
+        """(low-pass weight, 1 / elapsed time) after ``gap`` missed cycles, computed once."""
+        while len(self._alpha_by_gap) <= gap:
+            dt = self.period_s * (len(self._alpha_by_gap) + 1)
+            self._alpha_by_gap.append(1.0 - math.exp(-2.0 * math.pi
+                                                     * self.acceleration_filter_hz * dt))
+            self._raw_scale_by_gap.append(1.0 / dt)
+        return self._alpha_by_gap[gap], self._raw_scale_by_gap[gap]
+
+    def skip(self) -> None:
+        """A cycle without a measurement: the next difference spans the real elapsed time."""
+        self._gap_cycles += 1
+
+    def update(self, qd_rad_s: np.ndarray, residual_nm: np.ndarray) -> None:
+        """This cycle's levels from its ``qd`` (and, for the guard, its residual)."""
+        qdd, tmp = self.qdd_estimate_rad_s2, self._tmp
+        if self._started:
+            alpha, inv_dt = self._coefficients(self._gap_cycles)
+            np.subtract(qd_rad_s, self._qd_prev, out=tmp)
+            np.multiply(tmp, inv_dt, out=tmp)  # raw difference quotient
+            np.subtract(tmp, qdd, out=tmp)
+            np.multiply(tmp, alpha, out=tmp)
+            np.add(qdd, tmp, out=qdd)
+        self._started = True
+        self._gap_cycles = 0
+        self._qd_prev[:] = qd_rad_s
+        if self.fixed:
+            return
+        new = self._new
+        np.abs(qdd, out=new)
+        np.multiply(new, self.acceleration_gain_nms2_rad, out=new)
+        np.minimum(new, self.acceleration_term_max_nm, out=new)
+        np.abs(qd_rad_s, out=tmp)
+        np.multiply(tmp, self.velocity_gain_nms_rad, out=tmp)
+        np.add(new, tmp, out=new)
+        # the guard: a joint above its contact level keeps the lower of old and new
+        np.abs(residual_nm, out=tmp)
+        np.greater(tmp, self.contact_nm, out=self._above)
+        np.minimum(new, self._dyn, out=tmp)
+        np.copyto(new, tmp, where=self._above)
+        self._dyn[:] = new
+        np.add(self.static_nm, new, out=self.collision_nm)
+        np.multiply(self.collision_nm, self.contact_fraction, out=self.contact_nm)
+
+    def reset(self) -> None:
+        """Back to the static levels and no acceleration history."""
+        self._started = False
+        self._gap_cycles = 0
+        self.qdd_estimate_rad_s2[:] = 0.0
+        self._dyn[:] = 0.0
+        self.collision_nm[:] = self.static_nm
+        np.multiply(self.static_nm, self.contact_fraction, out=self.contact_nm)
