@@ -37,6 +37,7 @@ foreign master.
 from __future__ import annotations
 
 from collections import Counter
+from typing import NamedTuple
 
 import numpy as np
 
@@ -53,13 +54,26 @@ from drivers.e2e import delta_counter
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity, compile_range_check
 from rtdaemon.fieldbus.bus_errors import ErrorFrame, decode_error_frame
 
-__all__ = ["FrameCollector", "SourceKind", "Rejection"]
+__all__ = ["AnnouncedPayload", "FrameCollector", "SourceKind", "Rejection"]
 
 #: E2E results whose values are used
 _FRESH = (E2EP01Status.OK, E2EP01Status.OKSOMELOST, E2EP01Status.INITIAL)
 _E2E_OK = E2EP01Status.OK
 _OK = FrameStatus.OK
 _OPERATIONAL = int(NmtState.OPERATIONAL)
+
+
+class AnnouncedPayload(NamedTuple):
+    """A PAYLOAD frame's content: ``(mass_kg, com_m)``, the CoM in the flange frame."""
+
+    mass_kg: float
+    com_m: tuple[float, float, float]
+
+    @property
+    def inertia_kgm2(self) -> tuple[float, float, float]:
+        """The frame carries no inertia: a point mass at the CoM (at 7 kg and a few cm of
+        gripper, the rotational inertia is a few 1e-3 kg m^2, small beside the lever's)."""
+        return (0.0, 0.0, 0.0)
 
 
 class SourceKind:
@@ -170,7 +184,7 @@ class FrameCollector:
         # (0.2 s at 10 Hz) still pass as OKSOMELOST, the values being CRC-protected anyway
         self._payload_receiver = E2EP01Receiver(max_delta_counter_init=3)
         #: the newest valid PAYLOAD of this cycle: (mass_kg, (x, y, z) m), else None
-        self.payload_announced: tuple[float, tuple[float, float, float]] | None = None
+        self.payload_announced: AnnouncedPayload | None = None
         #: valid PAYLOAD frames so far
         self.payload_frames = 0
         # --- plausibility: bounds as plain lists (hot path); infinite when not judged
@@ -290,7 +304,7 @@ class FrameCollector:
                          else Rejection.WRONG_SEQUENCE, can_id, None)
             return False
         v = d.values
-        self.payload_announced = (v[0], (v[1], v[2], v[3]))
+        self.payload_announced = AnnouncedPayload(v[0], (v[1], v[2], v[3]))
         self.payload_frames += 1
         self.accepted += 1  # every frame is accepted or counted under a rejection reason
         return False  # not a source: the cycle's completeness does not depend on it

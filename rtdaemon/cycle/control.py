@@ -1,9 +1,15 @@
-"""The daemon's local control socket: ``rtdaemon status`` and ``rtdaemon rearm``.
+"""The daemon's local control socket: ``rtdaemon status``, ``rtdaemon rearm``, ``rtdaemon payload``.
 
 A Unix stream socket in ``$RUNTIME_DIRECTORY`` (systemd's ``RuntimeDirectory=``; else the state
 directory), named ``<robot>.sock``, mode 0660 (the service's group may ask). The protocol is one
 line each way: the request a JSON object ``{"cmd": "status"}`` or ``{"cmd": "rearm"}`` (a bare
-``status`` / ``rearm`` line is accepted too), the reply one JSON object with ``ok``.
+``status`` / ``rearm`` line is accepted too), the reply one JSON object with ``ok``. Commands
+with arguments (``payload``) carry them as further keys of the request object.
+
+:class:`PayloadControl` serves ``payload``: set a payload (``loop.request_payload``, checked by
+the loop), show the current one and the resting estimate, or apply the estimate the operator
+confirms. It also feeds the :class:`~rtdaemon.core.payload.RestingPayloadEstimator` after each
+cycle; the estimate is only ever applied by that confirmation.
 
 Nothing here blocks the cycle: every socket is non-blocking, and :meth:`ControlServer.poll` is
 called by the service's loop between cycles (at most once every few cycles), in the loop's own
@@ -24,8 +30,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ControlServer", "control_socket_path", "request", "MAX_REQUEST_BYTES",
-           "REQUEST_TIMEOUT_S"]
+__all__ = ["ControlServer", "PayloadControl", "control_socket_path", "request",
+           "MAX_REQUEST_BYTES", "REQUEST_TIMEOUT_S"]
 
 MAX_REQUEST_BYTES = 4096
 REQUEST_TIMEOUT_S = 2.0
@@ -50,12 +56,16 @@ class _Client:
 
 
 class ControlServer:
-    """``handlers``: command name -> a callable returning the reply's fields (a dict)."""
+    """``handlers``: command name -> a callable returning the reply's fields (a dict);
+    ``arg_handlers``: the same for commands that take the request object (its other keys)."""
 
     def __init__(self, path: str | Path,
-                 handlers: dict[str, Callable[[], dict[str, Any]]]) -> None:
+                 handlers: dict[str, Callable[[], dict[str, Any]]],
+                 arg_handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]]
+                 | None = None) -> None:
         self.path = Path(path)
         self.handlers = handlers
+        self.arg_handlers = dict(arg_handlers or {})
         self._clients: list[_Client] = []
         self.requests = 0
         self.errors = 0
@@ -154,6 +164,7 @@ class ControlServer:
     def handle(self, line: bytes) -> dict[str, Any]:
         """One request line to its reply."""
         self.requests += 1
+        req: Any = {}
         try:
             text = line.decode("utf-8").strip()
             if text.startswith("{"):
@@ -164,11 +175,19 @@ class ControlServer:
         except (UnicodeDecodeError, ValueError) as err:
             self.errors += 1
             return {"ok": False, "error": f"malformed request: {type(err).__name__}"}
-        fn = self.handlers.get(cmd) if isinstance(cmd, str) else None
+        fn: Callable[[], dict[str, Any]] | None = None
+        if isinstance(cmd, str):
+            fn = self.handlers.get(cmd)
+            arg_fn = self.arg_handlers.get(cmd)
+            if fn is None and arg_fn is not None:
+                args = req if isinstance(req, dict) else {}
+
+                def fn() -> dict[str, Any]:
+                    return arg_fn(args)
         if fn is None:
             self.errors += 1
             return {"ok": False, "error": f"unknown command {str(cmd)[:40]!r}; known: "
-                    + ", ".join(sorted(self.handlers))}
+                    + ", ".join(sorted([*self.handlers, *self.arg_handlers]))}
         try:
             return fn()
         except Exception as err:  # a handler's bug must not end supervision
@@ -197,12 +216,14 @@ class ControlServer:
                 pass
 
 
-def request(path: str | Path, cmd: str, timeout_s: float = 5.0) -> dict[str, Any]:
-    """The client side: one request, its reply. Raises OSError / ValueError."""
+def request(path: str | Path, cmd: str, timeout_s: float = 5.0,
+            **fields: Any) -> dict[str, Any]:
+    """The client side: one request (``fields`` its arguments), its reply. Raises OSError /
+    ValueError."""
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(timeout_s)
         s.connect(str(path))
-        s.sendall((json.dumps({"cmd": cmd}) + "\n").encode())
+        s.sendall((json.dumps({"cmd": cmd, **fields}) + "\n").encode())
         buf = b""
         while b"\n" not in buf:
             chunk = s.recv(65536)
@@ -213,3 +234,71 @@ def request(path: str | Path, cmd: str, timeout_s: float = 5.0) -> dict[str, Any
     if not isinstance(reply, dict):
         raise ValueError("reply is not a JSON object")
     return reply
+
+
+class PayloadControl:
+    """The ``payload`` command and the resting estimate of a running loop.
+
+    ``loop`` needs ``request_payload(mass_kg, com_m, inertia_kgm2, who) -> (ok, why)``, a
+    ``dynamics`` (:class:`~rtdaemon.core.dynamics.RigidBodyModel`), ``estimator`` (the link
+    state: ``q_rad``, ``qd_rad_s``), ``primary.residual`` and ``collector.complete``.
+    :meth:`observe` after every cycle feeds the estimator (preallocated adds; nothing when the
+    cycle was incomplete).
+    """
+
+    WHO = "control socket"
+
+    def __init__(self, loop: Any, estimator: Any | None = None) -> None:
+        from rtdaemon.core.payload import RestingPayloadEstimator
+
+        self.loop = loop
+        dyn = loop.dynamics
+        self._seen_payload = dyn.payload
+        self.estimator = estimator if estimator is not None else RestingPayloadEstimator(
+            dyn.model, dyn.flange_frame_id, model_payload=dyn.payload)
+
+    def observe(self) -> None:
+        """One cycle's resting evidence (call between cycles, in the loop's thread)."""
+        loop = self.loop
+        payload = loop.dynamics.payload
+        if payload is not self._seen_payload:
+            # the model's payload changed: the residual now measures against the new one
+            self._seen_payload = payload
+            self.estimator.set_model_payload(payload)
+        residual = loop.primary.residual
+        if residual is None or not loop.collector.complete:
+            return
+        link = loop.estimator
+        self.estimator.update(link.q_rad, link.qd_rad_s, residual)
+
+    def fields(self) -> dict[str, Any]:
+        """The current payload and the estimate, for ``status`` and ``payload --show``."""
+        est = self.estimator.estimate()
+        return {"payload": self.loop.dynamics.payload.as_dict(),
+                "payload_estimate": None if est is None else est.as_dict()}
+
+    def handle(self, req: dict[str, Any]) -> dict[str, Any]:
+        """``{"cmd": "payload", "mass_kg", "com_m", ["inertia_kgm2"]}`` sets a payload;
+        ``"show": true`` shows; ``"confirm_estimate": true`` applies the estimate."""
+        if req.get("show"):
+            return {"ok": True, **self.fields()}
+        if req.get("confirm_estimate"):
+            est = self.estimator.estimate()
+            if est is None:
+                return {"ok": True, "granted": False,
+                        "why": "no estimate: the arm has not rested long enough yet"}
+            if not est.complete:
+                return {"ok": True, "granted": False, "estimate": est.as_dict(),
+                        "why": f"the estimate is incomplete (rank {est.rank} of 4 from "
+                               f"{est.postures} posture(s)): rest in more postures"}
+            mass, com, inertia = est.mass_kg, list(est.com_m), [0.0, 0.0, 0.0]
+        else:
+            mass = req.get("mass_kg")
+            com = req.get("com_m", [0.0, 0.0, 0.0])
+            inertia = req.get("inertia_kgm2", [0.0, 0.0, 0.0])
+            if mass is None:
+                return {"ok": False, "error": "payload needs mass_kg (or show / "
+                        "confirm_estimate)"}
+        ok, why = self.loop.request_payload(mass, com, inertia, self.WHO)
+        return {"ok": True, "granted": bool(ok), "why": why,
+                "requested": {"mass_kg": mass, "com_m": com, "inertia_kgm2": inertia}}

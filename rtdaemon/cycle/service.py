@@ -34,7 +34,7 @@ from drivers import StopReason, open_bus
 from rtdaemon.audit import AuditTrail
 from rtdaemon.config import Config
 from rtdaemon.cycle.clock import RealtimeClock
-from rtdaemon.cycle.control import ControlServer, control_socket_path
+from rtdaemon.cycle.control import ControlServer, PayloadControl, control_socket_path
 from rtdaemon.cycle.latch import SafetyFacts, state_directory
 from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
 
@@ -140,7 +140,8 @@ def status_text(loop: CycleLoop) -> str:
     return text
 
 
-def status_fields(loop: CycleLoop, trail: Any, control: ControlServer | None) -> dict[str, Any]:
+def status_fields(loop: CycleLoop, trail: Any, control: ControlServer | None,
+                  payload: PayloadControl | None = None) -> dict[str, Any]:
     """The control socket's ``status`` reply."""
     last = None
     if loop.trips:
@@ -174,7 +175,8 @@ def status_fields(loop: CycleLoop, trail: Any, control: ControlServer | None) ->
                       "degraded_now": audit.get("degraded_now"),
                       "degraded_onsets": audit.get("degraded_onsets"),
                       "frames_lost": audit.get("frames_lost"),
-                      "events_lost": audit.get("events_lost")}}
+                      "events_lost": audit.get("events_lost")},
+            **(payload.fields() if payload is not None else {})}
 
 
 def run_daemon(cfg: Config, *, duration_s: float | None = None,
@@ -227,9 +229,11 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
                         "to load a new config")
 
     control: ControlServer | None = None
+    # the payload command and the resting estimate, where the loop can take a payload
+    payload = PayloadControl(loop) if hasattr(loop, "request_payload") else None
 
     def ctl_status() -> dict[str, Any]:
-        return status_fields(loop, trail, control)
+        return status_fields(loop, trail, control, payload)
 
     def ctl_rearm() -> dict[str, Any]:
         ok, why = loop.rearm("control socket")
@@ -237,7 +241,8 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
                 "cycle": loop.clock.cycle}
 
     control = ControlServer(control_socket_path(cfg.robot.name, facts.directory),
-                            {"status": ctl_status, "rearm": ctl_rearm})
+                            {"status": ctl_status, "rearm": ctl_rearm},
+                            {"payload": payload.handle} if payload is not None else None)
     try:
         control.open()
         control_said = f"control socket {control.path}"
@@ -273,6 +278,8 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
                 loop.request_stop("duration elapsed")
             loop.run_cycle()
             k += 1
+            if payload is not None:
+                payload.observe()
             if rearm_requested:
                 rearm_requested = False
                 loop.rearm("SIGUSR1")

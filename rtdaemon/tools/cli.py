@@ -139,7 +139,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     return EXIT_LATCHED if out.latched else EXIT_OK
 
 
-def _control_request(args: argparse.Namespace, cmd: str) -> dict | None:
+def _control_request(args: argparse.Namespace, cmd: str, **fields: Any) -> dict | None:
     from rtdaemon.cycle.control import control_socket_path, request
     from rtdaemon.cycle.latch import state_directory
 
@@ -148,7 +148,7 @@ def _control_request(args: argparse.Namespace, cmd: str) -> dict | None:
         cfg = _load(args.config)
         path = control_socket_path(cfg.robot.name, state_directory(cfg.audit.state_directory))
     try:
-        return request(path, cmd, timeout_s=args.timeout_s)
+        return request(path, cmd, timeout_s=args.timeout_s, **fields)
     except (OSError, ValueError) as err:
         print(f"rtdaemon: {cmd}: no answer on {path}: {err}", file=sys.stderr)
         return None
@@ -182,6 +182,55 @@ def cmd_status(args: argparse.Namespace) -> int:
           f"{', degraded: ' + ', '.join(a['degraded_now']) if a['degraded_now'] else ''}; "
           f"{r['run_dir']}")
     return EXIT_OK
+
+
+def _say_payload(r: dict) -> None:
+    p = r.get("payload")
+    if p is not None:
+        print(f"payload: {p['mass_kg']:.3f} kg, CoM {_vec(p['com_m'])} m (flange frame), "
+              f"inertia {_vec(p['inertia_kgm2'])} kg m^2")
+    e = r.get("payload_estimate")
+    if e is None:
+        print("resting estimate: none yet (the arm has not rested long enough)")
+        return
+    print(f"resting estimate: {e['mass_kg']:.3f} +- {e['mass_se_kg']:.3f} kg, CoM "
+          f"{_vec(e['com_m'])} +- {_vec(e['com_se_m'])} m, {e['postures']} posture(s), "
+          f"{e['samples']} sample(s), rank {e['rank']} of 4"
+          + ("" if e["complete"] else " (incomplete: rest in more postures)"))
+
+
+def _vec(v: list) -> str:
+    return "[" + ", ".join(f"{x:.4f}" for x in v) + "]"
+
+
+def cmd_payload(args: argparse.Namespace) -> int:
+    if args.show:
+        r = _control_request(args, "payload", show=True)
+    elif args.confirm_estimate:
+        r = _control_request(args, "payload", confirm_estimate=True)
+    elif args.mass_kg is not None:
+        fields: dict[str, Any] = {"mass_kg": args.mass_kg, "com_m": args.com_m or [0.0] * 3}
+        if args.inertia_kgm2 is not None:
+            fields["inertia_kgm2"] = args.inertia_kgm2
+        r = _control_request(args, "payload", **fields)
+    else:
+        print("rtdaemon: payload: give --mass-kg (and --com-m), --show or --confirm-estimate",
+              file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if r is None:
+        return EXIT_BAD_INPUT
+    if not r.get("ok"):
+        print(f"rtdaemon: payload: {r.get('error')}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    if args.show:
+        _say_payload(r)
+        return EXIT_OK
+    if r["granted"]:
+        q = r["requested"]
+        print(f"payload accepted: {q['mass_kg']:.3f} kg, CoM {_vec(q['com_m'])} m; {r['why']}")
+        return EXIT_OK
+    print(f"payload refused: {r['why']}")
+    return EXIT_CHECK_FAILED
 
 
 def cmd_rearm(args: argparse.Namespace) -> int:
@@ -348,6 +397,28 @@ def build_parser() -> argparse.ArgumentParser:
         if name == "status":
             c.add_argument("--json", action="store_true", help="the reply as JSON on stdout")
         c.set_defaults(func=fn)
+
+    pay = sub.add_parser("payload", help="set the running daemon's payload, show it and the "
+                         "resting estimate, or apply the estimate; exit 1 with the reason when "
+                         "refused")
+    what = pay.add_mutually_exclusive_group(required=True)
+    what.add_argument("--mass-kg", type=float, default=None, help="payload mass")
+    what.add_argument("--show", action="store_true", help="print the current payload and the "
+                      "resting estimate")
+    what.add_argument("--confirm-estimate", action="store_true", help="apply the current "
+                      "resting estimate (refused when there is none or it is incomplete)")
+    pay.add_argument("--com-m", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
+                     help="centre of mass in the flange frame (default 0 0 0)")
+    pay.add_argument("--inertia-kgm2", type=float, nargs=3, default=None,
+                     metavar=("IXX", "IYY", "IZZ"), help="principal moments about the CoM "
+                     "(default 0 0 0: a point mass)")
+    pay.add_argument("--socket", default=None, help="the daemon's control socket (default: "
+                     "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)")
+    pay.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
+                     help="the daemon's config, for the default socket path")
+    pay.add_argument("--timeout-s", type=float, default=5.0, help="wait this long for the "
+                     "answer")
+    pay.set_defaults(func=cmd_payload)
 
     from rtdaemon.tools.replay import add_replay_parser
 

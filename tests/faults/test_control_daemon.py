@@ -83,6 +83,25 @@ def test_status_rearm_garbage_notify_and_exit_code(tmp_path):
         assert ra.returncode == EXIT_CHECK_FAILED, (ra.stdout, ra.stderr)
         assert "re-arm refused:" in ra.stdout and len(ra.stdout.strip()) > 20, ra.stdout
 
+        # the payload: refused with the reason (exit 1), set, shown with the estimate
+        heavy = _cli("payload", "--socket", str(sock), "--mass-kg", "9", env=env)
+        assert heavy.returncode == EXIT_CHECK_FAILED, (heavy.stdout, heavy.stderr)
+        assert "payload refused" in heavy.stdout and "above the rated" in heavy.stdout
+        none = _cli("payload", "--socket", str(sock), "--confirm-estimate", env=env)
+        assert none.returncode == EXIT_CHECK_FAILED and "no estimate" in none.stdout, none
+        put = _cli("payload", "--socket", str(sock), "--mass-kg", "2", "--com-m", "0", "0",
+                   "0.08", env=env)
+        assert put.returncode == 0 and "payload accepted: 2.000 kg" in put.stdout, put
+        wait_for(lambda: request(sock, "status")["payload"]["mass_kg"] == 2.0, 10,
+                 "the payload applied", proc)
+        show = _cli("payload", "--socket", str(sock), "--show", env=env)
+        assert show.returncode == 0, show.stderr
+        assert "payload: 2.000 kg, CoM [0.0000, 0.0000, 0.0800]" in show.stdout, show.stdout
+        assert "resting estimate: none yet" in show.stdout  # no drive answers: no rest seen
+        assert request(sock, "status")["payload_estimate"] is None
+        assert any(e["event"] == "payload_changed" and e["who"] == "control socket"
+                   for e in events_of(run_dir))
+
         # garbage: error replies, the daemon goes on
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
             s.settimeout(5)
@@ -124,3 +143,129 @@ def test_status_rearm_garbage_notify_and_exit_code(tmp_path):
     assert 2 <= len(statuses) < 20, statuses
     assert any(m.startswith("READY=1") for m in msgs)
     shutil.rmtree(short, ignore_errors=True)
+
+
+# ------------------------------------------------------------------ the payload command
+
+
+class _FakeLoop:
+    """What PayloadControl needs of a CycleLoop, with the real model and check_payload."""
+
+    def __init__(self) -> None:
+        from types import SimpleNamespace
+
+        import numpy as np
+
+        from rtdaemon.config import load_config
+        from rtdaemon.core.dynamics import RigidBodyModel
+
+        self.cfg = load_config(Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml")
+        self.dynamics = RigidBodyModel.from_config(self.cfg)
+        self.estimator = SimpleNamespace(q_rad=np.zeros(7), qd_rad_s=np.zeros(7))
+        self.primary = SimpleNamespace(residual=np.zeros(7))
+        self.collector = SimpleNamespace(complete=True)
+        self.requests: list = []
+
+    def request_payload(self, mass_kg, com_m, inertia_kgm2, who):  # noqa: ANN001, ANN201
+        from rtdaemon.core.payload import check_payload
+
+        self.requests.append((mass_kg, list(com_m), list(inertia_kgm2), who))
+        why = check_payload(mass_kg, com_m, inertia_kgm2,
+                            rated_kg=self.cfg.robot.rated_payload_kg,
+                            max_com_m=self.cfg.robot.payload_max_com_m)
+        if why is not None:
+            return False, why
+        self.dynamics.set_payload(mass_kg, com_m, inertia_kgm2)
+        return True, "applied"
+
+
+def _rest_in(loop, control, postures, truth) -> None:
+    """Hold each posture for a second of 1 kHz cycles with the residual an unmodelled
+    ``truth`` payload leaves: the model's gravity minus the true arm's."""
+    import pinocchio as pin
+
+    from rtdaemon.core.dynamics import build_model
+
+    true_model = build_model(loop.cfg.urdf_path, loop.cfg.robot.gravity_m_s2, payload=truth)
+    for q in postures:
+        g_true = pin.computeGeneralizedGravity(true_model, true_model.createData(), q)
+        loop.estimator.q_rad[:] = q
+        loop.primary.residual[:] = loop.dynamics.gravity(q) - g_true
+        for _ in range(1000):
+            control.observe()
+
+
+def test_payload_command_sets_shows_refuses_and_confirms_the_estimate():
+    import numpy as np
+
+    from rtdaemon.core.payload import Payload
+    from rtdaemon.cycle.control import PayloadControl
+
+    loop = _FakeLoop()
+    control = PayloadControl(loop)
+    shown = control.handle({"cmd": "payload", "show": True})
+    assert shown["payload"]["mass_kg"] == 0.0 and shown["payload_estimate"] is None
+    refused = control.handle({"cmd": "payload", "confirm_estimate": True})
+    assert refused["granted"] is False and "no estimate" in refused["why"]
+    too_heavy = control.handle({"cmd": "payload", "mass_kg": 9.0, "com_m": [0, 0, 0.05]})
+    assert too_heavy["granted"] is False and "above the rated" in too_heavy["why"]
+    assert control.handle({"cmd": "payload"})["ok"] is False  # no mass: an error reply
+
+    truth = Payload(2.0, (0.01, -0.02, 0.08))
+    postures = [np.array([0.0, 0.6, 0.0, -0.9, 0.0, 0.5, 0.0]),
+                np.array([0.5, 1.0, 0.3, -0.5, 0.8, -0.7, 0.4]),
+                np.array([-0.4, 0.3, -0.6, -1.4, -0.9, 1.1, -0.5])]
+    _rest_in(loop, control, postures[:1], truth)
+    partial = control.handle({"cmd": "payload", "confirm_estimate": True})
+    assert partial["granted"] is False and "incomplete" in partial["why"]
+    _rest_in(loop, control, postures[1:], truth)
+    est = control.fields()["payload_estimate"]
+    assert est["complete"] and est["postures"] == 3
+    ok = control.handle({"cmd": "payload", "confirm_estimate": True})
+    assert ok["granted"] is True, ok
+    assert loop.requests[-1][3] == "control socket"
+    assert loop.dynamics.payload.mass_kg == np.float64(est["mass_kg"])
+    assert abs(loop.dynamics.payload.mass_kg - 2.0) < 1e-6
+    # the model now carries it: from the next cycle the estimator starts again, against it
+    control.observe()
+    assert control.fields()["payload_estimate"] is None
+    set_ = control.handle({"cmd": "payload", "mass_kg": 1.5, "com_m": [0, 0, 0.1],
+                           "inertia_kgm2": [0.002, 0.002, 0.001]})
+    assert set_["granted"] is True
+    control.observe()
+    assert control.fields()["payload"] == {"mass_kg": 1.5, "com_m": [0.0, 0.0, 0.1],
+                                           "inertia_kgm2": [0.002, 0.002, 0.001]}
+
+
+def test_payload_over_the_socket_with_arguments(tmp_path):
+    import threading
+
+    from rtdaemon.cycle.control import ControlServer, PayloadControl
+
+    short = Path(tempfile.mkdtemp(prefix="rtd", dir="/tmp"))
+    loop = _FakeLoop()
+    payload = PayloadControl(loop)
+    server = ControlServer(short / "t.sock", {"status": lambda: {"ok": True}},
+                           {"payload": payload.handle})
+    server.open()
+    replies: dict = {}
+
+    def client() -> None:
+        replies["set"] = request(server.path, "payload", mass_kg=2.0, com_m=[0, 0, 0.08])
+        replies["bad"] = request(server.path, "payload", mass_kg=float("nan"))
+        replies["show"] = request(server.path, "payload", show=True)
+        replies["status"] = request(server.path, "status")
+
+    t = threading.Thread(target=client)
+    t.start()
+    try:
+        while t.is_alive():
+            server.poll()
+            t.join(0.001)
+    finally:
+        server.close()
+        shutil.rmtree(short, ignore_errors=True)
+    assert replies["set"]["granted"] is True, replies
+    assert replies["bad"]["granted"] is False and "finite" in replies["bad"]["why"]
+    assert replies["show"]["payload"]["mass_kg"] == 2.0
+    assert replies["status"] == {"ok": True}
