@@ -321,6 +321,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     return _run_scenarios(cfg, [args.scenario], args.out, args.json)
 
 
+def cmd_calibrate(args: argparse.Namespace) -> int:
+    from rtdaemon.tools.calibrate import command
+
+    return command(args.runs, args.config, args.margin, args.out, args.accept_false_alarms)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtdaemon", description="Real-time collision detection for collaborative robot "
@@ -423,6 +429,20 @@ def build_parser() -> argparse.ArgumentParser:
     from rtdaemon.tools.replay import add_replay_parser
 
     add_replay_parser(sub)
+
+    cal = sub.add_parser("calibrate", help="identify link friction and payload from "
+                         "free-motion runs; propose thresholds as a config fragment")
+    cal.add_argument("runs", nargs="+", metavar="RUN_DIR",
+                     help="run directories (trace.bin + trace.dtype.json)")
+    cal.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"))
+    cal.add_argument("--margin", type=float, default=1.5,
+                     help="threshold = margin x the residual envelope (default 1.5)")
+    cal.add_argument("--out", metavar="FRAGMENT.yaml", default=None,
+                     help="write the fragment here (default: print it)")
+    cal.add_argument("--accept-false-alarms", action="store_true",
+                     help="use simulated runs in which the daemon alarmed while the ground "
+                     "truth (sim_truth.bin) shows no contact")
+    cal.set_defaults(func=cmd_calibrate)
 
     report = sub.add_parser("report", help="latency percentiles, timeline and plots of a run")
     report.add_argument("dir")
