@@ -161,10 +161,11 @@ class FlexibleJointPlant:
         # theta'' = (K q - K theta - (D + F_v) thetad + tau_m) / B, (1)' = 0. The q'' rows get the
         # spring torque K (theta - q) instead, which aba turns into q'' in place; n extra rows
         # past the slope hold thetad / eps, the argument of the friction's tanh.
-        # With link friction, 3 n more scratch rows: qd / eps (the link tanh's argument),
-        # qd / vs (Stribeck) and K (theta - q) (its load term); its viscous part is linear and
-        # goes straight into the q'' rows.
-        rows = 5 * n + 1 + (3 * n if lf is not None else 0)
+        # With link friction, 4 n more scratch rows: qd / eps (the link tanh's argument),
+        # qd / vs and -qd / vs (their product is the Stribeck exponent) and mu K (theta - q)
+        # (its load term, |.| taken per stage); its viscous part is linear and goes straight
+        # into the q'' rows. Each row saves a numpy call per stage (they dominate the cost).
+        rows = 5 * n + 1 + (4 * n if lf is not None else 0)
         A = np.zeros((rows, m))
         i = np.arange(n)
         A[s[0], s[1]] = np.eye(n)
@@ -179,8 +180,9 @@ class FlexibleJointPlant:
             A[i + n, i + n] = -lf.viscous_nms_rad
             A[i + 5 * n + 1, i + n] = 1.0 / COULOMB_SMOOTHING_RAD_S
             A[i + 6 * n + 1, i + n] = 1.0 / lf.stribeck_velocity_rad_s
-            A[i + 7 * n + 1, i] = -self.K
-            A[i + 7 * n + 1, i + 2 * n] = self.K
+            A[i + 7 * n + 1, i + n] = -1.0 / lf.stribeck_velocity_rad_s
+            A[i + 8 * n + 1, i] = -self.K * lf.load_coefficient
+            A[i + 8 * n + 1, i + 2 * n] = self.K * lf.load_coefficient
         self._A = A
         self._A_input = A[s[3], 4 * n]  # column of the constant: tau_m / B, set per advance
 
@@ -198,7 +200,8 @@ class FlexibleJointPlant:
         self._stages = tuple(
             (link_x if j == 0 else link_xs)
             + (k, k[:m], k[s[1]], k[s[3]], k[4 * n + 1:5 * n + 1],
-               k[5 * n + 1:6 * n + 1], k[6 * n + 1:7 * n + 1], k[7 * n + 1:8 * n + 1])
+               k[5 * n + 1:6 * n + 1], k[6 * n + 1:7 * n + 1], k[7 * n + 1:8 * n + 1],
+               k[8 * n + 1:9 * n + 1])
             for j, k in enumerate(self._k))
 
     @classmethod
@@ -301,8 +304,8 @@ class FlexibleJointPlant:
         t0 = self.t_s
         for i in range(steps):
             t = t0 + i * h
-            for ((x_in, q, qd, k, k_slope, k_qdd, k_thdd, k_scr, l_tanh, l_str, l_tau), c,
-                 a_next) in plan:
+            for ((x_in, q, qd, k, k_slope, k_qdd, k_thdd, k_scr, l_tanh, l_str, l_nstr, l_tau),
+                 c, a_next) in plan:
                 np.dot(A, x_in, out=k)  # k_qdd now holds the spring torque K (theta - q)
                 if coulomb:
                     np.tanh(k_scr, out=k_scr)
@@ -312,16 +315,14 @@ class FlexibleJointPlant:
                     # k_qdd is K (theta - q) - Fv qd here; subtract the nonlinear rest of tau_f
                     # (in place in the scratch rows: l_str becomes the friction level).
                     if link_fs is not None:
-                        np.multiply(l_str, l_str, out=l_str)
-                        np.negative(l_str, out=l_str)
+                        np.multiply(l_str, l_nstr, out=l_str)  # -(qd / vs)^2
                         np.exp(l_str, out=l_str)
                         np.multiply(l_str, link_fs, out=l_str)
                         np.add(l_str, link_fc, out=l_str)
                     else:
                         np.copyto(l_str, link_fc)
                     if link_mu is not None:
-                        np.abs(l_tau, out=l_tau)
-                        np.multiply(l_tau, link_mu, out=l_tau)
+                        np.abs(l_tau, out=l_tau)  # mu |K (theta - q)|
                         np.add(l_str, l_tau, out=l_str)
                     np.tanh(l_tanh, out=l_tanh)
                     np.multiply(l_str, l_tanh, out=l_str)
