@@ -22,7 +22,9 @@ Its inertia does not enter: at rest it cannot be seen, and the estimate gives no
 **What one posture shows.** A moment arm along gravity gives no torque, so in one posture the
 component of ``R h`` along ``g`` is unobservable, and joints whose axes are vertical see nothing
 at all: :meth:`PayloadEstimate.unobservable` names the directions the postures so far leave
-open, from the rank of the accumulated normal matrix.
+open, from the rank of the accumulated normal matrix. A second posture that turns the flange
+relative to gravity closes them (measured on the simulated dcra7: the smallest eigenvalue goes
+from 7e-8 to 0.04 of the largest, ``tests/rtdaemon/test_payload.py``).
 
 The estimate is reported, never applied by itself: the operator confirms it
 (``rtdaemon payload --confirm-estimate``).
@@ -43,6 +45,11 @@ __all__ = ["Payload", "PayloadEstimate", "RestingPayloadEstimator", "check_paylo
 #: Farthest centre of mass from the flange origin accepted by default (``robot.payload_max_com_m``):
 #: a gripper and its part on a 7 kg arm sit within a few tenths of a metre of the flange.
 DEFAULT_MAX_COM_M = 0.3
+
+
+#: Relative eigenvalue of the normal matrix below which a parameter direction counts as
+#: unobserved (see :meth:`RestingPayloadEstimator.estimate`).
+RANK_TOLERANCE = 1e-4
 
 
 @dataclass(frozen=True)
@@ -130,7 +137,8 @@ class PayloadEstimate:
 
     @property
     def complete(self) -> bool:
-        """All four parameters determined (three or more postures in general position)."""
+        """All four parameters determined (two or more postures whose flange orientations
+        differ relative to gravity)."""
         return self.rank == 4
 
     def as_payload(self) -> Payload:
@@ -251,9 +259,11 @@ class RestingPayloadEstimator:
         if not self._samples:
             return None
         ata = self._ata
-        scale = max(float(np.trace(ata)), 1e-300)
         w, v = np.linalg.eigh(ata)
-        keep = w > 1e-9 * scale
+        # A direction with 1e-4 of the best one's information has a standard error 100 times
+        # worse: in one posture the CoM component along gravity sits near 1e-7 (only the
+        # creep inside a rest separates it), from two postures in general position none does.
+        keep = w > RANK_TOLERANCE * max(float(w[-1]), 1e-300)
         rank = int(keep.sum())
         if rank == 0:
             return None

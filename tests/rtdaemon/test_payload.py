@@ -317,3 +317,53 @@ def test_send_speed_request_encodes_rate_limits_and_turns_errors_into_evidence()
     assert down.send_speed_request(0.5, 1) is False
     assert down.send_failures == 1 and "Network is down" in down.last_send_error[1]
     assert down.last_send_error[0] == codec.speed_request_id
+
+
+# ---------------------------------------------------------------- on the simulated arm
+
+REST_SCENARIO = """
+name: payload_at_rest
+description: The arm rests in three postures carrying a 2 kg payload nobody announced.
+duration_s: 5.6
+initial_q_deg: [0.0, 20.0, 0.0, 90.0, 0.0, 40.0, 0.0]
+trajectory:
+  - {joint: 1, to_deg: 40.0, velocity_deg_s: 60.0, acceleration_deg_s2: 280.0, start_s: 1.0}
+  - {joint: 2, to_deg: 45.0, velocity_deg_s: 60.0, acceleration_deg_s2: 280.0, start_s: 1.0}
+  - {joint: 5, to_deg: 50.0, velocity_deg_s: 60.0, acceleration_deg_s2: 280.0, start_s: 1.0}
+  - {joint: 3, to_deg: -40.0, velocity_deg_s: 60.0, acceleration_deg_s2: 280.0, start_s: 3.3}
+  - {joint: 4, to_deg: 40.0, velocity_deg_s: 60.0, acceleration_deg_s2: 280.0, start_s: 3.3}
+  - {joint: 6, to_deg: -50.0, velocity_deg_s: 60.0, acceleration_deg_s2: 280.0, start_s: 3.3}
+  - {joint: 7, to_deg: 60.0, velocity_deg_s: 60.0, acceleration_deg_s2: 280.0, start_s: 3.3}
+contacts: []
+plant:
+  payload: {mass_kg: 2.0, com_m: [0.01, -0.02, 0.08], inertia_kgm2: [0.004, 0.004, 0.002],
+            announce: false}
+obey_stop: false   # a trip on the unmodelled load must not freeze the arm in its first posture
+expect: {detect: false, link: null}
+"""
+
+
+def test_estimate_on_the_simulated_arm_recovers_an_unannounced_2kg_payload(tmp_path):
+    """The daemon's own run (lockstep simulator, the residual of its pipeline, its trace) fed
+    to the estimator: mass within 5 %, CoM within 1 cm, from the three rests."""
+    from rtdaemon.audit.records import read_trace
+    from rtdaemon.tools.simulate import simulate
+
+    path = tmp_path / "payload_at_rest.yaml"
+    path.write_text(REST_SCENARIO)
+    entry = simulate(DCRA7, path, audit_parent=tmp_path, report=False)
+    trace, _ = read_trace(entry["run_dir"])
+    model = build_model(DCRA7.urdf_path, G)  # the daemon's model: no payload
+    est = RestingPayloadEstimator(model, flange_frame_id(model), rest_cycles=200)
+    first_rest = None
+    for i, row in enumerate(trace):
+        est.update(row["q_rad"].astype(float), row["qd_rad_s"].astype(float),
+                   row["residual_nm"].astype(float))
+        if i == 999:  # the end of the first rest: one posture
+            first_rest = est.estimate()
+    assert first_rest.postures == 1 and first_rest.rank == 3 and not first_rest.complete
+    assert first_rest.mass_kg == pytest.approx(2.0, rel=0.05)  # the mass is seen at once
+    e = est.estimate()
+    assert e is not None and e.postures == 3 and e.complete, e
+    assert e.mass_kg == pytest.approx(2.0, rel=0.05), e
+    assert np.linalg.norm(np.subtract(e.com_m, (0.01, -0.02, 0.08))) < 0.01, e
