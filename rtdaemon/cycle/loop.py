@@ -196,14 +196,18 @@ class CycleLoop:
         self.shadow = pipe.shadow
         self.dynamics = pipe.dynamics
         self.detector = pipe.detector
-        self._predict_gaps = pipe.gap_policy == "predict"
         #: contact episodes so far (each one ``contact`` event)
         self.contacts = 0
         self._in_contact = False
         self._quiet_cycles = 0
         self._speed_request = getattr(self.fieldbus, "send_speed_request", None)
         self._payload_pending: tuple[Any, ...] | None = None
-        self._payload_now: tuple[Any, ...] | None = None
+        start_payload = getattr(self.dynamics, "payload", None)  # the config's, at start
+        self._payload_now: tuple[Any, ...] | None = (
+            None if start_payload is None else
+            (float(start_payload.mass_kg), _plain_list(start_payload.com_m),
+             _plain_list(start_payload.inertia_kgm2)))
+        self._payload_refused: tuple[Any, ...] | None = None
         lockstep = cfg.cycle.clock == "lockstep"
         latched_why = (start_latched if isinstance(start_latched, str)
                        else "previous run did not end cleanly; re-arm explicitly"
@@ -467,7 +471,7 @@ class CycleLoop:
         if self._payload_pending is not None:
             self._apply_payload()
         if not self.collector.complete:
-            if self._predict_gaps:
+            if self.pipeline.gap_policy == "predict":
                 est.skip()  # the next tau_dot spans the real elapsed time
             else:
                 est.reset()
@@ -497,6 +501,8 @@ class CycleLoop:
                 sent = None
                 if self._speed_request is not None:
                     sent = bool(self._speed_request(CONTACT_SPEED_SCALE, mask))
+                    if not sent:
+                        self._send_failed(None)
                 self._event("contact", cycle, episode=self.contacts,
                             joints=[i + 1 for i in range(self.n) if mask >> i & 1],
                             residual_nm=[round(float(r), 4) for r in self.pipeline.residual_nm],
@@ -511,6 +517,8 @@ class CycleLoop:
             sent = None
             if self._speed_request is not None:
                 sent = bool(self._speed_request(1.0, 0))
+                if not sent:
+                    self._send_failed(None)
             self._event("contact_ended", cycle, episode=self.contacts,
                         quiet_cycles=self._quiet_cycles, speed_request_sent=sent)
 
@@ -543,14 +551,18 @@ class CycleLoop:
                              max_com_m=getattr(robot, "payload_max_com_m", 0.3))
 
     def _payload_from_bus(self, announced: Any) -> None:
-        """A PAYLOAD announcement the collector decoded: the same path as a request."""
-        try:
-            mass, com, inertia = announced
-        except (TypeError, ValueError):
-            mass = getattr(announced, "mass_kg", None)
-            com = getattr(announced, "com_m", None)
-            inertia = getattr(announced, "inertia_kgm2", None)
-        self.request_payload(mass, com, inertia, who="bus")
+        """A PAYLOAD announcement the collector decoded: the same path as a request. The
+        controller repeats it (10 Hz): only a payload different from the one in force (or
+        pending) is a change."""
+        mass, com, inertia = announced.mass_kg, announced.com_m, announced.inertia_kgm2
+        key = (float(mass), _plain_list(com), _plain_list(inertia))
+        if key == self._payload_now or (self._payload_pending is not None
+                                        and key == self._payload_pending[:3]):
+            return
+        if key == self._payload_refused:
+            return  # refused once, said once: not an event per repetition
+        ok, _ = self.request_payload(mass, com, inertia, who="bus")
+        self._payload_refused = None if ok else key
 
     def _apply_payload(self) -> None:
         mass, com, inertia, who = self._payload_pending  # type: ignore[misc]

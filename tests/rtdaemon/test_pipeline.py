@@ -5,12 +5,14 @@ re-based leaves no residual step; lost cycles predicted instead of held."""
 import dataclasses
 from pathlib import Path
 
+import can
 import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
 from alloc_check import net_bytes
 
+from drivers import default_codec
 from rtdaemon.config import config_from_mapping, load_config
 from rtdaemon.core.detect import Detector
 from rtdaemon.core.dynamics import RigidBodyModel, Terms
@@ -20,6 +22,7 @@ from rtdaemon.core.pipeline import ResidualPipeline
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 CFG = load_config(CONFIG_DIR / "dcra7.yaml")
+CODEC = default_codec()
 T = CFG.cycle.period_s
 Q0 = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
 AMP = np.array([0.6, 0.3, 0.4, 0.5, 0.6, 0.6, 0.8])  # rad
@@ -52,7 +55,7 @@ def test_with_defaults_it_is_the_chain_the_loop_ran_before():
     det = Detector(np.array(CFG.detection.thresholds_nm), CFG.detection.isolation_fraction)
     model, data = dyn.model, dyn.model.createData()
     crossings = 0
-    for k in range(1500):
+    for k in range(N_CYCLES):
         q, qd, tau = _torque(model, data, k)
         if 800 <= k < 900:
             tau[3] -= 12.0  # an external torque on J4 that crosses its 8 Nm
@@ -183,3 +186,89 @@ def test_step_allocates_nothing():
     q, qd, tau = _torque(model, pdata, 300)
     assert net_bytes(lambda: pipe.step(q, qd, tau)) < 2_000
     assert net_bytes(pipe.step_missing) < 2_000
+
+
+# ---------------------------------------------------------------- lost cycles: predict vs hold
+
+class _DropEncoder(can.BusABC):
+    """The daemon's bus, losing one drive's encoder frame in the cycles of ``drop``."""
+
+    def __init__(self, inner: can.BusABC, can_id: int, drop: set[int]) -> None:
+        self.inner, self.can_id, self.drop = inner, can_id, drop
+        self.clock = None
+        self._can_protocol = inner.protocol
+        super().__init__("drop")
+        self.channel = "drop"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self.inner.send(msg, timeout)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        while True:
+            msg = self.inner.recv(timeout)
+            if msg is None or msg.arbitration_id != self.can_id or \
+                    self.clock.cycle not in self.drop:
+                return msg, False
+
+    def shutdown(self) -> None:
+        super().shutdown()  # the rig shuts the inner bus down
+
+
+#: where the gaps fall in free_motion (lost cycles, first lost cycle): J2 and J4 speeding up
+#: (280 deg/s^2 from 0.2 s) and slowing down (from 1.6 s): where the momentum changes fastest
+GAPS = [(1, 250), (2, 350), (3, 450), (1, 1620), (2, 1720), (3, 1820)]
+WINDOW = 30  # cycles after a gap in which its step is measured
+N_CYCLES = 1900
+
+
+def _lost_cycles_run(policy, drop):
+    """The primary residual of every cycle of free_motion on the simulated arm, with J4's
+    encoder frame lost in the cycles of ``drop``; ``policy``: what a lost cycle does."""
+    from rtdaemon.config import FaultSection, replace
+    from rtdaemon.tools.rig import Rig
+    from rtdaemon.tools.simulate import scenario_path
+    from sim_bus.scenario import load_scenario
+
+    # timing bounds of the test profile: 3 lost cycles must not stop the arm mid-measurement
+    cfg = replace(CFG, faults=FaultSection.from_profile("noisy_host"))
+    sc = load_scenario(scenario_path("free_motion"), cfg)
+    holder = {}
+
+    def wrap(raw):
+        holder["bus"] = _DropEncoder(raw, CODEC.encoder_ids[3], drop)
+        return holder["bus"]
+
+    residual = np.zeros((N_CYCLES, 7))
+    with Rig(cfg, scenario=sc, audit=False, wrap_bus=wrap) as rig:
+        holder["bus"].clock = rig.clock
+        rig.start()
+        rig.loop.pipeline.gap_policy = policy
+        for k in range(N_CYCLES):
+            rig.run(1)
+            residual[k] = rig.loop.pipeline.residual_nm
+        assert rig.loop.trips == []
+        lost = N_CYCLES - rig.loop.observer_cycles
+    return residual, lost
+
+
+def test_lost_cycles_predicted_leave_a_smaller_residual_step_than_held():
+    """The step a gap leaves: max over the joints and the WINDOW cycles after it of
+    |residual - residual of the same run without the gap| / threshold."""
+    drop = {c + i for g, c in GAPS for i in range(g)}
+    thr = np.asarray(CFG.detection.thresholds_nm)
+    ref, lost_ref = _lost_cycles_run("predict", set())
+    first = min(c for _, c in GAPS)
+    steps = {}
+    for policy in ("hold", "predict"):
+        r, lost = _lost_cycles_run(policy, drop)
+        assert lost == lost_ref + len(drop)
+        assert np.array_equal(r[:first], ref[:first])
+        steps[policy] = [float(np.max(np.abs(r[c + g:c + g + WINDOW] - ref[c + g:c + g + WINDOW])
+                                      / thr)) for g, c in GAPS]
+    for i, (g, c) in enumerate(GAPS):
+        level = float(np.max(np.abs(ref[c - WINDOW:c]) / thr))
+        print(f"{g} lost cycle(s) at {c * T:.2f} s (|r|/threshold {level:.3f} before): step "
+              f"hold {steps['hold'][i]:.4f}, predict {steps['predict'][i]:.4f} of a threshold")
+    for i in range(len(GAPS)):
+        assert steps["hold"][i] > 2 * steps["predict"][i]
+        assert steps["predict"][i] < 0.05
