@@ -183,6 +183,7 @@ class RestingPayloadEstimator:
         self._r_sum = np.zeros(n)
         self._abs_qd = np.zeros(n)
         self._q_start = np.zeros(n)
+        self._flags = np.zeros(n, dtype=bool)
         self._run = 0
         self._y = np.zeros((n, 4))
         self._q_mean = np.zeros(n)
@@ -213,8 +214,10 @@ class RestingPayloadEstimator:
             self._r_sum.fill(0.0)
 
     def update(self, q: np.ndarray, qd: np.ndarray, residual: np.ndarray) -> None:
+        # out= everywhere and numpy's bool singletons from any(): nothing allocated per cycle
         np.abs(qd, out=self._abs_qd)
-        if self._abs_qd.max() >= self.qd_rest_rad_s:
+        np.greater_equal(self._abs_qd, self.qd_rest_rad_s, out=self._flags)
+        if self._flags.any():
             self._drop_window()
             return
         if self._run:
@@ -222,7 +225,8 @@ class RestingPayloadEstimator:
             # window starts again from this cycle.
             np.subtract(q, self._q_start, out=self._abs_qd)
             np.abs(self._abs_qd, out=self._abs_qd)
-            if self._abs_qd.max() > self.posture_change_rad:
+            np.greater(self._abs_qd, self.posture_change_rad, out=self._flags)
+            if self._flags.any():
                 self._drop_window()
         if not self._run:
             self._q_start[:] = q

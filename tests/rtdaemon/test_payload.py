@@ -367,3 +367,41 @@ def test_estimate_on_the_simulated_arm_recovers_an_unannounced_2kg_payload(tmp_p
     assert e is not None and e.postures == 3 and e.complete, e
     assert e.mass_kg == pytest.approx(2.0, rel=0.05), e
     assert np.linalg.norm(np.subtract(e.com_m, (0.01, -0.02, 0.08))) < 0.01, e
+
+
+ANNOUNCED_SCENARIO = """
+name: payload_announced
+description: A 2 kg payload the robot controller announces in its PAYLOAD frame.
+duration_s: 1.0
+initial_q_deg: [0.0, 20.0, 0.0, 90.0, 0.0, 40.0, 0.0]
+trajectory: []
+contacts: []
+plant:
+  payload: {mass_kg: 2.0, com_m: [0.01, -0.02, 0.08], inertia_kgm2: [0.004, 0.004, 0.002],
+            announce: true}
+obey_stop: true
+expect: {detect: false, link: null}
+"""
+
+
+def test_an_announced_payload_reaches_the_model_over_the_bus(tmp_path):
+    """The simulated robot controller's PAYLOAD frame -> collector -> loop -> model: the
+    residual at rest stays at noise. (Unannounced, the same 2 kg leave 15.0 Nm on J2 and
+    11.3 Nm on J4 against 15 / 8 Nm: a trip in cycle 15.)"""
+    import json
+
+    from rtdaemon.audit.records import read_trace
+    from rtdaemon.tools.simulate import simulate
+
+    path = tmp_path / "payload_announced.yaml"
+    path.write_text(ANNOUNCED_SCENARIO)
+    entry = simulate(DCRA7, path, audit_parent=tmp_path, report=False)
+    assert entry["detected_cycle"] is None
+    events = [json.loads(line) for line in
+              (Path(entry["run_dir"]) / "events.jsonl").read_text().splitlines()]
+    changed = [e for e in events if e["event"] == "payload_changed"]
+    assert len(changed) == 1 and changed[0]["who"] == "bus", changed
+    assert changed[0]["new"]["mass_kg"] == 2.0
+    assert changed[0]["new"]["com_m"] == pytest.approx([0.01, -0.02, 0.08])
+    trace, _ = read_trace(entry["run_dir"])
+    assert np.abs(trace["residual_nm"][500:].mean(axis=0)).max() < 0.1
