@@ -393,22 +393,47 @@ def test_announced_payload_is_published_cyclically():
     assert node.payload_frames_sent == 5
 
 
-def test_no_payload_frame_without_encode_payload_or_announce():
-    plant = {"payload": {"mass_kg": 1.0, "announce": True}}
-    bus = _ListBus()
-    codec = default_codec()
-    if hasattr(codec, "encode_payload"):
-        pytest.skip("the shipped codec has encode_payload: covered by the test above")
-    node = SimNode(CFG, scenario(plant), bus, heartbeat_period_cycles=0)
-    for _ in range(10):
-        node.on_sync()
-    assert node.payload_frames_sent == 0
-    codec2 = _payload_codec()
-    node = SimNode(CFG, scenario({"payload": {"mass_kg": 1.0}}), _ListBus(), codec=codec2,
+class _NoPayloadCodec:
+    """A frame set without PAYLOAD: the shipped codec with ``encode_payload`` hidden."""
+
+    def __init__(self):
+        self._codec = default_codec()
+
+    def __getattr__(self, name):
+        if name == "encode_payload":
+            raise AttributeError(name)
+        return getattr(self._codec, name)
+
+
+def test_no_payload_frame_without_announce_or_encode_payload():
+    node = SimNode(CFG, scenario({"payload": {"mass_kg": 1.0}}), bus := _ListBus(),
                    heartbeat_period_cycles=0)
     for _ in range(10):
         node.on_sync()
-    assert codec2.calls == []
+    assert node.payload_frames_sent == 0 and len(bus.sent) == 10 * (CFG.n_joints + 1)
+    hidden = _NoPayloadCodec()
+    assert not hasattr(hidden, "encode_payload")
+    node = SimNode(CFG, scenario({"payload": {"mass_kg": 1.0, "announce": True}}), _ListBus(),
+                   codec=hidden, heartbeat_period_cycles=0)
+    for _ in range(10):
+        node.on_sync()
+    assert node.payload_frames_sent == 0
+
+
+def test_the_shipped_codec_carries_the_announced_payload():
+    codec = default_codec()
+    if not hasattr(codec, "encode_payload"):
+        pytest.fail("drivers' FrameCodec has no encode_payload")
+    bus = _ListBus()
+    node = SimNode(CFG, scenario({"payload": {"mass_kg": 1.234, "com_m": [0.01, -0.02, 0.05],
+                                              "announce": True}}),
+                   bus, heartbeat_period_cycles=0)
+    node.on_sync()
+    sensor_ids = set(codec.encoder_ids) | {m.arbitration_id for m in bus.sent[:CFG.n_joints + 1]}
+    (msg,) = [m for m in bus.sent if m.arbitration_id not in sensor_ids]
+    dec = codec.decode_payload(msg.data)
+    assert dec.status.name == "OK"
+    np.testing.assert_allclose(dec.values, (1.234, 0.01, -0.02, 0.05), atol=1e-4)
 
 
 # ------------------------------------------------------------------ ground truth
