@@ -421,7 +421,14 @@ def _consistency(cfg: Config, run: cal.RunData, entry: dict[str, Any]) -> dict[s
     first_off = int(run.cycle[off[0]]) if len(off) else None
     out = {"max_residual_diff_nm": diff, "first_collision_offline": first_off,
            "first_collision_live": entry.get("live_detected_cycle")}
-    out["equal"] = first_off == out["first_collision_live"] and diff < 1e-3
+    equal = first_off == out["first_collision_live"] and diff < 1e-3
+    if run.live_level is not None:
+        # the loop records the level of every cycle: compare them all, where it computed
+        mismatch = np.flatnonzero((run.live_level != res.level) & comp)
+        out["level_mismatches"] = int(len(mismatch))
+        out["cycles_compared"] = int(comp.sum())
+        equal = equal and not len(mismatch)
+    out["equal"] = bool(equal)
     return out
 
 

@@ -178,6 +178,8 @@ class RunData:
     live_residual_nm: np.ndarray
     state: np.ndarray
     period_s: float
+    #: the live loop's detection level per cycle, when the trace records it
+    live_level: np.ndarray | None = None
     payload_changes: list[tuple[int, float, tuple[float, float, float],
                                 tuple[float, float, float]]] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
@@ -266,6 +268,8 @@ def read_run(run_dir: str | Path, cfg: Config, *, refuse_alarms: bool = True,
         complete=complete,
         live_residual_nm=np.ascontiguousarray(trace["residual_nm"], dtype=float),
         state=trace["state"].copy(), period_s=period,
+        live_level=trace["level"].astype(np.int8) if "level" in (trace.dtype.names or ())
+        else None,
         payload_changes=payload_changes(events), events=events)
     if not for_identification:
         return run
@@ -437,15 +441,16 @@ def identify(qd_rad_s: np.ndarray, payload_regressor: np.ndarray, residual_nm: n
     r = np.asarray(residual_nm, dtype=float)
     s, n = qd.shape
     names = list(joint_names or [f"j{j + 1}" for j in range(n)])
+    short = []
     for j in range(n):
         pos = int(np.sum(qd[:, j] > MOVING_RAD_S))
         neg = int(np.sum(qd[:, j] < -MOVING_RAD_S))
-        need = int(MIN_MOVING_S / period_s)
-        if min(pos, neg) < need:
-            raise CalibrationError(
-                f"joint {names[j]}: too little motion to identify its friction: "
-                f"{pos * period_s:.2f} s forward, {neg * period_s:.2f} s backward above "
-                f"{MOVING_RAD_S} rad/s, {MIN_MOVING_S} s each needed")
+        if min(pos, neg) < int(MIN_MOVING_S / period_s):
+            short.append(f"joint {names[j]}: too little motion to identify its friction: "
+                         f"{pos * period_s:.2f} s forward, {neg * period_s:.2f} s backward")
+    if short:
+        raise CalibrationError("; ".join(short) + f" (above {MOVING_RAD_S} rad/s, "
+                               f"{MIN_MOVING_S} s each way needed)")
     ypl = payload_regressor if fit_payload else np.zeros((s, n, 4))
     y = r.reshape(-1)
     # the Stribeck velocity enters nonlinearly: it is chosen per joint on a grid
