@@ -45,6 +45,8 @@ def cmd_paper_table1(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
+    if args.what == "detection":
+        return _bench_detection(args)
     from rtdaemon.tools.bench import cycle_us, machine_info, observer_table, realtime_run
 
     m = machine_info()
@@ -96,6 +98,22 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, {"machine": m, "observer_step_us": table})
     return EXIT_OK
+
+
+def _bench_detection(args: argparse.Namespace) -> int:
+    """benchmarks/detection_tradeoff.py of this checkout (not part of an installed wheel)."""
+    import importlib
+
+    script = Path(__file__).resolve().parents[2] / "benchmarks" / "detection_tradeoff.py"
+    if not script.is_file():
+        print(f"rtdaemon: bench detection: {script} not found (a source checkout has it; an "
+              "installed wheel does not)", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    argv = ["--config", args.config] + (["--quick"] if args.quick else [])
+    argv += ["--json", args.json] if args.json else []
+    # imported by name (not run as a path): its worker processes must find its functions
+    sys.path.insert(0, str(script.parent))
+    return int(importlib.import_module("detection_tradeoff").main(argv))
 
 
 def _load(path: str, period_s: float | None = None) -> Any:
@@ -346,8 +364,11 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks: observer updates, one full cycle, a "
                            "realtime run (µs percentiles)")
-    bench.add_argument("what", nargs="?", choices=("observers", "cycle", "realtime"),
+    bench.add_argument("what", nargs="?", choices=("observers", "cycle", "realtime",
+                                                   "detection"),
                        default="observers")
+    bench.add_argument("--quick", action="store_true",
+                       help="detection: the ~1-minute smoke version of the trade-off benchmark")
     bench.add_argument("--calls", type=int, default=20_000, help="updates / cycles timed")
     bench.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"))
     bench.add_argument("--period-s", type=float, default=0.00025, help="realtime: the period")
