@@ -69,7 +69,10 @@ probability (not sent that cycle; the source's alive counter still advances, as 
 lost on the bus), counted per cycle in the ground truth. A payload with ``announce: true`` is
 published as the codec's PAYLOAD frame (when the codec has ``encode_payload``): at the first
 SYNC for the initial payload, at the SYNC after each announced change, then every
-:data:`PAYLOAD_PERIOD_S` while announced; a change without ``announce`` stops it.
+:data:`PAYLOAD_PERIOD_S` while announced; a change without ``announce`` stops it. A valid
+SPEED_REQUEST from the daemon sets the robot controller's speed override: the trajectory's
+time base runs at the requested scale (ramped at :data:`SPEED_OVERRIDE_RATE_1_S`), braking and
+STOP unaffected.
 
 Ground truth is recorded per cycle into preallocated arrays (capacity for the scenario's
 duration; doubled if a run goes on longer): :meth:`truth_arrays`, :meth:`truth_summary`.
@@ -110,11 +113,16 @@ from sim_bus.true_arm import TrueArm, link_friction
 
 __all__ = ["BRAKE_REASONS", "BUS_ERROR_QUIET_S", "CONTACT_FORCE_THRESHOLD_N",
            "DAEMON_HEARTBEAT_CONSUMER_S", "DAEMON_HEARTBEAT_PERIOD_S", "EPISODE_GAP_S",
-           "HEARTBEAT_PERIOD_CYCLES", "PAYLOAD_PERIOD_S", "RECV_ERROR_BACKOFF_AFTER", "SimNode"]
+           "HEARTBEAT_PERIOD_CYCLES", "PAYLOAD_PERIOD_S", "RECV_ERROR_BACKOFF_AFTER",
+           "SPEED_OVERRIDE_RATE_1_S", "SimNode"]
 
 #: The robot controller's tool-data (PAYLOAD frame) period while a payload is announced: robot
 #: controllers publish their tool data cyclically; 100 ms like the heartbeats.
 PAYLOAD_PERIOD_S = 0.100
+#: How fast the simulated robot controller moves its speed override toward a SPEED_REQUEST's
+#: scale, per second (1.0 -> 0.2 in 0.4 s): controllers ramp an override rather than step the
+#: trajectory's velocity (assumed; a step would be a velocity jump the drives cannot follow).
+SPEED_OVERRIDE_RATE_1_S = 2.0
 #: Heartbeat producer period of every node, in cycles.
 HEARTBEAT_PERIOD_CYCLES = 100
 #: Force above which a contact counts as pressing, for ``force_duration_ms``.
@@ -220,6 +228,13 @@ class SimNode:
         self._sync_id = ids.sync_id
         self._stop_id = ids.stop_id
         self._daemon_hb_id = ids.heartbeat_ids[ids.daemon_node_id]
+        # SPEED_REQUEST (daemon -> robot controller), when the frame set has it: the
+        # trajectory's time base runs at the override (ramped), never faster than programmed.
+        self._speed_id = getattr(ids, "speed_request_id", None)
+        self.speed_requested = 1.0  #: the last valid SPEED_REQUEST's scale
+        self.speed_scale = 1.0  #: the override in force (ramped toward the request)
+        self.speed_requests = 0  #: valid SPEED_REQUESTs received
+        self._ref_t: float | None = None  # trajectory time once a request came (else plant t)
         if heartbeat_consumer_s is not None and not heartbeat_consumer_s > 0:
             raise ValueError(f"heartbeat_consumer_s must be > 0 or None: {heartbeat_consumer_s}")
         self.heartbeat_consumer_s = heartbeat_consumer_s
@@ -325,7 +340,8 @@ class SimNode:
             self.invalid_frames["error_or_remote"] += 1
             return
         can_id = msg.arbitration_id
-        if can_id != self._sync_id and can_id != self._stop_id and can_id != self._daemon_hb_id:
+        if (can_id != self._sync_id and can_id != self._stop_id and can_id != self._daemon_hb_id
+                and (self._speed_id is None or can_id != self._speed_id)):
             return  # others' frames (another node's heartbeat) are not ours
         dec = self.codec.decode(can_id, msg.data)
         if dec.status is not FrameStatus.OK:
@@ -340,6 +356,14 @@ class SimNode:
             self.on_stop()
         elif dec.kind is FrameKind.HEARTBEAT:
             self.on_daemon_heartbeat()
+        elif dec.kind is FrameKind.SPEED_REQUEST:
+            self.on_speed_request(float(dec.values[0]))
+
+    def on_speed_request(self, scale: float) -> None:
+        """A valid SPEED_REQUEST: the override moves toward ``scale`` (0..1) from the next
+        cycle on (the joint mask is not used: a robot controller scales the whole path)."""
+        self.speed_requests += 1
+        self.speed_requested = min(max(scale, 0.0), 1.0)
 
     def on_daemon_heartbeat(self) -> None:
         """The daemon is alive: restart the consumer time (any NMT state counts, as in CiA 301)."""
@@ -488,7 +512,16 @@ class SimNode:
                 # announced from the next SYNC on (at once), or no longer published
                 self._announce = changed if changed.announce else None
                 self._announce_next = self.cycle + 1
-        self.reference.sample_into(t, self._q_d, self._qd_d)
+        if self._ref_t is None and self.speed_requests:
+            self._ref_t = t  # from now on the trajectory runs on its own (scaled) clock
+        if self._ref_t is None:
+            self.reference.sample_into(t, self._q_d, self._qd_d)
+        else:
+            step = SPEED_OVERRIDE_RATE_1_S * self.period_s
+            self.speed_scale += min(max(self.speed_requested - self.speed_scale, -step), step)
+            self.reference.sample_into(self._ref_t, self._q_d, self._qd_d)
+            self._qd_d *= self.speed_scale
+            self._ref_t += self.speed_scale * self.period_s
         tau_m = self.controller.update(self._q_d, self._qd_d, theta_rad, thetad_rad_s,
                                        self.period_s)
         contacts = self.contacts
@@ -645,6 +678,7 @@ class SimNode:
             "bus_error_onsets": self.bus_error_onsets, "bus_error_last": self.bus_error_last,
             "frames_lost": int(self.frames_lost),
             "payload_frames_sent": self.payload_frames_sent,
+            "speed_requests": self.speed_requests, "speed_scale_end": self.speed_scale,
             "true_plant": self.scenario.plant is not None,
             "episodes": [],
         }

@@ -477,3 +477,36 @@ def test_as_built_loads_for_dcra7():
 def test_shipped_scenarios_run_the_as_built_arm(name):
     sc = load_scenario(SHIPPED_CONFIG_DIR / "scenarios" / f"{name}.yaml", CFG)
     assert sc.plant is not None and sc.plant.base == "as_built"
+
+
+# ------------------------------------------------------------------ speed request (optional)
+
+
+def test_speed_request_slows_the_trajectory_time_base():
+    from moving import MOVING
+
+    from drivers import SpeedRequestLevel, make_message
+
+    codec = default_codec()
+    node = SimNode(CFG, scenario_from_mapping(copy.deepcopy(MOVING), CFG), None)
+    node.run_cycles(300)  # J1 cruising at 75 deg/s
+    v = math.radians(75.0)
+    assert node._qd_d[0] == pytest.approx(v)
+
+    def request(scale, alive):
+        data = codec.encode_speed_request(scale, 0x7F, int(SpeedRequestLevel.CONTACT),
+                                          node.cycle, alive)
+        node.handle(make_message(codec.speed_request_id, data, fd=True))
+
+    request(0.5, 0)
+    node.run_cycles(1)
+    assert 0.99 * v < node._qd_d[0] < v  # ramped, not stepped
+    node.run_cycles(299)
+    assert node.speed_requests == 1
+    assert node._qd_d[0] == pytest.approx(0.5 * v, rel=0.01)  # 1/255 steps
+    q_slow = node._q_d[0]
+    node.run_cycles(100)
+    assert node._q_d[0] - q_slow == pytest.approx(0.5 * v * 0.1, rel=0.02)
+    request(1.0, 1)
+    node.run_cycles(300)
+    assert node._qd_d[0] == pytest.approx(v)
