@@ -145,11 +145,17 @@ class PayloadEstimate:
         return Payload(self.mass_kg, self.com_m)
 
     def as_dict(self) -> dict[str, object]:
+        # an unknown standard error is null in JSON (strict JSON has no Infinity)
         return {"mass_kg": self.mass_kg, "com_m": list(self.com_m),
-                "mass_se_kg": self.mass_se_kg, "com_se_m": list(self.com_se_m),
+                "mass_se_kg": _finite_or_none(self.mass_se_kg),
+                "com_se_m": [_finite_or_none(v) for v in self.com_se_m],
                 "postures": self.postures, "samples": self.samples, "rank": self.rank,
                 "complete": self.complete,
                 "unobservable": [list(v) for v in self.unobservable]}
+
+
+def _finite_or_none(v: float) -> float | None:
+    return v if math.isfinite(v) else None
 
 
 class RestingPayloadEstimator:
@@ -289,9 +295,19 @@ class RestingPayloadEstimator:
         # Delta method for c = h / m: dc/dh = I/m, dc/dm = -h/m^2.
         jac = np.hstack([-(h / m**2)[:, None], np.eye(3) / m])
         com_cov = jac @ cov @ jac.T
+        se = [math.sqrt(max(float(com_cov[i, i]), 0.0)) for i in range(3)]
+        mass_se = math.sqrt(max(float(cov[0, 0]), 0.0))
+        # The covariance covers the observed subspace only: a component an unobserved direction
+        # moves is not known to any precision (it is the prior's), so say so.
+        for i in np.flatnonzero(~keep):
+            if abs(v[0, i]) > 1e-3:
+                mass_se = math.inf
+            for k in range(3):
+                if abs(v[1 + k, i]) > 1e-3:
+                    se[k] = math.inf
         return PayloadEstimate(
             mass_kg=m, com_m=(float(com[0]), float(com[1]), float(com[2])),
-            mass_se_kg=math.sqrt(max(float(cov[0, 0]), 0.0)),
-            com_se_m=tuple(math.sqrt(max(float(com_cov[i, i]), 0.0)) for i in range(3)),
+            mass_se_kg=mass_se,
+            com_se_m=(se[0], se[1], se[2]),
             postures=self.postures, samples=self._samples, rank=rank,
             unobservable=tuple(tuple(float(x) for x in v[:, i]) for i in np.flatnonzero(~keep)))

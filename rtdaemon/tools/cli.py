@@ -211,14 +211,15 @@ def _say_payload(r: dict) -> None:
     if e is None:
         print("resting estimate: none yet (the arm has not rested long enough)")
         return
-    print(f"resting estimate: {e['mass_kg']:.3f} +- {e['mass_se_kg']:.3f} kg, CoM "
+    mass_se = "unknown" if e["mass_se_kg"] is None else f"{e['mass_se_kg']:.3f}"
+    print(f"resting estimate: {e['mass_kg']:.3f} +- {mass_se} kg, CoM "
           f"{_vec(e['com_m'])} +- {_vec(e['com_se_m'])} m, {e['postures']} posture(s), "
           f"{e['samples']} sample(s), rank {e['rank']} of 4"
           + ("" if e["complete"] else " (incomplete: rest in more postures)"))
 
 
 def _vec(v: list) -> str:
-    return "[" + ", ".join(f"{x:.4f}" for x in v) + "]"
+    return "[" + ", ".join("unknown" if x is None else f"{x:.4f}" for x in v) + "]"
 
 
 def cmd_payload(args: argparse.Namespace) -> int:

@@ -269,3 +269,17 @@ def test_payload_over_the_socket_with_arguments(tmp_path):
     assert replies["bad"]["granted"] is False and "finite" in replies["bad"]["why"]
     assert replies["show"]["payload"]["mass_kg"] == 2.0
     assert replies["status"] == {"ok": True}
+
+
+def test_payload_show_says_what_an_incomplete_estimate_leaves_open(capsys):
+    from rtdaemon.tools.cli import _say_payload
+
+    _say_payload({"payload": {"mass_kg": 0.0, "com_m": [0, 0, 0], "inertia_kgm2": [0, 0, 0]},
+                  "payload_estimate": {"mass_kg": 1.9993, "com_m": [-0.027, -0.0199, 0.0155],
+                                       "mass_se_kg": 0.0004, "com_se_m": [None, 1e-4, None],
+                                       "postures": 1, "samples": 2, "rank": 3,
+                                       "complete": False}})
+    out = capsys.readouterr().out
+    assert "payload: 0.000 kg" in out
+    assert "1.999 +- 0.000 kg" in out and "[unknown, 0.0001, unknown]" in out
+    assert "rank 3 of 4 (incomplete: rest in more postures)" in out

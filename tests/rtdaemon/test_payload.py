@@ -183,6 +183,7 @@ def test_estimate_at_rest_recovers_a_2kg_payload_over_three_postures():
     one = est.estimate()
     # One posture: the CoM component along gravity is unseen, the rank says so.
     assert one.postures == 1 and one.rank < 4 and one.unobservable and not one.complete
+    assert float("inf") in one.com_se_m
     for q in POSTURES[1:]:
         _rest(est, truth_model, q, 0.3, rng, 1000)
     e = est.estimate()
@@ -351,7 +352,14 @@ def test_estimate_on_the_simulated_arm_recovers_an_unannounced_2kg_payload(tmp_p
 
     path = tmp_path / "payload_at_rest.yaml"
     path.write_text(REST_SCENARIO)
-    entry = simulate(DCRA7, path, audit_parent=tmp_path, report=False)
+    # Collision and contact levels far above what the unmodelled 2 kg leave (25 Nm on J2 in
+    # motion): the daemon neither stops nor slows the arm (the simulated controller obeys
+    # SPEED_REQUEST), so it reaches all three postures. That reaction is tested elsewhere.
+    data = _dcra7_data()
+    data["detection"]["thresholds_nm"] = [100.0, 100.0, 60.0, 60.0, 20.0, 20.0, 20.0]
+    cfg = _load(tmp_path, data)
+    entry = simulate(cfg, path, audit_parent=tmp_path, report=False)
+    assert entry["detected_cycle"] is None
     trace, _ = read_trace(entry["run_dir"])
     model = build_model(DCRA7.urdf_path, G)  # the daemon's model: no payload
     est = RestingPayloadEstimator(model, flange_frame_id(model), rest_cycles=200)
@@ -362,6 +370,9 @@ def test_estimate_on_the_simulated_arm_recovers_an_unannounced_2kg_payload(tmp_p
         if i == 999:  # the end of the first rest: one posture
             first_rest = est.estimate()
     assert first_rest.postures == 1 and first_rest.rank == 3 and not first_rest.complete
+    # the open direction's CoM components are said to be unknown, not given a tiny error
+    assert sum(se == float("inf") for se in first_rest.com_se_m) >= 1
+    assert first_rest.mass_se_kg < 0.01
     assert first_rest.mass_kg == pytest.approx(2.0, rel=0.05)  # the mass is seen at once
     e = est.estimate()
     assert e is not None and e.postures == 3 and e.complete, e
