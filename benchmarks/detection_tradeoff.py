@@ -1,7 +1,9 @@
 """False alarms against detection: what each detection setting buys on a simulated arm as built.
 
 ``python benchmarks/detection_tradeoff.py [--quick] [--out DIR] [--json FILE] [--workers 2]``
-(``--traces DIR`` re-evaluates traces an earlier run recorded, without simulating again).
+or ``rtdaemon bench detection [--quick]`` (``--traces DIR`` re-evaluates traces an earlier run
+recorded, without simulating again; a recording cut short is evaluated on the runs that
+finished, its manifest rebuilt from their directories).
 
 **Recording** (the daemon's real loop against the simulated drives, in-process, lockstep:
 :func:`rtdaemon.tools.simulate.simulate`; every run ``obey_stop: false``, so a run goes on
@@ -28,15 +30,19 @@ motion-dependent thresholds; the second half (held out) counts false alarms, the
 detections. Variants: thresholds ``shipped`` (config/dcra7.yaml's fixed ones),
 ``fixed-cal`` (one fixed level per joint covering the first half with the margin),
 ``motion-cal`` (``static + kv |qd| + ka |qdd|`` from the first half); each with and without
-friction compensation, with and without the announced payload applied, MESO or GM primary.
+friction compensation, with and without the announced payload applied, MESO or GM primary;
+and the shipped candidate (``motion-cal`` and ``fixed-cal``, friction and payload compensated,
+MESO) at the margins of ``MARGIN_SWEEP`` too.
 
 Figures: false alarms per hour of motion (alarm episodes, an episode ending after
-``EPISODE_GAP_CYCLES`` quiet cycles), detection rate and median / p95 delay on the contacts,
-all and >= 0.5 m/s. Detection = the collision level within ``DETECTION_WINDOW_MS`` of the
-true contact onset (the ground truth's first cycle with force): 60 ms, the bound the shipped
-impact scenarios expect (config/scenarios/impact_*.yaml, ``max_delay_ms``), and the paper's
-20-30 ms detections plus its observer's 10 ms ramp delay with margin. An alarm before the onset
-in a contact run is counted apart (``early``), not as a detection.
+``EPISODE_GAP_CYCLES`` quiet cycles) and the share of the motion spent in alarm (a higher level
+can split one long alarm into several short ones, so episodes alone mislead), detection rate and
+median / p95 delay on the contacts, all and >= 0.5 m/s. Detection = the collision level within
+``DETECTION_WINDOW_MS`` of the true contact onset (the ground truth's first cycle with force):
+60 ms, the bound the shipped impact scenarios expect (config/scenarios/impact_*.yaml,
+``max_delay_ms``), and the paper's 20-30 ms detections plus its observer's 10 ms ramp delay with
+margin. An alarm before the onset in a contact run is counted apart (``early``), not as a
+detection.
 
 Consistency check: for the shipped settings the offline pipeline's residuals and its first
 collision cycle equal the live loop's recorded ones on every free-motion chunk (and its level
@@ -77,6 +83,9 @@ ARMS = ("as_built", "exact")
 DETECTION_WINDOW_MS = 60.0
 EPISODE_GAP_CYCLES = 50
 MARGIN = 1.5
+#: the shipped candidate (friction and payload compensated, MESO) also at these margins: how
+#: the false alarms fall and the detections go as the levels rise
+MARGIN_SWEEP = (2.0, 3.0)
 RATED_KG = 7.0
 UNANNOUNCED_MAX_KG = 0.7
 #: the chosen joint's approach: accelerate, cruise this long, then meet the obstacle
@@ -315,6 +324,31 @@ def _record(job: tuple[str, dict[str, Any], dict[str, Any], str]) -> dict[str, A
             "duration_s": mapping["duration_s"], "wall_s": time.perf_counter() - t0}
 
 
+def manifest_from_dirs(out: Path) -> list[dict[str, Any]]:
+    """The manifest rebuilt from the finished run directories under ``out`` (a recording cut
+    short: a run is finished when its ground truth, written last, is there)."""
+    entries = []
+    for d in sorted(p for p in out.iterdir() if (p / "sim_truth.bin").is_file()):
+        name = d.name.split("-", 1)[1]
+        events = cal._events(d)
+        trip = next((e.get("cycle") for e in events if e.get("event") == "collision"
+                     and not e.get("while_stopped")), None)
+        # the ground truth's contact event (with onset_s), not the daemon's contact level
+        onset = next((e.get("cycle") for e in events if e.get("event") == "contact"
+                      and "onset_s" in e and e.get("episode") == 0), None)
+        faults = [e.get("code") for e in events if e.get("event") == "fault"]
+        e: dict[str, Any] = {"name": name, "run_dir": str(d), "live_detected_cycle": trip,
+                             "faults": faults, "onset_cycle": onset}
+        if name.startswith("free"):
+            e.update(link=None, chunk=int(name[4:]))
+        else:
+            _, link, speed, support, arm = name.split("_", 4)
+            e.update(link=int(link[1:]), speed_m_s=float(speed), support=support,
+                     arm="as_built" if arm == "as_built" else "exact")
+        entries.append(e)
+    return entries
+
+
 def record(config_path: Path, jobs: list[tuple[dict[str, Any], dict[str, Any]]], out: Path,
            workers: int) -> list[dict[str, Any]]:
     out.mkdir(parents=True, exist_ok=True)
@@ -391,6 +425,12 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
             out["variants"][key] = _judge(a, run, entry, cfg)
         if fr is False and pay is True and prim == cfg.observer.primary:
             out["consistency"] = _consistency(cfg, run, entry)
+        if fr and pay and prim == "MESO":
+            for m, (senv, sfixed) in fit.get("sweep", {}).items():
+                sres = cal.run_pipeline_offline(_variant_cfg(cfg, friction, prim, senv), run)
+                for thr, a in ((f"motion-cal x{m:g}", (sres.level == 2) & use),
+                               (f"fixed-cal x{m:g}", np.any(r > sfixed, axis=1) & use)):
+                    out["variants"][f"{thr}|fric|pay|{prim}"] = _judge(a, run, entry, cfg)
     out["hours"] = float(_usable_mask(run, res).sum()) * cfg.cycle.period_s / 3600.0
     return out
 
@@ -398,7 +438,7 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
 def _judge(alarm: np.ndarray, run: cal.RunData, entry: dict[str, Any], cfg: Config
            ) -> dict[str, Any]:
     if entry.get("link") is None:
-        return {"episodes": len(_episodes(alarm))}
+        return {"episodes": len(_episodes(alarm)), "alarm_cycles": int(alarm.sum())}
     onset = entry["onset_cycle"]
     rows = np.flatnonzero(alarm)
     if onset is None:
@@ -436,7 +476,7 @@ def _fit(cfg: Config, first_half: list[str]) -> dict[str, Any]:
     """Calibrate on the first half: friction, then the envelope of each (friction, primary)."""
     c = cal.calibrate(cfg, first_half, MARGIN, accept_false_alarms=True)
     fit: dict[str, Any] = {"calibration": c, "friction": c.identified, "motion": {},
-                           "fixed": {}}
+                           "fixed": {}, "sweep": {}}
     runs = [cal.read_run(d, cfg, refuse_alarms=False) for d in first_half]
     for fr in (False, True):
         for prim in ("MESO", "GM"):
@@ -452,6 +492,11 @@ def _fit(cfg: Config, first_half: list[str]) -> dict[str, Any]:
             fit["motion"][(fr, prim)] = cal.envelope(r, qd, qdd, MARGIN, cfg.cycle.period_s)
             fit["fixed"][(fr, prim)] = cal.envelope(r, qd, qdd, MARGIN, cfg.cycle.period_s,
                                                     fixed=True).static_nm
+            if fr and prim == "MESO":
+                fit["sweep"] = {m: (cal.envelope(r, qd, qdd, m, cfg.cycle.period_s),
+                                    cal.envelope(r, qd, qdd, m, cfg.cycle.period_s,
+                                                 fixed=True).static_nm)
+                                for m in MARGIN_SWEEP}
     return fit
 
 
@@ -459,8 +504,8 @@ def _pct(x: list[float], p: float) -> float | None:
     return float(np.percentile(x, p)) if x else None
 
 
-def summarize(results: list[dict[str, Any]], manifest: dict[str, dict[str, Any]]
-              ) -> dict[str, Any]:
+def summarize(results: list[dict[str, Any]], manifest: dict[str, dict[str, Any]],
+              cycle_s: float) -> dict[str, Any]:
     free = [r for r in results if manifest[r["name"]].get("link") is None]
     contacts = [r for r in results if manifest[r["name"]].get("link") is not None]
     hours = sum(r["hours"] for r in free)
@@ -468,8 +513,13 @@ def summarize(results: list[dict[str, Any]], manifest: dict[str, dict[str, Any]]
     table = {}
     for key in keys:
         ep = sum(r["variants"][key]["episodes"] for r in free)
+        # episodes alone can mislead: a higher level can split one long alarm into several
+        # short ones; the time spent in alarm says how much of the motion was lost to them
+        cycles = sum(r["variants"][key]["alarm_cycles"] for r in free)
         row: dict[str, Any] = {"false_alarm_episodes": ep,
-                               "false_alarms_per_hour": ep / hours if hours else None}
+                               "false_alarms_per_hour": ep / hours if hours else None,
+                               "alarm_time_fraction": (cycles * cycle_s / 3600.0 / hours
+                                                       if hours else None)}
         for arm in ARMS:
             cs = [r for r in contacts if manifest[r["name"]]["arm"] == arm]
             if not cs:
@@ -490,7 +540,8 @@ def summarize(results: list[dict[str, Any]], manifest: dict[str, dict[str, Any]]
 
 def markdown(summary: dict[str, Any]) -> str:
     arms = [a for a in ARMS if any(f"{a}_all" in v for v in summary["variants"].values())]
-    head = ["thresholds", "friction comp.", "payload comp.", "primary", "FA/h", "FA episodes"]
+    head = ["thresholds", "friction comp.", "payload comp.", "primary", "FA/h", "FA episodes",
+            "time in alarm %"]
     for a in arms:
         head += [f"{a}: det. all", f"{a}: det. >=0.5", f"{a}: median/p95 ms", f"{a}: early"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -501,7 +552,9 @@ def markdown(summary: dict[str, Any]) -> str:
     for key, row in summary["variants"].items():
         thr, fr, pay, prim = key.split("|")
         cells = [thr, "on" if fr == "fric" else "off", "on" if pay == "pay" else "off", prim,
-                 f(row["false_alarms_per_hour"], ".1f"), str(row["false_alarm_episodes"])]
+                 f(row["false_alarms_per_hour"], ".1f"), str(row["false_alarm_episodes"]),
+                 f(None if row["alarm_time_fraction"] is None
+                   else 100 * row["alarm_time_fraction"], ".2f")]
         for a in arms:
             al, ge = row.get(f"{a}_all"), row.get(f"{a}_ge0.5")
             cells += [f"{al['detected']}/{al['n']}", f"{ge['detected']}/{ge['n']}",
@@ -529,6 +582,12 @@ def _jsonable_fit(fit: dict[str, Any]) -> dict[str, Any]:
             "acceleration_term_max_nm": e.acceleration_term_max_nm, "noise_nm": e.noise_nm}
     for (fr, prim), s in fit["fixed"].items():
         out["fixed_thresholds"][f"{'fric' if fr else 'nofric'}|{prim}"] = s
+    for m, (e, s) in fit.get("sweep", {}).items():
+        out["motion_thresholds"][f"fric|MESO|x{m:g}"] = {
+            "static_nm": e.static_nm, "velocity_gain_nms_rad": e.velocity_gain_nms_rad,
+            "acceleration_gain_nms2_rad": e.acceleration_gain_nms2_rad,
+            "acceleration_term_max_nm": e.acceleration_term_max_nm}
+        out["fixed_thresholds"][f"fric|MESO|x{m:g}"] = s
     out["fragment"] = cal.fragment_text(c)
     out["calibrate_table"] = cal.format_table(c)
     del env
@@ -553,8 +612,12 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     if args.traces:
         out = Path(args.traces)
-        saved = json.loads((out / "manifest.json").read_text())
-        manifest_list, skipped = saved["runs"], saved.get("skipped", [])
+        if (out / "manifest.json").is_file():
+            saved = json.loads((out / "manifest.json").read_text())
+            manifest_list, skipped = saved["runs"], saved.get("skipped", [])
+        else:  # a recording cut short: what finished
+            manifest_list, skipped = manifest_from_dirs(out), []
+            print(f"no manifest.json: {len(manifest_list)} finished runs found", flush=True)
     else:
         out = Path(args.out) / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         nch, chs = (QUICK_CHUNKS, QUICK_CHUNK_S) if args.quick else (N_CHUNKS, CHUNK_S)
@@ -590,7 +653,7 @@ def main(argv: list[str] | None = None) -> int:
     for e in first:
         run = cal.read_run(e["run_dir"], cfg, refuse_alarms=False)
         cons_first.append(_consistency(cfg, run, e))
-    summary = summarize(results, manifest)
+    summary = summarize(results, manifest, cfg.cycle.period_s)
     summary["consistency"] = cons_first + summary["consistency"]
     wall = time.perf_counter() - t0
     text = markdown(summary)
