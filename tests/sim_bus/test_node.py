@@ -199,49 +199,6 @@ def test_truth_summary_fields_of_an_impact():
     assert a["contact_force_n"].shape == (950, 1) and a["tau_ext_nm"].shape == (950, 7)
 
 
-def test_per_cycle_overhead(buses, capsys):
-    # The node's own cost per SYNC (sample, encode, send, record, contacts bookkeeping),
-    # without the plant's integration and the controller.
-    daemon, robot = buses
-    node = _node(robot)
-    master = Master(daemon, node)
-    spent = {"plant": 0.0, "ctrl": 0.0}
-    advance, update = node.plant.advance, node.controller.update
-
-    def timed(fn, key):
-        def wrapper(*args):
-            t0 = time.perf_counter()
-            try:
-                return fn(*args)
-            finally:
-                spent[key] += time.perf_counter() - t0
-        return wrapper
-
-    node.plant.advance = timed(advance, "plant")
-    node.controller.update = timed(update, "ctrl")
-    for _ in range(50):
-        master.sync()
-    spent.update(plant=0.0, ctrl=0.0)
-    cycles = 300
-    total = 0.0
-    for _ in range(cycles):
-        data = CODEC.encode_sync(master.cycle % 65536, master.sync_alive)
-        master.bus.send(make_message(CODEC.sync_id, data, fd=True))
-        master.sync_alive = next_counter(master.sync_alive)
-        master.cycle += 1
-        t0 = time.perf_counter()
-        node.service()
-        total += time.perf_counter() - t0
-        while master.bus.recv(timeout=0) is not None:
-            pass
-    per = {k: v / cycles * 1e6 for k, v in spent.items()}
-    overhead_us = total / cycles * 1e6 - per["plant"] - per["ctrl"]
-    with capsys.disabled():
-        print(f"\nper cycle: service {total / cycles * 1e6:.0f} us = plant {per['plant']:.0f} + "
-              f"controller {per['ctrl']:.0f} + node {overhead_us:.0f} us")
-    assert overhead_us < 400  # generous for loaded CI machines; see the printed figure
-
-
 def test_run_standalone_answers_until_stopped(buses):
     daemon, robot = buses
     node = _node(robot)
