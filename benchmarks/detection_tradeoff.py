@@ -678,7 +678,7 @@ def main(argv: list[str] | None = None) -> int:
                                "traces": str(out), "window_ms": DETECTION_WINDOW_MS,
                                "margin": MARGIN, "summary": summary,
                                "fit": _jsonable_fit(fit), "runs": manifest_list,
-                               "contacts_unreachable": skipped,
+                               "contacts_unreachable": skipped, "per_run": results,
                                "wall_s": wall, "record_s": t_rec})
         print(f"JSON: {args.json}")
     return 0 if ok else 1

@@ -25,11 +25,10 @@ recorded free-motion runs (``rtdaemon simulate`` or ``rtdaemon run`` directories
    1 kHz samples are not independent).
    The payload is **proposed, never applied**: it lands in the fragment as a comment.
 3. **Thresholds.** Residuals recomputed with the identified friction compensation; per joint
-   the collision level ``static + kv |qd| + ka |qdd_est|`` (``qdd_est`` the pipeline's own
-   filtered estimate) is the upper envelope of ``margin * |r|`` (``envelope``): ``static`` from
-   the samples near rest, ``kv`` the smallest gain that covers the moving, non-accelerating
-   samples, ``ka`` the smallest that covers the rest; never below ``NOISE_FLOOR_SIGMAS`` times
-   the residual noise at rest.
+   the collision level ``static + kv |qd| + min(ka |qdd_est|, cap)`` (``qdd_est`` the
+   pipeline's own filtered estimate) is an upper envelope of ``margin * |r|`` over every sample,
+   the one lowest on average (``envelope``); never below ``NOISE_FLOOR_SIGMAS`` times the
+   residual noise at rest.
 4. **Output.** A YAML fragment (``detection:``, ``compensation:``, ``robot.payload`` as a
    commented proposal) whose header names each run (path, sha256 of ``trace.bin``), the margin,
    the date and the rtdaemon version; and a table per joint: friction, the false-alarm margin
@@ -566,17 +565,27 @@ def _moving_average(x: np.ndarray, w: int) -> np.ndarray:
                            np.repeat(ma[-1:], pad_r, axis=0)])
 
 
+#: the (|qd|, |qdd|) plane is cut into this many bins per axis for the envelope's search
+ENVELOPE_BINS = 24
+#: velocity and acceleration gains tried per axis
+ENVELOPE_GAIN_STEPS = 41
+
+
 def envelope(residual_nm: np.ndarray, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarray,
              margin: float, period_s: float, *, fixed: bool = False) -> Envelope:
-    """The smallest level of the form ``static + kv |qd| + ka |qdd|`` above ``margin * |r|``.
+    """The level ``static + kv |qd| + min(ka |qdd|, cap)`` above ``margin * |r|`` at every
+    sample, lowest on average over the samples.
 
-    Three disjoint sets of samples, each covered in turn: near rest (``|qd| < REST_RAD_S``,
-    ``|qdd| < REST_RAD_S2``) sets ``static``; moving without accelerating sets ``kv``
-    (the largest ``(margin |r| - static) / |qd|``); the accelerating samples set ``ka`` (the
-    largest ``(margin |r| - static - kv |qd|) / |qdd|``). Every sample is then covered:
-    the result is an upper envelope, not a fit through the middle. ``static`` is never below
-    ``NOISE_FLOOR_SIGMAS`` times the residual's noise at rest (its deviation from a
-    ``NOISE_WINDOW_S`` moving average). ``fixed``: one static level covering every sample.
+    Per joint, the samples are binned on (|qd|, |qdd|) and each bin keeps its largest
+    ``margin |r|`` placed at the bin's lower edges: the level grows with both, so covering that
+    point covers the whole bin (an upper envelope, not a fit through the middle). On a grid of
+    ``(kv, ka)`` the smallest covering ``static`` follows; the pair whose mean level over the
+    samples is lowest wins. (Covering only the extreme sample at each speed, gain by gain,
+    would let one residual just above rest set a steep gain for the whole speed range.) The cap
+    is the largest acceleration term the samples need, no more: a larger one could only mask
+    the ``qdd`` an impact makes itself. ``static`` is never below ``NOISE_FLOOR_SIGMAS`` times
+    the residual's noise at rest (its deviation from a ``NOISE_WINDOW_S`` moving average).
+    ``fixed``: one static level covering every sample.
     """
     r = np.abs(np.asarray(residual_nm, dtype=float))
     aqd = np.abs(np.asarray(qd_rad_s, dtype=float))
@@ -598,19 +607,34 @@ def envelope(residual_nm: np.ndarray, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarr
         if fixed:
             static[j] = max(floor[j], float(need[:, j].max()))
             continue
-        at_rest = rest[:, j]
-        static[j] = max(floor[j], float(need[at_rest, j].max()) if at_rest.any() else 0.0)
-        cruise = (~at_rest) & (aqdd[:, j] < REST_RAD_S2)
-        if cruise.any():
-            kv[j] = max(0.0, float(np.max((need[cruise, j] - static[j])
-                                          / np.maximum(aqd[cruise, j], REST_RAD_S))))
-        accel = aqdd[:, j] >= REST_RAD_S2
-        if accel.any():
-            left = need[accel, j] - static[j] - kv[j] * aqd[accel, j]
-            ka[j] = max(0.0, float(np.max(left / aqdd[accel, j])))
-            # the cap: what the envelope needed, no more (a larger acceleration term could
-            # only mask the qdd an impact itself produces)
-            cap[j] = float(np.max(np.clip(left, 0.0, None)))
+        v_edges = np.linspace(0.0, aqd[:, j].max() + 1e-12, ENVELOPE_BINS + 1)
+        a_edges = np.linspace(0.0, aqdd[:, j].max() + 1e-12, ENVELOPE_BINS + 1)
+        iv = np.clip(np.searchsorted(v_edges, aqd[:, j], side="right") - 1, 0,
+                     ENVELOPE_BINS - 1)
+        ia = np.clip(np.searchsorted(a_edges, aqdd[:, j], side="right") - 1, 0,
+                     ENVELOPE_BINS - 1)
+        cell = iv * ENVELOPE_BINS + ia
+        top = np.full(ENVELOPE_BINS * ENVELOPE_BINS, -np.inf)
+        np.maximum.at(top, cell, need[:, j])
+        used = np.isfinite(top)
+        pv = v_edges[:-1].repeat(ENVELOPE_BINS)[used]
+        pa = np.tile(a_edges[:-1], ENVELOPE_BINS)[used]
+        pn = top[used]
+        mean_v, mean_a = float(aqd[:, j].mean()), float(aqdd[:, j].mean())
+        peak = float(pn.max())
+        kvs = np.linspace(0.0, peak / max(0.5 * aqd[:, j].max(), 1e-9), ENVELOPE_GAIN_STEPS)
+        kas = np.linspace(0.0, peak / max(0.5 * aqdd[:, j].max(), 1e-9), ENVELOPE_GAIN_STEPS)
+        best = None
+        for kv_ in kvs:
+            rest_need = pn - kv_ * pv
+            for ka_ in kas:
+                st = max(floor[j], float(np.max(rest_need - ka_ * pa)))
+                cost = st + kv_ * mean_v + ka_ * mean_a
+                if best is None or cost < best[0]:
+                    best = (cost, st, kv_, ka_)
+        _, static[j], kv[j], ka[j] = best
+        # the cap: the largest acceleration term a sample needs (exact samples, not bins)
+        cap[j] = float(np.max(np.clip(need[:, j] - static[j] - kv[j] * aqd[:, j], 0.0, None)))
     return Envelope(static, kv, ka, cap, noise, floor)
 
 
