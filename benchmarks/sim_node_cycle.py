@@ -1,6 +1,7 @@
 """What the simulated drives cost per SYNC, split into plant, controller and the node's own work.
 
-``python benchmarks/sim_node_cycle.py [--cycles 2000] [--rounds 3] [--scenario NAME]``
+``python benchmarks/sim_node_cycle.py [--cycles 2000] [--rounds 3] [--scenario NAME]
+[--substep-s S]``
 
 The node answers SYNC frames on a private python-can ``virtual`` channel (no daemon: a bare
 master sends SYNC and drains the answers). Per cycle it times ``SimNode.service`` as a whole
@@ -87,8 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--scenario", default="impact_fast",
                     help="a shipped scenario, run on the exact arm and on its plant: section")
+    ap.add_argument("--substep-s", type=float, default=None,
+                    help="the plant's RK4 sub-step (default: the config's; the two-process "
+                         "rig uses 1e-4)")
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
+    if args.substep_s is not None:
+        cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, substep_s=args.substep_s))
     shipped = load_scenario(scenario_path(args.scenario), cfg)
     arms = {"moving J1, exact arm": scenario_from_mapping(MOVING, cfg),
             f"{args.scenario}, exact arm": dataclasses.replace(shipped, plant=None),

@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests" / "two_process"))
 
 import numpy as np  # noqa: E402
-from twoproc import EXIT_LATCHED, logs_text, netns_reason, pair_run  # noqa: E402
+from twoproc import EXIT_LATCHED, RIG_PERIOD_S, logs_text, netns_reason, pair_run  # noqa: E402
 
 from rtdaemon.audit import read_events, read_trace  # noqa: E402
 
@@ -114,7 +114,8 @@ def one_run(tmp: Path, profile: str) -> dict:
         row["brake"] = s.get("brake_reason")
         onset, stop = s.get("contact_onset_s"), s.get("stop_received_s")
         if onset is not None and stop is not None:
-            row["delay_ms"] = (stop - onset) * 1e3 - 1.0  # minus one 1 ms period
+            # minus one period: the STOP is judged at the SYNC after the crossing cycle
+            row["delay_ms"] = (stop - onset) * 1e3 - RIG_PERIOD_S * 1e3
         if row["outcome"] == "COLLISION" and (onset is None or stop is None or stop <= onset):
             # a COLLISION STOP before the contact (the arm braked short of it): a false trip
             row["outcome"] = "COLLISION_BEFORE_CONTACT"

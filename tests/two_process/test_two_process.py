@@ -28,6 +28,7 @@ from twoproc import (
     EXIT_LATCHED,
     GROUP,
     PAIR_SH,
+    RIG_PERIOD_S,
     SCENARIO,
     group_hex,
     kill_group,
@@ -38,10 +39,12 @@ from twoproc import (
 from rtdaemon.audit import read_events, read_trace
 from rtdaemon.tools.report import build_report
 
-#: `rtdaemon run --duration-s`: longer than the scenario's 1.5 s of plant time, so the
-#: simulator ends by itself after its 1500th SYNC
-DAEMON_DURATION_S = 2.5
-#: the whole pair.sh run (two Python start-ups, 2.5 s of run, shutdowns)
+#: `rtdaemon run --duration-s`: longer than the scenario's 1.5 s of plant time plus the
+#: simulator's start-up (SYNCs sent before it listens are lost; building the as-built arm takes
+#: over a second on a slow day), so the simulator ends by itself after its last SYNC
+#: (1.5 s / RIG_PERIOD_S)
+DAEMON_DURATION_S = 4.0
+#: the whole pair.sh run (two Python start-ups, 4 s of run, shutdowns)
 PAIR_TIMEOUT_S = 45.0
 #: SCHED_FIFO priority of the simulator (the daemon asks for cycle.rt_priority, 80); see pair.sh
 SIM_RT_PRIORITY = 70
@@ -128,7 +131,7 @@ def check_run(r: dict) -> None:
     assert bad == 0
     kinds = [e["event"] for e in events]
     # Faults the daemon logs while already STOPPED after the COLLISION (the simulator ends its
-    # scenario at 1500 SYNCs, the daemon's run goes on: FRAME_MISSING) are not trips.
+    # scenario at its last SYNC, the daemon's run goes on: FRAME_MISSING) are not trips.
     faults = [e for e in events if e["event"] == "fault" and not e.get("while_stopped")]
     own_sync = any(f.get("code") == "FOREIGN_MASTER" for f in faults)
     assert not faults, (
@@ -157,8 +160,8 @@ def check_run(r: dict) -> None:
     # the drives braked on the daemon's STOP, not on their own (heartbeat or SYNC loss)
     assert summary.get("brake_reason", "stop") == "stop", summary
 
-    # The simulator ran its whole scenario: it answered 1500 SYNCs, one plant period each.
-    assert summary["cycles"] == 1500, summary
+    # The simulator ran its whole scenario: one SYNC answered per plant period.
+    assert summary["cycles"] == round(1.5 / RIG_PERIOD_S), summary
 
     # Detection delay in plant time (host pauses stretch wall time, not plant time). The
     # daemon sent its first STOP in the collision cycle k right after deciding; the simulator
@@ -193,7 +196,8 @@ def check_run(r: dict) -> None:
     rep = build_report(run_dir)
     assert rep.trace_meta.get("clock") == "realtime"
     lat = {s.key: s for s in rep.latencies}
-    assert lat["sync_to_last_frame"].n > 1000
+    # most of the scenario's cycles had all their frames (the first 1000 of 1500 at 1 ms)
+    assert lat["sync_to_last_frame"].n > 0.66 * round(1.5 / RIG_PERIOD_S)
     assert lat["compute_to_stop"].n >= 1
 
     shutdown = next((e for e in events if e["event"] == "shutdown"), {})

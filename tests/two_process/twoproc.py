@@ -39,6 +39,10 @@ def group_hex(group: str) -> str:
     return f"{struct.unpack('<I', socket.inet_aton(group))[0]:08X}"
 
 
+#: the rigs' cycle period (see write_config for why it is not the shipped 1 ms)
+RIG_PERIOD_S = 0.002
+
+
 def write_config(path: Path, *, interface: str, channel: str, audit_dir: Path,
                  profile: str | None = "noisy_host") -> Path:
     """A copy of config/dcra7.yaml for the two-process runs (the loader is strict: only keys
@@ -66,6 +70,15 @@ def write_config(path: Path, *, interface: str, channel: str, audit_dir: Path,
     # behind, its socket overflows and SYNCs are lost. 100 us: ~0.6 ms (dcra7.yaml's comment:
     # 0.04 Nm torque error, against 15 Nm on J1). The daemon ignores the sim section.
     data["sim"]["substep_s"] = 1e-4
+    # Even so, the simulated drives of the as-built arm (link friction, sensor errors, lost
+    # frames) cost 1.3-1.4 ms of CPU per 1 ms of plant time on this VM on a slow day, the exact
+    # arm ~1.0 ms (`python benchmarks/sim_node_cycle.py --substep-s 1e-4 --scenario
+    # free_motion`): at 1 kHz the Python simulator falls behind real time, answers SYNCs a cycle
+    # late, and the daemon rightly trips on the duplicates and counter jumps that makes. The
+    # rig therefore runs at RIG_PERIOD_S: what it tests is two processes on a real socket, not
+    # the rate (the daemon's 1 kHz is measured by `rtdaemon bench realtime`, and asserted in
+    # lockstep).
+    data["cycle"]["period_s"] = RIG_PERIOD_S
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
