@@ -27,12 +27,15 @@ through a false alarm and every variant below is judged on the same motion and c
 applied them, from its ``payload_changed`` events): ``rtdaemon calibrate``'s identification
 on the first half of the free-motion chunks gives the friction compensation and the
 motion-dependent thresholds; the second half (held out) counts false alarms, the contact set
-detections. Variants: thresholds ``shipped`` (config/dcra7.yaml's fixed ones),
+detections. Variants: thresholds ``paper-10%`` (the paper's rule, 10 % of peak torque, fixed:
+15 / 15 / 8 / 8 / 3 / 3 / 3 Nm on dcra7, what the daemon shipped before calibration),
 ``fixed-cal`` (one fixed level per joint covering the first half with the margin),
 ``motion-cal`` (``static + kv |qd| + ka |qdd|`` from the first half); each with and without
 friction compensation, with and without the announced payload applied, MESO or GM primary;
 and the shipped candidate (``motion-cal`` and ``fixed-cal``, friction and payload compensated,
-MESO) at the margins of ``MARGIN_SWEEP`` too.
+MESO) at the margins of ``MARGIN_SWEEP`` too; and ``shipped config``: config/dcra7.yaml as
+the daemon runs it (its collision level, and its contact level: in free motion every contact
+episode is a needless slow-down).
 
 Figures: false alarms per hour of motion (alarm episodes, an episode ending after
 ``EPISODE_GAP_CYCLES`` quiet cycles) and the share of the motion spent in alarm (a higher level
@@ -83,6 +86,8 @@ ARMS = ("as_built", "exact")
 DETECTION_WINDOW_MS = 60.0
 EPISODE_GAP_CYCLES = 50
 MARGIN = 1.5
+#: the paper's fixed thresholds, as a fraction of each joint's peak torque (Sec. 6.1)
+PAPER_FRACTION_OF_PEAK = 0.1
 #: the shipped candidate (friction and payload compensated, MESO) also at these margins: how
 #: the false alarms fall and the detections go as the levels rise
 MARGIN_SWEEP = (2.0, 3.0)
@@ -409,7 +414,9 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
     friction = fit["friction"]
     run = cal.read_run(entry["run_dir"], cfg, refuse_alarms=False,
                        refuse_contacts=entry.get("link") is None, for_identification=False)
-    shipped = np.asarray(cfg.detection.thresholds_nm, dtype=float)
+    # the paper's rule (Sec. 6.1: 10 % of peak torque, fixed): today's detector before
+    # calibration, 15 / 15 / 8 / 8 / 3 / 3 / 3 Nm on dcra7
+    paper = PAPER_FRACTION_OF_PEAK * cfg.joint_array("peak_torque_nm")
     out: dict[str, Any] = {"name": entry["name"], "variants": {}}
     for fr, pay, prim in PASSES:
         env = fit["motion"][(fr, prim)]
@@ -419,7 +426,7 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
         r = np.abs(res.residual_nm)
         alarms = {"motion-cal": (res.level == 2) & use,
                   "fixed-cal": np.any(r > fit["fixed"][(fr, prim)], axis=1) & use,
-                  "shipped": np.any(r > shipped, axis=1) & use}
+                  "paper-10%": np.any(r > paper, axis=1) & use}
         for thr, a in alarms.items():
             key = f"{thr}|{'fric' if fr else 'nofric'}|{'pay' if pay else 'nopay'}|{prim}"
             out["variants"][key] = _judge(a, run, entry, cfg)
@@ -431,8 +438,22 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
                 for thr, a in ((f"motion-cal x{m:g}", (sres.level == 2) & use),
                                (f"fixed-cal x{m:g}", np.any(r > sfixed, axis=1) & use)):
                     out["variants"][f"{thr}|fric|pay|{prim}"] = _judge(a, run, entry, cfg)
-    out["hours"] = float(_usable_mask(run, res).sum()) * cfg.cycle.period_s / 3600.0
+    # the shipped config itself, every setting as the daemon runs it: its collision level
+    # (STOP) and its contact level (a reduced-speed request: in free motion, a needless one)
+    res = cal.run_pipeline_offline(cfg, run, apply_payload_changes=True)
+    use = _usable_mask(run, res)
+    fr = "fric" if res_friction_enabled(cfg) else "nofric"
+    for thr, a in (("shipped config", (res.level == 2) & use),
+                   ("shipped config, contact level", (res.level >= 1) & use)):
+        out["variants"][f"{thr}|{fr}|pay|{cfg.observer.primary}"] = _judge(a, run, entry, cfg)
+    out["hours"] = float(use.sum()) * cfg.cycle.period_s / 3600.0
     return out
+
+
+def res_friction_enabled(cfg: Config) -> bool:
+    f = cfg.compensation.friction
+    return any(float(np.max(np.abs(np.atleast_1d(v)))) > 0.0
+               for v in (f.coulomb_nm, f.stribeck_nm, f.viscous_nms_rad))
 
 
 def _judge(alarm: np.ndarray, run: cal.RunData, entry: dict[str, Any], cfg: Config
