@@ -59,30 +59,37 @@ observer:
   discretization: exact
 
 detection:
-  # paper Sec. 6.1: 15 / 15 / 8 Nm on j1 / j2 / j4 (10 % of peak); the same 10 % elsewhere.
-  thresholds_nm: [15.0, 15.0, 8.0, 8.0, 3.0, 3.0, 3.0]
+  # Calibrated for the as-built arm (config/plants/dcra7_as_built.yaml: 4-8 % link mass errors,
+  # link friction, gauge offset/gain/drift) with up to 0.7 kg (10 % of rated) unannounced at
+  # the flange: `rtdaemon calibrate` at margin 1.5 over the first ten 30 s chunks of
+  # `python benchmarks/detection_tradeoff.py` (seeded all-joint motion up to the velocity
+  # limits, payloads picked up and put down), rounded up to 0.01; checked on the other ten and
+  # on the contact set (README, "Calibration and the detection trade-off"). The paper's fixed
+  # 15 / 15 / 8 Nm on j1 / j2 / j4 (10 % of peak, Sec. 6.1) false-alarm on that arm (927 per
+  # hour of such motion): j2 and j4 carry the unannounced payload's gravity and the mass errors
+  # of everything above them. Collision (STOP) level per joint:
+  #   thresholds_nm + velocity_gain |qd| + min(acceleration_gain |qdd filtered|, term_max)
+  thresholds_nm: [7.33, 23.72, 8.43, 16.58, 2.84, 5.02, 1.11]
   isolation_fraction: 0.5
-  # The collision level follows the state (rtdaemon/core/thresholds.py): thresholds_nm
-  # + velocity_gain * |qd| + min(acceleration_gain * |qdd filtered|, acceleration_term_max).
-  # Zero gains: the fixed thresholds above, as measured in the README (`rtdaemon calibrate`
-  # proposes values for an arm whose model is not exact).
-  velocity_gain_nms_rad: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-  acceleration_gain_nms2_rad: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+  velocity_gain_nms_rad: [2.18, 0.0, 3.42, 0.0, 0.0, 0.0, 0.0]
+  acceleration_gain_nms2_rad: [1.61, 1.13, 0.0, 0.0, 0.044, 0.0, 0.0]
   acceleration_filter_hz: 20.0
-  acceleration_term_max_nm: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+  acceleration_term_max_nm: [13.46, 5.94, 0.0, 0.0, 0.21, 0.0, 0.0]
   # Above this fraction of the collision level: a `contact` event and a reduced-speed request
-  # (no stop); 1.0 would mean no separate contact level.
-  contact_fraction: 0.6
+  # (no stop). 0.8: above the largest free-motion residual of the calibration runs (at most
+  # 1 / 1.5 = 0.67 of the level), so free motion does not slow the arm.
+  contact_fraction: 0.8
 
 compensation:
   # Link-side friction (after the strain gauge, so the gauge does not see it), subtracted
   # from the model's torque: tau_f = (Fc + Fs exp(-(qd/vs)^2)) tanh(qd/eps) + Fv qd
-  # (rtdaemon/core/friction.py). Zero: not compensated, as the simulated arm has none.
+  # (rtdaemon/core/friction.py), identified by the same `rtdaemon calibrate` run. On a real
+  # arm, calibrate from its own free-motion runs (README).
   friction:
-    coulomb_nm: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    stribeck_nm: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
-    stribeck_velocity_rad_s: 0.1
-    viscous_nms_rad: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    coulomb_nm: [1.126, 1.326, 0.685, 0.569, 0.255, 0.256, 0.239]
+    stribeck_nm: [0.789, 1.706, 0.472, 0.958, 0.120, 0.0, 0.173]
+    stribeck_velocity_rad_s: 0.02
+    viscous_nms_rad: [0.522, 0.717, 0.256, 0.472, 0.121, 0.109, 0.115]
     smoothing_velocity_rad_s: 0.01
 
 cycle:
