@@ -5,7 +5,8 @@
 An impact decelerates the link, so it produces the ``qdd`` that raises the level it must cross.
 Runs the shipped impact scenarios (``impact_fast``, ``impact_outstretched``, ``clamp``) with
 
-* ``fixed``: the shipped config (state-dependent gains zero);
+* ``fixed``: the paper's fixed thresholds (10 % of peak torque, gains zero, no friction
+  compensation) on the config's arm;
 * ``guarded``: velocity and acceleration terms on, the contact fraction 0.6 (the guard of
   rtdaemon/core/thresholds.py holds a joint's level from rising once its residual passes 0.6
   of it);
@@ -38,6 +39,16 @@ def main() -> int:
     ap.add_argument("--acceleration-gain", type=float, default=1.0, help="Nm per rad/s^2")
     args = ap.parse_args()
     cfg = load_config(args.config)
+    # the base is the paper's rule, not the config's calibrated levels: the question is what
+    # the state-dependent terms alone cost a real impact
+    zeros = (0.0,) * cfg.n_joints
+    cfg = replace(cfg, detection=dataclasses.replace(
+        cfg.detection, thresholds_nm=tuple(0.1 * cfg.joint_array("peak_torque_nm")),
+        velocity_gain_nms_rad=zeros, acceleration_gain_nms2_rad=zeros,
+        acceleration_term_max_nm=zeros),
+        compensation=dataclasses.replace(cfg.compensation, friction=dataclasses.replace(
+            cfg.compensation.friction, coulomb_nm=zeros, stribeck_nm=zeros,
+            viscous_nms_rad=zeros)))
     d = cfg.detection
     cap = tuple(t / 3.0 for t in d.thresholds_nm)
     n = cfg.n_joints
