@@ -75,7 +75,8 @@ class FaultCode(IntEnum):
     #: bus-off, error-passive or no-ACK error frame; a send or a receive that raised; error
     #: frames not enabled
     BUS_ERROR = 9
-    #: a value the joint cannot physically produce
+    #: a value the joint cannot physically produce, or a payload announced on the bus that the
+    #: model refuses (the arm carries what the daemon cannot model)
     IMPLAUSIBLE = 10
     #: an exception inside the daemon's own cycle
     INTERNAL_ERROR = 11
@@ -130,6 +131,10 @@ class CycleEvidence:
     frames_over_budget: int = 0
     #: an exception inside the cycle's own computation
     internal_error: str | None = None
+    #: the robot controller announces a payload the model refuses (over rated, CoM out of
+    #: reach, not a body): the arm carries what the model cannot take. Set every cycle while
+    #: its latest announcement stands refused.
+    payload_refused: str | None = None
 
     def clear(self) -> None:
         if self.receive_errors:
@@ -137,6 +142,7 @@ class CycleEvidence:
         self.send_error = None
         self.frames_over_budget = 0
         self.internal_error = None
+        self.payload_refused = None
         self.overrun = False
         self.skipped = 0
 
@@ -235,7 +241,8 @@ class FaultMonitor:
         # one cheap test for all
         if (ev.receive_errors or ev.send_error is not None or c.bus_error is not None
                 or c.implausible is not None or self.self_test_failure is not None
-                or ev.frames_over_budget or ev.internal_error is not None):
+                or ev.frames_over_budget or ev.internal_error is not None
+                or ev.payload_refused is not None):
             code = self._bus_or_value(ev, v)
             if code is not _NO_FAULT:
                 return code
@@ -411,6 +418,11 @@ class FaultMonitor:
         if ev.internal_error is not None:
             v.detail = {"error": ev.internal_error}
             return FaultCode.INTERNAL_ERROR
+        if ev.payload_refused is not None:
+            self.last_seen[FaultCode.IMPLAUSIBLE] = cycle
+            v.detail = {"what": "payload announced by the robot controller",
+                        "why": ev.payload_refused}
+            return FaultCode.IMPLAUSIBLE
         return _NO_FAULT
 
     def rearm_blocker(self, fault: FaultCode, residual_crossed: bool) -> str | None:

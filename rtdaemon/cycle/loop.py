@@ -208,6 +208,9 @@ class CycleLoop:
             (float(start_payload.mass_kg), _plain_list(start_payload.com_m),
              _plain_list(start_payload.inertia_kgm2)))
         self._payload_refused: tuple[Any, ...] | None = None
+        #: why the robot controller's latest PAYLOAD stands refused (None: accepted / none):
+        #: evidence every cycle, so the judge trips and a re-arm waits for a payload it can take
+        self._bus_payload_doubt: str | None = None
         lockstep = cfg.cycle.clock == "lockstep"
         latched_why = (start_latched if isinstance(start_latched, str)
                        else "previous run did not end cleanly; re-arm explicitly"
@@ -470,6 +473,7 @@ class CycleLoop:
             self._payload_from_bus(announced)
         if self._payload_pending is not None:
             self._apply_payload()
+        ev.payload_refused = self._bus_payload_doubt
         if not self.collector.complete:
             if self.pipeline.gap_policy == "predict":
                 est.skip()  # the next tau_dot spans the real elapsed time
@@ -558,11 +562,13 @@ class CycleLoop:
         key = (float(mass), _plain_list(com), _plain_list(inertia))
         if key == self._payload_now or (self._payload_pending is not None
                                         and key == self._payload_pending[:3]):
+            self._bus_payload_doubt = None
             return
         if key == self._payload_refused:
             return  # refused once, said once: not an event per repetition
-        ok, _ = self.request_payload(mass, com, inertia, who="bus")
+        ok, why = self.request_payload(mass, com, inertia, who="bus")
         self._payload_refused = None if ok else key
+        self._bus_payload_doubt = None if ok else f"{float(mass):g} kg: {why}"
 
     def _apply_payload(self) -> None:
         mass, com, inertia, who = self._payload_pending  # type: ignore[misc]
@@ -571,8 +577,11 @@ class CycleLoop:
         try:
             self.pipeline.set_payload(mass, com, inertia)
         except Exception as exc:  # noqa: BLE001 - a model that cannot take it keeps the old
+            why = f"{type(exc).__name__}: {exc}"[:300]
             self._event("payload_refused", self.clock.cycle, who=who, mass_kg=mass, com_m=com,
-                        inertia_kgm2=inertia, why=f"{type(exc).__name__}: {exc}"[:300])
+                        inertia_kgm2=inertia, why=why)
+            if who == "bus":
+                self._bus_payload_doubt = f"{float(mass):g} kg: {why}"
             return
         self._payload_now = (mass, com, inertia)
         self._event("payload_changed", self.clock.cycle, who=who,
