@@ -9,6 +9,7 @@ from drivers import StopReason, default_codec
 from rtdaemon.audit import read_events, read_frames, read_trace
 from rtdaemon.cycle.loop import CONTACT_EPISODE_END_CYCLES, CONTACT_SPEED_SCALE, State
 from sim_bus.responder import torque_offset
+from tests.detection_settings import paper_config
 
 CODEC = default_codec()
 
@@ -37,9 +38,11 @@ def _pulses(joint, pulses, ramp_cycles=20):
 
 
 def test_contact_level_is_one_episode_without_a_stop_then_collision_stops(rig):
-    # J4 (8 Nm collision level, 0.6 x 8 = 4.8 Nm contact level): 6 Nm twice, flickering off
-    # for 20 cycles in between (one episode), gone for good, then 12 Nm
-    r = rig(tamper=_pulses(3, [(100, 200, -6.0), (220, 300, -6.0), (600, 700, -12.0)]))
+    # J4 (8 Nm collision level, 0.6 x 8 = 4.8 Nm contact level, both fixed, stated here: not
+    # the shipped calibrated levels): 6 Nm twice, flickering off for 20 cycles in between (one
+    # episode), gone for good, then 12 Nm
+    r = rig(cfg=paper_config(contact_fraction=0.6),
+            tamper=_pulses(3, [(100, 200, -6.0), (220, 300, -6.0), (600, 700, -12.0)]))
     r.run(500)
     loop = r.loop
     assert loop.state is State.ARMED and loop.trips == []

@@ -8,7 +8,7 @@ import pytest
 import yaml
 from alloc_check import net_bytes
 
-from rtdaemon.config import ConfigError, config_from_mapping, load_config
+from rtdaemon.config import ConfigError, config_from_mapping
 from rtdaemon.core.friction import REGRESSOR_COLUMNS, FrictionModel
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
@@ -67,9 +67,9 @@ def _dcra7():
 
 
 def test_config_section_loads_per_joint_and_scalar():
-    cfg = load_config(CONFIG_DIR / "dcra7.yaml")
-    assert not FrictionModel.from_config(cfg).enabled  # shipped: nothing compensated
     data = _dcra7()
+    del data["compensation"]  # the schema's default: nothing compensated
+    assert not FrictionModel.from_config(config_from_mapping(data, source_path="x.yaml")).enabled
     data["compensation"] = {"friction": {"coulomb_nm": 1.0, "viscous_nms_rad":
                                          [0.5, 0.5, 0.2, 0.2, 0.1, 0.1, 0.1]}}
     cfg = config_from_mapping(data, source_path="x.yaml")

@@ -353,10 +353,14 @@ def test_estimate_on_the_simulated_arm_recovers_an_unannounced_2kg_payload(tmp_p
     path = tmp_path / "payload_at_rest.yaml"
     path.write_text(REST_SCENARIO)
     # Collision and contact levels far above what the unmodelled 2 kg leave (25 Nm on J2 in
-    # motion): the daemon neither stops nor slows the arm (the simulated controller obeys
-    # SPEED_REQUEST), so it reaches all three postures. That reaction is tested elsewhere.
+    # motion), fixed, no separate contact level: the daemon neither stops nor slows the arm
+    # (the simulated controller obeys SPEED_REQUEST), so it reaches all three postures. That
+    # reaction is tested elsewhere. No friction compensation: the simulated exact arm has no
+    # link friction, and the shipped one (calibrated for the as-built arm) would be a residual
+    # the arm does not have, mistaken for the payload's.
     data = _dcra7_data()
-    data["detection"]["thresholds_nm"] = [100.0, 100.0, 60.0, 60.0, 20.0, 20.0, 20.0]
+    data["detection"] = {"thresholds_nm": [100.0, 100.0, 60.0, 60.0, 20.0, 20.0, 20.0]}
+    del data["compensation"]
     cfg = _load(tmp_path, data)
     entry = simulate(cfg, path, audit_parent=tmp_path, report=False)
     assert entry["detected_cycle"] is None
@@ -396,9 +400,12 @@ expect: {detect: false, link: null}
 
 
 def test_an_announced_payload_reaches_the_model_over_the_bus(tmp_path):
-    """The simulated robot controller's PAYLOAD frame -> collector -> loop -> model: the
-    residual at rest stays at noise. (Unannounced, the same 2 kg leave 15.0 Nm on J2 and
-    11.3 Nm on J4 against 15 / 8 Nm: a trip in cycle 15.)"""
+    """The simulated robot controller's PAYLOAD frame -> collector -> loop -> model: no trip
+    with the shipped detection levels, and the residual at rest stays at noise. (Unannounced,
+    the same 2 kg leave 15.0 Nm on J2 and 11.3 Nm on J4: against the paper's fixed 15 / 8 Nm,
+    a trip in cycle 15.) Without the shipped friction compensation: the simulated exact arm
+    has no link friction, so compensating one would leave a residual at rest that the
+    payload's model has nothing to do with."""
     import json
 
     from rtdaemon.audit.records import read_trace
@@ -406,7 +413,9 @@ def test_an_announced_payload_reaches_the_model_over_the_bus(tmp_path):
 
     path = tmp_path / "payload_announced.yaml"
     path.write_text(ANNOUNCED_SCENARIO)
-    entry = simulate(DCRA7, path, audit_parent=tmp_path, report=False)
+    data = _dcra7_data()
+    del data["compensation"]  # the schema's default: nothing compensated
+    entry = simulate(_load(tmp_path, data), path, audit_parent=tmp_path, report=False)
     assert entry["detected_cycle"] is None
     events = [json.loads(line) for line in
               (Path(entry["run_dir"]) / "events.jsonl").read_text().splitlines()]

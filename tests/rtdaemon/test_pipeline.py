@@ -1,6 +1,11 @@
-"""The residual pipeline: with the shipped defaults it computes exactly what the loop computed
-before it existed; friction compensation removes a known link friction; a model change
-re-based leaves no residual step; lost cycles predicted instead of held."""
+"""The residual pipeline: with the schema's defaults (fixed thresholds, no friction
+compensation) it computes exactly what the loop computed before it existed; friction
+compensation removes a known link friction; a model change re-based leaves no residual step;
+lost cycles predicted instead of held.
+
+The rigid arm these tests drive has no link friction and its model is exact, so they run the
+paper's fixed thresholds without friction compensation (:func:`tests.detection_settings.
+paper_config`), not the shipped detection calibrated for the as-built arm."""
 
 import dataclasses
 from pathlib import Path
@@ -13,15 +18,16 @@ import yaml
 from alloc_check import net_bytes
 
 from drivers import default_codec
-from rtdaemon.config import config_from_mapping, load_config
+from rtdaemon.config import config_from_mapping
 from rtdaemon.core.detect import Detector
 from rtdaemon.core.dynamics import RigidBodyModel, Terms
 from rtdaemon.core.friction import FrictionModel
 from rtdaemon.core.observers import make_observer
 from rtdaemon.core.pipeline import ResidualPipeline
+from tests.detection_settings import paper_config, paper_mapping
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
-CFG = load_config(CONFIG_DIR / "dcra7.yaml")
+CFG = paper_config()  # 15 / 15 / 8 / 8 / 3 / 3 / 3 Nm fixed, nothing compensated
 CODEC = default_codec()
 T = CFG.cycle.period_s
 Q0 = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
@@ -97,7 +103,7 @@ FRICTION = {"coulomb_nm": [3.0, 3.0, 2.0, 2.0, 0.5, 0.5, 0.5],
 
 
 def test_friction_compensation_removes_a_known_link_friction():
-    data = yaml.safe_load((CONFIG_DIR / "dcra7.yaml").read_text())
+    data = paper_mapping()
     data["compensation"] = {"friction": FRICTION}
     cfg_f = config_from_mapping(data, source_path=str(CONFIG_DIR / "friction.yaml"))
     comp, plain = ResidualPipeline.from_config(cfg_f), ResidualPipeline.from_config(CFG)

@@ -10,8 +10,9 @@ import pytest
 import yaml
 from alloc_check import net_bytes
 
-from rtdaemon.config import ConfigError, config_from_mapping, load_config
+from rtdaemon.config import ConfigError, config_from_mapping
 from rtdaemon.core.thresholds import StateThresholds
+from tests.detection_settings import paper_config
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 T = 1e-3
@@ -30,10 +31,17 @@ def test_defaults_are_the_fixed_thresholds_whatever_the_motion():
         th.update(qd, np.zeros(2))
         assert np.array_equal(th.collision_nm, STATIC)
         assert np.array_equal(th.contact_nm, STATIC)
-    cfg = load_config(CONFIG_DIR / "dcra7.yaml")
-    shipped = StateThresholds.from_config(cfg)
-    assert shipped.fixed and np.array_equal(shipped.collision_nm, cfg.detection.thresholds_nm)
-    assert np.allclose(shipped.contact_nm, 0.6 * np.array(cfg.detection.thresholds_nm))
+    # a config that sets only the static thresholds (and a contact fraction): the schema's
+    # default gains are zero, so its levels are those thresholds, fixed
+    cfg = paper_config(contact_fraction=0.6)
+    assert set(cfg.detection.velocity_gain_nms_rad) == {0.0}
+    assert set(cfg.detection.acceleration_gain_nms2_rad) == {0.0}
+    from_cfg = StateThresholds.from_config(cfg)
+    assert from_cfg.fixed and np.array_equal(from_cfg.collision_nm, cfg.detection.thresholds_nm)
+    assert np.allclose(from_cfg.contact_nm, 0.6 * np.array(cfg.detection.thresholds_nm))
+    # and without a contact_fraction, no separate contact level
+    alone = StateThresholds.from_config(paper_config())
+    assert np.array_equal(alone.contact_nm, alone.collision_nm)
 
 
 def test_velocity_term_and_contact_fraction():
