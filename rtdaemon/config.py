@@ -45,6 +45,7 @@ __all__ = [
     "ConfigError",
     "Config",
     "SHIPPED_CONFIG_DIR",
+    "merge_mappings",
     "StrictLoader",
     "RobotSection",
     "PayloadSection",
@@ -567,6 +568,18 @@ def _strict_load(text: str, file: str) -> Any:
         return loader.construct_document(node)
     finally:
         loader.dispose()
+
+
+def merge_mappings(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``over`` merged in: mappings recursively, everything else replaced (a
+    config fragment over a config, a scenario's plant keys over a shipped plant file)."""
+    out = dict(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge_mappings(out[k], v)
+        else:
+            out[k] = v
+    return out
 
 
 def read_yaml_file(path: str | Path) -> tuple[Any, bytes]:

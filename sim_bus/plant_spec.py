@@ -63,6 +63,7 @@ from rtdaemon.config import (
     ConfigError,
     SchemaBuilder,
     describe_kind,
+    merge_mappings,
     num,
     opt,
     read_yaml_file,
@@ -172,16 +173,6 @@ def shipped_plant_path(robot_name: str) -> Path:
     return SHIPPED_CONFIG_DIR / "plants" / f"{robot_name}_as_built.yaml"
 
 
-def _merge(base: dict, over: dict) -> dict:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
 def build_plant_spec(data: Any, *, n_joints: int, robot_name: str, source_path: str,
                      key: str = "plant") -> PlantSpec:
     """Validate a ``plant:`` mapping (resolving its ``base``); :class:`ConfigError` names the file
@@ -208,7 +199,7 @@ def build_plant_spec(data: Any, *, n_joints: int, robot_name: str, source_path: 
         # The base on its own first, so its errors name its file and its keys.
         build_plant_spec(base_data, n_joints=n_joints, robot_name=robot_name,
                          source_path=str(path), key="")
-        merged = _merge(base_data, {k: v for k, v in data.items() if k != "base"})
+        merged = merge_mappings(base_data, {k: v for k, v in data.items() if k != "base"})
         merged["base"] = base
     builder = SchemaBuilder(source_path)
     builder.n_joints = n_joints

@@ -55,13 +55,13 @@ from typing import Any
 import numpy as np
 
 from rtdaemon.audit.records import read_trace
-from rtdaemon.config import Config, config_from_mapping, read_yaml_file
+from rtdaemon.config import Config, config_from_mapping, merge_mappings, read_yaml_file
 
 __all__ = [
     "CalibrationError", "BadRunError", "RunData", "OfflineResult", "Calibration",
     "read_run", "run_pipeline_offline", "friction_features", "payload_gravity_regressor",
     "identify", "envelope", "calibrate", "write_fragment", "format_table",
-    "merge_mappings", "load_config_with_fragment", "with_friction", "n_sources",
+    "load_config_with_fragment", "with_friction", "n_sources",
 ]
 
 #: a run must have at least this much computed motion to identify anything from
@@ -96,17 +96,6 @@ class BadRunError(Exception):
 
 
 # --------------------------------------------------------------------------- config helpers
-
-
-def merge_mappings(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    """``base`` with ``over`` merged in: mappings recursively, everything else replaced."""
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = merge_mappings(out[k], v)
-        else:
-            out[k] = v
-    return out
 
 
 def load_config_with_fragment(config_path: str | Path, fragment_path: str | Path) -> Config:
@@ -667,6 +656,20 @@ def _usable(run: RunData, res: OfflineResult) -> np.ndarray:
     return use
 
 
+def _usable_samples(cfg: Config, runs: list[RunData]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The pipeline of ``cfg`` offline over every run: (qd, q, qdd estimate, residual) of
+    the usable cycles, stacked."""
+    parts: list[tuple[np.ndarray, ...]] = []
+    for run in runs:
+        res = run_pipeline_offline(cfg, run)
+        use = _usable(run, res)
+        parts.append((run.qd_rad_s[use], run.q_rad[use], res.qdd_estimate_rad_s2[use],
+                      res.residual_nm[use]))
+    qd, q, qdd, r = (np.vstack(col) for col in zip(*parts, strict=True))
+    return qd, q, qdd, r
+
+
 def calibrate(cfg: Config, run_dirs: Sequence[str | Path], margin: float = 1.5, *,
               accept_false_alarms: bool = False) -> Calibration:
     """Identify and propose (see the module doc). ``BadRunError`` / ``CalibrationError``.
@@ -691,29 +694,14 @@ def calibrate(cfg: Config, run_dirs: Sequence[str | Path], margin: float = 1.5, 
         runs.append(read_run(d, cfg, refuse_alarms=not accept_false_alarms))
     names = [j.name for j in cfg.joints]
     eps = float(cfg.compensation.friction.smoothing_velocity_rad_s)
-    raw_cfg = _without_friction(cfg)
-    qd_l, r_l, q_l = [], [], []
-    for run in runs:
-        res = run_pipeline_offline(raw_cfg, run)
-        use = _usable(run, res)
-        qd_l.append(run.qd_rad_s[use])
-        q_l.append(run.q_rad[use])
-        r_l.append(res.residual_nm[use])
-    qd, q, r = np.vstack(qd_l), np.vstack(q_l), np.vstack(r_l)
+    qd, q, _, r = _usable_samples(_without_friction(cfg), runs)
     if not np.all(np.isfinite(r)):
         raise CalibrationError("the offline pipeline produced non-finite residuals")
     ypl = payload_gravity_regressor(cfg, q)
     ident = identify(qd, ypl, r, eps, cfg.cycle.period_s, joint_names=names)
     comp_cfg = with_friction(cfg, ident.coulomb_nm, ident.stribeck_nm,
                              ident.stribeck_velocity_rad_s, ident.viscous_nms_rad)
-    qd_l, qdd_l, r_l = [], [], []
-    for run in runs:
-        res = run_pipeline_offline(comp_cfg, run)
-        use = _usable(run, res)
-        qd_l.append(run.qd_rad_s[use])
-        qdd_l.append(res.qdd_estimate_rad_s2[use])
-        r_l.append(res.residual_nm[use])
-    qd, qdd, r = np.vstack(qd_l), np.vstack(qdd_l), np.vstack(r_l)
+    qd, _, qdd, r = _usable_samples(comp_cfg, runs)
     env = envelope(r, qd, qdd, margin, cfg.cycle.period_s)
     level = env.level(qd, qdd)
     fam = np.min(level / np.maximum(np.abs(r), 1e-12), axis=0)

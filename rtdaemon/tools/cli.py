@@ -346,6 +346,16 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
     return command(args.runs, args.config, args.margin, args.out, args.accept_false_alarms)
 
 
+def _control_socket_args(parser: argparse.ArgumentParser) -> None:
+    """The arguments every command that talks to a running daemon takes."""
+    parser.add_argument("--socket", default=None, help="the daemon's control socket (default: "
+                        "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)")
+    parser.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
+                        help="the daemon's config, for the default socket path")
+    parser.add_argument("--timeout-s", type=float, default=5.0,
+                        help="wait this long for the answer")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="rtdaemon", description="Real-time collision detection for collaborative robot "
@@ -416,12 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
                            ("rearm", cmd_rearm, "ask a running daemon to re-arm (the same "
                             "checks as SIGUSR1); exit 1 with the reason when refused")):
         c = sub.add_parser(name, help=text)
-        c.add_argument("--socket", default=None, help="the daemon's control socket (default: "
-                       "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)")
-        c.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
-                       help="the daemon's config, for the default socket path")
-        c.add_argument("--timeout-s", type=float, default=5.0, help="wait this long for the "
-                       "answer")
+        _control_socket_args(c)
         if name == "status":
             c.add_argument("--json", action="store_true", help="the reply as JSON on stdout")
         c.set_defaults(func=fn)
@@ -440,12 +445,7 @@ def build_parser() -> argparse.ArgumentParser:
     pay.add_argument("--inertia-kgm2", type=float, nargs=3, default=None,
                      metavar=("IXX", "IYY", "IZZ"), help="principal moments about the CoM "
                      "(default 0 0 0: a point mass)")
-    pay.add_argument("--socket", default=None, help="the daemon's control socket (default: "
-                     "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)")
-    pay.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
-                     help="the daemon's config, for the default socket path")
-    pay.add_argument("--timeout-s", type=float, default=5.0, help="wait this long for the "
-                     "answer")
+    _control_socket_args(pay)
     pay.set_defaults(func=cmd_payload)
 
     from rtdaemon.tools.replay import add_replay_parser

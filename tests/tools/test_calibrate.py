@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from rtdaemon.config import load_config
+from rtdaemon.config import load_config, merge_mappings
 from rtdaemon.core.dynamics import RigidBodyModel
 from rtdaemon.core.friction import FrictionModel
 from rtdaemon.tools import calibrate as cal
@@ -118,7 +118,7 @@ def test_envelope_covers_every_sample_with_the_margin_and_keeps_the_noise_floor(
 def test_merge_mappings_merges_sections_and_replaces_lists():
     base = {"detection": {"thresholds_nm": [1, 2], "isolation_fraction": 0.5}, "a": 1}
     frag = {"detection": {"thresholds_nm": [3, 4]}, "compensation": {"friction": {}}}
-    got = cal.merge_mappings(base, frag)
+    got = merge_mappings(base, frag)
     assert got == {"detection": {"thresholds_nm": [3, 4], "isolation_fraction": 0.5}, "a": 1,
                    "compensation": {"friction": {}}}
 
