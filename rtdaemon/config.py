@@ -207,8 +207,9 @@ class ObserverSection:
 class DetectionSection:
     """Thresholds and isolation (eq. 31)."""
 
-    thresholds_nm: tuple[float, ...] = num(0.0, 5000.0, lo_open=True, default=(15.0,),
-                                           per_joint=True, doc="|residual| above this trips")
+    # Required: a robot's thresholds are chosen for it (calibrated, README), never defaulted.
+    thresholds_nm: tuple[float, ...] = num(0.0, 5000.0, lo_open=True, per_joint=True,
+                                           doc="|residual| above this trips (static part)")
     isolation_fraction: float = num(0.0, 1.0, lo_open=True, default=0.5,
                                     doc="a joint counts for isolation when its |residual| "
                                         "exceeds this fraction of its threshold")
@@ -656,9 +657,19 @@ class SchemaBuilder:
         kwargs: dict[str, Any] = dict(extra or {})
         for name, f in fields.items():
             key = _join(prefix, name)
+            if name in kwargs:  # built by the caller (the faults section from its profile)
+                continue
             if name not in data:
                 if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
                     self.fail(key, "missing required key")
+                # An omitted section or per-joint value still has to fit the robot: built from
+                # its defaults like a written one (a 1-value default becomes one per joint).
+                tp = hints[name]
+                if dataclasses.is_dataclass(tp) and f.default_factory is not dataclasses.MISSING:
+                    kwargs[name] = self.build(tp, {}, key)
+                elif (f.metadata.get("per_joint") and isinstance(f.default, tuple)
+                      and len(f.default) == 1):
+                    kwargs[name] = self.value(tp, f.default[0], key, f.metadata)
                 continue
             kwargs[name] = self.value(hints[name], data[name], key, f.metadata)
         return cls(**kwargs)

@@ -103,6 +103,29 @@ def test_missing_required_key(tmp_path, dcra7):
     assert err.key == "joints[2].stiffness_nm_rad" and "missing" in err.message
 
 
+def test_thresholds_are_required_never_defaulted(tmp_path, dcra7):
+    # a robot's thresholds are chosen for it: no section, or no key, is a named error
+    del dcra7["detection"]["thresholds_nm"]
+    err = _error(tmp_path, dcra7)
+    assert err.key == "detection.thresholds_nm" and "missing" in err.message
+    del dcra7["detection"]
+    err = _error(tmp_path, dcra7)
+    assert err.key == "detection.thresholds_nm" and "missing" in err.message
+
+
+def test_an_omitted_per_joint_value_is_one_per_joint(tmp_path, dcra7):
+    # omitted sections and per-joint keys take their defaults for every joint (an omitted key
+    # once left a 1-value tuple that the cross-checks indexed past)
+    dcra7.pop("compensation")
+    del dcra7["observer"]["omega_o_rad_s"]
+    del dcra7["detection"]["velocity_gain_nms_rad"]
+    cfg = load_config(_write(tmp_path, dcra7))
+    n = len(dcra7["joints"])
+    assert cfg.compensation.friction.coulomb_nm == (0.0,) * n
+    assert cfg.observer.omega_o_rad_s == (200.0,) * n
+    assert cfg.detection.velocity_gain_nms_rad == (0.0,) * n
+
+
 def test_literal_choice(tmp_path, dcra7):
     dcra7["observer"]["primary"] = "KALMAN"
     err = _error(tmp_path, dcra7)
