@@ -65,7 +65,7 @@ detection:
   # `python benchmarks/detection_tradeoff.py` (seeded all-joint motion up to the velocity
   # limits, payloads picked up and put down), rounded up to 0.01; checked on the other ten and
   # on the contact set (README, "Calibration and the detection trade-off"). The paper's fixed
-  # 15 / 15 / 8 Nm on j1 / j2 / j4 (10 % of peak, Sec. 6.1) false-alarm on that arm (927 per
+  # 15 / 15 / 8 Nm on j1 / j2 / j4 (10 % of peak, Sec. 6.1) false-alarm on that arm (939 per
   # hour of such motion): j2 and j4 carry the unannounced payload's gravity and the mass errors
   # of everything above them. Collision (STOP) level per joint:
   #   thresholds_nm + velocity_gain |qd| + min(acceleration_gain |qdd filtered|, term_max)
