@@ -140,11 +140,7 @@ class ResidualPipeline:
                     inertia_kgm2: Sequence[Sequence[float]] | np.ndarray) -> None:
         """A new payload in the model (``RigidBodyModel.set_payload``), the observers re-based
         so it leaves no residual step. Between cycles, never inside a step."""
-        setter = getattr(self.dynamics, "set_payload", None)
-        if setter is None:
-            raise NotImplementedError("this RigidBodyModel has no set_payload: the payload "
-                                      "cannot change at run time")
-        self.change_model(lambda: setter(mass_kg, com_m, inertia_kgm2))
+        self.change_model(lambda: self.dynamics.set_payload(mass_kg, com_m, inertia_kgm2))
 
     def change_model(self, change: Callable[[], None]) -> None:
         """Apply ``change()`` (anything that alters the rigid-body model) and move the

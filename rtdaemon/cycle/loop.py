@@ -60,6 +60,7 @@ import numpy as np
 from drivers import DriveStatus, FrameCodec, NmtState, StopReason, default_codec
 from rtdaemon.config import Config
 from rtdaemon.core.joint_state import LinkStateEstimator
+from rtdaemon.core.payload import check_payload
 from rtdaemon.core.pipeline import LEVEL_COLLISION, LEVEL_CONTACT, ResidualPipeline
 from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.cycle.clock import Clock
@@ -202,11 +203,10 @@ class CycleLoop:
         self._quiet_cycles = 0
         self._speed_request = getattr(self.fieldbus, "send_speed_request", None)
         self._payload_pending: tuple[Any, ...] | None = None
-        start_payload = getattr(self.dynamics, "payload", None)  # the config's, at start
+        start_payload = self.dynamics.payload  # the config's, at start
         self._payload_now: tuple[Any, ...] | None = (
-            None if start_payload is None else
-            (float(start_payload.mass_kg), _plain_list(start_payload.com_m),
-             _plain_list(start_payload.inertia_kgm2)))
+            float(start_payload.mass_kg), _plain_list(start_payload.com_m),
+            _plain_list(start_payload.inertia_kgm2))
         self._payload_refused: tuple[Any, ...] | None = None
         #: why the robot controller's latest PAYLOAD stands refused (None: accepted / none):
         #: evidence every cycle, so the judge trips and a re-arm waits for a payload it can take
@@ -468,7 +468,7 @@ class CycleLoop:
         """θ → q and the residual pipeline, when every source answered; else the pipeline's
         missing cycle (level 0, the observers carried a period)."""
         est = self.estimator
-        announced = getattr(self.collector, "payload_announced", None)
+        announced = self.collector.payload_announced
         if announced is not None:
             self._payload_from_bus(announced)
         if self._payload_pending is not None:
@@ -543,16 +543,9 @@ class CycleLoop:
         return True, "applied at the start of the next cycle"
 
     def _payload_refusal(self, mass_kg: float, com_m: Any, inertia_kgm2: Any) -> str | None:
-        if not hasattr(self.dynamics, "set_payload"):
-            return "the model cannot change its payload at run time"
-        try:
-            from rtdaemon.core.payload import check_payload
-        except ImportError:
-            return None
         robot = self.cfg.robot
-        return check_payload(mass_kg, com_m, inertia_kgm2,
-                             rated_kg=getattr(robot, "rated_payload_kg", 0.0),
-                             max_com_m=getattr(robot, "payload_max_com_m", 0.3))
+        return check_payload(mass_kg, com_m, inertia_kgm2, rated_kg=robot.rated_payload_kg,
+                             max_com_m=robot.payload_max_com_m)
 
     def _payload_from_bus(self, announced: Any) -> None:
         """A PAYLOAD announcement the collector decoded: the same path as a request. The
