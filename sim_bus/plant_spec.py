@@ -270,8 +270,8 @@ def _check(spec: PlantSpec, f: str, key: str) -> None:
                 raise ConfigError(f, f"{k}.inertia_kgm2", "principal moments violate the "
                                   f"triangle inequality (no physical body): {list(inertia)}")
     last = -1.0
-    for i, c in enumerate(p.changes):
-        if c.at_s <= last:
-            raise ConfigError(f, f"{pk}.changes[{i}].at_s",
-                              f"must be after the previous change ({last:g} s), got {c.at_s:g}")
-        last = c.at_s
+    for i, change in enumerate(p.changes):
+        if change.at_s <= last:
+            raise ConfigError(f, f"{pk}.changes[{i}].at_s", "must be after the previous change "
+                              f"({last:g} s), got {change.at_s:g}")
+        last = change.at_s

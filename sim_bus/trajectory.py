@@ -48,8 +48,8 @@ class StepReference:
     """
 
     def __init__(self, initial_rad: Sequence[float] | np.ndarray,
-                 times_s: Sequence[float], positions_rad: Sequence[Sequence[float]] | np.ndarray
-                 ) -> None:
+                 times_s: Sequence[float],
+                 positions_rad: Sequence[Sequence[float] | np.ndarray] | np.ndarray) -> None:
         self.initial_rad = np.array(initial_rad, dtype=float).reshape(-1)
         self.times_s = np.array(times_s, dtype=float).reshape(-1)
         self.positions_rad = np.array(positions_rad, dtype=float).reshape(

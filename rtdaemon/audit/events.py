@@ -24,7 +24,7 @@ import collections
 import json
 import os
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, MutableMapping
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -41,7 +41,8 @@ EVENTS_FILE = "events.jsonl"
 MAX_UNWRITTEN_LINES = 10_000
 
 
-def _order_and_stamp(_logger: Any, _method: str, event_dict: dict[str, Any]) -> dict[str, Any]:
+def _order_and_stamp(_logger: Any, _method: str,
+                     event_dict: MutableMapping[str, Any]) -> dict[str, Any]:
     """Put ``event`` and the times first and turn the captured wall time into ISO UTC."""
     out: dict[str, Any] = {"event": event_dict.pop("event")}
     ts = event_dict.pop("ts_wall")

@@ -237,9 +237,10 @@ class RecordStream:
         self.lossless = lossless
         self._isz = self.dtype.itemsize
         self._ring = np.zeros(self.capacity_rows, self.dtype)
-        self._ring_mv = memoryview(self._ring.view(np.uint8).reshape(-1))
+        # ndarray.data is the array's buffer as a memoryview (what memoryview(arr) gives)
+        self._ring_mv = self._ring.view(np.uint8).reshape(-1).data
         self._stage = default_record(self.dtype)
-        self._stage_mv = memoryview(self._stage.view(np.uint8).reshape(-1))
+        self._stage_mv = self._stage.view(np.uint8).reshape(-1).data
         self._template = self._stage.tobytes()
         row = _row_class(self.dtype)()
         for name in self.dtype.names or ():

@@ -329,9 +329,10 @@ class AuditTrail:
 
     def _boost(self) -> None:
         """Loop thread, on a trip's event: the writer to its realtime priority now."""
-        if self._boost_prio and not self._boosted:
+        tid = self._thread.native_id
+        if self._boost_prio and not self._boosted and tid is not None:
             try:
-                os.sched_setscheduler(self._thread.native_id, os.SCHED_FIFO,
+                os.sched_setscheduler(tid, os.SCHED_FIFO,
                                       os.sched_param(self._boost_prio))
                 self._boosted = True
                 self.boosts += 1
@@ -503,7 +504,7 @@ class AuditTrail:
                 pass
             self._attempt("frame conversion", self._convert_frames, batch, fl.file.dtype)
             if "frames" not in self._failing:
-                self._attempt("frames", self._flush_frames)
+                self._attempt("frames", self._flush_frames, fl)
             if events_between:
                 self._events_between()
             time.sleep(0)
@@ -511,16 +512,15 @@ class AuditTrail:
         while self._frame_pending_n > _FRAME_QUEUE_MAX and pend:
             self._frame_pending_n -= len(pend.popleft())  # shed the oldest: counted as lost
         if pend:
-            self._attempt("frames", self._flush_frames)
+            self._attempt("frames", self._flush_frames, fl)
 
     def _convert_frames(self, batch: list[can.Message], dtype: np.dtype) -> None:
         records = messages_to_records(batch, dtype)
         self._frame_pending.append(records)
         self._frame_pending_n += len(records)
 
-    def _flush_frames(self) -> None:
+    def _flush_frames(self, fl: FrameLog) -> None:
         pend = self._frame_pending
-        fl = self._framelog
         while pend:
             records = pend[0]
             fl.write_records(records)  # all or nothing; raises when the disk refuses
@@ -529,7 +529,7 @@ class AuditTrail:
             self._frames_out += len(records)
 
     def _write_dumps(self) -> None:
-        written: list[dict[str, Any]] = []
+        written: list[dict[str, Any] | None] = []
         while self.flight.pending:
             self._events_between()
             if not self._attempt("flight_dump",

@@ -286,9 +286,10 @@ class _ESOBase(Observer):
             nxt = np.column_stack([phi_obs, t * beta, t * b_u])
             return nxt[m - 1], nxt
         # Exact model: Phi = e^{shift T} (Taylor terminates), Gamma = int_0^T e^{shift s} ds b_u.
-        phi = sum(np.linalg.matrix_power(shift * t, i) / math.factorial(i) for i in range(m))
-        gamma = sum(np.linalg.matrix_power(shift, i) @ b_u * t ** (i + 1) / math.factorial(i + 1)
-                    for i in range(m))
+        phi = sum((np.linalg.matrix_power(shift * t, i) / math.factorial(i) for i in range(m)),
+                  start=np.zeros((m, m)))
+        gamma = sum((np.linalg.matrix_power(shift, i) @ b_u * t ** (i + 1) / math.factorial(i + 1)
+                     for i in range(m)), start=np.zeros(m))
         lam = np.exp(-w * t)
         l_pred = _ackermann(phi, c, np.poly(np.full(m, lam)))
         l_cur = np.linalg.solve(phi, l_pred)
@@ -375,4 +376,6 @@ def make_observer(kind: str, n: int, period_s: float, *,
         raise ValueError(f"unknown observer {kind!r}; one of {', '.join(OBSERVER_KINDS)}")
     if kind == "GM":
         return GM(n, period_s, gm_gain_1_s, discretization)
-    return OBSERVER_KINDS[kind](n, period_s, omega_o_rad_s, discretization)
+    eso = OBSERVER_KINDS[kind]
+    assert issubclass(eso, _ESOBase)  # every kind but GM is an ESO, built with its bandwidth
+    return eso(n, period_s, omega_o_rad_s, discretization)

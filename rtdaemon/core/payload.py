@@ -39,7 +39,7 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["Payload", "PayloadEstimate", "RestingPayloadEstimator", "check_payload",
+__all__ = ["Payload", "PayloadEstimate", "RestingPayloadEstimator", "check_payload", "vec3",
            "payload_gravity_regressor", "NO_PAYLOAD", "DEFAULT_MAX_COM_M"]
 
 #: Farthest centre of mass from the flange origin accepted by default (``robot.payload_max_com_m``):
@@ -66,6 +66,13 @@ class Payload:
 
 
 NO_PAYLOAD = Payload(0.0)
+
+
+def vec3(values: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
+    """Three floats (a CoM, principal moments) as the tuple :class:`Payload` holds; any other
+    length is a ValueError."""
+    x, y, z = (float(v) for v in values)
+    return (x, y, z)
 
 
 def check_payload(mass_kg: float, com_m: Sequence[float], inertia_kgm2: Sequence[float], *,
@@ -156,6 +163,12 @@ class PayloadEstimate:
 
 def _finite_or_none(v: float) -> float | None:
     return v if math.isfinite(v) else None
+
+
+def _directions(v: np.ndarray, keep: np.ndarray) -> tuple[tuple[float, float, float, float], ...]:
+    """The columns of ``v`` (4 x 4: the parameters m, m c) that ``keep`` leaves out, as tuples."""
+    return tuple((float(v[0, i]), float(v[1, i]), float(v[2, i]), float(v[3, i]))
+                 for i in np.flatnonzero(~keep))
 
 
 class RestingPayloadEstimator:
@@ -288,8 +301,7 @@ class RestingPayloadEstimator:
         if m <= 0.0:
             return PayloadEstimate(m, (0.0, 0.0, 0.0), math.sqrt(max(cov[0, 0], 0.0)),
                                    (math.inf,) * 3, self.postures, self._samples, rank,
-                                   tuple(tuple(float(x) for x in v[:, i]) for i in
-                                         np.flatnonzero(~keep)))
+                                   _directions(v, keep))
         h = theta[1:]
         com = h / m
         # Delta method for c = h / m: dc/dh = I/m, dc/dm = -h/m^2.
@@ -310,4 +322,4 @@ class RestingPayloadEstimator:
             mass_se_kg=mass_se,
             com_se_m=(se[0], se[1], se[2]),
             postures=self.postures, samples=self._samples, rank=rank,
-            unobservable=tuple(tuple(float(x) for x in v[:, i]) for i in np.flatnonzero(~keep)))
+            unobservable=_directions(v, keep))

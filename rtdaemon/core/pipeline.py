@@ -137,7 +137,7 @@ class ResidualPipeline:
         return LEVEL_NONE
 
     def set_payload(self, mass_kg: float, com_m: Sequence[float] | np.ndarray,
-                    inertia_kgm2: Sequence[Sequence[float]] | np.ndarray) -> None:
+                    inertia_kgm2: Sequence[float] | np.ndarray) -> None:
         """A new payload in the model (``RigidBodyModel.set_payload``), the observers re-based
         so it leaves no residual step. Between cycles, never inside a step."""
         self.change_model(lambda: self.dynamics.set_payload(mass_kg, com_m, inertia_kgm2))

@@ -87,7 +87,8 @@ def describe_event(kind: str, cycle: int | None, fields: dict[str, Any]) -> str 
     if kind == "fault":
         code = fields.get("code")
         rc = fields.get("reason_code")
-        reason = StopReason(rc).name if rc in StopReason._value2member_map_ else rc
+        reason = (StopReason(rc).name if isinstance(rc, int) and rc in StopReason._value2member_map_
+                  else rc)
         detail = ", ".join(f"{k} {_fmt(v)}" for k, v in fields.items()
                            if k not in ("code", "reason_code", "t_s", "while_stopped")
                            and isinstance(v, (str, int, float, bool)))[:400]
@@ -293,15 +294,15 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
             control.close()
         loop.close()
         trail.close()
-        err = loop.fieldbus.shutdown()
-        if err:
-            _say(f"closing the bus: {err}")
+        bus_err = loop.fieldbus.shutdown()
+        if bus_err:
+            _say(f"closing the bus: {bus_err}")
         for s, h in old.items():
             signal.signal(s, h)
         if clean and writable:
-            ok, err = facts.clear_running()
+            ok, clear_err = facts.clear_running()
             if not ok:
-                _say(f"could not clear the running fact ({err}): the next start comes up "
+                _say(f"could not clear the running fact ({clear_err}): the next start comes up "
                      "latched")
     latched = _latched(loop) or (loop.state.name == "STOPPED" and facts.read()[1] is not None)
     _say(f"exiting after {loop.cycles_run} cycles: {status_text(loop)}")

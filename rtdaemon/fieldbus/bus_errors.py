@@ -88,6 +88,13 @@ class ErrorFrame:
                 "can_id": f"0x{self.can_id:X}"}
 
 
+def _name(flag: IntFlag) -> str:
+    """A flag member's name in lower case. Iterating a Flag class yields its one-bit members,
+    each named; only a combination of bits has no name, and it reads as its value (this
+    decoder never raises)."""
+    return (flag.name or f"0x{flag.value:x}").lower()
+
+
 def decode_error_frame(can_id: int, data: bytes | bytearray = b"") -> ErrorFrame:
     """Decode an error frame's class (id) and controller state (``data[1]``); never raises.
 
@@ -95,14 +102,14 @@ def decode_error_frame(can_id: int, data: bytes | bytearray = b"") -> ErrorFrame
     counts, only the controller detail is unknown.
     """
     bits = can_id & _CLASS_MASK
-    classes = tuple(c.name.lower() for c in CAN_ERR if bits & c) if bits else ("unspecified",)
+    classes = tuple(_name(c) for c in CAN_ERR if bits & c) if bits else ("unspecified",)
     crtl: tuple[str, ...] = ()
     trip = None
     if bits & CAN_ERR.BUSOFF:
         trip = "bus_off"
     if bits & CAN_ERR.CRTL:
         b1 = data[1] if len(data) > 1 else 0
-        crtl = tuple(c.name.lower() for c in CAN_ERR_CRTL if c and b1 & c)
+        crtl = tuple(_name(c) for c in CAN_ERR_CRTL if c and b1 & c)
         if trip is None and b1 & _PASSIVE:
             trip = "error_passive"
     if trip is None and bits & CAN_ERR.ACK:

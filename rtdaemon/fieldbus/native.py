@@ -163,7 +163,9 @@ class NativeFieldbus:
             self.send_failures += 1
             self.last_send_error = (self.codec.speed_request_id or -1, _error_text(exc))
             return False
-        ok = self._put(self.codec.speed_request_id, data)
+        can_id = self.codec.speed_request_id
+        assert can_id is not None  # a frame set without SPEED_REQUEST cannot encode one (above)
+        ok = self._put(can_id, data)
         self._speed_counter = next_counter(self._speed_counter)
         self._speed_sent_cycle = self._cycle
         return ok

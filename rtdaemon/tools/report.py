@@ -319,13 +319,17 @@ def build_report(run_dir: str | Path) -> Report:
 
 def _timeline(rep: Report) -> None:
     trace = rep.trace
-    cycles = trace["cycle"].astype(np.int64) if trace is not None and len(trace) else None
-    t_cycles, base = cycle_times_s(trace) if cycles is not None else (None, "sync")
+    cycles: np.ndarray | None = None
+    t_cycles: np.ndarray | None = None
+    base = "sync"
+    if trace is not None and len(trace):
+        cycles = trace["cycle"].astype(np.int64)
+        t_cycles, base = cycle_times_s(trace)
     start_mono = next((e["t_mono_s"] for e in rep.events if e.get("event") == "start"),
                       rep.events[0]["t_mono_s"] if rep.events else None)
 
     def t_of(cycle: int | None, t_mono: float | None) -> tuple[float | None, str]:
-        if cycle is not None and cycles is not None:
+        if cycle is not None and cycles is not None and t_cycles is not None:
             i = int(np.searchsorted(cycles, cycle))
             if i < len(cycles) and cycles[i] == cycle:
                 return float(t_cycles[i]), base
@@ -343,13 +347,14 @@ def _timeline(rep: Report) -> None:
     sim = rep.sim_truth
     onset_cycles: list[int] = []
     onsets_found: list[TimelineEntry] = []
-    if sim is not None and len(sim) and "contact_active" in (sim.dtype.names or ()):
+    sim_fields = (sim.dtype.names or ()) if sim is not None else ()
+    if sim is not None and len(sim) and "contact_active" in sim_fields:
         active = sim["contact_active"].reshape(len(sim), -1)
         for j in range(active.shape[1]):
             for i in _rising_edges(active[:, j]):
-                cyc = int(sim["cycle"][i]) if "cycle" in sim.dtype.names else None
+                cyc = int(sim["cycle"][i]) if "cycle" in sim_fields else None
                 onset_cycles.append(cyc if cyc is not None else -1)
-                t_sim = float(sim["t_s"][i]) if "t_s" in sim.dtype.names else None
+                t_sim = float(sim["t_s"][i]) if "t_s" in sim_fields else None
                 t_rel, base = t_of(cyc, None)
                 if t_rel is None and t_sim is not None:
                     t_rel, base = t_sim - float(sim["t_s"][0]), "sim"
@@ -360,30 +365,30 @@ def _timeline(rep: Report) -> None:
     for onset in sorted(onsets_found, key=lambda x: x.cycle if x.cycle is not None else -1):
         oc = onset.cycle if onset.cycle is not None else -1
         pos = None
-        for idx, e in enumerate(entries):
-            if e.cycle is not None and e.source == "events":
-                if e.cycle < oc:
+        for idx, entry in enumerate(entries):
+            if entry.cycle is not None and entry.source == "events":
+                if entry.cycle < oc:
                     pos = idx + 1
                 elif pos is None:
                     pos = idx
                     break
         if pos is None:
-            pos = next((i for i, e in enumerate(entries)
-                        if e.kind in ("shutdown", "audit_closed")), len(entries))
+            pos = next((i for i, entry in enumerate(entries)
+                        if entry.kind in ("shutdown", "audit_closed")), len(entries))
         entries.insert(pos, onset)
     rep.timeline = entries
 
     # Detection delay, the number the paper reports: first contact onset -> first collision.
-    coll = [e for e in entries if e.kind == "collision" and e.cycle is not None]
-    stop = [e for e in entries if e.kind == "stop_sent" and e.cycle is not None]
+    coll = [e.cycle for e in entries if e.kind == "collision" and e.cycle is not None]
+    stop = [e.cycle for e in entries if e.kind == "stop_sent" and e.cycle is not None]
     onsets = [c for c in onset_cycles if c >= 0]
     if onsets and coll:
-        d = coll[0].cycle - onsets[0]
+        d = coll[0] - onsets[0]
         rep.detection["onset_to_collision_cycles"] = d
         if rep.period_s:
             rep.detection["onset_to_collision_ms"] = d * rep.period_s * 1e3
     if coll and stop:
-        rep.detection["collision_to_stop_cycles"] = stop[0].cycle - coll[0].cycle
+        rep.detection["collision_to_stop_cycles"] = stop[0] - coll[0]
 
 
 # ---------------------------------------------------------------------- plots
@@ -421,7 +426,7 @@ def plot_residuals(rep: Report, path: Path) -> bool:
     res = trace["residual_nm"].reshape(len(trace), -1)
     n = res.shape[1]
     shadow = trace["shadow_residual_nm"].reshape(len(trace), -1) \
-        if "shadow_residual_nm" in trace.dtype.names else None
+        if "shadow_residual_nm" in (trace.dtype.names or ()) else None
     names = rep.trace_meta.get("joint_names") or [f"j{i + 1}" for i in range(n)]
     thr = rep.trace_meta.get("thresholds_nm") or []
     t, _ = cycle_times_s(trace)
@@ -454,7 +459,7 @@ def plot_contact_force(rep: Report, path: Path) -> bool:
     from matplotlib.figure import Figure
 
     f = sim["contact_force_n"].reshape(len(sim), -1)
-    if "cycle" in sim.dtype.names and rep.trace is not None and len(rep.trace):
+    if "cycle" in (sim.dtype.names or ()) and rep.trace is not None and len(rep.trace):
         # Same time base as the residual plot: cycle -> traced SYNC time when possible.
         t = (sim["cycle"].astype(np.float64) - rep.trace["cycle"][0]) * (rep.period_s or 0.0)
     else:
