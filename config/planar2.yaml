@@ -72,6 +72,12 @@ compensation:
 cycle:
   period_s: 0.001         # assumed 1 kHz observer rate (the paper does not state Simulink's step)
 
+bus:
+  # The frame set of these two joints, generated from this file:
+  # `rtdaemon frameset config/planar2.yaml --out config/planar2.dbc` (write it again after
+  # changing the joints; loading checks it carries them).
+  dbc: planar2.dbc
+
 faults:
   # Timing bounds (lateness, deadline misses, missing frames, stale data, start-up and drive
   # heartbeat timeouts) come from a named profile, values and reasons in rtdaemon/config.py

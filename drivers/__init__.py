@@ -10,7 +10,7 @@ This package imports neither ``rtdaemon`` nor ``sim_bus``; they import it.
 
 from drivers.bus import SUPPORTED_INTERFACES, make_message, open_bus
 from drivers.bustime import FrameLoad, cycle_bus_time_s, cycle_frames, frame_bits_worst_case
-from drivers.codec import Decoded, FrameCodec, default_codec
+from drivers.codec import Decoded, FrameCodec, codec_for_dbc, default_codec
 from drivers.e2e import E2EP01Receiver, E2EP01Status, next_counter
 from drivers.errors import (
     BusConfigError,
@@ -46,6 +46,7 @@ __all__ = [
     "NmtState",
     "SpeedRequestLevel",
     "StopReason",
+    "codec_for_dbc",
     "cycle_bus_time_s",
     "cycle_frames",
     "default_codec",

@@ -14,10 +14,12 @@ saturates physical values instead (never the counter or status nibbles). Roundin
 
 from __future__ import annotations
 
+import hashlib
 import struct
 from collections.abc import Sequence
 from functools import lru_cache
 from operator import add, itemgetter, mul
+from pathlib import Path
 from typing import NamedTuple
 
 import can
@@ -25,10 +27,16 @@ import can
 from drivers.bus import make_message
 from drivers.crc8 import RESIDUE_REGISTER, TABLE
 from drivers.errors import FrameRejectedError, FrameSetError, FrameValueError
-from drivers.frameset import FrameKind, FrameSet, MessageLayout, load_frame_set
+from drivers.frameset import (
+    FrameKind,
+    FrameSet,
+    MessageLayout,
+    compile_dbc_bytes,
+    load_frame_set,
+)
 from drivers.status import FrameStatus
 
-__all__ = ["Decoded", "FrameCodec", "default_codec"]
+__all__ = ["Decoded", "FrameCodec", "codec_for_dbc", "default_codec"]
 
 _XOROUT = 0xFF
 
@@ -402,5 +410,32 @@ def _encode(
 
 @lru_cache(maxsize=1)
 def default_codec() -> FrameCodec:
-    """The codec of the repository's DBC, built once."""
+    """The codec of the shipped ``dcra7.dbc``, built once (tests and tools without a config;
+    a configured daemon takes its ``bus.dbc`` through :func:`codec_for_dbc`)."""
     return FrameCodec(load_frame_set())
+
+
+#: (resolved path, sha256 of the bytes) -> codec; a few robots per process at most
+_CODECS: dict[tuple[str, str], FrameCodec] = {}
+
+
+def codec_for_dbc(path: str | Path) -> FrameCodec:
+    """The codec of the DBC at ``path``, compiled once per file content.
+
+    Cached by the resolved path and the sha256 of the bytes read: the same file gives the same
+    codec object (the loop, the simulator, replay and the budget share one compilation), and an
+    edited file is compiled again, never served stale. The bytes hashed are the bytes compiled
+    (:attr:`FrameSet.sha256`), so the audit's hash names exactly the frame set that ran.
+
+    :raises FrameSetError: unreadable, not a DBC, or a layout the fast codecs cannot honour.
+    """
+    p = Path(path)
+    try:
+        raw = p.read_bytes()
+    except OSError as error:
+        raise FrameSetError(f"cannot load DBC {p}: {error.strerror or error}") from error
+    key = (str(p.resolve()), hashlib.sha256(raw).hexdigest())
+    codec = _CODECS.get(key)
+    if codec is None:
+        codec = _CODECS[key] = FrameCodec(compile_dbc_bytes(raw, p))
+    return codec

@@ -24,6 +24,7 @@ optional: a frame set without them runs, without a run-time payload or slow-down
 
 from __future__ import annotations
 
+import hashlib
 import re
 import struct
 from dataclasses import dataclass
@@ -44,6 +45,7 @@ __all__ = [
     "FrameSet",
     "MessageLayout",
     "ValueField",
+    "compile_dbc_bytes",
     "load_frame_set",
 ]
 
@@ -147,11 +149,14 @@ class FrameSet:
 
     :ivar path: the DBC it was compiled from.
     :ivar database: the cantools database (for tests and tools; never on the hot path).
+    :ivar sha256: the sha256 of the DBC's bytes that were compiled.
     """
 
     path: Path
     database: cantools.database.can.Database
     messages: tuple[MessageLayout, ...]
+    #: sha256 of the bytes compiled (the file is read once: the hash is of what was compiled)
+    sha256: str = ""
 
     def by_name(self, name: str) -> MessageLayout:
         for message in self.messages:
@@ -193,11 +198,26 @@ def _load_default() -> FrameSet:
 
 def _compile(path: Path) -> FrameSet:
     try:
-        database = cantools.database.load_file(str(path), database_format="dbc", strict=True)
-    except Exception as error:  # cantools raises many types (ParseError, OSError, ...)
+        raw = path.read_bytes()
+    except OSError as error:
+        raise FrameSetError(f"cannot load DBC {path}: {error.strerror or error}") from error
+    return compile_dbc_bytes(raw, path)
+
+
+def compile_dbc_bytes(raw: bytes, path: Path) -> FrameSet:
+    """Compile a DBC's bytes (``path`` only names it in messages and in :attr:`FrameSet.path`).
+
+    :raises FrameSetError: the text is not a DBC, or a message breaks a layout rule.
+    """
+    try:
+        # cp1252: cantools' default encoding for DBC files (load_file reads them so)
+        database = cantools.database.load_string(raw.decode("cp1252"), database_format="dbc",
+                                                 strict=True)
+    except Exception as error:  # cantools raises many types (ParseError, ValueError, ...)
         raise FrameSetError(f"cannot load DBC {path}: {error}") from error
     messages = tuple(_compile_message(message) for message in database.messages)
-    frame_set = FrameSet(path=path, database=database, messages=messages)
+    frame_set = FrameSet(path=path, database=database, messages=messages,
+                         sha256=hashlib.sha256(raw).hexdigest())
     _check_complete(frame_set)
     return frame_set
 

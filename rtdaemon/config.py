@@ -37,9 +37,13 @@ import typing
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import yaml
+
+if TYPE_CHECKING:  # drivers (and cantools) are imported only where a codec is made
+    from drivers.codec import FrameCodec
+    from drivers.frameset import FrameSet
 
 __all__ = [
     "ConfigError",
@@ -67,6 +71,8 @@ __all__ = [
     "config_from_mapping",
     "read_yaml_file",
     "check_named_files",
+    "check_frame_set",
+    "frame_codec",
     "SchemaBuilder",
     "describe_kind",
     "num",
@@ -509,6 +515,7 @@ def load_config(path: str | Path) -> Config:
     cfg = config_from_mapping(data, source_path=str(path),
                               sha256=hashlib.sha256(raw).hexdigest())
     check_named_files(cfg)
+    frame_codec(cfg)  # bus.dbc compiles and carries these joints (ConfigError otherwise)
     return cfg
 
 
@@ -857,3 +864,68 @@ def replace(cfg: Config, **sections: Any) -> Config:
     new = dataclasses.replace(cfg, **sections)
     _cross_check(new)
     return new
+
+# --------------------------------------------------------------------------- the frame set
+
+
+def frame_codec(cfg: Config) -> FrameCodec:
+    """The codec of the config's frame set (``bus.dbc``), checked against its joints.
+
+    The one way a configured daemon, simulator, replay, calibration or bus budget gets its
+    codec: compiled once per file content (:func:`drivers.codec.codec_for_dbc`, cached by
+    path and sha256), checked by :func:`check_frame_set` on every call (a few comparisons).
+
+    :raises ConfigError: on ``bus.dbc`` when the file is missing or does not compile; see
+        :func:`check_frame_set` for the rest.
+    """
+    from drivers.codec import codec_for_dbc  # drivers pulls in cantools: import when used
+    from drivers.errors import FrameSetError
+
+    path = cfg.dbc_path
+    if not path.is_file():
+        what = "is a directory, not a file" if path.is_dir() else "not found"
+        raise ConfigError(cfg.source_path, "bus.dbc", f"{path}: {what}")
+    try:
+        codec = codec_for_dbc(path)
+    except FrameSetError as exc:
+        raise ConfigError(cfg.source_path, "bus.dbc",
+                          f"{path}: not a frame set rtdaemon can run: {exc}") from None
+    check_frame_set(cfg, codec.frame_set)
+    return codec
+
+
+def check_frame_set(cfg: Config, frame_set: FrameSet) -> None:
+    """The frame set carries this config's joints, else :class:`ConfigError`.
+
+    * one encoder frame and one torque signal (classical set and TORQUE_FD) per joint;
+    * every joint's ``torque_sensor_range_nm`` inside its torque signal's range (a reading the
+      sensor can give must not be clipped on the wire);
+    * the STOP and SPEED_REQUEST joint masks hold a bit for every joint.
+    """
+    from drivers.frameset import FrameKind
+
+    f, n, path = cfg.source_path, cfg.n_joints, frame_set.path
+    fix = (f"write this robot's with `rtdaemon frameset {f} --out FILE.dbc` and name it in "
+           "bus.dbc")
+    unset = " (bus.dbc unset: the shipped dcra7.dbc)" if cfg.bus.dbc is None else ""
+    n_dbc = len(frame_set.of_kind(FrameKind.ENCODER))
+    if n_dbc != n:
+        raise ConfigError(f, "bus.dbc", f"{path}{unset} carries {n_dbc} joints "
+                                        f"(ENCODER_J1..J{n_dbc}), the config {n}: {fix}")
+    for kind in (FrameKind.TORQUE, FrameKind.TORQUE_FD):
+        fields = [v for m in frame_set.of_kind(kind) for v in m.values]
+        if len(fields) != n:
+            raise ConfigError(f, "bus.dbc", f"{path}{unset}: {kind.name} carries {len(fields)} "
+                                            f"joint torques, the config {n} joints: {fix}")
+        for i, (j, v) in enumerate(zip(cfg.joints, fields, strict=True)):
+            r = j.torque_sensor_range_nm
+            if v.minimum > -r or v.maximum < r:
+                raise ConfigError(f, f"joints[{i}].torque_sensor_range_nm",
+                                  f"{r:g} Nm does not fit {v.name} of {kind.name} in {path}"
+                                  f"{unset} ([{v.minimum:g}, {v.maximum:g}] Nm): {fix}")
+    for m in (*frame_set.of_kind(FrameKind.STOP), *frame_set.of_kind(FrameKind.SPEED_REQUEST)):
+        mask = next(v for v in m.values if v.name == "joint_mask")
+        if mask.raw_max < (1 << n) - 1:
+            raise ConfigError(f, "bus.dbc", f"{path}{unset}: {m.name}.joint_mask holds up to "
+                                            f"{mask.raw_max}, {n} joints need {(1 << n) - 1}: "
+                                            f"{fix}")

@@ -99,11 +99,10 @@ from drivers import (
     FrameKind,
     FrameStatus,
     NmtState,
-    default_codec,
     make_message,
     next_counter,
 )
-from rtdaemon.config import Config
+from rtdaemon.config import Config, check_frame_set, frame_codec
 from sim_bus.contact import ContactModel
 from sim_bus.controller import ControlMode, PidGravityController
 from sim_bus.plant import FlexibleJointPlant
@@ -166,7 +165,12 @@ class SimNode:
         self.cfg = cfg
         self.scenario = scenario
         self.bus = bus
-        self.codec = codec or default_codec()
+        # the config's bus.dbc, checked against its joints (a codec given by a rig too)
+        if codec is None:
+            codec = frame_codec(cfg)
+        else:
+            check_frame_set(cfg, codec.frame_set)
+        self.codec = codec
         self.n = cfg.n_joints
         self.period_s = cfg.cycle.period_s
         self.fd = cfg.bus.fd
@@ -203,14 +207,16 @@ class SimNode:
         self._encoder_ids = ids.encoder_ids[:n]
         self._encoder_alive = [0] * n
         self._torque_alive = 0
-        # Lost frames (plant.lost_frames): one draw per per-cycle frame slot every cycle (7
-        # encoders + up to 3 torque frames), from a generator of their own, so the sensor noise
+        # Lost frames (plant.lost_frames): one draw per per-cycle frame slot every cycle (n
+        # encoders + the classical torque frames, also on FD, which uses the first: the draws
+        # do not depend on the bus kind), from a generator of their own, so the sensor noise
         # stays draw for draw what it is without losses.
         lost = None if spec is None else spec.lost_frames
         self._loss_p = 0.0 if lost is None else lost.probability
         self._loss_rng = np.random.default_rng(0 if lost is None else lost.seed)
-        self._loss_u = np.zeros(n + 3)
-        self._loss_draw = np.zeros(n + 3, dtype=bool)
+        slots = n + len(ids.torque_ids)
+        self._loss_u = np.zeros(slots)
+        self._loss_draw = np.zeros(slots, dtype=bool)
         self.frames_lost = 0  #: per-cycle frames not sent (plant.lost_frames)
         self._cycle_lost = 0
         # Payload announcement (PAYLOAD frame, when the codec has it): what the robot

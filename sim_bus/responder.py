@@ -25,7 +25,7 @@ from drivers import (
     make_message,
     next_counter,
 )
-from rtdaemon.config import Config
+from rtdaemon.config import Config, frame_codec
 from rtdaemon.core.dynamics import RigidBodyModel
 
 __all__ = ["HoldingArm", "Tamper"]
@@ -45,7 +45,7 @@ class HoldingArm:
                  codec: FrameCodec | None = None, tamper: Tamper | None = None) -> None:
         self.cfg = cfg
         self.bus = bus
-        self.codec = codec or default_codec()
+        self.codec = codec or frame_codec(cfg)  # the config's bus.dbc
         self.fd = cfg.bus.fd
         n = cfg.n_joints
         self.q0_rad = np.zeros(n) if q0_rad is None else np.asarray(q0_rad, dtype=float)

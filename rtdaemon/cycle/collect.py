@@ -131,7 +131,7 @@ class FrameCollector:
             self._source_of_id[can_id] = n_joints + k
         self.n_sources = n_joints + len(torque_ids)
         self.source_names = ([f"encoder_j{j + 1}" for j in range(n_joints)]
-                             + [f"torque_{'fd' if fd else 'abc'[k]}"
+                             + [f"torque_{'fd' if fd else chr(ord('a') + k)}"
                                 for k in range(len(torque_ids))])
         self.source_ids = tuple(codec.encoder_ids[:n_joints]) + torque_ids
         self._receivers = [E2EP01Receiver() for _ in range(self.n_sources)]

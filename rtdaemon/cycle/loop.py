@@ -57,8 +57,8 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers import DriveStatus, FrameCodec, NmtState, StopReason, default_codec
-from rtdaemon.config import Config
+from drivers import DriveStatus, FrameCodec, NmtState, StopReason
+from rtdaemon.config import Config, check_frame_set, frame_codec
 from rtdaemon.core.joint_state import LinkStateEstimator
 from rtdaemon.core.payload import check_payload
 from rtdaemon.core.pipeline import LEVEL_COLLISION, LEVEL_CONTACT, ResidualPipeline
@@ -156,7 +156,12 @@ class CycleLoop:
         self.bus = bus
         self.clock = clock
         self.trail = trail
-        self.codec = codec or default_codec()
+        # the config's bus.dbc, checked against its joints (a codec given by a test too)
+        if codec is None:
+            codec = frame_codec(cfg)
+        else:
+            check_frame_set(cfg, codec.frame_set)
+        self.codec = codec
         self.notifier = notifier or Notifier()
         n = cfg.n_joints
         self.n = n

@@ -1,8 +1,9 @@
 """Does one cycle's traffic fit the bus? Worst-case bus time against the period.
 
 Classical CAN at 1 Mbit/s carries only about 8 eight-byte frames per millisecond, so this is not
-a formality: 7 encoder frames, 3 torque frames, SYNC, STOP and the amortized heartbeats take up
-to 1.6 ms with worst-case bit stuffing, more than a 1 ms cycle. The check uses the worst case
+a formality: on the DCRA's 7 joints, 7 encoder frames, 3 torque frames, SYNC, STOP and the
+amortized heartbeats take up to 1.6 ms with worst-case bit stuffing, more than a 1 ms cycle. The
+frames and their lengths are the config's frame set (``bus.dbc``). The check uses the worst case
 (:mod:`drivers.bustime`), and wants
 
 * the frames that must arrive before the collection deadline (SYNC + sensor frames) to fit in
@@ -19,7 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from drivers import FrameLoad, cycle_bus_time_s, cycle_frames
-from rtdaemon.config import Config
+from rtdaemon.config import Config, frame_codec
 
 __all__ = ["MAX_BUS_LOAD", "BusBudget", "bus_budget"]
 
@@ -76,7 +77,8 @@ def bus_budget(cfg: Config, heartbeat_period_s: float = 0.010) -> BusBudget:
     b = cfg.bus
     period = cfg.cycle.period_s
     frames = cycle_frames(cfg.n_joints, fd=b.fd, cycle_period_s=period,
-                          heartbeat_period_s=heartbeat_period_s)
+                          heartbeat_period_s=heartbeat_period_s,
+                          frame_set=frame_codec(cfg).frame_set)
     bitrate = b.bitrate or 1_000_000
     data_bitrate = b.data_bitrate if b.fd else None
     rows = [(f.dlc_bytes, f.is_fd, f.per_cycle) for f in frames]

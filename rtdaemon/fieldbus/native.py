@@ -96,6 +96,8 @@ class NativeFieldbus:
         #: speed requests held back by the rate limit (not failures: the bus was not asked)
         self.speed_requests_held = 0
         self._hb_id = codec.heartbeat_ids[codec.daemon_node_id]
+        #: the mask bits that are joints (bit i = joint i+1; the DBC refuses any other)
+        self._joint_bits = (1 << codec.n_joints) - 1
         self._hb_node = codec.daemon_node_id
         #: totals: frames the bus refused, receive calls that raised (saturating not needed:
         #: Python ints do not overflow)
@@ -156,7 +158,7 @@ class NativeFieldbus:
         level = (SpeedRequestLevel.NONE if joint_mask == 0 and scale >= 1.0
                  else SpeedRequestLevel.CONTACT)
         try:
-            data = self.codec.encode_speed_request(scale, joint_mask & 0x7F, level,
+            data = self.codec.encode_speed_request(scale, joint_mask & self._joint_bits, level,
                                                    self._cycle & 0xFFFF, self._speed_counter,
                                                    allow_clipping=True)
         except Exception as exc:  # noqa: BLE001 - a frame set without it, a NaN: evidence

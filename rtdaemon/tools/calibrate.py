@@ -144,9 +144,9 @@ def _per_joint(value: Any, n: int) -> np.ndarray:
 
 def n_sources(cfg: Config) -> int:
     """Frames a complete cycle decodes (the collector's sources): what ``frames_ok`` reaches."""
-    from drivers import default_codec
+    from rtdaemon.config import frame_codec
 
-    return cfg.n_joints + (1 if cfg.bus.fd else len(default_codec().torque_ids))
+    return cfg.n_joints + (1 if cfg.bus.fd else len(frame_codec(cfg).torque_ids))
 
 
 # --------------------------------------------------------------------------- runs

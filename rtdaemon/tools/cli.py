@@ -140,6 +140,19 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     return EXIT_OK if (budget.fits or not budget.applies) else EXIT_CHECK_FAILED
 
 
+def cmd_frameset(args: argparse.Namespace) -> int:
+    from rtdaemon.tools.frameset import frameset_text
+
+    text = frameset_text(args.config)
+    if args.out:
+        Path(args.out).write_text(text, encoding="ascii")
+        print(f"{args.out}: frame set of {args.config} written; name it in the config's "
+              "bus.dbc", file=sys.stderr)
+    else:
+        sys.stdout.write(text)
+    return EXIT_OK
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     from rtdaemon.cycle.service import run_daemon
     from rtdaemon.fieldbus.budget import bus_budget
@@ -411,6 +424,11 @@ def build_parser() -> argparse.ArgumentParser:
     check = sub.add_parser("check-config", help="validate a config; print the bus budget")
     check.add_argument("config")
     check.set_defaults(func=cmd_check_config)
+
+    fs = sub.add_parser("frameset", help="write the robot's DBC (frame set) from its config")
+    fs.add_argument("config")
+    fs.add_argument("--out", metavar="FILE", help="write here instead of to stdout")
+    fs.set_defaults(func=cmd_frameset)
 
     run = sub.add_parser("run", help="the daemon on the configured bus, realtime clock")
     run.add_argument("--config", required=True)

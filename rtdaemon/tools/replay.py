@@ -51,7 +51,7 @@ import can
 
 from drivers import FrameCodec, FrameStatus, StopReason, default_codec
 from rtdaemon.audit import AuditTrail
-from rtdaemon.config import Config
+from rtdaemon.config import Config, frame_codec
 from rtdaemon.cycle.clock import LockstepClock
 from rtdaemon.cycle.faults import FaultCode
 from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
@@ -309,7 +309,8 @@ def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
     # that never comes on a clock that only moves between cycles.
     if cfg.cycle.clock != "lockstep":
         cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, clock="lockstep"))
-    bus = log if isinstance(log, LogReplayBus) else LogReplayBus(log, direction=direction)
+    bus = (log if isinstance(log, LogReplayBus)
+           else LogReplayBus(log, codec=frame_codec(cfg), direction=direction))
     codec = bus.codec
     clock = LockstepClock(cfg.cycle.period_s)
     trail = None
@@ -421,7 +422,7 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
     :raises LogReadError: unreadable log, or no SYNC of this frame set in it.
     """
     path = Path(log_path)
-    bus = LogReplayBus(read_log(path), direction=direction)
+    bus = LogReplayBus(read_log(path), codec=frame_codec(cfg), direction=direction)
     if bus.n_cycles == 0:
         bus.shutdown()
         raise LogReadError(path, "no SYNC frame of this frame set: nothing to replay")

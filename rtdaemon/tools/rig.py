@@ -38,7 +38,7 @@ import numpy as np
 
 from drivers import FrameCodec, StopReason, open_bus
 from rtdaemon.audit import AuditTrail
-from rtdaemon.config import Config
+from rtdaemon.config import Config, frame_codec
 from rtdaemon.cycle.clock import Clock, LockstepClock, RealtimeClock
 from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
 
@@ -127,6 +127,8 @@ class Rig:
             self.bus_sim = open_bus("virtual", self.channel, fd=fd)
             if sniffer:
                 self.bus_sniffer = open_bus("virtual", self.channel, fd=fd)
+            # one codec for both sides: the config's bus.dbc unless a test gives its own
+            self.codec = codec if codec is not None else frame_codec(cfg)
             self.node: Any = self._drives(scenario, hold_q, tamper, responder)
             extra = [(lambda p=p: p(self)) for p in peers]
             self.clock: Clock = (clock or default_clock(cfg))(cfg.cycle.period_s,
@@ -137,7 +139,7 @@ class Rig:
                 self.trail = AuditTrail.from_config(
                     cfg, name, parent_dir=audit_parent, lossless=lossless,
                     clock=self.clock.now, extra_fields=TRACE_EXTRA_FIELDS)
-            self.loop = CycleLoop(cfg, self.bus, self.clock, self.trail, codec=codec,
+            self.loop = CycleLoop(cfg, self.bus, self.clock, self.trail, codec=self.codec,
                                   start_latched=start_latched, notifier=notifier,
                                   latched_reason=latched_reason)
         except BaseException:
@@ -155,11 +157,11 @@ class Rig:
         if scenario is not None:
             from sim_bus.node import SimNode
 
-            return SimNode(self.cfg, scenario, self.bus_sim)
+            return SimNode(self.cfg, scenario, self.bus_sim, codec=self.codec)
         from sim_bus.responder import HoldingArm
 
         q = holding_pose(self.cfg) if hold_q is None else hold_q
-        return HoldingArm(self.cfg, self.bus_sim, q, tamper=tamper)
+        return HoldingArm(self.cfg, self.bus_sim, q, codec=self.codec, tamper=tamper)
 
     @property
     def responder(self) -> Any:
