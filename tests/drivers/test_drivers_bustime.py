@@ -76,7 +76,8 @@ def test_cycle_budget_classical_does_not_fit_1_ms_fd_does():
     assert [f.per_cycle for f in classical if f.name == "SPEED_REQUEST"] == [0.1]
     assert "PAYLOAD" not in names
     t_classical = cycle_bus_time_s(classical, 1_000_000)
-    assert t_classical > 1e-3  # DESIGN 5: ~8 eight-byte frames per ms
+    # ~8 eight-byte frames per ms: docs/decisions.md, "CAN FD for the 7-joint arm at 1 kHz"
+    assert t_classical > 1e-3
     fd = cycle_frames(7, fd=True, cycle_period_s=1e-3, heartbeat_period_s=0.1)
     assert "TORQUE_FD" in [f.name for f in fd] and all(f.is_fd for f in fd)
     assert cycle_bus_time_s(fd, 1_000_000, 5_000_000) < 0.6e-3
