@@ -315,14 +315,15 @@ def _print_table(rows: list[list[str]]) -> None:
         print("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)))
 
 
-def _run_scenarios(cfg: Any, names: list[str], out: str, json_path: str | None) -> int:
+def _run_scenarios(cfg: Any, scenarios: list[Any], out: str, json_path: str | None) -> int:
+    """Run each scenario (a name, a path or a Scenario) and print the verdict table."""
     from rtdaemon.tools.simulate import simulate
 
     entries = []
-    for name in names:
-        entry = simulate(cfg, name, audit_parent=out)
+    for sc in scenarios:
+        entry = simulate(cfg, sc, audit_parent=out)
         entries.append(entry)
-        print(f"  {name}: report in {entry['run_dir']}/report.md", flush=True)
+        print(f"  {entry['name']}: report in {entry['run_dir']}/report.md", flush=True)
     print()
     _print_table([_demo_row(e) for e in entries])
     for e in entries:
@@ -338,14 +339,31 @@ def _run_scenarios(cfg: Any, names: list[str], out: str, json_path: str | None) 
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from rtdaemon.tools.simulate import DEMO_SCENARIOS
+    from rtdaemon.tools.simulate import DEMO_SCENARIOS, SHIPPED_SCENARIOS_ROBOT
+    from sim_bus.generated import GenerationError, generate_scenarios, write_scenarios
 
     cfg = _load(args.config)
+    # the shipped scenarios are written for dcra7's geometry; any other robot gets its own
+    generated = args.generated or cfg.robot.name != SHIPPED_SCENARIOS_ROBOT
+    scenarios: list[Any] = list(DEMO_SCENARIOS)
+    try:
+        if args.write_scenarios:
+            paths = write_scenarios(cfg, args.write_scenarios, seed=args.seed)
+            print(f"rtdaemon demo: {len(paths)} generated scenarios written to "
+                  f"{args.write_scenarios}")
+            return EXIT_OK
+        if generated:
+            scenarios = list(generate_scenarios(cfg, seed=args.seed))
+    except GenerationError as err:
+        print(f"rtdaemon: demo: {cfg.source_path}: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
     print(f"rtdaemon demo: simulated {cfg.robot.name} and the daemon in one process on "
           f"'virtual', lockstep, {cfg.cycle.period_s * 1e3:g} ms cycle, "
           f"{cfg.observer.primary} (shadow {cfg.observer.shadow}), thresholds "
-          f"{', '.join(f'{t:g}' for t in cfg.detection.thresholds_nm)} Nm", flush=True)
-    return _run_scenarios(cfg, list(DEMO_SCENARIOS), args.out, args.json)
+          f"{', '.join(f'{t:g}' for t in cfg.detection.thresholds_nm)} Nm; "
+          + (f"{len(scenarios)} scenarios generated for it (seed {args.seed})" if generated
+             else "the shipped scenarios"), flush=True)
+    return _run_scenarios(cfg, scenarios, args.out, args.json)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -408,10 +426,19 @@ def build_parser() -> argparse.ArgumentParser:
     bench.set_defaults(func=cmd_bench)
 
     demo = sub.add_parser("demo", help="the simulated arm and the daemon through the paper's "
-                          "impacts, clamp and free motion; prints the detection table")
+                          "impacts, clamp and free motion (dcra7), or through scenarios "
+                          "generated for the robot (any other); prints the detection table")
     demo.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"))
     demo.add_argument("--out", default="runs", help="parent of the audit directories")
     demo.add_argument("--json", metavar="FILE")
+    demo.add_argument("--generated", action="store_true", help="the scenarios generated from "
+                      "the config (sim_bus/generated.py) even for dcra7 (any other robot gets "
+                      "them anyway)")
+    demo.add_argument("--seed", type=int, default=0, help="seed of the generator's posture "
+                      "search (default 0)")
+    demo.add_argument("--write-scenarios", metavar="DIR", default=None, help="write the "
+                      "generated scenarios as YAML into DIR (to read, edit, `simulate "
+                      "--scenario FILE`) and exit")
     demo.set_defaults(func=cmd_demo)
 
     sim = sub.add_parser("simulate", help="one scenario against the simulated arm")

@@ -29,10 +29,14 @@ from rtdaemon.tools.report import write_report
 from rtdaemon.tools.rig import Rig
 from sim_bus.scenario import Scenario, load_scenario
 
-__all__ = ["DEMO_SCENARIOS", "simulate", "scenario_path", "check_expectations"]
+__all__ = ["DEMO_SCENARIOS", "SHIPPED_SCENARIOS_ROBOT", "simulate", "scenario_path",
+           "check_expectations"]
 
 SCENARIO_DIR = SHIPPED_CONFIG_DIR / "scenarios"
 DEMO_SCENARIOS = ("free_motion", "impact_fast", "impact_outstretched", "clamp")
+#: The robot the shipped scenarios are written for (its link names, postures and contact
+#: points); ``rtdaemon demo`` on any other robot runs :mod:`sim_bus.generated`'s set.
+SHIPPED_SCENARIOS_ROBOT = "dcra7"
 
 
 def scenario_path(name_or_path: str) -> Path:

@@ -1,0 +1,170 @@
+"""sim_bus.generated: the scenarios generated for a robot fit it.
+
+On dcra7 (7 joints, no collision geometry: axis and equivalent-radius points) and planar2 (2
+joints), in-process: the free motion stays inside every limit and the drives' effort; each
+contact's obstacle sits on the link it names, is hit by the plant (the simulated arm alone,
+no daemon) before the scenario ends, and loads the joints so that the true link eq. 31 names
+is the one expected; the YAML a user gets loads back to the same scenario.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import yaml
+
+from rtdaemon.config import SHIPPED_CONFIG_DIR, load_config
+from rtdaemon.core.dynamics import model_from_config
+from sim_bus import generated
+from sim_bus.contact import ObstacleSpec
+from sim_bus.node import SimNode
+from sim_bus.scenario import ScenarioReference, scenario_from_mapping
+from sim_bus.trajectory import TrapezoidProfile
+
+ROBOTS = ("dcra7", "planar2")
+
+
+@pytest.fixture(scope="module", params=ROBOTS)
+def robot(request):
+    cfg = load_config(SHIPPED_CONFIG_DIR / f"{request.param}.yaml")
+    return cfg, generated.generate(cfg)
+
+
+def _by_name(gens):
+    return {g.scenario.name: g for g in gens}
+
+
+def test_one_free_motion_and_one_contact_per_link(robot):
+    cfg, gens = robot
+    names = [g.scenario.name for g in gens]
+    assert names == ["free_motion_all"] + [f"contact_link{k}" for k in
+                                           range(1, cfg.n_joints + 1)]
+    for g in gens:
+        assert 0.5 <= g.scenario.duration_s <= 2.0, (g.scenario.name, g.scenario.duration_s)
+
+
+def test_deterministic_for_a_seed(robot):
+    cfg, gens = robot
+    again = generated.generate(cfg)
+    assert [g.mapping for g in again] == [g.mapping for g in gens]
+
+
+def _sample_reference(sc, dt_s=0.002):
+    ref = ScenarioReference(sc)
+    ts = np.arange(0.0, sc.duration_s + dt_s, dt_s)
+    q = np.array([ref.sample(float(t))[0] for t in ts])
+    qd = np.array([ref.sample(float(t))[1] for t in ts])
+    return ts, q, qd
+
+
+def test_free_motion_moves_every_joint_within_its_limits(robot):
+    cfg, gens = robot
+    sc = _by_name(gens)["free_motion_all"].scenario
+    assert sc.contacts == () and sc.expect.detect is False
+    assert sorted(mv.joint for mv in sc.trajectory) == list(range(1, cfg.n_joints + 1))
+    lo, hi = cfg.joint_array("position_min_rad"), cfg.joint_array("position_max_rad")
+    span = np.minimum(hi - lo, 2 * math.pi)
+    _, q, qd = _sample_reference(sc)
+    # away from the limits: a quarter of the range (the start is the middle, the move a quarter)
+    assert np.all(q >= lo + 0.24 * span) and np.all(q <= hi - 0.24 * span)
+    assert np.all(np.ptp(q, axis=0) > 0.1 * span)  # every joint really moves
+    assert np.all(np.abs(qd) <= generated.VELOCITY_FRACTION * cfg.joint_array(
+        "max_velocity_rad_s") + 1e-9)
+
+
+def test_free_motion_within_the_drives_effort(robot):
+    cfg, gens = robot
+    sc = _by_name(gens)["free_motion_all"].scenario
+    model = model_from_config(cfg)
+    data = model.createData()
+    profs = [(mv.joint - 1, TrapezoidProfile(
+        [sc.initial_q_rad[mv.joint - 1]], [math.radians(mv.to_deg)],
+        math.radians(mv.velocity_deg_s), math.radians(mv.acceleration_deg_s2),
+        t_start_s=mv.start_s)) for mv in sc.trajectory]
+    limit = generated.EFFORT_FRACTION * np.minimum(cfg.joint_array("peak_torque_nm"),
+                                                   cfg.joint_array("torque_sensor_range_nm"))
+    b = cfg.joint_array("motor_inertia_kgm2")
+    worst = 0.0
+    for t in np.arange(0.0, sc.duration_s, 0.001):
+        q, qd, qdd = sc.initial_q_rad.copy(), np.zeros(cfg.n_joints), np.zeros(cfg.n_joints)
+        for j, p in profs:
+            pq, pqd = p.sample(float(t))
+            q[j], qd[j], qdd[j] = pq[0], pqd[0], p.acceleration(float(t))[0]
+        tau = np.asarray(pin.rnea(model, data, q, qd, qdd)) + b * qdd
+        worst = max(worst, float(np.max(np.abs(tau) / limit)))
+    assert worst <= 1.0 + 1e-6, worst
+
+
+def test_each_contact_is_on_its_link_hit_while_its_joint_moves(robot):
+    cfg, gens = robot
+    model = model_from_config(cfg)
+    for k in range(1, cfg.n_joints + 1):
+        g = _by_name(gens)[f"contact_link{k}"]
+        sc = g.scenario
+        (ob,) = sc.contacts
+        assert isinstance(ob, ObstacleSpec) and ob.body_mass_kg is None
+        # the frame the point is fixed in is link k's body: it moves with joint k
+        assert model.frames[model.getFrameId(ob.link)].parentJoint == k
+        assert [mv.joint for mv in sc.trajectory] == [k]
+        assert sc.expect.detect and sc.expect.link == g.plan["named"]
+        assert sc.expect.max_delay_ms is not None
+
+
+def test_the_expected_link_is_the_moving_joint_on_these_arms(robot):
+    # dcra7 and planar2 admit, for every link, a posture and point where joint k crosses
+    # first (margin >= isolation fraction): eq. 31 then names link k
+    cfg, gens = robot
+    for k in range(1, cfg.n_joints + 1):
+        g = _by_name(gens)[f"contact_link{k}"]
+        assert g.plan["margin"] >= cfg.detection.isolation_fraction, g.plan
+        assert g.scenario.expect.link == k
+
+
+@pytest.fixture(scope="module")
+def plant_runs(robot):
+    """Every contact scenario on the plant alone (no daemon, no STOP), to its end."""
+    cfg, gens = robot
+    out = {}
+    for g in gens[1:]:
+        node = SimNode(cfg, g.scenario, None)
+        node.run_cycles(int(round(g.scenario.duration_s / cfg.cycle.period_s)))
+        out[g.scenario.name] = (g, node.truth_summary())
+    return cfg, out
+
+
+def test_the_plant_hits_each_obstacle_in_time_on_the_expected_link(plant_runs):
+    cfg, runs = plant_runs
+    for name, (g, s) in runs.items():
+        sc = g.scenario
+        onset = s["contact_onset_s"]
+        assert onset is not None, name
+        # hit near the planned time (the servo lags its reference by a few ms), with the
+        # whole detection bound left before the end
+        assert abs(onset - g.plan["t_hit_s"]) < 0.05, (name, onset, g.plan["t_hit_s"])
+        assert onset + sc.expect.max_delay_ms / 1e3 <= sc.duration_s, name
+        # the truth's own eq. 31: the highest joint whose true tau_ext exceeds the isolation
+        # fraction of its threshold in the first episode
+        assert s["truth_link"] == sc.expect.link, (name, s["episodes"][0])
+
+
+def test_the_yaml_loads_back_to_the_same_scenario(robot, tmp_path):
+    cfg, gens = robot
+    for g in gens:
+        text = generated.scenario_yaml(g)
+        back = scenario_from_mapping(yaml.safe_load(text), cfg, source_path="x.yaml")
+        assert dataclasses.replace(back, source_path="") == dataclasses.replace(
+            g.scenario, source_path="")
+    paths = generated.write_scenarios(cfg, tmp_path)
+    assert sorted(p.stem for p in paths) == sorted(g.scenario.name for g in gens)
+
+
+def test_a_posture_gravity_cannot_hold_is_refused(robot):
+    cfg, _ = robot
+    weak = dataclasses.replace(cfg, joints=tuple(
+        dataclasses.replace(j, peak_torque_nm=0.01) for j in cfg.joints))
+    with pytest.raises(generated.GenerationError, match="gravity alone"):
+        generated.generate(weak)
