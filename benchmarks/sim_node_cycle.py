@@ -25,8 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers import default_codec, make_message, next_counter, open_bus
-from rtdaemon.config import load_config
+from drivers import make_message, next_counter, open_bus
+from rtdaemon.config import frame_codec, load_config
 from rtdaemon.tools.bench import machine_info
 from rtdaemon.tools.simulate import scenario_path
 from sim_bus.node import SimNode
@@ -42,7 +42,7 @@ _channels = itertools.count()
 def one_round(cfg, scenario, cycles: int) -> dict[str, np.ndarray]:
     channel = f"bench_sim_node_{next(_channels)}"
     master, robot = (open_bus("virtual", channel, fd=True) for _ in range(2))
-    codec = default_codec()
+    codec = frame_codec(cfg)  # the config's bus.dbc
     try:
         node = SimNode(cfg, scenario, robot)
         spent = {"plant": 0.0, "ctrl": 0.0}

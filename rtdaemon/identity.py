@@ -93,19 +93,22 @@ def file_sha256(path: str | Path | None) -> str | None:
         return None
 
 
-def software_identity(cfg: Any, frame_set_path: str | Path | None = None) -> dict[str, Any]:
+def software_identity(cfg: Any, frame_set_path: str | Path | None = None,
+                      frame_set_sha256: str | None = None) -> dict[str, Any]:
     """The software and the files of a run: version, commit, and the sha256 of each file.
 
     ``frame_set_path`` is the DBC the codec was compiled from (the default: the config's
-    ``bus.dbc``); the config's own ``bus.dbc`` is recorded as well, so a run whose codec came
-    from another file says so.
+    ``bus.dbc``) and ``frame_set_sha256`` the hash of the bytes compiled
+    (``FrameSet.sha256``; default: the file's hash now); the config's own ``bus.dbc`` is
+    recorded as well, so a run whose codec came from another file says so.
     """
     fs = Path(frame_set_path) if frame_set_path is not None else cfg.dbc_path
+    fs_sha = frame_set_sha256 or file_sha256(fs)
     return {
         "rtdaemon_version": software_version(),
         "git_commit": git_commit(),
         "config": {"path": str(cfg.source_path), "sha256": cfg.sha256 or None},
         "urdf": {"path": str(cfg.urdf_path), "sha256": file_sha256(cfg.urdf_path)},
-        "frame_set": {"path": str(fs), "sha256": file_sha256(fs)},
+        "frame_set": {"path": str(fs), "sha256": fs_sha},
         "config_dbc": {"path": str(cfg.dbc_path), "sha256": file_sha256(cfg.dbc_path)},
     }

@@ -305,7 +305,8 @@ class CycleLoop:
                     start_latched=self.start_latched,
                     latched_reason=(self.supervisor.latched_reason.name if self.start_latched
                                     else None),
-                    software=software_identity(self.cfg, self.codec.frame_set.path))
+                    software=software_identity(self.cfg, self.codec.frame_set.path,
+                                               self.codec.frame_set.sha256 or None))
         self._t0 = t0
         self.notifier.ready("rtdaemon " + ("STOPPED (latched)" if self.start_latched
                                            else self.state.name))

@@ -406,6 +406,8 @@ def _run_dir_facts(path: Path) -> dict[str, Any]:
             if e.get("latched_reason") in StopReason.__members__:
                 facts["latched_reason"] = StopReason[e["latched_reason"]]
             facts["config_sha256"] = e.get("config_sha256")
+            frame_set = (e.get("software") or {}).get("frame_set") or {}
+            facts["frame_set_sha256"] = frame_set.get("sha256")
         elif kind == "rearm":
             facts["rearms"] = facts.get("rearms", 0) + 1
         elif kind == "shutdown":
@@ -446,6 +448,10 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
                      "not re-arm, so trips after the first are not reproduced")
     if (facts.get("config_sha256") and facts["config_sha256"] != cfg.sha256):
         notes.append("the config differs from the live run's (sha256): decisions may differ")
+    if (facts.get("frame_set_sha256")
+            and facts["frame_set_sha256"] != bus.codec.frame_set.sha256):
+        notes.append("the frame set (bus.dbc) differs from the live run's (sha256): frames may "
+                     "be decoded otherwise than they were sent")
     if cfg.cycle.clock != "lockstep":
         notes.append("realtime log replayed in simulated time: timing faults do not reproduce")
     return result

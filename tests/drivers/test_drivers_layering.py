@@ -10,7 +10,7 @@ SCRIPT = """
 import sys
 import drivers
 import drivers.bus, drivers.bustime, drivers.codec, drivers.crc8, drivers.e2e
-import drivers.errors, drivers.frameset, drivers.status, drivers.tables
+import drivers.errors, drivers.frameset, drivers.frameset_gen, drivers.status, drivers.tables
 bad = sorted(m for m in sys.modules if m.split('.')[0] in ('rtdaemon', 'sim_bus'))
 assert not bad, bad
 assert drivers.__file__ is not None, 'drivers resolved as a namespace package'

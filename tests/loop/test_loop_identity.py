@@ -23,4 +23,7 @@ def test_start_event_records_version_commit_and_file_hashes(rig):
     assert sw["config"]["sha256"] == cfg.sha256 == start["config_sha256"]
     assert sw["urdf"]["sha256"] == _sha(cfg.urdf_path)
     assert sw["frame_set"]["sha256"] == _sha(r.loop.codec.frame_set.path)
+    # the codec is the configured bus.dbc's, and the hash is of the bytes it was compiled from
+    assert sw["frame_set"]["path"] == str(cfg.dbc_path)
+    assert sw["frame_set"]["sha256"] == r.loop.codec.frame_set.sha256 == _sha(cfg.dbc_path)
     assert sw["config_dbc"]["sha256"] == _sha(cfg.dbc_path)
