@@ -38,6 +38,9 @@ class Clock(abc.ABC):
         self.granted: dict[str, object] = {}
         #: in-process peers (simulated drives) that answer on the bus when :meth:`settle` runs
         self.peers: list[Callable[[], bool]] = list(peers or [])
+        #: cycles never run because their time had passed: the realtime clock counts them
+        #: (:meth:`RealtimeClock.wait_next_cycle`); simulated time never skips one
+        self.skipped_cycles = 0
         self._t0 = 0.0  # clock time of cycle 0
 
     @abc.abstractmethod
@@ -97,8 +100,6 @@ class RealtimeClock(Clock):
         self.rt_priority = int(rt_priority)
         self.lock_memory = lock_memory
         self._gc_was_enabled = gc.isenabled()
-        #: cycles never run because their time had passed (see :meth:`wait_next_cycle`)
-        self.skipped_cycles = 0
 
     def now(self) -> float:
         return time.monotonic()
