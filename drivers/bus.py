@@ -73,6 +73,7 @@ def _without_own_echo(base: type[can.BusABC]) -> type[can.BusABC]:
     other senders get the multicast group as their channel.
     """
 
+    # mypy cannot take a base class that is a run-time value (the backend loaded by name)
     class UdpMulticastWithoutEcho(base):  # type: ignore[misc, valid-type]
         def __init__(self, channel: str, **kwargs: Any) -> None:
             super().__init__(channel, **kwargs)

@@ -188,8 +188,8 @@ class _Obstacle:
         self.kv = np.zeros(3)
         self.dy = np.zeros(3)  # weighted slope sum over the sub-step
         self.dv = np.zeros(3)
-        if self.mounted:
-            m = float(spec.body_mass_kg)  # type: ignore[arg-type]
+        if spec.body_mass_kg is not None:  # self.mounted
+            m = float(spec.body_mass_kg)
             self.inv_m = 1.0 / m
             self.km_over_m = spec.mount_stiffness_n_m / m
             self.cm_over_m = spec.mount_damping_ns_m / m

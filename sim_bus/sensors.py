@@ -104,7 +104,7 @@ class JointSensors:
         errors of a scenario's ``plant:`` section when given."""
         counts = cfg.sim.encoder_counts_per_rev
         noise = cfg.sim.torque_noise_nm
-        errors: dict[str, object] = {}
+        errors: dict[str, np.ndarray] = {}
         if plant is not None:
             if plant.encoder is not None and plant.encoder.counts_per_rev is not None:
                 counts = plant.encoder.counts_per_rev
@@ -120,7 +120,7 @@ class JointSensors:
                    encoder_noise_rad=cfg.sim.encoder_noise_rad,
                    encoder_counts_per_rev=counts, torque_noise_nm=noise,
                    torque_range_nm=cfg.joint_array("torque_sensor_range_nm"),
-                   seed=cfg.sim.seed, **errors)  # type: ignore[arg-type]
+                   seed=cfg.sim.seed, **errors)
 
     def _uniform(self, width: np.ndarray) -> np.ndarray:
         """Uniform noise in [-width/2, width/2] into the shared scratch array."""
