@@ -1,6 +1,7 @@
-"""What is on the wire, and only that: the DCRA frame set and python-can plumbing.
+"""What is on the wire, and only that: the frame set (DBC) and python-can plumbing.
 
-The DBC (``config/dcra7.dbc``) is the single source of the frame set; :mod:`drivers.frameset`
+The DBC (``config/dcra7.dbc``, or the one :mod:`drivers.frameset_gen` writes for another robot:
+``rtdaemon frameset CONFIG``) is the single source of the frame set; :mod:`drivers.frameset`
 compiles it, :mod:`drivers.codec` encodes and decodes with precompiled structs and the AUTOSAR
 E2E Profile 1 trailer (:mod:`drivers.e2e`, :mod:`drivers.crc8`), :mod:`drivers.bus` opens a
 python-can bus from explicit arguments only, :mod:`drivers.bustime` budgets a cycle's bus time.

@@ -1,4 +1,5 @@
-"""Load ``config/dcra7.dbc`` with cantools once and compile each message into a fixed layout.
+"""Load a DBC (the shipped ``config/dcra7.dbc``, or a robot's from ``rtdaemon frameset``) once
+with cantools and compile each message into a fixed layout.
 
 "Compiling" a message means turning its cantools signals into what the fast codecs need and
 nothing else: one precompiled little-endian :class:`struct.Struct` for the whole payload (a slot

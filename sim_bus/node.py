@@ -1,7 +1,8 @@
 """The simulated drives and torque DAQ behind the frame set: answer SYNC, obey STOP.
 
-:class:`SimNode` is everything on the robot's side of the bus: seven drives (encoder frames,
-heartbeats, the position controller, the stop reaction), the strain-gauge DAQ (torque frames),
+:class:`SimNode` is everything on the robot's side of the bus: one drive per joint (encoder
+frames, heartbeats, the position controller, the stop reaction), the strain-gauge DAQ (torque
+frames),
 the arm itself (:class:`~sim_bus.plant.FlexibleJointPlant`) and the scenario's contacts. It
 never imports the daemon; it only sees frames.
 
@@ -9,10 +10,12 @@ One cycle, on every SYNC received (CANopen synchronous PDOs: sample on SYNC, the
 
 1. sample the sensors at the current plant time ``t_k`` (motor encoders, differenced velocity,
    strain gauges; :mod:`sim_bus.sensors`);
-2. send the 7 encoder frames and this cycle's torque frame(s) (one CAN FD frame, or the three
-   classical ones), each source with its own alive counter (0..14); drive status
-   OPERATION_ENABLED while following, QUICK_STOP_ACTIVE from the moment a STOP was obeyed;
-   DAQ status OVERRANGE while a gauge is clipped at its full scale, else OK;
+2. send the n encoder frames and this cycle's torque frame(s) (one CAN FD frame, or the
+   classical set: three joints per frame), as the config's frame set (``bus.dbc``,
+   :func:`rtdaemon.config.frame_codec`) lays them out, each source with its own alive
+   counter (0..14); drive status OPERATION_ENABLED while following, QUICK_STOP_ACTIVE from
+   the moment a STOP was obeyed; DAQ status OVERRANGE while a gauge is clipped at its full
+   scale, else OK;
 3. run the controller on the sampled motor state and advance the plant one period
    (``cfg.cycle.period_s``) with the contacts, to ``t_k+1``; record the ground truth there.
 
@@ -28,7 +31,7 @@ otherwise ignored.
 
 Heartbeats (CiA 301, state OPERATIONAL): every :data:`HEARTBEAT_PERIOD_CYCLES` cycles per node
 (100 ms at 1 kHz, a typical producer heartbeat time), staggered so drive i sends in cycle
-``i mod N`` and the DAQ in cycle ``8 mod N``: never eight extra frames in one cycle.
+``(i - 1) mod N`` and the DAQ in cycle ``n mod N``: never n + 1 extra frames in one cycle.
 
 Drive-side supervision of the daemon (CiA 301 heartbeat consumer, "life guarding"): the drives
 never depend on the daemon to stop. They consume the daemon's heartbeat (``HEARTBEAT_DAEMON``,

@@ -141,3 +141,15 @@ def test_frameset_command_refuses_more_joints_than_a_frame_set_carries(tmp_path,
     path = _write(tmp_path, _n_joint_mapping(planar2, 16))
     assert main(["frameset", str(path), "--out", str(tmp_path / "j16.dbc")]) == 0
     assert "SG_ joint_mask : 8|16@1+ (1,0) [0|65535]" in (tmp_path / "j16.dbc").read_text()
+
+
+def test_the_bus_budget_counts_the_configured_frame_set():
+    from rtdaemon.fieldbus.budget import bus_budget
+
+    frames = {f.name: f for f in bus_budget(load_config(SHIPPED_CONFIG_DIR /
+                                                        "planar2.yaml")).frames}
+    # planar2.dbc: two encoders, one 6-byte torque frame (dcra7.dbc's TORQUE_A has 8 bytes)
+    assert [n for n in frames if n.startswith(("ENCODER", "TORQUE"))] == [
+        "ENCODER_J1", "ENCODER_J2", "TORQUE_A"]
+    assert frames["TORQUE_A"].dlc_bytes == 6
+    assert {"HEARTBEAT_J1", "HEARTBEAT_J2", "HEARTBEAT_DAQ", "HEARTBEAT_DAEMON"} <= set(frames)
