@@ -49,7 +49,8 @@ k sees what ``J_p^T n`` gives it. With ``b_j = |J_p[:, j]^T n| / threshold_j`` (
 force), the first joint to cross its threshold as the force grows is ``argmax b``, at
 ``F* = 1 / max b``; the daemon then names the highest joint whose residual stands above
 ``isolation_fraction`` of its threshold (rtdaemon/core/detect.py), i.e. the highest j with
-``b_j >= isolation_fraction * max b``. That is the link expected. The search picks the posture
+``b_j >= isolation_fraction * max b``, at the static thresholds (the force builds while the
+point is blocked and joint k at rest). That is the link expected. The search picks the posture
 and point that make joint k the one named with the widest margin (``b_k / max b``, judged at
 the static thresholds and at the thresholds raised by joint k's velocity term), preferring the
 point of the link that leads in the direction of motion; when no posture gets joint k named,
@@ -352,9 +353,11 @@ class _Generator:
     def contact(self, k: int) -> GeneratedScenario:
         frame_name, frame_id, pts_local, source = self.points[k]
         j = k - 1
-        best: tuple[float, ...] | None = None
-        best_data: dict[str, Any] = {}
-        for q in self._postures():
+        # the best point of each posture, then the postures best first
+        found: list[tuple[tuple[float, ...], int, dict[str, Any]]] = []
+        for n_posture, q in enumerate(self._postures()):
+            best: tuple[float, ...] | None = None
+            best_data: dict[str, Any] = {}
             if np.any(np.abs(self._gravity(q)) >= self.effort):
                 continue
             pin.framesForwardKinematics(self.model, self.data, q)
@@ -391,10 +394,18 @@ class _Generator:
                                      "point_world": pw[i].copy(), "n": -sign * vhat[i],
                                      "b": b_moving[i].copy(), "b_static": b_static[i].copy(),
                                      "margin": float(margin[i])}
-        if best is None:
-            raise GenerationError(f"link {k} ({frame_name}): no posture and point that joint "
-                                  f"{k} ({self.cfg.joints[j].name}) moves within its limits")
-        return self._contact_scenario(k, frame_name, pts_local, source, best_data)
+            if best is not None:
+                found.append((best, -n_posture, best_data))
+        found.sort(key=lambda f: (f[0], f[1]), reverse=True)
+        refused = []
+        for _, _, data in found:
+            try:
+                return self._contact_scenario(k, frame_name, pts_local, source, data)
+            except GenerationError as err:  # the run-up is beyond the drives: next posture
+                refused.append(str(err))
+        raise GenerationError(f"link {k} ({frame_name}): no posture and point that joint "
+                              f"{k} ({self.cfg.joints[j].name}) moves within its limits"
+                              + (f" ({refused[0]})" if refused else ""))
 
     def _fits(self, j: int, q_hit: float, sign: float, qd_hit: np.ndarray) -> np.ndarray:
         """Per point: joint j's run-up to the hit (at that point's speed) inside the limits,
@@ -414,10 +425,11 @@ class _Generator:
         pre = qd * ACCEL_TIME_S / 2.0 + qd * PRE_CRUISE_S
         q0 = q_hit.copy()
         q0[j] = math.radians(_deg(q_hit[j] - sign * pre))
-        # the expected link by the rule of the module docstring, at the thresholds in force
-        b = d["b"]
+        # the expected link by the rule of the module docstring, at the static thresholds
+        # (the force builds while the point is blocked, joint k at rest)
+        b = d["b_static"]
         named = int(np.flatnonzero(b >= self.iso * b.max())[-1]) + 1
-        f_star = 1.0 / float(b.max())
+        f_star = 1.0 / float(d["b"].max())  # the first crossing, velocity term included
         # stiffness for F* in DETECT_TARGET_S at the point's speed, within the bounds; in
         # series with joint k's spring seen at the point
         v_point = d["lever"] * qd

@@ -156,6 +156,10 @@ def check_expectations(entry: dict[str, Any], scenario: Scenario) -> dict[str, A
     checks["detected" if exp.detect else "no_alarm"] = detected == exp.detect
     checks["no_fault_trip"] = not entry["faults"]
     if exp.detect and detected:
+        # the detection is of the contact only if the contact happened and came first: an
+        # alarm before it (or without one) is a false alarm the other checks would let pass
+        delay = entry["detection_delay_ms"]
+        checks["after_contact"] = delay is not None and delay >= -1e-6
         if exp.link is not None:
             checks["link"] = entry["link"] == exp.link
         checks["stop_same_cycle"] = entry["stop_cycle_lag"] == 0
