@@ -103,7 +103,9 @@ class HoldingArm:
                         c.encode_encoder(j, float(self.motor_position_rad[j]), 0.0,
                                          int(self.drive_status[j]), int(self.counters[j]))))
             self.counters[j] = next_counter(int(self.counters[j]))
-        out.extend(c.encode_torques(self.torque_nm, self.daq_status, int(self.counters[-1]),
+        # a list, as the codec takes (and as sim_bus.node hands it its gauge readings)
+        out.extend(c.encode_torques(self.torque_nm.tolist(), self.daq_status,
+                                    int(self.counters[-1]),
                                     fd=self.fd))
         self.counters[-1] = next_counter(int(self.counters[-1]))
         return out
