@@ -46,6 +46,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from decimal import Decimal
+from enum import IntEnum
 from typing import Protocol
 
 from drivers.errors import FrameSetError
@@ -396,7 +397,7 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
         f'BA_ "VFrameFormat" BO_ {payload_id} 14;',
     ]
 
-    def val(frame_id: int, sig: str, table: type) -> str:
+    def val(frame_id: int, sig: str, table: type[IntEnum]) -> str:
         pairs = " ".join(f'{int(v)} "{v.name}"' for v in table)
         return f"VAL_ {frame_id} {sig} {pairs} ;"
 
