@@ -88,6 +88,9 @@ def test_wheel_installs_and_runs_from_another_directory(tmp_path):
     # the shipped "as built" arm the scenarios' `plant: {base: as_built}` loads
     assert (installed / "plants" / "dcra7_as_built.yaml").read_bytes() == (
         ROOT / "config" / "plants" / "dcra7_as_built.yaml").read_bytes()
+    # planar2's generated frame set, which its config names (bus.dbc) and loading checks
+    assert (installed / "planar2.dbc").read_bytes() == (
+        ROOT / "config" / "planar2.dbc").read_bytes()
     assert "valid" in run("-m", "rtdaemon.tools.cli", "check-config",
                           str(installed / "planar2.yaml"))
     out = run("-m", "rtdaemon.tools.cli", "simulate", "--scenario", "free_motion",
