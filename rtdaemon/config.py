@@ -28,6 +28,7 @@ joint. SI units throughout; the unit is in every key's name.
 
 from __future__ import annotations
 
+import collections.abc
 import dataclasses
 import hashlib
 import math
@@ -73,6 +74,7 @@ __all__ = [
     "check_named_files",
     "check_frame_set",
     "frame_codec",
+    "check_against_urdf",
     "SchemaBuilder",
     "describe_kind",
     "num",
@@ -160,6 +162,12 @@ class RobotSection:
 
     name: str = opt(doc="robot name, used in events and reports")
     urdf: str = opt(doc="URDF path, relative to the config file")
+    # Joints the URDF moves that no drive does (a gripper's fingers): fixed at a position
+    # through Pinocchio's reduced model (rtdaemon.core.dynamics.build_model), URDF untouched.
+    locked_joints: typing.Mapping[str, float] = field(
+        default_factory=lambda: types.MappingProxyType({}),
+        metadata={"doc": "URDF joint name -> its fixed position (rad, or m for a prismatic "
+                         "joint); not in `joints`"})
     gravity_m_s2: tuple[float, ...] = num(-20.0, 20.0, default=(0.0, 0.0, -9.81),
                                           doc="gravity in the URDF base frame, 3 values")
     payload_kg: float = num(0.0, 50.0, default=0.0,
@@ -525,6 +533,73 @@ def check_named_files(cfg: Config) -> None:
         if not p.is_file():
             what = "is a directory, not a file" if p.is_dir() else "not found"
             raise ConfigError(cfg.source_path, key, f"{p}: {what}")
+    check_against_urdf(cfg)
+
+
+def check_against_urdf(cfg: Config) -> None:
+    """The config fits its URDF, else :class:`ConfigError` naming the key and both values.
+
+    * every joint of ``joints`` is a movable joint of the URDF, and every movable joint of the
+      URDF is either in ``joints`` or in ``robot.locked_joints`` (never both);
+    * a locked joint exists, moves, and its position is inside its URDF range;
+    * no limit is wider than the URDF's: ``peak_torque_nm`` <= ``effort``,
+      ``max_velocity_rad_s`` <= ``velocity``, ``position_min_rad`` >= ``lower`` and
+      ``position_max_rad`` <= ``upper``. A quantity the URDF does not limit (absent or 0, or
+      the range of a continuous joint; :mod:`rtdaemon.urdf`) is not checked: there is nothing
+      to be wider than. Narrower is fine: a cell may use less than the arm can.
+
+    The order of ``joints`` (the model's) is checked where the model is built
+    (:func:`rtdaemon.core.dynamics.model_from_config`).
+    """
+    from rtdaemon.urdf import UrdfError, read_urdf_joints
+
+    f = cfg.source_path
+    try:
+        urdf = read_urdf_joints(cfg.urdf_path)
+    except UrdfError as exc:
+        raise ConfigError(f, "robot.urdf", str(exc)) from None
+    where = cfg.urdf_path.name
+    movable = [j.name for j in urdf.values() if j.movable]
+    names = [j.name for j in cfg.joints]
+    for name, position in cfg.robot.locked_joints.items():
+        key = f"robot.locked_joints.{name}"
+        uj = urdf.get(name)
+        if uj is None or not uj.movable:
+            what = "no joint of that name" if uj is None else f"a {uj.type} joint, nothing to lock"
+            raise ConfigError(f, key, f"{what} in {where} (movable joints: {', '.join(movable)})")
+        if name in names:
+            raise ConfigError(f, key, f"also listed in joints (joints[{names.index(name)}]): a "
+                                      "joint is either driven or locked")
+        if uj.lower is not None and uj.upper is not None and not (
+                uj.lower <= position <= uj.upper):
+            raise ConfigError(f, key, f"{position:g} {uj.unit} is outside the joint's range in "
+                                      f"{where} [{uj.lower:g}, {uj.upper:g}] {uj.unit}")
+    for i, j in enumerate(cfg.joints):
+        key = f"joints[{i}]"
+        uj = urdf.get(j.name)
+        if uj is None or not uj.movable:
+            what = "no joint of that name" if uj is None else f"a {uj.type} joint"
+            raise ConfigError(f, f"{key}.name", f"{j.name!r}: {what} in {where} (movable "
+                                                f"joints: {', '.join(movable)})")
+        torque = "N" if uj.type == "prismatic" else "Nm"
+        for attr, value, limit, wider, what, unit in (
+                ("peak_torque_nm", j.peak_torque_nm, uj.effort, j.peak_torque_nm > (uj.effort or 0),
+                 "effort limit", torque),
+                ("max_velocity_rad_s", j.max_velocity_rad_s, uj.velocity,
+                 j.max_velocity_rad_s > (uj.velocity or 0), "velocity limit", f"{uj.unit}/s"),
+                ("position_min_rad", j.position_min_rad, uj.lower,
+                 j.position_min_rad < (uj.lower or 0), "lower limit", uj.unit),
+                ("position_max_rad", j.position_max_rad, uj.upper,
+                 j.position_max_rad > (uj.upper or 0), "upper limit", uj.unit)):
+            if limit is not None and wider:
+                raise ConfigError(f, f"{key}.{attr}",
+                                  f"{value:g} {unit} is wider than the {what} of joint "
+                                  f"{j.name!r} in {where} ({limit:g} {unit}): a config may not "
+                                  "exceed its URDF")
+    missing = [n for n in movable if n not in names and n not in cfg.robot.locked_joints]
+    if missing:
+        raise ConfigError(f, "joints", f"{where} moves {', '.join(missing)} too: list each in "
+                                       "joints, or fix it in robot.locked_joints")
 
 
 class StrictLoader(yaml.SafeLoader):
@@ -695,6 +770,16 @@ class SchemaBuilder:
             return v
         if dataclasses.is_dataclass(tp):
             return self.build(tp, v, key)
+        if origin is collections.abc.Mapping:  # name -> number (robot.locked_joints)
+            if not isinstance(v, dict):
+                self.fail(key, f"must be a mapping of name: value, got {describe_kind(v)}")
+            out = {}
+            for name, item in v.items():
+                if not isinstance(name, str) or not name:
+                    self.fail(key, f"keys must be non-empty names, got {describe_kind(name)} "
+                                   f"{name!r}")
+                out[name] = self.scalar(args[1], item, f"{key}.{name}", meta)
+            return types.MappingProxyType(out)  # read-only: the config is frozen
         if origin is tuple:
             item_tp = args[0]
             if dataclasses.is_dataclass(item_tp):

@@ -41,7 +41,8 @@ import numpy as np
 import pinocchio as pin
 
 from rtdaemon.config import Config
-from rtdaemon.core.dynamics import build_model
+from rtdaemon.core.dynamics import model_from_config
+from rtdaemon.core.payload import Payload
 
 __all__ = ["BRAKE_DECEL_RAD_S2", "INTEGRAL_BAND_RAD", "ControlMode", "PidGravityController"]
 
@@ -101,7 +102,8 @@ class PidGravityController:
     def from_config(cls, cfg: Config,
                     brake_decel_rad_s2: float | np.ndarray = BRAKE_DECEL_RAD_S2
                     ) -> PidGravityController:
-        model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2, cfg.robot.payload_kg)
+        # The point mass robot.payload_kg only, as the drives have always compensated it.
+        model = model_from_config(cfg, payload=Payload(cfg.robot.payload_kg))
         return cls(model, stiffness_nm_rad=cfg.joint_array("stiffness_nm_rad"),
                    kp_nm_rad=np.asarray(cfg.sim.kp_nm_rad, dtype=float),
                    ki_nm_rad_s=np.asarray(cfg.sim.ki_nm_rad_s, dtype=float),

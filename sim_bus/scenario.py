@@ -76,7 +76,8 @@ from rtdaemon.config import (
     opt,
     read_yaml_file,
 )
-from rtdaemon.core.dynamics import DynamicsError, build_model
+from rtdaemon.core.dynamics import DynamicsError, model_from_config
+from rtdaemon.core.payload import Payload
 from sim_bus.contact import ContactSpec, ObstacleSpec, ProfileSpec
 from sim_bus.plant_spec import PlantSpec, build_plant_spec
 
@@ -211,7 +212,7 @@ def _cross_check(sc: Scenario, cfg: Config) -> None:
         if mv.dwell_s and not mv.back_and_forth:
             fail(f"{key}.dwell_s", "only with back_and_forth: true")
     try:
-        model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2, cfg.robot.payload_kg)
+        model = model_from_config(cfg, payload=Payload(cfg.robot.payload_kg))
     except DynamicsError as exc:
         raise ConfigError(f, "contacts", str(exc)) from None
     frames = {fr.name for fr in model.frames} - {"universe"}

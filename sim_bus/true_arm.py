@@ -19,7 +19,8 @@ import numpy as np
 import pinocchio as pin
 
 from rtdaemon.config import Config
-from rtdaemon.core.dynamics import DynamicsError, build_model
+from rtdaemon.core.dynamics import DynamicsError, model_from_config
+from rtdaemon.core.payload import Payload
 from sim_bus.plant import LinkFriction
 from sim_bus.plant_spec import PlantSpec
 
@@ -56,12 +57,7 @@ def flange_placement(model: pin.Model) -> pin.SE3:
 
 def true_model(cfg: Config, spec: PlantSpec) -> pin.Model:
     """The config's URDF model with the section's link errors and no payload (a new model)."""
-    model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2)
-    names = [model.names[i] for i in range(1, model.njoints)]
-    want = [j.name for j in cfg.joints]
-    if names != want:
-        raise DynamicsError(f"{cfg.urdf_path}: joints {names} do not match the config's "
-                            f"joints {want} (same names, same order)")
+    model = model_from_config(cfg, payload=Payload(0.0))
     offsets = spec.link_com_offsets(cfg.n_joints)
     for j in range(1, model.njoints):
         old = model.inertias[j]

@@ -14,6 +14,7 @@ is fixed at construction by :class:`Terms`, so MESO does not pay for ``M^-1``.
 from __future__ import annotations
 
 import enum
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +22,7 @@ import pinocchio as pin
 
 from rtdaemon.config import Config
 from rtdaemon.core.payload import Payload
+from rtdaemon.urdf import UrdfError, pinocchio_urdf_text
 
 __all__ = ["Terms", "RigidBodyModel", "DynamicsError", "build_model", "model_from_config",
            "config_payload", "flange_frame_id", "PAYLOAD_FRAME"]
@@ -69,21 +71,33 @@ def payload_inertia(payload: Payload) -> pin.Inertia:
 
 
 def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0.0, -9.81),
-                payload_kg: float = 0.0, *, payload: Payload | None = None) -> pin.Model:
+                payload_kg: float = 0.0, *, payload: Payload | None = None,
+                locked_joints: Mapping[str, float] | None = None) -> pin.Model:
     """A Pinocchio model from a URDF, with gravity set and a payload body at the flange.
+
+    ``locked_joints`` (joint name -> position, rad or m) are removed through Pinocchio's
+    ``buildReducedModel``: each becomes a fixed joint at that position, its child's inertia
+    merged into the parent's, and its frames kept (a gripper's fingers, a tool changer). The
+    URDF is never edited. A ``continuous`` joint is modelled as revolute (one angle, the same
+    dynamics; :func:`rtdaemon.urdf.pinocchio_urdf_text`), so every joint has nq = nv = 1.
 
     The payload body is always there (mass 0 when none), so a payload can be set at run time
     by rewriting one inertia (:meth:`RigidBodyModel.set_payload`). ``payload_kg`` is the old
-    point mass at the flange origin; ``payload`` the full body; not both.
+    point mass at the flange origin; ``payload`` the full body; not both. It sits on the last
+    joint of the reduced model.
 
     A missing file is said here ("not found"), before urdfdom would print its own C++ line.
     """
     if not Path(urdf_path).is_file():
         raise DynamicsError(f"{urdf_path}: URDF not found")
     try:
-        model = pin.buildModelFromUrdf(str(urdf_path))
+        model = pin.buildModelFromXML(pinocchio_urdf_text(urdf_path))
+    except UrdfError as exc:
+        raise DynamicsError(f"cannot build a model: {exc}") from None
     except (RuntimeError, ValueError) as exc:
         raise DynamicsError(f"{urdf_path}: cannot build a model: {exc}") from None
+    if locked_joints:
+        model = _locked(model, urdf_path, locked_joints)
     model.gravity.linear = np.asarray(gravity_m_s2, dtype=float)
     if payload is not None and payload_kg > 0.0:
         raise DynamicsError("payload_kg and payload given both: one payload only")
@@ -100,6 +114,24 @@ def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0
                              payload_inertia(payload)), False)
     _write_last_inertia(model, payload)
     return model
+
+
+def _locked(model: pin.Model, urdf_path: str | Path,
+            locked_joints: Mapping[str, float]) -> pin.Model:
+    """The reduced model with ``locked_joints`` fixed at their positions."""
+    q_ref = pin.neutral(model)
+    ids = []
+    for name, position in locked_joints.items():
+        if not model.existJointName(name):
+            movable = ", ".join(model.names[i] for i in range(1, model.njoints))
+            raise DynamicsError(f"{urdf_path}: cannot lock {name!r}: no movable joint of that "
+                                f"name (movable: {movable})")
+        jid = model.getJointId(name)
+        q_ref[model.joints[jid].idx_q] = float(position)
+        ids.append(jid)
+    if len(ids) == model.njoints - 1:
+        raise DynamicsError(f"{urdf_path}: every movable joint is locked: no arm is left")
+    return pin.buildReducedModel(model, sorted(ids), q_ref)
 
 
 def _write_last_inertia(model: pin.Model, payload: Payload) -> None:
@@ -124,14 +156,23 @@ def config_payload(cfg: Config) -> Payload:
     return Payload(p.mass_kg, tuple(p.com_m), tuple(p.inertia_kgm2))
 
 
-def model_from_config(cfg: Config) -> pin.Model:
-    """The config's URDF as a model, checked to have the config's joints in its order."""
-    model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2, payload=config_payload(cfg))
+def model_from_config(cfg: Config, *, payload: Payload | None = None) -> pin.Model:
+    """The config's URDF as the model every user takes (the daemon, the simulated plant, its
+    controller, the true arm, scenarios, calibration): gravity from the config, the locked
+    joints (``robot.locked_joints``) removed, checked to have the config's joints in its order.
+
+    ``payload``: the body at the flange; ``None``: the config's (:func:`config_payload`).
+    """
+    model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2,
+                        payload=config_payload(cfg) if payload is None else payload,
+                        locked_joints=cfg.robot.locked_joints)
     names = [model.names[i] for i in range(1, model.njoints)]
     want = [j.name for j in cfg.joints]
     if names != want:
-        raise DynamicsError(f"{cfg.urdf_path}: joints {names} do not match the config's "
-                            f"joints {want} (same names, same order)")
+        locked = (f" once {', '.join(cfg.robot.locked_joints)} are locked"
+                  if cfg.robot.locked_joints else "")
+        raise DynamicsError(f"{cfg.urdf_path}: joints {names}{locked} do not match the "
+                            f"config's joints {want} (same names, same order)")
     return model
 
 

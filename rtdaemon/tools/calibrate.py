@@ -349,10 +349,11 @@ class PayloadRegressor:
     def __init__(self, cfg: Config) -> None:
         import pinocchio as pin
 
-        from rtdaemon.core.dynamics import build_model, flange_frame_id
+        from rtdaemon.core.dynamics import flange_frame_id, model_from_config
+        from rtdaemon.core.payload import Payload
 
         self._pin = pin
-        self.model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2)
+        self.model = model_from_config(cfg, payload=Payload(0.0))
         self.data = self.model.createData()
         self.frame = flange_frame_id(self.model)  # where the daemon's model puts a payload
         g = np.asarray(cfg.robot.gravity_m_s2, dtype=float)

@@ -140,6 +140,26 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     return EXIT_OK if (budget.fits or not budget.applies) else EXIT_CHECK_FAILED
 
 
+def cmd_config_from_urdf(args: argparse.Namespace) -> int:
+    from rtdaemon.tools.config_from_urdf import FromUrdfError, write_config
+
+    try:
+        gen = write_config(args.urdf, args.lock, out=args.out, force=args.force)
+    except FromUrdfError as err:
+        print(f"rtdaemon: config from-urdf: {err}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    assumed = gen.yaml_text.count("# assumed:")
+    if args.out is None:
+        sys.stdout.write(gen.yaml_text)
+        where = "stdout (bus.dbc unset: write the frame set with `rtdaemon frameset`)"
+    else:
+        where = f"{args.out} and {Path(args.out).with_suffix('.dbc')}"
+    print(f"rtdaemon: config from-urdf: {len(gen.joint_names)} joints "
+          f"({', '.join(gen.joint_names)}) to {where}; {assumed} lines marked `# assumed:`: "
+          "review them", file=sys.stderr)
+    return EXIT_OK
+
+
 def cmd_frameset(args: argparse.Namespace) -> int:
     from rtdaemon.tools.frameset import frameset_text
 
@@ -510,6 +530,21 @@ def build_parser() -> argparse.ArgumentParser:
                      help="use simulated runs in which the daemon alarmed while the ground "
                      "truth (sim_truth.bin) shows no contact")
     cal.set_defaults(func=cmd_calibrate)
+
+    conf = sub.add_parser("config", help="make configs")
+    conf_sub = conf.add_subparsers(dest="config_command", required=True)
+    fu = conf_sub.add_parser("from-urdf", help="a complete config from a URDF: its joints, "
+                             "limits, velocities and efforts; every other value a stated "
+                             "default marked `# assumed:`")
+    fu.add_argument("urdf", metavar="URDF")
+    fu.add_argument("--lock", action="append", default=[], metavar="JOINT[=POS]",
+                    help="fix this joint (a finger) at POS (rad or m; default 0, clamped into "
+                    "its range) through Pinocchio's reduced model; repeatable")
+    fu.add_argument("--out", metavar="FILE.yaml", default=None,
+                    help="write the config here and its frame set to FILE.dbc, naming the "
+                    "URDF relative to FILE (default: the config on stdout)")
+    fu.add_argument("--force", action="store_true", help="overwrite --out and its .dbc")
+    fu.set_defaults(func=cmd_config_from_urdf)
 
     report = sub.add_parser("report", help="latency percentiles, timeline and plots of a run")
     report.add_argument("dir")
