@@ -157,3 +157,31 @@ def test_shipped_planar2_dbc_is_what_the_generator_writes():
     cfg = load_config(CONFIG_DIR / "planar2.yaml")
     text = generate_dbc(cfg.robot.name, cfg.joints, source="planar2.yaml")
     assert (CONFIG_DIR / "planar2.dbc").read_text() == text
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_random_arms_compile_and_carry_their_full_ranges(seed):
+    """Any joints (ranges, gears, speeds drawn at random): the frame set compiles, each torque
+    signal holds its sensor range at the rule's step, and the extremes survive the wire."""
+    rng = random.Random(seed)
+    joints = [Joint(torque_sensor_range_nm=10 ** rng.uniform(0, 4.5),
+                    gear_ratio=10 ** rng.uniform(0, 3), max_velocity_rad_s=rng.uniform(0.1, 10),
+                    position_min_rad=-rng.uniform(0.1, 6.3), position_max_rad=rng.uniform(0.1, 6.3))
+              for _ in range(rng.randint(1, MAX_JOINTS))]
+    codec = FrameCodec(_compile(generate_dbc("random", joints)))
+    torques = [j.torque_sensor_range_nm * rng.choice((-1, 1)) for j in joints]
+    got = [0.0] * len(joints)
+    for can_id, data in codec.encode_torques(torques, 0, 0, fd=False):
+        d = codec.decode(can_id, data).raise_for_status()
+        got[d.index:d.index + len(d.values)] = d.values
+    for j, (want, value) in enumerate(zip(torques, got, strict=True)):
+        step = float(torque_step_nm(joints[j].torque_sensor_range_nm))
+        assert value == pytest.approx(want, abs=step / 2 + 1e-9)
+        assert step == 0.01 or 32767 * step / 2.5 < joints[j].torque_sensor_range_nm * 1.0001
+    for i, j in enumerate(joints):
+        theta = max(abs(j.position_min_rad), abs(j.position_max_rad)) * j.gear_ratio
+        omega = 2 * j.max_velocity_rad_s * j.gear_ratio
+        d = codec.decode(codec.encoder_ids[i], codec.encode_encoder(i, -theta, omega, 0, 0))
+        pos_lsb, vel_lsb = codec.encoder_resolution()
+        assert d.raise_for_status().values == pytest.approx((-theta, omega),
+                                                            abs=max(pos_lsb, vel_lsb))
