@@ -8,6 +8,7 @@ import hashlib
 import re
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -143,3 +144,72 @@ def test_a_seven_joint_dbc_for_a_six_joint_arm_is_refused(tmp_path):
     assert err.value.key == "bus.dbc"
     assert "dcra7.dbc" in err.value.message and "7 joints" in err.value.message
     assert "rtdaemon frameset" in err.value.message
+
+
+# --------------------------------------------------------------------------- more than 8 joints
+
+
+def _chain_urdf(n: int) -> str:
+    """n revolute joints in a chain, 0.1 m apart along x, axes alternating z and y, 1 kg each."""
+    parts = ['<?xml version="1.0"?>', '<robot name="chain">', '  <link name="base"/>']
+    parent = "base"
+    for i in range(1, n + 1):
+        axis = "0 0 1" if i % 2 else "0 1 0"
+        parts += [
+            f'  <joint name="j{i}" type="revolute">',
+            f'    <parent link="{parent}"/>', f'    <child link="l{i}"/>',
+            f'    <origin xyz="{0.0 if i == 1 else 0.1} 0 0" rpy="0 0 0"/>',
+            f'    <axis xyz="{axis}"/>',
+            '    <limit lower="-3.1416" upper="3.1416" effort="80" velocity="5"/>', "  </joint>",
+            f'  <link name="l{i}"><inertial><origin xyz="0.05 0 0" rpy="0 0 0"/>'
+            '<mass value="1.0"/><inertia ixx="1e-3" ixy="0" ixz="0" iyy="1e-3" iyz="0" '
+            'izz="1e-3"/></inertial></link>']
+        parent = f"l{i}"
+    parts += ['  <link name="flange"/>', '  <joint name="flange_fixed" type="fixed">',
+              f'    <parent link="{parent}"/>', '    <child link="flange"/>',
+              '    <origin xyz="0.1 0 0" rpy="0 0 0"/>', "  </joint>", "</robot>"]
+    return "\n".join(parts) + "\n"
+
+
+def test_a_ten_joint_arm_stops_with_a_16_bit_joint_mask(tmp_path):
+    from rtdaemon.config import frame_codec
+    from rtdaemon.cycle.clock import LockstepClock
+    from rtdaemon.tools.rig import Rig
+    from sim_bus.responder import torque_offset
+
+    n = 10
+    (tmp_path / "chain.urdf").write_text(_chain_urdf(n))
+    data, _ = read_yaml_file(SHIPPED_CONFIG_DIR / "planar2.yaml")
+    joint = data["joints"][1]  # planar2's J2: 80 Nm peak, 160 Nm sensor range
+    data["joints"] = [{**joint, "name": f"j{i + 1}"} for i in range(n)]
+    for section in ("detection", "sim"):
+        for key, v in list(data[section].items()):
+            if isinstance(v, list):
+                data[section][key] = v[-1]
+    for key, v in list(data["compensation"]["friction"].items()):
+        if isinstance(v, list):
+            data["compensation"]["friction"][key] = v[-1]
+    data["robot"].update(name="chain10", urdf="chain.urdf", gravity_m_s2=[0.0, 0.0, -9.81])
+    data["bus"] = {"dbc": "chain10.dbc"}
+    path = tmp_path / "chain10.yaml"
+    path.write_text(yaml.safe_dump(data))
+    assert main(["frameset", str(path), "--out", str(tmp_path / "chain10.dbc")]) == 0
+    cfg = load_config(path)
+    codec = frame_codec(cfg)
+    assert codec.n_joints == n and len(codec.torque_ids) == 4  # 3 + 3 + 3 + 1
+
+    # the DAQ reports 20 Nm more on joint 10 from cycle 50: a collision the daemon names
+    with Rig(cfg, hold_q=np.zeros(n), tamper=torque_offset(n - 1, 50, 20.0, fd=False,
+                                                           codec=codec),
+             clock=LockstepClock, audit_parent=tmp_path, run_name="chain10") as rig:
+        rig.start()
+        rig.run(120)
+        run_dir = rig.trail.run_dir
+        assert rig.loop.fieldbus.send_failures == 0  # every STOP encoded and on the bus
+        assert rig.node.stops_seen > 0
+    events, _ = read_events(run_dir)
+    collision = next(e for e in events if e["event"] == "collision")
+    assert collision["joints"] == [n] and collision["link"] == n
+    stop = next(e for e in events if e["event"] == "stop_sent")
+    assert stop["joint_mask"] == 1 << (n - 1)  # bit 9: only a 16-bit mask carries it
+    assert not [e for e in events if e["event"] == "fault"]
