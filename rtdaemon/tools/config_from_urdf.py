@@ -130,6 +130,9 @@ def parse_locks(specs: Sequence[str], joints: dict[str, UrdfJoint]) -> dict[str,
                 value = min(max(0.0, uj.lower), uj.upper)
         if not math.isfinite(value):
             raise FromUrdfError(f"--lock {spec}: not a finite position")
+        if uj.lower is not None and uj.upper is not None and not uj.lower <= value <= uj.upper:
+            raise FromUrdfError(f"--lock {spec}: {value:g} {uj.unit} is outside the joint's "
+                                f"range [{uj.lower:g}, {uj.upper:g}] {uj.unit}")
         locks[name] = value
     return locks
 
@@ -192,11 +195,11 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
             raise FromUrdfError(f"{urdf}: joint {jn!r} has no effort limit: every assumed "
                                 "value (thresholds, sensor range, K, B, gains) scales with "
                                 f"it; give it one in the URDF, or lock it (--lock {jn})")
-        lines = [f"  - name: {jn}"]
+        lines = [f"  - name: {jn}   # the URDF's {uj.type} joint"]
         unit = uj.unit
         torque = "N" if uj.type == "prismatic" else "Nm"
         if uj.type == "prismatic":
-            lines[0] += "   # prismatic: positions in m, velocity in m/s, forces in N"
+            lines[0] += ": positions in m, velocity in m/s, forces in N"
         e = uj.effort
         e_line = f"    peak_torque_nm: {_exact(e)}   # the URDF's effort"
         if e > SCHEMA_EFFORT_MAX:
@@ -218,7 +221,8 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
             "    viscous_friction_nms_rad: 0.0   # assumed: no motor friction known",
             e_line,
             f"    torque_sensor_range_nm: {_num(SENSOR_RANGE_FACTOR * e)}   # assumed: "
-            f"{SENSOR_RANGE_FACTOR:g} x effort",
+            f"{SENSOR_RANGE_FACTOR:g} x effort, a collision on top of full effort still "
+            "measured",
         ]
         if uj.velocity is None:
             lines.append(f"    max_velocity_rad_s: {_num(MISSING_VELOCITY_RAD_S)}   # assumed: "
@@ -336,8 +340,10 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
         "  torque_noise_nm: 0.05   # assumed: the shipped dcra7's strain-gauge noise\n"
         f"  kp_nm_rad: {_list([_num(x) for x in kp])}   # assumed: {KP_PER_NM:g} x effort "
         "(full effort at 10 mrad)\n"
-        f"  ki_nm_rad_s: {_list([_num(x) for x in ki])}   # assumed: {KI_OVER_KP:g} x Kp\n"
-        f"  kd_nms_rad: {_list([_num(x) for x in kd])}   # assumed: {KD_OVER_KP:g} x Kp\n"
+        f"  ki_nm_rad_s: {_list([_num(x) for x in ki])}   # assumed: {KI_OVER_KP:g} x Kp, dcra7's "
+        "ratio\n"
+        f"  kd_nms_rad: {_list([_num(x) for x in kd])}   # assumed: {KD_OVER_KP:g} x Kp, dcra7's "
+        "ratio\n"
         "  seed: 1   # assumed: any seed; runs are reproducible\n")
     return Generated(text, None, tuple(order))
 
