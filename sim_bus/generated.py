@@ -133,6 +133,9 @@ DETECT_TARGET_S = 0.05
 #: servo and the daemon's reduced-speed request make the force grow slower than the estimate).
 DELAY_FACTOR = 4.0
 DELAY_MIN_MS = 60.0
+#: The reference must go on past the obstacle at least this many times the angle that loads
+#: joint k to the first threshold crossing (else the posture is not used).
+PRESS_MARGIN = 3.0
 #: The contact scenario ends this long after its detection bound.
 CONTACT_TAIL_S = 0.2
 
@@ -443,6 +446,11 @@ class _Generator:
         press = qd * (bound_ms / 1e3 + CONTACT_TAIL_S)
         to = q_hit[j] + sign * press
         to = float(np.clip(to, self.lo[j], self.hi[j]))
+        # a limit close behind the obstacle would stop the drive before it presses hard
+        # enough: the joint needs PRESS_MARGIN x the angle that loads it to F* (quasi-static)
+        if abs(to - q_hit[j]) < PRESS_MARGIN * f_star / (k_eff * d["lever"]):
+            raise GenerationError(f"joint {k}: its limit is too close past the obstacle to "
+                                  "press it to the threshold")
         mv = {"joint": k, "to_deg": _deg_in(to, self.lo[j], self.hi[j]),
               "velocity_deg_s": round(math.degrees(qd), 4),
               "acceleration_deg_s2": round(math.degrees(acc), 4), "start_s": START_S}

@@ -10,7 +10,9 @@ is the one expected; the YAML a user gets loads back to the same scenario.
 from __future__ import annotations
 
 import dataclasses
+import importlib.metadata
 import math
+from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
@@ -168,3 +170,42 @@ def test_a_posture_gravity_cannot_hold_is_refused(robot):
         dataclasses.replace(j, peak_torque_nm=0.01) for j in cfg.joints))
     with pytest.raises(generated.GenerationError, match="gravity alone"):
         generated.generate(weak)
+
+
+def test_a_roll_link_without_geometry_is_touched_on_its_equivalent_radius():
+    # dcra7's link1 turns about its own segment (j1 -> j2 along z): no axis point has a lever
+    # about j1, so the point is on the solid cylinder of the link's mass and axial inertia
+    cfg = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
+    g = _by_name(generated.generate(cfg))["contact_link1"]
+    assert g.plan["point_source"].startswith("surface at its equivalent radius")
+    model = model_from_config(cfg)
+    inertia = model.inertias[1]
+    radius = math.sqrt(2.0 * float(inertia.inertia[2, 2]) / float(inertia.mass))
+    (ob,) = g.scenario.contacts
+    assert math.hypot(ob.point_m[0], ob.point_m[1]) == pytest.approx(radius, abs=1e-4)
+
+
+def test_with_collision_meshes_the_point_is_a_vertex_of_the_links_mesh(tmp_path):
+    from rtdaemon.tools.cli import main
+
+    files = importlib.metadata.files("example-robot-data") or []
+    urdf = next(f for f in files if str(f).endswith("ur_description/urdf/ur5_robot.urdf"))
+    path = tmp_path / "ur5.yaml"
+    assert main(["config", "from-urdf", str(urdf.locate()), "--out", str(path)]) == 0
+    cfg = load_config(path)
+    model = model_from_config(cfg)
+    full = pin.buildModelFromUrdf(str(urdf.locate()))
+    geom = pin.buildGeomFromUrdf(full, str(urdf.locate()), pin.GeometryType.COLLISION,
+                                 package_dirs=[str(p) for p in Path(str(urdf.locate())).parents])
+    for g in generated.generate(cfg)[1:]:
+        k = g.plan["link"]
+        assert g.plan["point_source"] == "collision geometry", g.plan
+        (ob,) = g.scenario.contacts
+        frame = model.frames[model.getFrameId(ob.link)]
+        p_joint = frame.placement.act(np.asarray(ob.point_m))
+        verts = np.vstack([
+            np.asarray(o.geometry.vertices()) @ np.asarray(o.placement.rotation).T
+            + np.asarray(o.placement.translation)
+            for o in geom.geometryObjects
+            if full.names[o.parentJoint] == model.names[k] and hasattr(o.geometry, "vertices")])
+        assert np.min(np.linalg.norm(verts - p_joint, axis=1)) < 1e-4, (k, ob.point_m)
