@@ -12,7 +12,10 @@ key path and what was wrong (never a traceback from deep inside):
 * per-joint lists of the wrong length;
 * cross-field inconsistencies (see :func:`_cross_check`);
 * a key named twice in one mapping (YAML's "last wins" would hide a pasted second section);
-* a file named by a key (``robot.urdf``, ``bus.dbc``) that does not exist.
+* a file named by a key (``robot.urdf``, ``bus.dbc``) that does not exist;
+* a config that does not fit its URDF (:func:`check_against_urdf`): joints that are not the
+  URDF's movable ones (each driven, or fixed in ``robot.locked_joints``), a limit, velocity
+  or effort wider than the URDF's.
 
 Numbers follow YAML 1.2: ``6e4`` and ``1e-3`` are floats (PyYAML's YAML 1.1 resolver would
 read them as strings).
@@ -528,7 +531,8 @@ def load_config(path: str | Path) -> Config:
 
 
 def check_named_files(cfg: Config) -> None:
-    """Every file a key names exists: ``robot.urdf`` and ``bus.dbc``, else :class:`ConfigError`."""
+    """Every file a key names exists: ``robot.urdf`` and ``bus.dbc``, else :class:`ConfigError`;
+    then the config fits its URDF (:func:`check_against_urdf`)."""
     for key, p in (("robot.urdf", cfg.urdf_path), ("bus.dbc", cfg.dbc_path)):
         if not p.is_file():
             what = "is a directory, not a file" if p.is_dir() else "not found"
