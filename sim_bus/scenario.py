@@ -4,7 +4,9 @@ Scenario files live in ``config/scenarios/*.yaml`` and are loaded as strictly as
 config (``yaml.safe_load``; unknown keys, wrong types, out-of-range numbers and inconsistent
 combinations raise :class:`rtdaemon.config.ConfigError` naming the file and the key). The
 loader reuses :mod:`rtdaemon.config`'s declarative builder: the dataclasses below are the
-schema. Degrees at this edge (as the paper states its motions), SI everywhere else.
+schema. Degrees at this edge (as the paper states its motions), SI everywhere else. The
+shipped files are written for dcra7; :mod:`sim_bus.generated` builds the same objects, through
+:func:`scenario_from_mapping`, for any robot from its config.
 
 Schema::
 
