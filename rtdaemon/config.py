@@ -549,13 +549,13 @@ def check_against_urdf(cfg: Config) -> None:
     * no limit is wider than the URDF's: ``peak_torque_nm`` <= ``effort``,
       ``max_velocity_rad_s`` <= ``velocity``, ``position_min_rad`` >= ``lower`` and
       ``position_max_rad`` <= ``upper``. A quantity the URDF does not limit (absent or 0, or
-      the range of a continuous joint; :mod:`rtdaemon.urdf`) is not checked: there is nothing
+      the range of a continuous joint; :mod:`rtdaemon.core.urdf`) is not checked: there is nothing
       to be wider than. Narrower is fine: a cell may use less than the arm can.
 
     The order of ``joints`` (the model's) is checked where the model is built
     (:func:`rtdaemon.core.dynamics.model_from_config`).
     """
-    from rtdaemon.urdf import UrdfError, read_urdf_joints
+    from rtdaemon.core.urdf import UrdfError, read_urdf_joints
 
     f = cfg.source_path
     try:

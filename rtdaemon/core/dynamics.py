@@ -22,7 +22,7 @@ import pinocchio as pin
 
 from rtdaemon.config import Config
 from rtdaemon.core.payload import Payload
-from rtdaemon.urdf import UrdfError, pinocchio_urdf_text
+from rtdaemon.core.urdf import UrdfError, pinocchio_urdf_text
 
 __all__ = ["Terms", "RigidBodyModel", "DynamicsError", "build_model", "model_from_config",
            "config_payload", "flange_frame_id", "PAYLOAD_FRAME"]
@@ -79,7 +79,7 @@ def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0
     ``buildReducedModel``: each becomes a fixed joint at that position, its child's inertia
     merged into the parent's, and its frames kept (a gripper's fingers, a tool changer). The
     URDF is never edited. A ``continuous`` joint is modelled as revolute (one angle, the same
-    dynamics; :func:`rtdaemon.urdf.pinocchio_urdf_text`), so every joint has nq = nv = 1.
+    dynamics; :func:`rtdaemon.core.urdf.pinocchio_urdf_text`), so every joint has nq = nv = 1.
 
     The payload body is always there (mass 0 when none), so a payload can be set at run time
     by rewriting one inertia (:meth:`RigidBodyModel.set_payload`). ``payload_kg`` is the old

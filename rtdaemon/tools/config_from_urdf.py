@@ -55,7 +55,7 @@ from typing import Any
 import numpy as np
 
 from rtdaemon.config import ConfigError, check_against_urdf, config_from_mapping, load_config
-from rtdaemon.urdf import UrdfError, UrdfJoint, read_urdf_joints
+from rtdaemon.core.urdf import UrdfError, UrdfJoint, read_urdf_joints
 
 __all__ = ["FromUrdfError", "Generated", "generate_config", "parse_locks", "write_config"]
 
