@@ -36,7 +36,7 @@ body of joint k. The contact point is on the link, in its URDF body frame:
    solid cylinder with the link's mass and rotational inertia about the segment).
 
 The point is hit while joint k moves (the only joint that moves; the others hold the posture).
-For every posture of a seeded search (:data:`POSTURE_SAMPLES`, inside the middle
+For every posture of a seeded search (:data:`POSTURE_SAMPLES` or more, inside the middle
 :data:`POSTURE_RANGE_FRACTION` of each range) and every candidate point, the model's forward
 kinematics gives the point's velocity ``v = J_p[:, k] qd_k`` at the hit; the obstacle is a
 plane through the point with its normal ``-v / |v|`` (facing the approaching point), rigidly
@@ -50,13 +50,22 @@ force), the first joint to cross its threshold as the force grows is ``argmax b`
 ``F* = 1 / max b``; the daemon then names the highest joint whose residual stands above
 ``isolation_fraction`` of its threshold (rtdaemon/core/detect.py), i.e. the highest j with
 ``b_j >= isolation_fraction * max b``, at the static thresholds (the force builds while the
-point is blocked and joint k at rest). That is the link expected. The search picks the posture
-and point that make joint k the one named with the widest margin (``b_k / max b``, judged at
-the static thresholds and at the thresholds raised by joint k's velocity term), preferring the
-point of the link that leads in the direction of motion; when no posture gets joint k named,
-the link the rule gives is expected instead, and the YAML's ``description`` says so. The
-residuals follow ``tau_ext`` through the same first-order observer dynamics on every joint,
-so the quasi-static ratio holds through the impact too.
+point is blocked and joint k at rest). That is the link expected. The residuals of a real
+impact stray from these quasi-static ratios (the observers' transients while the arm is
+jolted), so the search wants a *clear* verdict (:data:`CLEAR_FACTOR`): the named joint well
+above the isolation fraction, every joint after it well below, at the static thresholds and at
+those raised by joint k's velocity term alike. It ranks a clear verdict naming joint k first,
+then any clear verdict, then the widest margin ``b_k / max b``, a long lever, and the point of
+the link that leads in the direction of motion; while no posture gives a clear verdict naming
+joint k it draws more (up to :data:`POSTURE_SAMPLES_MAX`). When joint k cannot be named, the
+link the rule gives is expected instead, and the YAML's ``description`` says so (and says when
+the verdict is not clear).
+
+Every start posture (the free motion's and each contact's) is first simulated at rest, the
+plant and drives alone, for :data:`REST_CHECK_S`: a posture the config's servo gains cannot hold
+still (an oscillation that grows, :data:`REST_GROWTH_MAX`) is refused, the next best is tried
+(for the free motion: :class:`GenerationError`), since a run there would end in a clipped
+gauge, not in a test of detection.
 
 Timing of a contact scenario: joint k starts from rest at :data:`START_S`, accelerates in
 :data:`ACCEL_TIME_S` (or less if the drive's effort says so, as for the free motion) to a
@@ -82,6 +91,7 @@ import yaml
 
 from rtdaemon.config import Config
 from rtdaemon.core.dynamics import flange_frame_id, model_from_config
+from sim_bus.node import SimNode
 from sim_bus.scenario import Scenario, scenario_from_mapping
 from sim_bus.trajectory import TrapezoidProfile
 
@@ -109,8 +119,15 @@ START_S = 0.2
 REST_AFTER_S = 0.3
 #: Postures are drawn inside this middle fraction of each joint's range (clipped to +/- pi).
 POSTURE_RANGE_FRACTION = 0.6
-#: Postures tried per link (the first is the free motion's start posture).
+#: Postures tried per link (the first is the free motion's start posture), and how many more
+#: are drawn, batch by batch, while none gives a clear verdict with joint k named.
 POSTURE_SAMPLES = 48
+POSTURE_SAMPLES_MAX = 480
+#: A verdict is clear when the named joint's b is at least CLEAR_FACTOR x isolation_fraction
+#: of max b and every joint after it at most isolation_fraction / CLEAR_FACTOR: the residuals
+#: of a real impact stray from the quasi-static ratios (the observers' transients; measured up
+#: to ~30 % on dcra7), so a ratio near the isolation fraction could fall either way.
+CLEAR_FACTOR = 1.4
 #: At most this many candidate points per link (evenly strided over the geometry's vertices).
 MAX_POINTS = 240
 #: A point closer than this to joint k's axis cannot be hit by joint k's motion.
@@ -136,6 +153,15 @@ DELAY_MIN_MS = 60.0
 #: The reference must go on past the obstacle at least this many times the angle that loads
 #: joint k to the first threshold crossing (else the posture is not used).
 PRESS_MARGIN = 3.0
+#: Every start posture is first simulated at rest (the plant and drives alone) for this long:
+#: the config's servo gains may not hold every posture still (a growing oscillation ends in a
+#: clipped gauge, a sensor fault, not a test of detection). The posture is refused when the
+#: joints' largest excursion from the start in the last quarter of that time is more than
+#: REST_GROWTH_MAX times that of the second quarter (the first holds the start's transient)
+#: and above REST_EXCURSION_FLOOR_RAD (below it, a settled arm's noise-level motion).
+REST_CHECK_S = 0.4
+REST_GROWTH_MAX = 1.5
+REST_EXCURSION_FLOOR_RAD = 1e-4
 #: The contact scenario ends this long after its detection bound.
 CONTACT_TAIL_S = 0.2
 
@@ -320,6 +346,7 @@ class _Generator:
                           "start_s": START_S})
         q0 = np.radians([_deg(x) for x in q0])
         t_end = self._fit_moves(q0, moves)
+        self._holds_still(q0)
         mapping = {
             "name": "free_motion_all",
             "description": (f"Generated for {self.cfg.robot.name}: every joint moves at once "
@@ -339,9 +366,19 @@ class _Generator:
 
     # ------------------------------------------------------------------ contacts
 
-    def _postures(self) -> np.ndarray:
-        draws = self.rng.uniform(self.post_lo, self.post_hi, size=(POSTURE_SAMPLES - 1, self.n))
-        return np.vstack([self.q_mid[None, :], draws])
+    def _postures(self, first: bool) -> np.ndarray:
+        draws = self.rng.uniform(self.post_lo, self.post_hi,
+                                 size=(POSTURE_SAMPLES - 1 if first else POSTURE_SAMPLES, self.n))
+        return np.vstack([self.q_mid[None, :], draws]) if first else draws
+
+    def _verdict(self, b: np.ndarray, k: int) -> tuple[int, bool]:
+        """The link eq. 31 names for joint sensitivities ``b`` (the module docstring's rule)
+        and whether that verdict is clear (:data:`CLEAR_FACTOR`)."""
+        ratio = b / b.max()
+        named = int(np.flatnonzero(ratio >= self.iso)[-1]) + 1
+        clear = bool(ratio[named - 1] >= CLEAR_FACTOR * self.iso
+                     and np.all(ratio[named:k] <= self.iso / CLEAR_FACTOR))
+        return named, clear
 
     def _jacobians(self, q: np.ndarray, k: int, pts_world: np.ndarray) -> np.ndarray:
         """Linear Jacobians (m x 3 x n) of points fixed to joint k's body, world axes."""
@@ -358,7 +395,16 @@ class _Generator:
         j = k - 1
         # the best point of each posture, then the postures best first
         found: list[tuple[tuple[float, ...], int, dict[str, Any]]] = []
-        for n_posture, q in enumerate(self._postures()):
+        postures = self._postures(first=True)
+        n_posture = -1
+        while True:
+            n_posture += 1
+            if n_posture == len(postures):
+                clear_k = any(f[0][0] == 2 for f in found)
+                if clear_k or len(postures) >= POSTURE_SAMPLES_MAX:
+                    break
+                postures = np.vstack([postures, self._postures(first=False)])
+            q = postures[n_posture]
             best: tuple[float, ...] | None = None
             best_data: dict[str, Any] = {}
             if np.any(np.abs(self._gravity(q)) >= self.effort):
@@ -386,17 +432,22 @@ class _Generator:
             span = max(float(lead.max() - lead.min()), 1e-9)
             for sign in (1.0, -1.0):
                 for i in np.flatnonzero(ok & self._fits(j, q[j], sign, qd_hit)):
-                    # joint k named first, then a long lever (a faster, clearer contact),
-                    # then the point that leads in the direction of motion
-                    score = (round(min(float(margin[i]), 1.0), 1), round(float(lever[i]), 2),
-                             float((lead[i] - lead.min()) / span))
+                    # a clear verdict naming joint k, then any clear one, then joint k
+                    # first, then a long lever (a faster, clearer contact), then the point
+                    # that leads in the direction of motion
+                    named, clear = self._verdict(b_static[i], k)
+                    named_m, clear_m = self._verdict(b_moving[i], k)
+                    clear = clear and clear_m and named == named_m
+                    rank = 2 if clear and named == k else 1 if clear else 0
+                    score = (rank, round(min(float(margin[i]), 1.0), 1),
+                             round(float(lever[i]), 2), float((lead[i] - lead.min()) / span))
                     if best is None or score > best:
                         best = score
                         best_data = {"q": q.copy(), "i": int(i), "sign": sign,
                                      "lever": float(lever[i]), "qd": float(qd_hit[i]),
                                      "point_world": pw[i].copy(), "n": -sign * vhat[i],
                                      "b": b_moving[i].copy(), "b_static": b_static[i].copy(),
-                                     "margin": float(margin[i])}
+                                     "margin": float(margin[i]), "clear": clear}
             if best is not None:
                 found.append((best, -n_posture, best_data))
         found.sort(key=lambda f: (f[0], f[1]), reverse=True)
@@ -431,7 +482,7 @@ class _Generator:
         # the expected link by the rule of the module docstring, at the static thresholds
         # (the force builds while the point is blocked, joint k at rest)
         b = d["b_static"]
-        named = int(np.flatnonzero(b >= self.iso * b.max())[-1]) + 1
+        named, _ = self._verdict(b, k)
         f_star = 1.0 / float(d["b"].max())  # the first crossing, velocity term included
         # stiffness for F* in DETECT_TARGET_S at the point's speed, within the bounds; in
         # series with joint k's spring seen at the point
@@ -456,6 +507,7 @@ class _Generator:
               "acceleration_deg_s2": round(math.degrees(acc), 4), "start_s": START_S}
         moves = [mv]
         self._fit_moves(q0, moves)
+        self._holds_still(q0)
         # where the reference meets the obstacle (after any slow-down): the obstacle is placed
         # at the point's position on the reference path at q_hit, so only the time moves
         prof = _move_profile(q0[j], mv)
@@ -467,8 +519,10 @@ class _Generator:
         p_hit = np.asarray(of.rotation) @ np.asarray(point) + np.asarray(of.translation)
         normal = d["n"] / np.linalg.norm(d["n"])
         why = ("" if named == k else
-               f" Joint {k} cannot be the first named here (margin {d['margin']:.2f} below "
-               f"isolation {self.iso:g} at every posture tried): eq. 31 names link {named}.")
+               f" No posture tried names joint {k} clearly (margin {d['margin']:.2f}): eq. 31 "
+               f"names link {named}.") + ("" if d["clear"] else
+                                          " The verdict is not clear: the ratios lie near the "
+                                          "isolation fraction.")
         mapping = {
             "name": f"contact_link{k}",
             "description": (f"Generated for {self.cfg.robot.name}: joint {k} "
@@ -491,10 +545,29 @@ class _Generator:
             "expect": {"detect": True, "link": named, "max_delay_ms": round(bound_ms, 1)},
         }
         plan = {"link": k, "joint": k, "frame": frame_name, "point_source": source,
-                "margin": d["margin"], "b_per_n": [float(x) for x in b], "named": named,
+                "margin": d["margin"], "clear": d["clear"], "b_per_n": [float(x) for x in b],
+                "named": named,
                 "t_hit_s": t_hit, "lever_m": d["lever"], "point_speed_m_s": d["lever"] * qd,
                 "estimate_ms": t_est_s * 1e3}
         return GeneratedScenario(self._build(mapping), mapping, plan)
+
+    def _holds_still(self, q0: np.ndarray) -> None:
+        """Raise :class:`GenerationError` if the simulated arm cannot rest at ``q0``."""
+        rest = self._build({"name": "rest_check", "description": "the start posture at rest",
+                            "duration_s": REST_CHECK_S, "initial_q_deg": [_deg(x) for x in q0],
+                            "obey_stop": True, "expect": {"detect": False, "link": None}})
+        node = SimNode(self.cfg, rest, None)
+        node.run_cycles(int(round(REST_CHECK_S / self.cfg.cycle.period_s)))
+        q = node.truth_arrays()["q_rad"]
+        excursion = np.abs(q - q[0]).max(axis=1)
+        quarter = max(len(excursion) // 4, 1)
+        first = float(excursion[quarter:2 * quarter].max())
+        last = float(excursion[-quarter:].max())
+        if last > REST_GROWTH_MAX * max(first, REST_EXCURSION_FLOOR_RAD):
+            raise GenerationError(
+                f"the simulated arm does not hold the posture {np.round(np.degrees(q0), 1)} "
+                f"deg still: its excursion grows from {first * 1e3:.2f} to {last * 1e3:.2f} "
+                f"mrad in {REST_CHECK_S:g} s (sim gains)")
 
     def _build(self, mapping: dict[str, Any]) -> Scenario:
         return scenario_from_mapping(_plain(mapping), self.cfg,

@@ -209,3 +209,13 @@ def test_with_collision_meshes_the_point_is_a_vertex_of_the_links_mesh(tmp_path)
             for o in geom.geometryObjects
             if full.names[o.parentJoint] == model.names[k] and hasattr(o.geometry, "vertices")])
         assert np.min(np.linalg.norm(verts - p_joint, axis=1)) < 1e-4, (k, ob.point_m)
+
+
+def test_a_posture_the_servo_cannot_hold_still_is_refused():
+    # planar2 with J1's motor-side D gain far above what a 1 kHz loop on its 3.7 kg m^2 rotor
+    # takes (Kd T / B = 2.7): the arm at rest oscillates, growing; no scenario starts there
+    cfg = load_config(SHIPPED_CONFIG_DIR / "planar2.yaml")
+    bad = dataclasses.replace(cfg, sim=dataclasses.replace(
+        cfg.sim, kd_nms_rad=(10000.0, cfg.sim.kd_nms_rad[1])))
+    with pytest.raises(generated.GenerationError, match="does not hold the posture"):
+        generated.generate(bad)
