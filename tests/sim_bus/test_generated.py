@@ -123,6 +123,7 @@ def test_the_expected_link_is_the_moving_joint_on_these_arms(robot):
     for k in range(1, cfg.n_joints + 1):
         g = _by_name(gens)[f"contact_link{k}"]
         assert g.plan["margin"] >= cfg.detection.isolation_fraction, g.plan
+        assert g.plan["clear"], g.plan  # no ratio near the isolation fraction
         assert g.scenario.expect.link == k
 
 
