@@ -157,3 +157,13 @@ def test_every_cited_section_exists():
 def test_the_docs_exist_and_the_readme_links_them(doc):
     assert (ROOT / doc).is_file()
     assert f"]({doc})" in _text(ROOT / "README.md")
+
+
+def test_the_architecture_names_every_module():
+    """docs/architecture.md's tree stays the repo's: a module added or moved is named there."""
+    text = _text(ROOT / "docs" / "architecture.md")
+    missing = [p.relative_to(ROOT).as_posix() for p in FILES
+               if p.suffix == ".py" and p.name != "__init__.py"
+               and p.relative_to(ROOT).parts[0] in ("rtdaemon", "drivers", "sim_bus")
+               and p.name not in text]
+    assert not missing, "modules docs/architecture.md does not name: " + ", ".join(missing)
