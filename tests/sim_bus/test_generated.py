@@ -10,6 +10,7 @@ is the one expected; the YAML a user gets loads back to the same scenario.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import importlib.metadata
 import math
 from pathlib import Path
@@ -30,10 +31,15 @@ from sim_bus.trajectory import TrapezoidProfile
 ROBOTS = ("dcra7", "planar2")
 
 
+@functools.cache
+def _generated(name):
+    cfg = load_config(SHIPPED_CONFIG_DIR / f"{name}.yaml")
+    return cfg, generated.generate(cfg)
+
+
 @pytest.fixture(scope="module", params=ROBOTS)
 def robot(request):
-    cfg = load_config(SHIPPED_CONFIG_DIR / f"{request.param}.yaml")
-    return cfg, generated.generate(cfg)
+    return _generated(request.param)
 
 
 def _by_name(gens):
@@ -176,8 +182,8 @@ def test_a_posture_gravity_cannot_hold_is_refused(robot):
 def test_a_roll_link_without_geometry_is_touched_on_its_equivalent_radius():
     # dcra7's link1 turns about its own segment (j1 -> j2 along z): no axis point has a lever
     # about j1, so the point is on the solid cylinder of the link's mass and axial inertia
-    cfg = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
-    g = _by_name(generated.generate(cfg))["contact_link1"]
+    cfg, gens = _generated("dcra7")
+    g = _by_name(gens)["contact_link1"]
     assert g.plan["point_source"].startswith("surface at its equivalent radius")
     model = model_from_config(cfg)
     inertia = model.inertias[1]
