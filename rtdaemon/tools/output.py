@@ -4,7 +4,10 @@ Exit codes: 0 success (``rtdaemon run``: a clean stop with nothing latched), 1 t
 but its check failed (a config that does not fit, a demo whose expectations were not met, a
 re-arm the daemon refused), 2 bad input (config, scenario, arguments, an unusable audit
 directory, a control socket that does not answer), 3 ``rtdaemon run`` ended latched (STOPPED by
-a trip or a latched start: the next start comes up latched until a re-arm).
+a trip or a latched start: the next start comes up latched until a re-arm), 4 ``rtdaemon
+replay``: the log is not whole (a cut BLF, a torn frames.bin, fewer cycles than the run's
+trace; not replayed unless ``--accept-incomplete``), 5 ``rtdaemon replay``: the replay decided
+otherwise than the live run (first trip's cycle, reason, joints or STOP bytes).
 """
 
 from __future__ import annotations
@@ -15,9 +18,11 @@ from typing import Any
 
 from rtdaemon.jsonsafe import json_default, plain
 
-__all__ = ["EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT", "EXIT_LATCHED", "write_json"]
+__all__ = ["EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT", "EXIT_LATCHED", "EXIT_INCOMPLETE",
+           "EXIT_DIFFERS", "write_json"]
 
 EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_LATCHED = 0, 1, 2, 3
+EXIT_INCOMPLETE, EXIT_DIFFERS = 4, 5
 
 
 def write_json(path: str | Path, data: Any) -> None:

@@ -48,6 +48,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import can
+import numpy as np
 
 from drivers import FrameCodec, FrameStatus, StopReason, default_codec
 from rtdaemon.audit import AuditTrail
@@ -55,6 +56,7 @@ from rtdaemon.config import Config, frame_codec
 from rtdaemon.cycle.clock import LockstepClock
 from rtdaemon.cycle.faults import FaultCode
 from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
+from rtdaemon.tools.logcheck import check_log
 
 __all__ = [
     "LogReadError",
@@ -361,7 +363,7 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
     orig = original_stops(bus)
     first_orig = next((s for s in orig if s.get("valid")), None)
     first_trip = loop.trips[0] if loop.trips else None
-    agreement = {
+    agreement: dict[str, Any] = {
         "original_first_stop": (None if first_orig is None else
                                 {"trip_cycle": first_orig["trip_cycle"],
                                  "reason": first_orig["reason"],
@@ -371,7 +373,22 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
                                "reason": first_trip.reason.name,
                                "joint_mask": first_trip.joint_mask}),
     }
-    agreement["same"] = agreement["original_first_stop"] == agreement["replay_first_stop"]
+    # the STOP frames themselves: the first one's recorded cycle and bytes (reason, mask,
+    # cycle field, alive counter, CRC), recorded against replayed
+    rec_stop = next(iter(bus.recorded_of_kind(bus.codec.stop_id)), None)
+    rep_stop = next(iter(bus.sent_of_kind(bus.codec.stop_id)), None)
+    agreement["original_first_stop_frame"] = (None if rec_stop is None else
+                                              {"log_cycle": rec_stop[0],
+                                               "data": _renumbered(bus, rec_stop[1], rep_stop)})
+    agreement["replay_first_stop_frame"] = (None if rep_stop is None else
+                                            {"log_cycle": rep_stop[0],
+                                             "data": bytes(rep_stop[1].data).hex()})
+    agreement["differences"] = [
+        f"{what}: recorded {agreement['original_' + key]}, replayed {agreement['replay_' + key]}"
+        for what, key in (("first trip (cycle, reason, joint mask)", "first_stop"),
+                          ("first STOP frame (cycle, bytes)", "first_stop_frame"))
+        if agreement["original_" + key] != agreement["replay_" + key]]
+    agreement["same"] = not agreement["differences"]
     c = loop.collector
     return {
         "scenarios": [scenario],
@@ -391,6 +408,23 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
     }
 
 
+def _renumbered(bus: LogReplayBus, recorded: can.Message,
+                replayed: tuple[int, can.Message] | None) -> str:
+    """The recorded STOP's bytes (hex) as the replay would number them: the replaying daemon
+    counts cycles from 0, a live run that started later or skipped cycles does not (the module
+    docstring), so a recorded cycle field other than the replay's is re-encoded with the
+    replay's, keeping reason, mask and alive counter, before the bytes are compared."""
+    codec = bus.codec
+    d = codec.decode(recorded.arbitration_id, recorded.data)
+    if replayed is None or d.status is not FrameStatus.OK:
+        return bytes(recorded.data).hex()
+    mine = codec.decode(replayed[1].arbitration_id, replayed[1].data)
+    reason, mask, field = (int(v) for v in d.values)
+    if mine.status is not FrameStatus.OK or int(mine.values[2]) == field:
+        return bytes(recorded.data).hex()
+    return bytes(codec.encode_stop(reason, mask, int(mine.values[2]), d.alive_counter)).hex()
+
+
 def _run_dir_facts(path: Path) -> dict[str, Any]:
     """What the run's own events say that the replay should honour or warn about."""
     from rtdaemon.audit import read_events
@@ -408,6 +442,10 @@ def _run_dir_facts(path: Path) -> dict[str, Any]:
             facts["config_sha256"] = e.get("config_sha256")
             frame_set = (e.get("software") or {}).get("frame_set") or {}
             facts["frame_set_sha256"] = frame_set.get("sha256")
+        elif kind == "stop_sent" and "live_first_stop" not in facts:
+            facts["live_first_stop"] = {"trip_cycle": e.get("trip_cycle", e.get("cycle")),
+                                        "reason": e.get("reason"),
+                                        "joint_mask": e.get("joint_mask")}
         elif kind == "rearm":
             facts["rearms"] = facts.get("rearms", 0) + 1
         elif kind == "shutdown":
@@ -425,10 +463,15 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
     """
     path = Path(log_path)
     bus = LogReplayBus(read_log(path), codec=frame_codec(cfg), direction=direction)
+    # the file the frames came from (read_log's order of preference)
+    source = (next((path / n for n in _RUN_DIR_LOGS if (path / n).exists()), path)
+              if path.is_dir() else path)
     if bus.n_cycles == 0:
         bus.shutdown()
         raise LogReadError(path, "no SYNC frame of this frame set: nothing to replay")
-    facts = _run_dir_facts(path)
+    # a log file inside a run directory (frames.blf, a copy cut short) is that run's log
+    run_dir = path if path.is_dir() else path.parent
+    facts = _run_dir_facts(run_dir) if (run_dir / "events.jsonl").exists() else {}
     # a run directory's own log is named after the run, not "frames"
     name = (path.name if path.is_dir() else
             path.parent.name if path.stem.startswith("frames") else path.stem)
@@ -437,6 +480,9 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
                      latched_reason=facts.get("latched_reason", StopReason.INTERNAL_ERROR))
     result = run.result
     result["log"] = str(path)
+    result["completeness"] = check_log(path, log_cycles=bus.n_cycles,
+                                       read_from=source).as_dict()
+    _compare_with_events(result, facts.get("live_first_stop"), path)
     if run.run_dir is not None:
         result["replay_audit_dir"] = str(run.run_dir)
     notes = result["notes"]
@@ -457,6 +503,28 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
     return result
 
 
+def _compare_with_events(result: dict[str, Any], live: dict[str, Any] | None,
+                         path: Path) -> None:
+    """The run's events say what the live daemon decided even where its log is cut short:
+    its first ``stop_sent`` (the live cycle mapped to the log's order through the trace)."""
+    if live is None:
+        return
+    a = result["agreement"]
+    cycle = live["trip_cycle"]
+    run_dir = path if path.is_dir() else path.parent
+    if cycle is not None and (run_dir / "trace.bin").exists():
+        from rtdaemon.audit import read_trace
+
+        rows = np.flatnonzero(read_trace(run_dir)[0]["cycle"] == int(cycle))
+        cycle = int(rows[0]) if len(rows) else None
+    a["live_first_stop"] = {"trip_cycle": cycle, "reason": live["reason"],
+                            "joint_mask": live["joint_mask"]}
+    if a["live_first_stop"] != a["replay_first_stop"]:
+        a["differences"].append(f"first trip of the live run (events.jsonl): "
+                                f"{a['live_first_stop']}, replayed {a['replay_first_stop']}")
+        a["same"] = False
+
+
 # --------------------------------------------------------------------------- command line
 
 
@@ -465,16 +533,28 @@ def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("replay", help="replay a recorded bus log (run dir or .blf) through "
                        "the daemon's decision path")
     p.add_argument("log", help="a run directory (frames.bin) or a .blf / python-can log file")
-    p.add_argument("--config", required=True)
+    p.add_argument("--config", required=True, help="the config the log was recorded with")
     p.add_argument("--json", metavar="FILE", help="write the result as JSON ('-' for stdout)")
+    p.add_argument("--accept-incomplete", action="store_true",
+                   help="replay a log that is not whole (a cut BLF, a torn frames.bin, fewer "
+                   "cycles than the trace) instead of exiting 4")
     p.set_defaults(func=cmd_replay)
     return p
 
 
 def cmd_replay(args: argparse.Namespace) -> int:
-    """Print a short summary; 0 when replayed, 2 for an unreadable log (one line, the file)."""
+    """Print a short summary. Exit 0: replayed, decisions as the live run's; 2: unreadable
+    log (one line, the file); 4: the log is not whole (what is missing on stderr; not
+    replayed unless ``--accept-incomplete``); 5: the replay decided otherwise than the live
+    run (first trip's cycle, reason, joints, or its STOP frame's bytes)."""
     from rtdaemon.config import load_config
-    from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_OK, write_json
+    from rtdaemon.tools.output import (
+        EXIT_BAD_INPUT,
+        EXIT_DIFFERS,
+        EXIT_INCOMPLETE,
+        EXIT_OK,
+        write_json,
+    )
 
     cfg = load_config(args.config)  # ConfigError: the CLI's main turns it into exit 2
     try:
@@ -483,11 +563,17 @@ def cmd_replay(args: argparse.Namespace) -> int:
         print(f"rtdaemon: replay: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     json_path = getattr(args, "json", None)
+    done = result["completeness"]
+    if not done["complete"] and not getattr(args, "accept_incomplete", False):
+        print(f"rtdaemon: replay: {args.log}: the log is not whole, not replayed "
+              "(--accept-incomplete to replay it anyway):\n"
+              + "\n".join(f"  missing: {m}" for m in done["missing"]), file=sys.stderr)
+        return EXIT_INCOMPLETE
     # with the JSON on stdout, the summary goes to stderr so the JSON stays parseable
     print(format_summary(result), file=sys.stderr if json_path == "-" else sys.stdout)
     if json_path:
         write_json(json_path, result)
-    return EXIT_OK
+    return EXIT_OK if result["agreement"]["same"] else EXIT_DIFFERS
 
 
 def format_summary(result: dict[str, Any]) -> str:
@@ -509,5 +595,9 @@ def format_summary(result: dict[str, Any]) -> str:
     lines.append("  original first STOP: " + ("none" if o is None else
                                               f"cycle {o['trip_cycle']} {o['reason']}")
                  + f"; {'same' if a['same'] else 'DIFFERENT'} in the replay")
+    lines.extend(f"  differs: {d}" for d in a.get("differences", []))
+    done = result.get("completeness") or {"missing": [], "notes": []}
+    lines.extend(f"  INCOMPLETE LOG: {m}" for m in done["missing"])
+    lines.extend(f"  log: {n}" for n in done["notes"])
     lines.extend(f"  note: {n}" for n in result["notes"])
     return "\n".join(lines)
