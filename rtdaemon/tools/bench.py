@@ -194,6 +194,14 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
     lateness, cycles whose work overran the period, cycles skipped after a pause, and the CPU
     work per cycle, all from the trace. SCHED_FIFO, mlockall and the frozen collector are asked
     for as in production; the report says what was granted.
+
+    ``cycles_run``, ``cycles_skipped``, ``deadline_misses`` and ``overruns`` are the run's own
+    counters, read from its ``shutdown`` event (the same numbers ``rtdaemon status`` shows): a
+    deadline miss is a cycle that woke later than ``faults.lateness_max_s`` or whose work ended
+    after the next cycle's start (an overrun), and each period the clock skipped; DEADLINE_MISS
+    trips on ``faults.deadline_misses_max`` consecutive ones. ``trace_rows`` are the rows the
+    trace kept (fewer than the cycles when its ring overwrote rows the writer had not saved);
+    ``decided_after_next_start`` the rows whose decision came after the next cycle's start.
     """
     import dataclasses
     import tempfile
@@ -218,18 +226,24 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
     trace, _ = read_trace(trail.run_dir)
     events, _ = read_events(trail.run_dir)
     granted = next((e.get("granted_rt") for e in events if e["event"] == "start"), {})
+    # the counters are the run's own (its shutdown event, what `rtdaemon status` and the
+    # report show): one definition of each, never recomputed here
+    shutdown = next(e for e in events if e["event"] == "shutdown")
     late = trace["lateness_s"] * 1e6
     work = (trace["t_compute_done_s"] - trace["t_sync_s"]) * 1e6
     cpu = trace["cpu_us"].astype(float)
     work_us = trace["work_us"].astype(float)
     period_us = period_s * 1e6
-    # a cycle misses its deadline when it starts so late, or works so long, that it ends after
-    # the next cycle should have begun
-    end_late = late + np.nan_to_num(work, nan=0.0)
+    # not a deadline miss (that is the daemon's count, above): the cycles whose decision came
+    # after the next cycle should have begun, from the trace's times
+    decided_late = late + np.nan_to_num(work, nan=0.0)
     out = {
         "period_s": period_s, "duration_s": duration_s, "wall_s": wall,
-        "cycles_run": int(len(trace)), "cycles_skipped": int(clock.skipped_cycles),
-        "deadline_misses": int(np.count_nonzero(end_late > period_us)),
+        "cycles_run": int(shutdown["cycles"]), "trace_rows": int(len(trace)),
+        "cycles_skipped": int(shutdown["skipped_cycles"]),
+        "deadline_misses": int(shutdown["deadline_misses"]),
+        "overruns": int(shutdown["overruns"]),
+        "decided_after_next_start": int(np.count_nonzero(decided_late > period_us)),
         "lateness_us": {k: float(np.percentile(late, q)) for k, q in
                         (("p50", 50), ("p99", 99), ("p99.9", 99.9))} | {"max": float(late.max())},
         "cpu_us": {k: float(np.percentile(cpu, q)) for k, q in

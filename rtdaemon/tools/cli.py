@@ -74,8 +74,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         r = realtime_run(cfg, args.period_s, args.duration_s, args.audit_dir,
                          raw_bus_log=not args.no_frame_log)
         print(f"realtime run: {r['cycles_run']} cycles at {1 / r['period_s']:g} Hz over "
-              f"{r['wall_s']:.1f} s; skipped {r['cycles_skipped']}, deadline misses "
-              f"{r['deadline_misses']}; state {r['state_at_end']}; granted {r['granted_rt']}")
+              f"{r['wall_s']:.1f} s ({r['trace_rows']} trace rows kept); skipped "
+              f"{r['cycles_skipped']}, deadline misses {r['deadline_misses']} (late wake-ups, "
+              f"overruns {r['overruns']}, skipped periods), decided after the next cycle's "
+              f"start {r['decided_after_next_start']}; state {r['state_at_end']}; granted "
+              f"{r['granted_rt']}")
         for key, label in (("lateness_us", "wake-up lateness"), ("work_us", "own work, wall"),
                            ("cpu_us", "own work, CPU")):
             p = r[key]
