@@ -153,8 +153,9 @@ def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
     closed = next((e for e in events if e["event"] == "audit_closed"), {})
     late = trace["lateness_s"] * 1e6
     work = np.nan_to_num((trace["t_compute_done_s"] - trace["t_sync_s"]) * 1e6, nan=0.0)
-    # as realtime_run counts it: the cycle ended after the next one should have begun
-    misses = int(np.count_nonzero(late + work > PERIOD_S * 1e6))
+    # as realtime_run names it: the decision came after the next cycle should have begun (not
+    # a deadline miss: that is the daemon's own counter, in the shutdown event)
+    decided_late = int(np.count_nonzero(late + work > PERIOD_S * 1e6))
     rss = rows[:k, 1]
     return {
         "period_s": PERIOD_S, "duration_s": duration_s, "wall_s": wall,
@@ -164,7 +165,8 @@ def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
         "trace_dropped_rows": sum(s["dropped_rows"] for s in
                                   closed.get("streams", {}).values()),
         "frames_dropped": closed.get("frames_dropped"), "event_lines_bad": bad_lines,
-        "deadline_misses": misses, "deadline_misses_loop": shutdown.get("deadline_misses"),
+        "deadline_misses": shutdown.get("deadline_misses"),
+        "decided_after_next_start": decided_late,
         "lateness_us": _pct(late), "cpu_us": _pct(trace["cpu_us"].astype(float)),
         "work_us": _pct(trace["work_us"].astype(float)),
         "state_at_end": loop.state.name,
