@@ -38,6 +38,13 @@ The rules, each with the reason:
   the plausibility bounds take one encoder resolution per frame set
   (:meth:`drivers.codec.FrameCodec.encoder_resolution`).
 
+* **Cycle times** (``BA_ "GenMsgCycleTime"``, ms, so CAN tools show the period and flag a
+  frame that stops): SYNC, the encoders and the torque frames at the daemon's cycle period
+  (``cycle_period_s``; a period that is not a whole number of ms cannot be written in this
+  integer attribute and is left out), the drives' and the DAQ's heartbeats at
+  :data:`NODE_HEARTBEAT_MS`, the daemon's at :data:`DAEMON_HEARTBEAT_MS`, PAYLOAD at
+  :data:`PAYLOAD_CYCLE_MS`. STOP and SPEED_REQUEST are sent on events, not cyclically: none.
+
 The joints are anything with the attributes of :class:`JointWire` (an
 ``rtdaemon.config.JointConfig`` is one); this module imports no configuration code.
 """
@@ -160,8 +167,25 @@ def _check(joints: Sequence[JointWire]) -> int:
     return n
 
 
-def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None = None) -> str:
+#: the drives' and the DAQ's CANopen producer heartbeat time (the simulated nodes' too)
+NODE_HEARTBEAT_MS = 100
+#: the daemon's heartbeat (rtdaemon.cycle.loop.HEARTBEAT_PERIOD_S; a test holds them equal)
+DAEMON_HEARTBEAT_MS = 10
+#: the robot controller publishes PAYLOAD cyclically while announced (sim_bus PAYLOAD_PERIOD_S)
+PAYLOAD_CYCLE_MS = 100
+
+
+def _cycle_ms(period_s: float) -> int | None:
+    ms = period_s * 1e3
+    return round(ms) if ms >= 1 and abs(ms - round(ms)) < 1e-9 else None
+
+
+def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None = None,
+                 cycle_period_s: float = 0.001) -> str:
     """The DBC text of ``name``'s frame set for ``joints`` (rules: the module docstring).
+
+    ``cycle_period_s``: the daemon's cycle (the config's ``cycle.period_s``), the cycle time
+    stated for SYNC, the encoders and the torque frames.
 
     ``source`` (the config file) is named in the file comment, so a reader knows where the
     file came from and how to write it again.
@@ -389,13 +413,24 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
         '"reserved","reserved","reserved","StandardCAN_FD","ExtendedCAN_FD";',
         'BA_DEF_ BO_  "CANFD_BRS" ENUM  "0","1";',
         'BA_DEF_  "BusType" STRING ;',
+        'BA_DEF_ BO_  "GenMsgCycleTime" INT 0 65535;',
         'BA_DEF_DEF_  "VFrameFormat" "StandardCAN";',
         'BA_DEF_DEF_  "CANFD_BRS" "1";',
         'BA_DEF_DEF_  "BusType" "CAN FD";',
+        'BA_DEF_DEF_  "GenMsgCycleTime" 0;',
         'BA_ "BusType" "CAN FD";',
         f'BA_ "VFrameFormat" BO_ {fd_id} 14;',
         f'BA_ "VFrameFormat" BO_ {payload_id} 14;',
     ]
+    cycle_ms = _cycle_ms(cycle_period_s)
+    cyclic = ([(CANOPEN_COB_ID_BASE["SYNC"], cycle_ms)]
+              + [(tpdo1 + j, cycle_ms) for j in range(1, n + 1)]
+              + [(frame_id, cycle_ms) for frame_id, *_ in classical] + [(fd_id, cycle_ms)]
+              + [(payload_id, PAYLOAD_CYCLE_MS)]
+              + [(hb + node, DAEMON_HEARTBEAT_MS if node == daemon_node else NODE_HEARTBEAT_MS)
+                 for node, *_ in heartbeats])
+    out += [f'BA_ "GenMsgCycleTime" BO_ {frame_id} {ms};' for frame_id, ms in cyclic
+            if ms is not None]
 
     def val(frame_id: int, sig: str, table: type[IntEnum]) -> str:
         pairs = " ".join(f'{int(v)} "{v.name}"' for v in table)

@@ -20,7 +20,8 @@ __all__ = ["frameset_for_config", "frameset_text"]
 def frameset_for_config(cfg: Config) -> str:
     """The DBC text of ``cfg``'s robot (its name, its joints)."""
     try:
-        return generate_dbc(cfg.robot.name, cfg.joints, source=Path(cfg.source_path).name)
+        return generate_dbc(cfg.robot.name, cfg.joints, source=Path(cfg.source_path).name,
+                            cycle_period_s=cfg.cycle.period_s)
     except FrameSetGenError as exc:
         raise ConfigError(cfg.source_path, exc.key, exc.message) from None
 
