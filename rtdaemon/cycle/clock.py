@@ -166,6 +166,19 @@ def request_realtime(priority: int, lock_memory: bool = True) -> dict[str, objec
         except OSError as exc:
             granted["mlockall"] = False
             granted["mlockall_error"] = str(exc)
+    # What the host actually gives this thread, read back rather than assumed (systemd's
+    # CPUAffinity=, a container's cpuset or a failed request all change it): the start event
+    # carries it, and the report states it as granted.
+    try:
+        granted["cpu_affinity"] = sorted(os.sched_getaffinity(0))
+        granted["cpus_online"] = os.cpu_count()
+        policy = os.sched_getscheduler(0)
+        granted["sched_policy"] = {getattr(os, n, None): n for n in (
+            "SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")}.get(
+            policy, str(policy))
+        granted["sched_priority"] = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError) as exc:
+        granted["cpu_affinity_error"] = str(exc)
     # Collect once, then freeze what exists into the permanent generation and stop the
     # collector: a gen-2 collection in the loop would cost milliseconds. The loop allocates
     # (almost) nothing per cycle, so memory stays flat (the soak test checks it).

@@ -303,12 +303,23 @@ def cmd_rearm(args: argparse.Namespace) -> int:
 
 
 def cmd_report(args: argparse.Namespace) -> int:
-    from rtdaemon.tools.report import write_report
+    from rtdaemon.tools.report import run_dir_problem, runs_under, write_report
 
-    if not Path(args.dir).is_dir():
-        print(f"rtdaemon: report: {args.dir}: not a directory", file=sys.stderr)
+    run_dir = Path(args.dir)
+    problem = run_dir_problem(run_dir)
+    if problem is not None and args.latest and runs_under(run_dir):
+        # the parent of runs, asked for its newest: said on stderr, so nobody signs the wrong one
+        run_dir = runs_under(run_dir)[-1]
+        print(f"rtdaemon: report: the latest run under {args.dir}: {run_dir}", file=sys.stderr)
+        problem = None
+    if problem is not None:
+        print(f"rtdaemon: report: {problem}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(write_report(args.dir))
+    text = write_report(run_dir)
+    if not args.quiet:
+        print(text)
+    print(f"rtdaemon: report: {run_dir / 'report.md'} and {run_dir / 'report.html'} (PNGs "
+          "embedded) written", file=sys.stderr)
     return EXIT_OK
 
 
@@ -549,8 +560,14 @@ def build_parser() -> argparse.ArgumentParser:
     fu.add_argument("--force", action="store_true", help="overwrite --out and its .dbc")
     fu.set_defaults(func=cmd_config_from_urdf)
 
-    report = sub.add_parser("report", help="latency percentiles, timeline and plots of a run")
-    report.add_argument("dir")
+    report = sub.add_parser("report", help="the run's report: summary, every trip zoomed and "
+                            "in full, latencies, timeline, plots (report.md, report.html)")
+    report.add_argument("dir", help="a run directory (exit 2 for anything else: an empty "
+                        "directory, or the parent of runs, whose runs are listed)")
+    report.add_argument("--latest", action="store_true",
+                        help="DIR is the parent of runs (audit.directory): report its newest")
+    report.add_argument("--quiet", action="store_true",
+                        help="write the files only; print nothing to stdout")
     report.set_defaults(func=cmd_report)
     return parser
 

@@ -10,13 +10,17 @@ ONSET, COLLISION = 1500, 1520
 
 
 def _run(tmp_path, synth):
-    trail = AuditTrail.create(tmp_path, "rep", trace_flush_s=0.05)
+    # the daemon's clock, as the loop gives it to the trail: events are stamped on the same
+    # clock as the cycles (the report's one time base)
+    now = [0.0]
+    trail = AuditTrail.create(tmp_path, "rep", trace_flush_s=0.05, clock=lambda: now[0])
     tr = trail.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
     sim = trail.open_stream("sim_truth", sim_truth_dtype(7, 2), period_s=1e-3)
     trail.event("start", config_hash="abc", config_path="dcra7.yaml", rt={"sched_fifo": 80})
     trail.event("arm", cycle=10)
     rng = np.random.default_rng(3)
     for k in range(N):
+        now[0] = k * 1e-3
         rec = tr.next_record()
         synth.fill(rec, k, rng=rng)
         if k == COLLISION:
@@ -32,6 +36,7 @@ def _run(tmp_path, synth):
             trail.event("collision", cycle=k, joints=[3], link=3, residual_nm=rec.residual_nm,
                         thresholds_nm=synth.THRESHOLDS_NM)
             trail.event("stop_sent", cycle=k)
+    now[0] = N * 1e-3
     trail.event("shutdown", cycles=N)
     trail.close()
     return trail.run_dir
