@@ -311,6 +311,19 @@ class AuditSection:
     trace_flush_s: float = num(0.01, 10.0, default=0.2,
                                doc="the trace writer flushes at least this often")
     raw_bus_log: bool = opt(True, doc="record every frame to a BLF file")
+    # Segments and retention (rtdaemon.audit.segments): at 1 kHz a run writes ~1 MB/s.
+    segment_max_bytes: int = num(1 << 16, 1 << 40, default=64 << 20,
+                                 doc="a segment is closed once its files hold this many bytes")
+    segment_max_s: float = num(1.0, 86_400.0, default=600.0,
+                               doc="a segment is closed once it is this old, s")
+    retention_max_bytes: int = num(1 << 20, 1 << 50, default=20 << 30,
+                                   doc="all runs under audit.directory together, bytes: the "
+                                   "oldest segments beyond are deleted")
+    retention_max_age_s: float = num(3600.0, 1e10, default=30 * 86_400.0,
+                                     doc="segments older than this are deleted, s")
+    retention_trip_margin_s: float = num(0.0, 86_400.0, default=600.0,
+                                         doc="segments within this time of a trip (before or "
+                                         "after) are kept with the trip's own, s")
     state_directory: str = opt(
         "state", doc="where the two safety facts (running, latched) persist across restarts and "
         "power loss; systemd's $STATE_DIRECTORY wins; never a tmpfs")
@@ -909,6 +922,11 @@ def _cross_check(cfg: Config) -> None:
                               f"{thr:g} Nm is not below the torque sensor range "
                               f"({j.torque_sensor_range_nm:g} Nm) of joint {j.name!r}: it could "
                               "never trip")
+    if cfg.audit.retention_max_bytes < 4 * cfg.audit.segment_max_bytes:
+        # Below that a run's own segments would be deleted as soon as they close.
+        raise ConfigError(f, "audit.retention_max_bytes",
+                          f"{cfg.audit.retention_max_bytes} bytes is under 4 x "
+                          f"audit.segment_max_bytes ({cfg.audit.segment_max_bytes})")
     nyquist = math.pi / cfg.cycle.period_s
     for i, w in enumerate(cfg.observer.omega_o_rad_s):
         # The discrete observer's poles exp(-w T) stay meaningful only well below Nyquist;

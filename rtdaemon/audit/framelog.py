@@ -2,18 +2,20 @@
 
 Two files from one queue of ``can.Message`` objects, both written by the writer thread:
 
-* ``frames.blf``: python-can's ``BLFWriter``, for ``python -m can.player`` and Vector tools.
-  BLFWriter keeps up to 128 KiB of objects in memory before it compresses them into a
-  container, and only ``stop()`` writes the file header's size, object count and start time.
-  After a SIGKILL the file therefore ends at the last full container (seconds of frames at
-  10 kframe/s are lost) and its header is the placeholder: zero objects, zero start time, so
-  the surviving timestamps are offsets only. :func:`blf_status` detects this.
+* ``frames.blf``: a finished BLF for ``python -m can.player``, ``can.logconvert`` and Vector
+  tools, made from ``frames.bin`` when its segment closes (:mod:`.blf`: the bytes python-can's
+  BLFWriter would write, ~20x faster), so every closed segment has one (:mod:`.segments`) and
+  the last segment's is made at close. Written live instead (``FrameLog(blf=True)``),
+  python-can's BLFWriter keeps up to 128 KiB of objects in memory before it compresses them
+  into a container, and only ``stop()`` writes the file header's size, object count and start
+  time: after a SIGKILL such a file ends at the last full container and its header is the
+  placeholder (zero objects, zero start time). :func:`blf_status` detects this.
 * ``frames.bin`` (+ ``frames.dtype.json``): fixed-size records, appended at every writer tick
   like the trace, so it obeys the same SIGKILL bound (``trace_flush_s``). It is the
   authoritative log: :func:`read_frames` reads it, and :func:`recover_blf` rebuilds a complete,
   replayable ``frames.recovered.blf`` from it after a crash.
 
-Why not rotate BLF files every few seconds instead: the loss bound would be the rotation
+Why not write only BLF, rotated every few seconds: the loss bound would be the rotation
 period (seconds, not 0.2 s) unless the files were tiny, and every rotation still relies on
 BLFWriter's stop() having run. Flushing BLFWriter's containers early would need its private
 ``_flush``. A second, dumb file with the trace's guarantee is simpler and testable.
@@ -42,6 +44,7 @@ import numpy as np
 from can.io.blf import FILE_HEADER_STRUCT
 from can.util import channel2int
 
+from .blf import write_blf_records
 from .records import RecordFile, read_stream
 
 FRAMES_NAME = "frames"
@@ -57,10 +60,6 @@ BRS = 0x10
 ESI = 0x20
 RX = 0x40
 NO_CHANNEL = 0xFF
-
-
-#: frames.blf is written at close up to this many frames (~2 s of conversion); beyond, on demand
-BLF_AT_CLOSE_MAX_FRAMES = 200_000
 
 
 def frame_dtype(data_bytes: int = 8) -> np.dtype:
@@ -168,10 +167,9 @@ class FrameLog:
         if self.blf is not None:
             self.blf.stop()  # writes the header: size, object count, start and stop times
             self.blf = None
-        elif self.blf_at_close and self.written <= BLF_AT_CLOSE_MAX_FRAMES:
-            # The live run wrote only frames.bin; the BLF is made from it now, off the loop.
-            # Past the cap (minutes of frames) that would outlast a service stop timeout:
-            # `rtdaemon report` builds it from frames.bin instead.
+        elif self.blf_at_close:
+            # The live run wrote only frames.bin; the BLF of its last segment is made from it
+            # now, off the loop (at most one segment: ~1 s per million frames).
             blf_from_records(read_frames(self.file.path.parent),
                              self.file.path.parent / BLF_FILE)
 
@@ -226,7 +224,7 @@ def _timestamp(msg: can.Message) -> float:
 def blf_from_records(records: np.ndarray, path: str | Path) -> int:
     """A complete BLF of frame records, sorted by timestamp (stable); returns the count."""
     order = np.argsort(records["t_s"], kind="stable")
-    return write_blf(records_to_messages(records[order]), path)
+    return write_blf_records(records, path, order=order)
 
 
 def recover_blf(run_dir: str | Path) -> Path:

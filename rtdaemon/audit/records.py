@@ -174,7 +174,8 @@ class RecordFile:
         self.path = run_dir / f"{name}.bin"
         sidecar = {"format": FORMAT, "name": name, "dtype": _descr_to_json(self.dtype),
                    "itemsize": self.dtype.itemsize, **plain(dict(meta or {}))}
-        (run_dir / f"{name}.dtype.json").write_text(json.dumps(sidecar, indent=1) + "\n")
+        self._sidecar_text = json.dumps(sidecar, indent=1) + "\n"
+        (run_dir / f"{name}.dtype.json").write_text(self._sidecar_text)
         # Unbuffered: every write() reaches the kernel at once, which is what makes the
         # SIGKILL bound hold (Python-side buffers die with the process, the page cache doesn't).
         self._fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
@@ -196,6 +197,36 @@ class RecordFile:
             self._torn = True
             raise
         self.rows_written += nbytes // self.dtype.itemsize
+
+    @property
+    def file_rows(self) -> int:
+        """Records in the file now open (the current segment's)."""
+        return self.size // self.dtype.itemsize
+
+    def roll(self, dest_dir: Path) -> int:
+        """Move the file (and a copy of its sidecar) into ``dest_dir`` and start an empty one
+        under the same name; returns the records moved. Writer thread, at a segment rollover.
+
+        No fsync: a closed segment obeys the same SIGKILL bound as the open one (the kernel
+        keeps what was written). On failure nothing has moved, or the move is undone, and the
+        file keeps taking appends (its records then go to the next segment: none is lost).
+        """
+        (dest_dir / f"{self.name}.dtype.json").write_text(self._sidecar_text)
+        if self._torn:
+            truncate_back(self._fd, self.size)
+            self._torn = False
+        dest = dest_dir / self.path.name
+        os.rename(self.path, dest)
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_APPEND, 0o644)
+        except BaseException:
+            os.rename(dest, self.path)
+            raise
+        old, self._fd = self._fd, fd
+        os.close(old)
+        moved = self.file_rows
+        self.size = 0
+        return moved
 
     def close(self, fsync: bool = True) -> None:
         if self._fd >= 0:
@@ -375,8 +406,22 @@ def read_stream(run_dir: str | Path, name: str) -> tuple[np.ndarray, dict[str, A
 
 
 def read_trace(run_dir: str | Path) -> tuple[np.ndarray, dict[str, Any]]:
-    """The per-cycle trace (``trace.bin``) and its sidecar."""
+    """The per-cycle trace (``trace.bin``) and its sidecar, of one directory (a single-file
+    run, or one segment); :mod:`rtdaemon.audit.reader` reads a whole segmented run."""
     return read_stream(run_dir, "trace")
+
+
+def read_rows(path: str | Path, dtype: np.dtype, start: int, count: int) -> np.ndarray:
+    """Records ``start .. start + count`` of a record file (fewer if it is shorter); reads
+    only those bytes."""
+    path = Path(path)
+    size = path.stat().st_size if path.exists() else 0
+    total = size // dtype.itemsize
+    start = max(0, min(int(start), total))
+    count = max(0, min(int(count), total - start))
+    if not count:
+        return np.zeros(0, dtype)
+    return np.fromfile(path, dtype=dtype, count=count, offset=start * dtype.itemsize)
 
 
 def ring_capacity(period_s: float, trace_flush_s: float, keep_rows: int = 0) -> int:

@@ -8,6 +8,15 @@ Layout of ``<parent>/<UTC yyyymmddThhmmssZ>-<name>/``::
     frames.blf                    the same frames for can.player (complete only after close)
     <stream>.bin, .dtype.json     other record streams, e.g. sim_truth           (.records)
     flight_<cycle>_<reason>.npz   flight-recorder dumps                          (.recorder)
+    segments/<NNNNNN>/            closed segments: the record files and a finished frames.blf
+    index.json                    segments, trips, retention deletions           (.segments)
+
+The record files roll over together into ``segments/`` every ``segment_max_bytes`` or
+``segment_max_s`` (the top level always holds the newest segment), and a retention pass at
+start and at every rollover keeps the parent directory within its budget (:mod:`.segments`).
+A rollover is the writer's: it renames the files it owns and opens new ones between two
+ticks, then builds the closed segment's BLF a chunk per tick (:mod:`.blf`), draining the
+rings in between; the loop sees none of it.
 
 Threads: the loop thread calls ``event``, ``frame``, ``dump`` and its streams' ``next_record``
 / ``commit``; each is a deque append or a memcpy. The writer thread owns every file. It ticks
@@ -52,10 +61,18 @@ from typing import TYPE_CHECKING, Any
 import can
 import numpy as np
 
+from .blf import blf_steps
 from .events import EventLog
-from .framelog import FrameLog, frame_dtype, messages_to_records
+from .framelog import BLF_FILE, FRAMES_NAME, FrameLog, frame_dtype, messages_to_records
 from .recorder import FlightRecorder
-from .records import RecordFile, RecordStream, ring_capacity, trace_dtype
+from .records import RecordFile, RecordStream, read_rows, ring_capacity, trace_dtype
+from .segments import (
+    INDEX_FORMAT,
+    RetentionPolicy,
+    retention_pass,
+    segment_dir_name,
+    write_index,
+)
 
 if TYPE_CHECKING:
     from rtdaemon.config import Config
@@ -70,6 +87,9 @@ _FRAME_QUEUE_MAX = 100_000
 URGENT_EVENTS = frozenset({"fault", "collision", "stop_sent"})
 #: SCHED_FIFO priorities the writer stays below the loop (see set_writer_priority).
 WRITER_PRIORITY_MARGIN = 10
+#: Writer time per tick spent building a closed segment's BLF (the rest drains the rings):
+#: a chunk is ~10 ms, the frames of a 1 kHz arm take ~40 ms of it a second.
+_BLF_BUDGET_S = 0.02
 
 
 class AuditError(Exception):
@@ -123,8 +143,24 @@ class AuditTrail:
     def __init__(self, run_dir: Path, *, trace_flush_s: float = 0.2,
                  flight_recorder_cycles: int = 2000, raw_bus_log: bool = True,
                  frame_data_bytes: int = 8, frames_per_cycle: int = 16,
-                 lossless: bool = False, clock: Callable[[], float] | None = None) -> None:
+                 lossless: bool = False, clock: Callable[[], float] | None = None,
+                 segment_max_bytes: int = 64 << 20, segment_max_s: float = 600.0,
+                 retention: RetentionPolicy | None = None) -> None:
         self.run_dir = run_dir
+        self.segment_max_bytes = int(segment_max_bytes)
+        self.segment_max_s = float(segment_max_s)
+        self.retention = retention
+        #: closed segments (index.json entries), oldest first; writer thread only
+        self._segments: list[dict[str, Any]] = []
+        self._seg_t0_mono = time.monotonic()
+        self._seg_t0_wall = time.time()
+        #: (cycle, reason, wall time) of each dump, loop side; the writer moves them to _trips
+        self._trip_q: collections.deque[tuple[int, str, float]] = collections.deque()
+        self._trips: list[dict[str, Any]] = []
+        self._deleted: list[dict[str, Any]] = []
+        self._deleted_bytes = 0
+        #: (segment entry, BLF generator) of closed segments whose BLF is being built
+        self._blf_jobs: collections.deque[tuple[dict[str, Any], Any]] = collections.deque()
         self.trace_flush_s = float(trace_flush_s)
         self.lossless = lossless
         self.raw_bus_log = raw_bus_log
@@ -181,7 +217,9 @@ class AuditTrail:
         ``frame_data_bytes`` (8, or 64 for CAN FD), ``frames_per_cycle`` (flight recorder frame
         ring = cycles x this), ``lossless`` (streams wait for the writer instead of dropping
         rows; for lockstep runs only), ``clock`` (the daemon's clock, stamped on events as
-        ``t_clock_s``).
+        ``t_clock_s``), ``segment_max_bytes`` / ``segment_max_s`` (rollover),
+        ``retention`` (a :class:`~rtdaemon.audit.segments.RetentionPolicy` for the parent
+        directory; None: no deletion).
 
         Raises :class:`AuditError` (one line: the path and the OS reason) when the directory
         cannot be created or written.
@@ -211,6 +249,11 @@ class AuditTrail:
             frame_data_bytes=64 if cfg.bus.fd else 8,
             lossless=(cfg.cycle.clock == "lockstep") if lossless is None else lossless,
             clock=clock,
+            segment_max_bytes=cfg.audit.segment_max_bytes,
+            segment_max_s=cfg.audit.segment_max_s,
+            retention=RetentionPolicy(cfg.audit.retention_max_bytes,
+                                      cfg.audit.retention_max_age_s,
+                                      cfg.audit.retention_trip_margin_s),
         )
         trail.open_trace([j.name for j in cfg.joints], cfg.detection.thresholds_nm,
                          cfg.cycle.period_s, extra_fields=extra_fields,
@@ -279,6 +322,7 @@ class AuditTrail:
         """Flight-recorder dump of the last N cycles; the writer writes the file (after the
         events queued so far)."""
         self.flight.dump(reason, cycle)
+        self._trip_q.append((cycle, reason, time.time()))  # a trip: the index names it
         self._wake.set()
 
     def urgent(self) -> None:
@@ -390,6 +434,9 @@ class AuditTrail:
             "last_writer_error": self._last_error,
             "degraded_onsets": self._degraded_onsets,
             "degraded_now": sorted(self._failing),
+            "segments_closed": len(self._segments),
+            "segments_deleted": len(self._deleted),
+            "bytes_deleted": self._deleted_bytes,
             **({"writer_sched": dict(self._writer_sched)} if self._writer_sched else {}),
         }
 
@@ -413,6 +460,8 @@ class AuditTrail:
     # ------------------------------------------------------------------ writer thread
 
     def _run(self) -> None:
+        self._attempt("index", self._write_index)
+        self._attempt("retention", self._retention)
         while not self._stopping.is_set():
             if self._failing:
                 # A disk refusing writes: retry at the tick, not at every wake (a stream half
@@ -428,10 +477,14 @@ class AuditTrail:
         self._write_dumps()
         self._events.put("audit_closed", None, self.stats())
         self._write_events()
+        while self._blf_jobs:
+            self._step_blf(budget_s=None)
         for s in self._streams:
             self._attempt(f"{s.name} close", s.file.close)
         if self._framelog is not None:
             self._attempt("frames close", self._framelog.close)
+        self._take_trips()
+        self._attempt("index", self._write_index, True)
         self._attempt("events close", self._events.close)
         final = self.stats()
         if not final["complete"] or self._failing:
@@ -483,6 +536,155 @@ class AuditTrail:
         self._write_frames(events_between=True)
         self._write_dumps()
         self._write_events()
+        self._take_trips()
+        if not self._stopping.is_set():
+            self._maybe_roll()
+        self._step_blf(budget_s=_BLF_BUDGET_S)
+        self._write_events()
+
+    # ------------------------------------------------------------------ segments (writer)
+
+    def _head_bytes(self) -> int:
+        n = sum(s.file.size for s in self._streams)
+        return n + (self._framelog.file.size if self._framelog is not None else 0)
+
+    def _maybe_roll(self) -> None:
+        size = self._head_bytes()
+        if not size:
+            return
+        t_fail = self._failing.get("rollover")
+        if t_fail is not None and time.monotonic() - self._roll_tried < 1.0:
+            return  # a rollover the disk refused is retried once a second, not every tick
+        if (size < self.segment_max_bytes
+                and time.monotonic() - self._seg_t0_mono < self.segment_max_s):
+            return
+        self._roll_tried = time.monotonic()
+        if self._attempt("rollover", self._roll):
+            self._attempt("index", self._write_index)
+            self._attempt("retention", self._retention)
+
+    _roll_tried = 0.0
+
+    def _roll(self) -> None:
+        """Close the current segment: move its files into ``segments/<n>/``, start new ones.
+
+        A file whose move fails stays where it is (its records go to the next segment); the
+        others are moved, so a retry never moves a file twice into one directory."""
+        number = len(self._segments)
+        rel = segment_dir_name(number)
+        dest = self.run_dir / rel
+        dest.mkdir(parents=True, exist_ok=True)
+        rows: dict[str, int] = {}
+        cycles: tuple[int | None, int | None] = (None, None)
+        for s in self._streams:
+            if s.file.size:
+                rows[s.name] = s.file.roll(dest)
+        frames = 0
+        fl = self._framelog
+        if fl is not None and fl.file.size:
+            frames = fl.file.roll(dest)
+        if self.trace is not None and rows.get("trace"):
+            dt = self.trace.file.dtype
+            first = read_rows(dest / "trace.bin", dt, 0, 1)
+            last = read_rows(dest / "trace.bin", dt, rows["trace"] - 1, 1)
+            if len(first) and len(last):
+                cycles = (int(first["cycle"][0]), int(last["cycle"][0]))
+        now = time.time()
+        seg = {"dir": rel, "number": number, "t_start_wall": self._seg_t0_wall,
+               "t_end_wall": now, "cycle_first": cycles[0], "cycle_last": cycles[1],
+               "rows": rows, "frames": frames, "blf": False,
+               "bytes": sum(p.stat().st_size for p in dest.iterdir() if p.is_file())}
+        self._segments.append(seg)
+        self._seg_t0_mono = time.monotonic()
+        self._seg_t0_wall = now
+        self._events.put("audit_segment", None,
+                         {"segment": rel, "bytes": seg["bytes"], "rows": rows,
+                          "frames": frames, "cycle_first": cycles[0],
+                          "cycle_last": cycles[1]})
+        if frames and fl is not None:
+            records = np.memmap(dest / f"{FRAMES_NAME}.bin", dtype=fl.file.dtype, mode="r",
+                                shape=(frames,))
+            order = np.argsort(records["t_s"], kind="stable")
+            self._blf_jobs.append((seg, blf_steps(records, dest / BLF_FILE, order=order)))
+
+    def _step_blf(self, budget_s: float | None) -> None:
+        """Build closed segments' BLFs for up to ``budget_s`` (None: all of them)."""
+        t_end = None if budget_s is None else time.monotonic() + budget_s
+        while self._blf_jobs:
+            seg, job = self._blf_jobs[0]
+            ok = self._attempt("segment blf", self._blf_step, seg, job)
+            if not ok or seg["blf"]:
+                self._blf_jobs.popleft()  # a refused BLF is not retried: frames.bin has it
+                if seg["blf"]:
+                    self._attempt("index", self._write_index)
+            self._events_between()
+            time.sleep(0)
+            if t_end is not None and time.monotonic() >= t_end:
+                return
+
+    def _blf_step(self, seg: dict[str, Any], job: Any) -> None:
+        try:
+            next(job)
+        except StopIteration:
+            seg["blf"] = True
+            seg["bytes"] = sum(p.stat().st_size
+                               for p in (self.run_dir / seg["dir"]).iterdir() if p.is_file())
+
+    def _take_trips(self) -> None:
+        q = self._trip_q
+        while q:
+            cycle, reason, t_wall = q.popleft()
+            self._trips.append({"cycle": int(cycle), "reason": str(reason), "t_wall": t_wall})
+
+    def _trip_segment(self, cycle: int) -> str:
+        for seg in self._segments:
+            c0, c1 = seg["cycle_first"], seg["cycle_last"]
+            if c0 is not None and c1 is not None and c0 <= cycle <= c1:
+                return str(seg["dir"])
+        return "."
+
+    def _head_entry(self, closed: bool) -> dict[str, Any]:
+        rows = {s.name: s.file.file_rows for s in self._streams}
+        head: dict[str, Any] = {"dir": ".", "number": len(self._segments),
+                                "t_start_wall": self._seg_t0_wall,
+                                "t_end_wall": time.time() if closed else None,
+                                "open": not closed, "rows": rows,
+                                "frames": (self._framelog.file.file_rows
+                                           if self._framelog is not None else 0),
+                                "bytes": self._head_bytes(),
+                                "blf": closed and (self.run_dir / BLF_FILE).exists()}
+        c0 = c1 = None
+        if self.trace is not None and rows.get("trace"):
+            path = self.run_dir / "trace.bin"
+            dt = self.trace.file.dtype
+            first, last = read_rows(path, dt, 0, 1), read_rows(path, dt, rows["trace"] - 1, 1)
+            if len(first) and len(last):
+                c0, c1 = int(first["cycle"][0]), int(last["cycle"][0])
+        head["cycle_first"], head["cycle_last"] = c0, c1
+        return head
+
+    def _write_index(self, closed: bool = False) -> None:
+        trips = [{**t, "segment": self._trip_segment(t["cycle"])} for t in self._trips]
+        write_index(self.run_dir, {
+            "format": INDEX_FORMAT, "run": self.run_dir.name, "closed": closed,
+            "segment_max_bytes": self.segment_max_bytes, "segment_max_s": self.segment_max_s,
+            "segments": [*self._segments, self._head_entry(closed)],
+            "trips": trips, "deleted": self._deleted})
+
+    def _retention(self) -> None:
+        if self.retention is None:
+            return
+        for d in retention_pass(self.run_dir.parent, self.run_dir, self.retention):
+            entry = {"what": d.what, "why": d.why, "bytes": d.bytes}
+            self._events.put("audit_retention", None, entry)
+            if d.run_dir == self.run_dir:
+                self._deleted.append({**entry, "segment": d.segment, "t_wall": time.time()})
+                self._deleted_bytes += d.bytes
+                for seg in self._segments:
+                    if seg["dir"] == d.segment:
+                        seg["deleted"] = d.why
+        if self._deleted:
+            self._write_index()
 
     def _drain_data(self) -> None:
         """Streams and frames, no events (runs from inside the ``shutdown`` event's render)."""
@@ -541,6 +743,11 @@ class AuditTrail:
             if info is None:
                 break
             cycle = info.pop("cycle")
+            self._take_trips()
+            for trip in self._trips:
+                if trip["cycle"] == cycle and "dump" not in trip:
+                    trip["dump"] = info["file"]
+                    break
             info["t_dump_mono_s"] = info.pop("t_mono_s")  # when dump() was called, not written
             self._events.put("flight_dump", cycle, info)
             self._events_between()

@@ -54,7 +54,7 @@ from typing import Any
 
 import numpy as np
 
-from rtdaemon.audit.records import read_trace
+from rtdaemon.audit.reader import open_run
 from rtdaemon.config import Config, config_from_mapping, merge_mappings, read_yaml_file
 
 __all__ = [
@@ -218,7 +218,8 @@ def read_run(run_dir: str | Path, cfg: Config, *, refuse_alarms: bool = True,
     if not (d / "trace.bin").is_file() or not (d / "trace.dtype.json").is_file():
         raise BadRunError(f"{d}: no trace.bin with its trace.dtype.json sidecar")
     try:
-        trace, meta = read_trace(d)
+        reader = open_run(d)  # every segment of a long run
+        trace, meta = reader.trace()
     except (OSError, ValueError, KeyError) as exc:
         raise BadRunError(f"{d}: trace unreadable: {exc}") from None
     n = cfg.n_joints
@@ -236,19 +237,16 @@ def read_run(run_dir: str | Path, cfg: Config, *, refuse_alarms: bool = True,
                               f"{hits[0].get('cycle')}: not a free-motion run")
     if refuse_contacts:
         if (d / "sim_truth.bin").is_file():
-            from rtdaemon.audit.records import read_stream
-
-            truth, _ = read_stream(d, "sim_truth")
+            truth, _ = reader.stream("sim_truth")
             if len(truth) and (np.any(truth["contact_active"])
                                or np.any(np.abs(truth["tau_ext_nm"]) > 0.0)):
                 k = int(np.flatnonzero(np.any(np.abs(truth["tau_ext_nm"]) > 0.0, axis=1)
                                        | np.any(truth["contact_active"] != 0, axis=1))[0])
                 raise BadRunError(f"{d}: ground truth has a contact (from cycle "
                                   f"{int(truth['cycle'][k])}): not a free-motion run")
-    raw = (d / "trace.bin").read_bytes()
     complete = trace["frames_ok"] >= n_sources(cfg)
     run = RunData(
-        path=d, trace_sha256=hashlib.sha256(raw).hexdigest(),
+        path=d, trace_sha256=reader.sha256("trace"),
         cycle=trace["cycle"].astype(np.int64),
         q_rad=np.ascontiguousarray(trace["q_rad"], dtype=float),
         qd_rad_s=np.ascontiguousarray(trace["qd_rad_s"], dtype=float),

@@ -1,0 +1,179 @@
+"""BLF files from frame records, vectorised: the same bytes python-can's ``BLFWriter`` writes.
+
+python-can's ``BLFWriter`` packs one frame at a time in Python (~25 µs a frame with the Message
+objects made for it): a 25 s run at 1 kHz took 6.9 s to convert, and a 10-minute segment would
+take minutes, all of it under the GIL the loop needs. Here the ``CAN_MESSAGE`` objects of a
+chunk of records are built as one numpy structured array (one pass per field), the object
+stream is cut into containers of exactly ``BLFWriter.max_container_size`` bytes as python-can
+cuts it, and each container is deflated by zlib (which releases the GIL). Same object layout,
+same container cut, same header: the file is byte-for-byte what ``BLFWriter`` would write for
+the same frames (a test compares them), so ``can.BLFReader``, ``can.player`` and
+``can.logconvert`` read it.
+
+Only classical data and remote frames take this path; a set of records holding a CAN FD or an
+error frame goes through python-can's ``BLFWriter``, slower but rare (the FD frame set; bus
+errors).
+
+The file is written to ``<name>.tmp`` and renamed, so a BLF under its final name is always
+finished (header counts set): a crash mid-conversion leaves no half BLF behind.
+"""
+
+from __future__ import annotations
+
+import os
+import zlib
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import can
+import numpy as np
+from can.io.blf import (
+    CAN_MESSAGE,
+    CAN_MSG_EXT,
+    DIR,
+    FILE_HEADER_SIZE,
+    FILE_HEADER_STRUCT,
+    LOG_CONTAINER,
+    LOG_CONTAINER_STRUCT,
+    OBJ_HEADER_BASE_STRUCT,
+    REMOTE_FLAG,
+    TIME_ONE_NANS,
+    ZLIB_DEFLATE,
+    timestamp_to_systemtime,
+)
+
+#: records converted per step: 8192 x 48 bytes of objects, ~10 ms of work (numpy passes of
+#: ~30 µs each, then zlib, which releases the GIL)
+_CHUNK = 8192
+_CONTAINER = can.BLFWriter.max_container_size
+
+#: one CAN_MESSAGE object: base header, header v1, CAN_MSG_STRUCT ("<HBBL8s"); 48 bytes, no pad
+_OBJ = np.dtype([
+    ("sig", "S4"), ("header_size", "<u2"), ("header_version", "<u2"), ("obj_size", "<u4"),
+    ("obj_type", "<u4"),
+    ("flags", "<u4"), ("client_index", "<u2"), ("object_version", "<u2"), ("ts_ns", "<u8"),
+    ("channel", "<u2"), ("msg_flags", "u1"), ("dlc", "u1"), ("arb_id", "<u4"),
+    ("data", "u1", (8,)),
+])
+
+# frame record flag bits (rtdaemon.audit.framelog; not imported: framelog imports this module)
+_EXTENDED, _REMOTE, _ERROR, _FD, _RX = 0x01, 0x02, 0x04, 0x08, 0x40
+_NO_CHANNEL = 0xFF
+
+
+def vectorisable(records: np.ndarray) -> bool:
+    """True when every record is a classical data or remote frame (no FD, no error frame)."""
+    return not bool(np.any(records["flags"] & (_FD | _ERROR)))
+
+
+def write_blf_records(records: np.ndarray, path: str | Path, *,
+                      order: np.ndarray | None = None, compression_level: int = 1) -> int:
+    """Write ``records`` (frame records; in ``order`` if given, an index array) as a finished
+    BLF; returns the object count. Raises ``OSError`` from the disk (no file left behind)."""
+    done = 0
+    for step in blf_steps(records, path, order=order, compression_level=compression_level):
+        done = step
+    return done
+
+
+def blf_steps(records: np.ndarray, path: str | Path, *, order: np.ndarray | None = None,
+              compression_level: int = 1) -> Iterator[int]:
+    """:func:`write_blf_records` one chunk at a time: yields the records written so far after
+    each chunk (a few ms of work), so the audit writer can drain its rings in between. The
+    file appears under ``path`` after the last step; closing the generator early removes the
+    temporary file. ``records`` may be a read-only memmap: only a chunk at a time is read."""
+    path = Path(path)
+    tmp = path.with_name(path.name + ".tmp")
+    n = len(records)
+
+    def chunk(i: int) -> np.ndarray:
+        if order is None:
+            return np.asarray(records[i:i + _CHUNK])
+        return np.asarray(records[order[i:i + _CHUNK]])
+
+    try:
+        if not vectorisable(records):
+            yield from _python_can_steps(n, chunk, tmp, compression_level)
+        else:
+            yield from _vector_steps(n, chunk, tmp, compression_level)
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    yield n
+
+
+def _vector_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
+                  level: int) -> Iterator[int]:
+    start = stop = None
+    if n:
+        start = int(float(chunk(0)["t_s"][0]) * 1000) / 1000  # BLFWriter: to the millisecond
+        stop = float(chunk(((n - 1) // _CHUNK) * _CHUNK)["t_s"][-1])
+    uncompressed = FILE_HEADER_SIZE
+    with open(tmp, "wb") as f:
+        f.write(b"\0" * FILE_HEADER_SIZE)  # placeholder until the counts are known
+        pending = bytearray()
+        for i in range(0, n, _CHUNK):
+            pending += _objects(chunk(i), start or 0.0).tobytes()
+            while len(pending) >= _CONTAINER:
+                uncompressed += _container(f, pending[:_CONTAINER], level)
+                del pending[:_CONTAINER]
+            yield min(n, i + _CHUNK)
+        if pending:
+            uncompressed += _container(f, pending, level)
+        size = f.tell()
+        f.seek(0)
+        header = [b"LOGG", FILE_HEADER_SIZE, can.BLFWriter.application_id, 0, 0, 0, 2, 6,
+                  8, 1, size, uncompressed, n, 0]
+        header += timestamp_to_systemtime(start)
+        header += timestamp_to_systemtime(stop)
+        f.write(FILE_HEADER_STRUCT.pack(*header))
+
+
+def _python_can_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
+                      level: int) -> Iterator[int]:
+    from .framelog import records_to_messages  # framelog imports this module
+
+    with can.BLFWriter(tmp, compression_level=level) as writer:
+        for i in range(0, n, _CHUNK):
+            for m in records_to_messages(chunk(i)):
+                writer.on_message_received(m)
+            yield min(n, i + _CHUNK)
+
+
+def _objects(rec: np.ndarray, start: float) -> np.ndarray:
+    out = np.zeros(len(rec), _OBJ)
+    out["sig"] = b"LOBJ"
+    out["header_size"] = 32
+    out["header_version"] = 1
+    out["obj_size"] = _OBJ.itemsize
+    out["obj_type"] = CAN_MESSAGE
+    out["flags"] = TIME_ONE_NANS
+    ts = ((rec["t_s"] - start) * 1e9).astype(np.int64)  # int() truncates, as astype does
+    out["ts_ns"] = np.maximum(ts, 0).astype(np.uint64)
+    ch = rec["channel"].astype(np.uint16)
+    out["channel"] = np.where(ch == _NO_CHANNEL, 1, ch + 1)  # BLF channels count from 1
+    flags = rec["flags"]
+    out["msg_flags"] = (np.where(flags & _REMOTE, REMOTE_FLAG, 0)
+                        | np.where(flags & _RX, 0, DIR)).astype(np.uint8)
+    out["dlc"] = rec["dlc"]
+    arb = rec["arbitration_id"].astype(np.uint32)
+    out["arb_id"] = np.where(flags & _EXTENDED, arb | np.uint32(CAN_MSG_EXT), arb)
+    data = rec["data"][:, :8]
+    keep = np.arange(8)[None, :] < rec["dlc"][:, None].astype(np.int64)
+    # python-can writes bytes(msg.data): the frame's dlc bytes, none for a remote frame
+    keep &= (flags & _REMOTE == 0)[:, None]
+    out["data"] = np.where(keep, data, 0)
+    return out
+
+
+def _container(f: object, raw: bytes | bytearray, level: int) -> int:
+    data = zlib.compress(bytes(raw), level)
+    obj_size = OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(data)
+    write = f.write  # type: ignore[attr-defined]
+    write(OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", OBJ_HEADER_BASE_STRUCT.size, 1, obj_size,
+                                      LOG_CONTAINER))
+    write(LOG_CONTAINER_STRUCT.pack(ZLIB_DEFLATE, len(raw)))
+    write(data)
+    write(b"\0" * (obj_size % 4))
+    return OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(raw)
