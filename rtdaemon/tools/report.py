@@ -46,6 +46,7 @@ from rtdaemon.audit import (
     recover_blf,
 )
 from rtdaemon.audit.framelog import BLF_FILE, RECOVERED_BLF_FILE
+from rtdaemon.identity import file_sha256
 
 __all__ = ["Report", "TimelineEntry", "TripInfo", "PlotMark", "RunFiles", "build_report",
            "write_report", "read_run", "run_dir_problem", "runs_under", "stage_latencies",
@@ -731,8 +732,10 @@ def _stop_codec(rep: Report) -> tuple[Any, str]:
         return None, f"the run's frame set {path} cannot be read ({type(exc).__name__})"
     sha = getattr(codec.frame_set, "sha256", None)
     if fs.get("sha256") and sha and sha != fs["sha256"]:
-        return None, (f"the frame set at {path} changed since the run (sha256 {sha} vs the "
-                      f"run's {fs['sha256']}): the STOP frame is not decoded with it")
+        # the file changed since (a comment, cycle times): decoded with it all the same, the
+        # frame's E2E CRC over its id and bytes says whether the layout still fits
+        return codec, (f"decoded with the frame set at {path} as it is now (sha256 {sha}), "
+                       f"not the run's ({fs['sha256']}); its E2E CRC checked")
     return codec, ""
 
 
@@ -757,13 +760,15 @@ def _stop_frame(rep: Report, trip: TripInfo) -> None:
         r = frames[i]
         data = bytes(r["data"][:int(r["dlc"])])
         dec = codec.decode(int(r["arbitration_id"]), data)
-        if not dec.values or int(dec.values[2]) != want:
+        if not dec.values or len(dec.values) < 3 or int(dec.values[2]) != want:
             continue
         t = float(r["t_s"])
         trip.stop_frame = {"t_s": t, "id": int(r["arbitration_id"]), "data_hex": data.hex(),
                            "reason": _stop_reason_name(dec.values[0]),
                            "joint_mask": int(dec.values[1]), "cycle_mod_2_16": want,
                            "frame_index": int(i)}
+        if why:
+            trip.stop_frame["decoded_with"] = why
         ev_wall = _wall_s(trip.event.get("ts_wall"))
         if ev_wall is not None:
             trip.stop_frame["after_trip_event_ms"] = (t - ev_wall) * 1e3
@@ -873,7 +878,9 @@ def _draw_marks(ax: Any, marks: list[PlotMark]) -> None:
             ax.axvspan(m.t_rel_s, m.t_end_s if m.t_end_s is not None else m.t_rel_s,
                        color=m.colour, alpha=0.08, lw=0, label="STOPPED")
         else:
-            ax.axvline(m.t_rel_s, color=m.colour, lw=1.0,
+            # a trip's line wider than the STOP's dash-dot: both show when they share a cycle
+            ax.axvline(m.t_rel_s, color=m.colour, lw=2.4 if m.kind == "trip" else 1.0,
+                       alpha=0.7 if m.kind == "trip" else 1.0,
                        ls={"stop": "-.", "onset": "--"}.get(m.kind, "-"), label=m.label)
 
 
@@ -917,9 +924,10 @@ def plot_residuals(rep: Report, path: Path) -> bool:
         ax.set_ylabel(f"{names[j] if j < len(names) else j} [Nm]")
     for m in marks:  # the trip's kind written beside its line, not only in the legend
         if m.kind == "trip":
-            axes[0].text(m.t_rel_s, 0.97, " " + m.label.removeprefix("trip: "),
-                         transform=axes[0].get_xaxis_transform(), rotation=90, va="top",
-                         ha="right", fontsize="small", color=m.colour)
+            axes[0].text(m.t_rel_s, 0.95, " " + m.label.removeprefix("trip: "),
+                         transform=axes[0].get_xaxis_transform(), va="top", ha="left",
+                         fontsize="small", color=m.colour, fontweight="bold",
+                         bbox={"facecolor": "white", "alpha": 0.8, "lw": 0, "pad": 1})
     _legend(axes[0], loc="lower left", fontsize="small", ncol=3,
             bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0)
     axes[-1].set_xlabel("t from the run's start [s] (daemon clock)")
@@ -1020,7 +1028,10 @@ def plot_trip(rep: Report, trip: TripInfo, path: Path) -> bool:
         if thr_t is not None:
             for s in (1, -1):
                 ax.plot(t, s * thr_t[:, j], color="k", ls="--", lw=0.7, label="+/- threshold")
-        ax.set_ylabel(f"{names[j] if j < len(names) else j} [Nm]")
+        over = j + 1 in (trip.event.get("joints") or [])  # the joints the trip names
+        ax.set_ylabel(f"{names[j] if j < len(names) else j} [Nm]" + (" TRIP" if over else ""),
+                      color="tab:red" if over else "k",
+                      fontweight="bold" if over else "normal")
     first = axes[0] if not has_force else fig.axes[0]
     handles: dict[str, Any] = {}
     for ax in fig.axes:
@@ -1154,8 +1165,13 @@ def _summary(rep: Report) -> list[str]:
         f = soft.get(key) or {}
         if key == "config" and not f:
             f = {"path": start.get("config_path"), "sha256": start.get("config_sha256")}
+        now = file_sha256(f.get("path")) if f.get("path") else None
+        check = ("" if not f.get("sha256") or not f.get("path") else
+                 "; the file is no longer there" if now is None else
+                 "; the file on disk still has it" if now == f["sha256"] else
+                 f"; the file on disk has CHANGED since the run (now {now})")
         lines.append(f"- {label}: {f.get('path') or 'unknown'}, sha256 "
-                     f"{f.get('sha256') or 'unknown'}")
+                     f"{f.get('sha256') or 'unknown'}{check}")
     lines.append(f"- started: {start.get('ts_wall', 'no start event')}")
     dur = []
     if rep.n_cycles:
@@ -1269,7 +1285,8 @@ def _trip_section(rep: Report, tr: TripInfo) -> list[str]:
                      f"joint mask 0b{sf['joint_mask']:b}, cycle {sf['cycle_mod_2_16']} (mod "
                      f"2^16); frame {sf['frame_index']} of frames.bin"
                      + (f"; {after:+.3f} ms after the trip event's wall stamp"
-                        if after is not None else "") + " |")
+                        if after is not None else "")
+                     + (f"; {sf['decoded_with']}" if sf.get("decoded_with") else "") + " |")
     else:
         lines.append(f"| STOP frame on the bus | not found: {_cell(tr.stop_frame_note)} |")
     lines += ["", f"Every joint at the trip cycle (from {tr.values_from}; threshold as the "
