@@ -117,7 +117,9 @@ class RetentionPolicy:
 
 @dataclass
 class Deletion:
-    what: str  # path relative to the parent directory
+    #: path relative to the parent directory: ``<run>/segments/<n>``, ``<run>/.`` (the
+    #: top-level segment's data files), or ``<run>`` (a whole run without trip, left empty)
+    what: str
     why: str  # "age" or "size"
     bytes: int
     run_dir: Path = field(repr=False)
@@ -232,7 +234,7 @@ def retention_pass(parent: Path, current: Path | None, policy: RetentionPolicy,
             continue
         _delete(c)
         total -= c.bytes
-        rel = os.path.relpath(c.run_dir / c.segment, parent)
+        rel = os.path.relpath(c.run_dir, parent) + "/" + c.segment  # "<run>/." : top level
         d = Deletion(rel, why, c.bytes, c.run_dir, c.segment)
         done.append(d)
         try:

@@ -202,3 +202,57 @@ def test_config_keys_are_checked(tmp_path):
         with pytest.raises(ConfigError) as info:
             load_config(path)
         assert info.value.key == f"audit.{key}" and str(path) in str(info.value)
+
+
+KILLED = r"""
+import sys, time
+import can, numpy as np
+from rtdaemon.audit import AuditTrail
+trail = AuditTrail.create(sys.argv[1], "killed", trace_flush_s=0.2, segment_max_bytes=100_000)
+tr = trail.open_trace([f"j{i}" for i in range(7)], [15.0] * 7, 1e-3)
+print(trail.run_dir, flush=True)
+t_next = time.monotonic()
+k = 0
+while True:
+    rec = tr.next_record()
+    rec.cycle[0] = k
+    tr.commit()
+    for j in range(4):
+        trail.frame(can.Message(timestamp=1.7e9 + k * 1e-3, arbitration_id=0x80 + j,
+                                data=[k % 256] * 8))
+    k += 1
+    t_next += 1e-3
+    d = t_next - time.monotonic()
+    if d > 0:
+        time.sleep(d)
+"""
+
+
+def test_sigkill_leaves_closed_segments_valid_and_the_open_one_readable(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", KILLED, str(tmp_path)],
+                            stdout=subprocess.PIPE, text=True)
+    try:
+        run_dir = Path(proc.stdout.readline().strip())
+        time.sleep(2.5)  # ~0.3 s a segment at 1 kHz
+        proc.kill()
+        proc.wait(10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    closed = _closed(run_dir)
+    assert len(closed) >= 3
+    for i, seg in enumerate(closed):
+        fr, meta = read_stream(seg, "frames")
+        assert meta["torn_bytes"] == 0 and len(fr)
+        if not (seg / "frames.blf").exists():
+            # only the newest closed segment may still have been converting at the kill
+            assert i == len(closed) - 1 and not any(seg.glob("*.blf"))
+            continue
+        assert len(list(can.BLFReader(seg / "frames.blf"))) == len(fr)
+    # the reader: every cycle once, in order, across the closed segments and the open one
+    r = open_run(run_dir)
+    trace, _ = r.trace()
+    assert len(trace) > 1500 and np.array_equal(trace["cycle"], np.arange(len(trace)))
+    assert r.count("frames") >= 4 * len(trace) - 4
+    index = json.loads((run_dir / "index.json").read_text())
+    assert index["closed"] is False and len(index["segments"]) >= len(closed)
