@@ -73,6 +73,8 @@ RUN_MARKERS = ("events.jsonl", "trace.dtype.json", "trace.bin", "frames.dtype.js
                "frames.bin", "index.json")
 #: cycles shown before the first and after the last mark of a trip's zoomed plot (at least)
 TRIP_MARGIN_CYCLES = 40
+#: trips plotted zoomed (each plot costs ~0.5 s); every trip beyond is still tabled in full
+TRIP_PLOTS_MAX = 20
 #: trace ``state`` value of STOPPED (rtdaemon.cycle.supervisor.State; not imported: the
 #: report reads audits without the loop's modules)
 _STATE_STOPPED = 2
@@ -196,6 +198,11 @@ class Report:
 
     def markdown(self) -> str:
         return _render(self)
+
+    @property
+    def name(self) -> str:
+        """The run directory's name (also when given as ``.``)."""
+        return self.run_dir.resolve().name
 
     @property
     def start(self) -> dict[str, Any] | None:
@@ -931,7 +938,7 @@ def plot_residuals(rep: Report, path: Path) -> bool:
     _legend(axes[0], loc="lower left", fontsize="small", ncol=3,
             bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0)
     axes[-1].set_xlabel("t from the run's start [s] (daemon clock)")
-    fig.suptitle(f"{rep.run_dir.name}: residuals vs threshold, every trip marked")
+    fig.suptitle(f"{rep.name}: residuals vs threshold, every trip marked")
     fig.savefig(path, dpi=90)
     rep.plot_marks[path.name] = marks
     return True
@@ -971,7 +978,7 @@ def plot_contact_force(rep: Report, path: Path) -> bool:
     _legend(ax, fontsize="small", loc="upper left")
     ax.set_xlabel("t from the run's start [s] (daemon clock)")
     ax.set_ylabel("contact force [N] (ground truth)")
-    fig.suptitle(f"{rep.run_dir.name}: contact force, every trip marked")
+    fig.suptitle(f"{rep.name}: contact force, every trip marked")
     fig.savefig(path, dpi=90)
     rep.plot_marks[path.name] = marks
     return True
@@ -1003,9 +1010,28 @@ def plot_trip(rep: Report, trip: TripInfo, path: Path) -> bool:
     ts = _sim_times(rep, clock)
     has_force = sim is not None and ts is not None and "contact_force_n" in (sim.dtype.names
                                                                               or ())
-    rows = n + (1 if has_force else 0)
+    # a fault is about timing and frames, not residuals: its plot shows those first
+    has_timing = trip.kind != "COLLISION" and "lateness_s" in fields
+    rows = n + (1 if has_force else 0) + (1 if has_timing else 0)
     fig = Figure(figsize=(10, 1.25 * rows + 1.6), layout="constrained")
     axes = list(fig.subplots(rows, 1, sharex=True, squeeze=False)[:, 0])
+    if has_timing:
+        ax = axes.pop(0)
+        _draw_marks(ax, marks)
+        ax.plot(t, trace["lateness_s"][sel] * 1e3, lw=1.0, color="tab:purple", marker=".",
+                ms=2, label="wake-up lateness [ms]")
+        if "work_us" in fields:
+            ax.plot(t, trace["work_us"][sel] * 1e-3, lw=0.8, color="tab:brown",
+                    label="daemon's work [ms]")
+        if rep.period_s:
+            ax.axhline(rep.period_s * 1e3, color="0.3", lw=0.7, ls=":", label="cycle period")
+        ax.set_ylabel("timing [ms]")
+        if "frames_ok" in fields:
+            ax2 = ax.twinx()
+            ax2.plot(t, trace["frames_ok"][sel], lw=0.8, color="tab:olive",
+                     drawstyle="steps-post", label="frames accepted per cycle")
+            ax2.set_ylabel("frames")
+            ax2.set_ylim(-0.5, max(1.0, float(trace["frames_ok"][sel].max())) * 1.15 + 0.5)
     if has_force:
         assert sim is not None and ts is not None
         ax = axes.pop(0)
@@ -1032,22 +1058,22 @@ def plot_trip(rep: Report, trip: TripInfo, path: Path) -> bool:
         ax.set_ylabel(f"{names[j] if j < len(names) else j} [Nm]" + (" TRIP" if over else ""),
                       color="tab:red" if over else "k",
                       fontweight="bold" if over else "normal")
-    first = axes[0] if not has_force else fig.axes[0]
+    first = fig.axes[0]  # the top panel (a twin axis is added after every subplot)
     handles: dict[str, Any] = {}
     for ax in fig.axes:
         h, lab = ax.get_legend_handles_labels()
         handles.update(zip(lab, h, strict=True))
     first.legend(handles.values(), handles.keys(), loc="lower left", fontsize="x-small",
                  ncol=3, bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0)
-    fig.axes[-1].set_xlabel("t from the run's start [s] (daemon clock)")
-    fig.axes[-1].set_xlim(lo, hi)
+    axes[-1].set_xlabel("t from the run's start [s] (daemon clock)")
+    axes[-1].set_xlim(lo, hi)
     period = rep.period_s
     delays = []
     if trip.onset_cycle is not None:
         delays.append(f"onset -> detection {_ms(trip.cycle - trip.onset_cycle, period)}")
     if trip.stop_cycle is not None:
         delays.append(f"detection -> STOP sent {_ms(int(trip.stop_cycle) - trip.cycle, period)}")
-    fig.suptitle(f"{rep.run_dir.name}: trip {trip.index}, {trip.kind} at cycle {trip.cycle}"
+    fig.suptitle(f"{rep.name}: trip {trip.index}, {trip.kind} at cycle {trip.cycle}"
                  + ("\n" + "; ".join(delays) if delays else ""))
     fig.savefig(path, dpi=90)
     rep.plot_marks[path.name] = marks
@@ -1146,7 +1172,7 @@ def _summary(rep: Report) -> list[str]:
     scen = next((e for e in rep.events if e.get("event") == "scenario"), None)
     robot = start.get("robot") or rep.trace_meta.get("robot") or "unknown"
     period = rep.period_s
-    lines.append(f"- run: `{rep.run_dir.name}`; robot {robot}"
+    lines.append(f"- run: `{rep.name}`; robot {robot}"
                  + (f", {start['n_joints']} joints" if start.get("n_joints") else "")
                  + (f", {period * 1e3:g} ms cycle" if period else "")
                  + f", clock {rep.clock_kind}")
@@ -1306,7 +1332,7 @@ def _trip_section(rep: Report, tr: TripInfo) -> list[str]:
 
 
 def _render(rep: Report) -> str:
-    lines = [f"# rtdaemon run report: {rep.run_dir.name}", ""]
+    lines = [f"# rtdaemon run report: {rep.name}", ""]
     lines += _summary(rep)
     if rep.notes:
         lines += ["## What is missing or suspect", ""] + [f"- {n}" for n in rep.notes] + [""]
@@ -1417,14 +1443,15 @@ def to_html(markdown: str, run_dir: Path) -> str:
             nested = False
             while j < len(lines) and (lines[j].startswith("- ") or lines[j].startswith("  - ")):
                 sub = lines[j].startswith("  - ")
-                if sub and not nested:
-                    out.append("<ul>")
-                elif not sub and nested:
-                    out.append("</ul>")
+                text = _inline(lines[j].lstrip()[2:])
+                if sub:  # a sub-list lives inside its parent's <li>
+                    out.append(("" if nested else "<ul>") + f"<li>{text}</li>")
+                else:
+                    out.append(("</ul></li>" if nested else "</li>" if j > i else "")
+                               + f"<li>{text}")
                 nested = sub
-                out.append(f"<li>{_inline(lines[j].lstrip()[2:])}</li>")
                 j += 1
-            out.append("</ul>" * (2 if nested else 1))
+            out.append(("</ul></li>" if nested else "</li>") + "</ul>")
             body.append("\n".join(out))
             i = j
             continue
@@ -1459,7 +1486,10 @@ def write_report(run_dir: str | Path) -> str:
                     rep.plots.append(name)
             except Exception as exc:  # noqa: BLE001 - a plot must never cost the report
                 rep.notes.append(f"{name} not drawn: {exc!r}")
-        for tr in rep.trips:
+        if len(rep.trips) > TRIP_PLOTS_MAX:
+            rep.notes.append(f"{len(rep.trips)} trips: the first {TRIP_PLOTS_MAX} are plotted "
+                             "zoomed, every one is tabled in full")
+        for tr in rep.trips[:TRIP_PLOTS_MAX]:
             name = f"trip_{tr.index}_cycle_{tr.cycle}.png"
             try:
                 if plot_trip(rep, tr, run_dir / name):
