@@ -358,10 +358,26 @@ def record(config_path: Path, jobs: list[tuple[dict[str, Any], dict[str, Any]]],
            workers: int) -> list[dict[str, Any]]:
     out.mkdir(parents=True, exist_ok=True)
     args = [(str(config_path), m, i, str(out)) for m, i in jobs]
+    return _map(_record, args, workers, "recording runs")
+
+
+def _map(fn: Any, args: list[Any], workers: int, label: str) -> list[Any]:
+    """``fn`` over ``args`` in order, on ``workers`` processes; a progress line on a terminal."""
+    from rtdaemon.tools.progress import Progress
+
+    bar = Progress(label, len(args), "runs")
+    results: list[Any] = []
     if workers <= 1:
-        return [_record(a) for a in args]
-    with get_context("spawn").Pool(workers) as pool:
-        return pool.map(_record, args, chunksize=1)
+        for a in args:
+            results.append(fn(a))
+            bar.update(len(results))
+    else:
+        with get_context("spawn").Pool(workers) as pool:
+            for r in pool.imap(fn, args, chunksize=1):
+                results.append(r)
+                bar.update(len(results))
+    bar.done()
+    return results
 
 
 # --------------------------------------------------------------------------- evaluation
@@ -664,11 +680,7 @@ def main(argv: list[str] | None = None) -> int:
     print(cal.format_table(fit["calibration"]), flush=True)
     eval_entries = second + [e for e in manifest_list if e.get("link") is not None]
     jobs2 = [(args.config, e, fit) for e in eval_entries]
-    if args.workers <= 1:
-        results = [_evaluate_run(j) for j in jobs2]
-    else:
-        with get_context("spawn").Pool(args.workers) as pool:
-            results = pool.map(_evaluate_run, jobs2, chunksize=1)
+    results = _map(_evaluate_run, jobs2, args.workers, "evaluating runs")
     # the consistency check also on the calibration half (shipped settings, live vs offline)
     cons_first = []
     for e in first:

@@ -186,7 +186,8 @@ def cycle_us(cfg: Config, n_cycles: int = 20_000, audit_dir: str | Path | None =
 
 
 def realtime_run(cfg: Config, period_s: float, duration_s: float,
-                 audit_dir: str | Path | None = None, raw_bus_log: bool = True) -> dict:
+                 audit_dir: str | Path | None = None, raw_bus_log: bool = True,
+                 progress: Callable[[int, int], None] | None = None) -> dict:
     """The daemon on the realtime clock at ``period_s`` for ``duration_s``, on ``virtual``.
 
     The drives are a :class:`~sim_bus.responder.HoldingArm` answering inside the cycle (an
@@ -202,6 +203,7 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
     trips on ``faults.deadline_misses_max`` consecutive ones. ``trace_rows`` are the rows the
     trace kept (fewer than the cycles when its ring overwrote rows the writer had not saved);
     ``decided_after_next_start`` the rows whose decision came after the next cycle's start.
+    ``progress(cycle, cycles)`` is called every 512 cycles (a terminal's progress line).
     """
     import dataclasses
     import tempfile
@@ -222,6 +224,9 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
         t0 = time.monotonic()
         while clock.cycle + 1 < n:
             loop.run_cycle()
+            # between cycles, one test per cycle; the callback every 512 cycles (0.5 s at 1 kHz)
+            if progress is not None and clock.cycle & 511 == 0:
+                progress(clock.cycle, n)
         wall = time.monotonic() - t0
     trace, _ = read_trace(trail.run_dir)
     events, _ = read_events(trail.run_dir)

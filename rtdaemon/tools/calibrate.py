@@ -47,7 +47,7 @@ import dataclasses
 import datetime as _dt
 import hashlib
 import json
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -670,8 +670,11 @@ def _usable_samples(cfg: Config, runs: list[RunData]
 
 
 def calibrate(cfg: Config, run_dirs: Sequence[str | Path], margin: float = 1.5, *,
-              accept_false_alarms: bool = False) -> Calibration:
+              accept_false_alarms: bool = False,
+              progress: Callable[[int, int], None] | None = None) -> Calibration:
     """Identify and propose (see the module doc). ``BadRunError`` / ``CalibrationError``.
+
+    ``progress(runs read, runs)`` after each run is read and replayed offline (the long part).
 
     ``accept_false_alarms``: a run in which the daemon alarmed is used when the simulator's
     ground truth (``sim_truth.bin``, required then) shows no contact: the alarm was false, and
@@ -691,6 +694,8 @@ def calibrate(cfg: Config, run_dirs: Sequence[str | Path], margin: float = 1.5, 
             raise BadRunError(f"{d}: no sim_truth.bin: without ground truth an alarm cannot "
                               "be told false")
         runs.append(read_run(d, cfg, refuse_alarms=not accept_false_alarms))
+        if progress is not None:
+            progress(len(runs), len(run_dirs))
     names = [j.name for j in cfg.joints]
     eps = float(cfg.compensation.friction.smoothing_velocity_rad_s)
     qd, q, _, r = _usable_samples(_without_friction(cfg), runs)
@@ -811,16 +816,22 @@ def command(run_dirs: Sequence[str], config_path: str, margin: float,
 
     from rtdaemon.config import load_config
     from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_CHECK_FAILED, EXIT_OK
+    from rtdaemon.tools.progress import Progress
 
     cfg = load_config(config_path)
+    bar = Progress("calibrate: runs read", len(run_dirs))
     try:
-        cal = calibrate(cfg, run_dirs, margin, accept_false_alarms=accept_false_alarms)
+        cal = calibrate(cfg, run_dirs, margin, accept_false_alarms=accept_false_alarms,
+                        progress=lambda done, _total: bar.update(done))
     except BadRunError as exc:
+        bar.done()
         print(f"rtdaemon: calibrate: bad input: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except CalibrationError as exc:
+        bar.done()
         print(f"rtdaemon: calibrate: identification failed: {exc}", file=sys.stderr)
         return EXIT_CHECK_FAILED
+    bar.done()
     print(format_table(cal))
     text = fragment_text(cal)
     if out:

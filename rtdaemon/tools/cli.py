@@ -6,6 +6,8 @@ Exit codes: see :mod:`rtdaemon.tools.output`.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -20,8 +22,12 @@ from rtdaemon.tools.output import (
     EXIT_CHECK_FAILED,
     EXIT_LATCHED,
     EXIT_OK,
+    json_on_stdout,
     write_json,
 )
+
+#: exit code when stdout's reader went away (`| head`): 128 + SIGPIPE, as a shell reports it
+EXIT_BROKEN_PIPE = 141
 
 #: the shipped configs (package data of rtdaemon_config), the default of every --config
 CONFIG_DIR = SHIPPED_CONFIG_DIR
@@ -53,7 +59,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy "
           f"{m['numpy']}, pinocchio {m['pinocchio']}")
     if args.what == "cycle":
-        cfg = _load(args.config)
+        cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"))
         r = cycle_us(cfg, args.calls, shadow=not args.no_shadow,
                      raw_bus_log=not args.no_frame_log, audit=not args.no_audit)
         print(f"one full cycle, {cfg.n_joints} joints, {'CAN FD' if cfg.bus.fd else 'classical'}"
@@ -70,9 +76,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
             write_json(args.json, {"machine": m, "cycle_us": r})
         return EXIT_OK
     if args.what == "realtime":
-        cfg = _load(args.config)
+        cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"))
+        from rtdaemon.tools.progress import Progress
+
+        bar = Progress("realtime run", unit="cycles")
+
+        def tick(done: int, total: int) -> None:
+            bar.total = total
+            bar.update(done)
+
         r = realtime_run(cfg, args.period_s, args.duration_s, args.audit_dir,
-                         raw_bus_log=not args.no_frame_log)
+                         raw_bus_log=not args.no_frame_log, progress=tick)
+        bar.done()
         print(f"realtime run: {r['cycles_run']} cycles at {1 / r['period_s']:g} Hz over "
               f"{r['wall_s']:.1f} s ({r['trace_rows']} trace rows kept); skipped "
               f"{r['cycles_skipped']}, deadline misses {r['deadline_misses']} (late wake-ups, "
@@ -90,7 +105,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
             write_json(args.json, {"machine": m, "realtime": r})
         return EXIT_OK
 
-    configs = {"planar2": CONFIG_DIR / "planar2.yaml", "dcra7": CONFIG_DIR / "dcra7.yaml"}
+    # --config: that robot alone (a missing or bad file is a config error, exit 2); without it
+    # both shipped robots, the paper's planar arm and the DCRA
+    if args.config:
+        configs = {_load(args.config).robot.name: Path(args.config)}
+    else:
+        configs = {"planar2": CONFIG_DIR / "planar2.yaml", "dcra7": CONFIG_DIR / "dcra7.yaml"}
     table = observer_table(configs, n_calls=args.calls)
     print(f"one observer update incl. its dynamics terms, {args.calls} calls, µs")
     print(f"{'observer':11} {'robot':8} {'median':>8} {'p90':>8} {'p99':>8} {'p99.9':>8}")
@@ -112,7 +132,8 @@ def _bench_detection(args: argparse.Namespace) -> int:
         print(f"rtdaemon: bench detection: {script} not found (a source checkout has it; an "
               "installed wheel does not)", file=sys.stderr)
         return EXIT_BAD_INPUT
-    argv = ["--config", args.config] + (["--quick"] if args.quick else [])
+    argv = (["--config", args.config or str(CONFIG_DIR / "dcra7.yaml")]
+            + (["--quick"] if args.quick else []))
     argv += ["--json", args.json] if args.json else []
     # imported by name (not run as a path): its worker processes must find its functions
     sys.path.insert(0, str(script.parent))
@@ -351,11 +372,20 @@ def _print_table(rows: list[list[str]]) -> None:
 
 def _run_scenarios(cfg: Any, scenarios: list[Any], out: str, json_path: str | None) -> int:
     """Run each scenario (a name, a path or a Scenario) and print the verdict table."""
+    from rtdaemon.tools.progress import Progress
     from rtdaemon.tools.simulate import simulate
 
     entries = []
-    for sc in scenarios:
-        entry = simulate(cfg, sc, audit_parent=out)
+    for i, sc in enumerate(scenarios):
+        name = getattr(sc, "name", str(sc))
+        bar = Progress(f"  scenario {i + 1}/{len(scenarios)} {name}", unit="cycles")
+
+        def tick(done: int, total: int, bar: Progress = bar) -> None:
+            bar.total = total  # the scenario's cycles, known once simulate has loaded it
+            bar.update(done)
+
+        entry = simulate(cfg, sc, audit_parent=out, progress=tick)
+        bar.done()
         entries.append(entry)
         print(f"  {entry['name']}: report in {entry['run_dir']}/report.md", flush=True)
     print()
@@ -391,17 +421,27 @@ def cmd_demo(args: argparse.Namespace) -> int:
     except GenerationError as err:
         print(f"rtdaemon: demo: {cfg.source_path}: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    print(f"rtdaemon demo: simulated {cfg.robot.name} and the daemon in one process on "
-          f"'virtual', lockstep, {cfg.cycle.period_s * 1e3:g} ms cycle, "
-          f"{cfg.observer.primary} (shadow {cfg.observer.shadow}), thresholds "
-          f"{', '.join(f'{t:g}' for t in cfg.detection.thresholds_nm)} Nm; "
-          + (f"{len(scenarios)} scenarios generated for it (seed {args.seed})" if generated
-             else "the shipped scenarios"), flush=True)
+    _say_setup("demo", cfg, f"{len(scenarios)} scenarios generated for it (seed {args.seed})"
+               if generated else "the shipped scenarios")
     return _run_scenarios(cfg, scenarios, args.out, args.json)
 
 
+def _say_setup(command: str, cfg: Any, what: str) -> None:
+    """The header of `demo` and `simulate`: what ran against what (config, bus, clock,
+    observers, thresholds), so a table is never read without its settings."""
+    print(f"rtdaemon {command}: simulated {cfg.robot.name} and the daemon in one process on "
+          f"'virtual' ({'CAN FD' if cfg.bus.fd else 'classical CAN'}), lockstep, "
+          f"{cfg.cycle.period_s * 1e3:g} ms cycle, "
+          f"{cfg.observer.primary} (shadow {cfg.observer.shadow}), thresholds "
+          f"{', '.join(f'{t:g}' for t in cfg.detection.thresholds_nm)} Nm; config "
+          f"{cfg.source_path} (sha256 {cfg.sha256[:12]}); {what}", flush=True)
+
+
 def cmd_simulate(args: argparse.Namespace) -> int:
+    from rtdaemon.tools.simulate import scenario_path
+
     cfg = _load(args.config)
+    _say_setup("simulate", cfg, f"scenario {scenario_path(args.scenario)}")
     return _run_scenarios(cfg, [args.scenario], args.out, args.json)
 
 
@@ -442,11 +482,14 @@ def build_parser() -> argparse.ArgumentParser:
                            "realtime run (µs percentiles)")
     bench.add_argument("what", nargs="?", choices=("observers", "cycle", "realtime",
                                                    "detection"),
-                       default="observers")
+                       default="observers", help="observers (default): one observer update "
+                       "per kind and robot; cycle: one full daemon cycle; realtime: the daemon "
+                       "on the realtime clock; detection: the detection trade-off benchmark")
     bench.add_argument("--quick", action="store_true",
                        help="detection: the ~1-minute smoke version of the trade-off benchmark")
     bench.add_argument("--calls", type=int, default=20_000, help="updates / cycles timed")
-    bench.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"))
+    bench.add_argument("--config", default=None, help="the robot's config (default: "
+                       "observers both shipped robots, planar2 and dcra7; the others dcra7)")
     bench.add_argument("--period-s", type=float, default=0.00025, help="realtime: the period")
     bench.add_argument("--duration-s", type=float, default=10.0, help="realtime: how long")
     bench.add_argument("--audit-dir", default=None, help="realtime: keep the run's audit here")
@@ -456,15 +499,18 @@ def build_parser() -> argparse.ArgumentParser:
                        help="cycle: without the shadow observer")
     bench.add_argument("--no-audit", action="store_true",
                        help="cycle: without the audit trail at all (shows what it costs)")
-    bench.add_argument("--json", metavar="FILE")
+    bench.add_argument("--json", metavar="FILE", help="write the figures as JSON ('-' for "
+                       "stdout, the text then on stderr)")
     bench.set_defaults(func=cmd_bench)
 
     demo = sub.add_parser("demo", help="the simulated arm and the daemon through the paper's "
                           "impacts, clamp and free motion (dcra7), or through scenarios "
                           "generated for the robot (any other); prints the detection table")
-    demo.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"))
+    demo.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
+                      help="the robot's config (default: the shipped dcra7)")
     demo.add_argument("--out", default="runs", help="parent of the audit directories")
-    demo.add_argument("--json", metavar="FILE")
+    demo.add_argument("--json", metavar="FILE", help="write the detection table as JSON ('-' "
+                      "for stdout, the text then on stderr)")
     demo.add_argument("--generated", action="store_true", help="the scenarios generated from "
                       "the config (sim_bus/generated.py) even for dcra7 (any other robot gets "
                       "them anyway)")
@@ -476,23 +522,25 @@ def build_parser() -> argparse.ArgumentParser:
     demo.set_defaults(func=cmd_demo)
 
     sim = sub.add_parser("simulate", help="one scenario against the simulated arm")
-    sim.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"))
+    sim.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
+                     help="the robot's config (default: the shipped dcra7)")
     sim.add_argument("--scenario", required=True, help="a name under config/scenarios or a path")
-    sim.add_argument("--out", default="runs")
-    sim.add_argument("--json", metavar="FILE")
+    sim.add_argument("--out", default="runs", help="parent of the audit directory")
+    sim.add_argument("--json", metavar="FILE", help="write the result as JSON ('-' for stdout, "
+                     "the text then on stderr)")
     sim.set_defaults(func=cmd_simulate)
 
     check = sub.add_parser("check-config", help="validate a config; print the bus budget")
-    check.add_argument("config")
+    check.add_argument("config", help="the config file")
     check.set_defaults(func=cmd_check_config)
 
     fs = sub.add_parser("frameset", help="write the robot's DBC (frame set) from its config")
-    fs.add_argument("config")
+    fs.add_argument("config", help="the robot's config (its joints and cycle period)")
     fs.add_argument("--out", metavar="FILE", help="write here instead of to stdout")
     fs.set_defaults(func=cmd_frameset)
 
     run = sub.add_parser("run", help="the daemon on the configured bus, realtime clock")
-    run.add_argument("--config", required=True)
+    run.add_argument("--config", required=True, help="the daemon's config")
     run.add_argument("--duration-s", type=float, default=None,
                      help="stop after this long (default: until SIGTERM)")
     run.add_argument("--period-s", type=float, default=None, help="override cycle.period_s")
@@ -535,7 +583,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "free-motion runs; propose thresholds as a config fragment")
     cal.add_argument("runs", nargs="+", metavar="RUN_DIR",
                      help="run directories (trace.bin + trace.dtype.json)")
-    cal.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"))
+    cal.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
+                     help="the config the runs were recorded with (default: the shipped dcra7)")
     cal.add_argument("--margin", type=float, default=1.5,
                      help="threshold = margin x the residual envelope (default 1.5)")
     cal.add_argument("--out", metavar="FRAGMENT.yaml", default=None,
@@ -550,7 +599,7 @@ def build_parser() -> argparse.ArgumentParser:
     fu = conf_sub.add_parser("from-urdf", help="a complete config from a URDF: its joints, "
                              "limits, velocities and efforts; every other value a stated "
                              "default marked `# assumed:`")
-    fu.add_argument("urdf", metavar="URDF")
+    fu.add_argument("urdf", metavar="URDF", help="the robot's URDF file")
     fu.add_argument("--lock", action="append", default=[], metavar="JOINT[=POS]",
                     help="fix this joint (a finger) at POS (rad or m; default 0, clamped into "
                     "its range) through Pinocchio's reduced model; repeatable")
@@ -576,7 +625,17 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        # `--json -`: the JSON alone on stdout, every text line on stderr
+        with json_on_stdout(getattr(args, "json", None)):
+            code = int(args.func(args))
+            sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
+        return code
+    except BrokenPipeError:
+        # the reader went away (`| head -1`): end quietly, as shell tools do (128 + SIGPIPE);
+        # stdout goes to /dev/null so the interpreter's own flush at exit cannot raise again
+        with contextlib.suppress(OSError, ValueError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_BROKEN_PIPE
     except ConfigError as err:
         print(f"rtdaemon: config error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT

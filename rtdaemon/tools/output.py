@@ -12,17 +12,40 @@ otherwise than the live run (first trip's cycle, reason, joints or STOP bytes).
 
 from __future__ import annotations
 
+import contextlib
 import json
+import sys
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 from rtdaemon.jsonsafe import json_default, plain
 
 __all__ = ["EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT", "EXIT_LATCHED", "EXIT_INCOMPLETE",
-           "EXIT_DIFFERS", "write_json"]
+           "EXIT_DIFFERS", "json_on_stdout", "write_json"]
 
 EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_LATCHED = 0, 1, 2, 3
 EXIT_INCOMPLETE, EXIT_DIFFERS = 4, 5
+
+
+#: the real stdout while :func:`json_on_stdout` sends text to stderr (innermost last)
+_JSON_STDOUT: list[TextIO] = []
+
+
+@contextlib.contextmanager
+def json_on_stdout(json_path: object) -> Iterator[None]:
+    """With ``--json -``, stdout carries the JSON alone: whatever the command prints meanwhile
+    (tables, progress, "JSON: -") goes to stderr, and :func:`write_json` to the real stdout.
+    Any other ``json_path`` (a file, None): nothing changes."""
+    if json_path is None or str(json_path) != "-":
+        yield
+        return
+    _JSON_STDOUT.append(sys.stdout)
+    try:
+        with contextlib.redirect_stdout(sys.stderr):
+            yield
+    finally:
+        _JSON_STDOUT.pop()
 
 
 def write_json(path: str | Path, data: Any) -> None:
@@ -30,6 +53,8 @@ def write_json(path: str | Path, data: Any) -> None:
     text = json.dumps(plain(data, drop_private=True), indent=2, default=json_default,
                       allow_nan=False)
     if str(path) == "-":
-        print(text)
+        out = _JSON_STDOUT[-1] if _JSON_STDOUT else sys.stdout
+        out.write(text + "\n")
+        out.flush()
     else:
         Path(path).write_text(text + "\n")

@@ -15,6 +15,7 @@ STOP went out).
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,7 +24,7 @@ import numpy as np
 from drivers import StopReason
 from rtdaemon.audit import sim_truth_dtype
 from rtdaemon.audit.records import read_trace
-from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, replace
+from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, ConfigError, replace
 from rtdaemon.cycle.loop import CycleLoop
 from rtdaemon.tools.report import write_report
 from rtdaemon.tools.rig import Rig
@@ -37,19 +38,34 @@ DEMO_SCENARIOS = ("free_motion", "impact_fast", "impact_outstretched", "clamp")
 #: The robot the shipped scenarios are written for (its link names, postures and contact
 #: points); ``rtdaemon demo`` on any other robot runs :mod:`sim_bus.generated`'s set.
 SHIPPED_SCENARIOS_ROBOT = "dcra7"
+#: cycles between two progress calls of :func:`simulate` (a few per second of wall time)
+PROGRESS_CYCLES = 100
 
 
 def scenario_path(name_or_path: str) -> Path:
-    """A scenario by file path, or by name under the shipped ``config/scenarios``."""
+    """A scenario by file path, or by name under the shipped ``config/scenarios``.
+
+    :raises ConfigError: a name that is not shipped; the message lists the shipped names.
+    """
     p = Path(name_or_path)
     if p.suffix in (".yaml", ".yml") or p.exists():
         return p
-    return SCENARIO_DIR / f"{name_or_path}.yaml"
+    path = SCENARIO_DIR / f"{name_or_path}.yaml"
+    if not path.exists():
+        known = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.yaml")))
+        raise ConfigError(str(SCENARIO_DIR), "scenario", f"unknown scenario {name_or_path!r}; "
+                          f"the shipped ones: {known} (or give a path to a .yaml file)")
+    return path
 
 
 def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str | Path = "runs",
-             report: bool = True) -> dict[str, Any]:
-    """Run one scenario; returns its JSON entry (plus ``run_dir`` and ``_truth``)."""
+             report: bool = True,
+             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Run one scenario; returns its JSON entry (plus ``run_dir`` and ``_truth``).
+
+    ``progress(cycles done, cycles)`` is called every :data:`PROGRESS_CYCLES` cycles (a
+    terminal's progress line: :class:`rtdaemon.tools.progress.Progress`).
+    """
     if not isinstance(scenario, Scenario):
         scenario = load_scenario(scenario_path(str(scenario)), cfg)
     if cfg.cycle.clock != "lockstep":
@@ -62,7 +78,13 @@ def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str 
         trail.event("scenario", name=scenario.name, description=scenario.description,
                     duration_s=scenario.duration_s, obey_stop=scenario.obey_stop,
                     source=str(scenario.source_path))
-        rig.run(n_cycles)
+        done = 0
+        while done < n_cycles and not loop.supervisor.done:
+            step = min(PROGRESS_CYCLES, n_cycles - done)
+            rig.run(step)
+            done += step
+            if progress is not None:
+                progress(done, n_cycles)
         node.service()  # the last cycle's STOP reaches the drives too
         truth = node.truth_summary()
         arrays = node.truth_arrays()

@@ -41,14 +41,12 @@ def _cut(path, fraction=0.5):
     path.write_bytes(raw[:int(len(raw) * fraction)])
 
 
-def test_a_whole_run_replays_with_exit_0_and_says_it_is_complete(tripped, capsys):
+def test_half_a_blf_is_not_replayed_as_no_trip(tripped, tmp_path, capsys):
+    # whole, the run and its BLF replay as the live run decided
     assert cmd_replay(_args(tripped.run_dir)) == EXIT_OK
     assert cmd_replay(_args(tripped.run_dir / "frames.blf")) == EXIT_OK
     out = capsys.readouterr().out
     assert "INCOMPLETE" not in out and "same in the replay" in out
-
-
-def test_half_a_blf_is_not_replayed_as_no_trip(tripped, tmp_path, capsys):
     blf = tripped.run_dir / "frames.blf"
     header_objects = blf_objects(blf)["header_objects"]
     _cut(blf)
