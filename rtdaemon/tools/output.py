@@ -7,7 +7,8 @@ directory, a control socket that does not answer), 3 ``rtdaemon run`` ended latc
 a trip or a latched start: the next start comes up latched until a re-arm), 4 ``rtdaemon
 replay``: the log is not whole (a cut BLF, a torn frames.bin, fewer cycles than the run's
 trace; not replayed unless ``--accept-incomplete``), 5 ``rtdaemon replay``: the replay decided
-otherwise than the live run (first trip's cycle, reason, joints or STOP bytes).
+otherwise than the live run (first trip's cycle, reason, joints or STOP bytes), 141 stdout's
+reader went away (``| head``; 128 + SIGPIPE, as a shell reports it; nothing on stderr).
 """
 
 from __future__ import annotations
