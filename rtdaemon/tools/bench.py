@@ -222,10 +222,13 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
         rig.start()
         n = int(round(duration_s / period_s))
         t0 = time.monotonic()
+        ran = 0
         while clock.cycle + 1 < n:
             loop.run_cycle()
-            # between cycles, one test per cycle; the callback every 512 cycles (0.5 s at 1 kHz)
-            if progress is not None and clock.cycle & 511 == 0:
+            # between cycles, one test per cycle; the callback every 512 cycles run (0.5 s at
+            # 1 kHz; counted here, as the clock's cycle jumps over the periods it skipped)
+            ran += 1
+            if progress is not None and ran & 511 == 0:
                 progress(clock.cycle, n)
         wall = time.monotonic() - t0
     trace, _ = read_trace(trail.run_dir)
