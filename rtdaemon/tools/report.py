@@ -30,6 +30,7 @@ import base64
 import html
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -37,15 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from rtdaemon.audit import (
-    blf_status,
-    read_events,
-    read_frames,
-    read_stream,
-    read_trace,
-    recover_blf,
-)
-from rtdaemon.audit.framelog import BLF_FILE, RECOVERED_BLF_FILE
+from rtdaemon.audit import blf_status, read_events, recover_blf
+from rtdaemon.audit.framelog import BLF_FILE, FRAMES_NAME, RECOVERED_BLF_FILE
+from rtdaemon.audit.reader import open_run
 from rtdaemon.identity import file_sha256
 
 __all__ = ["Report", "TimelineEntry", "TripInfo", "PlotMark", "RunFiles", "build_report",
@@ -163,7 +158,13 @@ class RunFiles:
     trace_meta: dict[str, Any] = field(default_factory=dict)
     sim_truth: np.ndarray | None = None
     sim_meta: dict[str, Any] = field(default_factory=dict)
-    frames: np.ndarray | None = None
+    #: frame records on disk (from file sizes; None: no bus log)
+    n_frames: int | None = None
+    #: the frame records around a cycle range (the segments holding it and one either side),
+    #: read when asked: a long run's bus log is never loaded whole for the report
+    frames_near: Callable[[tuple[int, int]], np.ndarray] | None = None
+    #: (segment name, its BLF's status, its frame records) for every segment
+    blfs: list[tuple[str, dict[str, Any], int]] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
 
 
@@ -187,10 +188,13 @@ class Report:
     trace_meta: dict[str, Any] = field(default_factory=dict, repr=False)
     sim_truth: np.ndarray | None = field(default=None, repr=False)
     sim_meta: dict[str, Any] = field(default_factory=dict, repr=False)
-    frames: np.ndarray | None = field(default=None, repr=False)
+    frames_near: Callable[[tuple[int, int]], np.ndarray] | None = field(default=None,
+                                                                      repr=False)
     events: list[dict[str, Any]] = field(default_factory=list, repr=False)
     trips: list[TripInfo] = field(default_factory=list)
     plots: list[str] = field(default_factory=list)
+    #: BLFs that are absent or unfinished while their segment logged frames
+    blf_missing: list[str] = field(default_factory=list)
     #: the data behind each plot written: file name -> marks drawn on it
     plot_marks: dict[str, list[PlotMark]] = field(default_factory=dict, repr=False)
     #: the run's start on the daemon's clock (the time base's zero), and what it came from
@@ -270,23 +274,30 @@ def read_run(run_dir: Path) -> RunFiles:
     rf = RunFiles()
     rf.events, rf.bad_event_lines = read_events(run_dir)
     rf.has_events_file = (run_dir / "events.jsonl").exists()
-    if (run_dir / "trace.dtype.json").exists():
+    reader = open_run(run_dir)  # segmented or single-file alike
+    if reader.has("trace"):
         try:
-            rf.trace, rf.trace_meta = read_trace(run_dir)
+            rf.trace, rf.trace_meta = reader.trace()
         except (OSError, ValueError, KeyError) as exc:
             rf.notes.append(f"trace unreadable: {exc!r}")
     else:
         rf.notes.append("trace.dtype.json is missing: no latencies, no residual plot")
-    if (run_dir / "sim_truth.dtype.json").exists():
+    if reader.has("sim_truth"):
         try:
-            rf.sim_truth, rf.sim_meta = read_stream(run_dir, "sim_truth")
+            rf.sim_truth, rf.sim_meta = reader.stream("sim_truth")
         except (OSError, ValueError, KeyError) as exc:
             rf.notes.append(f"sim_truth unreadable: {exc!r}")
-    if (run_dir / "frames.dtype.json").exists():
+    if reader.has(FRAMES_NAME):
         try:
-            rf.frames = read_frames(run_dir)
+            rf.n_frames = reader.count(FRAMES_NAME)
+            rf.frames_near = reader.frames
         except (OSError, ValueError, KeyError) as exc:
             rf.notes.append(f"frames.bin unreadable: {exc!r}")
+    if reader.has(FRAMES_NAME):
+        rf.blfs = [(seg.name, blf_status(seg.path / BLF_FILE), seg.rows(FRAMES_NAME))
+                   for seg in reader.segments]
+    for d in reader.deleted:
+        rf.notes.append(f"retention deleted part of this run: {_value_text(d)}")
     return rf
 
 
@@ -498,25 +509,28 @@ def build_report(run_dir: str | Path) -> Report:
     elif trace is not None:
         rep.notes.append("trace.bin holds no records")
     rep.sim_truth, rep.sim_meta = rf.sim_truth, rf.sim_meta
-    rep.frames = rf.frames
-    if rf.frames is not None:
-        rep.n_frames = len(rf.frames)
+    rep.frames_near = rf.frames_near
+    rep.n_frames = rf.n_frames
 
     rep.notes += _on_disk_mismatch(rep)
     frames_state = frames_completeness(rep.audit)
-    blf = blf_status(run_dir / BLF_FILE)
-    if not blf["exists"] and rep.n_frames:
-        rep.notes.append(
-            "frames.blf was not written (the run never closed its trail, or it logged more "
-            f"frames than are converted at close); {frames_state}, and `rtdaemon report` "
-            "writes frames.recovered.blf from it")
-    if blf["exists"] and not blf["finished"] and (rep.n_frames or blf["size_bytes"] > 144):
-        fixed = (run_dir / RECOVERED_BLF_FILE).exists()
-        rep.notes.append(
-            "frames.blf is unfinished (the writer never stopped: header counts unset, last "
-            f"container lost); {frames_state}"
-            + ("; frames.recovered.blf exists" if fixed else
-               "; `rtdaemon.audit.recover_blf(run_dir)` rebuilds a replayable BLF from it"))
+    # each segment's BLF against that segment's frames (a single-file run: the one segment)
+    for seg_name, blf, rows in rf.blfs:
+        where = BLF_FILE if seg_name == "." else f"{seg_name}/{BLF_FILE}"
+        if not blf["exists"] and rows:
+            rep.blf_missing.append(where)
+            rep.notes.append(
+                f"{where} was not written (the run never closed its trail, or it logged more "
+                f"frames than are converted at close); {frames_state}, and `rtdaemon report` "
+                "writes frames.recovered.blf from it")
+        if blf["exists"] and not blf["finished"] and (rows or blf["size_bytes"] > 144):
+            rep.blf_missing.append(where)
+            fixed = (run_dir / RECOVERED_BLF_FILE).exists()
+            rep.notes.append(
+                f"{where} is unfinished (the writer never stopped: header counts unset, last "
+                f"container lost); {frames_state}"
+                + ("; frames.recovered.blf exists" if fixed else
+                   "; `rtdaemon.audit.recover_blf(run_dir)` rebuilds a replayable BLF from it"))
 
     _timeline(rep)
     _trips(rep)
@@ -748,12 +762,16 @@ def _stop_codec(rep: Report) -> tuple[Any, str]:
 
 def _stop_frame(rep: Report, trip: TripInfo) -> None:
     """The first STOP frame the daemon put on the bus for this trip (frames.bin)."""
-    frames = rep.frames
-    if frames is None or not len(frames):
+    if rep.frames_near is None or not rep.n_frames:
         trip.stop_frame_note = "no frames.bin (raw bus log off or absent)"
         return
     if trip.stop_cycle is None:
         trip.stop_frame_note = "no stop_sent event for this trip"
+        return
+    try:
+        frames = rep.frames_near((int(trip.stop_cycle), int(trip.stop_cycle)))
+    except (OSError, ValueError, KeyError) as exc:
+        trip.stop_frame_note = f"frames.bin unreadable: {exc!r}"
         return
     codec, why = _stop_codec(rep)
     if codec is None:
@@ -772,8 +790,7 @@ def _stop_frame(rep: Report, trip: TripInfo) -> None:
         t = float(r["t_s"])
         trip.stop_frame = {"t_s": t, "id": int(r["arbitration_id"]), "data_hex": data.hex(),
                            "reason": _stop_reason_name(dec.values[0]),
-                           "joint_mask": int(dec.values[1]), "cycle_mod_2_16": want,
-                           "frame_index": int(i)}
+                           "joint_mask": int(dec.values[1]), "cycle_mod_2_16": want}
         if why:
             trip.stop_frame["decoded_with"] = why
         ev_wall = _wall_s(trip.event.get("ts_wall"))
@@ -1309,7 +1326,7 @@ def _trip_section(rep: Report, tr: TripInfo) -> list[str]:
         lines.append(f"| STOP frame on the bus | t = {sf['t_s']:.6f} s ({_utc(sf['t_s'])}), "
                      f"id 0x{sf['id']:03X}, data {sf['data_hex']}: reason {sf['reason']}, "
                      f"joint mask 0b{sf['joint_mask']:b}, cycle {sf['cycle_mod_2_16']} (mod "
-                     f"2^16); frame {sf['frame_index']} of frames.bin"
+                     "2^16), from frames.bin"
                      + (f"; {after:+.3f} ms after the trip event's wall stamp"
                         if after is not None else "")
                      + (f"; {sf['decoded_with']}" if sf.get("decoded_with") else "") + " |")
@@ -1497,9 +1514,7 @@ def write_report(run_dir: str | Path) -> str:
                     rep.plots.append(name)
             except Exception as exc:  # noqa: BLE001
                 rep.notes.append(f"{name} not drawn: {exc!r}")
-        blf = blf_status(run_dir / BLF_FILE)
-        if rep.n_frames and (not blf["exists"] or not blf["finished"]) \
-                and not (run_dir / RECOVERED_BLF_FILE).exists():
+        if rep.n_frames and rep.blf_missing and not (run_dir / RECOVERED_BLF_FILE).exists():
             try:
                 recover_blf(run_dir)
                 rep.notes.append("frames.recovered.blf written from frames.bin (replayable with "

@@ -10,6 +10,7 @@ from __future__ import annotations
 import base64
 import os
 import re
+import time
 from pathlib import Path
 
 import can
@@ -19,6 +20,7 @@ import pytest
 from drivers import StopReason
 from drivers.codec import codec_for_dbc
 from rtdaemon.audit import AuditTrail, sim_truth_dtype
+from rtdaemon.audit.reader import open_run
 from rtdaemon.config import SHIPPED_CONFIG_DIR
 from rtdaemon.identity import file_sha256
 from rtdaemon.tools import report as rp
@@ -50,12 +52,14 @@ def _start_fields() -> dict:
                          "frame_set": {"path": str(DBC), "sha256": file_sha256(DBC)}}}
 
 
-def _run(parent: Path, *, fault: str | None = None, name: str = "rep") -> Path:
+def _run(parent: Path, *, fault: str | None = None, name: str = "rep",
+         segment_max_bytes: int | None = None) -> Path:
     """1200 cycles; a contact on the forearm from ONSET; at TRIP a collision on joint 3 (or,
     with ``fault``, a fault of that code and no crossing); STOP sent the same cycle; the
     simulator's episode summary emitted at the end with the onset's cycle (as sim_bus does)."""
     now = [T0_S]
-    trail = AuditTrail.create(parent, name, trace_flush_s=0.05, clock=lambda: now[0])
+    seg = {} if segment_max_bytes is None else {"segment_max_bytes": segment_max_bytes}
+    trail = AuditTrail.create(parent, name, trace_flush_s=0.05, clock=lambda: now[0], **seg)
     tr = trail.open_trace(JOINTS, THRESHOLDS_NM, PERIOD_S,
                           extra_fields=(("t_cycle_s", "<f8"),),
                           meta={"observer": "MESO", "shadow_observer": "GM"})
@@ -79,6 +83,8 @@ def _run(parent: Path, *, fault: str | None = None, name: str = "rep") -> Path:
             rec.residual_nm[:] = TRIP_RES
             rec.t_stop_sent_s[0] = rec.t_compute_done_s[0] + 2e-5
         tr.commit()
+        if segment_max_bytes is not None and k % 100 == 0:
+            time.sleep(0.06)  # writer ticks in between: rollovers
         s = sim.next_record()
         s.cycle[0] = k
         s.t_s[0] = k * PERIOD_S
@@ -277,3 +283,17 @@ def test_realtime_clock_records_the_cpu_affinity_granted():
     assert clock.granted["cpu_affinity"] == sorted(os.sched_getaffinity(0))
     assert clock.granted["sched_policy"] == "SCHED_OTHER"
     assert clock.granted["cpus_online"] == os.cpu_count()
+
+
+def test_segmented_run_reads_whole(tmp_path):
+    """A run rolled over into segments: every cycle in the timeline's base, the trip's STOP
+    frame found in the segment that holds it, the frame count over every segment."""
+    run_dir = _run(tmp_path, segment_max_bytes=20_000)
+    reader = open_run(run_dir)
+    assert reader.segmented
+    rep = rp.build_report(run_dir)
+    assert rep.n_cycles == N and rep.first_cycle == 0 and rep.last_cycle == N - 1
+    assert rep.n_frames == reader.count("frames") == 1
+    trip = rep.trips[0]
+    assert trip.stop_frame is not None and trip.stop_frame["cycle_mod_2_16"] == TRIP
+    assert trip.onset_cycle == ONSET and not rep.notes, rep.notes
