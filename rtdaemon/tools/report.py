@@ -1401,7 +1401,8 @@ def _render(rep: Report) -> str:
 
 _CSS = """body{font-family:sans-serif;max-width:70em;margin:1em auto;padding:0 1em;
 font-size:14px;line-height:1.35}table{border-collapse:collapse;margin:.5em 0}
-td,th{border:1px solid #bbb;padding:2px 6px;vertical-align:top}th{background:#eee}
+td,th{border:1px solid #bbb;padding:2px 6px;vertical-align:top;overflow-wrap:anywhere}
+th{background:#eee}li{overflow-wrap:anywhere}
 td.r{text-align:right;font-variant-numeric:tabular-nums}img{max-width:100%}
 pre{background:#f6f6f6;padding:.5em;overflow-x:auto;font-size:12px}code{font-size:95%}
 @media print{h2{page-break-before:always}h2:first-of-type{page-break-before:avoid}}"""
