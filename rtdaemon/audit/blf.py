@@ -10,9 +10,9 @@ same container cut, same header: the file is byte-for-byte what ``BLFWriter`` wo
 the same frames (a test compares them), so ``can.BLFReader``, ``can.player`` and
 ``can.logconvert`` read it.
 
-Only classical data and remote frames take this path; a set of records holding a CAN FD or an
-error frame goes through python-can's ``BLFWriter``, slower but rare (the FD frame set; bus
-errors).
+Classical frames become ``CAN_MESSAGE`` objects and CAN FD frames ``CAN_FD_MESSAGE`` ones,
+as python-can writes them; a set of records holding an error frame goes through python-can's
+``BLFWriter`` (slower; error frames are rare).
 
 The file is written to ``<name>.tmp`` and renamed, so a BLF under its final name is always
 finished (header counts set): a crash mid-conversion leaves no half BLF behind.
@@ -28,9 +28,13 @@ from pathlib import Path
 import can
 import numpy as np
 from can.io.blf import (
+    BRS,
+    CAN_FD_MESSAGE,
     CAN_MESSAGE,
     CAN_MSG_EXT,
     DIR,
+    EDL,
+    ESI,
     FILE_HEADER_SIZE,
     FILE_HEADER_STRUCT,
     LOG_CONTAINER,
@@ -56,14 +60,28 @@ _OBJ = np.dtype([
     ("data", "u1", (8,)),
 ])
 
+#: one CAN_FD_MESSAGE object: the headers, CAN_FD_MSG_STRUCT ("<HBBLLBBB5x64s"); 116 bytes
+_OBJ_FD = np.dtype([
+    ("sig", "S4"), ("header_size", "<u2"), ("header_version", "<u2"), ("obj_size", "<u4"),
+    ("obj_type", "<u4"),
+    ("flags", "<u4"), ("client_index", "<u2"), ("object_version", "<u2"), ("ts_ns", "<u8"),
+    ("channel", "<u2"), ("msg_flags", "u1"), ("dlc", "u1"), ("arb_id", "<u4"),
+    ("frame_length", "<u4"), ("bit_count", "u1"), ("fd_flags", "u1"), ("valid_bytes", "u1"),
+    ("pad", "u1", (5,)), ("data", "u1", (64,)),
+])
+
 # frame record flag bits (rtdaemon.audit.framelog; not imported: framelog imports this module)
-_EXTENDED, _REMOTE, _ERROR, _FD, _RX = 0x01, 0x02, 0x04, 0x08, 0x40
+_EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI, _RX = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x40
 _NO_CHANNEL = 0xFF
+#: can.util.len2dlc as a table: data length 0..64 -> the CAN FD DLC code
+_LEN2DLC = np.array([n if n <= 8 else next(i for i, b in enumerate(
+    (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)) if b >= n) for n in range(65)],
+    np.uint8)
 
 
 def vectorisable(records: np.ndarray) -> bool:
-    """True when every record is a classical data or remote frame (no FD, no error frame)."""
-    return not bool(np.any(records["flags"] & (_FD | _ERROR)))
+    """True when no record is an error frame (classical and CAN FD frames are vectorised)."""
+    return not bool(np.any(records["flags"] & _ERROR))
 
 
 def write_blf_records(records: np.ndarray, path: str | Path, *,
@@ -114,7 +132,7 @@ def _vector_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
         f.write(b"\0" * FILE_HEADER_SIZE)  # placeholder until the counts are known
         pending = bytearray()
         for i in range(0, n, _CHUNK):
-            pending += _objects(chunk(i), start or 0.0).tobytes()
+            pending += _encode(chunk(i), start or 0.0)
             while len(pending) >= _CONTAINER:
                 uncompressed += _container(f, pending[:_CONTAINER], level)
                 del pending[:_CONTAINER]
@@ -141,13 +159,30 @@ def _python_can_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
             yield min(n, i + _CHUNK)
 
 
-def _objects(rec: np.ndarray, start: float) -> np.ndarray:
-    out = np.zeros(len(rec), _OBJ)
+def _encode(rec: np.ndarray, start: float) -> bytes:
+    """The BLF objects of ``rec`` in order: CAN_MESSAGE (48 bytes) or CAN_FD_MESSAGE (116)."""
+    fd = (rec["flags"] & _FD) != 0
+    if not fd.any():
+        return _objects(rec, start).tobytes()
+    if fd.all():
+        return _objects_fd(rec, start).tobytes()
+    sizes = np.where(fd, _OBJ_FD.itemsize, _OBJ.itemsize)
+    offsets = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    buf = np.zeros(int(sizes.sum()), np.uint8)
+    for mask, objs, width in ((~fd, _objects(rec[~fd], start), _OBJ.itemsize),
+                              (fd, _objects_fd(rec[fd], start), _OBJ_FD.itemsize)):
+        idx = offsets[mask][:, None] + np.arange(width)[None, :]
+        buf[idx] = objs.view(np.uint8).reshape(-1, width)
+    return buf.tobytes()
+
+
+def _common(out: np.ndarray, rec: np.ndarray, start: float, obj_type: int) -> None:
+    """Header, time, channel, direction and id fields shared by both object kinds."""
     out["sig"] = b"LOBJ"
     out["header_size"] = 32
     out["header_version"] = 1
-    out["obj_size"] = _OBJ.itemsize
-    out["obj_type"] = CAN_MESSAGE
+    out["obj_size"] = out.dtype.itemsize
+    out["obj_type"] = obj_type
     out["flags"] = TIME_ONE_NANS
     ts = ((rec["t_s"] - start) * 1e9).astype(np.int64)  # int() truncates, as astype does
     out["ts_ns"] = np.maximum(ts, 0).astype(np.uint64)
@@ -156,14 +191,39 @@ def _objects(rec: np.ndarray, start: float) -> np.ndarray:
     flags = rec["flags"]
     out["msg_flags"] = (np.where(flags & _REMOTE, REMOTE_FLAG, 0)
                         | np.where(flags & _RX, 0, DIR)).astype(np.uint8)
-    out["dlc"] = rec["dlc"]
     arb = rec["arbitration_id"].astype(np.uint32)
     out["arb_id"] = np.where(flags & _EXTENDED, arb | np.uint32(CAN_MSG_EXT), arb)
-    data = rec["data"][:, :8]
-    keep = np.arange(8)[None, :] < rec["dlc"][:, None].astype(np.int64)
-    # python-can writes bytes(msg.data): the frame's dlc bytes, none for a remote frame
-    keep &= (flags & _REMOTE == 0)[:, None]
-    out["data"] = np.where(keep, data, 0)
+
+
+def _payload(rec: np.ndarray, width: int) -> np.ndarray:
+    """The first ``dlc`` data bytes, zero after (python-can writes ``bytes(msg.data)``: the
+    frame's dlc bytes, none for a remote frame)."""
+    data = rec["data"][:, :width]
+    keep = np.arange(data.shape[1])[None, :] < rec["dlc"][:, None].astype(np.int64)
+    keep &= (rec["flags"] & _REMOTE == 0)[:, None]
+    out = np.zeros((len(rec), width), np.uint8)
+    out[:, :data.shape[1]] = np.where(keep, data, 0)
+    return out
+
+
+def _objects_fd(rec: np.ndarray, start: float) -> np.ndarray:
+    out = np.zeros(len(rec), _OBJ_FD)
+    _common(out, rec, start, CAN_FD_MESSAGE)
+    dlc = np.minimum(rec["dlc"], 64)
+    out["dlc"] = _LEN2DLC[dlc]
+    flags = rec["flags"]
+    out["fd_flags"] = (EDL | np.where(flags & _BRS, BRS, 0)
+                       | np.where(flags & _ESI, ESI, 0)).astype(np.uint8)
+    out["valid_bytes"] = np.where(flags & _REMOTE, 0, dlc)
+    out["data"] = _payload(rec, 64)
+    return out
+
+
+def _objects(rec: np.ndarray, start: float) -> np.ndarray:
+    out = np.zeros(len(rec), _OBJ)
+    _common(out, rec, start, CAN_MESSAGE)
+    out["dlc"] = rec["dlc"]
+    out["data"] = _payload(rec, 8)
     return out
 
 

@@ -4,12 +4,13 @@ Two files from one queue of ``can.Message`` objects, both written by the writer 
 
 * ``frames.blf``: a finished BLF for ``python -m can.player``, ``can.logconvert`` and Vector
   tools, made from ``frames.bin`` when its segment closes (:mod:`.blf`: the bytes python-can's
-  BLFWriter would write, ~20x faster), so every closed segment has one (:mod:`.segments`) and
-  the last segment's is made at close. Written live instead (``FrameLog(blf=True)``),
-  python-can's BLFWriter keeps up to 128 KiB of objects in memory before it compresses them
-  into a container, and only ``stop()`` writes the file header's size, object count and start
-  time: after a SIGKILL such a file ends at the last full container and its header is the
-  placeholder (zero objects, zero start time). :func:`blf_status` detects this.
+  BLFWriter would write, without a Message per frame), so every closed segment has one
+  (:mod:`.segments`) and the last segment's is made at close. Written live instead
+  (``FrameLog(blf=True)``), python-can's BLFWriter keeps up to 128 KiB of objects in memory
+  before it compresses them into a container, and only ``stop()`` writes the file header's
+  size, object count and start time: after a SIGKILL such a file ends at the last full
+  container and its header is the placeholder (zero objects, zero start time).
+  :func:`blf_status` detects this.
 * ``frames.bin`` (+ ``frames.dtype.json``): fixed-size records, appended at every writer tick
   like the trace, so it obeys the same SIGKILL bound (``trace_flush_s``). It is the
   authoritative log: :func:`read_frames` reads it, and :func:`recover_blf` rebuilds a complete,

@@ -482,7 +482,9 @@ class AuditTrail:
         for s in self._streams:
             self._attempt(f"{s.name} close", s.file.close)
         if self._framelog is not None:
-            self._attempt("frames close", self._framelog.close)
+            t0 = time.perf_counter()
+            self._attempt("frames close", self._framelog.close)  # builds the last BLF
+            self._head_blf_s = time.perf_counter() - t0
         self._take_trips()
         self._attempt("index", self._write_index, True)
         self._attempt("events close", self._events.close)
@@ -564,6 +566,7 @@ class AuditTrail:
             self._attempt("retention", self._retention)
 
     _roll_tried = 0.0
+    _head_blf_s = 0.0
 
     def _roll(self) -> None:
         """Close the current segment: move its files into ``segments/<n>/``, start new ones.
@@ -623,12 +626,16 @@ class AuditTrail:
                 return
 
     def _blf_step(self, seg: dict[str, Any], job: Any) -> None:
+        t0 = time.perf_counter()
         try:
             next(job)
         except StopIteration:
             seg["blf"] = True
             seg["bytes"] = sum(p.stat().st_size
                                for p in (self.run_dir / seg["dir"]).iterdir() if p.is_file())
+        finally:
+            # the writer's time building this BLF (it is spread over ticks)
+            seg["blf_s"] = seg.get("blf_s", 0.0) + time.perf_counter() - t0
 
     def _take_trips(self) -> None:
         q = self._trip_q
@@ -652,7 +659,8 @@ class AuditTrail:
                                 "frames": (self._framelog.file.file_rows
                                            if self._framelog is not None else 0),
                                 "bytes": self._head_bytes(),
-                                "blf": closed and (self.run_dir / BLF_FILE).exists()}
+                                "blf": closed and (self.run_dir / BLF_FILE).exists(),
+                                **({"blf_s": self._head_blf_s} if closed else {})}
         c0 = c1 = None
         if self.trace is not None and rows.get("trace"):
             path = self.run_dir / "trace.bin"
