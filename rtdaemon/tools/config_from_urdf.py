@@ -19,7 +19,11 @@ ends in ``# assumed: <the rule>``. The rules, per joint of effort ``e``:
 * motor damping 0.01 N m s/rad (the paper's), no motor friction, gear ratio 100 (only scales
   the encoder to the link side);
 * the simulated drives' PID: ``Kp = 100 e`` Nm/rad (full effort at 10 mrad of error),
-  ``Ki = 5 Kp``, ``Kd = 0.08 Kp`` (the shipped dcra7's ratios);
+  ``Ki = 5 Kp``, ``Kd = 0.08 Kp`` (the shipped dcra7's ratios), but never more than
+  ``Kd T / B = 0.5``: the drive's damping acts on the motor through a 1 ms zero-order hold,
+  and above ``Kd T / B`` of about 1 the held velocity feedback overshoots each cycle (at 3.2,
+  a light arm's ratio with 0.08 Kp, the arm oscillates at rest and diverges in some
+  postures; at 0.8 it holds still);
 * the simulator's sub-step: the 1 ms period divided into the fewest sub-steps of a whole
   number of microseconds (:data:`SUBSTEP_COUNTS`) with ``omega_max h <= 0.25``,
   ``omega_max`` the fastest mode of the linearized closed loop (M(q) at mid-range, K, B, D,
@@ -69,6 +73,8 @@ GEAR_RATIO = 100.0
 KP_PER_NM = 100.0
 KI_OVER_KP = 5.0
 KD_OVER_KP = 0.08
+#: the largest Kd T / B the 1 kHz zero-order hold keeps well damped (see the docstring)
+KD_T_OVER_B_MAX = 0.5
 OMEGA_O_RAD_S = 200.0
 GM_GAIN_1_S = 45.0
 PERIOD_S = 0.001
@@ -257,7 +263,8 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
                                                         * OMEGA_O_RAD_S) ** 2])
     k_arr = np.array([float(_num(x)) for x in k_arr])
     kp = np.array([float(_num(x)) for x in KP_PER_NM * eff])
-    kd = np.array([float(_num(x)) for x in KD_OVER_KP * kp])
+    kd = np.array([float(_num(x)) for x in np.minimum(KD_OVER_KP * kp,
+                                                       KD_T_OVER_B_MAX * b_arr / PERIOD_S)])
     ki = np.array([float(_num(x)) for x in KI_OVER_KP * kp])
     q_mid = 0.5 * (np.array(lowers) + np.array(uppers))
     omega = _fastest_mode_rad_s(model, q_mid, k_arr, b_arr,
@@ -343,7 +350,7 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
         f"  ki_nm_rad_s: {_list([_num(x) for x in ki])}   # assumed: {KI_OVER_KP:g} x Kp, dcra7's "
         "ratio\n"
         f"  kd_nms_rad: {_list([_num(x) for x in kd])}   # assumed: {KD_OVER_KP:g} x Kp, dcra7's "
-        "ratio\n"
+        f"ratio, at most Kd T / B = {KD_T_OVER_B_MAX:g} (the 1 ms hold)\n"
         "  seed: 1   # assumed: any seed; runs are reproducible\n")
     return Generated(text, None, tuple(order))
 

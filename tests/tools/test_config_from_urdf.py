@@ -12,6 +12,7 @@ import re
 import shutil
 from pathlib import Path
 
+import numpy as np
 import pinocchio as pin
 import pytest
 import yaml
@@ -211,3 +212,35 @@ def test_a_wider_limit_than_the_urdfs_is_refused(tmp_path):
     assert err.key == "joints[3].peak_torque_nm"
     assert "30 Nm is wider than the effort limit of joint 'wrist_1_joint' in ur5_robot.urdf " \
            "(28 Nm)" in err.message
+
+
+def test_the_drives_damping_fits_the_1_ms_hold(generated):
+    """Kd T / B <= 0.5: the drive's velocity feedback through the cycle's zero-order hold
+    (to the file's rounding of B and Kd to four significant digits)."""
+    cfg = load_config(generated[3])
+    for i, j in enumerate(cfg.joints):
+        assert cfg.sim.kd_nms_rad[i] * cfg.cycle.period_s / j.motor_inertia_kgm2 <= 0.5 * (1 + 1e-3)
+
+
+def test_the_simulated_arm_holds_its_postures_still(generated):
+    """At rest in three postures inside the range the generated arm stays put: with
+    Kd = 0.08 Kp (Kd T / B up to 3.2 on these light arms) it swung by ~2 mrad at every posture
+    and diverged at some; the bound here is 20x under that swing's 1/100."""
+    from sim_bus.node import SimNode
+    from sim_bus.scenario import scenario_from_mapping
+
+    cfg = load_config(generated[3])
+    lo = np.array([j.position_min_rad for j in cfg.joints])
+    hi = np.array([j.position_max_rad for j in cfg.joints])
+    rng = np.random.default_rng(3)
+    for _ in range(3):
+        q0 = lo + (hi - lo) * (0.25 + 0.5 * rng.random(cfg.n_joints))
+        rest = scenario_from_mapping(
+            {"name": "rest", "description": "at rest", "duration_s": 0.5,
+             "initial_q_deg": [float(np.degrees(x)) for x in q0], "obey_stop": True,
+             "expect": {"detect": False, "link": None}}, cfg, source_path="<rest>")
+        node = SimNode(cfg, rest, None)
+        node.run_cycles(500)
+        q = node.truth_arrays()["q_rad"][-200:]
+        swing_rad = float((q.max(axis=0) - q.min(axis=0)).max())
+        assert swing_rad < 1e-6 * 20, (np.degrees(q0), swing_rad)
