@@ -229,8 +229,14 @@ def blf_from_records(records: np.ndarray, path: str | Path) -> int:
 
 
 def recover_blf(run_dir: str | Path) -> Path:
-    """Rebuild a replayable ``frames.recovered.blf`` from ``frames.bin`` (after a crash)."""
+    """Rebuild a replayable ``frames.recovered.blf`` from the top level's ``frames.bin`` (after
+    a crash), and the ``frames.blf`` of any closed segment killed before its BLF was built."""
     run_dir = Path(run_dir)
     out = run_dir / RECOVERED_BLF_FILE
     blf_from_records(read_frames(run_dir), out)
+    segments = run_dir / "segments"
+    if segments.is_dir():
+        for seg in sorted(segments.iterdir()):
+            if (seg / f"{FRAMES_NAME}.bin").is_file() and not (seg / BLF_FILE).exists():
+                blf_from_records(read_frames(seg), seg / BLF_FILE)
     return out

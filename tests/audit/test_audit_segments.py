@@ -12,7 +12,14 @@ import numpy as np
 import pytest
 import yaml
 
-from rtdaemon.audit import AuditTrail, open_run, read_events, read_frames, read_trace
+from rtdaemon.audit import (
+    AuditTrail,
+    open_run,
+    read_events,
+    read_frames,
+    read_trace,
+    recover_blf,
+)
 from rtdaemon.audit.blf import write_blf_records
 from rtdaemon.audit.framelog import (
     BRS,
@@ -269,3 +276,43 @@ def test_sigkill_leaves_closed_segments_valid_and_the_open_one_readable(tmp_path
     assert r.count("frames") >= 4 * len(trace) - 4
     index = json.loads((run_dir / "index.json").read_text())
     assert index["closed"] is False and len(index["segments"]) >= len(closed)
+    # what the report runs on such a directory: every closed segment then has its BLF
+    recover_blf(run_dir)
+    for seg in closed:
+        assert len(list(can.BLFReader(seg / "frames.blf"))) == len(read_stream(seg, "frames")[0])
+    assert len(list(can.BLFReader(run_dir / "frames.recovered.blf"))) == \
+        len(read_stream(run_dir, "frames")[0])
+
+
+def test_rollovers_in_a_paced_run_lose_nothing(tmp_path, synth):
+    # 1 kHz with 8 frames a cycle, a segment every ~0.15 s: the rollovers and the BLFs built
+    # between ticks must not make the loop's rings or the frame queue overflow.
+    t = AuditTrail.create(tmp_path, "paced", trace_flush_s=0.2, segment_max_bytes=100_000)
+    tr = t.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
+    t_next = time.monotonic()
+    for k in range(1500):
+        synth.fill(tr.next_record(), k)
+        tr.commit()
+        for j in range(8):
+            t.frame(can.Message(timestamp=1.7e9 + k * 1e-3, arbitration_id=0x100 + j,
+                                data=[j] * 8))
+        t_next += 1e-3
+        d = t_next - time.monotonic()
+        if d > 0:
+            time.sleep(d)
+    t.close()
+    stats = t.stats()
+    assert stats["segments_closed"] >= 4
+    assert stats["complete"], stats
+    assert open_run(t.run_dir).count("frames") == 12_000
+
+
+def test_report_reads_every_segment(seg_trail, synth):
+    from rtdaemon.tools.report import build_report
+
+    _run(seg_trail, synth, 4000)
+    seg_trail.event("shutdown", cycles=4000)
+    seg_trail.close()
+    assert len(_closed(seg_trail.run_dir)) >= 2
+    rep = build_report(seg_trail.run_dir)
+    assert rep.n_cycles == 4000 and rep.n_frames == 4000 * FRAMES_PER_CYCLE
