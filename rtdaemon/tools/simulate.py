@@ -22,8 +22,7 @@ from typing import Any
 import numpy as np
 
 from drivers import StopReason
-from rtdaemon.audit import sim_truth_dtype
-from rtdaemon.audit.records import read_trace
+from rtdaemon.audit import read_trace, sim_truth_dtype  # read_trace: every segment of the run
 from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, ConfigError, replace
 from rtdaemon.cycle.loop import CycleLoop
 from rtdaemon.tools.report import write_report
