@@ -23,7 +23,7 @@ non-zero only after a crash) and ``segments`` (how many were read).
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -193,12 +193,22 @@ class RunReader:
             return np.zeros(0, _frame_dtype_default())
         return self.stream(FRAMES_NAME, cycles)[0]
 
+    def iter_stream(self, name: str, fields: Sequence[str] | None = None) -> Iterator[np.ndarray]:
+        """Each segment's rows of ``name`` in turn, only ``fields`` if given (a copy of those
+        columns): a run of hours in one pass with one segment in memory at a time."""
+        for s in self.segments:
+            if not s.has(name):
+                continue
+            dt = s.meta(name)["dtype"]
+            n = s.rows(name)
+            if not n:
+                continue
+            rows = np.memmap(s.path / f"{name}.bin", dtype=dt, mode="r", shape=(n,))
+            yield np.array(rows[list(fields)] if fields else rows)
+
     def iter_frames(self) -> Iterator[np.ndarray]:
         """Each segment's frame records in turn (a long run without holding it in memory)."""
-        for s in self.segments:
-            if s.has(FRAMES_NAME):
-                dt = s.meta(FRAMES_NAME)["dtype"]
-                yield read_rows(s.path / f"{FRAMES_NAME}.bin", dt, 0, s.rows(FRAMES_NAME))
+        return self.iter_stream(FRAMES_NAME)
 
     def blfs(self) -> list[Path]:
         """The BLF of every segment that has one, oldest first."""

@@ -163,6 +163,11 @@ def test_reader_reads_only_the_segments_of_a_cycle_range(seg_trail, synth):
     fr = r.frames((2990, 3010))
     ks = np.round((fr["t_s"] - 1.7e9) * 1e3 - 0.4).astype(int)
     assert set(range(2990, 3011)) <= set(ks.tolist()) and len(fr) < 24000
+    # one segment at a time, some columns only
+    parts = list(r.iter_stream("trace", ["cycle", "t_sync_s"]))
+    assert len(parts) == len([s for s in r.segments if s.rows("trace")])
+    assert parts[0].dtype.names == ("cycle", "t_sync_s")
+    assert np.array_equal(np.concatenate([p["cycle"] for p in parts]), np.arange(6000))
     # the same run read as the old single-file layout would be (no index): same rows
     (seg_trail.run_dir / "index.json").unlink()
     assert np.array_equal(open_run(seg_trail.run_dir).trace()[0]["cycle"], np.arange(6000))
