@@ -219,8 +219,11 @@ def _control_request(args: argparse.Namespace, cmd: str, **fields: Any) -> dict 
     from rtdaemon.cycle.latch import state_directory
 
     path = args.socket
+    # a --config given is read (a missing or bad file is exit 2) even beside --socket: an
+    # option is honoured or absent, never silently dropped
+    cfg = _load(args.config) if args.config is not None else None
     if path is None:
-        cfg = _load(args.config)
+        cfg = cfg if cfg is not None else _load(str(CONFIG_DIR / "dcra7.yaml"))
         path = control_socket_path(cfg.robot.name, state_directory(cfg.audit.state_directory))
     try:
         return request(path, cmd, timeout_s=args.timeout_s, **fields)
@@ -455,8 +458,9 @@ def _control_socket_args(parser: argparse.ArgumentParser) -> None:
     """The arguments every command that talks to a running daemon takes."""
     parser.add_argument("--socket", default=None, help="the daemon's control socket (default: "
                         "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)")
-    parser.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
-                        help="the daemon's config, for the default socket path")
+    parser.add_argument("--config", default=None,
+                        help="the daemon's config, for the default socket path (default: the "
+                        "shipped dcra7; read and checked whenever given)")
     parser.add_argument("--timeout-s", type=float, default=5.0,
                         help="wait this long for the answer")
 

@@ -145,3 +145,13 @@ def test_demo_and_simulate_report_progress(monkeypatch, tmp_path, command):
         assert cli._run_scenarios(cli._load(str(SHIPPED_CONFIG_DIR / "dcra7.yaml")),
                                   [str(scenario)], str(tmp_path / "runs"), None) == 0
     assert seen[-1] == (250, 250)
+
+
+@pytest.mark.parametrize("command", [["status"], ["rearm"], ["payload", "--show"]])
+def test_control_commands_read_a_config_given_beside_socket(tmp_path, capsys, command):
+    """--socket names the socket, but a --config given is still read: a missing one is exit 2,
+    not ignored."""
+    missing = tmp_path / "nope.yaml"
+    assert main([*command, "--socket", str(tmp_path / "no.sock"), "--config",
+                 str(missing)]) == 2
+    assert str(missing) in capsys.readouterr().err
