@@ -59,6 +59,7 @@ from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
 from rtdaemon.tools.logcheck import check_log
 
 __all__ = [
+    "IncompleteLogError",
     "LogReadError",
     "LogReplayBus",
     "ReplayRun",
@@ -73,6 +74,15 @@ Direction = Literal["auto", "flags", "ids"]
 
 #: run-directory files read, in order of preference (frames.bin is the authoritative log)
 _RUN_DIR_LOGS = ("frames.bin", "frames.blf", "frames.recovered.blf")
+
+
+class IncompleteLogError(ValueError):
+    """A log that is not whole (:func:`rtdaemon.tools.logcheck.check_log`), not replayed."""
+
+    def __init__(self, path: str | Path, completeness: dict[str, Any]) -> None:
+        super().__init__(f"{path}: the log is not whole: " + "; ".join(completeness["missing"]))
+        self.path = Path(path)
+        self.completeness = completeness
 
 
 class LogReadError(ValueError):
@@ -455,10 +465,13 @@ def _run_dir_facts(path: Path) -> dict[str, Any]:
 
 
 def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None = None,
-               direction: Direction = "auto") -> dict[str, Any]:
+               direction: Direction = "auto", accept_incomplete: bool = True) -> dict[str, Any]:
     """Replay a run directory or a log file; the ``rtdaemon simulate`` JSON shape plus
-    ``trips``, ``original_stops`` and ``agreement`` (see the module docstring).
+    ``trips``, ``original_stops``, ``agreement`` and ``completeness``
+    (:func:`rtdaemon.tools.logcheck.check_log`; see the module docstring).
 
+    :param accept_incomplete: False: a log that is not whole is not replayed
+        (:class:`IncompleteLogError`).
     :raises LogReadError: unreadable log, or no SYNC of this frame set in it.
     """
     path = Path(log_path)
@@ -472,6 +485,10 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
     # a log file inside a run directory (frames.blf, a copy cut short) is that run's log
     run_dir = path if path.is_dir() else path.parent
     facts = _run_dir_facts(run_dir) if (run_dir / "events.jsonl").exists() else {}
+    completeness = check_log(path, log_cycles=bus.n_cycles, read_from=source)
+    if not completeness.complete and not accept_incomplete:
+        bus.shutdown()
+        raise IncompleteLogError(path, completeness.as_dict())
     # a run directory's own log is named after the run, not "frames"
     name = (path.name if path.is_dir() else
             path.parent.name if path.stem.startswith("frames") else path.stem)
@@ -480,8 +497,7 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
                      latched_reason=facts.get("latched_reason", StopReason.INTERNAL_ERROR))
     result = run.result
     result["log"] = str(path)
-    result["completeness"] = check_log(path, log_cycles=bus.n_cycles,
-                                       read_from=source).as_dict()
+    result["completeness"] = completeness.as_dict()
     _compare_with_events(result, facts.get("live_first_stop"), path)
     if run.run_dir is not None:
         result["replay_audit_dir"] = str(run.run_dir)
@@ -557,17 +573,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
     )
 
     cfg = load_config(args.config)  # ConfigError: the CLI's main turns it into exit 2
+    json_path = getattr(args, "json", None)
     try:
-        result = replay_log(args.log, cfg)
+        result = replay_log(args.log, cfg,
+                            accept_incomplete=getattr(args, "accept_incomplete", False))
     except LogReadError as err:
         print(f"rtdaemon: replay: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    json_path = getattr(args, "json", None)
-    done = result["completeness"]
-    if not done["complete"] and not getattr(args, "accept_incomplete", False):
+    except IncompleteLogError as err:
+        done = err.completeness
         print(f"rtdaemon: replay: {args.log}: the log is not whole, not replayed "
               "(--accept-incomplete to replay it anyway):\n"
               + "\n".join(f"  missing: {m}" for m in done["missing"]), file=sys.stderr)
+        if json_path:  # for a script: what is missing ("completeness"), beside exit 4
+            write_json(json_path, {"log": str(args.log), "completeness": done})
         return EXIT_INCOMPLETE
     # with the JSON on stdout, the summary goes to stderr so the JSON stays parseable
     print(format_summary(result), file=sys.stderr if json_path == "-" else sys.stdout)

@@ -5,6 +5,7 @@ log with fewer cycles than the run's trace exit 4 with what is missing (unless
 from __future__ import annotations
 
 import argparse
+import json
 import shutil
 import struct
 
@@ -50,8 +51,12 @@ def test_half_a_blf_is_not_replayed_as_no_trip(tripped, tmp_path, capsys):
     blf = tripped.run_dir / "frames.blf"
     header_objects = blf_objects(blf)["header_objects"]
     _cut(blf)
-    assert cmd_replay(_args(blf)) == EXIT_INCOMPLETE
+    out_json = tmp_path / "cut.json"
+    assert cmd_replay(_args(blf, json_path=str(out_json))) == EXIT_INCOMPLETE
     err = capsys.readouterr().err
+    # the JSON says what is missing, and nothing a reader could take for the run's decisions
+    assert set(json.loads(out_json.read_text())) == {"log", "completeness"}
+    assert not json.loads(out_json.read_text())["completeness"]["complete"]
     b = blf_objects(blf)
     assert b["objects"] == len(read_log(blf)) < header_objects
     assert f"{header_objects - b['objects']} of the {header_objects} objects" in err
