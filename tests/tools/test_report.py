@@ -281,7 +281,12 @@ def test_realtime_clock_records_the_cpu_affinity_granted():
     clock.start()
     clock.close()
     assert clock.granted["cpu_affinity"] == sorted(os.sched_getaffinity(0))
-    assert clock.granted["sched_policy"] == "SCHED_OTHER"
+    # read back, whatever the process runs at (an earlier test may have left it SCHED_FIFO)
+    policy = os.sched_getscheduler(0)
+    assert clock.granted["sched_policy"] == next(
+        n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+        if getattr(os, n, None) == policy)
+    assert clock.granted["sched_priority"] == os.sched_getparam(0).sched_priority
     assert clock.granted["cpus_online"] == os.cpu_count()
 
 
