@@ -49,7 +49,8 @@ class Decoded(NamedTuple):
     kind: FrameKind | None
     can_id: int
     #: joint index (0-based) for ENCODER, first joint for TORQUE/TORQUE_FD, node id for HEARTBEAT
-    index: int
+    #: (the field shadows tuple.index, which no caller uses on a Decoded; mypy refuses the name)
+    index: int  # type: ignore[assignment]
     #: physical values of the value signals in DBC order, e.g. (motor_position_rad,
     #: motor_velocity_rad_s); STOP: (reason_code, joint_mask, cycle); SYNC: (cycle,);
     #: HEARTBEAT: (state,); torque frames: torques in Nm, one per joint from ``index``

@@ -288,7 +288,8 @@ def _compile_message(message: cantools.database.can.Message) -> MessageLayout:
         raise FrameSetError(f"{name}: {length} bytes leave no room for a value and the trailer")
     trailer_byte = length - 2
 
-    by_byte: dict[int, tuple[str, object]] = {}  # first byte -> (struct code, signal)
+    # first byte -> (struct code, signal)
+    by_byte: dict[int, tuple[str, cantools.database.can.Signal]] = {}
     alive = crc = status = None
     for signal in message.signals:
         where = f"{name}.{signal.name}"

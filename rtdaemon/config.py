@@ -454,8 +454,11 @@ class FaultSection:
         if profile not in FAULT_PROFILES:
             raise ValueError(f"unknown fault profile {profile!r} "
                              f"(profiles: {', '.join(FAULT_PROFILES)})")
-        values = {k: v for k, (v, _) in FAULT_PROFILES[profile].items()}
-        return cls(profile=profile, **values)  # type: ignore[arg-type]
+        # the profiles' numbers are ints (counts) and floats (times), the name one of the
+        # profiles (checked above): one dict of Any holds them all
+        values: dict[str, Any] = {k: v for k, (v, _) in FAULT_PROFILES[profile].items()}
+        values["profile"] = profile
+        return cls(**values)
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -764,7 +767,8 @@ class SchemaBuilder:
                 # An omitted section or per-joint value still has to fit the robot: built from
                 # its defaults like a written one (a 1-value default becomes one per joint).
                 tp = hints[name]
-                if dataclasses.is_dataclass(tp) and f.default_factory is not dataclasses.MISSING:
+                if (isinstance(tp, type) and dataclasses.is_dataclass(tp)
+                        and f.default_factory is not dataclasses.MISSING):
                     kwargs[name] = self.build(tp, {}, key)
                 elif (f.metadata.get("per_joint") and isinstance(f.default, tuple)
                       and len(f.default) == 1):
@@ -785,7 +789,7 @@ class SchemaBuilder:
             if v not in args:
                 self.fail(key, f"must be one of {', '.join(map(repr, args))}, got {v!r}")
             return v
-        if dataclasses.is_dataclass(tp):
+        if isinstance(tp, type) and dataclasses.is_dataclass(tp):  # a section's class
             return self.build(tp, v, key)
         if origin is collections.abc.Mapping:  # name -> number (robot.locked_joints)
             if not isinstance(v, dict):
@@ -799,7 +803,7 @@ class SchemaBuilder:
             return types.MappingProxyType(out)  # read-only: the config is frozen
         if origin is tuple:
             item_tp = args[0]
-            if dataclasses.is_dataclass(item_tp):
+            if isinstance(item_tp, type) and dataclasses.is_dataclass(item_tp):
                 if not isinstance(v, list):
                     self.fail(key, f"must be a list, got {describe_kind(v)}")
                 return tuple(self.build(item_tp, item, f"{key}[{i}]") for i, item in enumerate(v))

@@ -179,10 +179,11 @@ class SimNode:
         self.fd = cfg.bus.fd
         spec = scenario.plant
         #: the true robot (None: the config's exact arm, today's default)
-        self.arm = None if spec is None else TrueArm(cfg, spec)
-        if self.arm is None:
+        self.arm: TrueArm | None = None if spec is None else TrueArm(cfg, spec)
+        if spec is None:
             self.plant = FlexibleJointPlant.from_config(cfg, scenario.initial_q_rad)
         else:
+            assert self.arm is not None
             self.plant = FlexibleJointPlant.from_config(cfg, scenario.initial_q_rad,
                                                         model=self.arm.model,
                                                         link_friction=link_friction(spec))
@@ -337,7 +338,9 @@ class SimNode:
     def _send(self, msg: can.Message) -> bool:
         """``bus.send`` that never raises: a failure is counted and the frame is lost."""
         try:
-            self.bus.send(msg)  # type: ignore[union-attr]
+            if self.bus is None:  # a node without a bus (tests, scenario design) sends nothing
+                raise can.CanOperationError("this node has no bus")
+            self.bus.send(msg)
         except Exception as exc:  # noqa: BLE001  (any bus failure: count, keep serving)
             self._bus_error("send", exc)
             return False
@@ -601,7 +604,7 @@ class SimNode:
         if self.bus is None:
             raise RuntimeError("run_standalone needs a bus")
         limit = self.scenario.duration_s if duration_s is None else float(duration_s)
-        previous: dict[int, Any] = {}
+        previous: dict[signal.Signals, Any] = {}
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGTERM, signal.SIGINT):
                 previous[sig] = signal.signal(sig, lambda *_: self._stop_flag.set())
@@ -670,7 +673,8 @@ class SimNode:
         """
         k = self.cycle
         t = self._t[:k]
-        any_active = self._active[:k].any(axis=1) if self._active.shape[1] else np.zeros(k, bool)
+        any_active = (np.asarray(self._active[:k].any(axis=1)) if self._active.shape[1]
+                      else np.zeros(k, bool))
         episodes = _episodes(any_active, int(round(EPISODE_GAP_S / self.period_s)))
         out: dict[str, Any] = {
             "scenario": self.scenario.name, "cycles": int(k),

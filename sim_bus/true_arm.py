@@ -20,7 +20,7 @@ import pinocchio as pin
 
 from rtdaemon.config import Config
 from rtdaemon.core.dynamics import DynamicsError, model_from_config
-from rtdaemon.core.payload import Payload
+from rtdaemon.core.payload import Payload, vec3
 from sim_bus.plant import LinkFriction
 from sim_bus.plant_spec import PlantSpec
 
@@ -103,13 +103,12 @@ class TrueArm:
             # No payload key: the config's declared point mass at the flange origin, as today.
             return (PayloadState(0.0, float(cfg.robot.payload_kg), (0.0, 0.0, 0.0),
                                  (1e-6, 1e-6, 1e-6), False),)
-        cur = PayloadState(0.0, p.mass_kg, tuple(p.com_m),  # type: ignore[arg-type]
-                           tuple(p.inertia_kgm2), p.announce)  # type: ignore[arg-type]
+        cur = PayloadState(0.0, p.mass_kg, vec3(p.com_m), vec3(p.inertia_kgm2), p.announce)
         out = [cur]
         for c in p.changes:
             cur = PayloadState(c.at_s, c.mass_kg,
-                               tuple(c.com_m) if c.com_m is not None else cur.com_m,  # type: ignore[arg-type]
-                               (tuple(c.inertia_kgm2) if c.inertia_kgm2 is not None  # type: ignore[arg-type]
+                               vec3(c.com_m) if c.com_m is not None else cur.com_m,
+                               (vec3(c.inertia_kgm2) if c.inertia_kgm2 is not None
                                 else cur.inertia_kgm2), c.announce)
             out.append(cur)
         return tuple(out)

@@ -14,14 +14,14 @@ is fixed at construction by :class:`Terms`, so MESO does not pay for ``M^-1``.
 from __future__ import annotations
 
 import enum
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
 from rtdaemon.config import Config
-from rtdaemon.core.payload import Payload
+from rtdaemon.core.payload import Payload, vec3
 from rtdaemon.core.urdf import UrdfError, pinocchio_urdf_text
 
 __all__ = ["Terms", "RigidBodyModel", "DynamicsError", "build_model", "model_from_config",
@@ -153,7 +153,7 @@ def config_payload(cfg: Config) -> Payload:
     p = cfg.robot.payload
     if p is None:
         return Payload(cfg.robot.payload_kg)
-    return Payload(p.mass_kg, tuple(p.com_m), tuple(p.inertia_kgm2))
+    return Payload(p.mass_kg, vec3(p.com_m), vec3(p.inertia_kgm2))
 
 
 def model_from_config(cfg: Config, *, payload: Payload | None = None) -> pin.Model:
@@ -214,19 +214,17 @@ class RigidBodyModel:
         if not model.existFrame(PAYLOAD_FRAME):
             raise DynamicsError("model has no payload frame: build it with build_model")
         pay = model.frames[model.getFrameId(PAYLOAD_FRAME)].inertia
-        self.payload = Payload(float(pay.mass), tuple(float(v) for v in pay.lever),
-                               tuple(float(v) for v in np.diag(pay.inertia)))
+        self.payload = Payload(float(pay.mass), vec3(pay.lever), vec3(np.diag(pay.inertia)))
 
-    def set_payload(self, mass_kg: float, com_m: tuple[float, float, float] | np.ndarray,
-                    inertia_kgm2: tuple[float, float, float] | np.ndarray) -> None:
+    def set_payload(self, mass_kg: float, com_m: Sequence[float] | np.ndarray,
+                    inertia_kgm2: Sequence[float] | np.ndarray) -> None:
         """Carry this payload from the next step on: rewrites the last link's inertia only.
 
         Nothing is rebuilt: ``model.inertias[last]`` becomes the URDF's last-link inertia plus
         the payload's, and ``data`` stays valid (every algorithm reads the model's inertias
         afresh). The caller checks plausibility first (``rtdaemon.core.payload.check_payload``).
         """
-        payload = Payload(float(mass_kg), tuple(float(v) for v in com_m),
-                          tuple(float(v) for v in inertia_kgm2))
+        payload = Payload(float(mass_kg), vec3(com_m), vec3(inertia_kgm2))
         _write_last_inertia(self.model, payload)
         self.payload = payload
 

@@ -130,6 +130,18 @@ class _CycleTimes:
 
     __slots__ = ("t_cycle", "lateness", "t_sync", "t_last", "t_done", "t_stop",
                  "cpu_before_wait", "cpu1", "thr0", "thr_sync", "thr1")
+    # clock times and perf_counter readings (s), thread CPU readings (ns)
+    t_cycle: float
+    lateness: float
+    t_sync: float
+    t_last: float
+    t_done: float
+    t_stop: float
+    cpu_before_wait: float
+    cpu1: float
+    thr0: int
+    thr_sync: int
+    thr1: int
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -207,7 +219,8 @@ class CycleLoop:
         self._in_contact = False
         self._quiet_cycles = 0
         self._speed_request = getattr(self.fieldbus, "send_speed_request", None)
-        self._payload_pending: tuple[Any, ...] | None = None
+        #: (mass_kg, com_m, inertia_kgm2, who) checked and waiting for the next cycle
+        self._payload_pending: tuple[float, list[float], list[float], str] | None = None
         start_payload = self.dynamics.payload  # the config's, at start
         self._payload_now: tuple[Any, ...] | None = (
             float(start_payload.mass_kg), _plain_list(start_payload.com_m),
@@ -281,7 +294,7 @@ class CycleLoop:
         t0 = self.clock.now()
         self._wd_last = time.monotonic()
         if self._has_skip:
-            self._skipped_seen = self.clock.skipped_cycles  # type: ignore[attr-defined]
+            self._skipped_seen = self.clock.skipped_cycles
         ok, error_frames = error_frame_self_test(self.bus, bus_interface(self.bus))
         # refuse to arm while it fails: a daemon deaf to bus-off and missing ACKs must not be
         # relied on
@@ -391,8 +404,8 @@ class CycleLoop:
         if self._carry_send_error is not None:  # a send after the last cycle's decision
             ev.send_error = self._carry_send_error
             self._carry_send_error = None
-        if self._has_skip and clock.skipped_cycles != self._skipped_seen:  # type: ignore
-            ev.skipped = clock.skipped_cycles - self._skipped_seen  # type: ignore
+        if self._has_skip and clock.skipped_cycles != self._skipped_seen:
+            ev.skipped = clock.skipped_cycles - self._skipped_seen
             self._skipped_seen += ev.skipped
             self.collector.forget_previous()
         cpu0 = time.perf_counter()
@@ -544,8 +557,9 @@ class CycleLoop:
                         com_m=_plain_list(com_m), inertia_kgm2=_plain_list(inertia_kgm2),
                         why=why)
             return False, why
-        self._payload_pending = (float(mass_kg), _plain_list(com_m), _plain_list(inertia_kgm2),
-                                 who)
+        com, inertia = _plain_list(com_m), _plain_list(inertia_kgm2)
+        assert com is not None and inertia is not None  # check_payload took them: numbers
+        self._payload_pending = (float(mass_kg), com, inertia, who)
         return True, "applied at the start of the next cycle"
 
     def _payload_refusal(self, mass_kg: float, com_m: Any, inertia_kgm2: Any) -> str | None:
@@ -570,7 +584,8 @@ class CycleLoop:
         self._bus_payload_doubt = None if ok else f"{float(mass):g} kg: {why}"
 
     def _apply_payload(self) -> None:
-        mass, com, inertia, who = self._payload_pending  # type: ignore[misc]
+        assert self._payload_pending is not None  # _compute calls this only when one waits
+        mass, com, inertia, who = self._payload_pending
         self._payload_pending = None
         old = self._payload_now
         try:

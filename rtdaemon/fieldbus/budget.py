@@ -22,10 +22,12 @@ from dataclasses import dataclass
 from drivers import FrameLoad, cycle_bus_time_s, cycle_frames
 from rtdaemon.config import Config, frame_codec
 
-__all__ = ["MAX_BUS_LOAD", "BusBudget", "bus_budget"]
+__all__ = ["MAX_BUS_LOAD", "ASSUMED_BITRATE", "BusBudget", "bus_budget"]
 
 #: the share of a period the whole cycle's traffic may use
 MAX_BUS_LOAD = 0.75
+#: the nominal bitrate budgeted when the config names none (``bus.bitrate: null``)
+ASSUMED_BITRATE = 1_000_000
 
 _SENSOR_PREFIXES = ("SYNC", "ENCODER", "TORQUE")
 
@@ -52,8 +54,10 @@ class BusBudget:
         return self.total_s <= MAX_BUS_LOAD * self.period_s and self.sensor_s <= self.deadline_s
 
     def describe(self) -> str:
-        rate = (f"{self.bitrate / 1e6:g} Mbit/s" + (f" / {self.data_bitrate / 1e6:g} Mbit/s data"
-                                                     if self.fd and self.data_bitrate else ""))
+        nominal = (f"{self.bitrate / 1e6:g} Mbit/s" if self.bitrate else
+                   f"{ASSUMED_BITRATE / 1e6:g} Mbit/s (assumed: the config names no bitrate)")
+        rate = nominal + (f" / {self.data_bitrate / 1e6:g} Mbit/s data"
+                          if self.fd and self.data_bitrate else "")
         per_cycle = sum(f.per_cycle for f in self.frames)
         lines = [
             f"frame set: {'CAN FD' if self.fd else 'classical CAN'} at {rate}, "
@@ -79,7 +83,7 @@ def bus_budget(cfg: Config, heartbeat_period_s: float = 0.010) -> BusBudget:
     frames = cycle_frames(cfg.n_joints, fd=b.fd, cycle_period_s=period,
                           heartbeat_period_s=heartbeat_period_s,
                           frame_set=frame_codec(cfg).frame_set)
-    bitrate = b.bitrate or 1_000_000
+    bitrate = b.bitrate or ASSUMED_BITRATE
     data_bitrate = b.data_bitrate if b.fd else None
     rows = [(f.dlc_bytes, f.is_fd, f.per_cycle) for f in frames]
     total = cycle_bus_time_s(rows, bitrate, data_bitrate)

@@ -216,9 +216,10 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
                   audit=dataclasses.replace(cfg.audit, raw_bus_log=raw_bus_log))
     keep = audit_dir is not None
     tmp = None if keep else tempfile.TemporaryDirectory()
-    parent = audit_dir if keep else tmp.name
+    parent = audit_dir if tmp is None else tmp.name
     with Rig(cfg, audit_parent=parent, run_name="bench-rt", lossless=False) as rig:
         loop, clock, trail = rig.loop, rig.clock, rig.trail
+        assert trail is not None  # the rig keeps an audit trail unless told audit=False
         rig.start()
         n = int(round(duration_s / period_s))
         t0 = time.monotonic()
@@ -233,7 +234,7 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
         wall = time.monotonic() - t0
     trace, _ = read_trace(trail.run_dir)
     events, _ = read_events(trail.run_dir)
-    granted = next((e.get("granted_rt") for e in events if e["event"] == "start"), {})
+    granted: object = next((e.get("granted_rt") for e in events if e["event"] == "start"), {})
     # the counters are the run's own (its shutdown event, what `rtdaemon status` and the
     # report show): one definition of each, never recomputed here
     shutdown = next(e for e in events if e["event"] == "shutdown")

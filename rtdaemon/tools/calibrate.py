@@ -117,9 +117,10 @@ def load_config_with_fragment(config_path: str | Path, fragment_path: str | Path
     return cfg
 
 
-def with_friction(cfg: Config, coulomb_nm: Sequence[float], stribeck_nm: Sequence[float],
-                  stribeck_velocity_rad_s: Sequence[float],
-                  viscous_nms_rad: Sequence[float]) -> Config:
+def with_friction(cfg: Config, coulomb_nm: Sequence[float] | np.ndarray,
+                  stribeck_nm: Sequence[float] | np.ndarray,
+                  stribeck_velocity_rad_s: Sequence[float] | np.ndarray,
+                  viscous_nms_rad: Sequence[float] | np.ndarray) -> Config:
     """``cfg`` with its link-side friction compensation replaced (smoothing kept)."""
     from rtdaemon.config import replace
 
@@ -194,15 +195,17 @@ def payload_changes(events: Iterable[dict[str, Any]]
                     ) -> list[tuple[int, float, tuple[float, float, float],
                                     tuple[float, float, float]]]:
     """``(cycle, mass_kg, com_m, inertia_kgm2)`` of each ``payload_changed`` event, in order."""
+    from rtdaemon.core.payload import vec3
+
     out = []
     for e in events:
         if e.get("event") != "payload_changed" or e.get("cycle") is None:
             continue
-        new = e.get("new") if isinstance(e.get("new"), dict) else e
+        given = e.get("new")
+        new: dict[str, Any] = given if isinstance(given, dict) else e
         inertia = new.get("inertia_kgm2") or (0.0, 0.0, 0.0)
         out.append((int(e["cycle"]), float(new["mass_kg"]),
-                    tuple(float(x) for x in new.get("com_m", (0.0, 0.0, 0.0))),
-                    tuple(float(x) for x in inertia)))
+                    vec3(new.get("com_m", (0.0, 0.0, 0.0))), vec3(inertia)))
     return out
 
 
@@ -295,7 +298,9 @@ def run_pipeline_offline(cfg: Config, run: RunData, *, apply_payload_changes: bo
     pipe = ResidualPipeline.from_config(cfg)
     rows = len(run.cycle)
     n = cfg.n_joints
-    out = OfflineResult(*(np.zeros((rows, n)) for _ in range(4)),
+    out = OfflineResult(residual_nm=np.zeros((rows, n)), shadow_residual_nm=np.zeros((rows, n)),
+                        qdd_estimate_rad_s2=np.zeros((rows, n)),
+                        collision_threshold_nm=np.zeros((rows, n)),
                         level=np.zeros(rows, dtype=np.int8),
                         computed=np.zeros(rows, dtype=bool))
     changes = list(run.payload_changes) if apply_payload_changes else []
@@ -475,10 +480,10 @@ def identify(qd_rad_s: np.ndarray, payload_regressor: np.ndarray, residual_nm: n
             for _round in range(4):
                 sol = np.zeros(4)
                 sol[cols], *_ = np.linalg.lstsq(a_j[:, cols], r_wo_payload[:, j], rcond=None)
-                neg = np.flatnonzero(sol[:3] < 0.0)
-                if not len(neg):
+                negative = np.flatnonzero(sol[:3] < 0.0)
+                if not len(negative):
                     break
-                cols[neg[np.argmin(sol[neg])]] = False
+                cols[negative[np.argmin(sol[negative])]] = False
             sse.append(float(np.sum((r_wo_payload[:, j] - a_j @ sol) ** 2)))
         best_vs[j] = STRIBECK_GRID_RAD_S[int(np.argmin(sse))]
     theta, err, keep = solve(best_vs)
@@ -620,6 +625,7 @@ def envelope(residual_nm: np.ndarray, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarr
                 cost = st + kv_ * mean_v + ka_ * mean_a
                 if best is None or cost < best[0]:
                     best = (cost, st, kv_, ka_)
+        assert best is not None  # the gain grids are never empty (ENVELOPE_GAIN_STEPS >= 1)
         _, static[j], kv[j], ka[j] = best
         # the cap: the largest acceleration term a sample needs (exact samples, not bins)
         cap[j] = float(np.max(np.clip(need[:, j] - static[j] - kv[j] * aqd[:, j], 0.0, None)))

@@ -117,19 +117,19 @@ class Rig:
         self.bus_sniffer: can.BusABC | None = None
         self.bus: can.BusABC | None = None  # the loop's: bus_daemon or what wrap_bus made
         self.trail: AuditTrail | None = None
-        self.loop: CycleLoop | None = None
+        self._loop: CycleLoop | None = None  # None only while the rig is being built
         self._started = False
         self._closed = False
         fd = cfg.bus.fd
         try:
             self.bus_daemon = open_bus("virtual", self.channel, fd=fd,
                                        receive_own_messages=receive_own_messages)
-            self.bus_sim = open_bus("virtual", self.channel, fd=fd)
+            self.bus_sim = bus_sim = open_bus("virtual", self.channel, fd=fd)
             if sniffer:
                 self.bus_sniffer = open_bus("virtual", self.channel, fd=fd)
             # one codec for both sides: the config's bus.dbc unless a test gives its own
             self.codec = codec if codec is not None else frame_codec(cfg)
-            self.node: Any = self._drives(scenario, hold_q, tamper, responder)
+            self.node: Any = self._drives(bus_sim, scenario, hold_q, tamper, responder)
             extra = [(lambda p=p: p(self)) for p in peers]
             self.clock: Clock = (clock or default_clock(cfg))(cfg.cycle.period_s,
                                                               [self.node.service, *extra])
@@ -139,29 +139,35 @@ class Rig:
                 self.trail = AuditTrail.from_config(
                     cfg, name, parent_dir=audit_parent, lossless=lossless,
                     clock=self.clock.now, extra_fields=TRACE_EXTRA_FIELDS)
-            self.loop = CycleLoop(cfg, self.bus, self.clock, self.trail, codec=self.codec,
+            self._loop = CycleLoop(cfg, self.bus, self.clock, self.trail, codec=self.codec,
                                   start_latched=start_latched, notifier=notifier,
                                   latched_reason=latched_reason)
         except BaseException:
             self.close()
             raise
 
-    def _drives(self, scenario: Scenario | None, hold_q: np.ndarray | None,
+    def _drives(self, bus_sim: can.BusABC, scenario: Scenario | None, hold_q: np.ndarray | None,
                 tamper: Tamper | None,
                 responder: Callable[[Config, can.BusABC], Responder] | None) -> Any:
         if sum(x is not None for x in (scenario, responder)) + (
                 hold_q is not None or tamper is not None) > 1:
             raise ValueError("give one of scenario, hold_q/tamper, responder")
         if responder is not None:
-            return responder(self.cfg, self.bus_sim)
+            return responder(self.cfg, bus_sim)
         if scenario is not None:
             from sim_bus.node import SimNode
 
-            return SimNode(self.cfg, scenario, self.bus_sim, codec=self.codec)
+            return SimNode(self.cfg, scenario, bus_sim, codec=self.codec)
         from sim_bus.responder import HoldingArm
 
         q = holding_pose(self.cfg) if hold_q is None else hold_q
-        return HoldingArm(self.cfg, self.bus_sim, q, codec=self.codec, tamper=tamper)
+        return HoldingArm(self.cfg, bus_sim, q, codec=self.codec, tamper=tamper)
+
+    @property
+    def loop(self) -> CycleLoop:
+        """The daemon's loop (a built rig always has one)."""
+        assert self._loop is not None
+        return self._loop
 
     @property
     def responder(self) -> Any:
@@ -187,8 +193,8 @@ class Rig:
             return
         self._closed = True
         try:
-            if self.loop is not None:
-                self.loop.close()
+            if self._loop is not None:
+                self._loop.close()
         finally:
             if self.trail is not None:
                 self.trail.close()

@@ -71,6 +71,7 @@ def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str 
         cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, clock="lockstep"))
     rig = Rig(cfg, scenario=scenario, audit_parent=audit_parent, lossless=True)
     loop, node, trail = rig.loop, rig.node, rig.trail
+    assert trail is not None  # the rig keeps an audit trail unless told audit=False
     n_cycles = int(round(scenario.duration_s / cfg.cycle.period_s))
     with rig:
         rig.start()
