@@ -14,6 +14,10 @@ Classical frames become ``CAN_MESSAGE`` objects and CAN FD frames ``CAN_FD_MESSA
 as python-can writes them; a set of records holding an error frame goes through python-can's
 ``BLFWriter`` (slower; error frames are rare).
 
+:func:`records_to_messages` (frame records back to ``can.Message`` objects, for that path and
+for replay) lives here too, so that this module needs nothing from :mod:`.framelog`, which
+imports it.
+
 The file is written to ``<name>.tmp`` and renamed, so a BLF under its final name is always
 finished (header counts set): a crash mid-conversion leaves no half BLF behind.
 """
@@ -150,8 +154,6 @@ def _vector_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
 
 def _python_can_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
                       level: int) -> Iterator[int]:
-    from .framelog import records_to_messages  # framelog imports this module
-
     with can.BLFWriter(tmp, compression_level=level) as writer:
         for i in range(0, n, _CHUNK):
             for m in records_to_messages(chunk(i)):
@@ -237,3 +239,20 @@ def _container(f: object, raw: bytes | bytearray, level: int) -> int:
     write(data)
     write(b"\0" * (obj_size % 4))
     return OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(raw)
+
+
+def records_to_messages(records: np.ndarray) -> Iterator[can.Message]:
+    """``can.Message`` objects back from frame records."""
+    for r in records:
+        f = int(r["flags"])
+        dlc = int(r["dlc"])
+        ch = int(r["channel"])
+        yield can.Message(
+            timestamp=float(r["t_s"]), arbitration_id=int(r["arbitration_id"]),
+            is_extended_id=bool(f & _EXTENDED), is_remote_frame=bool(f & _REMOTE),
+            is_error_frame=bool(f & _ERROR), is_fd=bool(f & _FD), bitrate_switch=bool(f & _BRS),
+            error_state_indicator=bool(f & _ESI), is_rx=bool(f & _RX),
+            channel=None if ch == _NO_CHANNEL else ch, dlc=dlc,
+            data=bytes(r["data"][:dlc]) if not f & _REMOTE else None,
+            check=False,
+        )

@@ -36,7 +36,7 @@ be read after it); every BLF made from it (:func:`blf_from_records`, at close an
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -45,6 +45,7 @@ import numpy as np
 from can.io.blf import FILE_HEADER_STRUCT
 from can.util import channel2int
 
+from .blf import records_to_messages as records_to_messages  # its home before blf.py
 from .blf import write_blf_records
 from .records import RecordFile, read_stream
 
@@ -108,23 +109,6 @@ def messages_to_records(msgs: list[can.Message], dtype: np.dtype) -> np.ndarray:
     blob = b"".join([bytes(m.data[:width]).ljust(width, b"\0") for m in msgs])
     out["data"] = np.frombuffer(blob, np.uint8).reshape(n, width)
     return out
-
-
-def records_to_messages(records: np.ndarray) -> Iterator[can.Message]:
-    """``can.Message`` objects back from frame records."""
-    for r in records:
-        f = int(r["flags"])
-        dlc = int(r["dlc"])
-        ch = int(r["channel"])
-        yield can.Message(
-            timestamp=float(r["t_s"]), arbitration_id=int(r["arbitration_id"]),
-            is_extended_id=bool(f & EXTENDED), is_remote_frame=bool(f & REMOTE),
-            is_error_frame=bool(f & ERROR), is_fd=bool(f & FD), bitrate_switch=bool(f & BRS),
-            error_state_indicator=bool(f & ESI), is_rx=bool(f & RX),
-            channel=None if ch == NO_CHANNEL else ch, dlc=dlc,
-            data=bytes(r["data"][:dlc]) if not f & REMOTE else None,
-            check=False,
-        )
 
 
 class FrameLog:
