@@ -71,6 +71,7 @@ from .segments import (
     RetentionPolicy,
     retention_pass,
     segment_dir_name,
+    tree_bytes,
     write_index,
 )
 
@@ -693,6 +694,19 @@ class AuditTrail:
                         seg["deleted"] = d.why
         if self._deleted:
             self._write_index()
+        total = tree_bytes(self.run_dir.parent)
+        over = total > self.retention.max_bytes
+        if over and not self._over_budget:
+            # what is left is all kept on purpose (trips, their margin, dumps, the open
+            # segment): say so once, the operator must make room or raise the budget
+            self._events.put("audit_retention_over_budget", None,
+                             {"bytes": total, "max_bytes": self.retention.max_bytes})
+            _say(f"{self.run_dir.parent}: {total} bytes kept, over "
+                 f"audit.retention_max_bytes ({self.retention.max_bytes}): only segments "
+                 "retention must keep are left")
+        self._over_budget = over
+
+    _over_budget = False
 
     def _drain_data(self) -> None:
         """Streams and frames, no events (runs from inside the ``shutdown`` event's render)."""

@@ -132,3 +132,22 @@ def test_the_run_being_written_keeps_its_open_segment(tmp_path, synth, margin):
                    now=time.time() + 1e6)
     assert (t.run_dir / "trace.bin").is_file()
     t.close()
+
+
+def test_over_budget_with_only_kept_segments_is_said_once(tmp_path, synth, capfd):
+    old = _make_run(tmp_path, synth, "trip", 3000, trip_at=1500)
+    _age(old, time.time() - 10.0)
+    t = AuditTrail.create(tmp_path, "new", trace_flush_s=0.05, segment_max_bytes=SEG_BYTES,
+                          retention=RetentionPolicy(100_000, 1e9, 1e6))  # all near the trip
+    tr = t.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
+    for k in range(1500):  # a few rollovers: the pass runs again, the warning does not
+        synth.fill(tr.next_record(), k)
+        tr.commit()
+        if k % 300 == 299:
+            time.sleep(0.06)
+    t.close()
+    events, _ = read_events(t.run_dir)
+    over = [e for e in events if e["event"] == "audit_retention_over_budget"]
+    assert len(over) == 1 and over[0]["max_bytes"] == 100_000 and over[0]["bytes"] > 100_000
+    assert "over audit.retention_max_bytes" in capfd.readouterr().err
+    assert (old / "index.json").is_file() and any(old.glob("flight_*.npz"))
