@@ -24,6 +24,7 @@ The control socket (:mod:`rtdaemon.cycle.control`) is polled between cycles ever
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 from dataclasses import dataclass
@@ -32,7 +33,7 @@ from typing import Any
 
 from drivers import StopReason, open_bus
 from rtdaemon.audit import AuditTrail
-from rtdaemon.config import Config
+from rtdaemon.config import Config, replace
 from rtdaemon.cycle.clock import RealtimeClock
 from rtdaemon.cycle.control import ControlServer, PayloadControl, control_socket_path
 from rtdaemon.cycle.latch import SafetyFacts, state_directory
@@ -182,6 +183,11 @@ def status_fields(loop: CycleLoop, trail: Any, control: ControlServer | None,
 
 def run_daemon(cfg: Config, *, duration_s: float | None = None,
                audit_dir: str | Path | None = None) -> RunOutcome:
+    # The service's clock is the monotonic one whatever cycle.clock says (that key chooses
+    # for simulate / demo): the config the loop, the supervisor and the audit see must say so,
+    # or a run would arm after one on-time cycle as in lockstep and record "lockstep".
+    if cfg.cycle.clock != "realtime":
+        cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, clock="realtime"))
     facts = safety_facts(cfg)
     latched_why, record = facts.read()
     writable, where = facts.check_writable()
