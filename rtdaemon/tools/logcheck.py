@@ -10,11 +10,12 @@ itself is compared with what was read, and each shortfall is said in one line:
   frames, so a Vector log with text or marker objects is not called short). A header with the
   placeholder count (0 objects) is a BLF whose writer never stopped: it ends at its last full
   container, and nothing in it says how much is gone.
-* **frames.bin**: whole records only; a partial record at the end (a torn tail) is reported,
-  and the records against ``frames_written`` of the run's ``audit_closed`` / ``shutdown``
-  event (a file cut after the run ended).
-* **cycles**: the log's daemon SYNCs against the trace's rows (``trace.bin``, one per cycle run)
-  and the ``cycles`` of the shutdown event, when the log sits in a run directory.
+* **frames.bin** (every segment's): whole records only; a partial record at the end (a torn
+  tail) is reported, and the records against ``frames_written`` of the run's ``audit_closed``
+  / ``shutdown`` event (a file cut after the run ended).
+* **cycles**: the log's daemon SYNCs against the trace's rows (``trace.bin`` of every segment,
+  one per cycle run) and the ``cycles`` of the shutdown event, when the log sits in a run
+  directory.
 * **the run's own losses**: frames the live trail dropped or could not write (the audit's
   ``frames_lost``) are missing from the log too, and said so.
 
@@ -207,38 +208,48 @@ def _check_blf(c: Completeness, path: Path) -> None:
 
 def _check_frames_bin(c: Completeness, run_dir: Path, audit: dict[str, Any],
                       audit_from: str | None) -> None:
-    from rtdaemon.audit import read_meta
+    """Every segment's ``frames.bin`` (a segmented run: ``segments/<n>/`` and the top level,
+    :mod:`rtdaemon.audit.reader`), each in whole records, their sum against the run's total."""
+    from rtdaemon.audit.reader import open_run
 
-    path = run_dir / "frames.bin"
-    itemsize = int(read_meta(run_dir, "frames")["dtype"].itemsize)
-    size = path.stat().st_size
-    records, torn = divmod(size, itemsize)
-    c.facts["frames_bin"] = {"records": records, "record_bytes": itemsize, "torn_bytes": torn,
+    run = open_run(run_dir)
+    itemsize = int(run.meta("frames")["dtype"].itemsize)
+    records = 0
+    torn_in: list[str] = []
+    for seg in run.segments:
+        path = seg.path / "frames.bin"
+        if not path.exists():
+            continue
+        whole, torn = divmod(path.stat().st_size, itemsize)
+        records += whole
+        if torn:
+            where = "frames.bin" if seg.name == "." else f"{seg.name}/frames.bin"
+            torn_in.append(where)
+            c.missing.append(f"{where}: a torn last record ({torn} of {itemsize} bytes): the "
+                             "file was cut mid-write")
+    c.facts["frames_bin"] = {"records": records, "record_bytes": itemsize,
+                             "segments": len(run.segments), "torn_in": torn_in,
                              "frames_written": audit.get("frames_written")}
-    if torn:
-        c.missing.append(f"frames.bin: a torn last record ({torn} of {itemsize} bytes): the "
-                         "file was cut mid-write")
     written = audit.get("frames_written")
     if written is not None and records < int(written):
         c.missing.append(f"frames.bin: {int(written) - records} of the {int(written)} frames "
                          f"the live run wrote ({audit_from}) are missing ({records} whole "
-                         "records)")
+                         f"records in {len(run.segments)} segment(s))")
 
 
 def _check_cycles(c: Completeness, run_dir: Path, log_cycles: int,
                   totals: dict[str, Any]) -> None:
-    from rtdaemon.audit import read_meta
+    from rtdaemon.audit.reader import open_run
 
     facts: dict[str, Any] = {"log_cycles": log_cycles, "run_cycles": totals.get("cycles")}
-    trace = run_dir / "trace.bin"
-    if trace.exists() and (run_dir / "trace.dtype.json").exists():
-        itemsize = int(read_meta(run_dir, "trace")["dtype"].itemsize)
-        facts["trace_rows"] = trace.stat().st_size // itemsize
+    run = open_run(run_dir)
+    if run.has("trace"):
+        facts["trace_rows"] = run.count("trace")  # every segment's, from the file sizes
     c.facts["cycles"] = facts
     for what, n in (("trace rows (trace.bin)", facts.get("trace_rows")),
                     ("cycles of the shutdown event", facts["run_cycles"])):
         if n is not None and log_cycles < int(n):
             c.missing.append(f"the log holds {log_cycles} cycles (daemon SYNCs), the run "
-                             f"{int(n)} {what}: the frames of the last "
+                             f"{int(n)} {what}: the frames of "
                              f"{int(n) - log_cycles} cycles are missing")
             return

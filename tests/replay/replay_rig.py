@@ -50,8 +50,8 @@ class Recorded:
     """A finished live run: its trips, trace and run directory."""
 
     def __init__(self, tmp_path: Path, n_cycles: int, tamper=None,
-                 error_frames: dict[int, int] | None = None) -> None:
-        self.cfg = CFG
+                 error_frames: dict[int, int] | None = None, cfg=None) -> None:
+        self.cfg = cfg if cfg is not None else CFG
         plan = dict(error_frames or {})
         done: set[int] = set()
 
@@ -65,7 +65,7 @@ class Recorded:
                 return True
             return False
 
-        rig = Rig(CFG, hold_q=Q_HOLD, tamper=tamper, clock=LockstepClock, peers=[inject],
+        rig = Rig(self.cfg, hold_q=Q_HOLD, tamper=tamper, clock=LockstepClock, peers=[inject],
                   audit_parent=tmp_path / "live", run_name="live")
         self.trail = rig.trail
         self.loop = rig.loop

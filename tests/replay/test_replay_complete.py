@@ -62,7 +62,7 @@ def test_half_a_blf_is_not_replayed_as_no_trip(tripped, tmp_path, capsys):
     assert f"{header_objects - b['objects']} of the {header_objects} objects" in err
     assert "truncated" in err and "torn container" in err
     # in its run directory the trace says how many cycles are gone
-    assert "the frames of the last" in err and "300 trace rows" in err
+    assert "cycles are missing" in err and "300 trace rows" in err
     # accepted, it replays, and the live run's events show the trip the replay missed
     assert cmd_replay(_args(blf, accept=True)) == EXIT_DIFFERS
     out = capsys.readouterr().out
@@ -129,3 +129,26 @@ def test_a_replay_that_decides_otherwise_exits_5(tripped, tmp_path, capsys):
     assert cmd_replay(_args(log)) == EXIT_DIFFERS
     out = capsys.readouterr().out
     assert "DIFFERENT" in out and "E2E_FAULT" in out and "first STOP frame" in out
+
+
+def test_a_segmented_run_is_whole_and_a_torn_segment_is_not(record, capsys):
+    """Every segment's frames.bin counts: the top level holds only the newest segment, which
+    alone was called 'frames missing' and not replayed (exit 4) for a whole segmented run."""
+    import dataclasses
+
+    from rtdaemon.audit.reader import open_run
+    from rtdaemon.config import replace
+
+    base = load_config(CFG_PATH)
+    cfg = replace(base, audit=dataclasses.replace(base.audit, segment_max_bytes=1 << 16))
+    rec = record(300, tamper=add_torque(3, 250, -20.0), cfg=cfg)
+    run = open_run(rec.run_dir)
+    assert run.segmented, "the run did not roll over: the test needs smaller segments"
+    assert cmd_replay(_args(rec.run_dir)) == EXIT_OK
+    assert "same in the replay" in capsys.readouterr().out
+    closed = next(s for s in run.segments if s.name != ".")
+    frames = closed.path / "frames.bin"
+    frames.write_bytes(frames.read_bytes()[:-3])
+    assert cmd_replay(_args(rec.run_dir)) == EXIT_INCOMPLETE
+    err = capsys.readouterr().err
+    assert f"{closed.name}/frames.bin: a torn last record" in err
