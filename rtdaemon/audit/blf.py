@@ -28,6 +28,7 @@ import os
 import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import BinaryIO
 
 import can
 import numpy as np
@@ -229,10 +230,10 @@ def _objects(rec: np.ndarray, start: float) -> np.ndarray:
     return out
 
 
-def _container(f: object, raw: bytes | bytearray, level: int) -> int:
+def _container(f: BinaryIO, raw: bytes | bytearray, level: int) -> int:
     data = zlib.compress(bytes(raw), level)
     obj_size = OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(data)
-    write = f.write  # type: ignore[attr-defined]
+    write = f.write
     write(OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", OBJ_HEADER_BASE_STRUCT.size, 1, obj_size,
                                       LOG_CONTAINER))
     write(LOG_CONTAINER_STRUCT.pack(ZLIB_DEFLATE, len(raw)))

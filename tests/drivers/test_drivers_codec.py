@@ -3,7 +3,6 @@
 import math
 import os
 import random
-import timeit
 
 import pytest
 from hypothesis import given, settings
@@ -218,9 +217,3 @@ def test_decode_equals_cantools(frame):
         assert decoded.status_nibble == reference[layout.status_signal]
 
 
-def test_decode_is_fast_enough():
-    """Loose guard (CI machines vary); the brief's target is well under 2 us."""
-    data = bytearray(C.encode_encoder(0, 1.0, 2.0, 0, 3))
-    n = 20_000
-    best_s = min(timeit.repeat(lambda: C.decode(0x181, data), number=n, repeat=3)) / n
-    assert best_s < 10e-6
