@@ -46,10 +46,12 @@ def main() -> None:
             empty[k] = pc() - t0
         trail.close()
         stats = trail.stats()["streams"]["trace"]
-    us = dt[n // 10:] * 1e6
+    us = dt[n // 10 :] * 1e6
     print(f"trace record, 7 joints, {len(us)} cycles (after {n // 10} warm-up):")
-    print(f"  median {np.median(us):.2f} us   p99 {np.percentile(us, 99):.2f} us   "
-          f"p99.9 {np.percentile(us, 99.9):.2f} us   max {us.max():.1f} us")
+    print(
+        f"  median {np.median(us):.2f} us   p99 {np.percentile(us, 99):.2f} us   "
+        f"p99.9 {np.percentile(us, 99.9):.2f} us   max {us.max():.1f} us"
+    )
     print(f"  timer overhead median {np.median(empty) * 1e6:.2f} us (included above)")
     print(f"  rows written {stats['written']}, dropped {stats['dropped_rows']}")
 

@@ -22,10 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def frames(codec, n_joints: int, fd: bool) -> dict[str, tuple[int, bytes]]:
-    out = {"encoder": (codec.encoder_ids[0], codec.encode_encoder(0, 1.0, 2.0, 0, 3)),
-           "heartbeat": (codec.heartbeat_ids[1], codec.encode_heartbeat(1, 5, 3)),
-           "sync": (codec.sync_id, codec.encode_sync(7, 3)),
-           "stop": (codec.stop_id, codec.encode_stop(1, 0b1, 7, 3))}
+    out = {
+        "encoder": (codec.encoder_ids[0], codec.encode_encoder(0, 1.0, 2.0, 0, 3)),
+        "heartbeat": (codec.heartbeat_ids[1], codec.encode_heartbeat(1, 5, 3)),
+        "sync": (codec.sync_id, codec.encode_sync(7, 3)),
+        "stop": (codec.stop_id, codec.encode_stop(1, 0b1, 7, 3)),
+    }
     for can_id, data in codec.encode_torques([0.5] * n_joints, 0, 3, fd=fd):
         out[f"torque 0x{can_id:03X}"] = (can_id, data)
     return out
@@ -43,14 +45,17 @@ def main() -> None:
     for name, (can_id, data) in frames(codec, cfg.n_joints, cfg.bus.fd).items():
         buf = bytearray(data)
         results[name] = time_calls(lambda _i, c=can_id, b=buf: codec.decode(c, b), args.calls)
-    print(f"decode per frame, {cfg.robot.name}, {'CAN FD' if cfg.bus.fd else 'classical'}, "
-          f"{args.calls} calls each; machine: {machine_info()}")
+    print(
+        f"decode per frame, {cfg.robot.name}, {'CAN FD' if cfg.bus.fd else 'classical'}, "
+        f"{args.calls} calls each; machine: {machine_info()}"
+    )
     print(f"{'frame':16s} {'p50 us':>8s} {'p99 us':>8s} {'max us':>8s}")
     for name, p in results.items():
         print(f"{name:16s} {p['median']:8.2f} {p['p99']:8.2f} {p['max']:8.1f}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"config": args.config, "results": results},
-                                              indent=1))
+        Path(args.json).write_text(
+            json.dumps({"config": args.config, "results": results}, indent=1)
+        )
 
 
 if __name__ == "__main__":

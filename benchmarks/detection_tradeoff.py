@@ -104,8 +104,13 @@ SLOW_LINK_FRACTION = 0.9
 #: a contact point this far from the link's axis (tube radius of a cobot's links)
 SURFACE_M = 0.06
 #: soft mounted body: the shipped impacts' forearm (config/scenarios/impact_fast.yaml)
-SOFT = {"stiffness_n_m": 15000.0, "damping_ns_m": 69.0, "body_mass_kg": 2.0,
-        "mount_stiffness_n_m": 200.0, "mount_damping_ns_m": 30.0}
+SOFT = {
+    "stiffness_n_m": 15000.0,
+    "damping_ns_m": 69.0,
+    "body_mass_kg": 2.0,
+    "mount_stiffness_n_m": 200.0,
+    "mount_damping_ns_m": 30.0,
+}
 #: fixed support: the clamp's elastomer (config/scenarios/clamp.yaml)
 FIXED = {"stiffness_n_m": 30000.0, "damping_ns_m": 100.0}
 
@@ -122,8 +127,13 @@ def _plant(base: str | None, extra: dict[str, Any] | None = None) -> dict[str, A
     return out
 
 
-def free_motion_mappings(cfg: Config, n_chunks: int, chunk_s: float, seed: int = SEED,
-                         plant_base: str | None = "as_built") -> list[dict[str, Any]]:
+def free_motion_mappings(
+    cfg: Config,
+    n_chunks: int,
+    chunk_s: float,
+    seed: int = SEED,
+    plant_base: str | None = "as_built",
+) -> list[dict[str, Any]]:
     """The free-motion chunks as scenario mappings (see the module doc); deterministic."""
     lo = np.degrees(cfg.joint_array("position_min_rad")) + 15.0
     hi = np.degrees(cfg.joint_array("position_max_rad")) - 15.0
@@ -136,32 +146,52 @@ def free_motion_mappings(cfg: Config, n_chunks: int, chunk_s: float, seed: int =
         for j in range(cfg.n_joints):
             to = float(rng.uniform(lo[j], hi[j]))
             if abs(to - q0[j]) < 20.0:
-                to = float(np.clip(q0[j] + (25.0 if q0[j] < (lo[j] + hi[j]) / 2 else -25.0),
-                                   lo[j], hi[j]))
-            moves.append({"joint": j + 1, "to_deg": round(to, 3),
-                          "velocity_deg_s": round(float(rng.uniform(0.25, 1.0)) * vmax[j], 3),
-                          "acceleration_deg_s2": round(float(rng.uniform(150.0, 600.0)), 1),
-                          "start_s": round(float(rng.uniform(0.2, 2.0)), 3),
-                          "back_and_forth": True,
-                          "dwell_s": round(float(rng.uniform(0.0, 1.0)), 3)})
+                to = float(
+                    np.clip(q0[j] + (25.0 if q0[j] < (lo[j] + hi[j]) / 2 else -25.0), lo[j], hi[j])
+                )
+            moves.append(
+                {
+                    "joint": j + 1,
+                    "to_deg": round(to, 3),
+                    "velocity_deg_s": round(float(rng.uniform(0.25, 1.0)) * vmax[j], 3),
+                    "acceleration_deg_s2": round(float(rng.uniform(150.0, 600.0)), 1),
+                    "start_s": round(float(rng.uniform(0.2, 2.0)), 3),
+                    "back_and_forth": True,
+                    "dwell_s": round(float(rng.uniform(0.0, 1.0)), 3),
+                }
+            )
         payload: dict[str, Any] | None = None
         com = [round(float(x), 3) for x in rng.uniform(-0.05, 0.05, 2)] + [
-            round(float(rng.uniform(0.0, 0.1)), 3)]
+            round(float(rng.uniform(0.0, 0.1)), 3)
+        ]
         if i % 2 == 1:
-            payload = {"mass_kg": round(float(rng.uniform(0.1, UNANNOUNCED_MAX_KG)), 3),
-                       "com_m": com, "announce": False}
+            payload = {
+                "mass_kg": round(float(rng.uniform(0.1, UNANNOUNCED_MAX_KG)), 3),
+                "com_m": com,
+                "announce": False,
+            }
         if i % 4 == 2:
             big = round(float(rng.uniform(2.0, RATED_KG)), 3)
             t_pick = round(float(rng.uniform(0.2, 0.4)) * chunk_s, 3)
             t_put = round(float(rng.uniform(0.6, 0.8)) * chunk_s, 3)
-            payload = {"mass_kg": 0.0, "announce": True, "changes": [
-                {"at_s": t_pick, "mass_kg": big, "com_m": com, "announce": True},
-                {"at_s": t_put, "mass_kg": 0.0, "announce": True}]}
+            payload = {
+                "mass_kg": 0.0,
+                "announce": True,
+                "changes": [
+                    {"at_s": t_pick, "mass_kg": big, "com_m": com, "announce": True},
+                    {"at_s": t_put, "mass_kg": 0.0, "announce": True},
+                ],
+            }
         m: dict[str, Any] = {
-            "name": f"free{i:02d}", "description": f"trade-off free motion chunk {i}",
-            "duration_s": chunk_s, "initial_q_deg": [round(float(x), 3) for x in q0],
-            "trajectory": moves, "contacts": [], "obey_stop": False,
-            "expect": {"detect": False}}
+            "name": f"free{i:02d}",
+            "description": f"trade-off free motion chunk {i}",
+            "duration_s": chunk_s,
+            "initial_q_deg": [round(float(x), 3) for x in q0],
+            "trajectory": moves,
+            "contacts": [],
+            "obey_stop": False,
+            "expect": {"detect": False},
+        }
         plant = _plant(plant_base, {"payload": payload} if payload else None)
         if plant:
             m["plant"] = plant
@@ -174,8 +204,9 @@ def free_motion_mappings(cfg: Config, n_chunks: int, chunk_s: float, seed: int =
 CONTACT_POSTURE_DEG = (0.0, 30.0, 0.0, 70.0, 0.0, 40.0, 0.0)
 
 
-def contact_geometry(cfg: Config, link: int, speed_m_s: float
-                     ) -> tuple[int, list[float], np.ndarray, float, float]:
+def contact_geometry(
+    cfg: Config, link: int, speed_m_s: float
+) -> tuple[int, list[float], np.ndarray, float, float]:
     """Which joint moves (1-based), the point on ``link{link}`` (its frame), and the joint's
     start (rad), direction and cruise velocity (rad/s) for ``speed_m_s`` at the point.
 
@@ -189,7 +220,7 @@ def contact_geometry(cfg: Config, link: int, speed_m_s: float
 
     model = model_from_config(cfg)
     data = model.createData()
-    q = np.radians(np.array(CONTACT_POSTURE_DEG[:cfg.n_joints], dtype=float))
+    q = np.radians(np.array(CONTACT_POSTURE_DEG[: cfg.n_joints], dtype=float))
     jid = model.getJointId(cfg.joints[link - 1].name)
     zs = {float(model.inertias[jid].lever[2])}
     if jid + 1 < model.njoints:
@@ -199,9 +230,15 @@ def contact_geometry(cfg: Config, link: int, speed_m_s: float
     reach = 0.0
     for z in sorted(zs):
         for x, y in ((SURFACE_M, 0.0), (0.0, SURFACE_M), (-SURFACE_M, 0.0), (0.0, -SURFACE_M)):
-            fid = model.addFrame(pin.Frame(f"cand_{len(model.frames)}", jid, 0,
-                                           pin.SE3(np.eye(3), np.array([x, y, z])),
-                                           pin.FrameType.OP_FRAME))
+            fid = model.addFrame(
+                pin.Frame(
+                    f"cand_{len(model.frames)}",
+                    jid,
+                    0,
+                    pin.SE3(np.eye(3), np.array([x, y, z])),
+                    pin.FrameType.OP_FRAME,
+                )
+            )
             data = model.createData()
             pin.computeJointJacobians(model, data, q)
             pin.updateFramePlacements(model, data)
@@ -218,15 +255,18 @@ def contact_geometry(cfg: Config, link: int, speed_m_s: float
                 if best is None or score > best[0]:
                     best = (score, k, [x, y, z], w)
     if best is None or not best[0][0]:
-        raise ValueError(f"link {link}: no joint gives a point {speed_m_s} m/s (at most "
-                         f"{reach:.3f} m/s within {VELOCITY_USE:.0%} of a joint's velocity "
-                         "limit)")
+        raise ValueError(
+            f"link {link}: no joint gives a point {speed_m_s} m/s (at most "
+            f"{reach:.3f} m/s within {VELOCITY_USE:.0%} of a joint's velocity "
+            "limit)"
+        )
     _, k, point, w = best
     return k + 1, point, q, w, float(np.radians(300.0))
 
 
-def contact_mapping(cfg: Config, link: int, speed_m_s: float, support: str,
-                    plant_base: str | None) -> dict[str, Any]:
+def contact_mapping(
+    cfg: Config, link: int, speed_m_s: float, support: str, plant_base: str | None
+) -> dict[str, Any]:
     """One contact run's scenario mapping: approach, cruise, meet a plane across the path."""
     import pinocchio as pin
 
@@ -245,8 +285,11 @@ def contact_mapping(cfg: Config, link: int, speed_m_s: float, support: str,
     qc[k] += sign * travel
     model = model_from_config(cfg)
     jid = model.getJointId(cfg.joints[link - 1].name)
-    fid = model.addFrame(pin.Frame("contact_point", jid, 0,
-                                   pin.SE3(np.eye(3), np.array(point)), pin.FrameType.OP_FRAME))
+    fid = model.addFrame(
+        pin.Frame(
+            "contact_point", jid, 0, pin.SE3(np.eye(3), np.array(point)), pin.FrameType.OP_FRAME
+        )
+    )
     data = model.createData()
     pin.computeJointJacobians(model, data, qc)
     pin.updateFramePlacements(model, data)
@@ -255,36 +298,50 @@ def contact_mapping(cfg: Config, link: int, speed_m_s: float, support: str,
     v = jac[:3, k] * sign
     normal = -v / np.linalg.norm(v)  # the outward normal faces the approaching point
     t_contact = start_s + t_acc + CRUISE_BEFORE_CONTACT_S
-    obstacle = {"kind": "obstacle", "name": f"{support}_link{link}",
-                "link": f"link{link}", "point_m": [round(float(x), 6) for x in point],
-                "shape": "plane", "position_m": [round(float(x), 6) for x in p],
-                "normal": [round(float(x), 6) for x in normal],
-                **(SOFT if support == "soft" else FIXED)}
+    obstacle = {
+        "kind": "obstacle",
+        "name": f"{support}_link{link}",
+        "link": f"link{link}",
+        "point_m": [round(float(x), 6) for x in point],
+        "shape": "plane",
+        "position_m": [round(float(x), 6) for x in p],
+        "normal": [round(float(x), 6) for x in normal],
+        **(SOFT if support == "soft" else FIXED),
+    }
     m: dict[str, Any] = {
         "name": f"contact_l{link}_{speed_m_s:g}_{support}",
         "description": f"link {link} at {speed_m_s} m/s into a {support} obstacle",
         "duration_s": round(t_contact + CONTACT_RUN_AFTER_S, 3),
         "initial_q_deg": [round(float(x), 6) for x in np.degrees(q0)],
-        "trajectory": [{"joint": joint,
-                        "to_deg": round(float(np.degrees(q0[k] + sign * (travel + 0.3))), 4),
-                        "velocity_deg_s": round(float(np.degrees(w)), 4),
-                        "acceleration_deg_s2": round(float(np.degrees(acc)), 3),
-                        "start_s": start_s}],
-        "contacts": [obstacle], "obey_stop": False,
-        "expect": {"detect": True, "link": None, "max_delay_ms": DETECTION_WINDOW_MS}}
+        "trajectory": [
+            {
+                "joint": joint,
+                "to_deg": round(float(np.degrees(q0[k] + sign * (travel + 0.3))), 4),
+                "velocity_deg_s": round(float(np.degrees(w)), 4),
+                "acceleration_deg_s2": round(float(np.degrees(acc)), 3),
+                "start_s": start_s,
+            }
+        ],
+        "contacts": [obstacle],
+        "obey_stop": False,
+        "expect": {"detect": True, "link": None, "max_delay_ms": DETECTION_WINDOW_MS},
+    }
     plant = _plant(plant_base)
     if plant:
         m["plant"] = plant
     return m
 
 
-def contact_mappings(cfg: Config, quick: bool, plant_base: str | None
-                     ) -> tuple[list[tuple[dict[str, Any], dict[str, Any]]],
-                                list[dict[str, Any]]]:
+def contact_mappings(
+    cfg: Config, quick: bool, plant_base: str | None
+) -> tuple[list[tuple[dict[str, Any], dict[str, Any]]], list[dict[str, Any]]]:
     """``(mapping, info)`` for the contact set (see the module doc), and the combinations no
     joint can give the speed (a link close to the base cannot reach 1.5 m/s), named."""
-    pairs = QUICK_CONTACTS if quick else [(i, v) for i in range(1, cfg.n_joints + 1)
-                                          for v in SPEEDS_M_S]
+    pairs = (
+        QUICK_CONTACTS
+        if quick
+        else [(i, v) for i in range(1, cfg.n_joints + 1) for v in SPEEDS_M_S]
+    )
     arms = ("as_built",) if quick else ARMS
     out, skipped = [], []
     reachable = {}
@@ -302,8 +359,9 @@ def contact_mappings(cfg: Config, quick: bool, plant_base: str | None
     for arm in arms:
         for link, v in pairs:
             for support in SUPPORTS:
-                m = contact_mapping(cfg, link, v, support,
-                                    plant_base if arm == "as_built" else None)
+                m = contact_mapping(
+                    cfg, link, v, support, plant_base if arm == "as_built" else None
+                )
                 m["name"] += f"_{arm}"
                 out.append((m, {"link": link, "speed_m_s": v, "support": support, "arm": arm}))
     return out, skipped
@@ -323,10 +381,16 @@ def _record(job: tuple[str, dict[str, Any], dict[str, Any], str]) -> dict[str, A
     t0 = time.perf_counter()
     e = simulate(cfg, sc, audit_parent=out_dir, report=False)
     onset = e["contact_onset_s"]
-    return {**info, "name": mapping["name"], "run_dir": e["run_dir"],
-            "onset_cycle": None if onset is None else int(round(onset / cfg.cycle.period_s)),
-            "live_detected_cycle": e["detected_cycle"], "faults": e["faults"],
-            "duration_s": mapping["duration_s"], "wall_s": time.perf_counter() - t0}
+    return {
+        **info,
+        "name": mapping["name"],
+        "run_dir": e["run_dir"],
+        "onset_cycle": None if onset is None else int(round(onset / cfg.cycle.period_s)),
+        "live_detected_cycle": e["detected_cycle"],
+        "faults": e["faults"],
+        "duration_s": mapping["duration_s"],
+        "wall_s": time.perf_counter() - t0,
+    }
 
 
 def manifest_from_dirs(out: Path) -> list[dict[str, Any]]:
@@ -336,26 +400,48 @@ def manifest_from_dirs(out: Path) -> list[dict[str, Any]]:
     for d in sorted(p for p in out.iterdir() if (p / "sim_truth.bin").is_file()):
         name = d.name.split("-", 1)[1]
         events = cal._events(d)
-        trip = next((e.get("cycle") for e in events if e.get("event") == "collision"
-                     and not e.get("while_stopped")), None)
+        trip = next(
+            (
+                e.get("cycle")
+                for e in events
+                if e.get("event") == "collision" and not e.get("while_stopped")
+            ),
+            None,
+        )
         # the ground truth's contact event (with onset_s), not the daemon's contact level
-        onset = next((e.get("cycle") for e in events if e.get("event") == "contact"
-                      and "onset_s" in e and e.get("episode") == 0), None)
+        onset = next(
+            (
+                e.get("cycle")
+                for e in events
+                if e.get("event") == "contact" and "onset_s" in e and e.get("episode") == 0
+            ),
+            None,
+        )
         faults = [e.get("code") for e in events if e.get("event") == "fault"]
-        e: dict[str, Any] = {"name": name, "run_dir": str(d), "live_detected_cycle": trip,
-                             "faults": faults, "onset_cycle": onset}
+        e: dict[str, Any] = {
+            "name": name,
+            "run_dir": str(d),
+            "live_detected_cycle": trip,
+            "faults": faults,
+            "onset_cycle": onset,
+        }
         if name.startswith("free"):
             e.update(link=None, chunk=int(name[4:]))
         else:
             _, link, speed, support, arm = name.split("_", 4)
-            e.update(link=int(link[1:]), speed_m_s=float(speed), support=support,
-                     arm="as_built" if arm == "as_built" else "exact")
+            e.update(
+                link=int(link[1:]),
+                speed_m_s=float(speed),
+                support=support,
+                arm="as_built" if arm == "as_built" else "exact",
+            )
         entries.append(e)
     return entries
 
 
-def record(config_path: Path, jobs: list[tuple[dict[str, Any], dict[str, Any]]], out: Path,
-           workers: int) -> list[dict[str, Any]]:
+def record(
+    config_path: Path, jobs: list[tuple[dict[str, Any], dict[str, Any]]], out: Path, workers: int
+) -> list[dict[str, Any]]:
     out.mkdir(parents=True, exist_ok=True)
     args = [(str(config_path), m, i, str(out)) for m, i in jobs]
     return _map(_record, args, workers, "recording runs")
@@ -383,24 +469,35 @@ def _map(fn: Any, args: list[Any], workers: int, label: str) -> list[Any]:
 # --------------------------------------------------------------------------- evaluation
 
 
-def _variant_cfg(cfg: Config, friction: cal.Identified | None, primary: str,
-                 env: cal.Envelope | None) -> Config:
+def _variant_cfg(
+    cfg: Config, friction: cal.Identified | None, primary: str, env: cal.Envelope | None
+) -> Config:
     """The config of one offline pass: friction compensation, primary observer, thresholds."""
     n = cfg.n_joints
     if friction is None:
         vs = cal._per_joint(cfg.compensation.friction.stribeck_velocity_rad_s, n)
         c = cal.with_friction(cfg, np.zeros(n), np.zeros(n), vs, np.zeros(n))
     else:
-        c = cal.with_friction(cfg, friction.coulomb_nm, friction.stribeck_nm,
-                              friction.stribeck_velocity_rad_s, friction.viscous_nms_rad)
+        c = cal.with_friction(
+            cfg,
+            friction.coulomb_nm,
+            friction.stribeck_nm,
+            friction.stribeck_velocity_rad_s,
+            friction.viscous_nms_rad,
+        )
     other = "MESO" if primary == "GM" else "GM"
     c = replace(c, observer=dataclasses.replace(c.observer, primary=primary, shadow=other))
     if env is not None:
-        c = replace(c, detection=dataclasses.replace(
-            c.detection, thresholds_nm=tuple(float(x) for x in np.maximum(env.static_nm, 1e-3)),
-            velocity_gain_nms_rad=tuple(float(x) for x in env.velocity_gain_nms_rad),
-            acceleration_gain_nms2_rad=tuple(float(x) for x in env.acceleration_gain_nms2_rad),
-            acceleration_term_max_nm=tuple(float(x) for x in env.acceleration_term_max_nm)))
+        c = replace(
+            c,
+            detection=dataclasses.replace(
+                c.detection,
+                thresholds_nm=tuple(float(x) for x in np.maximum(env.static_nm, 1e-3)),
+                velocity_gain_nms_rad=tuple(float(x) for x in env.velocity_gain_nms_rad),
+                acceleration_gain_nms2_rad=tuple(float(x) for x in env.acceleration_gain_nms2_rad),
+                acceleration_term_max_nm=tuple(float(x) for x in env.acceleration_term_max_nm),
+            ),
+        )
     return c
 
 
@@ -428,8 +525,13 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
     config_path, entry, fit = job
     cfg = load_config(config_path)
     friction = fit["friction"]
-    run = cal.read_run(entry["run_dir"], cfg, refuse_alarms=False,
-                       refuse_contacts=entry.get("link") is None, for_identification=False)
+    run = cal.read_run(
+        entry["run_dir"],
+        cfg,
+        refuse_alarms=False,
+        refuse_contacts=entry.get("link") is None,
+        for_identification=False,
+    )
     # the paper's rule (Sec. 6.1: 10 % of peak torque, fixed): today's detector before
     # calibration, 15 / 15 / 8 / 8 / 3 / 3 / 3 Nm on dcra7
     paper = PAPER_FRACTION_OF_PEAK * cfg.joint_array("peak_torque_nm")
@@ -440,9 +542,11 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
         res = cal.run_pipeline_offline(vcfg, run, apply_payload_changes=pay)
         use = _usable_mask(run, res)
         r = np.abs(res.residual_nm)
-        alarms = {"motion-cal": (res.level == 2) & use,
-                  "fixed-cal": np.any(r > fit["fixed"][(fr, prim)], axis=1) & use,
-                  "paper-10%": np.any(r > paper, axis=1) & use}
+        alarms = {
+            "motion-cal": (res.level == 2) & use,
+            "fixed-cal": np.any(r > fit["fixed"][(fr, prim)], axis=1) & use,
+            "paper-10%": np.any(r > paper, axis=1) & use,
+        }
         for thr, a in alarms.items():
             key = f"{thr}|{'fric' if fr else 'nofric'}|{'pay' if pay else 'nopay'}|{prim}"
             out["variants"][key] = _judge(a, run, entry, cfg)
@@ -451,16 +555,20 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
         if fr and pay and prim == "MESO":
             for m, (senv, sfixed) in fit.get("sweep", {}).items():
                 sres = cal.run_pipeline_offline(_variant_cfg(cfg, friction, prim, senv), run)
-                for thr, a in ((f"motion-cal x{m:g}", (sres.level == 2) & use),
-                               (f"fixed-cal x{m:g}", np.any(r > sfixed, axis=1) & use)):
+                for thr, a in (
+                    (f"motion-cal x{m:g}", (sres.level == 2) & use),
+                    (f"fixed-cal x{m:g}", np.any(r > sfixed, axis=1) & use),
+                ):
                     out["variants"][f"{thr}|fric|pay|{prim}"] = _judge(a, run, entry, cfg)
     # the shipped config itself, every setting as the daemon runs it: its collision level
     # (STOP) and its contact level (a reduced-speed request: in free motion, a needless one)
     res = cal.run_pipeline_offline(cfg, run, apply_payload_changes=True)
     use = _usable_mask(run, res)
     fr = "fric" if res_friction_enabled(cfg) else "nofric"
-    for thr, a in (("shipped config", (res.level == 2) & use),
-                   ("shipped config, contact level", (res.level >= 1) & use)):
+    for thr, a in (
+        ("shipped config", (res.level == 2) & use),
+        ("shipped config, contact level", (res.level >= 1) & use),
+    ):
         out["variants"][f"{thr}|{fr}|pay|{cfg.observer.primary}"] = _judge(a, run, entry, cfg)
     out["hours"] = float(use.sum()) * cfg.cycle.period_s / 3600.0
     return out
@@ -468,12 +576,15 @@ def _evaluate_run(job: tuple[str, dict[str, Any], dict[str, Any]]) -> dict[str, 
 
 def res_friction_enabled(cfg: Config) -> bool:
     f = cfg.compensation.friction
-    return any(float(np.max(np.abs(np.atleast_1d(v)))) > 0.0
-               for v in (f.coulomb_nm, f.stribeck_nm, f.viscous_nms_rad))
+    return any(
+        float(np.max(np.abs(np.atleast_1d(v)))) > 0.0
+        for v in (f.coulomb_nm, f.stribeck_nm, f.viscous_nms_rad)
+    )
 
 
-def _judge(alarm: np.ndarray, run: cal.RunData, entry: dict[str, Any], cfg: Config
-           ) -> dict[str, Any]:
+def _judge(
+    alarm: np.ndarray, run: cal.RunData, entry: dict[str, Any], cfg: Config
+) -> dict[str, Any]:
     if entry.get("link") is None:
         return {"episodes": len(_episodes(alarm)), "alarm_cycles": int(alarm.sum())}
     onset = entry["onset_cycle"]
@@ -484,8 +595,11 @@ def _judge(alarm: np.ndarray, run: cal.RunData, entry: dict[str, Any], cfg: Conf
     early = bool(np.any(cyc < onset))
     after = cyc[cyc >= onset]
     delay = float((after[0] - onset) * cfg.cycle.period_s * 1e3) if len(after) else None
-    return {"detected": (not early) and delay is not None and delay <= DETECTION_WINDOW_MS,
-            "early": early, "delay_ms": delay}
+    return {
+        "detected": (not early) and delay is not None and delay <= DETECTION_WINDOW_MS,
+        "early": early,
+        "delay_ms": delay,
+    }
 
 
 def _consistency(cfg: Config, run: cal.RunData, entry: dict[str, Any]) -> dict[str, Any]:
@@ -496,8 +610,11 @@ def _consistency(cfg: Config, run: cal.RunData, entry: dict[str, Any]) -> dict[s
     diff = float(np.max(np.abs(live[comp] - res.residual_nm[comp]))) if comp.any() else 0.0
     off = np.flatnonzero(res.level == 2)
     first_off = int(run.cycle[off[0]]) if len(off) else None
-    out = {"max_residual_diff_nm": diff, "first_collision_offline": first_off,
-           "first_collision_live": entry.get("live_detected_cycle")}
+    out = {
+        "max_residual_diff_nm": diff,
+        "first_collision_offline": first_off,
+        "first_collision_live": entry.get("live_detected_cycle"),
+    }
     equal = first_off == out["first_collision_live"] and diff < 1e-3
     if run.live_level is not None:
         # the loop records the level of every cycle: compare them all, where it computed
@@ -512,8 +629,13 @@ def _consistency(cfg: Config, run: cal.RunData, entry: dict[str, Any]) -> dict[s
 def _fit(cfg: Config, first_half: list[str]) -> dict[str, Any]:
     """Calibrate on the first half: friction, then the envelope of each (friction, primary)."""
     c = cal.calibrate(cfg, first_half, MARGIN, accept_false_alarms=True)
-    fit: dict[str, Any] = {"calibration": c, "friction": c.identified, "motion": {},
-                           "fixed": {}, "sweep": {}}
+    fit: dict[str, Any] = {
+        "calibration": c,
+        "friction": c.identified,
+        "motion": {},
+        "fixed": {},
+        "sweep": {},
+    }
     runs = [cal.read_run(d, cfg, refuse_alarms=False) for d in first_half]
     for fr in (False, True):
         for prim in ("MESO", "GM"):
@@ -527,13 +649,17 @@ def _fit(cfg: Config, first_half: list[str]) -> dict[str, Any]:
                 r_l.append(res.residual_nm[use])
             qd, qdd, r = np.vstack(qd_l), np.vstack(qdd_l), np.vstack(r_l)
             fit["motion"][(fr, prim)] = cal.envelope(r, qd, qdd, MARGIN, cfg.cycle.period_s)
-            fit["fixed"][(fr, prim)] = cal.envelope(r, qd, qdd, MARGIN, cfg.cycle.period_s,
-                                                    fixed=True).static_nm
+            fit["fixed"][(fr, prim)] = cal.envelope(
+                r, qd, qdd, MARGIN, cfg.cycle.period_s, fixed=True
+            ).static_nm
             if fr and prim == "MESO":
-                fit["sweep"] = {m: (cal.envelope(r, qd, qdd, m, cfg.cycle.period_s),
-                                    cal.envelope(r, qd, qdd, m, cfg.cycle.period_s,
-                                                 fixed=True).static_nm)
-                                for m in MARGIN_SWEEP}
+                fit["sweep"] = {
+                    m: (
+                        cal.envelope(r, qd, qdd, m, cfg.cycle.period_s),
+                        cal.envelope(r, qd, qdd, m, cfg.cycle.period_s, fixed=True).static_nm,
+                    )
+                    for m in MARGIN_SWEEP
+                }
     return fit
 
 
@@ -541,8 +667,9 @@ def _pct(x: list[float], p: float) -> float | None:
     return float(np.percentile(x, p)) if x else None
 
 
-def summarize(results: list[dict[str, Any]], manifest: dict[str, dict[str, Any]],
-              cycle_s: float) -> dict[str, Any]:
+def summarize(
+    results: list[dict[str, Any]], manifest: dict[str, dict[str, Any]], cycle_s: float
+) -> dict[str, Any]:
     free = [r for r in results if manifest[r["name"]].get("link") is None]
     contacts = [r for r in results if manifest[r["name"]].get("link") is not None]
     hours = sum(r["hours"] for r in free)
@@ -553,32 +680,48 @@ def summarize(results: list[dict[str, Any]], manifest: dict[str, dict[str, Any]]
         # episodes alone can mislead: a higher level can split one long alarm into several
         # short ones; the time spent in alarm says how much of the motion was lost to them
         cycles = sum(r["variants"][key]["alarm_cycles"] for r in free)
-        row: dict[str, Any] = {"false_alarm_episodes": ep,
-                               "false_alarms_per_hour": ep / hours if hours else None,
-                               "alarm_time_fraction": (cycles * cycle_s / 3600.0 / hours
-                                                       if hours else None)}
+        row: dict[str, Any] = {
+            "false_alarm_episodes": ep,
+            "false_alarms_per_hour": ep / hours if hours else None,
+            "alarm_time_fraction": (cycles * cycle_s / 3600.0 / hours if hours else None),
+        }
         for arm in ARMS:
             cs = [r for r in contacts if manifest[r["name"]]["arm"] == arm]
             if not cs:
                 continue
-            for label, sel in (("all", cs), ("ge0.5", [r for r in cs if
-                                                       manifest[r["name"]]["speed_m_s"] >= 0.5])):
+            for label, sel in (
+                ("all", cs),
+                ("ge0.5", [r for r in cs if manifest[r["name"]]["speed_m_s"] >= 0.5]),
+            ):
                 v = [r["variants"][key] for r in sel]
                 d = [x["delay_ms"] for x in v if x["detected"]]
                 row[f"{arm}_{label}"] = {
-                    "n": len(v), "detected": sum(x["detected"] for x in v),
+                    "n": len(v),
+                    "detected": sum(x["detected"] for x in v),
                     "rate": sum(x["detected"] for x in v) / len(v) if v else None,
                     "early": sum(x["early"] for x in v),
-                    "median_delay_ms": _pct(d, 50), "p95_delay_ms": _pct(d, 95)}
+                    "median_delay_ms": _pct(d, 50),
+                    "p95_delay_ms": _pct(d, 95),
+                }
         table[key] = row
-    return {"hours_free_motion_evaluated": hours, "variants": table,
-            "consistency": [r["consistency"] for r in free if "consistency" in r]}
+    return {
+        "hours_free_motion_evaluated": hours,
+        "variants": table,
+        "consistency": [r["consistency"] for r in free if "consistency" in r],
+    }
 
 
 def markdown(summary: dict[str, Any]) -> str:
     arms = [a for a in ARMS if any(f"{a}_all" in v for v in summary["variants"].values())]
-    head = ["thresholds", "friction comp.", "payload comp.", "primary", "FA/h", "FA episodes",
-            "time in alarm %"]
+    head = [
+        "thresholds",
+        "friction comp.",
+        "payload comp.",
+        "primary",
+        "FA/h",
+        "FA episodes",
+        "time in alarm %",
+    ]
     for a in arms:
         head += [f"{a}: det. all", f"{a}: det. >=0.5", f"{a}: median/p95 ms", f"{a}: early"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -588,15 +731,26 @@ def markdown(summary: dict[str, Any]) -> str:
 
     for key, row in summary["variants"].items():
         thr, fr, pay, prim = key.split("|")
-        cells = [thr, "on" if fr == "fric" else "off", "on" if pay == "pay" else "off", prim,
-                 f(row["false_alarms_per_hour"], ".1f"), str(row["false_alarm_episodes"]),
-                 f(None if row["alarm_time_fraction"] is None
-                   else 100 * row["alarm_time_fraction"], ".2f")]
+        cells = [
+            thr,
+            "on" if fr == "fric" else "off",
+            "on" if pay == "pay" else "off",
+            prim,
+            f(row["false_alarms_per_hour"], ".1f"),
+            str(row["false_alarm_episodes"]),
+            f(
+                None if row["alarm_time_fraction"] is None else 100 * row["alarm_time_fraction"],
+                ".2f",
+            ),
+        ]
         for a in arms:
             al, ge = row.get(f"{a}_all"), row.get(f"{a}_ge0.5")
-            cells += [f"{al['detected']}/{al['n']}", f"{ge['detected']}/{ge['n']}",
-                      f"{f(al['median_delay_ms'], '.0f')}/{f(al['p95_delay_ms'], '.0f')}",
-                      str(al["early"])]
+            cells += [
+                f"{al['detected']}/{al['n']}",
+                f"{ge['detected']}/{ge['n']}",
+                f"{f(al['median_delay_ms'], '.0f')}/{f(al['p95_delay_ms'], '.0f')}",
+                str(al["early"]),
+            ]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -604,26 +758,42 @@ def markdown(summary: dict[str, Any]) -> str:
 def _jsonable_fit(fit: dict[str, Any]) -> dict[str, Any]:
     c: cal.Calibration = fit["calibration"]
     idn, env = c.identified, c.envelope
-    out = {"runs": c.runs, "margin": c.margin,
-           "friction": {"coulomb_nm": idn.coulomb_nm, "stribeck_nm": idn.stribeck_nm,
-                        "stribeck_velocity_rad_s": idn.stribeck_velocity_rad_s,
-                        "viscous_nms_rad": idn.viscous_nms_rad},
-           "offset_nm": idn.offset_nm,
-           "payload": {"mass_kg": idn.payload_mass_kg, "mass_se_kg": idn.payload_mass_se_kg,
-                       "com_m": idn.payload_com_m, "com_se_m": idn.payload_com_se_m},
-           "motion_thresholds": {}, "fixed_thresholds": {}}
+    out = {
+        "runs": c.runs,
+        "margin": c.margin,
+        "friction": {
+            "coulomb_nm": idn.coulomb_nm,
+            "stribeck_nm": idn.stribeck_nm,
+            "stribeck_velocity_rad_s": idn.stribeck_velocity_rad_s,
+            "viscous_nms_rad": idn.viscous_nms_rad,
+        },
+        "offset_nm": idn.offset_nm,
+        "payload": {
+            "mass_kg": idn.payload_mass_kg,
+            "mass_se_kg": idn.payload_mass_se_kg,
+            "com_m": idn.payload_com_m,
+            "com_se_m": idn.payload_com_se_m,
+        },
+        "motion_thresholds": {},
+        "fixed_thresholds": {},
+    }
     for (fr, prim), e in fit["motion"].items():
         out["motion_thresholds"][f"{'fric' if fr else 'nofric'}|{prim}"] = {
-            "static_nm": e.static_nm, "velocity_gain_nms_rad": e.velocity_gain_nms_rad,
+            "static_nm": e.static_nm,
+            "velocity_gain_nms_rad": e.velocity_gain_nms_rad,
             "acceleration_gain_nms2_rad": e.acceleration_gain_nms2_rad,
-            "acceleration_term_max_nm": e.acceleration_term_max_nm, "noise_nm": e.noise_nm}
+            "acceleration_term_max_nm": e.acceleration_term_max_nm,
+            "noise_nm": e.noise_nm,
+        }
     for (fr, prim), s in fit["fixed"].items():
         out["fixed_thresholds"][f"{'fric' if fr else 'nofric'}|{prim}"] = s
     for m, (e, s) in fit.get("sweep", {}).items():
         out["motion_thresholds"][f"fric|MESO|x{m:g}"] = {
-            "static_nm": e.static_nm, "velocity_gain_nms_rad": e.velocity_gain_nms_rad,
+            "static_nm": e.static_nm,
+            "velocity_gain_nms_rad": e.velocity_gain_nms_rad,
             "acceleration_gain_nms2_rad": e.acceleration_gain_nms2_rad,
-            "acceleration_term_max_nm": e.acceleration_term_max_nm}
+            "acceleration_term_max_nm": e.acceleration_term_max_nm,
+        }
         out["fixed_thresholds"][f"fric|MESO|x{m:g}"] = s
     out["fragment"] = cal.fragment_text(c)
     out["calibrate_table"] = cal.format_table(c)
@@ -636,12 +806,18 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--quick", action="store_true", help="a ~1-minute smoke version")
     ap.add_argument("--config", default=str(CONFIG))
     ap.add_argument("--out", default="runs/tradeoff", help="where the traces go")
-    ap.add_argument("--traces", default=None, help="re-evaluate this earlier --out (its "
-                    "manifest.json) without recording")
+    ap.add_argument(
+        "--traces",
+        default=None,
+        help="re-evaluate this earlier --out (its manifest.json) without recording",
+    )
     ap.add_argument("--json", default=None, help="write the figures here")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--plant-base", default="as_built",
-                    help="the as-built arm's plant.base (default as_built: config/plants)")
+    ap.add_argument(
+        "--plant-base",
+        default="as_built",
+        help="the as-built arm's plant.base (default as_built: config/plants)",
+    )
     args = ap.parse_args(argv)
     from rtdaemon.tools.bench import machine_info
 
@@ -658,24 +834,34 @@ def main(argv: list[str] | None = None) -> int:
     else:
         out = Path(args.out) / time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
         nch, chs = (QUICK_CHUNKS, QUICK_CHUNK_S) if args.quick else (N_CHUNKS, CHUNK_S)
-        jobs = [(m, {"link": None, "chunk": i}) for i, m in
-                enumerate(free_motion_mappings(cfg, nch, chs, plant_base=args.plant_base))]
+        jobs = [
+            (m, {"link": None, "chunk": i})
+            for i, m in enumerate(free_motion_mappings(cfg, nch, chs, plant_base=args.plant_base))
+        ]
         cjobs, skipped = contact_mappings(cfg, args.quick, args.plant_base)
         jobs += cjobs
-        print(f"recording {len(jobs)} runs into {out} with {args.workers} workers; "
-              f"{len(skipped)} contact combinations unreachable", flush=True)
+        print(
+            f"recording {len(jobs)} runs into {out} with {args.workers} workers; "
+            f"{len(skipped)} contact combinations unreachable",
+            flush=True,
+        )
         manifest_list = record(Path(args.config), jobs, out, args.workers)
-        (out / "manifest.json").write_text(json.dumps(
-            {"runs": manifest_list, "skipped": skipped, "seed": SEED, "quick": args.quick},
-            indent=1))
+        (out / "manifest.json").write_text(
+            json.dumps(
+                {"runs": manifest_list, "skipped": skipped, "seed": SEED, "quick": args.quick},
+                indent=1,
+            )
+        )
     t_rec = time.perf_counter() - t0
     manifest = {e["name"]: e for e in manifest_list}
-    free = sorted((e for e in manifest_list if e.get("link") is None),
-                  key=lambda e: e["chunk"])
+    free = sorted((e for e in manifest_list if e.get("link") is None), key=lambda e: e["chunk"])
     half = max(1, len(free) // 2)
     first, second = free[:half], free[half:] or free[:half]
-    print(f"calibrating on {len(first)} chunk(s), evaluating on {len(second)} + "
-          f"{len(manifest_list) - len(free)} contacts", flush=True)
+    print(
+        f"calibrating on {len(first)} chunk(s), evaluating on {len(second)} + "
+        f"{len(manifest_list) - len(free)} contacts",
+        flush=True,
+    )
     fit = _fit(cfg, [e["run_dir"] for e in first])
     print(cal.format_table(fit["calibration"]), flush=True)
     eval_entries = second + [e for e in manifest_list if e.get("link") is not None]
@@ -692,27 +878,45 @@ def main(argv: list[str] | None = None) -> int:
     text = markdown(summary)
     m = machine_info()
     print()
-    print(f"machine: {m['cpu']}, {m['cores']} cores, {m['system']}, Python {m['python']}; "
-          f"command: {' '.join(sys.argv)}")
-    print(f"free motion evaluated: {summary['hours_free_motion_evaluated'] * 60:.1f} min "
-          f"(held out); detection window {DETECTION_WINDOW_MS:g} ms; margin {MARGIN}; "
-          f"recording {t_rec:.0f} s, total {wall:.0f} s")
+    print(
+        f"machine: {m['cpu']}, {m['cores']} cores, {m['system']}, Python {m['python']}; "
+        f"command: {' '.join(sys.argv)}"
+    )
+    print(
+        f"free motion evaluated: {summary['hours_free_motion_evaluated'] * 60:.1f} min "
+        f"(held out); detection window {DETECTION_WINDOW_MS:g} ms; margin {MARGIN}; "
+        f"recording {t_rec:.0f} s, total {wall:.0f} s"
+    )
     print(text)
     ok = all(c["equal"] for c in summary["consistency"])
-    print(f"\nconsistency (shipped settings, offline pipeline vs live loop, "
-          f"{len(summary['consistency'])} chunks): {'equal' if ok else 'DIFFERENT'}; max "
-          f"residual difference "
-          f"{max((c['max_residual_diff_nm'] for c in summary['consistency']), default=0):.2e}"
-          f" Nm (the trace stores float32)")
+    print(
+        f"\nconsistency (shipped settings, offline pipeline vs live loop, "
+        f"{len(summary['consistency'])} chunks): {'equal' if ok else 'DIFFERENT'}; max "
+        f"residual difference "
+        f"{max((c['max_residual_diff_nm'] for c in summary['consistency']), default=0):.2e}"
+        f" Nm (the trace stores float32)"
+    )
     if args.json:
         from rtdaemon.tools.output import write_json
 
-        write_json(args.json, {"machine": m, "command": sys.argv, "seed": SEED,
-                               "traces": str(out), "window_ms": DETECTION_WINDOW_MS,
-                               "margin": MARGIN, "summary": summary,
-                               "fit": _jsonable_fit(fit), "runs": manifest_list,
-                               "contacts_unreachable": skipped, "per_run": results,
-                               "wall_s": wall, "record_s": t_rec})
+        write_json(
+            args.json,
+            {
+                "machine": m,
+                "command": sys.argv,
+                "seed": SEED,
+                "traces": str(out),
+                "window_ms": DETECTION_WINDOW_MS,
+                "margin": MARGIN,
+                "summary": summary,
+                "fit": _jsonable_fit(fit),
+                "runs": manifest_list,
+                "contacts_unreachable": skipped,
+                "per_run": results,
+                "wall_s": wall,
+                "record_s": t_rec,
+            },
+        )
         print(f"JSON: {args.json}")
     return 0 if ok else 1
 

@@ -54,10 +54,18 @@ def main() -> int:
 
     def old_chain():
         dyn = RigidBodyModel.from_config(cfg, Terms.MOMENTUM)
-        observers = [make_observer(k, n, period, omega_o_rad_s=obs.omega_o_rad_s,
-                                   gm_gain_1_s=obs.gm_gain_1_s,
-                                   discretization=obs.discretization)
-                     for k in (obs.primary, obs.shadow) if k]
+        observers = [
+            make_observer(
+                k,
+                n,
+                period,
+                omega_o_rad_s=obs.omega_o_rad_s,
+                gm_gain_1_s=obs.gm_gain_1_s,
+                discretization=obs.discretization,
+            )
+            for k in (obs.primary, obs.shadow)
+            if k
+        ]
         det = Detector(np.array(cfg.detection.thresholds_nm), cfg.detection.isolation_fraction)
 
         def step(q, qd, tau):
@@ -69,29 +77,35 @@ def main() -> int:
         return step
 
     raw = yaml.safe_load(Path(args.config).read_text())
-    raw["compensation"] = {"friction": {"coulomb_nm": 2.0, "stribeck_nm": 0.5,
-                                        "viscous_nms_rad": 1.0}}
-    raw["detection"].update(velocity_gain_nms_rad=2.0, acceleration_gain_nms2_rad=0.1,
-                            acceleration_term_max_nm=3.0)
+    raw["compensation"] = {
+        "friction": {"coulomb_nm": 2.0, "stribeck_nm": 0.5, "viscous_nms_rad": 1.0}
+    }
+    raw["detection"].update(
+        velocity_gain_nms_rad=2.0, acceleration_gain_nms2_rad=0.1, acceleration_term_max_nm=3.0
+    )
     cfg_on = config_from_mapping(raw, source_path=args.config)
-    variants = {"old chain": old_chain,
-                "pipeline, defaults": lambda: ResidualPipeline.from_config(cfg).step,
-                "pipeline, friction + state thresholds":
-                    lambda: ResidualPipeline.from_config(cfg_on).step}
+    variants = {
+        "old chain": old_chain,
+        "pipeline, defaults": lambda: ResidualPipeline.from_config(cfg).step,
+        "pipeline, friction + state thresholds": lambda: ResidualPipeline.from_config(cfg_on).step,
+    }
     inputs = _inputs(RigidBodyModel.from_config(cfg).model, 2000, period)
     m = machine_info()
-    print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, "
-          f"pinocchio {m['pinocchio']}; load {os.getloadavg()[0]:.1f}")
-    print(f"one step, {cfg.robot.name} ({n} joints), {obs.primary} + {obs.shadow} shadow, "
-          f"{args.calls} calls per round, µs")
+    print(
+        f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy {m['numpy']}, "
+        f"pinocchio {m['pinocchio']}; load {os.getloadavg()[0]:.1f}"
+    )
+    print(
+        f"one step, {cfg.robot.name} ({n} joints), {obs.primary} + {obs.shadow} shadow, "
+        f"{args.calls} calls per round, µs"
+    )
     medians: dict[str, list[float]] = {name: [] for name in variants}
     for r in range(args.rounds):
         for name, make in variants.items():
             step = make()
             res = time_calls(lambda i, step=step: step(*inputs[i % len(inputs)]), args.calls)
             medians[name].append(res["median"])
-            print(f"  round {r + 1}  {name:40s} median {res['median']:7.2f}  p99 "
-                  f"{res['p99']:7.2f}")
+            print(f"  round {r + 1}  {name:40s} median {res['median']:7.2f}  p99 {res['p99']:7.2f}")
     for name, meds in medians.items():
         print(f"median of {args.rounds} round medians  {name:40s} {np.median(meds):7.2f}")
     return 0

@@ -54,6 +54,7 @@ def one_round(cfg, scenario, cycles: int) -> dict[str, np.ndarray]:
                     return fn(*args)
                 finally:
                     spent[key] += time.perf_counter() - t0
+
             return wrapper
 
         node.plant.advance = timed(node.plant.advance, "plant")
@@ -86,28 +87,39 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--config", default=str(ROOT / "config" / "dcra7.yaml"))
     ap.add_argument("--cycles", type=int, default=2000)
     ap.add_argument("--rounds", type=int, default=3)
-    ap.add_argument("--scenario", default="impact_fast",
-                    help="a shipped scenario, run on the exact arm and on its plant: section")
-    ap.add_argument("--substep-s", type=float, default=None,
-                    help="the plant's RK4 sub-step (default: the config's; the two-process "
-                         "rig uses 1e-4)")
+    ap.add_argument(
+        "--scenario",
+        default="impact_fast",
+        help="a shipped scenario, run on the exact arm and on its plant: section",
+    )
+    ap.add_argument(
+        "--substep-s",
+        type=float,
+        default=None,
+        help="the plant's RK4 sub-step (default: the config's; the two-process rig uses 1e-4)",
+    )
     args = ap.parse_args(argv)
     cfg = load_config(args.config)
     if args.substep_s is not None:
         cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, substep_s=args.substep_s))
     shipped = load_scenario(scenario_path(args.scenario), cfg)
-    arms = {"moving J1, exact arm": scenario_from_mapping(MOVING, cfg),
-            f"{args.scenario}, exact arm": dataclasses.replace(shipped, plant=None),
-            f"{args.scenario}, its plant": shipped}
+    arms = {
+        "moving J1, exact arm": scenario_from_mapping(MOVING, cfg),
+        f"{args.scenario}, exact arm": dataclasses.replace(shipped, plant=None),
+        f"{args.scenario}, its plant": shipped,
+    }
     print(f"machine: {machine_info()}")
     print(f"µs per SYNC, {args.cycles} cycles per round, rounds interleaved")
-    print(f"{'arm':32s} {'round':>5s} " + " ".join(f"{k + ' p50/p99':>18s}" for k in
-                                                   ("service", "plant", "ctrl", "node")))
+    print(
+        f"{'arm':32s} {'round':>5s} "
+        + " ".join(f"{k + ' p50/p99':>18s}" for k in ("service", "plant", "ctrl", "node"))
+    )
     for r in range(args.rounds):
         for name, sc in arms.items():
             t = one_round(cfg, sc, args.cycles)
-            cells = " ".join(f"{np.median(v):8.0f}/{np.percentile(v, 99):<9.0f}"
-                             for v in t.values())
+            cells = " ".join(
+                f"{np.median(v):8.0f}/{np.percentile(v, 99):<9.0f}" for v in t.values()
+            )
             print(f"{name:32s} {r + 1:5d} {cells}")
     return 0
 

@@ -42,27 +42,43 @@ def main() -> int:
     # the base is the paper's rule, not the config's calibrated levels: the question is what
     # the state-dependent terms alone cost a real impact
     zeros = (0.0,) * cfg.n_joints
-    cfg = replace(cfg, detection=dataclasses.replace(
-        cfg.detection, thresholds_nm=tuple(0.1 * cfg.joint_array("peak_torque_nm")),
-        velocity_gain_nms_rad=zeros, acceleration_gain_nms2_rad=zeros,
-        acceleration_term_max_nm=zeros),
-        compensation=dataclasses.replace(cfg.compensation, friction=dataclasses.replace(
-            cfg.compensation.friction, coulomb_nm=zeros, stribeck_nm=zeros,
-            viscous_nms_rad=zeros)))
+    cfg = replace(
+        cfg,
+        detection=dataclasses.replace(
+            cfg.detection,
+            thresholds_nm=tuple(0.1 * cfg.joint_array("peak_torque_nm")),
+            velocity_gain_nms_rad=zeros,
+            acceleration_gain_nms2_rad=zeros,
+            acceleration_term_max_nm=zeros,
+        ),
+        compensation=dataclasses.replace(
+            cfg.compensation,
+            friction=dataclasses.replace(
+                cfg.compensation.friction,
+                coulomb_nm=zeros,
+                stribeck_nm=zeros,
+                viscous_nms_rad=zeros,
+            ),
+        ),
+    )
     d = cfg.detection
     cap = tuple(t / 3.0 for t in d.thresholds_nm)
     n = cfg.n_joints
-    on = dict(velocity_gain_nms_rad=(args.velocity_gain,) * n,
-              acceleration_gain_nms2_rad=(args.acceleration_gain,) * n,
-              acceleration_term_max_nm=cap)
+    on = dict(
+        velocity_gain_nms_rad=(args.velocity_gain,) * n,
+        acceleration_gain_nms2_rad=(args.acceleration_gain,) * n,
+        acceleration_term_max_nm=cap,
+    )
     variants = {
         "fixed": cfg,
         "guarded": replace(cfg, detection=dataclasses.replace(d, contact_fraction=0.6, **on)),
         "unguarded": replace(cfg, detection=dataclasses.replace(d, contact_fraction=1.0, **on)),
     }
     out = args.out or tempfile.mkdtemp(prefix="threshold_masking_")
-    print(f"gains: {args.velocity_gain} Nm per rad/s, {args.acceleration_gain} Nm per rad/s^2, "
-          f"acceleration term capped at {', '.join(f'{c:.1f}' for c in cap)} Nm")
+    print(
+        f"gains: {args.velocity_gain} Nm per rad/s, {args.acceleration_gain} Nm per rad/s^2, "
+        f"acceleration term capped at {', '.join(f'{c:.1f}' for c in cap)} Nm"
+    )
     print(f"{'scenario':20s} " + " ".join(f"{v:>18s}" for v in variants) + "   (delay ms)")
     for name in SCENARIOS:
         row = []

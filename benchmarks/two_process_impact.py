@@ -76,19 +76,29 @@ def host_figures(run_dir: Path) -> dict:
     for v in short:
         run = run + 1 if v else 0
         worst_short = max(worst_short, run)
-    return {"late_max_ms": float(np.nanmax(late)) * 1e3,
-            "pause_max_ms": float(gaps.max()) * 1e3 if gaps.size else 0.0,
-            "miss_streak": best, "short_streak": worst_short,
-            "skipped": int(skipped[skipped > 0].sum()), "period_s": period}
+    return {
+        "late_max_ms": float(np.nanmax(late)) * 1e3,
+        "pause_max_ms": float(gaps.max()) * 1e3 if gaps.size else 0.0,
+        "miss_streak": best,
+        "short_streak": worst_short,
+        "skipped": int(skipped[skipped > 0].sum()),
+        "period_s": period,
+    }
 
 
 def one_run(tmp: Path, profile: str) -> dict:
     load1 = os.getloadavg()[0]
     r = pair_run(tmp, duration_s=DURATION_S, timeout_s=TIMEOUT_S, profile=profile)
-    row: dict = {"load": load1, "outcome": "RUN_FAILED", "delay_ms": None, "faults": [],
-                 "misses": None,
-                 "skipped": None, "rc": (r["rc"], r["sim_rc"], r["daemon_rc"]),
-                 "brake": None}
+    row: dict = {
+        "load": load1,
+        "outcome": "RUN_FAILED",
+        "delay_ms": None,
+        "faults": [],
+        "misses": None,
+        "skipped": None,
+        "rc": (r["rc"], r["sim_rc"], r["daemon_rc"]),
+        "brake": None,
+    }
     if not r["run_dirs"]:
         row["detail"] = logs_text(r["logs"], 800)
         return row
@@ -104,8 +114,11 @@ def one_run(tmp: Path, profile: str) -> dict:
     row["misses"] = shutdown.get("deadline_misses")
     if stops:
         first = stops[0]
-        row["outcome"] = ("COLLISION" if first.get("reason") == "COLLISION"
-                          else f"{first.get('reason')}({faults[0].get('code') if faults else '?'})")
+        row["outcome"] = (
+            "COLLISION"
+            if first.get("reason") == "COLLISION"
+            else f"{first.get('reason')}({faults[0].get('code') if faults else '?'})"
+        )
     else:
         row["outcome"] = "NO_STOP"
     summ_path = r["sim_out"] / "sim_summary.json"
@@ -140,14 +153,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.pythonpath:
         os.environ["PYTHONPATH"] = os.pathsep.join(
-            [str(Path(args.pythonpath).resolve())] + [x for x in [os.environ.get("PYTHONPATH")]
-                                                      if x])
+            [str(Path(args.pythonpath).resolve())]
+            + [x for x in [os.environ.get("PYTHONPATH")] if x]
+        )
     tally: Counter[str] = Counter()
     delays = []
     base = Path(tempfile.mkdtemp(prefix="two_process_impact_"))
     print(f"profile {args.profile}; runs in {base}")
-    print(f"{'run':>3} {'load':>4}  {'outcome':28} {'delay ms':>8}  {'brake':6} {'misses':>6}  "
-          f"{'late ms':>7} {'pause ms':>8} {'streak':>6} {'short':>5}  fault trips")
+    print(
+        f"{'run':>3} {'load':>4}  {'outcome':28} {'delay ms':>8}  {'brake':6} {'misses':>6}  "
+        f"{'late ms':>7} {'pause ms':>8} {'streak':>6} {'short':>5}  fault trips"
+    )
     worst: dict[str, float] = {}
     for i in range(args.runs):
         row = one_run(base / f"run{i:02d}", args.profile)
@@ -155,32 +171,41 @@ def main(argv: list[str] | None = None) -> int:
         d = row["delay_ms"]
         if row["outcome"] == "COLLISION" and d is not None:
             delays.append(d)
-        faults = (",".join(map(str, row["faults"])) or "—") + \
-            (f" (+{row['after_stop']} while stopped)" if row.get("after_stop") else "")
+        faults = (",".join(map(str, row["faults"])) or "—") + (
+            f" (+{row['after_stop']} while stopped)" if row.get("after_stop") else ""
+        )
         h = row.get("host") or {}
         for k in ("late_max_ms", "pause_max_ms", "miss_streak", "short_streak"):
             if k in h:
                 worst[k] = max(worst.get(k, 0.0), h[k])
         delay = "—" if d is None else f"{d:8.0f}"
-        print(f"{i + 1:3d} {row['load']:4.1f}  {row['outcome']:28} {delay:>8}  "
-              f"{str(row['brake']):6} {str(row['misses']):>6}  "
-              f"{h.get('late_max_ms', np.nan):7.1f} {h.get('pause_max_ms', np.nan):8.1f} "
-              f"{h.get('miss_streak', '—'):>6} {h.get('short_streak', '—'):>5}  {faults}",
-              flush=True)
+        print(
+            f"{i + 1:3d} {row['load']:4.1f}  {row['outcome']:28} {delay:>8}  "
+            f"{str(row['brake']):6} {str(row['misses']):>6}  "
+            f"{h.get('late_max_ms', np.nan):7.1f} {h.get('pause_max_ms', np.nan):8.1f} "
+            f"{h.get('miss_streak', '—'):>6} {h.get('short_streak', '—'):>5}  {faults}",
+            flush=True,
+        )
         if "detail" in row:
             print("     " + row["detail"].replace("\n", "\n     ")[:1600])
     n_coll = tally["COLLISION"]
-    print(f"\nCOLLISION {n_coll}/{args.runs}; " + ", ".join(f"{k} {v}" for k, v in tally.items()
-                                                       if k != "COLLISION"))
+    print(
+        f"\nCOLLISION {n_coll}/{args.runs}; "
+        + ", ".join(f"{k} {v}" for k, v in tally.items() if k != "COLLISION")
+    )
     if worst:
-        print(f"host, worst over the runs: wake-up lateness {worst.get('late_max_ms', 0):.1f} ms, "
-              f"pause between cycles {worst.get('pause_max_ms', 0):.1f} ms, late-or-skipped "
-              f"streak {worst.get('miss_streak', 0):.0f} cycles, cycles short of a frame in a "
-              f"row {worst.get('short_streak', 0):.0f}")
+        print(
+            f"host, worst over the runs: wake-up lateness {worst.get('late_max_ms', 0):.1f} ms, "
+            f"pause between cycles {worst.get('pause_max_ms', 0):.1f} ms, late-or-skipped "
+            f"streak {worst.get('miss_streak', 0):.0f} cycles, cycles short of a frame in a "
+            f"row {worst.get('short_streak', 0):.0f}"
+        )
     if delays:
         delays.sort()
-        print(f"detection delay (plant time) over the COLLISION runs: min {delays[0]:.0f} ms, "
-              f"median {delays[len(delays) // 2]:.0f} ms, max {delays[-1]:.0f} ms")
+        print(
+            f"detection delay (plant time) over the COLLISION runs: min {delays[0]:.0f} ms, "
+            f"median {delays[len(delays) // 2]:.0f} ms, max {delays[-1]:.0f} ms"
+        )
     if not args.keep:
         import shutil
 

@@ -188,8 +188,10 @@ def cycle_frames(
             if m.index < n_joints
         ]
     loads.append(FrameLoad(fs.of_kind(FrameKind.STOP)[0].length, fd, 1.0, "STOP"))
-    loads += [FrameLoad(m.length, fd, 1.0 / SPEED_REQUEST_MIN_INTERVAL_CYCLES, m.name)
-              for m in fs.of_kind(FrameKind.SPEED_REQUEST)]
+    loads += [
+        FrameLoad(m.length, fd, 1.0 / SPEED_REQUEST_MIN_INTERVAL_CYCLES, m.name)
+        for m in fs.of_kind(FrameKind.SPEED_REQUEST)
+    ]
     if fd:
         if payload_period_s <= 0:
             raise ValueError("periods must be positive")

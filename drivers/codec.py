@@ -315,9 +315,9 @@ class FrameCodec:
             )
         return _encode(layout, (state,), 0, alive_counter, False)
 
-
-    def encode_payload(self, mass_kg: float, com_m: Sequence[float], counter: int, *,
-                       allow_clipping: bool = False) -> can.Message:
+    def encode_payload(
+        self, mass_kg: float, com_m: Sequence[float], counter: int, *, allow_clipping: bool = False
+    ) -> can.Message:
         """PAYLOAD (robot controller -> daemon) as a ready frame: mass (1 g), CoM in the flange
         frame (0.1 mm, signed). Always an FD frame: its 12 bytes need CAN FD."""
         layout = _require(self._payload, "PAYLOAD")
@@ -330,14 +330,22 @@ class FrameCodec:
         """PAYLOAD checked and decoded; ``values`` = (mass_kg, com_x_m, com_y_m, com_z_m)."""
         return self.decode(_require(self._payload, "PAYLOAD").frame_id, data)
 
-    def encode_speed_request(self, speed_scale: float, joint_mask: int, level: int,
-                             cycle: int, alive_counter: int, *,
-                             allow_clipping: bool = False) -> bytes:
+    def encode_speed_request(
+        self,
+        speed_scale: float,
+        joint_mask: int,
+        level: int,
+        cycle: int,
+        alive_counter: int,
+        *,
+        allow_clipping: bool = False,
+    ) -> bytes:
         """SPEED_REQUEST (daemon -> robot controller): ``speed_scale`` 0..1 in 1/255 steps,
         ``joint_mask`` bit i = joint i+1, ``level`` a SpeedRequestLevel, ``cycle`` mod 2^16."""
         layout = _require(self._speed_request, "SPEED_REQUEST")
-        return _encode(layout, (speed_scale, joint_mask, level, cycle), 0, alive_counter,
-                       allow_clipping)
+        return _encode(
+            layout, (speed_scale, joint_mask, level, cycle), 0, alive_counter, allow_clipping
+        )
 
     def decode_speed_request(self, data: bytes | bytearray | memoryview) -> Decoded:
         """SPEED_REQUEST checked and decoded; ``values`` = (speed_scale, joint_mask, level,

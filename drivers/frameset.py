@@ -212,15 +212,17 @@ def compile_dbc_bytes(raw: bytes, path: Path) -> FrameSet:
     """
     try:
         # cp1252: cantools' default encoding for DBC files (load_file reads them so)
-        database = cantools.database.load_string(raw.decode("cp1252"), database_format="dbc",
-                                                 strict=True)
+        database = cantools.database.load_string(
+            raw.decode("cp1252"), database_format="dbc", strict=True
+        )
     except Exception as error:  # cantools raises many types (ParseError, ValueError, ...)
         raise FrameSetError(f"cannot load DBC {path}: {error}") from error
     if not isinstance(database, cantools.database.can.Database):  # a DBC is always a CAN one
         raise FrameSetError(f"cannot load DBC {path}: not a CAN database")
     messages = tuple(_compile_message(message) for message in database.messages)
-    frame_set = FrameSet(path=path, database=database, messages=messages,
-                         sha256=hashlib.sha256(raw).hexdigest())
+    frame_set = FrameSet(
+        path=path, database=database, messages=messages, sha256=hashlib.sha256(raw).hexdigest()
+    )
     _check_complete(frame_set)
     return frame_set
 

@@ -157,13 +157,15 @@ def _check(joints: Sequence[JointWire]) -> int:
             "joints",
             f"{n} joints: a generated frame set carries 1..{MAX_JOINTS} (encoder ids "
             f"0x181..0x{0x180 + MAX_JOINTS:03X} stay below the torque frames at 0x191, and a "
-            "16-bit joint mask holds them all)")
+            "16-bit joint mask holds them all)",
+        )
     for i, j in enumerate(joints):
         for key in ("torque_sensor_range_nm", "gear_ratio", "max_velocity_rad_s"):
             v = float(getattr(j, key))
             if not v > 0 or v != v or v == float("inf"):
-                raise FrameSetGenError(f"joints[{i}].{key}", f"must be a finite number > 0, got "
-                                       f"{v!r}")
+                raise FrameSetGenError(
+                    f"joints[{i}].{key}", f"must be a finite number > 0, got {v!r}"
+                )
     return n
 
 
@@ -180,8 +182,13 @@ def _cycle_ms(period_s: float) -> int | None:
     return round(ms) if ms >= 1 and abs(ms - round(ms)) < 1e-9 else None
 
 
-def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None = None,
-                 cycle_period_s: float = 0.001) -> str:
+def generate_dbc(
+    name: str,
+    joints: Sequence[JointWire],
+    *,
+    source: str | None = None,
+    cycle_period_s: float = 0.001,
+) -> str:
     """The DBC text of ``name``'s frame set for ``joints`` (rules: the module docstring).
 
     ``cycle_period_s``: the daemon's cycle (the config's ``cycle.period_s``), the cycle time
@@ -205,8 +212,9 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
     mask_max = str(2**n - 1)
     wide_mask = n > 8
 
-    pos_needed = max(max(abs(j.position_min_rad), abs(j.position_max_rad)) * j.gear_ratio
-                     for j in joints)
+    pos_needed = max(
+        max(abs(j.position_min_rad), abs(j.position_max_rad)) * j.gear_ratio for j in joints
+    )
     vel_needed = max(VELOCITY_HEADROOM * j.max_velocity_rad_s * j.gear_ratio for j in joints)
     pos_step = _series_step(POSITION_STEP_RAD, pos_needed, 2**31 - 1)
     vel_step = _series_step(VELOCITY_STEP_RAD_S, vel_needed, 2**15 - 1)
@@ -216,16 +224,33 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
     out += [f"\t{s}" for s in ("NS_DESC_", "CM_", "BA_DEF_", "BA_", "VAL_", "BA_DEF_DEF_")]
     out += ["", "BS_:", "", f"BU_: DAEMON {' '.join(drives)} DAQ ROBOT_CTRL", "", ""]
 
-    def sg(sig: str, start: int, bits: int, signed: bool, scale: str, lo: str, hi: str,
-           unit: str, receivers: str) -> str:
-        return (f" SG_ {sig} : {start}|{bits}@1{'-' if signed else '+'} ({scale},0) "
-                f'[{lo}|{hi}] "{unit}" {receivers}')
+    def sg(
+        sig: str,
+        start: int,
+        bits: int,
+        signed: bool,
+        scale: str,
+        lo: str,
+        hi: str,
+        unit: str,
+        receivers: str,
+    ) -> str:
+        return (
+            f" SG_ {sig} : {start}|{bits}@1{'-' if signed else '+'} ({scale},0) "
+            f'[{lo}|{hi}] "{unit}" {receivers}'
+        )
 
     def trailer(start: int, status: str | None, receivers: str) -> list[str]:
-        nibble = (sg(status, start + 4, 4, False, "1", "0", "15", "", receivers) if status
-                  else sg("reserved_nibble", start + 4, 4, False, "1", "0", "0", "", receivers))
-        return [sg("alive_counter", start, 4, False, "1", "0", "14", "", receivers), nibble,
-                sg("crc8", start + 8, 8, False, "1", "0", "255", "", receivers)]
+        nibble = (
+            sg(status, start + 4, 4, False, "1", "0", "15", "", receivers)
+            if status
+            else sg("reserved_nibble", start + 4, 4, False, "1", "0", "0", "", receivers)
+        )
+        return [
+            sg("alive_counter", start, 4, False, "1", "0", "14", "", receivers),
+            nibble,
+            sg("crc8", start + 8, 8, False, "1", "0", "255", "", receivers),
+        ]
 
     # STOP
     out.append(f"BO_ {STOP_ID} STOP: 8 DAEMON")
@@ -266,10 +291,12 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
     vlo, vhi = _signed(vel_step, 16)
     for j in range(1, n + 1):
         out.append(f"BO_ {tpdo1 + j} ENCODER_J{j}: 8 DRIVE_J{j}")
-        out.append(sg("motor_position_rad", 0, 32, True, _scale(pos_step), plo, phi, "rad",
-                      "DAEMON"))
-        out.append(sg("motor_velocity_rad_s", 32, 16, True, _scale(vel_step), vlo, vhi, "rad/s",
-                      "DAEMON"))
+        out.append(
+            sg("motor_position_rad", 0, 32, True, _scale(pos_step), plo, phi, "rad", "DAEMON")
+        )
+        out.append(
+            sg("motor_velocity_rad_s", 32, 16, True, _scale(vel_step), vlo, vhi, "rad/s", "DAEMON")
+        )
         out += trailer(48, "drive_status", "DAEMON") + [""]
 
     def torque_signals(first: int, count: int) -> list[str]:
@@ -277,8 +304,19 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
         for k in range(count):
             j = first + k
             lo, hi = _signed(torque_steps[j], 16)
-            lines.append(sg(f"torque_j{j + 1}_nm", 16 * k, 16, True, _scale(torque_steps[j]), lo,
-                            hi, "Nm", "DAEMON"))
+            lines.append(
+                sg(
+                    f"torque_j{j + 1}_nm",
+                    16 * k,
+                    16,
+                    True,
+                    _scale(torque_steps[j]),
+                    lo,
+                    hi,
+                    "Nm",
+                    "DAEMON",
+                )
+            )
         return lines
 
     # classical torque frames
@@ -304,8 +342,9 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
     out.append(f"BO_ {payload_id} PAYLOAD: 12 ROBOT_CTRL")
     out.append(sg("mass_kg", 0, 16, False, "0.001", "0", "65.535", "kg", "DAEMON"))
     for k, axis in enumerate("xyz"):
-        out.append(sg(f"com_{axis}_m", 16 + 16 * k, 16, True, "0.0001", "-3.2768", "3.2767", "m",
-                      "DAEMON"))
+        out.append(
+            sg(f"com_{axis}_m", 16 + 16 * k, 16, True, "0.0001", "-3.2768", "3.2767", "m", "DAEMON")
+        )
     out.append(sg("reserved", 64, 16, False, "1", "0", "0", "", "DAEMON"))
     out += trailer(80, None, "DAEMON") + [""]
 
@@ -321,10 +360,15 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
 
     first_classical = classical[0][0]
     enc_first, enc_last = tpdo1 + 1, tpdo1 + n
-    ids_text = (f"encoders 0x{enc_first:03X}..0x{enc_last:03X}" if n > 1
-                else f"encoder 0x{enc_first:03X}")
-    generated = (f" Generated by rtdaemon frameset from {source}; write it again with "
-                 "rtdaemon frameset rather than by hand." if source else "")
+    ids_text = (
+        f"encoders 0x{enc_first:03X}..0x{enc_last:03X}" if n > 1 else f"encoder 0x{enc_first:03X}"
+    )
+    generated = (
+        f" Generated by rtdaemon frameset from {source}; write it again with "
+        "rtdaemon frameset rather than by hand."
+        if source
+        else ""
+    )
     cm = [
         f'CM_ "{name} {n}-joint arm frame set for rtdaemon: the single source of the wire '
         "layout. 11-bit identifiers, priority by identifier: STOP, then SPEED_REQUEST, then "
@@ -356,13 +400,13 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
         "STOP (a stop always wins arbitration), above SYNC and every sensor frame, so a queued "
         "request is not held behind a cycle's sensor traffic; the daemon sends it at most once "
         "per cycle, after the collection, so it never delays that cycle's SYNC. cycle echoes "
-        'the SYNC cycle of the decision, as STOP\'s does.";',
+        "the SYNC cycle of the decision, as STOP's does.\";",
         f'CM_ SG_ {SPEED_REQUEST_ID} speed_scale "Requested speed override, 0 (hold) .. 1 '
         '(programmed speed), in 1/255 steps.";',
         f'CM_ SG_ {SPEED_REQUEST_ID} joint_mask "Bit i set = joint i+1 over its contact level; '
         f'bits {n} and above are not joints (zero).";',
         f'CM_ SG_ {SPEED_REQUEST_ID} level "Why: see the value table '
-        '(drivers.tables.SpeedRequestLevel); 0 = none (the request is withdrawn, speed back to '
+        "(drivers.tables.SpeedRequestLevel); 0 = none (the request is withdrawn, speed back to "
         '1).";',
         f'CM_ BO_ {payload_id} "The payload the robot controller has mounted (tool change, part '
         f"gripped), robot controller to daemon, 10 Hz and not per cycle. Id 0x{payload_id:03X} = "
@@ -372,7 +416,7 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
         "delay cannot endanger. 12 bytes, an FD length: on a classical bus it is not sent and "
         'the payload comes from rtdaemon payload only.";',
         f'CM_ SG_ {payload_id} mass_kg "Payload mass, 1 g resolution.";',
-        f'CM_ SG_ {payload_id} com_x_m "Payload centre of mass in the flange frame (the URDF\'s '
+        f"CM_ SG_ {payload_id} com_x_m \"Payload centre of mass in the flange frame (the URDF's "
         'last body frame), 0.1 mm resolution, signed.";',
         f'CM_ BO_ {CANOPEN_COB_ID_BASE["SYNC"]} "Cycle start, daemon to all nodes; CANopen SYNC '
         "identifier but 4 bytes instead of CANopen's 0..1 so the cycle counter spans 65536 "
@@ -390,22 +434,35 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
         'drivers.tables.DriveStatus.";',
     ]
     for frame_id, first, count, length in classical:
-        joints_text = (f"Joint torques {first + 1}..{first + count}" if count > 1
-                       else f"Joint torque {first + 1}")
+        joints_text = (
+            f"Joint torques {first + 1}..{first + count}"
+            if count > 1
+            else f"Joint torque {first + 1}"
+        )
         tail = "" if length == 8 else f"; {length} bytes (no padding on the wire)"
-        cm.append(f'CM_ BO_ {frame_id} "{joints_text} from the strain-gauge DAQ, classical CAN '
-                  f'set{tail}.";')
+        cm.append(
+            f'CM_ BO_ {frame_id} "{joints_text} from the strain-gauge DAQ, classical CAN '
+            f'set{tail}.";'
+        )
     names = ",".join(f"TORQUE_{chr(ord('A') + k)}" for k in range(len(classical)))
-    cm.append(f'CM_ BO_ {fd_id} "All {n} joint torques in one CAN FD frame ({fd_length} bytes, '
-              f'a valid FD length); used instead of {names} when the bus is configured fd.";')
+    cm.append(
+        f'CM_ BO_ {fd_id} "All {n} joint torques in one CAN FD frame ({fd_length} bytes, '
+        f'a valid FD length); used instead of {names} when the bus is configured fd.";'
+    )
     cm.append(f'CM_ SG_ {first_classical} daq_status "DAQ status, see drivers.tables.DaqStatus.";')
-    cm.append(f'CM_ BO_ {hb + 1} "Drive 1 heartbeat (CANopen heartbeat 0x700+node) with the E2E '
-              'trailer.";')
-    cm.append(f'CM_ SG_ {hb + 1} state "CANopen NMT state (CiA 301): 0 boot-up, 4 stopped, 5 '
-              'operational, 127 pre-operational.";')
+    cm.append(
+        f'CM_ BO_ {hb + 1} "Drive 1 heartbeat (CANopen heartbeat 0x700+node) with the E2E '
+        'trailer.";'
+    )
+    cm.append(
+        f'CM_ SG_ {hb + 1} state "CANopen NMT state (CiA 301): 0 boot-up, 4 stopped, 5 '
+        'operational, 127 pre-operational.";'
+    )
     cm.append(f'CM_ BO_ {hb + daq_node} "Torque DAQ heartbeat (node {daq_node}).";')
-    cm.append(f'CM_ BO_ {hb + daemon_node} "Daemon (master) heartbeat, node 127; the drives\' '
-              'heartbeat-loss reaction is the rated safe state.";')
+    cm.append(
+        f"CM_ BO_ {hb + daemon_node} \"Daemon (master) heartbeat, node 127; the drives' "
+        'heartbeat-loss reaction is the rated safe state.";'
+    )
     out += cm
     out += [
         'BA_DEF_ BO_  "VFrameFormat" ENUM  "StandardCAN","ExtendedCAN","reserved","J1939PG",'
@@ -423,14 +480,20 @@ def generate_dbc(name: str, joints: Sequence[JointWire], *, source: str | None =
         f'BA_ "VFrameFormat" BO_ {payload_id} 14;',
     ]
     cycle_ms = _cycle_ms(cycle_period_s)
-    cyclic = ([(CANOPEN_COB_ID_BASE["SYNC"], cycle_ms)]
-              + [(tpdo1 + j, cycle_ms) for j in range(1, n + 1)]
-              + [(frame_id, cycle_ms) for frame_id, *_ in classical] + [(fd_id, cycle_ms)]
-              + [(payload_id, PAYLOAD_CYCLE_MS)]
-              + [(hb + node, DAEMON_HEARTBEAT_MS if node == daemon_node else NODE_HEARTBEAT_MS)
-                 for node, *_ in heartbeats])
-    out += [f'BA_ "GenMsgCycleTime" BO_ {frame_id} {ms};' for frame_id, ms in cyclic
-            if ms is not None]
+    cyclic = (
+        [(CANOPEN_COB_ID_BASE["SYNC"], cycle_ms)]
+        + [(tpdo1 + j, cycle_ms) for j in range(1, n + 1)]
+        + [(frame_id, cycle_ms) for frame_id, *_ in classical]
+        + [(fd_id, cycle_ms)]
+        + [(payload_id, PAYLOAD_CYCLE_MS)]
+        + [
+            (hb + node, DAEMON_HEARTBEAT_MS if node == daemon_node else NODE_HEARTBEAT_MS)
+            for node, *_ in heartbeats
+        ]
+    )
+    out += [
+        f'BA_ "GenMsgCycleTime" BO_ {frame_id} {ms};' for frame_id, ms in cyclic if ms is not None
+    ]
 
     def val(frame_id: int, sig: str, table: type[IntEnum]) -> str:
         pairs = " ".join(f'{int(v)} "{v.name}"' for v in table)

@@ -124,8 +124,14 @@ def num(
     doc: str = "",
 ) -> Any:
     """A numeric field with an inclusive (or open) range, optionally per joint."""
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "hi_open": hi_open, "per_joint": per_joint,
-            "doc": doc}
+    meta = {
+        "lo": lo,
+        "hi": hi,
+        "lo_open": lo_open,
+        "hi_open": hi_open,
+        "per_joint": per_joint,
+        "doc": doc,
+    }
     if default is dataclasses.MISSING:
         return field(metadata=meta)
     return field(default=default, metadata=meta)
@@ -153,10 +159,12 @@ class PayloadSection:
     """A rigid body at the flange (the URDF's last body frame), principal axes along its axes."""
 
     mass_kg: float = num(0.0, 50.0, doc="payload mass")
-    com_m: tuple[float, ...] = num(-1.0, 1.0, default=(0.0, 0.0, 0.0),
-                                   doc="centre of mass in the flange frame, 3 values")
-    inertia_kgm2: tuple[float, ...] = num(0.0, 10.0, default=(0.0, 0.0, 0.0),
-                                          doc="3 principal moments about the centre of mass")
+    com_m: tuple[float, ...] = num(
+        -1.0, 1.0, default=(0.0, 0.0, 0.0), doc="centre of mass in the flange frame, 3 values"
+    )
+    inertia_kgm2: tuple[float, ...] = num(
+        0.0, 10.0, default=(0.0, 0.0, 0.0), doc="3 principal moments about the centre of mass"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -169,18 +177,31 @@ class RobotSection:
     # through Pinocchio's reduced model (rtdaemon.core.dynamics.build_model), URDF untouched.
     locked_joints: typing.Mapping[str, float] = field(
         default_factory=lambda: types.MappingProxyType({}),
-        metadata={"doc": "URDF joint name -> its fixed position (rad, or m for a prismatic "
-                         "joint); not in `joints`"})
-    gravity_m_s2: tuple[float, ...] = num(-20.0, 20.0, default=(0.0, 0.0, -9.81),
-                                          doc="gravity in the URDF base frame, 3 values")
-    payload_kg: float = num(0.0, 50.0, default=0.0,
-                            doc="point mass at the flange origin (or robot.payload, not both)")
-    payload: PayloadSection | None = opt(None, doc="the payload at start-up (a run-time "
-                                         "PAYLOAD frame or `rtdaemon payload` replaces it)")
-    rated_payload_kg: float = num(0.0, 50.0, lo_open=True,
-                                  doc="the arm's rated payload: the heaviest one accepted")
-    payload_max_com_m: float = num(0.0, 2.0, lo_open=True, default=0.3,
-                                   doc="farthest payload CoM from the flange origin accepted")
+        metadata={
+            "doc": "URDF joint name -> its fixed position (rad, or m for a prismatic "
+            "joint); not in `joints`"
+        },
+    )
+    gravity_m_s2: tuple[float, ...] = num(
+        -20.0, 20.0, default=(0.0, 0.0, -9.81), doc="gravity in the URDF base frame, 3 values"
+    )
+    payload_kg: float = num(
+        0.0, 50.0, default=0.0, doc="point mass at the flange origin (or robot.payload, not both)"
+    )
+    payload: PayloadSection | None = opt(
+        None,
+        doc="the payload at start-up (a run-time PAYLOAD frame or `rtdaemon payload` replaces it)",
+    )
+    rated_payload_kg: float = num(
+        0.0, 50.0, lo_open=True, doc="the arm's rated payload: the heaviest one accepted"
+    )
+    payload_max_com_m: float = num(
+        0.0,
+        2.0,
+        lo_open=True,
+        default=0.3,
+        doc="farthest payload CoM from the flange origin accepted",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -193,11 +214,13 @@ class JointConfig:
     motor_damping_nms_rad: float = num(0.0, 100.0, doc="D, reflected to the link")
     stiffness_nm_rad: float = num(10.0, 1e7, doc="K of tau = K (theta - q)")
     coulomb_friction_nm: float = num(0.0, 100.0, default=0.0, doc="motor-side Coulomb friction")
-    viscous_friction_nms_rad: float = num(0.0, 100.0, default=0.0,
-                                          doc="motor-side viscous friction")
+    viscous_friction_nms_rad: float = num(
+        0.0, 100.0, default=0.0, doc="motor-side viscous friction"
+    )
     peak_torque_nm: float = num(0.0, 5000.0, lo_open=True, doc="drive's peak joint torque")
-    torque_sensor_range_nm: float = num(0.0, 5000.0, lo_open=True,
-                                        doc="strain gauge full scale, +/-")
+    torque_sensor_range_nm: float = num(
+        0.0, 5000.0, lo_open=True, doc="strain gauge full scale, +/-"
+    )
     max_velocity_rad_s: float = num(0.0, 20.0, lo_open=True, doc="link velocity limit")
     position_min_rad: float = num(-10.0, 10.0, doc="lower joint limit")
     position_max_rad: float = num(-10.0, 10.0, doc="upper joint limit")
@@ -212,12 +235,15 @@ class ObserverSection:
 
     primary: ObserverKind = opt("MESO", doc="observer whose residual trips the stop")
     shadow: ObserverKind | None = opt("GM", doc="second observer run alongside, for the audit")
-    omega_o_rad_s: tuple[float, ...] = num(0.0, 1e5, lo_open=True, default=(200.0,),
-                                           per_joint=True, doc="ESO bandwidth per joint")
-    gm_gain_1_s: tuple[float, ...] = num(0.0, 1e5, lo_open=True, default=(45.0,),
-                                         per_joint=True, doc="GM observer gain K per joint")
+    omega_o_rad_s: tuple[float, ...] = num(
+        0.0, 1e5, lo_open=True, default=(200.0,), per_joint=True, doc="ESO bandwidth per joint"
+    )
+    gm_gain_1_s: tuple[float, ...] = num(
+        0.0, 1e5, lo_open=True, default=(45.0,), per_joint=True, doc="GM observer gain K per joint"
+    )
     discretization: Literal["exact", "euler"] = opt(
-        "exact", doc="'exact' zero-order-hold of the linear part, or forward Euler")
+        "exact", doc="'exact' zero-order-hold of the linear part, or forward Euler"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -225,45 +251,64 @@ class DetectionSection:
     """Thresholds and isolation (eq. 31)."""
 
     # Required: a robot's thresholds are chosen for it (calibrated, README), never defaulted.
-    thresholds_nm: tuple[float, ...] = num(0.0, 5000.0, lo_open=True, per_joint=True,
-                                           doc="|residual| above this trips (static part)")
-    isolation_fraction: float = num(0.0, 1.0, lo_open=True, default=0.5,
-                                    doc="a joint counts for isolation when its |residual| "
-                                        "exceeds this fraction of its threshold")
+    thresholds_nm: tuple[float, ...] = num(
+        0.0, 5000.0, lo_open=True, per_joint=True, doc="|residual| above this trips (static part)"
+    )
+    isolation_fraction: float = num(
+        0.0,
+        1.0,
+        lo_open=True,
+        default=0.5,
+        doc="a joint counts for isolation when its |residual| "
+        "exceeds this fraction of its threshold",
+    )
     # The collision level follows the state: model error grows with speed and acceleration
     # (rtdaemon/core/thresholds.py). All zero: the fixed thresholds above.
-    velocity_gain_nms_rad: tuple[float, ...] = num(0.0, 1e4, default=(0.0,), per_joint=True,
-                                                   doc="collision level added per rad/s of "
-                                                       "|qd|")
-    acceleration_gain_nms2_rad: tuple[float, ...] = num(0.0, 1e4, default=(0.0,),
-                                                        per_joint=True,
-                                                        doc="collision level added per rad/s^2 "
-                                                            "of the filtered |qdd|")
-    acceleration_filter_hz: float = num(0.0, 1e4, lo_open=True, default=20.0,
-                                        doc="cutoff of the low-pass on the differenced qd")
-    acceleration_term_max_nm: tuple[float, ...] = num(0.0, 5000.0, default=(0.0,),
-                                                      per_joint=True,
-                                                      doc="cap of the acceleration term")
-    contact_fraction: float = num(0.0, 1.0, lo_open=True, default=1.0,
-                                  doc="contact (reduced-speed) level as a fraction of the "
-                                      "collision level; 1: no separate contact level")
+    velocity_gain_nms_rad: tuple[float, ...] = num(
+        0.0, 1e4, default=(0.0,), per_joint=True, doc="collision level added per rad/s of |qd|"
+    )
+    acceleration_gain_nms2_rad: tuple[float, ...] = num(
+        0.0,
+        1e4,
+        default=(0.0,),
+        per_joint=True,
+        doc="collision level added per rad/s^2 of the filtered |qdd|",
+    )
+    acceleration_filter_hz: float = num(
+        0.0, 1e4, lo_open=True, default=20.0, doc="cutoff of the low-pass on the differenced qd"
+    )
+    acceleration_term_max_nm: tuple[float, ...] = num(
+        0.0, 5000.0, default=(0.0,), per_joint=True, doc="cap of the acceleration term"
+    )
+    contact_fraction: float = num(
+        0.0,
+        1.0,
+        lo_open=True,
+        default=1.0,
+        doc="contact (reduced-speed) level as a fraction of the "
+        "collision level; 1: no separate contact level",
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
 class FrictionSection:
     """Link-side friction, subtracted from the model's torque (rtdaemon/core/friction.py)."""
 
-    coulomb_nm: tuple[float, ...] = num(0.0, 5000.0, default=(0.0,), per_joint=True,
-                                        doc="Coulomb friction Fc")
-    stribeck_nm: tuple[float, ...] = num(0.0, 5000.0, default=(0.0,), per_joint=True,
-                                         doc="Stribeck excess Fs over Coulomb at rest")
-    stribeck_velocity_rad_s: tuple[float, ...] = num(0.0, 100.0, lo_open=True, default=(0.1,),
-                                                     per_joint=True,
-                                                     doc="Stribeck velocity vs")
-    viscous_nms_rad: tuple[float, ...] = num(0.0, 1e4, default=(0.0,), per_joint=True,
-                                             doc="viscous coefficient Fv")
-    smoothing_velocity_rad_s: float = num(0.0, 10.0, lo_open=True, default=0.01,
-                                          doc="eps of tanh(qd/eps) in place of sign(qd)")
+    coulomb_nm: tuple[float, ...] = num(
+        0.0, 5000.0, default=(0.0,), per_joint=True, doc="Coulomb friction Fc"
+    )
+    stribeck_nm: tuple[float, ...] = num(
+        0.0, 5000.0, default=(0.0,), per_joint=True, doc="Stribeck excess Fs over Coulomb at rest"
+    )
+    stribeck_velocity_rad_s: tuple[float, ...] = num(
+        0.0, 100.0, lo_open=True, default=(0.1,), per_joint=True, doc="Stribeck velocity vs"
+    )
+    viscous_nms_rad: tuple[float, ...] = num(
+        0.0, 1e4, default=(0.0,), per_joint=True, doc="viscous coefficient Fv"
+    )
+    smoothing_velocity_rad_s: float = num(
+        0.0, 10.0, lo_open=True, default=0.01, doc="eps of tanh(qd/eps) in place of sign(qd)"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -279,10 +324,15 @@ class CycleSection:
 
     period_s: float = num(5e-5, 0.1, default=0.001, doc="cycle period")
     clock: Literal["lockstep", "realtime"] = opt("lockstep", doc="simulated or monotonic time")
-    collect_deadline_fraction: float = num(0.05, 0.95, default=0.6,
-                                           doc="frames must be in by this fraction of the period")
-    spin_s: float = num(0.0, 0.01, default=0.0002,
-                        doc="realtime clock: sleep until this long before the deadline, then spin")
+    collect_deadline_fraction: float = num(
+        0.05, 0.95, default=0.6, doc="frames must be in by this fraction of the period"
+    )
+    spin_s: float = num(
+        0.0,
+        0.01,
+        default=0.0002,
+        doc="realtime clock: sleep until this long before the deadline, then spin",
+    )
     rt_priority: int = num(0, 99, default=80, doc="SCHED_FIFO priority asked for (0: don't ask)")
 
 
@@ -293,12 +343,14 @@ class BusSection:
     interface: Literal["virtual", "socketcan", "udp_multicast"] = opt("virtual")
     channel: str = opt("rtdaemon0")
     fd: bool = opt(False, doc="CAN FD frame set (one torque frame) instead of classical")
-    bitrate: int | None = num(10_000, 1_000_000, default=1_000_000,
-                              doc="nominal bitrate, bit/s (none on virtual/vcan)")
+    bitrate: int | None = num(
+        10_000, 1_000_000, default=1_000_000, doc="nominal bitrate, bit/s (none on virtual/vcan)"
+    )
     data_bitrate: int | None = num(10_000, 12_000_000, default=None, doc="CAN FD data bitrate")
     receive_own_messages: bool = opt(False, doc="must stay false in production")
-    dbc: str | None = opt(None, doc="frame set (DBC), relative to the config file; unset: the "
-                          "shipped dcra7.dbc")
+    dbc: str | None = opt(
+        None, doc="frame set (DBC), relative to the config file; unset: the shipped dcra7.dbc"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -306,41 +358,66 @@ class AuditSection:
     """Where the audit trail goes and how much the flight recorder keeps."""
 
     directory: str = opt("runs", doc="parent of the per-run directories, relative to the cwd")
-    flight_recorder_cycles: int = num(10, 1_000_000, default=2000,
-                                      doc="cycles of frames and residuals kept for a fault dump")
-    trace_flush_s: float = num(0.01, 10.0, default=0.2,
-                               doc="the trace writer flushes at least this often")
+    flight_recorder_cycles: int = num(
+        10, 1_000_000, default=2000, doc="cycles of frames and residuals kept for a fault dump"
+    )
+    trace_flush_s: float = num(
+        0.01, 10.0, default=0.2, doc="the trace writer flushes at least this often"
+    )
     raw_bus_log: bool = opt(True, doc="record every frame to a BLF file")
     # Segments and retention (rtdaemon.audit.segments): at 1 kHz a run writes ~1 MB/s.
-    segment_max_bytes: int = num(1 << 16, 1 << 40, default=64 << 20,
-                                 doc="a segment is closed once its files hold this many bytes")
-    segment_max_s: float = num(1.0, 86_400.0, default=600.0,
-                               doc="a segment is closed once it is this old, s")
-    retention_max_bytes: int = num(1 << 20, 1 << 50, default=20 << 30,
-                                   doc="all runs under audit.directory together, bytes: the "
-                                   "oldest segments beyond are deleted")
-    retention_max_age_s: float = num(3600.0, 1e10, default=30 * 86_400.0,
-                                     doc="segments older than this are deleted, s")
-    retention_trip_margin_s: float = num(0.0, 86_400.0, default=600.0,
-                                         doc="segments within this time of a trip (before or "
-                                         "after) are kept with the trip's own, s")
+    segment_max_bytes: int = num(
+        1 << 16,
+        1 << 40,
+        default=64 << 20,
+        doc="a segment is closed once its files hold this many bytes",
+    )
+    segment_max_s: float = num(
+        1.0, 86_400.0, default=600.0, doc="a segment is closed once it is this old, s"
+    )
+    retention_max_bytes: int = num(
+        1 << 20,
+        1 << 50,
+        default=20 << 30,
+        doc="all runs under audit.directory together, bytes: the "
+        "oldest segments beyond are deleted",
+    )
+    retention_max_age_s: float = num(
+        3600.0, 1e10, default=30 * 86_400.0, doc="segments older than this are deleted, s"
+    )
+    retention_trip_margin_s: float = num(
+        0.0,
+        86_400.0,
+        default=600.0,
+        doc="segments within this time of a trip (before or after) are kept with the trip's own, s",
+    )
     state_directory: str = opt(
-        "state", doc="where the two safety facts (running, latched) persist across restarts and "
-        "power loss; systemd's $STATE_DIRECTORY wins; never a tmpfs")
+        "state",
+        doc="where the two safety facts (running, latched) persist across restarts and "
+        "power loss; systemd's $STATE_DIRECTORY wins; never a tmpfs",
+    )
 
 
 #: The TIMING bounds of :class:`FaultSection`: how late a wake-up, how long a silence before
 #: doubt becomes a STOP. A host's scheduling noise moves these, so they have named profiles
 #: (:data:`FAULT_PROFILES`); nothing else may widen them.
 TIMING_BOUNDS: tuple[str, ...] = (
-    "lateness_max_s", "deadline_misses_max", "missing_frame_cycles", "stale_s",
-    "startup_frame_timeout_s", "heartbeat_consumer_s")
+    "lateness_max_s",
+    "deadline_misses_max",
+    "missing_frame_cycles",
+    "stale_s",
+    "startup_frame_timeout_s",
+    "heartbeat_consumer_s",
+)
 #: The INTEGRITY bounds of :class:`FaultSection`: how many rejected frames (a duplicate in a
 #: cycle, a second sender on an id, a bad CRC, a bad alive counter, a wrong length) before a
 #: STOP. No host makes a frame corrupt or a second sender appear, so no host needs them wider:
 #: they are the shipped values in every configuration and cannot be set from a file.
 INTEGRITY_BOUNDS: tuple[str, ...] = (
-    "bad_frame_consecutive", "bad_frame_window_cycles", "bad_frame_max_in_window")
+    "bad_frame_consecutive",
+    "bad_frame_window_cycles",
+    "bad_frame_max_in_window",
+)
 
 FaultProfileName = Literal["standard", "noisy_host"]
 
@@ -349,19 +426,35 @@ FaultProfileName = Literal["standard", "noisy_host"]
 FAULT_PROFILES: dict[str, dict[str, tuple[float, str]]] = {
     # The production bounds, for a host with a real-time kernel and isolated CPUs.
     "standard": {
-        "lateness_max_s": (0.002, "two periods at 1 kHz: a wake-up later than that has lost a "
-                                  "cycle's frames"),
-        "deadline_misses_max": (5, "five late cycles in a row (5 ms at 1 kHz): one or two late "
-                                   "wake-ups are noise, five are a host that cannot keep the "
-                                   "cycle"),
-        "missing_frame_cycles": (3, "three cycles (3 ms) without a joint's frame: at 0.9 m/s "
-                                    "the TCP moves 2.7 mm unobserved"),
-        "stale_s": (0.005, "the newest frame older than 5 ms (monotonic receive time): the "
-                           "observer would run on a state 5 periods old"),
-        "startup_frame_timeout_s": (0.5, "every source must have sent within 0.5 s of the "
-                                         "start: drives answer the first SYNC in one period"),
-        "heartbeat_consumer_s": (0.3, "three of a drive's or the DAQ's 100 ms heartbeat "
-                                      "periods (CiA 301 consumer time)"),
+        "lateness_max_s": (
+            0.002,
+            "two periods at 1 kHz: a wake-up later than that has lost a cycle's frames",
+        ),
+        "deadline_misses_max": (
+            5,
+            "five late cycles in a row (5 ms at 1 kHz): one or two late "
+            "wake-ups are noise, five are a host that cannot keep the "
+            "cycle",
+        ),
+        "missing_frame_cycles": (
+            3,
+            "three cycles (3 ms) without a joint's frame: at 0.9 m/s "
+            "the TCP moves 2.7 mm unobserved",
+        ),
+        "stale_s": (
+            0.005,
+            "the newest frame older than 5 ms (monotonic receive time): the "
+            "observer would run on a state 5 periods old",
+        ),
+        "startup_frame_timeout_s": (
+            0.5,
+            "every source must have sent within 0.5 s of the "
+            "start: drives answer the first SYNC in one period",
+        ),
+        "heartbeat_consumer_s": (
+            0.3,
+            "three of a drive's or the DAQ's 100 ms heartbeat periods (CiA 301 consumer time)",
+        ),
     },
     # Test rigs and CI only, NOT FOR A ROBOT: a shared 2-CPU VM without a real-time kernel,
     # where the simulator and the daemon are two processes and the hypervisor (and whatever
@@ -370,24 +463,42 @@ FAULT_PROFILES: dict[str, dict[str, tuple[float, str]]] = {
     # 44-90 ms per 10-run set at load ~2.5, 380 ms with other test suites running (load ~5);
     # longest streak of late-or-skipped cycles 50 (load 2.5) to 381 (load 5).
     "noisy_host": {
-        "lateness_max_s": (0.2, "a wake-up up to 200 ms late is a host pause, not a lost loop: "
-                                "the measured pauses reach 90 ms at load 2.5 (380 ms at load 5 "
-                                "count as misses and fall to deadline_misses_max)"),
-        "deadline_misses_max": (1000, "the realtime clock skips the periods a pause swallowed "
-                                      "and counts each as a miss: the longest measured streak "
-                                      "was 381 (a 380 ms pause); 1000 (1 s without a cycle) "
-                                      "leaves room, and the drives' own heartbeat watch still "
-                                      "brakes a hung daemon"),
-        "missing_frame_cycles": (200, "the simulator, paused while the daemon (at a higher "
-                                      "SCHED_FIFO priority) cycles on, leaves the cycles of its "
-                                      "pause without frames: 200 is twice a 100 ms pause (the "
-                                      "measured streaks were 2-10 cycles)"),
-        "stale_s": (0.5, "frames received before a pause are that old when the loop resumes: "
-                         "0.5 s is above the longest pause measured (380 ms)"),
-        "startup_frame_timeout_s": (5.0, "the simulator's first answers wait for its Python "
-                                         "start-up and page faults on a loaded VM (1-3 s)"),
-        "heartbeat_consumer_s": (1.0, "the simulated drives' 100 ms heartbeats come late by a "
-                                      "pause too: ten periods, above the 380 ms pause"),
+        "lateness_max_s": (
+            0.2,
+            "a wake-up up to 200 ms late is a host pause, not a lost loop: "
+            "the measured pauses reach 90 ms at load 2.5 (380 ms at load 5 "
+            "count as misses and fall to deadline_misses_max)",
+        ),
+        "deadline_misses_max": (
+            1000,
+            "the realtime clock skips the periods a pause swallowed "
+            "and counts each as a miss: the longest measured streak "
+            "was 381 (a 380 ms pause); 1000 (1 s without a cycle) "
+            "leaves room, and the drives' own heartbeat watch still "
+            "brakes a hung daemon",
+        ),
+        "missing_frame_cycles": (
+            200,
+            "the simulator, paused while the daemon (at a higher "
+            "SCHED_FIFO priority) cycles on, leaves the cycles of its "
+            "pause without frames: 200 is twice a 100 ms pause (the "
+            "measured streaks were 2-10 cycles)",
+        ),
+        "stale_s": (
+            0.5,
+            "frames received before a pause are that old when the loop resumes: "
+            "0.5 s is above the longest pause measured (380 ms)",
+        ),
+        "startup_frame_timeout_s": (
+            5.0,
+            "the simulator's first answers wait for its Python "
+            "start-up and page faults on a loaded VM (1-3 s)",
+        ),
+        "heartbeat_consumer_s": (
+            1.0,
+            "the simulated drives' 100 ms heartbeats come late by a "
+            "pause too: ten periods, above the 380 ms pause",
+        ),
     },
 }
 
@@ -398,11 +509,17 @@ def _shipped(name: str) -> Any:
 
 #: The integrity bounds' values, everywhere: ``(value, reason)``.
 INTEGRITY_VALUES: dict[str, tuple[int, str]] = {
-    "bad_frame_consecutive": (3, "three rejected frames in a row: one is line noise, three are "
-                                 "a broken sender or a second one"),
+    "bad_frame_consecutive": (
+        3,
+        "three rejected frames in a row: one is line noise, three are "
+        "a broken sender or a second one",
+    ),
     "bad_frame_window_cycles": (1000, "the rate is judged over one second at 1 kHz"),
-    "bad_frame_max_in_window": (10, "more than 10 rejected frames in that second: far above a "
-                                    "healthy bus's error rate (< 1 in 10^6 frames)"),
+    "bad_frame_max_in_window": (
+        10,
+        "more than 10 rejected frames in that second: far above a "
+        "healthy bus's error rate (< 1 in 10^6 frames)",
+    ),
 }
 
 
@@ -416,44 +533,85 @@ class FaultSection:
     all: constructing a section with other values raises ``ValueError``.
     """
 
-    profile: FaultProfileName = opt("standard", doc="named timing profile: standard (a robot) "
-                                                    "or noisy_host (test rigs on a shared VM)")
-    missing_frame_cycles: int = num(1, 1000, default=_shipped("missing_frame_cycles"),
-                                    doc="consecutive cycles without a joint's frame")
-    startup_frame_timeout_s: float = num(0.001, 60.0, default=_shipped("startup_frame_timeout_s"),
-                                         doc="every source must have sent by then")
-    bad_frame_consecutive: int = num(1, 1000, default=INTEGRITY_VALUES["bad_frame_consecutive"][0],
-                                     doc="consecutive rejected frames")
-    bad_frame_window_cycles: int = num(10, 1_000_000,
-                                       default=INTEGRITY_VALUES["bad_frame_window_cycles"][0],
-                                       doc="window for the rate")
-    bad_frame_max_in_window: int = num(1, 1_000_000,
-                                       default=INTEGRITY_VALUES["bad_frame_max_in_window"][0],
-                                       doc="rejected frames per window")
-    stale_s: float = num(0.0, 10.0, lo_open=True, default=_shipped("stale_s"),
-                         doc="newest frame older than this (monotonic receive time)")
-    deadline_misses_max: int = num(1, 1_000_000, default=_shipped("deadline_misses_max"),
-                                   doc="consecutive deadline misses that trip")
-    lateness_max_s: float = num(0.0, 1.0, lo_open=True, default=_shipped("lateness_max_s"),
-                                doc="wake-up lateness that counts as a miss")
-    heartbeat_consumer_s: float = num(0.0, 60.0, lo_open=True,
-                                      default=_shipped("heartbeat_consumer_s"),
-                                      doc="a drive's or the DAQ's heartbeat silent this long "
-                                          "(3 of its 100 ms periods) is a DRIVE_FAULT")
+    profile: FaultProfileName = opt(
+        "standard",
+        doc="named timing profile: standard (a robot) or noisy_host (test rigs on a shared VM)",
+    )
+    missing_frame_cycles: int = num(
+        1,
+        1000,
+        default=_shipped("missing_frame_cycles"),
+        doc="consecutive cycles without a joint's frame",
+    )
+    startup_frame_timeout_s: float = num(
+        0.001,
+        60.0,
+        default=_shipped("startup_frame_timeout_s"),
+        doc="every source must have sent by then",
+    )
+    bad_frame_consecutive: int = num(
+        1,
+        1000,
+        default=INTEGRITY_VALUES["bad_frame_consecutive"][0],
+        doc="consecutive rejected frames",
+    )
+    bad_frame_window_cycles: int = num(
+        10,
+        1_000_000,
+        default=INTEGRITY_VALUES["bad_frame_window_cycles"][0],
+        doc="window for the rate",
+    )
+    bad_frame_max_in_window: int = num(
+        1,
+        1_000_000,
+        default=INTEGRITY_VALUES["bad_frame_max_in_window"][0],
+        doc="rejected frames per window",
+    )
+    stale_s: float = num(
+        0.0,
+        10.0,
+        lo_open=True,
+        default=_shipped("stale_s"),
+        doc="newest frame older than this (monotonic receive time)",
+    )
+    deadline_misses_max: int = num(
+        1,
+        1_000_000,
+        default=_shipped("deadline_misses_max"),
+        doc="consecutive deadline misses that trip",
+    )
+    lateness_max_s: float = num(
+        0.0,
+        1.0,
+        lo_open=True,
+        default=_shipped("lateness_max_s"),
+        doc="wake-up lateness that counts as a miss",
+    )
+    heartbeat_consumer_s: float = num(
+        0.0,
+        60.0,
+        lo_open=True,
+        default=_shipped("heartbeat_consumer_s"),
+        doc="a drive's or the DAQ's heartbeat silent this long "
+        "(3 of its 100 ms periods) is a DRIVE_FAULT",
+    )
 
     def __post_init__(self) -> None:
         for name in INTEGRITY_BOUNDS:
             fixed = INTEGRITY_VALUES[name][0]
             if getattr(self, name) != fixed:
-                raise ValueError(f"faults.{name} is an integrity bound, fixed at {fixed}: "
-                                 f"{INTEGRITY_VALUES[name][1]}")
+                raise ValueError(
+                    f"faults.{name} is an integrity bound, fixed at {fixed}: "
+                    f"{INTEGRITY_VALUES[name][1]}"
+                )
 
     @classmethod
     def from_profile(cls, profile: str) -> FaultSection:
         """The section of a named profile (:data:`FAULT_PROFILES`)."""
         if profile not in FAULT_PROFILES:
-            raise ValueError(f"unknown fault profile {profile!r} "
-                             f"(profiles: {', '.join(FAULT_PROFILES)})")
+            raise ValueError(
+                f"unknown fault profile {profile!r} (profiles: {', '.join(FAULT_PROFILES)})"
+            )
         # the profiles' numbers are ints (counts) and floats (times), the name one of the
         # profiles (checked above): one dict of Any holds them all
         values: dict[str, Any] = {k: v for k, (v, _) in FAULT_PROFILES[profile].items()}
@@ -466,17 +624,22 @@ class SimSection:
     """The simulated plant and drives (sim_bus only; the daemon ignores it)."""
 
     substep_s: float = num(1e-6, 1e-3, default=1e-4, doc="integrator fixed sub-step")
-    encoder_noise_rad: float = num(0.0, 1e-2, default=2.75e-5,
-                                   doc="uniform motor-position noise bound, link side")
-    encoder_counts_per_rev: int = num(0, 2**31, default=0,
-                                      doc="motor encoder resolution (0: no quantization)")
+    encoder_noise_rad: float = num(
+        0.0, 1e-2, default=2.75e-5, doc="uniform motor-position noise bound, link side"
+    )
+    encoder_counts_per_rev: int = num(
+        0, 2**31, default=0, doc="motor encoder resolution (0: no quantization)"
+    )
     torque_noise_nm: float = num(0.0, 10.0, default=0.0, doc="uniform strain-gauge noise bound")
-    kp_nm_rad: tuple[float, ...] = num(0.0, 1e7, default=(2000.0,), per_joint=True,
-                                       doc="motor-side PID: proportional gain")
-    ki_nm_rad_s: tuple[float, ...] = num(0.0, 1e8, default=(0.0,), per_joint=True,
-                                         doc="motor-side PID: integral gain")
-    kd_nms_rad: tuple[float, ...] = num(0.0, 1e6, default=(100.0,), per_joint=True,
-                                        doc="motor-side PID: derivative gain")
+    kp_nm_rad: tuple[float, ...] = num(
+        0.0, 1e7, default=(2000.0,), per_joint=True, doc="motor-side PID: proportional gain"
+    )
+    ki_nm_rad_s: tuple[float, ...] = num(
+        0.0, 1e8, default=(0.0,), per_joint=True, doc="motor-side PID: integral gain"
+    )
+    kd_nms_rad: tuple[float, ...] = num(
+        0.0, 1e6, default=(100.0,), per_joint=True, doc="motor-side PID: derivative gain"
+    )
     seed: int = num(0, 2**32 - 1, default=1, doc="noise seed; runs are reproducible")
 
 
@@ -539,8 +702,7 @@ def load_config(path: str | Path) -> Config:
     exist: a missing one is a :class:`ConfigError` naming the key, before anything reads it.
     """
     data, raw = read_yaml_file(path)
-    cfg = config_from_mapping(data, source_path=str(path),
-                              sha256=hashlib.sha256(raw).hexdigest())
+    cfg = config_from_mapping(data, source_path=str(path), sha256=hashlib.sha256(raw).hexdigest())
     check_named_files(cfg)
     frame_codec(cfg)  # bus.dbc compiles and carries these joints (ConfigError otherwise)
     return cfg
@@ -588,38 +750,80 @@ def check_against_urdf(cfg: Config) -> None:
             what = "no joint of that name" if uj is None else f"a {uj.type} joint, nothing to lock"
             raise ConfigError(f, key, f"{what} in {where} (movable joints: {', '.join(movable)})")
         if name in names:
-            raise ConfigError(f, key, f"also listed in joints (joints[{names.index(name)}]): a "
-                                      "joint is either driven or locked")
-        if uj.lower is not None and uj.upper is not None and not (
-                uj.lower <= position <= uj.upper):
-            raise ConfigError(f, key, f"{position:g} {uj.unit} is outside the joint's range in "
-                                      f"{where} [{uj.lower:g}, {uj.upper:g}] {uj.unit}")
+            raise ConfigError(
+                f,
+                key,
+                f"also listed in joints (joints[{names.index(name)}]): a "
+                "joint is either driven or locked",
+            )
+        if uj.lower is not None and uj.upper is not None and not (uj.lower <= position <= uj.upper):
+            raise ConfigError(
+                f,
+                key,
+                f"{position:g} {uj.unit} is outside the joint's range in "
+                f"{where} [{uj.lower:g}, {uj.upper:g}] {uj.unit}",
+            )
     for i, j in enumerate(cfg.joints):
         key = f"joints[{i}]"
         uj = urdf.get(j.name)
         if uj is None or not uj.movable:
             what = "no joint of that name" if uj is None else f"a {uj.type} joint"
-            raise ConfigError(f, f"{key}.name", f"{j.name!r}: {what} in {where} (movable "
-                                                f"joints: {', '.join(movable)})")
+            raise ConfigError(
+                f,
+                f"{key}.name",
+                f"{j.name!r}: {what} in {where} (movable joints: {', '.join(movable)})",
+            )
         torque = "N" if uj.type == "prismatic" else "Nm"
         for attr, value, limit, wider, what, unit in (
-                ("peak_torque_nm", j.peak_torque_nm, uj.effort, j.peak_torque_nm > (uj.effort or 0),
-                 "effort limit", torque),
-                ("max_velocity_rad_s", j.max_velocity_rad_s, uj.velocity,
-                 j.max_velocity_rad_s > (uj.velocity or 0), "velocity limit", f"{uj.unit}/s"),
-                ("position_min_rad", j.position_min_rad, uj.lower,
-                 j.position_min_rad < (uj.lower or 0), "lower limit", uj.unit),
-                ("position_max_rad", j.position_max_rad, uj.upper,
-                 j.position_max_rad > (uj.upper or 0), "upper limit", uj.unit)):
+            (
+                "peak_torque_nm",
+                j.peak_torque_nm,
+                uj.effort,
+                j.peak_torque_nm > (uj.effort or 0),
+                "effort limit",
+                torque,
+            ),
+            (
+                "max_velocity_rad_s",
+                j.max_velocity_rad_s,
+                uj.velocity,
+                j.max_velocity_rad_s > (uj.velocity or 0),
+                "velocity limit",
+                f"{uj.unit}/s",
+            ),
+            (
+                "position_min_rad",
+                j.position_min_rad,
+                uj.lower,
+                j.position_min_rad < (uj.lower or 0),
+                "lower limit",
+                uj.unit,
+            ),
+            (
+                "position_max_rad",
+                j.position_max_rad,
+                uj.upper,
+                j.position_max_rad > (uj.upper or 0),
+                "upper limit",
+                uj.unit,
+            ),
+        ):
             if limit is not None and wider:
-                raise ConfigError(f, f"{key}.{attr}",
-                                  f"{value:g} {unit} is wider than the {what} of joint "
-                                  f"{j.name!r} in {where} ({limit:g} {unit}): a config may not "
-                                  "exceed its URDF")
+                raise ConfigError(
+                    f,
+                    f"{key}.{attr}",
+                    f"{value:g} {unit} is wider than the {what} of joint "
+                    f"{j.name!r} in {where} ({limit:g} {unit}): a config may not "
+                    "exceed its URDF",
+                )
     missing = [n for n in movable if n not in names and n not in cfg.robot.locked_joints]
     if missing:
-        raise ConfigError(f, "joints", f"{where} moves {', '.join(missing)} too: list each in "
-                                       "joints, or fix it in robot.locked_joints")
+        raise ConfigError(
+            f,
+            "joints",
+            f"{where} moves {', '.join(missing)} too: list each in "
+            "joints, or fix it in robot.locked_joints",
+        )
 
 
 class StrictLoader(yaml.SafeLoader):
@@ -634,7 +838,8 @@ class StrictLoader(yaml.SafeLoader):
 StrictLoader.add_implicit_resolver(
     "tag:yaml.org,2002:float",
     re.compile(r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"),
-    list("-+0123456789."))
+    list("-+0123456789."),
+)
 
 
 def _reject_duplicate_keys(node: yaml.Node, path: str, file: str, seen: set[int]) -> None:
@@ -649,9 +854,12 @@ def _reject_duplicate_keys(node: yaml.Node, path: str, file: str, seen: set[int]
                 key = str(key_node.value)
                 line = key_node.start_mark.line + 1
                 if key in first and key_node.tag != "tag:yaml.org,2002:merge":
-                    raise ConfigError(file, _join(path, key),
-                                      f"duplicate key: first at line {first[key]}, again at "
-                                      f"line {line} (YAML would silently keep the last)")
+                    raise ConfigError(
+                        file,
+                        _join(path, key),
+                        f"duplicate key: first at line {first[key]}, again at "
+                        f"line {line} (YAML would silently keep the last)",
+                    )
                 first.setdefault(key, line)
             else:
                 key = "?"
@@ -714,8 +922,9 @@ def read_yaml_file(path: str | Path) -> tuple[Any, bytes]:
 def config_from_mapping(data: Any, *, source_path: str = "<memory>", sha256: str = "") -> Config:
     """Validate an already-parsed mapping (tests, generated configs)."""
     if not isinstance(data, dict):
-        raise ConfigError(source_path, "",
-                          f"top level must be a mapping, got {describe_kind(data)}")
+        raise ConfigError(
+            source_path, "", f"top level must be a mapping, got {describe_kind(data)}"
+        )
     if "joints" not in data:
         raise ConfigError(source_path, "joints", "missing required section")
     builder = SchemaBuilder(source_path)
@@ -767,11 +976,17 @@ class SchemaBuilder:
                 # An omitted section or per-joint value still has to fit the robot: built from
                 # its defaults like a written one (a 1-value default becomes one per joint).
                 tp = hints[name]
-                if (isinstance(tp, type) and dataclasses.is_dataclass(tp)
-                        and f.default_factory is not dataclasses.MISSING):
+                if (
+                    isinstance(tp, type)
+                    and dataclasses.is_dataclass(tp)
+                    and f.default_factory is not dataclasses.MISSING
+                ):
                     kwargs[name] = self.build(tp, {}, key)
-                elif (f.metadata.get("per_joint") and isinstance(f.default, tuple)
-                      and len(f.default) == 1):
+                elif (
+                    f.metadata.get("per_joint")
+                    and isinstance(f.default, tuple)
+                    and len(f.default) == 1
+                ):
                     kwargs[name] = self.value(tp, f.default[0], key, f.metadata)
                 continue
             kwargs[name] = self.value(hints[name], data[name], key, f.metadata)
@@ -797,8 +1012,9 @@ class SchemaBuilder:
             out = {}
             for name, item in v.items():
                 if not isinstance(name, str) or not name:
-                    self.fail(key, f"keys must be non-empty names, got {describe_kind(name)} "
-                                   f"{name!r}")
+                    self.fail(
+                        key, f"keys must be non-empty names, got {describe_kind(name)} {name!r}"
+                    )
                 out[name] = self.scalar(args[1], item, f"{key}.{name}", meta)
             return types.MappingProxyType(out)  # read-only: the config is frozen
         if origin is tuple:
@@ -814,8 +1030,9 @@ class SchemaBuilder:
                     self.fail(key, f"needs one value per joint ({self.n_joints}), got {len(v)}")
             elif not isinstance(v, list):
                 self.fail(key, f"must be a list, got {describe_kind(v)}")
-            return tuple(self.scalar(item_tp, item, f"{key}[{i}]", meta) for i, item in
-                         enumerate(v))
+            return tuple(
+                self.scalar(item_tp, item, f"{key}[{i}]", meta) for i, item in enumerate(v)
+            )
         return self.scalar(tp, v, key, meta)
 
     def scalar(self, tp: Any, v: Any, key: str, meta: typing.Mapping[str, Any]) -> Any:
@@ -863,19 +1080,22 @@ def _fault_section(builder: SchemaBuilder, data: Any) -> FaultSection:
             continue
         if key in INTEGRITY_BOUNDS:
             fixed, why = INTEGRITY_VALUES[key]
-            builder.fail(f"faults.{key}",
-                         f"is an integrity bound, fixed at {fixed} in every configuration and "
-                         f"not settable from a file: {why}. Duplicate frames in a cycle, a "
-                         "second sender, CRC, counter and length faults are never the host's "
-                         "timing, so no profile widens them")
+            builder.fail(
+                f"faults.{key}",
+                f"is an integrity bound, fixed at {fixed} in every configuration and "
+                f"not settable from a file: {why}. Duplicate frames in a cycle, a "
+                "second sender, CRC, counter and length faults are never the host's "
+                "timing, so no profile widens them",
+            )
         if key in TIMING_BOUNDS:
-            builder.fail(f"faults.{key}",
-                         "is a timing bound, set only through the named profile: use "
-                         f"faults.profile ({' | '.join(FAULT_PROFILES)}; values and reasons in "
-                         "rtdaemon/config.py FAULT_PROFILES)")
+            builder.fail(
+                f"faults.{key}",
+                "is a timing bound, set only through the named profile: use "
+                f"faults.profile ({' | '.join(FAULT_PROFILES)}; values and reasons in "
+                "rtdaemon/config.py FAULT_PROFILES)",
+            )
         builder.fail(f"faults.{key}", "unknown key (known keys: profile)")
-    profile = builder.value(FaultProfileName, data.get("profile", "standard"), "faults.profile",
-                            {})
+    profile = builder.value(FaultProfileName, data.get("profile", "standard"), "faults.profile", {})
     return FaultSection.from_profile(profile)
 
 
@@ -883,19 +1103,28 @@ def _check_robot_payload(cfg: Config) -> None:
     """The start-up payload passes the same plausibility check a run-time request does."""
     f, r = cfg.source_path, cfg.robot
     if r.payload is not None and r.payload_kg > 0.0:
-        raise ConfigError(f, "robot.payload", "robot.payload_kg is set too: one payload only "
-                          "(payload_kg is a point mass at the flange origin)")
+        raise ConfigError(
+            f,
+            "robot.payload",
+            "robot.payload_kg is set too: one payload only "
+            "(payload_kg is a point mass at the flange origin)",
+        )
     for key in ("com_m", "inertia_kgm2"):
         if r.payload is not None and len(getattr(r.payload, key)) != 3:
-            raise ConfigError(f, f"robot.payload.{key}",
-                              f"needs 3 values, got {len(getattr(r.payload, key))}")
+            raise ConfigError(
+                f, f"robot.payload.{key}", f"needs 3 values, got {len(getattr(r.payload, key))}"
+            )
     from rtdaemon.core.payload import check_payload  # core imports config: import when used
 
     p = r.payload
-    mass, com, inertia = ((p.mass_kg, p.com_m, p.inertia_kgm2) if p is not None
-                          else (r.payload_kg, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)))
-    why = check_payload(mass, com, inertia, rated_kg=r.rated_payload_kg,
-                        max_com_m=r.payload_max_com_m)
+    mass, com, inertia = (
+        (p.mass_kg, p.com_m, p.inertia_kgm2)
+        if p is not None
+        else (r.payload_kg, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    )
+    why = check_payload(
+        mass, com, inertia, rated_kg=r.rated_payload_kg, max_com_m=r.payload_max_com_m
+    )
     if why is not None:
         raise ConfigError(f, "robot.payload" if p is not None else "robot.payload_kg", why)
 
@@ -904,8 +1133,9 @@ def _cross_check(cfg: Config) -> None:
     """Checks that need more than one key."""
     f = cfg.source_path
     if len(cfg.robot.gravity_m_s2) != 3:
-        raise ConfigError(f, "robot.gravity_m_s2",
-                          f"needs 3 values, got {len(cfg.robot.gravity_m_s2)}")
+        raise ConfigError(
+            f, "robot.gravity_m_s2", f"needs 3 values, got {len(cfg.robot.gravity_m_s2)}"
+        )
     _check_robot_payload(cfg)
     names = [j.name for j in cfg.joints]
     for i, j in enumerate(cfg.joints):
@@ -913,38 +1143,56 @@ def _cross_check(cfg: Config) -> None:
         if names.index(j.name) != i:
             raise ConfigError(f, f"{key}.name", f"duplicate joint name {j.name!r}")
         if j.position_min_rad >= j.position_max_rad:
-            raise ConfigError(f, f"{key}.position_min_rad",
-                              f"must be below position_max_rad ({j.position_max_rad:g}), "
-                              f"got {j.position_min_rad:g}")
+            raise ConfigError(
+                f,
+                f"{key}.position_min_rad",
+                f"must be below position_max_rad ({j.position_max_rad:g}), "
+                f"got {j.position_min_rad:g}",
+            )
         if j.peak_torque_nm > j.torque_sensor_range_nm:
-            raise ConfigError(f, f"{key}.torque_sensor_range_nm",
-                              f"below the joint's peak torque ({j.peak_torque_nm:g} Nm): the "
-                              "sensor would saturate in normal use")
+            raise ConfigError(
+                f,
+                f"{key}.torque_sensor_range_nm",
+                f"below the joint's peak torque ({j.peak_torque_nm:g} Nm): the "
+                "sensor would saturate in normal use",
+            )
         thr = cfg.detection.thresholds_nm[i]
         if thr >= j.torque_sensor_range_nm:
-            raise ConfigError(f, f"detection.thresholds_nm[{i}]",
-                              f"{thr:g} Nm is not below the torque sensor range "
-                              f"({j.torque_sensor_range_nm:g} Nm) of joint {j.name!r}: it could "
-                              "never trip")
+            raise ConfigError(
+                f,
+                f"detection.thresholds_nm[{i}]",
+                f"{thr:g} Nm is not below the torque sensor range "
+                f"({j.torque_sensor_range_nm:g} Nm) of joint {j.name!r}: it could "
+                "never trip",
+            )
     if cfg.audit.retention_max_bytes < 4 * cfg.audit.segment_max_bytes:
         # Below that a run's own segments would be deleted as soon as they close.
-        raise ConfigError(f, "audit.retention_max_bytes",
-                          f"{cfg.audit.retention_max_bytes} bytes is under 4 x "
-                          f"audit.segment_max_bytes ({cfg.audit.segment_max_bytes})")
+        raise ConfigError(
+            f,
+            "audit.retention_max_bytes",
+            f"{cfg.audit.retention_max_bytes} bytes is under 4 x "
+            f"audit.segment_max_bytes ({cfg.audit.segment_max_bytes})",
+        )
     nyquist = math.pi / cfg.cycle.period_s
     for i, w in enumerate(cfg.observer.omega_o_rad_s):
         # The discrete observer's poles exp(-w T) stay meaningful only well below Nyquist;
         # at w T > 1 forward Euler is near instability and the exact form aliases noise.
         if w * cfg.cycle.period_s > 0.5:
-            raise ConfigError(f, f"observer.omega_o_rad_s[{i}]",
-                              f"{w:g} rad/s is too high for period {cfg.cycle.period_s:g} s "
-                              f"(need omega_o * period <= 0.5, i.e. <= "
-                              f"{0.5 / cfg.cycle.period_s:g} rad/s; Nyquist {nyquist:g} rad/s)")
+            raise ConfigError(
+                f,
+                f"observer.omega_o_rad_s[{i}]",
+                f"{w:g} rad/s is too high for period {cfg.cycle.period_s:g} s "
+                f"(need omega_o * period <= 0.5, i.e. <= "
+                f"{0.5 / cfg.cycle.period_s:g} rad/s; Nyquist {nyquist:g} rad/s)",
+            )
     for i, k in enumerate(cfg.observer.gm_gain_1_s):
         if k * cfg.cycle.period_s > 0.5:
-            raise ConfigError(f, f"observer.gm_gain_1_s[{i}]",
-                              f"{k:g} 1/s is too high for period {cfg.cycle.period_s:g} s "
-                              f"(need gain * period <= 0.5)")
+            raise ConfigError(
+                f,
+                f"observer.gm_gain_1_s[{i}]",
+                f"{k:g} 1/s is too high for period {cfg.cycle.period_s:g} s "
+                f"(need gain * period <= 0.5)",
+            )
     if cfg.observer.shadow == cfg.observer.primary:
         raise ConfigError(f, "observer.shadow", "must differ from observer.primary (or be null)")
     if cfg.bus.data_bitrate and not cfg.bus.fd:
@@ -952,12 +1200,16 @@ def _cross_check(cfg: Config) -> None:
     if cfg.bus.fd and cfg.bus.interface == "socketcan" and cfg.bus.data_bitrate is None:
         raise ConfigError(f, "bus.data_bitrate", "CAN FD on socketcan needs a data bitrate")
     if cfg.sim.substep_s > cfg.cycle.period_s:
-        raise ConfigError(f, "sim.substep_s", f"must not exceed cycle.period_s "
-                                              f"({cfg.cycle.period_s:g} s)")
+        raise ConfigError(
+            f, "sim.substep_s", f"must not exceed cycle.period_s ({cfg.cycle.period_s:g} s)"
+        )
     ratio = cfg.cycle.period_s / cfg.sim.substep_s
     if abs(ratio - round(ratio)) > 1e-6:
-        raise ConfigError(f, "sim.substep_s", f"must divide cycle.period_s "
-                                              f"({cfg.cycle.period_s:g} s) into whole sub-steps")
+        raise ConfigError(
+            f,
+            "sim.substep_s",
+            f"must divide cycle.period_s ({cfg.cycle.period_s:g} s) into whole sub-steps",
+        )
 
 
 def _join(prefix: str, name: str) -> str:
@@ -966,8 +1218,15 @@ def _join(prefix: str, name: str) -> str:
 
 def describe_kind(v: Any) -> str:
     """'a mapping', 'a list', ... for error messages."""
-    return {dict: "a mapping", list: "a list", str: "a string", bool: "a bool", int: "an integer",
-            float: "a number", type(None): "nothing (null)"}.get(type(v), type(v).__name__)
+    return {
+        dict: "a mapping",
+        list: "a list",
+        str: "a string",
+        bool: "a bool",
+        int: "an integer",
+        float: "a number",
+        type(None): "nothing (null)",
+    }.get(type(v), type(v).__name__)
 
 
 def replace(cfg: Config, **sections: Any) -> Config:
@@ -975,6 +1234,7 @@ def replace(cfg: Config, **sections: Any) -> Config:
     new = dataclasses.replace(cfg, **sections)
     _cross_check(new)
     return new
+
 
 # --------------------------------------------------------------------------- the frame set
 
@@ -999,8 +1259,9 @@ def frame_codec(cfg: Config) -> FrameCodec:
     try:
         codec = codec_for_dbc(path)
     except FrameSetError as exc:
-        raise ConfigError(cfg.source_path, "bus.dbc",
-                          f"{path}: not a frame set rtdaemon can run: {exc}") from None
+        raise ConfigError(
+            cfg.source_path, "bus.dbc", f"{path}: not a frame set rtdaemon can run: {exc}"
+        ) from None
     check_frame_set(cfg, codec.frame_set)
     return codec
 
@@ -1016,27 +1277,40 @@ def check_frame_set(cfg: Config, frame_set: FrameSet) -> None:
     from drivers.frameset import FrameKind
 
     f, n, path = cfg.source_path, cfg.n_joints, frame_set.path
-    fix = (f"write this robot's with `rtdaemon frameset {f} --out FILE.dbc` and name it in "
-           "bus.dbc")
+    fix = f"write this robot's with `rtdaemon frameset {f} --out FILE.dbc` and name it in bus.dbc"
     unset = " (bus.dbc unset: the shipped dcra7.dbc)" if cfg.bus.dbc is None else ""
     n_dbc = len(frame_set.of_kind(FrameKind.ENCODER))
     if n_dbc != n:
-        raise ConfigError(f, "bus.dbc", f"{path}{unset} carries {n_dbc} joints "
-                                        f"(ENCODER_J1..J{n_dbc}), the config {n}: {fix}")
+        raise ConfigError(
+            f,
+            "bus.dbc",
+            f"{path}{unset} carries {n_dbc} joints (ENCODER_J1..J{n_dbc}), the config {n}: {fix}",
+        )
     for kind in (FrameKind.TORQUE, FrameKind.TORQUE_FD):
         fields = [v for m in frame_set.of_kind(kind) for v in m.values]
         if len(fields) != n:
-            raise ConfigError(f, "bus.dbc", f"{path}{unset}: {kind.name} carries {len(fields)} "
-                                            f"joint torques, the config {n} joints: {fix}")
+            raise ConfigError(
+                f,
+                "bus.dbc",
+                f"{path}{unset}: {kind.name} carries {len(fields)} "
+                f"joint torques, the config {n} joints: {fix}",
+            )
         for i, (j, v) in enumerate(zip(cfg.joints, fields, strict=True)):
             r = j.torque_sensor_range_nm
             if v.minimum > -r or v.maximum < r:
-                raise ConfigError(f, f"joints[{i}].torque_sensor_range_nm",
-                                  f"{r:g} Nm does not fit {v.name} of {kind.name} in {path}"
-                                  f"{unset} ([{v.minimum:g}, {v.maximum:g}] Nm): {fix}")
+                raise ConfigError(
+                    f,
+                    f"joints[{i}].torque_sensor_range_nm",
+                    f"{r:g} Nm does not fit {v.name} of {kind.name} in {path}"
+                    f"{unset} ([{v.minimum:g}, {v.maximum:g}] Nm): {fix}",
+                )
     for m in (*frame_set.of_kind(FrameKind.STOP), *frame_set.of_kind(FrameKind.SPEED_REQUEST)):
         mask = next(v for v in m.values if v.name == "joint_mask")
         if mask.raw_max < (1 << n) - 1:
-            raise ConfigError(f, "bus.dbc", f"{path}{unset}: {m.name}.joint_mask holds up to "
-                                            f"{mask.raw_max}, {n} joints need {(1 << n) - 1}: "
-                                            f"{fix}")
+            raise ConfigError(
+                f,
+                "bus.dbc",
+                f"{path}{unset}: {m.name}.joint_mask holds up to "
+                f"{mask.raw_max}, {n} joints need {(1 << n) - 1}: "
+                f"{fix}",
+            )

@@ -14,8 +14,7 @@ from typing import Any
 
 import rtdaemon
 
-__all__ = ["GIT_COMMIT_ENV", "file_sha256", "git_commit", "software_identity",
-           "software_version"]
+__all__ = ["GIT_COMMIT_ENV", "file_sha256", "git_commit", "software_identity", "software_version"]
 
 #: Set by a packager or a deployment to the commit the install was built from.
 GIT_COMMIT_ENV = "RTDAEMON_GIT_COMMIT"
@@ -44,14 +43,14 @@ def _read_head(src: Path) -> str | None:
         text = git.read_text().strip()
         if not text.startswith("gitdir:"):
             return None
-        git = (src / text[len("gitdir:"):].strip()).resolve()
+        git = (src / text[len("gitdir:") :].strip()).resolve()
     common = git
     if (git / "commondir").is_file():
         common = (git / (git / "commondir").read_text().strip()).resolve()
     head = (git / "HEAD").read_text().strip()
     if not head.startswith("ref:"):
         return head if _is_sha(head) else None  # detached
-    ref = head[len("ref:"):].strip()
+    ref = head[len("ref:") :].strip()
     for base in (git, common):
         if (base / ref).is_file():
             commit = (base / ref).read_text().strip()
@@ -93,8 +92,9 @@ def file_sha256(path: str | Path | None) -> str | None:
         return None
 
 
-def software_identity(cfg: Any, frame_set_path: str | Path | None = None,
-                      frame_set_sha256: str | None = None) -> dict[str, Any]:
+def software_identity(
+    cfg: Any, frame_set_path: str | Path | None = None, frame_set_sha256: str | None = None
+) -> dict[str, Any]:
     """The software and the files of a run: version, commit, and the sha256 of each file.
 
     ``frame_set_path`` is the DBC the codec was compiled from (the default: the config's

@@ -36,8 +36,11 @@ def plain(v: Any, *, drop_private: bool = False) -> Any:
     start with ``_`` (in-memory extras such as arrays kept for plotting) are left out.
     """
     if isinstance(v, Mapping):
-        return {str(k): plain(x, drop_private=drop_private) for k, x in v.items()
-                if not (drop_private and str(k).startswith("_"))}
+        return {
+            str(k): plain(x, drop_private=drop_private)
+            for k, x in v.items()
+            if not (drop_private and str(k).startswith("_"))
+        }
     if isinstance(v, (list, tuple)):
         return [plain(x, drop_private=drop_private) for x in v]
     if isinstance(v, np.ndarray):

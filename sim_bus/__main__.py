@@ -37,31 +37,55 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_bus", description=__doc__.splitlines()[0])
     parser.add_argument("--config", required=True, help="robot config YAML (its bus section)")
     parser.add_argument("--scenario", required=True, help="scenario YAML")
-    parser.add_argument("--out", default=None, help="directory for sim_truth.npz and "
-                                                    "sim_summary.json (default: none written)")
-    parser.add_argument("--duration-s", type=float, default=None,
-                        help="plant time to run (default: the scenario's duration_s)")
-    parser.add_argument("--heartbeat-consumer-s", type=float, default=None,
-                        help="the drives brake when the daemon's heartbeat (or SYNC) is silent "
-                             "this long (default: the node's 30 ms)")
+    parser.add_argument(
+        "--out",
+        default=None,
+        help="directory for sim_truth.npz and sim_summary.json (default: none written)",
+    )
+    parser.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="plant time to run (default: the scenario's duration_s)",
+    )
+    parser.add_argument(
+        "--heartbeat-consumer-s",
+        type=float,
+        default=None,
+        help="the drives brake when the daemon's heartbeat (or SYNC) is silent "
+        "this long (default: the node's 30 ms)",
+    )
     args = parser.parse_args(argv)
     try:
         cfg = load_config(args.config)
         scenario = load_scenario(args.scenario, cfg)
         b = cfg.bus
-        bus = open_bus(b.interface, b.channel, fd=b.fd, bitrate=b.bitrate,
-                       data_bitrate=b.data_bitrate, receive_own_messages=b.receive_own_messages)
+        bus = open_bus(
+            b.interface,
+            b.channel,
+            fd=b.fd,
+            bitrate=b.bitrate,
+            data_bitrate=b.data_bitrate,
+            receive_own_messages=b.receive_own_messages,
+        )
     except ConfigError as exc:
         print(f"sim_bus: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except (BusConfigError, DynamicsError) as exc:
-        print(f"sim_bus: {args.config}: bus: {exc}" if isinstance(exc, BusConfigError)
-              else f"sim_bus: {args.config}: robot.urdf: {exc}", file=sys.stderr)
+        print(
+            f"sim_bus: {args.config}: bus: {exc}"
+            if isinstance(exc, BusConfigError)
+            else f"sim_bus: {args.config}: robot.urdf: {exc}",
+            file=sys.stderr,
+        )
         return EXIT_USAGE
     try:
         try:
-            extra = ({} if args.heartbeat_consumer_s is None
-                     else {"heartbeat_consumer_s": args.heartbeat_consumer_s})
+            extra = (
+                {}
+                if args.heartbeat_consumer_s is None
+                else {"heartbeat_consumer_s": args.heartbeat_consumer_s}
+            )
             node = SimNode(cfg, scenario, bus, **extra)
         except ContactError as exc:
             print(f"sim_bus: {args.scenario}: {exc}", file=sys.stderr)
@@ -73,9 +97,12 @@ def main(argv: list[str] | None = None) -> int:
         except Exception as exc:  # noqa: BLE001  (the run is over; its results still count)
             print(f"sim_bus: bus shutdown failed: {type(exc).__name__}: {exc}", file=sys.stderr)
     if node.bus_errors:
-        print(f"sim_bus: {sum(node.bus_errors.values())} bus error(s) survived "
-              f"({dict(node.bus_errors)}, {node.bus_error_onsets} onset(s)); last: "
-              f"{node.bus_error_last}", file=sys.stderr)
+        print(
+            f"sim_bus: {sum(node.bus_errors.values())} bus error(s) survived "
+            f"({dict(node.bus_errors)}, {node.bus_error_onsets} onset(s)); last: "
+            f"{node.bus_error_last}",
+            file=sys.stderr,
+        )
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)

@@ -108,8 +108,9 @@ class ProfileSpec:
     start_s: float = num(0.0, 1e4, doc="profile begins")
     end_s: float = num(0.0, 1e4, lo_open=True, doc="profile ends (exclusive)")
     amplitude_nm: float = num(-1000.0, 1000.0, doc="peak joint torque")
-    period_s: float | None = num(0.0, 1e4, lo_open=True, default=None,
-                                 doc="square and triangle only: period of the wave")
+    period_s: float | None = num(
+        0.0, 1e4, lo_open=True, default=None, doc="square and triangle only: period of the wave"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -122,19 +123,25 @@ class ObstacleSpec:
     point_m: tuple[float, ...] = num(-5.0, 5.0, doc="contact point in the link frame, 3 values")
     shape: Literal["plane", "sphere"] = opt("plane", doc="plane or sphere")
     position_m: tuple[float, ...] = num(-10.0, 10.0, doc="plane point or sphere centre, world")
-    normal: tuple[float, ...] | None = num(-1.0, 1.0, default=None,
-                                           doc="plane only: outward normal (normalized)")
-    radius_m: float | None = num(0.0, 10.0, lo_open=True, default=None,
-                                 doc="sphere only: radius")
+    normal: tuple[float, ...] | None = num(
+        -1.0, 1.0, default=None, doc="plane only: outward normal (normalized)"
+    )
+    radius_m: float | None = num(0.0, 10.0, lo_open=True, default=None, doc="sphere only: radius")
     stiffness_n_m: float = num(0.0, 1e8, lo_open=True, doc="contact spring k")
     damping_ns_m: float = num(0.0, 1e6, default=0.0, doc="contact damper c")
-    body_mass_kg: float | None = num(0.0, 1000.0, lo_open=True, default=None,
-                                     doc="effective mass of a free obstacle (null: fixed)")
+    body_mass_kg: float | None = num(
+        0.0,
+        1000.0,
+        lo_open=True,
+        default=None,
+        doc="effective mass of a free obstacle (null: fixed)",
+    )
     mount_stiffness_n_m: float = num(0.0, 1e7, default=0.0, doc="mounted body: spring to rest")
     mount_damping_ns_m: float = num(0.0, 1e5, default=0.0, doc="mounted body: damper")
     start_s: float = num(0.0, 1e4, default=0.0, doc="obstacle present from")
-    end_s: float | None = num(0.0, 1e4, lo_open=True, default=None,
-                              doc="obstacle withdrawn at (null: never)")
+    end_s: float | None = num(
+        0.0, 1e4, lo_open=True, default=None, doc="obstacle withdrawn at (null: never)"
+    )
 
 
 ContactSpec = ProfileSpec | ObstacleSpec
@@ -265,8 +272,15 @@ class ContactModel:
     :attr:`penetration_m` (profiles: force and penetration 0, active while nonzero).
     """
 
-    def __init__(self, model: pin.Model, specs: tuple[ContactSpec, ...] | list[ContactSpec],
-                 *, period_s: float, substep_s: float, key_prefix: str = "contacts") -> None:
+    def __init__(
+        self,
+        model: pin.Model,
+        specs: tuple[ContactSpec, ...] | list[ContactSpec],
+        *,
+        period_s: float,
+        substep_s: float,
+        key_prefix: str = "contacts",
+    ) -> None:
         self.n = model.nv
         self.specs = tuple(specs)
         self.period_s = float(period_s)
@@ -288,13 +302,21 @@ class ContactModel:
                 continue
             if not self.model.existFrame(spec.link):
                 names = sorted({f.name for f in self.model.frames} - {"universe"})
-                raise ContactError(f"{key}.link", f"no link or frame {spec.link!r} in the URDF "
-                                                  f"(known: {', '.join(names)})")
+                raise ContactError(
+                    f"{key}.link",
+                    f"no link or frame {spec.link!r} in the URDF (known: {', '.join(names)})",
+                )
             parent = self.model.frames[self.model.getFrameId(spec.link)]
             placement = parent.placement * pin.SE3(np.eye(3), np.array(spec.point_m, float))
-            fid = self.model.addFrame(pin.Frame(f"contact_{i}_{spec.name}", parent.parentJoint,
-                                                self.model.getFrameId(spec.link), placement,
-                                                pin.FrameType.OP_FRAME))
+            fid = self.model.addFrame(
+                pin.Frame(
+                    f"contact_{i}_{spec.name}",
+                    parent.parentJoint,
+                    self.model.getFrameId(spec.link),
+                    placement,
+                    pin.FrameType.OP_FRAME,
+                )
+            )
             self._obstacles.append((i, _Obstacle(spec, fid, self.period_s, key)))
         self.data = self.model.createData()
         m = len(self.specs)
@@ -330,8 +352,9 @@ class ContactModel:
             # The gap cannot close before it would at _SKIP_FACTOR times the present speed
             # plus _SKIP_SPEED_M_S: skip the kinematics until then (never past the window).
             closing = _SKIP_FACTOR * speed + _SKIP_SPEED_M_S
-            ob.recheck_s = max(t_s, ob.t_from) + (ob.gap_m - _SKIP_MARGIN_M) / closing \
-                - self.period_s
+            ob.recheck_s = (
+                max(t_s, ob.t_from) + (ob.gap_m - _SKIP_MARGIN_M) / closing - self.period_s
+            )
         return None
 
     def end_cycle(self, t_s: float, q: np.ndarray, qd: np.ndarray, *, stepped: bool) -> None:
@@ -384,8 +407,9 @@ class ContactModel:
             else:
                 ys = vs = ob.y  # zeros: a fixed obstacle never moves
             if ob.present(t_s):
-                jac = pin.computeFrameJacobian(self.model, self.data, q, ob.frame_id,
-                                               pin.LOCAL_WORLD_ALIGNED)
+                jac = pin.computeFrameJacobian(
+                    self.model, self.data, q, ob.frame_id, pin.LOCAL_WORLD_ALIGNED
+                )
                 lin = jac[:3]
                 p = self.data.oMf[ob.frame_id].translation
                 vp = lin @ qd
@@ -422,10 +446,10 @@ class ContactModel:
 
     # ------------------------------------------------------------------ helpers
 
-    def _point(self, ob: _Obstacle, q: np.ndarray, qd: np.ndarray
-               ) -> tuple[np.ndarray, np.ndarray]:
-        jac = pin.computeFrameJacobian(self.model, self.data, q, ob.frame_id,
-                                       pin.LOCAL_WORLD_ALIGNED)
+    def _point(self, ob: _Obstacle, q: np.ndarray, qd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        jac = pin.computeFrameJacobian(
+            self.model, self.data, q, ob.frame_id, pin.LOCAL_WORLD_ALIGNED
+        )
         return self.data.oMf[ob.frame_id].translation.copy(), jac[:3] @ qd
 
     def point_position_m(self, index: int, q: np.ndarray) -> np.ndarray:
@@ -437,8 +461,9 @@ class ContactModel:
     def point_jacobian(self, index: int, q: np.ndarray) -> np.ndarray:
         """Linear Jacobian (3 x n, world axes) of contact ``index``'s point."""
         ob = self._obstacle(index)
-        return pin.computeFrameJacobian(self.model, self.data, q, ob.frame_id,
-                                        pin.LOCAL_WORLD_ALIGNED)[:3].copy()
+        return pin.computeFrameJacobian(
+            self.model, self.data, q, ob.frame_id, pin.LOCAL_WORLD_ALIGNED
+        )[:3].copy()
 
     def body_state(self, index: int) -> tuple[np.ndarray, np.ndarray]:
         """Displacement and velocity of contact ``index``'s body (copies)."""

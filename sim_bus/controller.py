@@ -62,14 +62,20 @@ class ControlMode(enum.Enum):
 
 
 class PidGravityController:
-    """Motor-side PID + gravity compensation for n elastic joints; call :meth:`update` per cycle.
-    """
+    """Motor-side PID + gravity compensation for n elastic joints; call :meth:`update` per cycle."""
 
-    def __init__(self, model: pin.Model, *, stiffness_nm_rad: np.ndarray,
-                 kp_nm_rad: np.ndarray, ki_nm_rad_s: np.ndarray, kd_nms_rad: np.ndarray,
-                 peak_torque_nm: np.ndarray,
-                 brake_decel_rad_s2: float | np.ndarray = BRAKE_DECEL_RAD_S2,
-                 integral_band_rad: float | np.ndarray = INTEGRAL_BAND_RAD) -> None:
+    def __init__(
+        self,
+        model: pin.Model,
+        *,
+        stiffness_nm_rad: np.ndarray,
+        kp_nm_rad: np.ndarray,
+        ki_nm_rad_s: np.ndarray,
+        kd_nms_rad: np.ndarray,
+        peak_torque_nm: np.ndarray,
+        brake_decel_rad_s2: float | np.ndarray = BRAKE_DECEL_RAD_S2,
+        integral_band_rad: float | np.ndarray = INTEGRAL_BAND_RAD,
+    ) -> None:
         self.model = model
         self.data = model.createData()
         n = model.nv
@@ -99,17 +105,20 @@ class PidGravityController:
         self._qd_ref = np.zeros(n)
 
     @classmethod
-    def from_config(cls, cfg: Config,
-                    brake_decel_rad_s2: float | np.ndarray = BRAKE_DECEL_RAD_S2
-                    ) -> PidGravityController:
+    def from_config(
+        cls, cfg: Config, brake_decel_rad_s2: float | np.ndarray = BRAKE_DECEL_RAD_S2
+    ) -> PidGravityController:
         # The point mass robot.payload_kg only, as the drives have always compensated it.
         model = model_from_config(cfg, payload=Payload(cfg.robot.payload_kg))
-        return cls(model, stiffness_nm_rad=cfg.joint_array("stiffness_nm_rad"),
-                   kp_nm_rad=np.asarray(cfg.sim.kp_nm_rad, dtype=float),
-                   ki_nm_rad_s=np.asarray(cfg.sim.ki_nm_rad_s, dtype=float),
-                   kd_nms_rad=np.asarray(cfg.sim.kd_nms_rad, dtype=float),
-                   peak_torque_nm=cfg.joint_array("peak_torque_nm"),
-                   brake_decel_rad_s2=brake_decel_rad_s2)
+        return cls(
+            model,
+            stiffness_nm_rad=cfg.joint_array("stiffness_nm_rad"),
+            kp_nm_rad=np.asarray(cfg.sim.kp_nm_rad, dtype=float),
+            ki_nm_rad_s=np.asarray(cfg.sim.ki_nm_rad_s, dtype=float),
+            kd_nms_rad=np.asarray(cfg.sim.kd_nms_rad, dtype=float),
+            peak_torque_nm=cfg.joint_array("peak_torque_nm"),
+            brake_decel_rad_s2=brake_decel_rad_s2,
+        )
 
     def reset(self) -> None:
         """Clear the integrator and any brake: follow references again."""
@@ -133,8 +142,14 @@ class PidGravityController:
         """The link reference ``(q_d, qd_d)`` used in the last update (copies)."""
         return self._q_ref.copy(), self._qd_ref.copy()
 
-    def update(self, q_d_rad: np.ndarray, qd_d_rad_s: np.ndarray, theta_rad: np.ndarray,
-               thetad_rad_s: np.ndarray, dt_s: float) -> np.ndarray:
+    def update(
+        self,
+        q_d_rad: np.ndarray,
+        qd_d_rad_s: np.ndarray,
+        theta_rad: np.ndarray,
+        thetad_rad_s: np.ndarray,
+        dt_s: float,
+    ) -> np.ndarray:
         """Motor torque command for this cycle (link side, N m; overwritten next call).
 
         ``theta_rad`` and ``thetad_rad_s`` are the measured motor angle and velocity scaled to
@@ -161,7 +176,8 @@ class PidGravityController:
         # Conditional integration: no integrating into the limit the output is already at, nor
         # during a large transient (integral separation).
         winding = (self.saturated & (np.sign(err) == np.sign(raw))) | (
-            np.abs(err) > self.integral_band_rad)
+            np.abs(err) > self.integral_band_rad
+        )
         self._integral += np.where(winding, 0.0, err * dt_s)
         limit = np.divide(peak, self.ki, out=np.full(self.n, np.inf), where=self.ki > 0)
         np.clip(self._integral, -limit, limit, out=self._integral)
@@ -169,8 +185,7 @@ class PidGravityController:
 
     # ------------------------------------------------------------------ stop reaction
 
-    def _start_brake(self, category: int, theta_rad: np.ndarray,
-                     thetad_rad_s: np.ndarray) -> None:
+    def _start_brake(self, category: int, theta_rad: np.ndarray, thetad_rad_s: np.ndarray) -> None:
         # The link position the measured motor angle corresponds to, removing the static
         # deflection the reference space does not contain.
         g = pin.computeGeneralizedGravity(self.model, self.data, self._q_ref)

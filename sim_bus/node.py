@@ -113,10 +113,19 @@ from sim_bus.scenario import Scenario, ScenarioReference
 from sim_bus.sensors import JointSensors
 from sim_bus.true_arm import TrueArm, link_friction
 
-__all__ = ["BRAKE_REASONS", "BUS_ERROR_QUIET_S", "CONTACT_FORCE_THRESHOLD_N",
-           "DAEMON_HEARTBEAT_CONSUMER_S", "DAEMON_HEARTBEAT_PERIOD_S", "EPISODE_GAP_S",
-           "HEARTBEAT_PERIOD_CYCLES", "PAYLOAD_PERIOD_S", "RECV_ERROR_BACKOFF_AFTER",
-           "SPEED_OVERRIDE_RATE_1_S", "SimNode"]
+__all__ = [
+    "BRAKE_REASONS",
+    "BUS_ERROR_QUIET_S",
+    "CONTACT_FORCE_THRESHOLD_N",
+    "DAEMON_HEARTBEAT_CONSUMER_S",
+    "DAEMON_HEARTBEAT_PERIOD_S",
+    "EPISODE_GAP_S",
+    "HEARTBEAT_PERIOD_CYCLES",
+    "PAYLOAD_PERIOD_S",
+    "RECV_ERROR_BACKOFF_AFTER",
+    "SPEED_OVERRIDE_RATE_1_S",
+    "SimNode",
+]
 
 #: The robot controller's tool-data (PAYLOAD frame) period while a payload is announced: robot
 #: controllers publish their tool data cyclically; 100 ms like the heartbeats.
@@ -161,10 +170,16 @@ class SimNode:
     loss in :meth:`run_standalone`); ``None`` switches the watch off.
     """
 
-    def __init__(self, cfg: Config, scenario: Scenario, bus: can.BusABC | None, *,
-                 codec: FrameCodec | None = None,
-                 heartbeat_period_cycles: int = HEARTBEAT_PERIOD_CYCLES,
-                 heartbeat_consumer_s: float | None = DAEMON_HEARTBEAT_CONSUMER_S) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        scenario: Scenario,
+        bus: can.BusABC | None,
+        *,
+        codec: FrameCodec | None = None,
+        heartbeat_period_cycles: int = HEARTBEAT_PERIOD_CYCLES,
+        heartbeat_consumer_s: float | None = DAEMON_HEARTBEAT_CONSUMER_S,
+    ) -> None:
         self.cfg = cfg
         self.scenario = scenario
         self.bus = bus
@@ -184,14 +199,15 @@ class SimNode:
             self.plant = FlexibleJointPlant.from_config(cfg, scenario.initial_q_rad)
         else:
             assert self.arm is not None
-            self.plant = FlexibleJointPlant.from_config(cfg, scenario.initial_q_rad,
-                                                        model=self.arm.model,
-                                                        link_friction=link_friction(spec))
+            self.plant = FlexibleJointPlant.from_config(
+                cfg, scenario.initial_q_rad, model=self.arm.model, link_friction=link_friction(spec)
+            )
         self.sensors = JointSensors.from_config(cfg, spec)
         self.controller = PidGravityController.from_config(cfg)
         self.reference = ScenarioReference(scenario)
-        self.contacts = ContactModel(self.plant.model, scenario.contacts,
-                                     period_s=self.period_s, substep_s=cfg.sim.substep_s)
+        self.contacts = ContactModel(
+            self.plant.model, scenario.contacts, period_s=self.period_s, substep_s=cfg.sim.substep_s
+        )
         self.heartbeat_period_cycles = int(heartbeat_period_cycles)
         # The TCP is the URDF's last frame (the flange), on a Data of its own.
         self._tcp_model = self.plant.model
@@ -250,8 +266,11 @@ class SimNode:
         self.heartbeat_consumer_s = heartbeat_consumer_s
         # Plant time is the SYNC count: compare cycle counts, not accumulated float seconds, so
         # the lockstep reaction lands on an exact cycle. Rounded up: never before the time.
-        self._consumer_cycles = (None if heartbeat_consumer_s is None else
-                                 max(1, math.ceil(heartbeat_consumer_s / self.period_s - 1e-9)))
+        self._consumer_cycles = (
+            None
+            if heartbeat_consumer_s is None
+            else max(1, math.ceil(heartbeat_consumer_s / self.period_s - 1e-9))
+        )
         self._hb_seen_cycle: int | None = None  # self.cycle when the last daemon heartbeat came
         self._hb_seen_wall: float | None = None  # time.monotonic() of the same (run_standalone)
         self._sync_seen_wall: float | None = None
@@ -330,10 +349,14 @@ class SimNode:
         self._bus_error_wall[op] = now
         if last is None or now - last >= BUS_ERROR_QUIET_S:
             self.bus_error_onsets += 1
-            print(f"sim_bus: bus {op} error at plant t={self.plant.t_s:.3f} s (cycle "
-                  f"{self.cycle}): {desc}; counted ({self.bus_errors[op]} {op} error(s) so far), "
-                  f"still serving; repeats less than {BUS_ERROR_QUIET_S:g} s apart are only "
-                  "counted", file=sys.stderr, flush=True)
+            print(
+                f"sim_bus: bus {op} error at plant t={self.plant.t_s:.3f} s (cycle "
+                f"{self.cycle}): {desc}; counted ({self.bus_errors[op]} {op} error(s) so far), "
+                f"still serving; repeats less than {BUS_ERROR_QUIET_S:g} s apart are only "
+                "counted",
+                file=sys.stderr,
+                flush=True,
+            )
 
     def _send(self, msg: can.Message) -> bool:
         """``bus.send`` that never raises: a failure is counted and the frame is lost."""
@@ -352,8 +375,12 @@ class SimNode:
             self.invalid_frames["error_or_remote"] += 1
             return
         can_id = msg.arbitration_id
-        if (can_id != self._sync_id and can_id != self._stop_id and can_id != self._daemon_hb_id
-                and (self._speed_id is None or can_id != self._speed_id)):
+        if (
+            can_id != self._sync_id
+            and can_id != self._stop_id
+            and can_id != self._daemon_hb_id
+            and (self._speed_id is None or can_id != self._speed_id)
+        ):
             return  # others' frames (another node's heartbeat) are not ours
         dec = self.codec.decode(can_id, msg.data)
         if dec.status is not FrameStatus.OK:
@@ -385,8 +412,11 @@ class SimNode:
 
     def _heartbeat_expired(self) -> bool:
         """The consumer time has run out in plant time since the last daemon heartbeat."""
-        return (self._consumer_cycles is not None and self._hb_seen_cycle is not None
-                and self.cycle - self._hb_seen_cycle >= self._consumer_cycles)
+        return (
+            self._consumer_cycles is not None
+            and self._hb_seen_cycle is not None
+            and self.cycle - self._hb_seen_cycle >= self._consumer_cycles
+        )
 
     def _wall_expired(self, now: float) -> str | None:
         """``run_standalone``: the reason if heartbeat or SYNC has been silent for the consumer
@@ -439,8 +469,7 @@ class SimNode:
         np.multiply(tau, self._K, out=tau)
         reading = self.sensors.sample(plant.t_s, plant.theta, tau)
 
-        braking = (self.controller.mode is not ControlMode.FOLLOW
-                   or self.brake_applied_s is not None)
+        braking = self.controller.mode is not ControlMode.FOLLOW or self.brake_applied_s is not None
         status = int(DriveStatus.QUICK_STOP_ACTIVE if braking else DriveStatus.OPERATION_ENABLED)
         if bus is not None:
             lose = self._loss_draw
@@ -469,8 +498,9 @@ class SimNode:
             over = bool(self._clipped.any())
             daq = int(DaqStatus.OVERRANGE if over else DaqStatus.OK)
             slot = self.n
-            for can_id, data in codec.encode_torques(gauge.tolist(), daq, self._torque_alive,
-                                                     fd=fd, allow_clipping=True):
+            for can_id, data in codec.encode_torques(
+                gauge.tolist(), daq, self._torque_alive, fd=fd, allow_clipping=True
+            ):
                 if lose[slot]:
                     self._cycle_lost += 1
                 else:
@@ -503,8 +533,9 @@ class SimNode:
             return
         slot = self.cycle % period
         for k in range(slot, len(self._hb_nodes), period):
-            data = self.codec.encode_heartbeat(self._hb_nodes[k], int(NmtState.OPERATIONAL),
-                                               self._hb_alive[k])
+            data = self.codec.encode_heartbeat(
+                self._hb_nodes[k], int(NmtState.OPERATIONAL), self._hb_alive[k]
+            )
             self.frames_sent += self._send(make_message(self._hb_ids[k], data, fd=self.fd))
             self._hb_alive[k] = next_counter(self._hb_alive[k])
 
@@ -534,8 +565,9 @@ class SimNode:
             self.reference.sample_into(self._ref_t, self._q_d, self._qd_d)
             self._qd_d *= self.speed_scale
             self._ref_t += self.speed_scale * self.period_s
-        tau_m = self.controller.update(self._q_d, self._qd_d, theta_rad, thetad_rad_s,
-                                       self.period_s)
+        tau_m = self.controller.update(
+            self._q_d, self._qd_d, theta_rad, thetad_rad_s, self.period_s
+        )
         contacts = self.contacts
         fn = contacts.begin_cycle(t, plant.q, plant.qd)
         plant.advance(tau_m, self.period_s, fn)
@@ -570,16 +602,28 @@ class SimNode:
         self._lost[k] = self._cycle_lost
         self.frames_lost += self._cycle_lost
         self._cycle_lost = 0
-        jac = pin.computeFrameJacobian(self._tcp_model, self._tcp_data, plant.q,
-                                       self._tcp_frame, pin.LOCAL_WORLD_ALIGNED)
+        jac = pin.computeFrameJacobian(
+            self._tcp_model, self._tcp_data, plant.q, self._tcp_frame, pin.LOCAL_WORLD_ALIGNED
+        )
         v = jac[:3] @ plant.qd
         self._tcp_speed[k] = math.sqrt(float(v @ v))
 
     def _grow(self) -> None:
         # Rare (a run past the scenario's duration): double every buffer once.
         self._cap *= 2
-        for name in ("_t", "_tau_ext", "_force", "_active", "_penetration", "_brake",
-                     "_tcp_speed", "_q", "_link_friction", "_payload_mass", "_lost"):
+        for name in (
+            "_t",
+            "_tau_ext",
+            "_force",
+            "_active",
+            "_penetration",
+            "_brake",
+            "_tcp_speed",
+            "_q",
+            "_link_friction",
+            "_payload_mass",
+            "_lost",
+        ):
             old = getattr(self, name)
             new = np.zeros((self._cap,) + old.shape[1:], dtype=old.dtype)
             new[: old.shape[0]] = old
@@ -591,8 +635,9 @@ class SimNode:
         """Ask :meth:`run_standalone` to return (thread-safe)."""
         self._stop_flag.set()
 
-    def run_standalone(self, duration_s: float | None = None, *,
-                       recv_timeout_s: float = 0.1) -> None:
+    def run_standalone(
+        self, duration_s: float | None = None, *, recv_timeout_s: float = 0.1
+    ) -> None:
         """Answer SYNCs as they come (blocking ``recv``) until the scenario's (or the given)
         duration of plant time has passed, :meth:`stop` is called, or SIGTERM/SIGINT arrives.
 
@@ -652,16 +697,20 @@ class SimNode:
         ``frames_lost`` (per-cycle frames not sent that cycle) and ``contact_names``.
         """
         k = self.cycle
-        return {"t_s": self._t[:k].copy(), "tau_ext_nm": self._tau_ext[:k].copy(),
-                "contact_force_n": self._force[:k].copy(),
-                "contact_active": self._active[:k].copy(),
-                "contact_penetration_m": self._penetration[:k].copy(),
-                "brake": self._brake[:k].copy(), "tcp_speed_m_s": self._tcp_speed[:k].copy(),
-                "q_rad": self._q[:k].copy(),
-                "link_friction_nm": self._link_friction[:k].copy(),
-                "payload_mass_kg": self._payload_mass[:k].copy(),
-                "frames_lost": self._lost[:k].copy(),
-                "contact_names": np.array(self.contacts.names, dtype=str)}
+        return {
+            "t_s": self._t[:k].copy(),
+            "tau_ext_nm": self._tau_ext[:k].copy(),
+            "contact_force_n": self._force[:k].copy(),
+            "contact_active": self._active[:k].copy(),
+            "contact_penetration_m": self._penetration[:k].copy(),
+            "brake": self._brake[:k].copy(),
+            "tcp_speed_m_s": self._tcp_speed[:k].copy(),
+            "q_rad": self._q[:k].copy(),
+            "link_friction_nm": self._link_friction[:k].copy(),
+            "payload_mass_kg": self._payload_mass[:k].copy(),
+            "frames_lost": self._lost[:k].copy(),
+            "contact_names": np.array(self.contacts.names, dtype=str),
+        }
 
     def truth_summary(self) -> dict[str, Any]:
         """What really happened, in plain JSON types (see the module docstring).
@@ -673,25 +722,34 @@ class SimNode:
         """
         k = self.cycle
         t = self._t[:k]
-        any_active = (np.asarray(self._active[:k].any(axis=1)) if self._active.shape[1]
-                      else np.zeros(k, bool))
+        any_active = (
+            np.asarray(self._active[:k].any(axis=1)) if self._active.shape[1] else np.zeros(k, bool)
+        )
         episodes = _episodes(any_active, int(round(EPISODE_GAP_S / self.period_s)))
         out: dict[str, Any] = {
-            "scenario": self.scenario.name, "cycles": int(k),
+            "scenario": self.scenario.name,
+            "cycles": int(k),
             "t_end_s": float(t[-1]) if k else 0.0,
-            "contact_onset_s": None, "peak_force_n": 0.0, "force_duration_ms": 0.0,
-            "tcp_speed_at_onset_m_s": None, "truth_link": None,
-            "brake_applied_s": self.brake_applied_s, "brake_reason": self.brake_reason,
+            "contact_onset_s": None,
+            "peak_force_n": 0.0,
+            "force_duration_ms": 0.0,
+            "tcp_speed_at_onset_m_s": None,
+            "truth_link": None,
+            "brake_applied_s": self.brake_applied_s,
+            "brake_reason": self.brake_reason,
             "heartbeat_lost_s": self.heartbeat_lost_s,
             "daemon_heartbeats": self.daemon_heartbeats,
             "stop_received_s": self.stop_received_s,
             "stops_received": self.stops_received,
-            "invalid_frames": dict(self.invalid_frames), "obey_stop": self.scenario.obey_stop,
+            "invalid_frames": dict(self.invalid_frames),
+            "obey_stop": self.scenario.obey_stop,
             "bus_errors": {op: int(self.bus_errors[op]) for op in ("recv", "send")},
-            "bus_error_onsets": self.bus_error_onsets, "bus_error_last": self.bus_error_last,
+            "bus_error_onsets": self.bus_error_onsets,
+            "bus_error_last": self.bus_error_last,
             "frames_lost": int(self.frames_lost),
             "payload_frames_sent": self.payload_frames_sent,
-            "speed_requests": self.speed_requests, "speed_scale_end": self.speed_scale,
+            "speed_requests": self.speed_requests,
+            "speed_scale_end": self.speed_scale,
             "true_plant": self.scenario.plant is not None,
             "episodes": [],
         }
@@ -699,19 +757,28 @@ class SimNode:
         for i, (a, b) in enumerate(episodes):
             seg = force[a:b]
             which = int(np.argmax(self._force[a:b].max(axis=0)))
-            ep = {"onset_s": float(t[a]), "end_s": float(t[b - 1]),
-                  "contact": self.contacts.names[which], "peak_force_n": float(seg.max()),
-                  "force_duration_ms": float(np.count_nonzero(seg > CONTACT_FORCE_THRESHOLD_N)
-                                             * self.period_s * 1e3),
-                  "tcp_speed_at_onset_m_s": float(self._tcp_speed[a - 1 if a else 0])}
+            ep = {
+                "onset_s": float(t[a]),
+                "end_s": float(t[b - 1]),
+                "contact": self.contacts.names[which],
+                "peak_force_n": float(seg.max()),
+                "force_duration_ms": float(
+                    np.count_nonzero(seg > CONTACT_FORCE_THRESHOLD_N) * self.period_s * 1e3
+                ),
+                "tcp_speed_at_onset_m_s": float(self._tcp_speed[a - 1 if a else 0]),
+            }
             tau = np.abs(self._tau_ext[a:b]).max(axis=0)
             over = np.nonzero(tau > self._isolation * self._thresholds)[0]
             ep["truth_link"] = int(over[-1]) + 1 if over.size else None
             ep["peak_tau_ext_nm"] = [round(float(x), 3) for x in tau]
             out["episodes"].append(ep)
             if i == 0:
-                for key in ("peak_force_n", "force_duration_ms", "tcp_speed_at_onset_m_s",
-                            "truth_link"):
+                for key in (
+                    "peak_force_n",
+                    "force_duration_ms",
+                    "tcp_speed_at_onset_m_s",
+                    "truth_link",
+                ):
                     out[key] = ep[key]
                 out["contact_onset_s"] = ep["onset_s"]
         return out

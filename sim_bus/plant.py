@@ -83,9 +83,11 @@ class LinkFriction:
     def torque_nm(self, qd: np.ndarray, joint_torque_nm: np.ndarray) -> np.ndarray:
         """``tau_f`` (a new array; tests and ground truth, not the integrator's path)."""
         qd = np.asarray(qd, dtype=float)
-        level = (self.coulomb_nm
-                 + self.stribeck_nm * np.exp(-(qd / self.stribeck_velocity_rad_s) ** 2)
-                 + self.load_coefficient * np.abs(joint_torque_nm))
+        level = (
+            self.coulomb_nm
+            + self.stribeck_nm * np.exp(-((qd / self.stribeck_velocity_rad_s) ** 2))
+            + self.load_coefficient * np.abs(joint_torque_nm)
+        )
         return level * np.tanh(qd / COULOMB_SMOOTHING_RAD_S) + self.viscous_nms_rad * qd
 
 
@@ -99,15 +101,23 @@ class FlexibleJointPlant:
     baked into the integrator at construction and exposed read-only.
     """
 
-    def __init__(self, model: pin.Model, *, stiffness_nm_rad: np.ndarray,
-                 motor_inertia_kgm2: np.ndarray, motor_damping_nms_rad: np.ndarray,
-                 coulomb_friction_nm: np.ndarray | None = None,
-                 viscous_friction_nms_rad: np.ndarray | None = None,
-                 substep_s: float = 1e-4,
-                 link_friction: LinkFriction | None = None) -> None:
+    def __init__(
+        self,
+        model: pin.Model,
+        *,
+        stiffness_nm_rad: np.ndarray,
+        motor_inertia_kgm2: np.ndarray,
+        motor_damping_nms_rad: np.ndarray,
+        coulomb_friction_nm: np.ndarray | None = None,
+        viscous_friction_nms_rad: np.ndarray | None = None,
+        substep_s: float = 1e-4,
+        link_friction: LinkFriction | None = None,
+    ) -> None:
         if model.nq != model.nv:
-            raise DynamicsError(f"model has nq={model.nq} != nv={model.nv}: only revolute and "
-                                "prismatic joints are supported")
+            raise DynamicsError(
+                f"model has nq={model.nq} != nv={model.nv}: only revolute and "
+                "prismatic joints are supported"
+            )
         n = model.nv
         self.n = n
         self.model = model
@@ -137,15 +147,20 @@ class FlexibleJointPlant:
         self.link_friction = link_friction
         lf = link_friction
         if lf is not None:
-            lf = LinkFriction(*(per_joint(getattr(lf, f.name), f"link_friction.{f.name}")
-                                for f in dataclasses.fields(LinkFriction)))
+            lf = LinkFriction(
+                *(
+                    per_joint(getattr(lf, f.name), f"link_friction.{f.name}")
+                    for f in dataclasses.fields(LinkFriction)
+                )
+            )
             if np.any(lf.stribeck_velocity_rad_s <= 0):
                 raise ValueError("link_friction.stribeck_velocity_rad_s must be > 0")
             self.link_friction = lf
         self._link_fc = None if lf is None else lf.coulomb_nm
-        self._link_fs = (None if lf is None or not np.any(lf.stribeck_nm) else lf.stribeck_nm)
-        self._link_mu = (None if lf is None or not np.any(lf.load_coefficient)
-                         else lf.load_coefficient)
+        self._link_fs = None if lf is None or not np.any(lf.stribeck_nm) else lf.stribeck_nm
+        self._link_mu = (
+            None if lf is None or not np.any(lf.load_coefficient) else lf.load_coefficient
+        )
         self._link_f_out = np.zeros(n)
 
         # State x = [q, qd, theta, thetad, 1]; the public arrays are views of it. The trailing
@@ -199,15 +214,29 @@ class FlexibleJointPlant:
         # q'' rows, theta'' rows, tanh scratch).
         self._stages = tuple(
             (link_x if j == 0 else link_xs)
-            + (k, k[:m], k[s[1]], k[s[3]], k[4 * n + 1:5 * n + 1],
-               k[5 * n + 1:6 * n + 1], k[6 * n + 1:7 * n + 1], k[7 * n + 1:8 * n + 1],
-               k[8 * n + 1:9 * n + 1])
-            for j, k in enumerate(self._k))
+            + (
+                k,
+                k[:m],
+                k[s[1]],
+                k[s[3]],
+                k[4 * n + 1 : 5 * n + 1],
+                k[5 * n + 1 : 6 * n + 1],
+                k[6 * n + 1 : 7 * n + 1],
+                k[7 * n + 1 : 8 * n + 1],
+                k[8 * n + 1 : 9 * n + 1],
+            )
+            for j, k in enumerate(self._k)
+        )
 
     @classmethod
-    def from_config(cls, cfg: Config, q0: np.ndarray | None = None, *,
-                    model: pin.Model | None = None,
-                    link_friction: LinkFriction | None = None) -> FlexibleJointPlant:
+    def from_config(
+        cls,
+        cfg: Config,
+        q0: np.ndarray | None = None,
+        *,
+        model: pin.Model | None = None,
+        link_friction: LinkFriction | None = None,
+    ) -> FlexibleJointPlant:
         """The config's arm, at rest in static equilibrium at ``q0`` (default: all zeros).
 
         ``model`` replaces the config's URDF model (a "true robot" that differs from the
@@ -215,13 +244,16 @@ class FlexibleJointPlant:
         Equilibrium means ``theta = q0 + K^-1 g(q0)``: the springs already carry gravity, so a
         motor torque of :meth:`gravity_nm` ``(q0)`` holds the arm still from t = 0.
         """
-        plant = cls(model_from_config(cfg) if model is None else model,
-                    stiffness_nm_rad=cfg.joint_array("stiffness_nm_rad"),
-                    motor_inertia_kgm2=cfg.joint_array("motor_inertia_kgm2"),
-                    motor_damping_nms_rad=cfg.joint_array("motor_damping_nms_rad"),
-                    coulomb_friction_nm=cfg.joint_array("coulomb_friction_nm"),
-                    viscous_friction_nms_rad=cfg.joint_array("viscous_friction_nms_rad"),
-                    substep_s=cfg.sim.substep_s, link_friction=link_friction)
+        plant = cls(
+            model_from_config(cfg) if model is None else model,
+            stiffness_nm_rad=cfg.joint_array("stiffness_nm_rad"),
+            motor_inertia_kgm2=cfg.joint_array("motor_inertia_kgm2"),
+            motor_damping_nms_rad=cfg.joint_array("motor_damping_nms_rad"),
+            coulomb_friction_nm=cfg.joint_array("coulomb_friction_nm"),
+            viscous_friction_nms_rad=cfg.joint_array("viscous_friction_nms_rad"),
+            substep_s=cfg.sim.substep_s,
+            link_friction=link_friction,
+        )
         plant.reset_to_equilibrium(np.zeros(plant.n) if q0 is None else q0)
         return plant
 
@@ -236,8 +268,14 @@ class FlexibleJointPlant:
         self.thetad[:] = 0.0
         self.t_s = float(t_s)
 
-    def set_state(self, q: np.ndarray, qd: np.ndarray, theta: np.ndarray,
-                  thetad: np.ndarray, t_s: float | None = None) -> None:
+    def set_state(
+        self,
+        q: np.ndarray,
+        qd: np.ndarray,
+        theta: np.ndarray,
+        thetad: np.ndarray,
+        t_s: float | None = None,
+    ) -> None:
         """Overwrite the state (tests, scenario starts)."""
         self.q[:] = q
         self.qd[:] = qd
@@ -253,8 +291,9 @@ class FlexibleJointPlant:
 
     def gravity_nm(self, q: np.ndarray) -> np.ndarray:
         """g(q), link side (a new array): the motor torque that holds the arm at rest at q."""
-        return pin.computeGeneralizedGravity(self.model, self.data,
-                                             np.asarray(q, dtype=float)).copy()
+        return pin.computeGeneralizedGravity(
+            self.model, self.data, np.asarray(q, dtype=float)
+        ).copy()
 
     def energy_j(self) -> float:
         """Total mechanical energy: link kinetic + rotor kinetic + spring + gravity potential.
@@ -273,8 +312,9 @@ class FlexibleJointPlant:
 
     # ------------------------------------------------------------------ integration
 
-    def advance(self, tau_m_nm: np.ndarray, duration_s: float,
-                tau_ext_fn: ExternalTorqueFn | None = None) -> None:
+    def advance(
+        self, tau_m_nm: np.ndarray, duration_s: float, tau_ext_fn: ExternalTorqueFn | None = None
+    ) -> None:
         """Integrate ``duration_s`` with the motor torque held at ``tau_m_nm``.
 
         The duration is cut into whole sub-steps of at most :attr:`substep_s` (equal length,
@@ -297,15 +337,28 @@ class FlexibleJointPlant:
         fc_over_b = self._fc_over_b
         coulomb = self._has_coulomb
         link_fc, link_fs, link_mu = self._link_fc, self._link_fs, self._link_mu
-        k_all = self._k[:, :x.shape[0]]
+        k_all = self._k[:, : x.shape[0]]
         half_h = 0.5 * h
-        plan = tuple(zip(self._stages, (0.0, half_h, half_h, h), (half_h, half_h, h, 0.0),
-                         strict=True))
+        plan = tuple(
+            zip(self._stages, (0.0, half_h, half_h, h), (half_h, half_h, h, 0.0), strict=True)
+        )
         t0 = self.t_s
         for i in range(steps):
             t = t0 + i * h
-            for ((x_in, q, qd, k, k_slope, k_qdd, k_thdd, k_scr, l_tanh, l_str, l_nstr, l_tau),
-                 c, a_next) in plan:
+            for (
+                x_in,
+                q,
+                qd,
+                k,
+                k_slope,
+                k_qdd,
+                k_thdd,
+                k_scr,
+                l_tanh,
+                l_str,
+                l_nstr,
+                l_tau,
+            ), c, a_next in plan:
                 np.dot(A, x_in, out=k)  # k_qdd now holds the spring torque K (theta - q)
                 if coulomb:
                     np.tanh(k_scr, out=k_scr)

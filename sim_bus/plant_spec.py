@@ -69,8 +69,15 @@ from rtdaemon.config import (
     read_yaml_file,
 )
 
-__all__ = ["FrictionSpec", "PayloadChangeSpec", "PayloadSpec", "PlantSpec", "TorqueSensorSpec",
-           "build_plant_spec", "shipped_plant_path"]
+__all__ = [
+    "FrictionSpec",
+    "PayloadChangeSpec",
+    "PayloadSpec",
+    "PlantSpec",
+    "TorqueSensorSpec",
+    "build_plant_spec",
+    "shipped_plant_path",
+]
 
 #: Stribeck velocity default: a typical value for harmonic drives (a few hundredths of a rad/s).
 DEFAULT_STRIBECK_VELOCITY_RAD_S = 0.05
@@ -98,10 +105,12 @@ class PayloadSpec:
     """The payload at the flange from t = 0, and its changes."""
 
     mass_kg: float = num(0.0, 50.0, default=0.0, doc="payload mass")
-    com_m: tuple[float, ...] = _xyz(-1.0, 1.0, default=(0.0, 0.0, 0.0),
-                                    doc="CoM in the flange frame")
-    inertia_kgm2: tuple[float, ...] = _xyz(0.0, 10.0, default=DEFAULT_PAYLOAD_INERTIA_KGM2,
-                                           doc="principal moments about the CoM")
+    com_m: tuple[float, ...] = _xyz(
+        -1.0, 1.0, default=(0.0, 0.0, 0.0), doc="CoM in the flange frame"
+    )
+    inertia_kgm2: tuple[float, ...] = _xyz(
+        0.0, 10.0, default=DEFAULT_PAYLOAD_INERTIA_KGM2, doc="principal moments about the CoM"
+    )
     announce: bool = opt(False, doc="the robot controller publishes it")
     changes: tuple[PayloadChangeSpec, ...] = opt((), doc="changes during the run")
 
@@ -111,26 +120,34 @@ class FrictionSpec:
     """Link-side joint friction (after the strain gauge), per joint."""
 
     coulomb_nm: tuple[float, ...] = num(0.0, 50.0, default=(0.0,), per_joint=True, doc="Fc")
-    viscous_nms_rad: tuple[float, ...] = num(0.0, 50.0, default=(0.0,), per_joint=True,
-                                             doc="Fv")
+    viscous_nms_rad: tuple[float, ...] = num(0.0, 50.0, default=(0.0,), per_joint=True, doc="Fv")
     stribeck_nm: tuple[float, ...] = num(0.0, 50.0, default=(0.0,), per_joint=True, doc="Fs")
     stribeck_velocity_rad_s: tuple[float, ...] = num(
-        0.0, 10.0, lo_open=True, default=(DEFAULT_STRIBECK_VELOCITY_RAD_S,), per_joint=True,
-        doc="vs")
-    load_coefficient: tuple[float, ...] = num(0.0, 0.2, default=(0.0,), per_joint=True,
-                                              doc="mu: friction per N m of joint torque")
+        0.0,
+        10.0,
+        lo_open=True,
+        default=(DEFAULT_STRIBECK_VELOCITY_RAD_S,),
+        per_joint=True,
+        doc="vs",
+    )
+    load_coefficient: tuple[float, ...] = num(
+        0.0, 0.2, default=(0.0,), per_joint=True, doc="mu: friction per N m of joint torque"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
 class TorqueSensorSpec:
     """Strain gauge errors, per joint."""
 
-    offset_nm: tuple[float, ...] = num(-20.0, 20.0, default=(0.0,), per_joint=True,
-                                       doc="constant offset")
-    gain_error: tuple[float, ...] = num(-0.1, 0.1, default=(0.0,), per_joint=True,
-                                        doc="relative gain error")
-    drift_nm_per_min: tuple[float, ...] = num(-1.0, 1.0, default=(0.0,), per_joint=True,
-                                              doc="offset drift")
+    offset_nm: tuple[float, ...] = num(
+        -20.0, 20.0, default=(0.0,), per_joint=True, doc="constant offset"
+    )
+    gain_error: tuple[float, ...] = num(
+        -0.1, 0.1, default=(0.0,), per_joint=True, doc="relative gain error"
+    )
+    drift_nm_per_min: tuple[float, ...] = num(
+        -1.0, 1.0, default=(0.0,), per_joint=True, doc="offset drift"
+    )
     noise_nm: float | None = num(0.0, 10.0, default=None, doc="uniform noise bound")
 
 
@@ -151,17 +168,20 @@ class PlantSpec:
 
     base: str | None = opt(None, doc="as_built or a plant file path")
     payload: PayloadSpec | None = opt(None, doc="payload at the flange")
-    link_mass_scale: tuple[float, ...] = num(0.5, 2.0, lo_open=True, default=(1.0,),
-                                             per_joint=True, doc="link mass factor")
-    link_inertia_scale: tuple[float, ...] = num(0.5, 2.0, lo_open=True, default=(1.0,),
-                                                per_joint=True, doc="link inertia factor")
+    link_mass_scale: tuple[float, ...] = num(
+        0.5, 2.0, lo_open=True, default=(1.0,), per_joint=True, doc="link mass factor"
+    )
+    link_inertia_scale: tuple[float, ...] = num(
+        0.5, 2.0, lo_open=True, default=(1.0,), per_joint=True, doc="link inertia factor"
+    )
     friction: FrictionSpec | None = opt(None, doc="link-side friction")
     torque_sensor: TorqueSensorSpec | None = opt(None, doc="strain gauge errors")
     encoder: EncoderSpec | None = opt(None, doc="motor encoder")
     lost_frames: LostFramesSpec | None = opt(None, doc="frames lost on the bus")
     #: one [x, y, z] per link (built by hand: a scalar or a list of triples)
     link_com_offset_m: tuple[tuple[float, float, float], ...] = field(
-        default=(), metadata={"internal": True})
+        default=(), metadata={"internal": True}
+    )
     source_path: str = field(default="<memory>", metadata={"internal": True})
 
     def link_com_offsets(self, n: int) -> tuple[tuple[float, float, float], ...]:
@@ -173,8 +193,9 @@ def shipped_plant_path(robot_name: str) -> Path:
     return SHIPPED_CONFIG_DIR / "plants" / f"{robot_name}_as_built.yaml"
 
 
-def build_plant_spec(data: Any, *, n_joints: int, robot_name: str, source_path: str,
-                     key: str = "plant") -> PlantSpec:
+def build_plant_spec(
+    data: Any, *, n_joints: int, robot_name: str, source_path: str, key: str = "plant"
+) -> PlantSpec:
     """Validate a ``plant:`` mapping (resolving its ``base``); :class:`ConfigError` names the file
     and key of the first error (the base file's own errors name the base file)."""
     if not isinstance(data, dict):
@@ -183,8 +204,11 @@ def build_plant_spec(data: Any, *, n_joints: int, robot_name: str, source_path: 
     merged = dict(data)
     if base is not None:
         if not isinstance(base, str) or not base:
-            raise ConfigError(source_path, f"{key}.base",
-                              f"must be a non-empty string, got {describe_kind(base)} {base!r}")
+            raise ConfigError(
+                source_path,
+                f"{key}.base",
+                f"must be a non-empty string, got {describe_kind(base)} {base!r}",
+            )
         if base == "as_built":
             path = shipped_plant_path(robot_name)
         else:
@@ -197,17 +221,20 @@ def build_plant_spec(data: Any, *, n_joints: int, robot_name: str, source_path: 
         if isinstance(base_data, dict) and "base" in base_data:
             raise ConfigError(str(path), "base", "a base plant file cannot name another base")
         # The base on its own first, so its errors name its file and its keys.
-        build_plant_spec(base_data, n_joints=n_joints, robot_name=robot_name,
-                         source_path=str(path), key="")
+        build_plant_spec(
+            base_data, n_joints=n_joints, robot_name=robot_name, source_path=str(path), key=""
+        )
         merged = merge_mappings(base_data, {k: v for k, v in data.items() if k != "base"})
         merged["base"] = base
     builder = SchemaBuilder(source_path)
     builder.n_joints = n_joints
     values = dict(merged)
-    offsets = _com_offsets(values.pop("link_com_offset_m", 0.0), n_joints, source_path,
-                           _join(key, "link_com_offset_m"))
-    spec = builder.build(PlantSpec, values, key,
-                         extra={"link_com_offset_m": offsets, "source_path": source_path})
+    offsets = _com_offsets(
+        values.pop("link_com_offset_m", 0.0), n_joints, source_path, _join(key, "link_com_offset_m")
+    )
+    spec = builder.build(
+        PlantSpec, values, key, extra={"link_com_offset_m": offsets, "source_path": source_path}
+    )
     spec = _expand(spec, n_joints)
     _check(spec, source_path, key)
     return spec
@@ -241,8 +268,9 @@ def _com_offsets(v: Any, n: int, f: str, key: str) -> tuple[tuple[float, float, 
         s = number(v, key)
         return ((s, s, s),) * n
     if len(v) != n:
-        raise ConfigError(f, key, f"needs a scalar or one [x, y, z] per link ({n}), got "
-                                  f"{len(v)} items")
+        raise ConfigError(
+            f, key, f"needs a scalar or one [x, y, z] per link ({n}), got {len(v)} items"
+        )
     out = []
     for i, item in enumerate(v):
         if not isinstance(item, list) or len(item) != 3:
@@ -258,7 +286,8 @@ def _check(spec: PlantSpec, f: str, key: str) -> None:
         return
     pk = _join(key, "payload")
     entries = [(pk, p.com_m, p.inertia_kgm2)] + [
-        (f"{pk}.changes[{i}]", c.com_m, c.inertia_kgm2) for i, c in enumerate(p.changes)]
+        (f"{pk}.changes[{i}]", c.com_m, c.inertia_kgm2) for i, c in enumerate(p.changes)
+    ]
     for k, com, inertia in entries:
         if com is not None and len(com) != 3:
             raise ConfigError(f, f"{k}.com_m", f"needs 3 values, got {len(com)}")
@@ -267,11 +296,18 @@ def _check(spec: PlantSpec, f: str, key: str) -> None:
                 raise ConfigError(f, f"{k}.inertia_kgm2", f"needs 3 values, got {len(inertia)}")
             a, b, c = inertia
             if a > b + c + 1e-12 or b > a + c + 1e-12 or c > a + b + 1e-12:
-                raise ConfigError(f, f"{k}.inertia_kgm2", "principal moments violate the "
-                                  f"triangle inequality (no physical body): {list(inertia)}")
+                raise ConfigError(
+                    f,
+                    f"{k}.inertia_kgm2",
+                    "principal moments violate the "
+                    f"triangle inequality (no physical body): {list(inertia)}",
+                )
     last = -1.0
     for i, change in enumerate(p.changes):
         if change.at_s <= last:
-            raise ConfigError(f, f"{pk}.changes[{i}].at_s", "must be after the previous change "
-                              f"({last:g} s), got {change.at_s:g}")
+            raise ConfigError(
+                f,
+                f"{pk}.changes[{i}].at_s",
+                f"must be after the previous change ({last:g} s), got {change.at_s:g}",
+            )
         last = change.at_s

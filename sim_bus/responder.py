@@ -41,8 +41,15 @@ HEARTBEAT_EVERY_CYCLES = 100
 class HoldingArm:
     """The drives and the torque DAQ of an arm holding ``q0_rad``, on ``bus``."""
 
-    def __init__(self, cfg: Config, bus: can.BusABC, q0_rad: np.ndarray | None = None, *,
-                 codec: FrameCodec | None = None, tamper: Tamper | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        bus: can.BusABC,
+        q0_rad: np.ndarray | None = None,
+        *,
+        codec: FrameCodec | None = None,
+        tamper: Tamper | None = None,
+    ) -> None:
         self.cfg = cfg
         self.bus = bus
         self.codec = codec or frame_codec(cfg)  # the config's bus.dbc
@@ -99,14 +106,25 @@ class HoldingArm:
         c = self.codec
         out = []
         for j in range(self.cfg.n_joints):
-            out.append((c.encoder_ids[j],
-                        c.encode_encoder(j, float(self.motor_position_rad[j]), 0.0,
-                                         int(self.drive_status[j]), int(self.counters[j]))))
+            out.append(
+                (
+                    c.encoder_ids[j],
+                    c.encode_encoder(
+                        j,
+                        float(self.motor_position_rad[j]),
+                        0.0,
+                        int(self.drive_status[j]),
+                        int(self.counters[j]),
+                    ),
+                )
+            )
             self.counters[j] = next_counter(int(self.counters[j]))
         # a list, as the codec takes (and as sim_bus.node hands it its gauge readings)
-        out.extend(c.encode_torques(self.torque_nm.tolist(), self.daq_status,
-                                    int(self.counters[-1]),
-                                    fd=self.fd))
+        out.extend(
+            c.encode_torques(
+                self.torque_nm.tolist(), self.daq_status, int(self.counters[-1]), fd=self.fd
+            )
+        )
         self.counters[-1] = next_counter(int(self.counters[-1]))
         return out
 
@@ -114,8 +132,9 @@ class HoldingArm:
         if self._cached is None:
             self._cached = []
             for _ in range(15):
-                self._cached.append([make_message(cid, data, fd=self.fd)
-                                     for cid, data in self.frames()])
+                self._cached.append(
+                    [make_message(cid, data, fd=self.fd) for cid, data in self.frames()]
+                )
             self.counters[:] = 0
         k = int(self.counters[0])
         self.counters[:] = next_counter(k)
@@ -127,8 +146,13 @@ class HoldingArm:
             return
         node = self._hb_nodes[slot]
         c = self.codec
-        self.bus.send(make_message(c.heartbeat_ids[node], c.encode_heartbeat(
-            node, self.nmt_state, self._hb_counter[slot]), fd=self.fd))
+        self.bus.send(
+            make_message(
+                c.heartbeat_ids[node],
+                c.encode_heartbeat(node, self.nmt_state, self._hb_counter[slot]),
+                fd=self.fd,
+            )
+        )
         self._hb_counter[slot] = next_counter(self._hb_counter[slot])
 
     def answer(self, cycle: int) -> None:
@@ -144,8 +168,14 @@ class HoldingArm:
                 self.bus.send(make_message(cid, payload, fd=self.fd))
 
 
-def torque_offset(joint: int, from_cycle: int, extra_nm: float, *, fd: bool = True,
-                  codec: FrameCodec | None = None) -> Tamper:
+def torque_offset(
+    joint: int,
+    from_cycle: int,
+    extra_nm: float,
+    *,
+    fd: bool = True,
+    codec: FrameCodec | None = None,
+) -> Tamper:
     """A tamper: the DAQ reports ``extra_nm`` more on ``joint`` (0-based) from ``from_cycle`` on.
 
     With the link not moving, a measured torque the rigid-body model cannot explain is what an

@@ -83,8 +83,14 @@ from rtdaemon.core.payload import Payload
 from sim_bus.contact import ContactSpec, ObstacleSpec, ProfileSpec
 from sim_bus.plant_spec import PlantSpec, build_plant_spec
 
-__all__ = ["ExpectSpec", "MoveSpec", "Scenario", "ScenarioReference", "load_scenario",
-           "scenario_from_mapping"]
+__all__ = [
+    "ExpectSpec",
+    "MoveSpec",
+    "Scenario",
+    "ScenarioReference",
+    "load_scenario",
+    "scenario_from_mapping",
+]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -106,8 +112,9 @@ class ExpectSpec:
 
     detect: bool = opt(doc="a collision must be detected (false: must not)")
     link: int | None = num(1, 64, default=None, doc="joint the daemon must name, or null")
-    max_delay_ms: float | None = num(0.0, 1e5, lo_open=True, default=None,
-                                     doc="detection within this after contact onset")
+    max_delay_ms: float | None = num(
+        0.0, 1e5, lo_open=True, default=None, doc="detection within this after contact onset"
+    )
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -117,8 +124,9 @@ class Scenario:
     name: str = opt(doc="scenario name")
     description: str = opt(doc="what it reproduces")
     duration_s: float = num(0.0, 600.0, lo_open=True, doc="simulated length")
-    initial_q_deg: tuple[float, ...] = num(-360.0, 360.0, per_joint=True,
-                                           doc="start pose, one per joint")
+    initial_q_deg: tuple[float, ...] = num(
+        -360.0, 360.0, per_joint=True, doc="start pose, one per joint"
+    )
     trajectory: tuple[MoveSpec, ...] = opt((), doc="per-joint moves")
     obey_stop: bool = opt(doc="brake on STOP")
     expect: ExpectSpec = opt(doc="verdict")
@@ -133,9 +141,13 @@ class Scenario:
         return np.radians(np.asarray(self.initial_q_deg, dtype=float))
 
 
-_CONTACT_KINDS: dict[str, type] = {"step": ProfileSpec, "ramp": ProfileSpec,
-                                   "square": ProfileSpec, "triangle": ProfileSpec,
-                                   "obstacle": ObstacleSpec}
+_CONTACT_KINDS: dict[str, type] = {
+    "step": ProfileSpec,
+    "ramp": ProfileSpec,
+    "square": ProfileSpec,
+    "triangle": ProfileSpec,
+    "obstacle": ObstacleSpec,
+}
 
 
 def load_scenario(path: str | Path, cfg: Config) -> Scenario:
@@ -147,8 +159,9 @@ def load_scenario(path: str | Path, cfg: Config) -> Scenario:
 def scenario_from_mapping(data: Any, cfg: Config, *, source_path: str = "<memory>") -> Scenario:
     """Validate an already-parsed mapping against the robot of ``cfg``."""
     if not isinstance(data, dict):
-        raise ConfigError(source_path, "",
-                          f"top level must be a mapping, got {describe_kind(data)}")
+        raise ConfigError(
+            source_path, "", f"top level must be a mapping, got {describe_kind(data)}"
+        )
     builder = SchemaBuilder(source_path)
     builder.n_joints = cfg.n_joints
     values = dict(data)
@@ -156,17 +169,26 @@ def scenario_from_mapping(data: Any, cfg: Config, *, source_path: str = "<memory
     if contacts_raw is None:
         contacts_raw = []
     if not isinstance(contacts_raw, list):
-        raise ConfigError(source_path, "contacts",
-                          f"must be a list, got {describe_kind(contacts_raw)}")
-    contacts = tuple(_build_contact(builder, item, f"contacts[{i}]")
-                     for i, item in enumerate(contacts_raw))
+        raise ConfigError(
+            source_path, "contacts", f"must be a list, got {describe_kind(contacts_raw)}"
+        )
+    contacts = tuple(
+        _build_contact(builder, item, f"contacts[{i}]") for i, item in enumerate(contacts_raw)
+    )
     plant = None
     if "plant" in values:
-        plant = build_plant_spec(values.pop("plant"), n_joints=cfg.n_joints,
-                                 robot_name=cfg.robot.name, source_path=source_path)
-    sc = builder.build(Scenario, values, "",
-                       extra={"contacts": contacts, "plant": plant,
-                              "source_path": source_path})
+        plant = build_plant_spec(
+            values.pop("plant"),
+            n_joints=cfg.n_joints,
+            robot_name=cfg.robot.name,
+            source_path=source_path,
+        )
+    sc = builder.build(
+        Scenario,
+        values,
+        "",
+        extra={"contacts": contacts, "plant": plant, "source_path": source_path},
+    )
     _cross_check(sc, cfg)
     return sc
 
@@ -177,8 +199,9 @@ def _build_contact(builder: SchemaBuilder, item: Any, key: str) -> ContactSpec:
     kind = item.get("kind")
     cls = _CONTACT_KINDS.get(kind) if isinstance(kind, str) else None
     if cls is None:
-        builder.fail(f"{key}.kind", f"must be one of {', '.join(map(repr, _CONTACT_KINDS))}, "
-                                    f"got {kind!r}")
+        builder.fail(
+            f"{key}.kind", f"must be one of {', '.join(map(repr, _CONTACT_KINDS))}, got {kind!r}"
+        )
     return builder.build(cls, item, key)
 
 
@@ -194,8 +217,10 @@ def _cross_check(sc: Scenario, cfg: Config) -> None:
     vmax = np.degrees(cfg.joint_array("max_velocity_rad_s"))
     for j, v in enumerate(sc.initial_q_deg):
         if not lo[j] <= v <= hi[j]:
-            fail(f"initial_q_deg[{j}]", f"{v:g} deg outside joint {j + 1}'s limits "
-                                        f"[{lo[j]:.1f}, {hi[j]:.1f}] deg")
+            fail(
+                f"initial_q_deg[{j}]",
+                f"{v:g} deg outside joint {j + 1}'s limits [{lo[j]:.1f}, {hi[j]:.1f}] deg",
+            )
     seen: set[int] = set()
     for i, mv in enumerate(sc.trajectory):
         key = f"trajectory[{i}]"
@@ -206,11 +231,16 @@ def _cross_check(sc: Scenario, cfg: Config) -> None:
         seen.add(mv.joint)
         j = mv.joint - 1
         if not lo[j] <= mv.to_deg <= hi[j]:
-            fail(f"{key}.to_deg", f"{mv.to_deg:g} deg outside joint {mv.joint}'s limits "
-                                  f"[{lo[j]:.1f}, {hi[j]:.1f}] deg")
+            fail(
+                f"{key}.to_deg",
+                f"{mv.to_deg:g} deg outside joint {mv.joint}'s limits "
+                f"[{lo[j]:.1f}, {hi[j]:.1f}] deg",
+            )
         if mv.velocity_deg_s > vmax[j] + 1e-9:
-            fail(f"{key}.velocity_deg_s", f"{mv.velocity_deg_s:g} deg/s above joint "
-                                          f"{mv.joint}'s limit ({vmax[j]:.1f} deg/s)")
+            fail(
+                f"{key}.velocity_deg_s",
+                f"{mv.velocity_deg_s:g} deg/s above joint {mv.joint}'s limit ({vmax[j]:.1f} deg/s)",
+            )
         if mv.dwell_s and not mv.back_and_forth:
             fail(f"{key}.dwell_s", "only with back_and_forth: true")
     try:
@@ -233,8 +263,11 @@ def _cross_check(sc: Scenario, cfg: Config) -> None:
             continue
         assert isinstance(c, ObstacleSpec)
         if c.link not in frames:
-            fail(f"{key}.link", f"no link or frame {c.link!r} in {cfg.urdf_path.name} "
-                                f"(known: {', '.join(sorted(frames))})")
+            fail(
+                f"{key}.link",
+                f"no link or frame {c.link!r} in {cfg.urdf_path.name} "
+                f"(known: {', '.join(sorted(frames))})",
+            )
         for name in ("point_m", "position_m"):
             if len(getattr(c, name)) != 3:
                 fail(f"{key}.{name}", f"needs 3 values, got {len(getattr(c, name))}")
@@ -251,8 +284,12 @@ def _cross_check(sc: Scenario, cfg: Config) -> None:
             if c.normal is not None:
                 fail(f"{key}.normal", "only for a plane")
         if c.body_mass_kg is None and (c.mount_stiffness_n_m or c.mount_damping_ns_m):
-            fail(f"{key}.mount_stiffness_n_m" if c.mount_stiffness_n_m
-                 else f"{key}.mount_damping_ns_m", "only for a mounted body (set body_mass_kg)")
+            fail(
+                f"{key}.mount_stiffness_n_m"
+                if c.mount_stiffness_n_m
+                else f"{key}.mount_damping_ns_m",
+                "only for a mounted body (set body_mass_kg)",
+            )
     if sc.expect.link is not None and not 1 <= sc.expect.link <= n:
         fail("expect.link", f"must be in 1..{n} or null, got {sc.expect.link}")
     if sc.expect.link is not None and not sc.expect.detect:
@@ -283,9 +320,22 @@ class ScenarioReference:
             t_acc = vp / a
             t_cruise = max((dist - vp * t_acc) / vp, 0.0) if vp > 0 else 0.0
             dur = 2.0 * t_acc + t_cruise
-            self._moves.append((j, q0[j], math.copysign(1.0, d) if d else 0.0, dist, vp, a,
-                                t_acc, t_cruise, dur, mv.start_s, mv.back_and_forth,
-                                mv.dwell_s))
+            self._moves.append(
+                (
+                    j,
+                    q0[j],
+                    math.copysign(1.0, d) if d else 0.0,
+                    dist,
+                    vp,
+                    a,
+                    t_acc,
+                    t_cruise,
+                    dur,
+                    mv.start_s,
+                    mv.back_and_forth,
+                    mv.dwell_s,
+                )
+            )
         self.q_rad = q0.copy()
         self.qd_rad_s = np.zeros(self.n)
 
@@ -293,8 +343,7 @@ class ScenarioReference:
         """Write ``q_d`` and ``qd_d`` at ``t_s`` into the given arrays."""
         q_out[:] = self._q0
         qd_out[:] = 0.0
-        for (j, q_from, direction, dist, vp, a, t_acc, t_cruise, dur, t0, bnf,
-             dwell) in self._moves:
+        for j, q_from, direction, dist, vp, a, t_acc, t_cruise, dur, t0, bnf, dwell in self._moves:
             tau = t_s - t0
             if tau < 0.0:
                 tau = 0.0

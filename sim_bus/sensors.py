@@ -55,12 +55,20 @@ class SensorReading:
 class JointSensors:
     """The arm's encoders and strain gauges, sampled once per cycle with :meth:`sample`."""
 
-    def __init__(self, *, gear_ratio: np.ndarray, period_s: float,
-                 encoder_noise_rad: float = 0.0, encoder_counts_per_rev: int = 0,
-                 torque_noise_nm: float = 0.0, torque_range_nm: np.ndarray | None = None,
-                 seed: int = 1, torque_offset_nm: np.ndarray | float = 0.0,
-                 torque_gain_error: np.ndarray | float = 0.0,
-                 torque_drift_nm_per_min: np.ndarray | float = 0.0) -> None:
+    def __init__(
+        self,
+        *,
+        gear_ratio: np.ndarray,
+        period_s: float,
+        encoder_noise_rad: float = 0.0,
+        encoder_counts_per_rev: int = 0,
+        torque_noise_nm: float = 0.0,
+        torque_range_nm: np.ndarray | None = None,
+        seed: int = 1,
+        torque_offset_nm: np.ndarray | float = 0.0,
+        torque_gain_error: np.ndarray | float = 0.0,
+        torque_drift_nm_per_min: np.ndarray | float = 0.0,
+    ) -> None:
         self.gear_ratio = np.array(gear_ratio, dtype=float).reshape(-1)
         n = self.gear_ratio.size
         self.n = n
@@ -70,11 +78,15 @@ class JointSensors:
         #: uniform noise bound on the motor-side position, per joint (link bound * ratio)
         self.encoder_noise_motor_rad = float(encoder_noise_rad) * self.gear_ratio
         #: motor-side encoder step (0: no quantization)
-        self.encoder_step_rad = (2.0 * math.pi / encoder_counts_per_rev
-                                 if encoder_counts_per_rev > 0 else 0.0)
+        self.encoder_step_rad = (
+            2.0 * math.pi / encoder_counts_per_rev if encoder_counts_per_rev > 0 else 0.0
+        )
         self.torque_noise_nm = float(torque_noise_nm)
-        self.torque_range_nm = (np.full(n, np.inf) if torque_range_nm is None
-                                else np.array(torque_range_nm, dtype=float).reshape(-1))
+        self.torque_range_nm = (
+            np.full(n, np.inf)
+            if torque_range_nm is None
+            else np.array(torque_range_nm, dtype=float).reshape(-1)
+        )
         self._encoder_width = 2.0 * self.encoder_noise_motor_rad
         self._torque_width = np.full(n, 2.0 * self.torque_noise_nm)
 
@@ -85,8 +97,11 @@ class JointSensors:
         self.torque_offset_nm = per_joint(torque_offset_nm)
         self.torque_gain = 1.0 + per_joint(torque_gain_error)
         self.torque_drift_nm_s = per_joint(torque_drift_nm_per_min) / 60.0
-        self._gauge_errors = bool(self.torque_offset_nm.any() or (self.torque_gain != 1.0).any()
-                                  or self.torque_drift_nm_s.any())
+        self._gauge_errors = bool(
+            self.torque_offset_nm.any()
+            or (self.torque_gain != 1.0).any()
+            or self.torque_drift_nm_s.any()
+        )
         self._bias = np.zeros(n)
         self._rng = np.random.default_rng(seed)
         self._u = np.zeros(n)
@@ -94,9 +109,14 @@ class JointSensors:
         self._prev_pos = np.zeros(n)
         self._have_prev = False
         self._reading = SensorReading(
-            t_s=0.0, motor_position_rad=self._pos, motor_velocity_rad_s=np.zeros(n),
-            theta_rad=np.zeros(n), thetad_rad_s=np.zeros(n), joint_torque_nm=np.zeros(n),
-            gear_ratio=self.gear_ratio)
+            t_s=0.0,
+            motor_position_rad=self._pos,
+            motor_velocity_rad_s=np.zeros(n),
+            theta_rad=np.zeros(n),
+            thetad_rad_s=np.zeros(n),
+            joint_torque_nm=np.zeros(n),
+            gear_ratio=self.gear_ratio,
+        )
 
     @classmethod
     def from_config(cls, cfg: Config, plant: PlantSpec | None = None) -> JointSensors:
@@ -112,15 +132,21 @@ class JointSensors:
             if ts is not None:
                 if ts.noise_nm is not None:
                     noise = ts.noise_nm
-                errors = {"torque_offset_nm": np.asarray(ts.offset_nm, dtype=float),
-                          "torque_gain_error": np.asarray(ts.gain_error, dtype=float),
-                          "torque_drift_nm_per_min": np.asarray(ts.drift_nm_per_min,
-                                                                dtype=float)}
-        return cls(gear_ratio=cfg.joint_array("gear_ratio"), period_s=cfg.cycle.period_s,
-                   encoder_noise_rad=cfg.sim.encoder_noise_rad,
-                   encoder_counts_per_rev=counts, torque_noise_nm=noise,
-                   torque_range_nm=cfg.joint_array("torque_sensor_range_nm"),
-                   seed=cfg.sim.seed, **errors)
+                errors = {
+                    "torque_offset_nm": np.asarray(ts.offset_nm, dtype=float),
+                    "torque_gain_error": np.asarray(ts.gain_error, dtype=float),
+                    "torque_drift_nm_per_min": np.asarray(ts.drift_nm_per_min, dtype=float),
+                }
+        return cls(
+            gear_ratio=cfg.joint_array("gear_ratio"),
+            period_s=cfg.cycle.period_s,
+            encoder_noise_rad=cfg.sim.encoder_noise_rad,
+            encoder_counts_per_rev=counts,
+            torque_noise_nm=noise,
+            torque_range_nm=cfg.joint_array("torque_sensor_range_nm"),
+            seed=cfg.sim.seed,
+            **errors,
+        )
 
     def _uniform(self, width: np.ndarray) -> np.ndarray:
         """Uniform noise in [-width/2, width/2] into the shared scratch array."""
@@ -130,8 +156,9 @@ class JointSensors:
         np.multiply(u, width, out=u)
         return u
 
-    def sample(self, t_s: float, theta_rad: np.ndarray, joint_torque_nm: np.ndarray
-               ) -> SensorReading:
+    def sample(
+        self, t_s: float, theta_rad: np.ndarray, joint_torque_nm: np.ndarray
+    ) -> SensorReading:
         """Measure the exact link-side motor angle and spring torque, once per cycle.
 
         Call exactly once per ``period_s``: the velocity is the difference to the previous

@@ -47,13 +47,17 @@ class StepReference:
     (the jump itself is an impulse the controller sees only as a position error).
     """
 
-    def __init__(self, initial_rad: Sequence[float] | np.ndarray,
-                 times_s: Sequence[float],
-                 positions_rad: Sequence[Sequence[float] | np.ndarray] | np.ndarray) -> None:
+    def __init__(
+        self,
+        initial_rad: Sequence[float] | np.ndarray,
+        times_s: Sequence[float],
+        positions_rad: Sequence[Sequence[float] | np.ndarray] | np.ndarray,
+    ) -> None:
         self.initial_rad = np.array(initial_rad, dtype=float).reshape(-1)
         self.times_s = np.array(times_s, dtype=float).reshape(-1)
         self.positions_rad = np.array(positions_rad, dtype=float).reshape(
-            self.times_s.size, self.initial_rad.size)
+            self.times_s.size, self.initial_rad.size
+        )
         if np.any(np.diff(self.times_s) <= 0.0):
             raise ValueError("times_s must be strictly increasing")
 
@@ -66,9 +70,11 @@ class StepReference:
         return np.zeros_like(self.initial_rad)
 
 
-def paper_square_wave(amplitude_rad: Sequence[float] | np.ndarray,
-                      initial_rad: Sequence[float] | np.ndarray | None = None,
-                      edges_s: Sequence[float] = (1.0, 3.0, 5.0, 7.0)) -> StepReference:
+def paper_square_wave(
+    amplitude_rad: Sequence[float] | np.ndarray,
+    initial_rad: Sequence[float] | np.ndarray | None = None,
+    edges_s: Sequence[float] = (1.0, 3.0, 5.0, 7.0),
+) -> StepReference:
     """The paper's Sec. 4 reference: at rest at ``initial_rad`` (default 0: planar2 fully
     extended), then alternately ``initial + amplitude`` and ``initial`` from each edge on.
 
@@ -90,19 +96,26 @@ class TrapezoidProfile:
     ``dwell_s`` at each end and returns, forever. Joints whose ``q_from == q_to`` stay put.
     """
 
-    def __init__(self, q_from_rad: Sequence[float] | np.ndarray,
-                 q_to_rad: Sequence[float] | np.ndarray,
-                 max_velocity_rad_s: Sequence[float] | np.ndarray | float,
-                 max_acceleration_rad_s2: Sequence[float] | np.ndarray | float, *,
-                 t_start_s: float = 0.0, back_and_forth: bool = False,
-                 dwell_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        q_from_rad: Sequence[float] | np.ndarray,
+        q_to_rad: Sequence[float] | np.ndarray,
+        max_velocity_rad_s: Sequence[float] | np.ndarray | float,
+        max_acceleration_rad_s2: Sequence[float] | np.ndarray | float,
+        *,
+        t_start_s: float = 0.0,
+        back_and_forth: bool = False,
+        dwell_s: float = 0.0,
+    ) -> None:
         self.q_from_rad = np.array(q_from_rad, dtype=float).reshape(-1)
         n = self.q_from_rad.size
         self.q_to_rad = np.array(q_to_rad, dtype=float).reshape(n)
         self.max_velocity_rad_s = np.broadcast_to(
-            np.asarray(max_velocity_rad_s, dtype=float), (n,)).copy()
+            np.asarray(max_velocity_rad_s, dtype=float), (n,)
+        ).copy()
         self.max_acceleration_rad_s2 = np.broadcast_to(
-            np.asarray(max_acceleration_rad_s2, dtype=float), (n,)).copy()
+            np.asarray(max_acceleration_rad_s2, dtype=float), (n,)
+        ).copy()
         if np.any(self.max_velocity_rad_s <= 0) or np.any(self.max_acceleration_rad_s2 <= 0):
             raise ValueError("max velocity and acceleration must be > 0")
         if dwell_s < 0.0:
@@ -119,7 +132,8 @@ class TrapezoidProfile:
         self._t_acc = self.peak_velocity_rad_s / a
         vp = self.peak_velocity_rad_s
         self._t_cruise = np.maximum(
-            np.divide(d - vp * self._t_acc, vp, out=np.zeros(n), where=vp > 0), 0.0)
+            np.divide(d - vp * self._t_acc, vp, out=np.zeros(n), where=vp > 0), 0.0
+        )
         #: duration of one move (from -> to), per joint
         self.move_duration_s = 2.0 * self._t_acc + self._t_cruise
 
@@ -146,8 +160,11 @@ class TrapezoidProfile:
         accel = tau < ta
         decel = tau > ta + tc
         t_left = t_end - tau
-        s = np.where(accel, 0.5 * a * tau**2,
-                     np.where(decel, d - 0.5 * a * t_left**2, 0.5 * a * ta**2 + vp * (tau - ta)))
+        s = np.where(
+            accel,
+            0.5 * a * tau**2,
+            np.where(decel, d - 0.5 * a * t_left**2, 0.5 * a * ta**2 + vp * (tau - ta)),
+        )
         v = np.where(accel, a * tau, np.where(decel, a * t_left, vp))
         acc = np.where(accel, a, np.where(decel, -a, 0.0))
         acc = np.where(tau >= t_end, 0.0, acc)

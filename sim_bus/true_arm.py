@@ -39,8 +39,11 @@ class PayloadState:
 
     def inertia(self) -> pin.Inertia:
         """In flange coordinates: CoM lever, principal axes parallel to the flange's."""
-        return pin.Inertia(self.mass_kg, np.asarray(self.com_m, dtype=float),
-                           np.diag(np.asarray(self.inertia_kgm2, dtype=float)))
+        return pin.Inertia(
+            self.mass_kg,
+            np.asarray(self.com_m, dtype=float),
+            np.diag(np.asarray(self.inertia_kgm2, dtype=float)),
+        )
 
 
 def flange_placement(model: pin.Model) -> pin.SE3:
@@ -73,11 +76,24 @@ def link_friction(spec: PlantSpec) -> LinkFriction | None:
     f = spec.friction
     if f is None:
         return None
-    lf = LinkFriction(*(np.asarray(v, dtype=float) for v in (
-        f.coulomb_nm, f.viscous_nms_rad, f.stribeck_nm, f.stribeck_velocity_rad_s,
-        f.load_coefficient)))
-    if not (lf.coulomb_nm.any() or lf.viscous_nms_rad.any() or lf.stribeck_nm.any()
-            or lf.load_coefficient.any()):
+    lf = LinkFriction(
+        *(
+            np.asarray(v, dtype=float)
+            for v in (
+                f.coulomb_nm,
+                f.viscous_nms_rad,
+                f.stribeck_nm,
+                f.stribeck_velocity_rad_s,
+                f.load_coefficient,
+            )
+        )
+    )
+    if not (
+        lf.coulomb_nm.any()
+        or lf.viscous_nms_rad.any()
+        or lf.stribeck_nm.any()
+        or lf.load_coefficient.any()
+    ):
         return None
     return lf
 
@@ -101,15 +117,21 @@ class TrueArm:
         p = spec.payload
         if p is None:
             # No payload key: the config's declared point mass at the flange origin, as today.
-            return (PayloadState(0.0, float(cfg.robot.payload_kg), (0.0, 0.0, 0.0),
-                                 (1e-6, 1e-6, 1e-6), False),)
+            return (
+                PayloadState(
+                    0.0, float(cfg.robot.payload_kg), (0.0, 0.0, 0.0), (1e-6, 1e-6, 1e-6), False
+                ),
+            )
         cur = PayloadState(0.0, p.mass_kg, vec3(p.com_m), vec3(p.inertia_kgm2), p.announce)
         out = [cur]
         for c in p.changes:
-            cur = PayloadState(c.at_s, c.mass_kg,
-                               vec3(c.com_m) if c.com_m is not None else cur.com_m,
-                               (vec3(c.inertia_kgm2) if c.inertia_kgm2 is not None
-                                else cur.inertia_kgm2), c.announce)
+            cur = PayloadState(
+                c.at_s,
+                c.mass_kg,
+                vec3(c.com_m) if c.com_m is not None else cur.com_m,
+                (vec3(c.inertia_kgm2) if c.inertia_kgm2 is not None else cur.inertia_kgm2),
+                c.announce,
+            )
             out.append(cur)
         return tuple(out)
 
@@ -130,5 +152,6 @@ class TrueArm:
         if state.mass_kg == 0.0:
             self.model.inertias[self.last_joint] = pin.Inertia(self._link_inertia)
         else:
-            self.model.inertias[self.last_joint] = (self._link_inertia
-                                                    + self._flange.act(state.inertia()))
+            self.model.inertias[self.last_joint] = self._link_inertia + self._flange.act(
+                state.inertia()
+            )

@@ -44,5 +44,6 @@ def paper_mapping(**detection: Any) -> dict[str, Any]:
 
 def paper_config(**detection: Any) -> Config:
     """:func:`paper_mapping` validated; its files (URDF, DBC) resolve in ``config/``."""
-    return config_from_mapping(paper_mapping(**detection),
-                               source_path=str(CONFIG_DIR / "dcra7_paper_detection.yaml"))
+    return config_from_mapping(
+        paper_mapping(**detection), source_path=str(CONFIG_DIR / "dcra7_paper_detection.yaml")
+    )

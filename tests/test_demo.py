@@ -30,8 +30,9 @@ def test_free_motion_raises_no_alarm(demo):
     assert e["contact_onset_s"] is None
 
 
-@pytest.mark.parametrize("name,link", [("impact_fast", 1), ("impact_outstretched", 4),
-                                       ("clamp", 4)])
+@pytest.mark.parametrize(
+    "name,link", [("impact_fast", 1), ("impact_outstretched", 4), ("clamp", 4)]
+)
 def test_contacts_detected_with_stop_in_the_same_cycle(demo, name, link):
     e = demo[1][name]
     assert e["detected_cycle"] is not None
@@ -39,9 +40,18 @@ def test_contacts_detected_with_stop_in_the_same_cycle(demo, name, link):
     assert e["link"] == link == e["truth_link"]
     assert 0 < e["detection_delay_ms"] < (250 if name == "clamp" else 60)
     # the JSON shape of the issue
-    for key in ("contact_onset_s", "detected_s", "detection_delay_ms", "detected_cycle",
-                "joints", "link", "stop_sent_s", "stop_cycle_lag", "peak_force_n",
-                "force_duration_ms"):
+    for key in (
+        "contact_onset_s",
+        "detected_s",
+        "detection_delay_ms",
+        "detected_cycle",
+        "joints",
+        "link",
+        "stop_sent_s",
+        "stop_cycle_lag",
+        "peak_force_n",
+        "force_duration_ms",
+    ):
         assert key in e
 
 

@@ -20,8 +20,11 @@ from rtdaemon.tools.output import EXIT_OK
 #: URDF (path inside the example-robot-data distribution), joints locked, joint count
 ROBOTS = {
     "ur5": ("robots/ur_description/urdf/ur5_robot.urdf", (), 6),
-    "panda": ("robots/panda_description/urdf/panda.urdf",
-              ("panda_finger_joint1", "panda_finger_joint2"), 7),
+    "panda": (
+        "robots/panda_description/urdf/panda.urdf",
+        ("panda_finger_joint1", "panda_finger_joint2"),
+        7,
+    ),
 }
 
 

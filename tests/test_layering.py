@@ -18,7 +18,7 @@ def _imports(path: Path) -> set[str]:
             names |= {a.name for a in node.names}
         elif isinstance(node, ast.ImportFrom) and node.module:
             if node.level:
-                pkg = ".".join(path.relative_to(ROOT).with_suffix("").parts[:-node.level])
+                pkg = ".".join(path.relative_to(ROOT).with_suffix("").parts[: -node.level])
                 names.add(f"{pkg}.{node.module}")
             else:
                 names.add(node.module)
@@ -32,17 +32,24 @@ def _module_name(path: Path) -> str:
 
 @pytest.mark.parametrize("path", sorted((ROOT / "sim_bus").glob("*.py")), ids=lambda p: p.name)
 def test_sim_bus_never_imports_the_daemon_cycle(path):
-    assert not {m for m in _imports(path) if m.startswith(("rtdaemon.cycle", "rtdaemon.tools",
-                                                            "rtdaemon.fieldbus"))}
+    assert not {
+        m
+        for m in _imports(path)
+        if m.startswith(("rtdaemon.cycle", "rtdaemon.tools", "rtdaemon.fieldbus"))
+    }
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "rtdaemon" / "core").glob("*.py")),
-                         ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path", sorted((ROOT / "rtdaemon" / "core").glob("*.py")), ids=lambda p: p.name
+)
 def test_the_numeric_core_knows_no_bus_clock_or_cycle(path):
     imported = _imports(path)
     assert not {m for m in imported if m.split(".")[0] in ("can", "drivers", "sim_bus")}
-    assert not {m for m in imported if m.startswith(("rtdaemon.cycle", "rtdaemon.fieldbus",
-                                                      "rtdaemon.audit", "rtdaemon.tools"))}
+    assert not {
+        m
+        for m in imported
+        if m.startswith(("rtdaemon.cycle", "rtdaemon.fieldbus", "rtdaemon.audit", "rtdaemon.tools"))
+    }
 
 
 @pytest.mark.parametrize("room", ["core", "cycle", "fieldbus", "audit"])

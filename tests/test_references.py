@@ -24,17 +24,53 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-TEXT_SUFFIXES = {".py", ".md", ".yaml", ".yml", ".toml", ".dbc", ".urdf", ".service", ".sh",
-                 ".txt", ".cfg", ".ini", ".json"}
-SKIP_DIRS = {".git", ".venv", "venv", "runs", "build", "dist", "__pycache__", ".pytest_cache",
-             ".mypy_cache", ".ruff_cache", ".hypothesis"}
-TOP_FOLDERS = ("config", "rtdaemon", "drivers", "sim_bus", "tests", "benchmarks", "systemd",
-               "docs", ".ci")
+TEXT_SUFFIXES = {
+    ".py",
+    ".md",
+    ".yaml",
+    ".yml",
+    ".toml",
+    ".dbc",
+    ".urdf",
+    ".service",
+    ".sh",
+    ".txt",
+    ".cfg",
+    ".ini",
+    ".json",
+}
+SKIP_DIRS = {
+    ".git",
+    ".venv",
+    "venv",
+    "runs",
+    "build",
+    "dist",
+    "__pycache__",
+    ".pytest_cache",
+    ".mypy_cache",
+    ".ruff_cache",
+    ".hypothesis",
+}
+TOP_FOLDERS = (
+    "config",
+    "rtdaemon",
+    "drivers",
+    "sim_bus",
+    "tests",
+    "benchmarks",
+    "systemd",
+    "docs",
+    ".ci",
+)
 
 # A path token: a top-level folder, then path characters; not part of a longer path
 # (``<site-packages>/config/...``, ``/opt/x/tests/...``) and not a dotted module name.
-PATH_RE = re.compile(r"(?<![\w/.<>$-])((?:" + "|".join(re.escape(t) for t in TOP_FOLDERS)
-                     + r")/[\w./*{},<>-]*[\w*}>])")
+PATH_RE = re.compile(
+    r"(?<![\w/.<>$-])((?:"
+    + "|".join(re.escape(t) for t in TOP_FOLDERS)
+    + r")/[\w./*{},<>-]*[\w*}>])"
+)
 LINK_RE = re.compile(r"\]\(([^)\s#]+)(?:#[^)]*)?\)")
 SECTION_RE = re.compile(r"\b((?:README|docs/\w+)(?:\.md)?)[,:]?\s+\"([^\"]+)\"")
 FORBIDDEN = (
@@ -47,15 +83,29 @@ FORBIDDEN = (
 
 def _files() -> list[Path]:
     if (ROOT / ".git").exists() and shutil.which("git"):
-        out = subprocess.run(["git", "ls-files", "-co", "--exclude-standard"], cwd=ROOT,
-                             capture_output=True, text=True, check=True).stdout.split("\n")
+        out = subprocess.run(
+            ["git", "ls-files", "-co", "--exclude-standard"],
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.split("\n")
         paths = [ROOT / p for p in out if p]
     else:  # an unpacked source tree without git
-        paths = [p for p in ROOT.rglob("*")
-                 if not any(part in SKIP_DIRS or part.endswith(".egg-info")
-                            for part in p.relative_to(ROOT).parts)]
-    return sorted(p for p in paths if p.is_file()
-                  and (p.suffix in TEXT_SUFFIXES or p.relative_to(ROOT).as_posix() == ".ci/run"))
+        paths = [
+            p
+            for p in ROOT.rglob("*")
+            if not any(
+                part in SKIP_DIRS or part.endswith(".egg-info")
+                for part in p.relative_to(ROOT).parts
+            )
+        ]
+    return sorted(
+        p
+        for p in paths
+        if p.is_file()
+        and (p.suffix in TEXT_SUFFIXES or p.relative_to(ROOT).as_posix() == ".ci/run")
+    )
 
 
 FILES = _files()
@@ -74,8 +124,10 @@ def _exists(ref: str) -> bool:
         return not ref or (ROOT / ref).exists()
     brace = re.search(r"\{([^}]*)\}", ref)
     if brace:
-        return all(_exists(ref[: brace.start()] + alt + ref[brace.end():])
-                   for alt in brace.group(1).split(","))
+        return all(
+            _exists(ref[: brace.start()] + alt + ref[brace.end() :])
+            for alt in brace.group(1).split(",")
+        )
     if "*" in ref:
         return any(ROOT.glob(ref))
     return (ROOT / ref).exists()
@@ -103,8 +155,9 @@ def test_no_reference_outside_the_repo():
     for path in FILES:
         text = _text(path)
         for pattern in FORBIDDEN:
-            bad += [f"{_where(path, text, m.start())}: {m.group(0)!r}"
-                    for m in pattern.finditer(text)]
+            bad += [
+                f"{_where(path, text, m.start())}: {m.group(0)!r}" for m in pattern.finditer(text)
+            ]
     assert not bad, "references to documents that are not in the repo:\n" + "\n".join(bad)
 
 
@@ -147,13 +200,11 @@ def test_every_cited_section_exists():
                 continue
             names = anchors.setdefault(doc, _anchors(target))
             if not any(a.startswith(section) for a in names):
-                bad.append(f"{_where(path, text, m.start())}: {doc} has no section "
-                           f"{section!r}")
+                bad.append(f"{_where(path, text, m.start())}: {doc} has no section {section!r}")
     assert not bad, "sections cited that do not exist:\n" + "\n".join(bad)
 
 
-@pytest.mark.parametrize("doc", ["docs/architecture.md", "docs/equations.md",
-                                 "docs/decisions.md"])
+@pytest.mark.parametrize("doc", ["docs/architecture.md", "docs/equations.md", "docs/decisions.md"])
 def test_the_docs_exist_and_the_readme_links_them(doc):
     assert (ROOT / doc).is_file()
     assert f"]({doc})" in _text(ROOT / "README.md")
@@ -162,8 +213,12 @@ def test_the_docs_exist_and_the_readme_links_them(doc):
 def test_the_architecture_names_every_module():
     """docs/architecture.md's tree stays the repo's: a module added or moved is named there."""
     text = _text(ROOT / "docs" / "architecture.md")
-    missing = [p.relative_to(ROOT).as_posix() for p in FILES
-               if p.suffix == ".py" and p.name != "__init__.py"
-               and p.relative_to(ROOT).parts[0] in ("rtdaemon", "drivers", "sim_bus")
-               and p.name not in text]
+    missing = [
+        p.relative_to(ROOT).as_posix()
+        for p in FILES
+        if p.suffix == ".py"
+        and p.name != "__init__.py"
+        and p.relative_to(ROOT).parts[0] in ("rtdaemon", "drivers", "sim_bus")
+        and p.name not in text
+    ]
     assert not missing, "modules docs/architecture.md does not name: " + ", ".join(missing)

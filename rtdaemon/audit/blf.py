@@ -57,31 +57,67 @@ _CHUNK = 8192
 _CONTAINER = can.BLFWriter.max_container_size
 
 #: one CAN_MESSAGE object: base header, header v1, CAN_MSG_STRUCT ("<HBBL8s"); 48 bytes, no pad
-_OBJ = np.dtype([
-    ("sig", "S4"), ("header_size", "<u2"), ("header_version", "<u2"), ("obj_size", "<u4"),
-    ("obj_type", "<u4"),
-    ("flags", "<u4"), ("client_index", "<u2"), ("object_version", "<u2"), ("ts_ns", "<u8"),
-    ("channel", "<u2"), ("msg_flags", "u1"), ("dlc", "u1"), ("arb_id", "<u4"),
-    ("data", "u1", (8,)),
-])
+_OBJ = np.dtype(
+    [
+        ("sig", "S4"),
+        ("header_size", "<u2"),
+        ("header_version", "<u2"),
+        ("obj_size", "<u4"),
+        ("obj_type", "<u4"),
+        ("flags", "<u4"),
+        ("client_index", "<u2"),
+        ("object_version", "<u2"),
+        ("ts_ns", "<u8"),
+        ("channel", "<u2"),
+        ("msg_flags", "u1"),
+        ("dlc", "u1"),
+        ("arb_id", "<u4"),
+        ("data", "u1", (8,)),
+    ]
+)
 
 #: one CAN_FD_MESSAGE object: the headers, CAN_FD_MSG_STRUCT ("<HBBLLBBB5x64s"); 116 bytes
-_OBJ_FD = np.dtype([
-    ("sig", "S4"), ("header_size", "<u2"), ("header_version", "<u2"), ("obj_size", "<u4"),
-    ("obj_type", "<u4"),
-    ("flags", "<u4"), ("client_index", "<u2"), ("object_version", "<u2"), ("ts_ns", "<u8"),
-    ("channel", "<u2"), ("msg_flags", "u1"), ("dlc", "u1"), ("arb_id", "<u4"),
-    ("frame_length", "<u4"), ("bit_count", "u1"), ("fd_flags", "u1"), ("valid_bytes", "u1"),
-    ("pad", "u1", (5,)), ("data", "u1", (64,)),
-])
+_OBJ_FD = np.dtype(
+    [
+        ("sig", "S4"),
+        ("header_size", "<u2"),
+        ("header_version", "<u2"),
+        ("obj_size", "<u4"),
+        ("obj_type", "<u4"),
+        ("flags", "<u4"),
+        ("client_index", "<u2"),
+        ("object_version", "<u2"),
+        ("ts_ns", "<u8"),
+        ("channel", "<u2"),
+        ("msg_flags", "u1"),
+        ("dlc", "u1"),
+        ("arb_id", "<u4"),
+        ("frame_length", "<u4"),
+        ("bit_count", "u1"),
+        ("fd_flags", "u1"),
+        ("valid_bytes", "u1"),
+        ("pad", "u1", (5,)),
+        ("data", "u1", (64,)),
+    ]
+)
 
 # frame record flag bits (rtdaemon.audit.framelog; not imported: framelog imports this module)
 _EXTENDED, _REMOTE, _ERROR, _FD, _BRS, _ESI, _RX = 0x01, 0x02, 0x04, 0x08, 0x10, 0x20, 0x40
 _NO_CHANNEL = 0xFF
 #: can.util.len2dlc as a table: data length 0..64 -> the CAN FD DLC code
-_LEN2DLC = np.array([n if n <= 8 else next(i for i, b in enumerate(
-    (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)) if b >= n) for n in range(65)],
-    np.uint8)
+_LEN2DLC = np.array(
+    [
+        n
+        if n <= 8
+        else next(
+            i
+            for i, b in enumerate((0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64))
+            if b >= n
+        )
+        for n in range(65)
+    ],
+    np.uint8,
+)
 
 
 def vectorisable(records: np.ndarray) -> bool:
@@ -89,8 +125,13 @@ def vectorisable(records: np.ndarray) -> bool:
     return not bool(np.any(records["flags"] & _ERROR))
 
 
-def write_blf_records(records: np.ndarray, path: str | Path, *,
-                      order: np.ndarray | None = None, compression_level: int = 1) -> int:
+def write_blf_records(
+    records: np.ndarray,
+    path: str | Path,
+    *,
+    order: np.ndarray | None = None,
+    compression_level: int = 1,
+) -> int:
     """Write ``records`` (frame records; in ``order`` if given, an index array) as a finished
     BLF; returns the object count. Raises ``OSError`` from the disk (no file left behind)."""
     done = 0
@@ -99,8 +140,13 @@ def write_blf_records(records: np.ndarray, path: str | Path, *,
     return done
 
 
-def blf_steps(records: np.ndarray, path: str | Path, *, order: np.ndarray | None = None,
-              compression_level: int = 1) -> Iterator[int]:
+def blf_steps(
+    records: np.ndarray,
+    path: str | Path,
+    *,
+    order: np.ndarray | None = None,
+    compression_level: int = 1,
+) -> Iterator[int]:
     """:func:`write_blf_records` one chunk at a time: yields the records written so far after
     each chunk (a few ms of work), so the audit writer can drain its rings in between. The
     file appears under ``path`` after the last step; closing the generator early removes the
@@ -111,8 +157,8 @@ def blf_steps(records: np.ndarray, path: str | Path, *, order: np.ndarray | None
 
     def chunk(i: int) -> np.ndarray:
         if order is None:
-            return np.asarray(records[i:i + _CHUNK])
-        return np.asarray(records[order[i:i + _CHUNK]])
+            return np.asarray(records[i : i + _CHUNK])
+        return np.asarray(records[order[i : i + _CHUNK]])
 
     try:
         if not vectorisable(records):
@@ -126,8 +172,9 @@ def blf_steps(records: np.ndarray, path: str | Path, *, order: np.ndarray | None
     yield n
 
 
-def _vector_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
-                  level: int) -> Iterator[int]:
+def _vector_steps(
+    n: int, chunk: Callable[[int], np.ndarray], tmp: Path, level: int
+) -> Iterator[int]:
     start = stop = None
     if n:
         start = int(float(chunk(0)["t_s"][0]) * 1000) / 1000  # BLFWriter: to the millisecond
@@ -146,15 +193,30 @@ def _vector_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
             uncompressed += _container(f, pending, level)
         size = f.tell()
         f.seek(0)
-        header = [b"LOGG", FILE_HEADER_SIZE, can.BLFWriter.application_id, 0, 0, 0, 2, 6,
-                  8, 1, size, uncompressed, n, 0]
+        header = [
+            b"LOGG",
+            FILE_HEADER_SIZE,
+            can.BLFWriter.application_id,
+            0,
+            0,
+            0,
+            2,
+            6,
+            8,
+            1,
+            size,
+            uncompressed,
+            n,
+            0,
+        ]
         header += timestamp_to_systemtime(start)
         header += timestamp_to_systemtime(stop)
         f.write(FILE_HEADER_STRUCT.pack(*header))
 
 
-def _python_can_steps(n: int, chunk: Callable[[int], np.ndarray], tmp: Path,
-                      level: int) -> Iterator[int]:
+def _python_can_steps(
+    n: int, chunk: Callable[[int], np.ndarray], tmp: Path, level: int
+) -> Iterator[int]:
     with can.BLFWriter(tmp, compression_level=level) as writer:
         for i in range(0, n, _CHUNK):
             for m in records_to_messages(chunk(i)):
@@ -172,8 +234,10 @@ def _encode(rec: np.ndarray, start: float) -> bytes:
     sizes = np.where(fd, _OBJ_FD.itemsize, _OBJ.itemsize)
     offsets = np.concatenate(([0], np.cumsum(sizes)[:-1]))
     buf = np.zeros(int(sizes.sum()), np.uint8)
-    for mask, objs, width in ((~fd, _objects(rec[~fd], start), _OBJ.itemsize),
-                              (fd, _objects_fd(rec[fd], start), _OBJ_FD.itemsize)):
+    for mask, objs, width in (
+        (~fd, _objects(rec[~fd], start), _OBJ.itemsize),
+        (fd, _objects_fd(rec[fd], start), _OBJ_FD.itemsize),
+    ):
         idx = offsets[mask][:, None] + np.arange(width)[None, :]
         buf[idx] = objs.view(np.uint8).reshape(-1, width)
     return buf.tobytes()
@@ -192,8 +256,9 @@ def _common(out: np.ndarray, rec: np.ndarray, start: float, obj_type: int) -> No
     ch = rec["channel"].astype(np.uint16)
     out["channel"] = np.where(ch == _NO_CHANNEL, 1, ch + 1)  # BLF channels count from 1
     flags = rec["flags"]
-    out["msg_flags"] = (np.where(flags & _REMOTE, REMOTE_FLAG, 0)
-                        | np.where(flags & _RX, 0, DIR)).astype(np.uint8)
+    out["msg_flags"] = (
+        np.where(flags & _REMOTE, REMOTE_FLAG, 0) | np.where(flags & _RX, 0, DIR)
+    ).astype(np.uint8)
     arb = rec["arbitration_id"].astype(np.uint32)
     out["arb_id"] = np.where(flags & _EXTENDED, arb | np.uint32(CAN_MSG_EXT), arb)
 
@@ -205,7 +270,7 @@ def _payload(rec: np.ndarray, width: int) -> np.ndarray:
     keep = np.arange(data.shape[1])[None, :] < rec["dlc"][:, None].astype(np.int64)
     keep &= (rec["flags"] & _REMOTE == 0)[:, None]
     out = np.zeros((len(rec), width), np.uint8)
-    out[:, :data.shape[1]] = np.where(keep, data, 0)
+    out[:, : data.shape[1]] = np.where(keep, data, 0)
     return out
 
 
@@ -215,8 +280,9 @@ def _objects_fd(rec: np.ndarray, start: float) -> np.ndarray:
     dlc = np.minimum(rec["dlc"], 64)
     out["dlc"] = _LEN2DLC[dlc]
     flags = rec["flags"]
-    out["fd_flags"] = (EDL | np.where(flags & _BRS, BRS, 0)
-                       | np.where(flags & _ESI, ESI, 0)).astype(np.uint8)
+    out["fd_flags"] = (
+        EDL | np.where(flags & _BRS, BRS, 0) | np.where(flags & _ESI, ESI, 0)
+    ).astype(np.uint8)
     out["valid_bytes"] = np.where(flags & _REMOTE, 0, dlc)
     out["data"] = _payload(rec, 64)
     return out
@@ -234,8 +300,11 @@ def _container(f: BinaryIO, raw: bytes | bytearray, level: int) -> int:
     data = zlib.compress(bytes(raw), level)
     obj_size = OBJ_HEADER_BASE_STRUCT.size + LOG_CONTAINER_STRUCT.size + len(data)
     write = f.write
-    write(OBJ_HEADER_BASE_STRUCT.pack(b"LOBJ", OBJ_HEADER_BASE_STRUCT.size, 1, obj_size,
-                                      LOG_CONTAINER))
+    write(
+        OBJ_HEADER_BASE_STRUCT.pack(
+            b"LOBJ", OBJ_HEADER_BASE_STRUCT.size, 1, obj_size, LOG_CONTAINER
+        )
+    )
     write(LOG_CONTAINER_STRUCT.pack(ZLIB_DEFLATE, len(raw)))
     write(data)
     write(b"\0" * (obj_size % 4))
@@ -249,11 +318,17 @@ def records_to_messages(records: np.ndarray) -> Iterator[can.Message]:
         dlc = int(r["dlc"])
         ch = int(r["channel"])
         yield can.Message(
-            timestamp=float(r["t_s"]), arbitration_id=int(r["arbitration_id"]),
-            is_extended_id=bool(f & _EXTENDED), is_remote_frame=bool(f & _REMOTE),
-            is_error_frame=bool(f & _ERROR), is_fd=bool(f & _FD), bitrate_switch=bool(f & _BRS),
-            error_state_indicator=bool(f & _ESI), is_rx=bool(f & _RX),
-            channel=None if ch == _NO_CHANNEL else ch, dlc=dlc,
+            timestamp=float(r["t_s"]),
+            arbitration_id=int(r["arbitration_id"]),
+            is_extended_id=bool(f & _EXTENDED),
+            is_remote_frame=bool(f & _REMOTE),
+            is_error_frame=bool(f & _ERROR),
+            is_fd=bool(f & _FD),
+            bitrate_switch=bool(f & _BRS),
+            error_state_indicator=bool(f & _ESI),
+            is_rx=bool(f & _RX),
+            channel=None if ch == _NO_CHANNEL else ch,
+            dlc=dlc,
             data=bytes(r["data"][:dlc]) if not f & _REMOTE else None,
             check=False,
         )

@@ -41,8 +41,9 @@ EVENTS_FILE = "events.jsonl"
 MAX_UNWRITTEN_LINES = 10_000
 
 
-def _order_and_stamp(_logger: Any, _method: str,
-                     event_dict: MutableMapping[str, Any]) -> dict[str, Any]:
+def _order_and_stamp(
+    _logger: Any, _method: str, event_dict: MutableMapping[str, Any]
+) -> dict[str, Any]:
     """Put ``event`` and the times first and turn the captured wall time into ISO UTC."""
     out: dict[str, Any] = {"event": event_dict.pop("event")}
     ts = event_dict.pop("ts_wall")
@@ -119,8 +120,13 @@ class EventLog:
                 if self.shutdown_extra is not None:
                     fields = {**fields, "audit": dict(self.shutdown_extra())}
             # The reserved keys win over a caller's field of the same name.
-            event_dict = {**fields, "ts_wall": ts_wall, "t_mono_s": t_mono, "cycle": cycle,
-                          "t_clock_s": t_clock}
+            event_dict = {
+                **fields,
+                "ts_wall": ts_wall,
+                "t_mono_s": t_mono,
+                "cycle": cycle,
+                "t_clock_s": t_clock,
+            }
             self._unwritten.append((self._log.msg(kind, **event_dict) + "\n").encode())
             n += 1
             while len(self._unwritten) > MAX_UNWRITTEN_LINES:

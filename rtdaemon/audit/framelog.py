@@ -66,14 +66,16 @@ NO_CHANNEL = 0xFF
 
 def frame_dtype(data_bytes: int = 8) -> np.dtype:
     """One frame record; ``data_bytes`` 8 for classical CAN, 64 for CAN FD."""
-    return np.dtype([
-        ("t_s", "<f8"),  # Message.timestamp as the bus gave it
-        ("arbitration_id", "<u4"),
-        ("flags", "u1"),  # EXTENDED | REMOTE | ERROR | FD | BRS | ESI | RX
-        ("dlc", "u1"),  # python-can's dlc: the data length in bytes
-        ("channel", "u1"),  # channel2int(msg.channel), 0xFF if none
-        ("data", "u1", (data_bytes,)),
-    ])
+    return np.dtype(
+        [
+            ("t_s", "<f8"),  # Message.timestamp as the bus gave it
+            ("arbitration_id", "<u4"),
+            ("flags", "u1"),  # EXTENDED | REMOTE | ERROR | FD | BRS | ESI | RX
+            ("dlc", "u1"),  # python-can's dlc: the data length in bytes
+            ("channel", "u1"),  # channel2int(msg.channel), 0xFF if none
+            ("data", "u1", (data_bytes,)),
+        ]
+    )
 
 
 def messages_to_records(msgs: list[can.Message], dtype: np.dtype) -> np.ndarray:
@@ -91,9 +93,15 @@ def messages_to_records(msgs: list[can.Message], dtype: np.dtype) -> np.ndarray:
     out["arbitration_id"] = [m.arbitration_id for m in msgs]
     out["dlc"] = [min(m.dlc, 255) for m in msgs]
     flags = np.zeros(n, np.uint8)
-    for bit, attr in ((EXTENDED, "is_extended_id"), (REMOTE, "is_remote_frame"),
-                      (ERROR, "is_error_frame"), (FD, "is_fd"), (BRS, "bitrate_switch"),
-                      (ESI, "error_state_indicator"), (RX, "is_rx")):
+    for bit, attr in (
+        (EXTENDED, "is_extended_id"),
+        (REMOTE, "is_remote_frame"),
+        (ERROR, "is_error_frame"),
+        (FD, "is_fd"),
+        (BRS, "bitrate_switch"),
+        (ESI, "error_state_indicator"),
+        (RX, "is_rx"),
+    ):
         mask = np.fromiter((getattr(m, attr) for m in msgs), bool, n)
         flags[mask] |= bit
     out["flags"] = flags
@@ -114,16 +122,29 @@ def messages_to_records(msgs: list[can.Message], dtype: np.dtype) -> np.ndarray:
 class FrameLog:
     """Writer-thread side of ``frames.blf`` and ``frames.bin``."""
 
-    def __init__(self, run_dir: Path, data_bytes: int = 8, blf: bool = True,
-                 blf_at_close: bool = False) -> None:
+    def __init__(
+        self, run_dir: Path, data_bytes: int = 8, blf: bool = True, blf_at_close: bool = False
+    ) -> None:
         """``blf``: write the BLF live. ``blf_at_close``: write only ``frames.bin`` live and
         build the BLF from it at close — the default of the trail, because python-can's
         BLFWriter costs ~5-10 µs of Python per frame, all of it under the GIL the loop needs."""
         self.blf_at_close = blf_at_close
-        self.file = RecordFile(run_dir, FRAMES_NAME, frame_dtype(data_bytes),
-                               {"flags": {"extended": EXTENDED, "remote": REMOTE,
-                                          "error": ERROR, "fd": FD, "brs": BRS, "esi": ESI,
-                                          "rx": RX}})
+        self.file = RecordFile(
+            run_dir,
+            FRAMES_NAME,
+            frame_dtype(data_bytes),
+            {
+                "flags": {
+                    "extended": EXTENDED,
+                    "remote": REMOTE,
+                    "error": ERROR,
+                    "fd": FD,
+                    "brs": BRS,
+                    "esi": ESI,
+                    "rx": RX,
+                }
+            },
+        )
         # Level 1: the writer shares the GIL with the loop; the fastest zlib level keeps its
         # bursts short (zlib itself releases the GIL while compressing).
         self.blf = can.BLFWriter(run_dir / BLF_FILE, compression_level=1) if blf else None
@@ -155,8 +176,7 @@ class FrameLog:
         elif self.blf_at_close:
             # The live run wrote only frames.bin; the BLF of its last segment is made from it
             # now, off the loop (at most one segment: ~1 s per million frames).
-            blf_from_records(read_frames(self.file.path.parent),
-                             self.file.path.parent / BLF_FILE)
+            blf_from_records(read_frames(self.file.path.parent), self.file.path.parent / BLF_FILE)
 
 
 def read_frames(run_dir: str | Path) -> np.ndarray:
@@ -180,8 +200,12 @@ def blf_status(path: str | Path) -> dict[str, Any]:
     # stop() writes the real size and count; the placeholder says "144 bytes, 0 objects". An
     # empty finished file looks the same as an unfinished one that flushed no container:
     # callers compare with frames.bin.
-    return {"exists": True, "size_bytes": size, "object_count": object_count,
-            "finished": file_size == size and object_count > 0}
+    return {
+        "exists": True,
+        "size_bytes": size,
+        "object_count": object_count,
+        "finished": file_size == size and object_count > 0,
+    }
 
 
 def write_blf(msgs: Iterable[can.Message], path: str | Path, *, sort: bool = False) -> int:

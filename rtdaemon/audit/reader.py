@@ -118,8 +118,11 @@ class RunReader:
         return sum(s.rows(stream) for s in self.segments)
 
     def size_bytes(self, stream: str) -> int:
-        return sum((s.path / f"{stream}.bin").stat().st_size for s in self.segments
-                   if (s.path / f"{stream}.bin").exists())
+        return sum(
+            (s.path / f"{stream}.bin").stat().st_size
+            for s in self.segments
+            if (s.path / f"{stream}.bin").exists()
+        )
 
     @cached_property
     def _cycle_ranges(self) -> list[tuple[int, int] | None]:
@@ -145,8 +148,9 @@ class RunReader:
         if cycles is None:
             return list(self.segments)
         a, b = cycles
-        hit = [i for i, r in enumerate(self._cycle_ranges)
-               if r is not None and r[0] <= b and a <= r[1]]
+        hit = [
+            i for i, r in enumerate(self._cycle_ranges) if r is not None and r[0] <= b and a <= r[1]
+        ]
         if not hit:
             return []
         lo, hi = max(0, hit[0] - neighbours), min(len(self.segments), hit[-1] + 1 + neighbours)
@@ -237,14 +241,14 @@ def open_run(run_dir: str | Path) -> RunReader:
     return RunReader(run_dir)
 
 
-def read_run_trace(run_dir: str | Path, cycles: Cycles = None) -> tuple[np.ndarray,
-                                                                       dict[str, Any]]:
+def read_run_trace(run_dir: str | Path, cycles: Cycles = None) -> tuple[np.ndarray, dict[str, Any]]:
     """The run's trace across its segments: ``open_run(run_dir).trace(cycles)``."""
     return open_run(run_dir).trace(cycles)
 
 
-def read_run_stream(run_dir: str | Path, name: str,
-                    cycles: Cycles = None) -> tuple[np.ndarray, dict[str, Any]]:
+def read_run_stream(
+    run_dir: str | Path, name: str, cycles: Cycles = None
+) -> tuple[np.ndarray, dict[str, Any]]:
     """A stream across the run's segments: ``open_run(run_dir).stream(name, cycles)``."""
     return open_run(run_dir).stream(name, cycles)
 

@@ -33,13 +33,15 @@ from .records import RecordStream
 class FlightRecorder:
     """Ring of recent frames plus the dump queue; rows come from the trace stream's ring."""
 
-    def __init__(self, run_dir: Path, cycles: int, frames_per_cycle: int,
-                 frame_dtype: np.dtype) -> None:
+    def __init__(
+        self, run_dir: Path, cycles: int, frames_per_cycle: int, frame_dtype: np.dtype
+    ) -> None:
         self.run_dir = run_dir
         self.cycles = int(cycles)
         self.frame_dtype = frame_dtype
         self.frames: collections.deque[can.Message] = collections.deque(
-            maxlen=self.cycles * frames_per_cycle)
+            maxlen=self.cycles * frames_per_cycle
+        )
         self.trace: RecordStream | None = None
         self._pending: collections.deque[tuple[Any, ...]] = collections.deque()
         self.dumps_written = 0
@@ -83,20 +85,33 @@ class FlightRecorder:
             written.append(info)
         return written
 
-    def _write_one(self, reason: str, cycle: int, t_mono: float, records: Any,
-                   frames: list[can.Message]) -> dict[str, Any]:
+    def _write_one(
+        self, reason: str, cycle: int, t_mono: float, records: Any, frames: list[can.Message]
+    ) -> dict[str, Any]:
         safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(reason))[:64] or "unknown"
         path = self.run_dir / f"flight_{int(cycle)}_{safe}.npz"
         fr = messages_to_records(frames, self.frame_dtype)
-        meta = {"reason": str(reason), "cycle": int(cycle), "t_mono_s": t_mono,
-                "n_records": 0 if records is None else len(records), "n_frames": len(fr)}
+        meta = {
+            "reason": str(reason),
+            "cycle": int(cycle),
+            "t_mono_s": t_mono,
+            "n_records": 0 if records is None else len(records),
+            "n_frames": len(fr),
+        }
         tmp = path.with_suffix(".tmp")
         try:
             with open(tmp, "wb") as f:
-                np.savez(f, records=records if records is not None else np.zeros(0),
-                         frame_t_s=fr["t_s"], frame_id=fr["arbitration_id"],
-                         frame_dlc=fr["dlc"], frame_data=fr["data"], frame_flags=fr["flags"],
-                         frame_channel=fr["channel"], meta=np.array(json.dumps(meta)))
+                np.savez(
+                    f,
+                    records=records if records is not None else np.zeros(0),
+                    frame_t_s=fr["t_s"],
+                    frame_id=fr["arbitration_id"],
+                    frame_dlc=fr["dlc"],
+                    frame_data=fr["data"],
+                    frame_flags=fr["flags"],
+                    frame_channel=fr["channel"],
+                    meta=np.array(json.dumps(meta)),
+                )
             os.replace(tmp, path)
         except BaseException:
             tmp.unlink(missing_ok=True)

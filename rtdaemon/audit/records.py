@@ -83,19 +83,21 @@ def trace_dtype(n_joints: int, extra_fields: Iterable[tuple[Any, ...]] = ()) -> 
 
 def sim_truth_dtype(n_joints: int, n_contacts: int) -> np.dtype:
     """Ground truth the simulator records per cycle (``sim_truth.bin``); the report reads it."""
-    return np.dtype([
-        ("cycle", "<u4"),
-        ("t_s", "<f8"),  # simulated time
-        ("contact_force_n", "<f4", (n_contacts,)),
-        ("contact_active", "u1", (n_contacts,)),
-        ("brake_applied", "u1"),
-        ("tau_ext_nm", "<f4", (n_joints,)),  # the contacts' only (not friction or payload)
-        # Added with the "true robot" (sim_bus.plant_spec), zero on the exact arm: what a
-        # residual is judged against besides contacts.
-        ("link_friction_nm", "<f4", (n_joints,)),  # true link-side friction (after the gauge)
-        ("payload_mass_kg", "<f4"),  # true payload at the flange
-        ("frames_lost", "<u2"),  # per-cycle frames lost on the bus that cycle
-    ])
+    return np.dtype(
+        [
+            ("cycle", "<u4"),
+            ("t_s", "<f8"),  # simulated time
+            ("contact_force_n", "<f4", (n_contacts,)),
+            ("contact_active", "u1", (n_contacts,)),
+            ("brake_applied", "u1"),
+            ("tau_ext_nm", "<f4", (n_joints,)),  # the contacts' only (not friction or payload)
+            # Added with the "true robot" (sim_bus.plant_spec), zero on the exact arm: what a
+            # residual is judged against besides contacts.
+            ("link_friction_nm", "<f4", (n_joints,)),  # true link-side friction (after the gauge)
+            ("payload_mass_kg", "<f4"),  # true payload at the flange
+            ("frames_lost", "<u2"),  # per-cycle frames lost on the bus that cycle
+        ]
+    )
 
 
 def default_record(dtype: np.dtype) -> np.ndarray:
@@ -147,8 +149,10 @@ class TornWrite(OSError):
     """A failed append left part of a record behind and truncating it back failed too."""
 
     def __init__(self, size: int, cause: BaseException) -> None:
-        super().__init__(getattr(cause, "errno", None) or errno.EIO,
-                         f"partial write not truncated back to {size} bytes ({cause})")
+        super().__init__(
+            getattr(cause, "errno", None) or errno.EIO,
+            f"partial write not truncated back to {size} bytes ({cause})",
+        )
         self.size = size
 
 
@@ -165,15 +169,21 @@ class RecordFile:
     exactly the number of records in the file.
     """
 
-    def __init__(self, run_dir: Path, name: str, dtype: np.dtype,
-                 meta: Mapping[str, Any] | None = None) -> None:
+    def __init__(
+        self, run_dir: Path, name: str, dtype: np.dtype, meta: Mapping[str, Any] | None = None
+    ) -> None:
         self.name = name
         self.dtype = np.dtype(dtype)
         if self.dtype.isnative is False and self.dtype.byteorder == ">":
             raise ValueError("records are little-endian")
         self.path = run_dir / f"{name}.bin"
-        sidecar = {"format": FORMAT, "name": name, "dtype": _descr_to_json(self.dtype),
-                   "itemsize": self.dtype.itemsize, **plain(dict(meta or {}))}
+        sidecar = {
+            "format": FORMAT,
+            "name": name,
+            "dtype": _descr_to_json(self.dtype),
+            "itemsize": self.dtype.itemsize,
+            **plain(dict(meta or {})),
+        }
         self._sidecar_text = json.dumps(sidecar, indent=1) + "\n"
         (run_dir / f"{name}.dtype.json").write_text(self._sidecar_text)
         # Unbuffered: every write() reaches the kernel at once, which is what makes the
@@ -300,7 +310,7 @@ class RecordStream:
         if n - self._n_written >= self._kick_rows:
             self._backlog(n)
         off = (n % self.capacity_rows) * self._isz
-        self._ring_mv[off:off + self._isz] = self._stage_mv
+        self._ring_mv[off : off + self._isz] = self._stage_mv
         self._n = n + 1
 
     def _backlog(self, n: int) -> None:
@@ -350,7 +360,7 @@ class RecordStream:
             # those rows in ``data`` may be mixed; drop them.
             lost = min(after - cap - start, end - start)
             self.dropped_rows += lost
-            data = data[lost * self._isz:]
+            data = data[lost * self._isz :]
             self._n_written = start + lost
         if data:
             # Raises on a refused write (full disk, EIO): nothing of it is in the file and the
@@ -376,8 +386,13 @@ class RecordStream:
         unseen = max(0, n - done - cap)
         written = self.file.rows_written
         dropped = self.dropped_rows + unseen
-        return {"committed": n, "written": written, "dropped_rows": dropped,
-                "unwritten_rows": max(0, n - written - dropped), "lost_rows": n - written}
+        return {
+            "committed": n,
+            "written": written,
+            "dropped_rows": dropped,
+            "unwritten_rows": max(0, n - written - dropped),
+            "lost_rows": n - written,
+        }
 
 
 # ---------------------------------------------------------------------- reading

@@ -87,14 +87,16 @@ def tree_bytes(path: Path) -> int:
 
 def head_data_files(run_dir: Path) -> list[Path]:
     """The top-level segment's data files (record files and BLFs, not events or dumps)."""
-    return sorted(p for p in run_dir.iterdir()
-                  if p.is_file() and p.suffix in DATA_SUFFIXES)
+    return sorted(p for p in run_dir.iterdir() if p.is_file() and p.suffix in DATA_SUFFIXES)
 
 
 def is_run_dir(path: Path) -> bool:
     """A directory the trail made (retention never touches anything else)."""
-    return path.is_dir() and ((path / INDEX_FILE).is_file() or (path / "events.jsonl").is_file()
-                              or (path / "trace.dtype.json").is_file())
+    return path.is_dir() and (
+        (path / INDEX_FILE).is_file()
+        or (path / "events.jsonl").is_file()
+        or (path / "trace.dtype.json").is_file()
+    )
 
 
 @dataclass
@@ -126,8 +128,9 @@ class Deletion:
     segment: str = ""
 
 
-def _protected(t0: float, t1: float, c0: Any, c1: Any, trips: Iterable[dict[str, Any]],
-               margin_s: float) -> bool:
+def _protected(
+    t0: float, t1: float, c0: Any, c1: Any, trips: Iterable[dict[str, Any]], margin_s: float
+) -> bool:
     for trip in trips:
         cyc = trip.get("cycle")
         if c0 is not None and c1 is not None and cyc is not None and c0 <= cyc <= c1:
@@ -156,8 +159,15 @@ def candidates(parent: Path, current: Path | None, policy: RetentionPolicy) -> l
             if not files:
                 continue
             t_end = max(p.stat().st_mtime for p in files)
-            out.append(Candidate(run, ".", t_end, sum(p.stat().st_size for p in files),
-                                 protected=any(run.glob("flight_*.npz"))))
+            out.append(
+                Candidate(
+                    run,
+                    ".",
+                    t_end,
+                    sum(p.stat().st_size for p in files),
+                    protected=any(run.glob("flight_*.npz")),
+                )
+            )
             continue
         trips = index.get("trips") or []
         for seg in index.get("segments") or []:
@@ -167,8 +177,11 @@ def candidates(parent: Path, current: Path | None, policy: RetentionPolicy) -> l
             path = run / name
             if name != "." and not path.is_dir():
                 continue  # deleted already
-            size = (sum(p.stat().st_size for p in head_data_files(run)) if name == "."
-                    else tree_bytes(path))
+            size = (
+                sum(p.stat().st_size for p in head_data_files(run))
+                if name == "."
+                else tree_bytes(path)
+            )
             if name == "." and not size:
                 continue
             t0 = float(seg.get("t_start_wall") or 0.0)
@@ -176,8 +189,9 @@ def candidates(parent: Path, current: Path | None, policy: RetentionPolicy) -> l
             if name == "." and not index.get("closed"):
                 # killed mid-run: the head's end is its newest file
                 t1 = max([t1, *(p.stat().st_mtime for p in head_data_files(run))])
-            prot = _protected(t0, t1, seg.get("cycle_first"), seg.get("cycle_last"), trips,
-                              policy.trip_margin_s)
+            prot = _protected(
+                t0, t1, seg.get("cycle_first"), seg.get("cycle_last"), trips, policy.trip_margin_s
+            )
             out.append(Candidate(run, name, t1, size, prot))
     return out
 
@@ -198,7 +212,8 @@ def _note_deleted(d: Deletion, current: Path | None, now: float) -> None:
     if index is None:
         return
     index.setdefault("deleted", []).append(
-        {"segment": d.segment, "why": d.why, "bytes": d.bytes, "t_wall": now})
+        {"segment": d.segment, "why": d.why, "bytes": d.bytes, "t_wall": now}
+    )
     write_index(d.run_dir, index)
 
 
@@ -213,8 +228,9 @@ def _run_empty(run: Path) -> bool:
     return not (segs.is_dir() and any(segs.iterdir()))
 
 
-def retention_pass(parent: Path, current: Path | None, policy: RetentionPolicy,
-                   now: float | None = None) -> list[Deletion]:
+def retention_pass(
+    parent: Path, current: Path | None, policy: RetentionPolicy, now: float | None = None
+) -> list[Deletion]:
     """Delete what the policy says must go (see the module docstring); returns each deletion.
 
     Raises ``OSError`` only from listing ``parent``; a segment that cannot be deleted is

@@ -141,12 +141,21 @@ def _say(text: str) -> None:
 class AuditTrail:
     """A run directory and its writer thread. Make one with :meth:`create`."""
 
-    def __init__(self, run_dir: Path, *, trace_flush_s: float = 0.2,
-                 flight_recorder_cycles: int = 2000, raw_bus_log: bool = True,
-                 frame_data_bytes: int = 8, frames_per_cycle: int = 16,
-                 lossless: bool = False, clock: Callable[[], float] | None = None,
-                 segment_max_bytes: int = 64 << 20, segment_max_s: float = 600.0,
-                 retention: RetentionPolicy | None = None) -> None:
+    def __init__(
+        self,
+        run_dir: Path,
+        *,
+        trace_flush_s: float = 0.2,
+        flight_recorder_cycles: int = 2000,
+        raw_bus_log: bool = True,
+        frame_data_bytes: int = 8,
+        frames_per_cycle: int = 16,
+        lossless: bool = False,
+        clock: Callable[[], float] | None = None,
+        segment_max_bytes: int = 64 << 20,
+        segment_max_s: float = 600.0,
+        retention: RetentionPolicy | None = None,
+    ) -> None:
         self.run_dir = run_dir
         self.segment_max_bytes = int(segment_max_bytes)
         self.segment_max_s = float(segment_max_s)
@@ -168,8 +177,11 @@ class AuditTrail:
         self._tick_s = min(self.trace_flush_s / 2.0, 0.05)
         self._events = EventLog(run_dir, clock)
         try:
-            self._framelog = (FrameLog(run_dir, frame_data_bytes, blf=False, blf_at_close=True)
-                              if raw_bus_log else None)
+            self._framelog = (
+                FrameLog(run_dir, frame_data_bytes, blf=False, blf_at_close=True)
+                if raw_bus_log
+                else None
+            )
         except BaseException:
             self._events.close()
             raise
@@ -177,14 +189,16 @@ class AuditTrail:
         self._events.before_shutdown = self._drain_data
         # maxlen=0 when not logging: the append is still O(1) and keeps frame() branch-free.
         self._frame_q: collections.deque[can.Message] = collections.deque(
-            maxlen=_FRAME_QUEUE_MAX if raw_bus_log else 0)
+            maxlen=_FRAME_QUEUE_MAX if raw_bus_log else 0
+        )
         self._frames_in = 0  # loop side: frames handed over
         self._frames_out = 0  # writer: frames in frames.bin
         # writer: converted frames frames.bin refused so far (retried each tick, bounded)
         self._frame_pending: collections.deque[np.ndarray] = collections.deque()
         self._frame_pending_n = 0
-        self.flight = FlightRecorder(run_dir, flight_recorder_cycles, frames_per_cycle,
-                                     frame_dtype(frame_data_bytes))
+        self.flight = FlightRecorder(
+            run_dir, flight_recorder_cycles, frames_per_cycle, frame_dtype(frame_data_bytes)
+        )
         self._flight_ring = self.flight.frames
         self._streams: tuple[RecordStream, ...] = ()
         self.trace: RecordStream | None = None
@@ -202,16 +216,16 @@ class AuditTrail:
         self._close_lock = threading.Lock()
         self._wake = threading.Event()
         self._stopping = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="rtdaemon-audit-writer",
-                                        daemon=True)
+        self._thread = threading.Thread(target=self._run, name="rtdaemon-audit-writer", daemon=True)
         self._thread.start()
         atexit.register(self.close)
 
     # ------------------------------------------------------------------ construction
 
     @classmethod
-    def create(cls, parent_dir: str | Path, run_name: str | None = None,
-               **options: Any) -> AuditTrail:
+    def create(
+        cls, parent_dir: str | Path, run_name: str | None = None, **options: Any
+    ) -> AuditTrail:
         """Make ``parent_dir/<UTC timestamp>-<run_name>/`` (unique) and start its writer.
 
         ``options``: ``trace_flush_s``, ``flight_recorder_cycles``, ``raw_bus_log``,
@@ -232,10 +246,16 @@ class AuditTrail:
             raise AuditError(f"audit directory {run_dir}: {_os_reason(exc)}") from exc
 
     @classmethod
-    def from_config(cls, cfg: Config, run_name: str | None = None, *,
-                    parent_dir: str | Path | None = None, lossless: bool | None = None,
-                    clock: Callable[[], float] | None = None,
-                    extra_fields: Iterable[tuple[Any, ...]] = ()) -> AuditTrail:
+    def from_config(
+        cls,
+        cfg: Config,
+        run_name: str | None = None,
+        *,
+        parent_dir: str | Path | None = None,
+        lossless: bool | None = None,
+        clock: Callable[[], float] | None = None,
+        extra_fields: Iterable[tuple[Any, ...]] = (),
+    ) -> AuditTrail:
         """A trail set up from the config, with its trace already open.
 
         ``extra_fields``: trace columns beyond the common ones (the loop passes its
@@ -252,29 +272,48 @@ class AuditTrail:
             clock=clock,
             segment_max_bytes=cfg.audit.segment_max_bytes,
             segment_max_s=cfg.audit.segment_max_s,
-            retention=RetentionPolicy(cfg.audit.retention_max_bytes,
-                                      cfg.audit.retention_max_age_s,
-                                      cfg.audit.retention_trip_margin_s),
+            retention=RetentionPolicy(
+                cfg.audit.retention_max_bytes,
+                cfg.audit.retention_max_age_s,
+                cfg.audit.retention_trip_margin_s,
+            ),
         )
-        trail.open_trace([j.name for j in cfg.joints], cfg.detection.thresholds_nm,
-                         cfg.cycle.period_s, extra_fields=extra_fields,
-                         meta={"config_sha256": cfg.sha256, "config_path": cfg.source_path,
-                               "robot": cfg.robot.name, "clock": cfg.cycle.clock,
-                               "observer": cfg.observer.primary,
-                               "shadow_observer": cfg.observer.shadow})
+        trail.open_trace(
+            [j.name for j in cfg.joints],
+            cfg.detection.thresholds_nm,
+            cfg.cycle.period_s,
+            extra_fields=extra_fields,
+            meta={
+                "config_sha256": cfg.sha256,
+                "config_path": cfg.source_path,
+                "robot": cfg.robot.name,
+                "clock": cfg.cycle.clock,
+                "observer": cfg.observer.primary,
+                "shadow_observer": cfg.observer.shadow,
+            },
+        )
         return trail
 
-    def open_stream(self, name: str, dtype: np.dtype, *, period_s: float,
-                    meta: Mapping[str, Any] | None = None, keep_rows: int = 0,
-                    capacity_rows: int | None = None) -> RecordStream:
+    def open_stream(
+        self,
+        name: str,
+        dtype: np.dtype,
+        *,
+        period_s: float,
+        meta: Mapping[str, Any] | None = None,
+        keep_rows: int = 0,
+        capacity_rows: int | None = None,
+    ) -> RecordStream:
         """A new record stream ``<name>.bin`` (setup time: writes its sidecar)."""
-        if any(s.name == name for s in self._streams) or not re.fullmatch(r"[A-Za-z0-9_]+",
-                                                                           name):
+        if any(s.name == name for s in self._streams) or not re.fullmatch(r"[A-Za-z0-9_]+", name):
             raise ValueError(f"bad or duplicate stream name {name!r}")
         try:
-            file = RecordFile(self.run_dir, name, dtype,
-                              {"period_s": period_s, "trace_flush_s": self.trace_flush_s,
-                               **dict(meta or {})})
+            file = RecordFile(
+                self.run_dir,
+                name,
+                dtype,
+                {"period_s": period_s, "trace_flush_s": self.trace_flush_s, **dict(meta or {})},
+            )
         except OSError as exc:
             raise AuditError(f"audit directory {self.run_dir}: {_os_reason(exc)}") from exc
         cap = capacity_rows or ring_capacity(period_s, self.trace_flush_s, keep_rows)
@@ -284,16 +323,29 @@ class AuditTrail:
         self._streams = (*self._streams, stream)  # replaced whole: the writer reads a snapshot
         return stream
 
-    def open_trace(self, joint_names: Sequence[str], thresholds_nm: Iterable[float],
-                   period_s: float, *, extra_fields: Iterable[tuple[Any, ...]] = (),
-                   meta: Mapping[str, Any] | None = None) -> RecordStream:
+    def open_trace(
+        self,
+        joint_names: Sequence[str],
+        thresholds_nm: Iterable[float],
+        period_s: float,
+        *,
+        extra_fields: Iterable[tuple[Any, ...]] = (),
+        meta: Mapping[str, Any] | None = None,
+    ) -> RecordStream:
         """The per-cycle trace (``trace.bin``); its ring doubles as the flight recorder's."""
         names = list(joint_names)
         stream = self.open_stream(
-            "trace", trace_dtype(len(names), extra_fields), period_s=period_s,
+            "trace",
+            trace_dtype(len(names), extra_fields),
+            period_s=period_s,
             keep_rows=self.flight.cycles,
-            meta={"n_joints": len(names), "joint_names": names,
-                  "thresholds_nm": [float(x) for x in thresholds_nm], **dict(meta or {})})
+            meta={
+                "n_joints": len(names),
+                "joint_names": names,
+                "thresholds_nm": [float(x) for x in thresholds_nm],
+                **dict(meta or {}),
+            },
+        )
         self.trace = stream
         self.flight.trace = stream
         return stream
@@ -332,8 +384,9 @@ class AuditTrail:
 
     # ------------------------------------------------------------------ setup (service)
 
-    def set_writer_priority(self, rt_priority: int,
-                            margin: int = WRITER_PRIORITY_MARGIN) -> dict[str, Any]:
+    def set_writer_priority(
+        self, rt_priority: int, margin: int = WRITER_PRIORITY_MARGIN
+    ) -> dict[str, Any]:
         """Let the writer thread run at SCHED_FIFO ``max(1, rt_priority - margin)``, below the
         loop, whenever a trip's events (:data:`URGENT_EVENTS`) are to be written.
 
@@ -350,15 +403,19 @@ class AuditTrail:
         and, on failure, ``writer_sched_error``.
         """
         tid = self._thread.native_id
-        out: dict[str, Any] = {"writer_tid": tid, "writer_sched_fifo": False,
-                               "writer_boost": "while a trip's events are written"}
+        out: dict[str, Any] = {
+            "writer_tid": tid,
+            "writer_sched_fifo": False,
+            "writer_boost": "while a trip's events are written",
+        }
         loop = int(rt_priority)
         prio = max(1, loop - int(margin))
         if loop <= 0:
             out["writer_sched_error"] = "not requested (loop rt_priority 0)"
         elif prio >= loop:
-            out["writer_sched_error"] = (f"loop priority {loop} leaves no SCHED_FIFO priority "
-                                         "below it (>= 1)")
+            out["writer_sched_error"] = (
+                f"loop priority {loop} leaves no SCHED_FIFO priority below it (>= 1)"
+            )
         elif tid is None or not self._thread.is_alive():
             out["writer_sched_error"] = "writer thread not running"
         else:
@@ -377,8 +434,7 @@ class AuditTrail:
         tid = self._thread.native_id
         if self._boost_prio and not self._boosted and tid is not None:
             try:
-                os.sched_setscheduler(tid, os.SCHED_FIFO,
-                                      os.sched_param(self._boost_prio))
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(self._boost_prio))
                 self._boosted = True
                 self.boosts += 1
             except (OSError, ValueError, TypeError):
@@ -413,9 +469,13 @@ class AuditTrail:
         events_unwritten = self._events.pending
         events_lost = self._events.lost
         dumps_unwritten = self.flight.pending
-        complete = (not any(s["lost_rows"] for s in streams.values()) and lost == 0
-                    and events_lost == 0 and dumps_unwritten == 0
-                    and self.flight.dumps_failed == 0)
+        complete = (
+            not any(s["lost_rows"] for s in streams.values())
+            and lost == 0
+            and events_lost == 0
+            and dumps_unwritten == 0
+            and self.flight.dumps_failed == 0
+        )
         return {
             "complete": complete,
             "streams": streams,
@@ -506,20 +566,32 @@ class AuditTrail:
                 self._failing[target] = time.monotonic()
                 self._degraded_onsets += 1
                 err = errno.errorcode.get(getattr(exc, "errno", None) or -1, "")
-                _say(f"{self.run_dir}: DEGRADED: writing {target} failed: {exc!r}; "
-                     "counting what is lost until it writes again")
-                self._events.put("audit_degraded", None,
-                                 {"target": target, "error": repr(exc), "errno": err,
-                                  "lost_so_far": _loss_brief(self.stats())})
+                _say(
+                    f"{self.run_dir}: DEGRADED: writing {target} failed: {exc!r}; "
+                    "counting what is lost until it writes again"
+                )
+                self._events.put(
+                    "audit_degraded",
+                    None,
+                    {
+                        "target": target,
+                        "error": repr(exc),
+                        "errno": err,
+                        "lost_so_far": _loss_brief(self.stats()),
+                    },
+                )
             return False
         t0 = self._failing.pop(target, None)
         if t0 is not None:
             dt = time.monotonic() - t0
             brief = _loss_brief(self.stats())
-            _say(f"{self.run_dir}: recovered: {target} written again after {dt:.3f} s; "
-                 f"lost so far: {brief or 'nothing'}")
-            self._events.put("audit_recovered", None,
-                             {"target": target, "degraded_s": dt, "lost_so_far": brief})
+            _say(
+                f"{self.run_dir}: recovered: {target} written again after {dt:.3f} s; "
+                f"lost so far: {brief or 'nothing'}"
+            )
+            self._events.put(
+                "audit_recovered", None, {"target": target, "degraded_s": dt, "lost_so_far": brief}
+            )
         return True
 
     def _write_events(self) -> None:
@@ -558,8 +630,10 @@ class AuditTrail:
         t_fail = self._failing.get("rollover")
         if t_fail is not None and time.monotonic() - self._roll_tried < 1.0:
             return  # a rollover the disk refused is retried once a second, not every tick
-        if (size < self.segment_max_bytes
-                and time.monotonic() - self._seg_t0_mono < self.segment_max_s):
+        if (
+            size < self.segment_max_bytes
+            and time.monotonic() - self._seg_t0_mono < self.segment_max_s
+        ):
             return
         self._roll_tried = time.monotonic()
         if self._attempt("rollover", self._roll):
@@ -594,20 +668,37 @@ class AuditTrail:
             if len(first) and len(last):
                 cycles = (int(first["cycle"][0]), int(last["cycle"][0]))
         now = time.time()
-        seg = {"dir": rel, "number": number, "t_start_wall": self._seg_t0_wall,
-               "t_end_wall": now, "cycle_first": cycles[0], "cycle_last": cycles[1],
-               "rows": rows, "frames": frames, "blf": False,
-               "bytes": sum(p.stat().st_size for p in dest.iterdir() if p.is_file())}
+        seg = {
+            "dir": rel,
+            "number": number,
+            "t_start_wall": self._seg_t0_wall,
+            "t_end_wall": now,
+            "cycle_first": cycles[0],
+            "cycle_last": cycles[1],
+            "rows": rows,
+            "frames": frames,
+            "blf": False,
+            "bytes": sum(p.stat().st_size for p in dest.iterdir() if p.is_file()),
+        }
         self._segments.append(seg)
         self._seg_t0_mono = time.monotonic()
         self._seg_t0_wall = now
-        self._events.put("audit_segment", None,
-                         {"segment": rel, "bytes": seg["bytes"], "rows": rows,
-                          "frames": frames, "cycle_first": cycles[0],
-                          "cycle_last": cycles[1]})
+        self._events.put(
+            "audit_segment",
+            None,
+            {
+                "segment": rel,
+                "bytes": seg["bytes"],
+                "rows": rows,
+                "frames": frames,
+                "cycle_first": cycles[0],
+                "cycle_last": cycles[1],
+            },
+        )
         if frames and fl is not None:
-            records = np.memmap(dest / f"{FRAMES_NAME}.bin", dtype=fl.file.dtype, mode="r",
-                                shape=(frames,))
+            records = np.memmap(
+                dest / f"{FRAMES_NAME}.bin", dtype=fl.file.dtype, mode="r", shape=(frames,)
+            )
             order = np.argsort(records["t_s"], kind="stable")
             self._blf_jobs.append((seg, blf_steps(records, dest / BLF_FILE, order=order)))
 
@@ -632,8 +723,9 @@ class AuditTrail:
             next(job)
         except StopIteration:
             seg["blf"] = True
-            seg["bytes"] = sum(p.stat().st_size
-                               for p in (self.run_dir / seg["dir"]).iterdir() if p.is_file())
+            seg["bytes"] = sum(
+                p.stat().st_size for p in (self.run_dir / seg["dir"]).iterdir() if p.is_file()
+            )
         finally:
             # the writer's time building this BLF (it is spread over ticks)
             seg["blf_s"] = seg.get("blf_s", 0.0) + time.perf_counter() - t0
@@ -653,15 +745,18 @@ class AuditTrail:
 
     def _head_entry(self, closed: bool) -> dict[str, Any]:
         rows = {s.name: s.file.file_rows for s in self._streams}
-        head: dict[str, Any] = {"dir": ".", "number": len(self._segments),
-                                "t_start_wall": self._seg_t0_wall,
-                                "t_end_wall": time.time() if closed else None,
-                                "open": not closed, "rows": rows,
-                                "frames": (self._framelog.file.file_rows
-                                           if self._framelog is not None else 0),
-                                "bytes": self._head_bytes(),
-                                "blf": closed and (self.run_dir / BLF_FILE).exists(),
-                                **({"blf_s": self._head_blf_s} if closed else {})}
+        head: dict[str, Any] = {
+            "dir": ".",
+            "number": len(self._segments),
+            "t_start_wall": self._seg_t0_wall,
+            "t_end_wall": time.time() if closed else None,
+            "open": not closed,
+            "rows": rows,
+            "frames": (self._framelog.file.file_rows if self._framelog is not None else 0),
+            "bytes": self._head_bytes(),
+            "blf": closed and (self.run_dir / BLF_FILE).exists(),
+            **({"blf_s": self._head_blf_s} if closed else {}),
+        }
         c0 = c1 = None
         if self.trace is not None and rows.get("trace"):
             path = self.run_dir / "trace.bin"
@@ -674,11 +769,19 @@ class AuditTrail:
 
     def _write_index(self, closed: bool = False) -> None:
         trips = [{**t, "segment": self._trip_segment(t["cycle"])} for t in self._trips]
-        write_index(self.run_dir, {
-            "format": INDEX_FORMAT, "run": self.run_dir.name, "closed": closed,
-            "segment_max_bytes": self.segment_max_bytes, "segment_max_s": self.segment_max_s,
-            "segments": [*self._segments, self._head_entry(closed)],
-            "trips": trips, "deleted": self._deleted})
+        write_index(
+            self.run_dir,
+            {
+                "format": INDEX_FORMAT,
+                "run": self.run_dir.name,
+                "closed": closed,
+                "segment_max_bytes": self.segment_max_bytes,
+                "segment_max_s": self.segment_max_s,
+                "segments": [*self._segments, self._head_entry(closed)],
+                "trips": trips,
+                "deleted": self._deleted,
+            },
+        )
 
     def _retention(self) -> None:
         if self.retention is None:
@@ -699,11 +802,16 @@ class AuditTrail:
         if over and not self._over_budget:
             # what is left is all kept on purpose (trips, their margin, dumps, the open
             # segment): say so once, the operator must make room or raise the budget
-            self._events.put("audit_retention_over_budget", None,
-                             {"bytes": total, "max_bytes": self.retention.max_bytes})
-            _say(f"{self.run_dir.parent}: {total} bytes kept, over "
-                 f"audit.retention_max_bytes ({self.retention.max_bytes}): only segments "
-                 "retention must keep are left")
+            self._events.put(
+                "audit_retention_over_budget",
+                None,
+                {"bytes": total, "max_bytes": self.retention.max_bytes},
+            )
+            _say(
+                f"{self.run_dir.parent}: {total} bytes kept, over "
+                f"audit.retention_max_bytes ({self.retention.max_bytes}): only segments "
+                "retention must keep are left"
+            )
         self._over_budget = over
 
     _over_budget = False
@@ -756,8 +864,7 @@ class AuditTrail:
         written: list[dict[str, Any] | None] = []
         while self.flight.pending:
             self._events_between()
-            if not self._attempt("flight_dump",
-                                 lambda: written.append(self.flight.write_next())):
+            if not self._attempt("flight_dump", lambda: written.append(self.flight.write_next())):
                 if "flight_dump" in self._failing and self.flight.pending:
                     break  # the disk refused it: it stays queued for the next tick
                 continue  # a bad dump was dropped (counted); the next one may be fine
@@ -777,8 +884,7 @@ class AuditTrail:
 
 def _loss_brief(stats: Mapping[str, Any]) -> dict[str, int]:
     """The non-zero loss counts of :meth:`AuditTrail.stats`, flat."""
-    out = {f"{name}_rows": s["lost_rows"] for name, s in stats["streams"].items()
-           if s["lost_rows"]}
+    out = {f"{name}_rows": s["lost_rows"] for name, s in stats["streams"].items() if s["lost_rows"]}
     for key in ("frames_lost", "events_lost", "flight_dumps_unwritten", "flight_dumps_failed"):
         if stats.get(key):
             out[key] = stats[key]
@@ -786,14 +892,17 @@ def _loss_brief(stats: Mapping[str, Any]) -> dict[str, int]:
 
 
 def _loss_text(stats: Mapping[str, Any]) -> str:
-    parts = [f"{name}: {s['lost_rows']} of {s['committed']} rows not on disk"
-             for name, s in stats["streams"].items() if s["lost_rows"]]
+    parts = [
+        f"{name}: {s['lost_rows']} of {s['committed']} rows not on disk"
+        for name, s in stats["streams"].items()
+        if s["lost_rows"]
+    ]
     if stats.get("frames_lost"):
-        parts.append(f"frames: {stats['frames_lost']} of {stats['frames_seen']} not in "
-                     "frames.bin")
+        parts.append(f"frames: {stats['frames_lost']} of {stats['frames_seen']} not in frames.bin")
     if stats.get("events_lost") or stats.get("events_unwritten"):
-        parts.append(f"events: {stats['events_lost'] + stats['events_unwritten']} not in "
-                     "events.jsonl")
+        parts.append(
+            f"events: {stats['events_lost'] + stats['events_unwritten']} not in events.jsonl"
+        )
     if stats.get("flight_dumps_unwritten") or stats.get("flight_dumps_failed"):
         n = stats["flight_dumps_unwritten"] + stats["flight_dumps_failed"]
         parts.append(f"flight dumps: {n} not written")

@@ -42,14 +42,20 @@ class Isolation:
         n = len(self.residual_nm)
         if self.link == n:
             return f"contact on link {self.link}"
-        return (f"contact on link {self.link}, or on a later link with the force through the "
-                f"axes of joints {self.link + 1}..{n}")
+        return (
+            f"contact on link {self.link}, or on a later link with the force through the "
+            f"axes of joints {self.link + 1}..{n}"
+        )
 
     def as_fields(self) -> dict:
-        return {"joints": list(self.joints_over_threshold), "joints_active":
-                list(self.joints_active), "link": self.link, "link_note": self.note,
-                "residual_nm": [round(r, 4) for r in self.residual_nm],
-                "threshold_nm": list(self.threshold_nm)}
+        return {
+            "joints": list(self.joints_over_threshold),
+            "joints_active": list(self.joints_active),
+            "link": self.link,
+            "link_note": self.note,
+            "residual_nm": [round(r, 4) for r in self.residual_nm],
+            "threshold_nm": list(self.threshold_nm),
+        }
 
 
 class Detector:
@@ -60,10 +66,17 @@ class Detector:
     updates them in place) instead of copies.
     """
 
-    def __init__(self, thresholds_nm: np.ndarray, isolation_fraction: float = 0.5, *,
-                 contact_nm: np.ndarray | None = None, share: bool = False) -> None:
-        self.thresholds_nm = (thresholds_nm if share else
-                              np.asarray(thresholds_nm, dtype=float).copy())
+    def __init__(
+        self,
+        thresholds_nm: np.ndarray,
+        isolation_fraction: float = 0.5,
+        *,
+        contact_nm: np.ndarray | None = None,
+        share: bool = False,
+    ) -> None:
+        self.thresholds_nm = (
+            thresholds_nm if share else np.asarray(thresholds_nm, dtype=float).copy()
+        )
         if np.any(self.thresholds_nm <= 0):
             raise ValueError("thresholds must be > 0")
         if not 0.0 < isolation_fraction <= 1.0:
@@ -111,8 +124,14 @@ class Detector:
     def isolate(self, residual_nm: np.ndarray) -> Isolation:
         a = np.abs(np.asarray(residual_nm, dtype=float))
         over = tuple(int(i) + 1 for i in np.flatnonzero(a > self.thresholds_nm))
-        active = tuple(int(i) + 1 for i in
-                       np.flatnonzero(a > self.isolation_fraction * self.thresholds_nm))
+        active = tuple(
+            int(i) + 1 for i in np.flatnonzero(a > self.isolation_fraction * self.thresholds_nm)
+        )
         link = max(active) if active else (max(over) if over else 0)
-        return Isolation(over, active, link, tuple(float(r) for r in residual_nm),
-                         tuple(float(t) for t in self.thresholds_nm))
+        return Isolation(
+            over,
+            active,
+            link,
+            tuple(float(r) for r in residual_nm),
+            tuple(float(t) for t in self.thresholds_nm),
+        )

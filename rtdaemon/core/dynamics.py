@@ -24,8 +24,16 @@ from rtdaemon.config import Config
 from rtdaemon.core.payload import Payload, vec3
 from rtdaemon.core.urdf import UrdfError, pinocchio_urdf_text
 
-__all__ = ["Terms", "RigidBodyModel", "DynamicsError", "build_model", "model_from_config",
-           "config_payload", "flange_frame_id", "PAYLOAD_FRAME"]
+__all__ = [
+    "Terms",
+    "RigidBodyModel",
+    "DynamicsError",
+    "build_model",
+    "model_from_config",
+    "config_payload",
+    "flange_frame_id",
+    "PAYLOAD_FRAME",
+]
 
 _crba = pin.crba
 _coriolis = pin.computeCoriolisMatrix
@@ -66,13 +74,21 @@ def flange_frame_id(model: pin.Model) -> int:
 
 def payload_inertia(payload: Payload) -> pin.Inertia:
     """The payload in flange coordinates: CoM lever, principal axes parallel to the flange."""
-    return pin.Inertia(float(payload.mass_kg), np.asarray(payload.com_m, dtype=float),
-                       np.diag(np.asarray(payload.inertia_kgm2, dtype=float)))
+    return pin.Inertia(
+        float(payload.mass_kg),
+        np.asarray(payload.com_m, dtype=float),
+        np.diag(np.asarray(payload.inertia_kgm2, dtype=float)),
+    )
 
 
-def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0.0, -9.81),
-                payload_kg: float = 0.0, *, payload: Payload | None = None,
-                locked_joints: Mapping[str, float] | None = None) -> pin.Model:
+def build_model(
+    urdf_path: str | Path,
+    gravity_m_s2: tuple[float, ...] = (0.0, 0.0, -9.81),
+    payload_kg: float = 0.0,
+    *,
+    payload: Payload | None = None,
+    locked_joints: Mapping[str, float] | None = None,
+) -> pin.Model:
     """A Pinocchio model from a URDF, with gravity set and a payload body at the flange.
 
     ``locked_joints`` (joint name -> position, rad or m) are removed through Pinocchio's
@@ -108,24 +124,40 @@ def build_model(urdf_path: str | Path, gravity_m_s2: tuple[float, ...] = (0.0, 0
     placement = model.frames[flange].placement
     # Frames carry the two inertias set_payload needs; append_inertia=False: the joint's
     # inertia is written below, once, so a zero payload leaves it bit-identical to the URDF's.
-    model.addFrame(pin.Frame(LINK_INERTIA_FRAME, last, flange, pin.SE3.Identity(),
-                             pin.FrameType.OP_FRAME, pin.Inertia(model.inertias[last])), False)
-    model.addFrame(pin.Frame(PAYLOAD_FRAME, last, flange, placement, pin.FrameType.BODY,
-                             payload_inertia(payload)), False)
+    model.addFrame(
+        pin.Frame(
+            LINK_INERTIA_FRAME,
+            last,
+            flange,
+            pin.SE3.Identity(),
+            pin.FrameType.OP_FRAME,
+            pin.Inertia(model.inertias[last]),
+        ),
+        False,
+    )
+    model.addFrame(
+        pin.Frame(
+            PAYLOAD_FRAME, last, flange, placement, pin.FrameType.BODY, payload_inertia(payload)
+        ),
+        False,
+    )
     _write_last_inertia(model, payload)
     return model
 
 
-def _locked(model: pin.Model, urdf_path: str | Path,
-            locked_joints: Mapping[str, float]) -> pin.Model:
+def _locked(
+    model: pin.Model, urdf_path: str | Path, locked_joints: Mapping[str, float]
+) -> pin.Model:
     """The reduced model with ``locked_joints`` fixed at their positions."""
     q_ref = pin.neutral(model)
     ids = []
     for name, position in locked_joints.items():
         if not model.existJointName(name):
             movable = ", ".join(model.names[i] for i in range(1, model.njoints))
-            raise DynamicsError(f"{urdf_path}: cannot lock {name!r}: no movable joint of that "
-                                f"name (movable: {movable})")
+            raise DynamicsError(
+                f"{urdf_path}: cannot lock {name!r}: no movable joint of that "
+                f"name (movable: {movable})"
+            )
         jid = model.getJointId(name)
         q_ref[model.joints[jid].idx_q] = float(position)
         ids.append(jid)
@@ -163,16 +195,24 @@ def model_from_config(cfg: Config, *, payload: Payload | None = None) -> pin.Mod
 
     ``payload``: the body at the flange; ``None``: the config's (:func:`config_payload`).
     """
-    model = build_model(cfg.urdf_path, cfg.robot.gravity_m_s2,
-                        payload=config_payload(cfg) if payload is None else payload,
-                        locked_joints=cfg.robot.locked_joints)
+    model = build_model(
+        cfg.urdf_path,
+        cfg.robot.gravity_m_s2,
+        payload=config_payload(cfg) if payload is None else payload,
+        locked_joints=cfg.robot.locked_joints,
+    )
     names = [model.names[i] for i in range(1, model.njoints)]
     want = [j.name for j in cfg.joints]
     if names != want:
-        locked = (f" once {', '.join(cfg.robot.locked_joints)} are locked"
-                  if cfg.robot.locked_joints else "")
-        raise DynamicsError(f"{cfg.urdf_path}: joints {names}{locked} do not match the "
-                            f"config's joints {want} (same names, same order)")
+        locked = (
+            f" once {', '.join(cfg.robot.locked_joints)} are locked"
+            if cfg.robot.locked_joints
+            else ""
+        )
+        raise DynamicsError(
+            f"{cfg.urdf_path}: joints {names}{locked} do not match the "
+            f"config's joints {want} (same names, same order)"
+        )
     return model
 
 
@@ -184,8 +224,9 @@ class RigidBodyModel:
     so callers may keep references to them.
     """
 
-    def __init__(self, model: pin.Model, terms: Terms = Terms.MOMENTUM, *,
-                 inverse: str = "aba") -> None:
+    def __init__(
+        self, model: pin.Model, terms: Terms = Terms.MOMENTUM, *, inverse: str = "aba"
+    ) -> None:
         """``inverse``: how ``M^-1`` is computed for ESO/RESO: ``"aba"`` — Pinocchio's
         ``computeMinverse``, O(n^2) by the articulated-body algorithm; ``"lapack"`` — a generic
         O(n^3) inverse of the CRBA matrix, the cost model the paper's comparison assumes (kept
@@ -194,8 +235,10 @@ class RigidBodyModel:
             raise ValueError(f"inverse must be 'aba' or 'lapack', got {inverse!r}")
         self.inverse = inverse
         if model.nq != model.nv:
-            raise DynamicsError(f"model has nq={model.nq} != nv={model.nv}: only revolute and "
-                                "prismatic joints are supported")
+            raise DynamicsError(
+                f"model has nq={model.nq} != nv={model.nv}: only revolute and "
+                "prismatic joints are supported"
+            )
         self.model = model
         self.data = model.createData()
         self.terms = terms
@@ -216,8 +259,12 @@ class RigidBodyModel:
         pay = model.frames[model.getFrameId(PAYLOAD_FRAME)].inertia
         self.payload = Payload(float(pay.mass), vec3(pay.lever), vec3(np.diag(pay.inertia)))
 
-    def set_payload(self, mass_kg: float, com_m: Sequence[float] | np.ndarray,
-                    inertia_kgm2: Sequence[float] | np.ndarray) -> None:
+    def set_payload(
+        self,
+        mass_kg: float,
+        com_m: Sequence[float] | np.ndarray,
+        inertia_kgm2: Sequence[float] | np.ndarray,
+    ) -> None:
         """Carry this payload from the next step on: rewrites the last link's inertia only.
 
         Nothing is rebuilt: ``model.inertias[last]`` becomes the URDF's last-link inertia plus
@@ -229,8 +276,9 @@ class RigidBodyModel:
         self.payload = payload
 
     @classmethod
-    def from_config(cls, cfg: Config, terms: Terms = Terms.MOMENTUM, *,
-                    inverse: str = "aba") -> RigidBodyModel:
+    def from_config(
+        cls, cfg: Config, terms: Terms = Terms.MOMENTUM, *, inverse: str = "aba"
+    ) -> RigidBodyModel:
         return cls(model_from_config(cfg), terms, inverse=inverse)
 
     def step(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:

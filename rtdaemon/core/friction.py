@@ -38,8 +38,9 @@ __all__ = ["FrictionModel", "REGRESSOR_COLUMNS"]
 REGRESSOR_COLUMNS = ("coulomb_nm", "stribeck_nm", "viscous_nms_rad")
 
 
-def _per_joint(value: float | Sequence[float] | np.ndarray, n: int, what: str, *,
-               positive: bool = False) -> np.ndarray:
+def _per_joint(
+    value: float | Sequence[float] | np.ndarray, n: int, what: str, *, positive: bool = False
+) -> np.ndarray:
     arr = np.broadcast_to(np.asarray(value, dtype=float), (n,)).copy()
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{what} must be finite, got {arr}")
@@ -53,24 +54,32 @@ def _per_joint(value: float | Sequence[float] | np.ndarray, n: int, what: str, *
 class FrictionModel:
     """Per-joint link-side friction torque ``tau_f(qd)``, Nm (signed like ``qd``)."""
 
-    def __init__(self, n: int, *, coulomb_nm: float | Sequence[float] = 0.0,
-                 stribeck_nm: float | Sequence[float] = 0.0,
-                 stribeck_velocity_rad_s: float | Sequence[float] = 0.1,
-                 viscous_nms_rad: float | Sequence[float] = 0.0,
-                 smoothing_velocity_rad_s: float = 0.01) -> None:
+    def __init__(
+        self,
+        n: int,
+        *,
+        coulomb_nm: float | Sequence[float] = 0.0,
+        stribeck_nm: float | Sequence[float] = 0.0,
+        stribeck_velocity_rad_s: float | Sequence[float] = 0.1,
+        viscous_nms_rad: float | Sequence[float] = 0.0,
+        smoothing_velocity_rad_s: float = 0.01,
+    ) -> None:
         self.n = n
         self.coulomb_nm = _per_joint(coulomb_nm, n, "coulomb_nm")
         self.stribeck_nm = _per_joint(stribeck_nm, n, "stribeck_nm")
-        self.stribeck_velocity_rad_s = _per_joint(stribeck_velocity_rad_s, n,
-                                                  "stribeck_velocity_rad_s", positive=True)
+        self.stribeck_velocity_rad_s = _per_joint(
+            stribeck_velocity_rad_s, n, "stribeck_velocity_rad_s", positive=True
+        )
         self.viscous_nms_rad = _per_joint(viscous_nms_rad, n, "viscous_nms_rad")
         if not smoothing_velocity_rad_s > 0:
-            raise ValueError(f"smoothing_velocity_rad_s must be > 0, got "
-                             f"{smoothing_velocity_rad_s}")
+            raise ValueError(
+                f"smoothing_velocity_rad_s must be > 0, got {smoothing_velocity_rad_s}"
+            )
         self.smoothing_velocity_rad_s = float(smoothing_velocity_rad_s)
         #: False when every coefficient is zero: nothing to compensate, :meth:`torque` skipped
-        self.enabled = bool(np.any(self.coulomb_nm) or np.any(self.stribeck_nm)
-                            or np.any(self.viscous_nms_rad))
+        self.enabled = bool(
+            np.any(self.coulomb_nm) or np.any(self.stribeck_nm) or np.any(self.viscous_nms_rad)
+        )
         #: the last :meth:`torque`, overwritten in place
         self.torque_nm = np.zeros(n)
         self._inv_vs = 1.0 / self.stribeck_velocity_rad_s
@@ -81,10 +90,14 @@ class FrictionModel:
     @classmethod
     def from_config(cls, cfg: Config) -> FrictionModel:
         f = cfg.compensation.friction
-        return cls(cfg.n_joints, coulomb_nm=f.coulomb_nm, stribeck_nm=f.stribeck_nm,
-                   stribeck_velocity_rad_s=f.stribeck_velocity_rad_s,
-                   viscous_nms_rad=f.viscous_nms_rad,
-                   smoothing_velocity_rad_s=f.smoothing_velocity_rad_s)
+        return cls(
+            cfg.n_joints,
+            coulomb_nm=f.coulomb_nm,
+            stribeck_nm=f.stribeck_nm,
+            stribeck_velocity_rad_s=f.stribeck_velocity_rad_s,
+            viscous_nms_rad=f.viscous_nms_rad,
+            smoothing_velocity_rad_s=f.smoothing_velocity_rad_s,
+        )
 
     def torque(self, qd_rad_s: np.ndarray) -> np.ndarray:
         """``tau_f(qd)`` into :attr:`torque_nm` (returned); allocates nothing."""

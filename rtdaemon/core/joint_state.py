@@ -33,8 +33,9 @@ class LinkStateEstimator:
     and one matrix-vector product gives ``[q; qd]``.
     """
 
-    def __init__(self, gear_ratio: np.ndarray, stiffness_nm_rad: np.ndarray,
-                 period_s: float) -> None:
+    def __init__(
+        self, gear_ratio: np.ndarray, stiffness_nm_rad: np.ndarray, period_s: float
+    ) -> None:
         self.gear_ratio = np.asarray(gear_ratio, dtype=float).copy()
         stiffness = np.asarray(stiffness_nm_rad, dtype=float)
         self.period_s = float(period_s)
@@ -52,10 +53,12 @@ class LinkStateEstimator:
         eye = np.eye(n)
         # q  = pos / N - tau / K
         # qd = vel / N - (tau - tau_prev) / (K T)
-        self._a = np.block([
-            [eye * inv_n, 0 * eye, -eye * inv_k, 0 * eye],
-            [0 * eye, eye * inv_n, -eye * inv_k / period_s, eye * inv_k / period_s],
-        ])
+        self._a = np.block(
+            [
+                [eye * inv_n, 0 * eye, -eye * inv_k, 0 * eye],
+                [0 * eye, eye * inv_n, -eye * inv_k / period_s, eye * inv_k / period_s],
+            ]
+        )
         self._first = True
         self._gap_cycles = 0
         self._scratch = np.zeros(n)
@@ -65,9 +68,12 @@ class LinkStateEstimator:
         """Link-side motor angle (not on the hot path)."""
         return self.motor_position_rad / self.gear_ratio
 
-    def update(self, motor_position_rad: np.ndarray | None = None,
-               motor_velocity_rad_s: np.ndarray | None = None,
-               torque_nm: np.ndarray | None = None) -> None:
+    def update(
+        self,
+        motor_position_rad: np.ndarray | None = None,
+        motor_velocity_rad_s: np.ndarray | None = None,
+        torque_nm: np.ndarray | None = None,
+    ) -> None:
         """One cycle's readings (already in the buffer when called without arguments)."""
         if motor_position_rad is not None:
             self.motor_position_rad[:] = motor_position_rad

@@ -214,8 +214,9 @@ class Observer(abc.ABC):
         state block of the next-state rows alone.
         """
         m = self.order
-        return np.array([np.sort(np.linalg.eigvals(self._blocks(j)[1][:, :m]).real)
-                         for j in range(self.n)])
+        return np.array(
+            [np.sort(np.linalg.eigvals(self._blocks(j)[1][:, :m]).real) for j in range(self.n)]
+        )
 
 
 class GM(Observer):
@@ -228,8 +229,13 @@ class GM(Observer):
     needs = Terms.MOMENTUM
     order = 1
 
-    def __init__(self, n: int, period_s: float, gain_1_s: float | Sequence[float],
-                 discretization: str = "exact") -> None:
+    def __init__(
+        self,
+        n: int,
+        period_s: float,
+        gain_1_s: float | Sequence[float],
+        discretization: str = "exact",
+    ) -> None:
         self.gain_1_s = _per_joint(gain_1_s, n, "GM gain")
         super().__init__(n, period_s, discretization)
         self._inv_kd = 1.0 / np.array([-self._blocks(j)[0][0] for j in range(n)])
@@ -263,8 +269,13 @@ class _ESOBase(Observer):
 
     u_index: int = 0
 
-    def __init__(self, n: int, period_s: float, omega_o_rad_s: float | Sequence[float],
-                 discretization: str = "exact") -> None:
+    def __init__(
+        self,
+        n: int,
+        period_s: float,
+        omega_o_rad_s: float | Sequence[float],
+        discretization: str = "exact",
+    ) -> None:
         self.omega_o_rad_s = _per_joint(omega_o_rad_s, n, "observer bandwidth")
         super().__init__(n, period_s, discretization)
 
@@ -286,10 +297,17 @@ class _ESOBase(Observer):
             nxt = np.column_stack([phi_obs, t * beta, t * b_u])
             return nxt[m - 1], nxt
         # Exact model: Phi = e^{shift T} (Taylor terminates), Gamma = int_0^T e^{shift s} ds b_u.
-        phi = sum((np.linalg.matrix_power(shift * t, i) / math.factorial(i) for i in range(m)),
-                  start=np.zeros((m, m)))
-        gamma = sum((np.linalg.matrix_power(shift, i) @ b_u * t ** (i + 1) / math.factorial(i + 1)
-                     for i in range(m)), start=np.zeros(m))
+        phi = sum(
+            (np.linalg.matrix_power(shift * t, i) / math.factorial(i) for i in range(m)),
+            start=np.zeros((m, m)),
+        )
+        gamma = sum(
+            (
+                np.linalg.matrix_power(shift, i) @ b_u * t ** (i + 1) / math.factorial(i + 1)
+                for i in range(m)
+            ),
+            start=np.zeros(m),
+        )
         lam = np.exp(-w * t)
         l_pred = _ackermann(phi, c, np.poly(np.full(m, lam)))
         l_cur = np.linalg.solve(phi, l_pred)
@@ -367,10 +385,15 @@ class ESO(_ESOBase):
 OBSERVER_KINDS: dict[str, type[Observer]] = {"GM": GM, "ESO": ESO, "RESO": RESO, "MESO": MESO}
 
 
-def make_observer(kind: str, n: int, period_s: float, *,
-                  omega_o_rad_s: float | Sequence[float] = 200.0,
-                  gm_gain_1_s: float | Sequence[float] = 45.0,
-                  discretization: str = "exact") -> Observer:
+def make_observer(
+    kind: str,
+    n: int,
+    period_s: float,
+    *,
+    omega_o_rad_s: float | Sequence[float] = 200.0,
+    gm_gain_1_s: float | Sequence[float] = 45.0,
+    discretization: str = "exact",
+) -> Observer:
     """An observer by the paper's name, with GM's gain or the ESO bandwidth as it needs."""
     if kind not in OBSERVER_KINDS:
         raise ValueError(f"unknown observer {kind!r}; one of {', '.join(OBSERVER_KINDS)}")

@@ -39,8 +39,16 @@ from dataclasses import dataclass
 import numpy as np
 import pinocchio as pin
 
-__all__ = ["Payload", "PayloadEstimate", "RestingPayloadEstimator", "check_payload", "vec3",
-           "payload_gravity_regressor", "NO_PAYLOAD", "DEFAULT_MAX_COM_M"]
+__all__ = [
+    "Payload",
+    "PayloadEstimate",
+    "RestingPayloadEstimator",
+    "check_payload",
+    "vec3",
+    "payload_gravity_regressor",
+    "NO_PAYLOAD",
+    "DEFAULT_MAX_COM_M",
+]
 
 #: Farthest centre of mass from the flange origin accepted by default (``robot.payload_max_com_m``):
 #: a gripper and its part on a 7 kg arm sit within a few tenths of a metre of the flange.
@@ -61,8 +69,11 @@ class Payload:
     inertia_kgm2: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def as_dict(self) -> dict[str, object]:
-        return {"mass_kg": self.mass_kg, "com_m": list(self.com_m),
-                "inertia_kgm2": list(self.inertia_kgm2)}
+        return {
+            "mass_kg": self.mass_kg,
+            "com_m": list(self.com_m),
+            "inertia_kgm2": list(self.inertia_kgm2),
+        }
 
 
 NO_PAYLOAD = Payload(0.0)
@@ -75,8 +86,14 @@ def vec3(values: Sequence[float] | np.ndarray) -> tuple[float, float, float]:
     return (x, y, z)
 
 
-def check_payload(mass_kg: float, com_m: Sequence[float], inertia_kgm2: Sequence[float], *,
-                  rated_kg: float, max_com_m: float = DEFAULT_MAX_COM_M) -> str | None:
+def check_payload(
+    mass_kg: float,
+    com_m: Sequence[float],
+    inertia_kgm2: Sequence[float],
+    *,
+    rated_kg: float,
+    max_com_m: float = DEFAULT_MAX_COM_M,
+) -> str | None:
     """Why this payload is implausible, or None when it may be taken.
 
     Refused: a value that is not a finite number, a negative mass, a mass above the rated
@@ -108,13 +125,16 @@ def check_payload(mass_kg: float, com_m: Sequence[float], inertia_kgm2: Sequence
     a, b, cc = sorted(inertia)
     # Relative tolerance: a thin rod or disc sits exactly on the bound (I_a + I_b = I_c).
     if a + b < cc * (1.0 - 1e-9):
-        return (f"principal moments {inertia} violate the triangle inequality "
-                f"({a:g} + {b:g} < {cc:g}): no rigid body has them")
+        return (
+            f"principal moments {inertia} violate the triangle inequality "
+            f"({a:g} + {b:g} < {cc:g}): no rigid body has them"
+        )
     return None
 
 
-def payload_gravity_regressor(model: pin.Model, data: pin.Data, q: np.ndarray, frame_id: int,
-                              out: np.ndarray) -> np.ndarray:
+def payload_gravity_regressor(
+    model: pin.Model, data: pin.Data, q: np.ndarray, frame_id: int, out: np.ndarray
+) -> np.ndarray:
     """``Y(q)`` (n x 4) with ``g_payload(q) = Y(q) [m; h]`` for a body fixed to ``frame_id``.
 
     Writes ``out`` and returns it. Not for every cycle: Pinocchio allocates the Jacobian.
@@ -153,12 +173,17 @@ class PayloadEstimate:
 
     def as_dict(self) -> dict[str, object]:
         # an unknown standard error is null in JSON (strict JSON has no Infinity)
-        return {"mass_kg": self.mass_kg, "com_m": list(self.com_m),
-                "mass_se_kg": _finite_or_none(self.mass_se_kg),
-                "com_se_m": [_finite_or_none(v) for v in self.com_se_m],
-                "postures": self.postures, "samples": self.samples, "rank": self.rank,
-                "complete": self.complete,
-                "unobservable": [list(v) for v in self.unobservable]}
+        return {
+            "mass_kg": self.mass_kg,
+            "com_m": list(self.com_m),
+            "mass_se_kg": _finite_or_none(self.mass_se_kg),
+            "com_se_m": [_finite_or_none(v) for v in self.com_se_m],
+            "postures": self.postures,
+            "samples": self.samples,
+            "rank": self.rank,
+            "complete": self.complete,
+            "unobservable": [list(v) for v in self.unobservable],
+        }
 
 
 def _finite_or_none(v: float) -> float | None:
@@ -167,8 +192,10 @@ def _finite_or_none(v: float) -> float | None:
 
 def _directions(v: np.ndarray, keep: np.ndarray) -> tuple[tuple[float, float, float, float], ...]:
     """The columns of ``v`` (4 x 4: the parameters m, m c) that ``keep`` leaves out, as tuples."""
-    return tuple((float(v[0, i]), float(v[1, i]), float(v[2, i]), float(v[3, i]))
-                 for i in np.flatnonzero(~keep))
+    return tuple(
+        (float(v[0, i]), float(v[1, i]), float(v[2, i]), float(v[3, i]))
+        for i in np.flatnonzero(~keep)
+    )
 
 
 class RestingPayloadEstimator:
@@ -185,9 +212,16 @@ class RestingPayloadEstimator:
     the true payload, that one plus what the residual shows.
     """
 
-    def __init__(self, model: pin.Model, frame_id: int, *, qd_rest_rad_s: float = 0.01,
-                 rest_cycles: int = 200, posture_change_rad: float = 0.05,
-                 model_payload: Payload = NO_PAYLOAD) -> None:
+    def __init__(
+        self,
+        model: pin.Model,
+        frame_id: int,
+        *,
+        qd_rest_rad_s: float = 0.01,
+        rest_cycles: int = 200,
+        posture_change_rad: float = 0.05,
+        model_payload: Payload = NO_PAYLOAD,
+    ) -> None:
         if rest_cycles < 1:
             raise ValueError("rest_cycles must be >= 1")
         self.model = model
@@ -299,9 +333,16 @@ class RestingPayloadEstimator:
         cov = (vk / w[keep]) @ vk.T * sigma2
         m = float(theta[0])
         if m <= 0.0:
-            return PayloadEstimate(m, (0.0, 0.0, 0.0), math.sqrt(max(cov[0, 0], 0.0)),
-                                   (math.inf,) * 3, self.postures, self._samples, rank,
-                                   _directions(v, keep))
+            return PayloadEstimate(
+                m,
+                (0.0, 0.0, 0.0),
+                math.sqrt(max(cov[0, 0], 0.0)),
+                (math.inf,) * 3,
+                self.postures,
+                self._samples,
+                rank,
+                _directions(v, keep),
+            )
         h = theta[1:]
         com = h / m
         # Delta method for c = h / m: dc/dh = I/m, dc/dm = -h/m^2.
@@ -318,8 +359,12 @@ class RestingPayloadEstimator:
                 if abs(v[1 + k, i]) > 1e-3:
                     se[k] = math.inf
         return PayloadEstimate(
-            mass_kg=m, com_m=(float(com[0]), float(com[1]), float(com[2])),
+            mass_kg=m,
+            com_m=(float(com[0]), float(com[1]), float(com[2])),
             mass_se_kg=mass_se,
             com_se_m=(se[0], se[1], se[2]),
-            postures=self.postures, samples=self._samples, rank=rank,
-            unobservable=_directions(v, keep))
+            postures=self.postures,
+            samples=self._samples,
+            rank=rank,
+            unobservable=_directions(v, keep),
+        )

@@ -45,8 +45,7 @@ from rtdaemon.core.friction import FrictionModel
 from rtdaemon.core.observers import Observer, make_observer
 from rtdaemon.core.thresholds import StateThresholds
 
-__all__ = ["ResidualPipeline", "GAP_POLICIES", "LEVEL_NONE", "LEVEL_CONTACT",
-           "LEVEL_COLLISION"]
+__all__ = ["ResidualPipeline", "GAP_POLICIES", "LEVEL_NONE", "LEVEL_CONTACT", "LEVEL_COLLISION"]
 
 LEVEL_NONE = 0
 LEVEL_CONTACT = 1
@@ -59,14 +58,25 @@ GAP_POLICIES = ("predict", "hold")
 class ResidualPipeline:
     """Dynamics → friction compensation → observers → state-dependent levels → decision."""
 
-    def __init__(self, dynamics: RigidBodyModel, primary: Observer, shadow: Observer | None,
-                 friction: FrictionModel, thresholds: StateThresholds, *,
-                 isolation_fraction: float = 0.5, gap_policy: str = "predict") -> None:
+    def __init__(
+        self,
+        dynamics: RigidBodyModel,
+        primary: Observer,
+        shadow: Observer | None,
+        friction: FrictionModel,
+        thresholds: StateThresholds,
+        *,
+        isolation_fraction: float = 0.5,
+        gap_policy: str = "predict",
+    ) -> None:
         if gap_policy not in GAP_POLICIES:
             raise ValueError(f"gap_policy must be one of {GAP_POLICIES}, got {gap_policy!r}")
         n = dynamics.n
-        for what, size in (("primary", primary.n), ("friction", friction.n),
-                           ("thresholds", thresholds.n)):
+        for what, size in (
+            ("primary", primary.n),
+            ("friction", friction.n),
+            ("thresholds", thresholds.n),
+        ):
             if size != n:
                 raise ValueError(f"{what} has {size} joints, the model {n}")
         self.dynamics = dynamics
@@ -77,8 +87,12 @@ class ResidualPipeline:
         self.thresholds = thresholds
         self.gap_policy = gap_policy
         self.n = n
-        self.detector = Detector(thresholds.collision_nm, isolation_fraction,
-                                 contact_nm=thresholds.contact_nm, share=True)
+        self.detector = Detector(
+            thresholds.collision_nm,
+            isolation_fraction,
+            contact_nm=thresholds.contact_nm,
+            share=True,
+        )
         self.residual_nm = primary.residual
         self.shadow_residual_nm = shadow.residual if shadow is not None else np.zeros(n)
         self.friction_nm = friction.torque_nm
@@ -98,16 +112,29 @@ class ResidualPipeline:
         n, period = cfg.n_joints, cfg.cycle.period_s
         obs = cfg.observer
         kinds = [obs.primary] + ([obs.shadow] if obs.shadow else [])
-        observers = [make_observer(k, n, period, omega_o_rad_s=obs.omega_o_rad_s,
-                                   gm_gain_1_s=obs.gm_gain_1_s,
-                                   discretization=obs.discretization) for k in kinds]
+        observers = [
+            make_observer(
+                k,
+                n,
+                period,
+                omega_o_rad_s=obs.omega_o_rad_s,
+                gm_gain_1_s=obs.gm_gain_1_s,
+                discretization=obs.discretization,
+            )
+            for k in kinds
+        ]
         needs = Terms(0)
         for ob in observers:
             needs |= ob.needs
-        return cls(RigidBodyModel.from_config(cfg, needs), observers[0],
-                   observers[1] if len(observers) > 1 else None,
-                   FrictionModel.from_config(cfg), StateThresholds.from_config(cfg),
-                   isolation_fraction=cfg.detection.isolation_fraction, gap_policy=gap_policy)
+        return cls(
+            RigidBodyModel.from_config(cfg, needs),
+            observers[0],
+            observers[1] if len(observers) > 1 else None,
+            FrictionModel.from_config(cfg),
+            StateThresholds.from_config(cfg),
+            isolation_fraction=cfg.detection.isolation_fraction,
+            gap_policy=gap_policy,
+        )
 
     def step(self, q_rad: np.ndarray, qd_rad_s: np.ndarray, torque_nm: np.ndarray) -> int:
         """One measured cycle; returns (and sets :attr:`level`) 0, 1 or 2."""
@@ -136,8 +163,12 @@ class ResidualPipeline:
         self.level = LEVEL_NONE
         return LEVEL_NONE
 
-    def set_payload(self, mass_kg: float, com_m: Sequence[float] | np.ndarray,
-                    inertia_kgm2: Sequence[float] | np.ndarray) -> None:
+    def set_payload(
+        self,
+        mass_kg: float,
+        com_m: Sequence[float] | np.ndarray,
+        inertia_kgm2: Sequence[float] | np.ndarray,
+    ) -> None:
         """A new payload in the model (``RigidBodyModel.set_payload``), the observers re-based
         so it leaves no residual step. Between cycles, never inside a step."""
         self.change_model(lambda: self.dynamics.set_payload(mass_kg, com_m, inertia_kgm2))

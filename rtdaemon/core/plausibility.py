@@ -78,10 +78,15 @@ def compile_range_check(bounds: Sequence[float]) -> Callable[[tuple], bool]:
     comparison per value; an infinite bound generates no term.
     """
     names = [f"v{i}" for i in range(len(bounds))]
-    terms = [f"{v} * {v} > {float(b) * float(b)!r}" for v, b in zip(names, bounds, strict=True)
-             if math.isfinite(b)]
-    src = (f"def over(values):\n    {', '.join(names)}, = values\n"
-           f"    return {' or '.join(terms) if terms else 'False'}\n")
+    terms = [
+        f"{v} * {v} > {float(b) * float(b)!r}"
+        for v, b in zip(names, bounds, strict=True)
+        if math.isfinite(b)
+    ]
+    src = (
+        f"def over(values):\n    {', '.join(names)}, = values\n"
+        f"    return {' or '.join(terms) if terms else 'False'}\n"
+    )
     namespace: dict[str, Any] = {}
     exec(compile(src, "<range check>", "exec"), namespace)  # noqa: S102 - our own literals
     return namespace["over"]
@@ -102,8 +107,9 @@ class PlausibilityBounds:
     period_s: float
 
     @classmethod
-    def from_config(cls, cfg: Config, encoder_resolution: tuple[float, float]
-                    ) -> PlausibilityBounds:
+    def from_config(
+        cls, cfg: Config, encoder_resolution: tuple[float, float]
+    ) -> PlausibilityBounds:
         """``encoder_resolution``: one LSB of position (motor rad) and velocity (motor rad/s)
         as the frame set carries them (``FrameCodec.encoder_resolution()``)."""
         period = cfg.cycle.period_s
@@ -113,33 +119,52 @@ class PlausibilityBounds:
         vmax_motor = cfg.joint_array("max_velocity_rad_s") * ratio
         jump = SAMPLE_INTERVAL_PERIODS * vmax_motor * period + 2.0 * margin_motor
         vel = 0.5 * vel_lsb_motor + pos_lsb_motor / period + 2.0 * margin_motor / period
-        return cls(tuple(float(x) for x in cfg.joint_array("torque_sensor_range_nm")),
-                   tuple(float(x) for x in jump), tuple(float(x) for x in vel),
-                   tuple(float(x) for x in ratio),
-                   tuple(float(x) for x in cfg.joint_array("stiffness_nm_rad")), period)
+        return cls(
+            tuple(float(x) for x in cfg.joint_array("torque_sensor_range_nm")),
+            tuple(float(x) for x in jump),
+            tuple(float(x) for x in vel),
+            tuple(float(x) for x in ratio),
+            tuple(float(x) for x in cfg.joint_array("stiffness_nm_rad")),
+            period,
+        )
 
     def as_fields(self) -> dict[str, Any]:
         """Link-side bounds for the start event and the README."""
         r = np.array(self.gear_ratio)
-        return {"torque_nm": list(self.torque_nm),
-                "deflection_rad": [round(t / k, 6) for t, k in
-                                   zip(self.torque_nm, self.stiffness_nm_rad, strict=True)],
-                "position_jump_rad": [round(x, 6) for x in np.array(self.jump_motor_rad) / r],
-                "velocity_vs_position_change_rad_s":
-                    [round(x, 6) for x in np.array(self.velocity_motor_rad_s) / r]}
+        return {
+            "torque_nm": list(self.torque_nm),
+            "deflection_rad": [
+                round(t / k, 6) for t, k in zip(self.torque_nm, self.stiffness_nm_rad, strict=True)
+            ],
+            "position_jump_rad": [round(x, 6) for x in np.array(self.jump_motor_rad) / r],
+            "velocity_vs_position_change_rad_s": [
+                round(x, 6) for x in np.array(self.velocity_motor_rad_s) / r
+            ],
+        }
 
     def explain(self, joint: int, quantity: str, value: float) -> dict[str, Any]:
         """The fault detail of one violation (0-based ``joint``, motor-side ``value``)."""
         if quantity == Quantity.TORQUE:
             bound = self.torque_nm[joint]
             k = self.stiffness_nm_rad[joint]
-            return {"joint": joint + 1, "quantity": quantity, "value": round(value, 4),
-                    "bound": bound, "deflection_rad": round(abs(value) / k, 6),
-                    "deflection_bound_rad": round(bound / k, 6)}
+            return {
+                "joint": joint + 1,
+                "quantity": quantity,
+                "value": round(value, 4),
+                "bound": bound,
+                "deflection_rad": round(abs(value) / k, 6),
+                "deflection_bound_rad": round(bound / k, 6),
+            }
         n = self.gear_ratio[joint]
-        bound = (self.jump_motor_rad if quantity == Quantity.POSITION_JUMP
-                 else self.velocity_motor_rad_s)[joint]
+        bound = (
+            self.jump_motor_rad if quantity == Quantity.POSITION_JUMP else self.velocity_motor_rad_s
+        )[joint]
         if not math.isfinite(value):
             value = float("nan")
-        return {"joint": joint + 1, "quantity": quantity, "value": round(value / n, 6),
-                "bound": round(bound / n, 6), "side": "link (motor value / gear ratio)"}
+        return {
+            "joint": joint + 1,
+            "quantity": quantity,
+            "value": round(value / n, 6),
+            "bound": round(bound / n, 6),
+            "side": "link (motor value / gear ratio)",
+        }

@@ -44,13 +44,18 @@ def _per_joint(value: float | Sequence[float] | np.ndarray, n: int) -> np.ndarra
 class StateThresholds:
     """Per-joint collision and contact levels, Nm, updated each cycle from ``qd``."""
 
-    def __init__(self, static_nm: float | Sequence[float] | np.ndarray, period_s: float, *,
-                 n: int | None = None,
-                 velocity_gain_nms_rad: float | Sequence[float] = 0.0,
-                 acceleration_gain_nms2_rad: float | Sequence[float] = 0.0,
-                 acceleration_filter_hz: float = 20.0,
-                 acceleration_term_max_nm: float | Sequence[float] = 0.0,
-                 contact_fraction: float = 1.0) -> None:
+    def __init__(
+        self,
+        static_nm: float | Sequence[float] | np.ndarray,
+        period_s: float,
+        *,
+        n: int | None = None,
+        velocity_gain_nms_rad: float | Sequence[float] = 0.0,
+        acceleration_gain_nms2_rad: float | Sequence[float] = 0.0,
+        acceleration_filter_hz: float = 20.0,
+        acceleration_term_max_nm: float | Sequence[float] = 0.0,
+        contact_fraction: float = 1.0,
+    ) -> None:
         n = n if n is not None else int(np.size(static_nm))
         self.n = n
         self.period_s = float(period_s)
@@ -60,8 +65,11 @@ class StateThresholds:
         self.velocity_gain_nms_rad = _per_joint(velocity_gain_nms_rad, n)
         self.acceleration_gain_nms2_rad = _per_joint(acceleration_gain_nms2_rad, n)
         self.acceleration_term_max_nm = _per_joint(acceleration_term_max_nm, n)
-        if (np.any(self.velocity_gain_nms_rad < 0) or np.any(self.acceleration_gain_nms2_rad < 0)
-                or np.any(self.acceleration_term_max_nm < 0)):
+        if (
+            np.any(self.velocity_gain_nms_rad < 0)
+            or np.any(self.acceleration_gain_nms2_rad < 0)
+            or np.any(self.acceleration_term_max_nm < 0)
+        ):
             raise ValueError("gains and the acceleration cap must be >= 0")
         if not 0.0 < contact_fraction <= 1.0:
             raise ValueError("contact_fraction must be in (0, 1]")
@@ -69,8 +77,9 @@ class StateThresholds:
             raise ValueError("acceleration_filter_hz must be > 0")
         self.contact_fraction = float(contact_fraction)
         self.acceleration_filter_hz = float(acceleration_filter_hz)
-        self.fixed = not (np.any(self.velocity_gain_nms_rad)
-                          or np.any(self.acceleration_gain_nms2_rad))
+        self.fixed = not (
+            np.any(self.velocity_gain_nms_rad) or np.any(self.acceleration_gain_nms2_rad)
+        )
         #: the levels, overwritten in place each update (start: the static thresholds)
         self.collision_nm = self.static_nm.copy()
         self.contact_nm = self.static_nm * self.contact_fraction
@@ -89,19 +98,24 @@ class StateThresholds:
     @classmethod
     def from_config(cls, cfg: Config) -> StateThresholds:
         d = cfg.detection
-        return cls(d.thresholds_nm, cfg.cycle.period_s, n=cfg.n_joints,
-                   velocity_gain_nms_rad=d.velocity_gain_nms_rad,
-                   acceleration_gain_nms2_rad=d.acceleration_gain_nms2_rad,
-                   acceleration_filter_hz=d.acceleration_filter_hz,
-                   acceleration_term_max_nm=d.acceleration_term_max_nm,
-                   contact_fraction=d.contact_fraction)
+        return cls(
+            d.thresholds_nm,
+            cfg.cycle.period_s,
+            n=cfg.n_joints,
+            velocity_gain_nms_rad=d.velocity_gain_nms_rad,
+            acceleration_gain_nms2_rad=d.acceleration_gain_nms2_rad,
+            acceleration_filter_hz=d.acceleration_filter_hz,
+            acceleration_term_max_nm=d.acceleration_term_max_nm,
+            contact_fraction=d.contact_fraction,
+        )
 
     def _coefficients(self, gap: int) -> tuple[float, float]:
         """(low-pass weight, 1 / elapsed time) after ``gap`` missed cycles, computed once."""
         while len(self._alpha_by_gap) <= gap:
             dt = self.period_s * (len(self._alpha_by_gap) + 1)
-            self._alpha_by_gap.append(1.0 - math.exp(-2.0 * math.pi
-                                                     * self.acceleration_filter_hz * dt))
+            self._alpha_by_gap.append(
+                1.0 - math.exp(-2.0 * math.pi * self.acceleration_filter_hz * dt)
+            )
             self._raw_scale_by_gap.append(1.0 / dt)
         return self._alpha_by_gap[gap], self._raw_scale_by_gap[gap]
 

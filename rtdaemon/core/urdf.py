@@ -113,8 +113,15 @@ def read_urdf_joints(path: str | Path) -> dict[str, UrdfJoint]:
         else:
             lower, upper = lower or 0.0, upper or 0.0
         mimic = el.find("mimic")
-        joints[name] = UrdfJoint(name, jtype, lower, upper, velocity, effort,
-                                 mimic.get("joint") if mimic is not None else None)
+        joints[name] = UrdfJoint(
+            name,
+            jtype,
+            lower,
+            upper,
+            velocity,
+            effort,
+            mimic.get("joint") if mimic is not None else None,
+        )
     return joints
 
 

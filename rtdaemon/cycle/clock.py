@@ -91,8 +91,14 @@ class LockstepClock(Clock):
 class RealtimeClock(Clock):
     """Monotonic time; sleep to ``spin_s`` before the cycle start, then spin."""
 
-    def __init__(self, period_s: float, spin_s: float = 2e-4, rt_priority: int = 80,
-                 lock_memory: bool = True, peers: list[Callable[[], bool]] | None = None) -> None:
+    def __init__(
+        self,
+        period_s: float,
+        spin_s: float = 2e-4,
+        rt_priority: int = 80,
+        lock_memory: bool = True,
+        peers: list[Callable[[], bool]] | None = None,
+    ) -> None:
         super().__init__(period_s, peers)
         # Spinning holds the GIL: at short periods a long spin would starve the audit writer
         # thread, so never spin more than a fifth of the period.
@@ -105,8 +111,7 @@ class RealtimeClock(Clock):
         return time.monotonic()
 
     def start(self) -> None:
-        self.granted = {"clock": "realtime", **request_realtime(self.rt_priority,
-                                                                 self.lock_memory)}
+        self.granted = {"clock": "realtime", **request_realtime(self.rt_priority, self.lock_memory)}
         self._t0 = time.monotonic() + self.period_s
 
     def wait_next_cycle(self) -> float:
@@ -173,9 +178,10 @@ def request_realtime(priority: int, lock_memory: bool = True) -> dict[str, objec
         granted["cpu_affinity"] = sorted(os.sched_getaffinity(0))
         granted["cpus_online"] = os.cpu_count()
         policy = os.sched_getscheduler(0)
-        granted["sched_policy"] = {getattr(os, n, None): n for n in (
-            "SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")}.get(
-            policy, str(policy))
+        granted["sched_policy"] = {
+            getattr(os, n, None): n
+            for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+        }.get(policy, str(policy))
         granted["sched_priority"] = os.sched_getparam(0).sched_priority
     except (OSError, AttributeError) as exc:
         granted["cpu_affinity_error"] = str(exc)

@@ -110,11 +110,17 @@ _STATUS_REASON = {
 class FrameCollector:
     """Per-source bookkeeping of the frames of one cycle, for ``n_joints`` drives."""
 
-    def __init__(self, codec: FrameCodec, n_joints: int, *, fd: bool,
-                 motor_position_rad: np.ndarray | None = None,
-                 motor_velocity_rad_s: np.ndarray | None = None,
-                 torque_nm: np.ndarray | None = None,
-                 plausibility: PlausibilityBounds | None = None) -> None:
+    def __init__(
+        self,
+        codec: FrameCodec,
+        n_joints: int,
+        *,
+        fd: bool,
+        motor_position_rad: np.ndarray | None = None,
+        motor_velocity_rad_s: np.ndarray | None = None,
+        torque_nm: np.ndarray | None = None,
+        plausibility: PlausibilityBounds | None = None,
+    ) -> None:
         """The value arrays may be given (views of the θ→q estimator's input buffer), so
         decoded values land where they are used without a copy. Without ``plausibility`` no
         value is judged (the codec fuzzer, a bare collector)."""
@@ -130,16 +136,18 @@ class FrameCollector:
         for k, can_id in enumerate(torque_ids):
             self._source_of_id[can_id] = n_joints + k
         self.n_sources = n_joints + len(torque_ids)
-        self.source_names = ([f"encoder_j{j + 1}" for j in range(n_joints)]
-                             + [f"torque_{'fd' if fd else chr(ord('a') + k)}"
-                                for k in range(len(torque_ids))])
+        self.source_names = [f"encoder_j{j + 1}" for j in range(n_joints)] + [
+            f"torque_{'fd' if fd else chr(ord('a') + k)}" for k in range(len(torque_ids))
+        ]
         self.source_ids = tuple(codec.encoder_ids[:n_joints]) + torque_ids
         self._receivers = [E2EP01Receiver() for _ in range(self.n_sources)]
         # newest accepted values
-        self.motor_position_rad = (np.zeros(n_joints) if motor_position_rad is None
-                                   else motor_position_rad)
-        self.motor_velocity_rad_s = (np.zeros(n_joints) if motor_velocity_rad_s is None
-                                     else motor_velocity_rad_s)
+        self.motor_position_rad = (
+            np.zeros(n_joints) if motor_position_rad is None else motor_position_rad
+        )
+        self.motor_velocity_rad_s = (
+            np.zeros(n_joints) if motor_velocity_rad_s is None else motor_velocity_rad_s
+        )
         self.drive_status = np.zeros(n_joints, dtype=np.int16)
         self.torque_nm = np.zeros(n_joints) if torque_nm is None else torque_nm
         self.daq_status = np.zeros(len(torque_ids), dtype=np.int16)
@@ -176,10 +184,14 @@ class FrameCollector:
         self.error_frames = 0
         self.error_classes: Counter[str] = Counter()
         self.own_echoes = 0
-        self._daemon_ids = frozenset({codec.sync_id, codec.stop_id,
-                                      codec.heartbeat_ids[codec.daemon_node_id],
-                                      *((codec.speed_request_id,)
-                                        if codec.speed_request_id is not None else ())})
+        self._daemon_ids = frozenset(
+            {
+                codec.sync_id,
+                codec.stop_id,
+                codec.heartbeat_ids[codec.daemon_node_id],
+                *((codec.speed_request_id,) if codec.speed_request_id is not None else ()),
+            }
+        )
         # --- the robot controller's PAYLOAD: its own counter; up to 2 frames lost in a row
         # (0.2 s at 10 Hz) still pass as OKSOMELOST, the values being CRC-protected anyway
         self._payload_receiver = E2EP01Receiver(max_delta_counter_init=3)
@@ -206,7 +218,7 @@ class FrameCollector:
             layout = codec.layout_of(can_id)
             first = layout.index if layout is not None else 0
             width = len(layout.values) if layout is not None else n_joints
-            self._trange.append(trange[first:first + width])
+            self._trange.append(trange[first : first + width])
         self._torque_over = [compile_range_check(r) for r in self._trange]
         #: previous cycle's motor position per drive; NaN when there is none (first frame, a
         #: gap): NaN compares False, so the rate checks skip themselves without a branch
@@ -279,8 +291,9 @@ class FrameCollector:
             return
         self._reject(Rejection.OWN_FRAME, can_id, self._source_of_id.get(can_id))
 
-    def _implausible(self, can_id: int, source: int, joint: int, quantity: str,
-                     value: float) -> bool:
+    def _implausible(
+        self, can_id: int, source: int, joint: int, quantity: str, value: float
+    ) -> bool:
         if self.implausible is None:
             self.implausible = (joint, quantity, value)
         self._reject(Rejection.IMPLAUSIBLE, can_id, source)
@@ -291,8 +304,7 @@ class FrameCollector:
             return self._implausible(can_id, source, source, Quantity.POSITION_JUMP, step)
         return self._implausible(can_id, source, source, Quantity.VELOCITY, off)
 
-    def _torque_implausible(self, can_id: int, source: int, first: int,
-                            values: tuple) -> bool:
+    def _torque_implausible(self, can_id: int, source: int, first: int, values: tuple) -> bool:
         ranges = self._trange[source - self.n]
         i = next(i for i, (v, r) in enumerate(zip(values, ranges, strict=True)) if v > r or v < -r)
         return self._implausible(can_id, source, first + i, Quantity.TORQUE, values[i])
@@ -300,8 +312,11 @@ class FrameCollector:
     def _accept_payload(self, can_id: int, d: Decoded) -> bool:
         e2e = self._payload_receiver.check(d.alive_counter)
         if e2e not in _FRESH:
-            self._reject(Rejection.REPEATED if e2e is E2EP01Status.REPEATED
-                         else Rejection.WRONG_SEQUENCE, can_id, None)
+            self._reject(
+                Rejection.REPEATED if e2e is E2EP01Status.REPEATED else Rejection.WRONG_SEQUENCE,
+                can_id,
+                None,
+            )
             return False
         v = d.values
         self.payload_announced = AnnouncedPayload(v[0], (v[1], v[2], v[3]))
@@ -336,8 +351,7 @@ class FrameCollector:
                 return False
             if kind is FrameKind.PAYLOAD:
                 return self._accept_payload(can_id, d)
-            if kind is FrameKind.SYNC or kind is FrameKind.STOP or kind is \
-                    FrameKind.SPEED_REQUEST:
+            if kind is FrameKind.SYNC or kind is FrameKind.STOP or kind is FrameKind.SPEED_REQUEST:
                 # another node is acting as master: never ignore that silently
                 self._reject(Rejection.FOREIGN_MASTER, can_id, None)
                 return False
@@ -361,8 +375,11 @@ class FrameCollector:
             got[source] = False
         e2e = receiver.check(d.alive_counter)
         if e2e is not _E2E_OK and e2e not in _FRESH:
-            self._reject(Rejection.REPEATED if e2e is E2EP01Status.REPEATED
-                         else Rejection.WRONG_SEQUENCE, can_id, source)
+            self._reject(
+                Rejection.REPEATED if e2e is E2EP01Status.REPEATED else Rejection.WRONG_SEQUENCE,
+                can_id,
+                source,
+            )
             return False
         values = d.values
         nibble = d.status_nibble
@@ -384,7 +401,7 @@ class FrameCollector:
             k = source - self.n
             if self._torque_over[k](values):
                 return self._torque_implausible(can_id, source, first, values)
-            self.torque_nm[first:first + len(values)] = values
+            self.torque_nm[first : first + len(values)] = values
             self.daq_status[k] = nibble
         if nibble:
             self.status_alarm = True

@@ -30,8 +30,14 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ControlServer", "PayloadControl", "control_socket_path", "request",
-           "MAX_REQUEST_BYTES", "REQUEST_TIMEOUT_S"]
+__all__ = [
+    "ControlServer",
+    "PayloadControl",
+    "control_socket_path",
+    "request",
+    "MAX_REQUEST_BYTES",
+    "REQUEST_TIMEOUT_S",
+]
 
 MAX_REQUEST_BYTES = 4096
 REQUEST_TIMEOUT_S = 2.0
@@ -59,10 +65,12 @@ class ControlServer:
     """``handlers``: command name -> a callable returning the reply's fields (a dict);
     ``arg_handlers``: the same for commands that take the request object (its other keys)."""
 
-    def __init__(self, path: str | Path,
-                 handlers: dict[str, Callable[[], dict[str, Any]]],
-                 arg_handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]]
-                 | None = None) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        handlers: dict[str, Callable[[], dict[str, Any]]],
+        arg_handlers: dict[str, Callable[[dict[str, Any]], dict[str, Any]]] | None = None,
+    ) -> None:
         self.path = Path(path)
         self.handlers = handlers
         self.arg_handlers = dict(arg_handlers or {})
@@ -151,13 +159,16 @@ class ControlServer:
                 return True
             if len(c.buf) > MAX_REQUEST_BYTES:
                 self.errors += 1
-                self._reply(c.sock, {"ok": False, "error": f"request longer than "
-                                     f"{MAX_REQUEST_BYTES} bytes"})
+                self._reply(
+                    c.sock, {"ok": False, "error": f"request longer than {MAX_REQUEST_BYTES} bytes"}
+                )
                 return True
         if now > c.deadline:
             self.errors += 1
-            self._reply(c.sock, {"ok": False, "error": f"no complete request line within "
-                                 f"{REQUEST_TIMEOUT_S:g} s"})
+            self._reply(
+                c.sock,
+                {"ok": False, "error": f"no complete request line within {REQUEST_TIMEOUT_S:g} s"},
+            )
             return True
         return False
 
@@ -184,10 +195,14 @@ class ControlServer:
 
                 def fn() -> dict[str, Any]:
                     return arg_fn(args)
+
         if fn is None:
             self.errors += 1
-            return {"ok": False, "error": f"unknown command {str(cmd)[:40]!r}; known: "
-                    + ", ".join(sorted([*self.handlers, *self.arg_handlers]))}
+            return {
+                "ok": False,
+                "error": f"unknown command {str(cmd)[:40]!r}; known: "
+                + ", ".join(sorted([*self.handlers, *self.arg_handlers])),
+            }
         try:
             return fn()
         except Exception as err:  # a handler's bug must not end supervision
@@ -216,8 +231,7 @@ class ControlServer:
                 pass
 
 
-def request(path: str | Path, cmd: str, timeout_s: float = 5.0,
-            **fields: Any) -> dict[str, Any]:
+def request(path: str | Path, cmd: str, timeout_s: float = 5.0, **fields: Any) -> dict[str, Any]:
     """The client side: one request (``fields`` its arguments), its reply. Raises OSError /
     ValueError."""
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
@@ -254,8 +268,11 @@ class PayloadControl:
         self.loop = loop
         dyn = loop.dynamics
         self._seen_payload = dyn.payload
-        self.estimator = estimator if estimator is not None else RestingPayloadEstimator(
-            dyn.model, dyn.flange_frame_id, model_payload=dyn.payload)
+        self.estimator = (
+            estimator
+            if estimator is not None
+            else RestingPayloadEstimator(dyn.model, dyn.flange_frame_id, model_payload=dyn.payload)
+        )
 
     def observe(self) -> None:
         """One cycle's resting evidence (call between cycles, in the loop's thread)."""
@@ -274,8 +291,10 @@ class PayloadControl:
     def fields(self) -> dict[str, Any]:
         """The current payload and the estimate, for ``status`` and ``payload --show``."""
         est = self.estimator.estimate()
-        return {"payload": self.loop.dynamics.payload.as_dict(),
-                "payload_estimate": None if est is None else est.as_dict()}
+        return {
+            "payload": self.loop.dynamics.payload.as_dict(),
+            "payload_estimate": None if est is None else est.as_dict(),
+        }
 
     def handle(self, req: dict[str, Any]) -> dict[str, Any]:
         """``{"cmd": "payload", "mass_kg", "com_m", ["inertia_kgm2"]}`` sets a payload;
@@ -285,20 +304,30 @@ class PayloadControl:
         if req.get("confirm_estimate"):
             est = self.estimator.estimate()
             if est is None:
-                return {"ok": True, "granted": False,
-                        "why": "no estimate: the arm has not rested long enough yet"}
+                return {
+                    "ok": True,
+                    "granted": False,
+                    "why": "no estimate: the arm has not rested long enough yet",
+                }
             if not est.complete:
-                return {"ok": True, "granted": False, "estimate": est.as_dict(),
-                        "why": f"the estimate is incomplete (rank {est.rank} of 4 from "
-                               f"{est.postures} posture(s)): rest in more postures"}
+                return {
+                    "ok": True,
+                    "granted": False,
+                    "estimate": est.as_dict(),
+                    "why": f"the estimate is incomplete (rank {est.rank} of 4 from "
+                    f"{est.postures} posture(s)): rest in more postures",
+                }
             mass, com, inertia = est.mass_kg, list(est.com_m), [0.0, 0.0, 0.0]
         else:
             mass = req.get("mass_kg")
             com = req.get("com_m", [0.0, 0.0, 0.0])
             inertia = req.get("inertia_kgm2", [0.0, 0.0, 0.0])
             if mass is None:
-                return {"ok": False, "error": "payload needs mass_kg (or show / "
-                        "confirm_estimate)"}
+                return {"ok": False, "error": "payload needs mass_kg (or show / confirm_estimate)"}
         ok, why = self.loop.request_payload(mass, com, inertia, self.WHO)
-        return {"ok": True, "granted": bool(ok), "why": why,
-                "requested": {"mass_kg": mass, "com_m": com, "inertia_kgm2": inertia}}
+        return {
+            "ok": True,
+            "granted": bool(ok),
+            "why": why,
+            "requested": {"mass_kg": mass, "com_m": com, "inertia_kgm2": inertia},
+        }

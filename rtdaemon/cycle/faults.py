@@ -32,8 +32,15 @@ from drivers import DaqStatus, DriveStatus, NmtState, StopReason
 from rtdaemon.config import FaultSection
 from rtdaemon.cycle.collect import FrameCollector
 
-__all__ = ["FaultCode", "FAULT_STOP_REASON", "FaultMonitor", "REARM_CLEAN_S",
-           "HEARTBEAT_LOSS_NOTE", "CycleEvidence", "Verdict"]
+__all__ = [
+    "FaultCode",
+    "FAULT_STOP_REASON",
+    "FaultMonitor",
+    "REARM_CLEAN_S",
+    "HEARTBEAT_LOSS_NOTE",
+    "CycleEvidence",
+    "Verdict",
+]
 
 #: how long a cause must have been absent before a re-arm is granted, s. Long against every
 #: trip bound (3 cycles of missing or bad frames, 5 deadline misses: a few ms), so a cause that
@@ -41,12 +48,15 @@ __all__ = ["FaultCode", "FAULT_STOP_REASON", "FaultMonitor", "REARM_CLEAN_S",
 REARM_CLEAN_S = 0.1
 
 #: what the event says when the STOP itself cannot be sent
-HEARTBEAT_LOSS_NOTE = ("the STOP may not have reached the drives: their heartbeat-loss "
-                       "reaction (daemon heartbeat silent) is the safe state")
+HEARTBEAT_LOSS_NOTE = (
+    "the STOP may not have reached the drives: their heartbeat-loss "
+    "reaction (daemon heartbeat silent) is the safe state"
+)
 
 #: drive states after which a DRIVE_FAULT may be re-armed: following the controller again
-_DRIVE_REARM_STATES = frozenset({DriveStatus.OPERATION_ENABLED,
-                                 DriveStatus.OPERATION_ENABLED_WARNING})
+_DRIVE_REARM_STATES = frozenset(
+    {DriveStatus.OPERATION_ENABLED, DriveStatus.OPERATION_ENABLED_WARNING}
+)
 _DAQ_REARM_STATES = frozenset({DaqStatus.OK, DaqStatus.WARNING})
 
 
@@ -102,8 +112,14 @@ FAULT_STOP_REASON: dict[FaultCode, StopReason] = {
 
 #: drive states that mean the drive is not following the controller: its own fault, STO, or a
 #: quick stop someone else commanded (while ARMED the daemon sent none)
-_DRIVE_FAULT_STATES = frozenset({DriveStatus.FAULT_REACTION_ACTIVE, DriveStatus.FAULT,
-                                 DriveStatus.SAFE_TORQUE_OFF, DriveStatus.QUICK_STOP_ACTIVE})
+_DRIVE_FAULT_STATES = frozenset(
+    {
+        DriveStatus.FAULT_REACTION_ACTIVE,
+        DriveStatus.FAULT,
+        DriveStatus.SAFE_TORQUE_OFF,
+        DriveStatus.QUICK_STOP_ACTIVE,
+    }
+)
 #: what a drive reports once it obeyed our STOP: no news while STOPPED
 _QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
 _OPERATIONAL = int(NmtState.OPERATIONAL)
@@ -162,6 +178,8 @@ class Verdict:
     expected_when_stopped: bool = False
     #: silent sources, for a STARTUP_TIMEOUT the supervisor may raise
     startup_detail: dict = field(default_factory=dict)
+
+
 _DAQ_FAULT_STATES = frozenset({2, 3, 4})  # DaqStatus OVERRANGE, SENSOR_FAULT, NOT_CALIBRATED
 
 
@@ -171,8 +189,14 @@ _NO_FAULT = FaultCode.NONE  # a module global: the enum attribute costs ~65 ns p
 class FaultMonitor:
     """Judges each cycle's evidence: :meth:`check` returns the cycle's :class:`Verdict`."""
 
-    def __init__(self, limits: FaultSection, collector: FrameCollector, period_s: float, *,
-                 node_ids: tuple[int, ...] = ()) -> None:
+    def __init__(
+        self,
+        limits: FaultSection,
+        collector: FrameCollector,
+        period_s: float,
+        *,
+        node_ids: tuple[int, ...] = (),
+    ) -> None:
         """``node_ids``: the CANopen nodes whose heartbeats are consumed (drives and DAQ)."""
         self.limits = limits
         self.collector = collector
@@ -239,10 +263,16 @@ class FaultMonitor:
             self.late_consecutive = 0
         # --- the bus itself, a flood, a value no joint produces, our own computation: rare,
         # one cheap test for all
-        if (ev.receive_errors or ev.send_error is not None or c.bus_error is not None
-                or c.implausible is not None or self.self_test_failure is not None
-                or ev.frames_over_budget or ev.internal_error is not None
-                or ev.payload_refused is not None):
+        if (
+            ev.receive_errors
+            or ev.send_error is not None
+            or c.bus_error is not None
+            or c.implausible is not None
+            or self.self_test_failure is not None
+            or ev.frames_over_budget
+            or ev.internal_error is not None
+            or ev.payload_refused is not None
+        ):
             code = self._bus_or_value(ev, v)
             if code is not _NO_FAULT:
                 return code
@@ -259,15 +289,19 @@ class FaultMonitor:
             self.last_seen[FaultCode.FRAME_MISSING] = cycle
         if not c.all_ever_got:
             # never heard from yet: the supervisor's start-up timeout decides
-            v.startup_detail = {"sources": [c.source_names[i]
-                                            for i in np.flatnonzero(~c.ever_got)]}
+            v.startup_detail = {"sources": [c.source_names[i] for i in np.flatnonzero(~c.ever_got)]}
         elif self._any_missing:
             worst = int(self.missing_cycles.max())
             if worst >= lim.missing_frame_cycles:
-                late_src = [c.source_names[i] for i in
-                            np.flatnonzero(self.missing_cycles >= lim.missing_frame_cycles)]
-                v.detail = {"sources": late_src, "cycles": worst,
-                            "bound_cycles": lim.missing_frame_cycles}
+                late_src = [
+                    c.source_names[i]
+                    for i in np.flatnonzero(self.missing_cycles >= lim.missing_frame_cycles)
+                ]
+                v.detail = {
+                    "sources": late_src,
+                    "cycles": worst,
+                    "bound_cycles": lim.missing_frame_cycles,
+                }
                 return FaultCode.FRAME_MISSING
             # --- stale: a source silent this cycle whose newest frame is too old
             oldest = ev.t_s - float(np.nanmin(c.t_rx_s))
@@ -290,16 +324,23 @@ class FaultMonitor:
             if foreign != self._foreign_seen:
                 self._foreign_seen = foreign
                 self.last_seen[FaultCode.FOREIGN_MASTER] = cycle
-                v.detail = {"last": c.last_rejection,
-                            "why": "another node sends a frame only the daemon may send "
-                                   "(SYNC, STOP or the daemon's heartbeat)"}
+                v.detail = {
+                    "last": c.last_rejection,
+                    "why": "another node sends a frame only the daemon may send "
+                    "(SYNC, STOP or the daemon's heartbeat)",
+                }
                 return FaultCode.FOREIGN_MASTER
-            if (self.bad_consecutive >= lim.bad_frame_consecutive
-                    or self._bad_in_window > lim.bad_frame_max_in_window):
-                v.detail = {"consecutive_cycles": self.bad_consecutive,
-                            "in_window": int(self._bad_in_window),
-                            "window_cycles": lim.bad_frame_window_cycles,
-                            "last": c.last_rejection, "counts": dict(c.rejected)}
+            if (
+                self.bad_consecutive >= lim.bad_frame_consecutive
+                or self._bad_in_window > lim.bad_frame_max_in_window
+            ):
+                v.detail = {
+                    "consecutive_cycles": self.bad_consecutive,
+                    "in_window": int(self._bad_in_window),
+                    "window_cycles": lim.bad_frame_window_cycles,
+                    "last": c.last_rejection,
+                    "counts": dict(c.rejected),
+                }
                 if c.error_frames:
                     v.detail["error_classes"] = dict(c.error_classes)
                 return FaultCode.BAD_FRAMES
@@ -318,9 +359,13 @@ class FaultMonitor:
         # period is a cycle that never ran: each counts as a miss, and the cycle after a skip
         # does not reset the count (it is the end of the same pause).
         if timing_miss and self.late_consecutive >= lim.deadline_misses_max:
-            v.detail = {"consecutive": self.late_consecutive, "bound": lim.deadline_misses_max,
-                        "lateness_s": round(ev.lateness_s, 6), "overrun": ev.overrun,
-                        "skipped_cycles": ev.skipped}
+            v.detail = {
+                "consecutive": self.late_consecutive,
+                "bound": lim.deadline_misses_max,
+                "lateness_s": round(ev.lateness_s, 6),
+                "overrun": ev.overrun,
+                "skipped_cycles": ev.skipped,
+            }
             v.may_wait = True
             return FaultCode.DEADLINE_MISS
         return _NO_FAULT
@@ -331,8 +376,11 @@ class FaultMonitor:
         for j, status in enumerate(c.drive_status):
             if status in _DRIVE_FAULT_STATES and got[j]:
                 self.last_seen[FaultCode.DRIVE_FAULT] = cycle
-                v.detail = {"joint": j + 1, "node": j + 1,
-                            "drive_status": DriveStatus(int(status)).name}
+                v.detail = {
+                    "joint": j + 1,
+                    "node": j + 1,
+                    "drive_status": DriveStatus(int(status)).name,
+                }
                 if int(status) == _QUICK_STOP:
                     v.detail["why"] = "the drive is quick-stopped and the daemon sent no STOP"
                     v.may_wait = True
@@ -362,16 +410,23 @@ class FaultMonitor:
                 state = alarm[1]  # what it said this cycle, whatever it said after
             since = max(c.heartbeat_t_rx_s.get(node, t0), t0)
             if ev.t_s - since > consumer:
-                v.detail = {"node": node, "heartbeat": "silent",
-                            "silent_s": round(ev.t_s - since, 6), "consumer_s": consumer}
+                v.detail = {
+                    "node": node,
+                    "heartbeat": "silent",
+                    "silent_s": round(ev.t_s - since, 6),
+                    "consumer_s": consumer,
+                }
                 v.may_wait = True
                 self.last_seen[FaultCode.DRIVE_FAULT] = ev.cycle
                 return FaultCode.DRIVE_FAULT
             if state is not None and state != _OPERATIONAL:
                 name = NmtState(state).name if state in _NMT_VALUES else str(state)
-                v.detail = {"node": node, "heartbeat": "state", "nmt_state": name,
-                            "why": "restarted (its state is lost)" if state == 0
-                            else "not OPERATIONAL"}
+                v.detail = {
+                    "node": node,
+                    "heartbeat": "state",
+                    "nmt_state": name,
+                    "why": "restarted (its state is lost)" if state == 0 else "not OPERATIONAL",
+                }
                 v.may_wait = True
                 self.last_seen[FaultCode.DRIVE_FAULT] = ev.cycle
                 return FaultCode.DRIVE_FAULT
@@ -389,15 +444,22 @@ class FaultMonitor:
         if ev.receive_errors:
             self.receive_errors += len(ev.receive_errors)
             self.last_seen[FaultCode.BUS_ERROR] = cycle
-            v.detail = {"error_class": "receive_failed", "error": ev.receive_errors[0],
-                        "this_cycle": len(ev.receive_errors),
-                        "total": self.receive_errors}
+            v.detail = {
+                "error_class": "receive_failed",
+                "error": ev.receive_errors[0],
+                "this_cycle": len(ev.receive_errors),
+                "total": self.receive_errors,
+            }
             return FaultCode.BUS_ERROR
         if ev.send_error is not None:
             can_id, text = ev.send_error
             self.last_seen[FaultCode.BUS_ERROR] = cycle
-            v.detail = {"error_class": "send_failed", "can_id": f"0x{can_id:03X}",
-                        "error": text, "safe_state": HEARTBEAT_LOSS_NOTE}
+            v.detail = {
+                "error_class": "send_failed",
+                "can_id": f"0x{can_id:03X}",
+                "error": text,
+                "safe_state": HEARTBEAT_LOSS_NOTE,
+            }
             return FaultCode.BUS_ERROR
         if c.bus_error is not None:
             self.last_seen[FaultCode.BUS_ERROR] = cycle
@@ -406,9 +468,12 @@ class FaultMonitor:
         if ev.frames_over_budget:
             self.floods += 1
             self.last_seen[FaultCode.BAD_FRAMES] = cycle
-            v.detail = {"reason": "flood", "frames_over_budget": ev.frames_over_budget,
-                        "why": "more frames in one cycle than the bus can carry in a period; "
-                               "the rest was left unread"}
+            v.detail = {
+                "reason": "flood",
+                "frames_over_budget": ev.frames_over_budget,
+                "why": "more frames in one cycle than the bus can carry in a period; "
+                "the rest was left unread",
+            }
             return FaultCode.BAD_FRAMES
         if c.implausible is not None and c.plausibility is not None:
             joint, quantity, value = c.implausible
@@ -420,8 +485,10 @@ class FaultMonitor:
             return FaultCode.INTERNAL_ERROR
         if ev.payload_refused is not None:
             self.last_seen[FaultCode.IMPLAUSIBLE] = cycle
-            v.detail = {"what": "payload announced by the robot controller",
-                        "why": ev.payload_refused}
+            v.detail = {
+                "what": "payload announced by the robot controller",
+                "why": ev.payload_refused,
+            }
             return FaultCode.IMPLAUSIBLE
         return _NO_FAULT
 
@@ -443,8 +510,10 @@ class FaultMonitor:
             return "a residual is still above its threshold"
         for j, status in enumerate(c.drive_status):
             if int(status) not in _DRIVE_REARM_STATES:
-                return (f"drive j{j + 1} reports {DriveStatus(int(status)).name}, "
-                        "not OPERATION_ENABLED (reset the drives first)")
+                return (
+                    f"drive j{j + 1} reports {DriveStatus(int(status)).name}, "
+                    "not OPERATION_ENABLED (reset the drives first)"
+                )
         for node in self.node_ids:
             state = c.heartbeat_state.get(node)
             if state is not None and state != _OPERATIONAL:
@@ -458,30 +527,40 @@ class FaultMonitor:
         if fault is FaultCode.NONE or fault is FaultCode.LATCHED_AT_START:
             return None
         # a foreign master's or a bad frame's last sighting is a rejected frame too
-        watch = {FaultCode.FOREIGN_MASTER: FaultCode.BAD_FRAMES,
-                 FaultCode.STARTUP_TIMEOUT: FaultCode.FRAME_MISSING,
-                 FaultCode.STALE_DATA: FaultCode.FRAME_MISSING}.get(fault, fault)
+        watch = {
+            FaultCode.FOREIGN_MASTER: FaultCode.BAD_FRAMES,
+            FaultCode.STARTUP_TIMEOUT: FaultCode.FRAME_MISSING,
+            FaultCode.STALE_DATA: FaultCode.FRAME_MISSING,
+        }.get(fault, fault)
         ago = self.cycle - max(self.last_seen[fault], self.last_seen[watch])
         if ago < self.rearm_clean_cycles:
-            what = {FaultCode.BAD_FRAMES: "a rejected frame",
-                    FaultCode.FOREIGN_MASTER: "a rejected frame",
-                    FaultCode.BUS_ERROR: "a bus error (error frame, failed send or receive)",
-                    FaultCode.IMPLAUSIBLE: "an implausible value",
-                    FaultCode.DEADLINE_MISS: "a deadline miss",
-                    FaultCode.INTERNAL_ERROR: "an internal error",
-                    FaultCode.DRIVE_FAULT: "a drive fault",
-                    }.get(fault, "a missing frame")
-            return (f"{fault.name}: {what} {ago} cycles ago; needs "
-                    f"{self.rearm_clean_cycles} clean cycles ({REARM_CLEAN_S} s)")
+            what = {
+                FaultCode.BAD_FRAMES: "a rejected frame",
+                FaultCode.FOREIGN_MASTER: "a rejected frame",
+                FaultCode.BUS_ERROR: "a bus error (error frame, failed send or receive)",
+                FaultCode.IMPLAUSIBLE: "an implausible value",
+                FaultCode.DEADLINE_MISS: "a deadline miss",
+                FaultCode.INTERNAL_ERROR: "an internal error",
+                FaultCode.DRIVE_FAULT: "a drive fault",
+            }.get(fault, "a missing frame")
+            return (
+                f"{fault.name}: {what} {ago} cycles ago; needs "
+                f"{self.rearm_clean_cycles} clean cycles ({REARM_CLEAN_S} s)"
+            )
         return None
 
     def counters(self) -> dict[str, Any]:
         """Totals for the shutdown event."""
         c = self.collector
-        return {"deadline_misses": self.deadline_misses, "overruns": self.overruns,
-                "skipped_cycles": self.skipped_cycles, "flood_cycles": self.floods,
-                "error_frames": c.error_frames, "error_classes": dict(c.error_classes),
-                "own_echoes": c.own_echoes}
+        return {
+            "deadline_misses": self.deadline_misses,
+            "overruns": self.overruns,
+            "skipped_cycles": self.skipped_cycles,
+            "flood_cycles": self.floods,
+            "error_frames": c.error_frames,
+            "error_classes": dict(c.error_classes),
+            "own_echoes": c.own_echoes,
+        }
 
 
 _NMT_VALUES = frozenset(int(s) for s in NmtState)

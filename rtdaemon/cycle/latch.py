@@ -60,16 +60,21 @@ class SafetyFacts:
             except FileNotFoundError:
                 continue
             except (OSError, ValueError) as exc:
-                reasons.append(f"state file {path} unreadable or corrupted ({exc}): "
-                               "treated as latched")
+                reasons.append(
+                    f"state file {path} unreadable or corrupted ({exc}): treated as latched"
+                )
                 continue
             if what == "latched":
                 record = body
-                reasons.append(f"latched by a trip ({body.get('reason')}, "
-                               f"{body.get('fault')}) at {body.get('ts_wall')}, never re-armed")
+                reasons.append(
+                    f"latched by a trip ({body.get('reason')}, "
+                    f"{body.get('fault')}) at {body.get('ts_wall')}, never re-armed"
+                )
             else:
-                reasons.append(f"the previous run (pid {body.get('pid')}, started "
-                               f"{body.get('ts_wall')}) did not end cleanly")
+                reasons.append(
+                    f"the previous run (pid {body.get('pid')}, started "
+                    f"{body.get('ts_wall')}) did not end cleanly"
+                )
         return ("; ".join(reasons) if reasons else None), record
 
     @staticmethod
@@ -103,8 +108,7 @@ class SafetyFacts:
         return self._try_unlink(self.running_path)
 
     def set_latched(self, **trip: Any) -> tuple[bool, str]:
-        return self._try_write(self.latched_path, {"fact": "latched", "pid": os.getpid(),
-                                                   **trip})
+        return self._try_write(self.latched_path, {"fact": "latched", "pid": os.getpid(), **trip})
 
     def clear_latched(self) -> tuple[bool, str]:
         """Clear the latch (a granted re-arm): refused unless the directory takes writes now,
@@ -116,8 +120,9 @@ class SafetyFacts:
 
     def _try_write(self, path: Path, body: dict[str, Any]) -> tuple[bool, str]:
         try:
-            self._write(path, {**body, "ts_wall": time.strftime("%Y-%m-%dT%H:%M:%SZ",
-                                                                time.gmtime())})
+            self._write(
+                path, {**body, "ts_wall": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
+            )
         except OSError as exc:
             return False, f"{path}: {exc.strerror or exc}"
         return True, str(path)

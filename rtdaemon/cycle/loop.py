@@ -78,9 +78,17 @@ from rtdaemon.fieldbus.bus_errors import error_frame_self_test
 from rtdaemon.fieldbus.native import NativeFieldbus, bus_interface, local_frames_policy
 from rtdaemon.identity import software_identity
 
-__all__ = ["State", "CycleLoop", "Trip", "TRACE_EXTRA_FIELDS", "HEARTBEAT_PERIOD_S",
-           "ARM_ON_TIME_CYCLES", "bus_interface", "local_frames_policy",
-           "frame_budget_per_cycle"]
+__all__ = [
+    "State",
+    "CycleLoop",
+    "Trip",
+    "TRACE_EXTRA_FIELDS",
+    "HEARTBEAT_PERIOD_S",
+    "ARM_ON_TIME_CYCLES",
+    "bus_interface",
+    "local_frames_policy",
+    "frame_budget_per_cycle",
+]
 
 _thread_ns = time.thread_time_ns
 
@@ -128,8 +136,19 @@ _QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
 class _CycleTimes:
     """The current cycle's timestamps and CPU readings, passed between its steps."""
 
-    __slots__ = ("t_cycle", "lateness", "t_sync", "t_last", "t_done", "t_stop",
-                 "cpu_before_wait", "cpu1", "thr0", "thr_sync", "thr1")
+    __slots__ = (
+        "t_cycle",
+        "lateness",
+        "t_sync",
+        "t_last",
+        "t_done",
+        "t_stop",
+        "cpu_before_wait",
+        "cpu1",
+        "thr0",
+        "thr_sync",
+        "thr1",
+    )
     # clock times and perf_counter readings (s), thread CPU readings (ns)
     t_cycle: float
     lateness: float
@@ -155,12 +174,21 @@ class CycleLoop:
     latch is persisted (:class:`rtdaemon.cycle.latch.SafetyFacts`; None in simulations).
     """
 
-    def __init__(self, cfg: Config, bus: can.BusABC, clock: Clock, trail: Any = None, *,
-                 codec: FrameCodec | None = None, start_latched: bool | str = False,
-                 notifier: Notifier | None = None, facts: Any = None,
-                 latched_reason: StopReason = StopReason.INTERNAL_ERROR,
-                 latched_record_kept: bool = False,
-                 on_event: Any = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        bus: can.BusABC,
+        clock: Clock,
+        trail: Any = None,
+        *,
+        codec: FrameCodec | None = None,
+        start_latched: bool | str = False,
+        notifier: Notifier | None = None,
+        facts: Any = None,
+        latched_reason: StopReason = StopReason.INTERNAL_ERROR,
+        latched_record_kept: bool = False,
+        on_event: Any = None,
+    ) -> None:
         self.cfg = cfg
         #: ``on_event(kind, cycle, fields)`` after every event is recorded (the service's
         #: journal lines and STATUS; it must only queue, never block)
@@ -180,17 +208,23 @@ class CycleLoop:
         period = cfg.cycle.period_s
         self.period_s = period
         self.fd = cfg.bus.fd
-        self.fieldbus = NativeFieldbus(bus, self.codec, fd=self.fd,
-                                       log_frame=trail.frame if trail is not None else None)
-        self.estimator = LinkStateEstimator(cfg.joint_array("gear_ratio"),
-                                            cfg.joint_array("stiffness_nm_rad"), period)
+        self.fieldbus = NativeFieldbus(
+            bus, self.codec, fd=self.fd, log_frame=trail.frame if trail is not None else None
+        )
+        self.estimator = LinkStateEstimator(
+            cfg.joint_array("gear_ratio"), cfg.joint_array("stiffness_nm_rad"), period
+        )
         est = self.estimator
         self.plausibility = PlausibilityBounds.from_config(cfg, self.codec.encoder_resolution())
-        self.collector = FrameCollector(self.codec, n, fd=self.fd,
-                                        motor_position_rad=est.motor_position_rad,
-                                        motor_velocity_rad_s=est.motor_velocity_rad_s,
-                                        torque_nm=est.torque_nm,
-                                        plausibility=self.plausibility)
+        self.collector = FrameCollector(
+            self.codec,
+            n,
+            fd=self.fd,
+            motor_position_rad=est.motor_position_rad,
+            motor_velocity_rad_s=est.motor_velocity_rad_s,
+            torque_nm=est.torque_nm,
+            plausibility=self.plausibility,
+        )
         nodes = tuple(range(1, n + 1)) + (self.codec.daq_node_id,)
         self.faults = FaultMonitor(cfg.faults, self.collector, period, node_ids=nodes)
         self.evidence = CycleEvidence()
@@ -223,22 +257,33 @@ class CycleLoop:
         self._payload_pending: tuple[float, list[float], list[float], str] | None = None
         start_payload = self.dynamics.payload  # the config's, at start
         self._payload_now: tuple[Any, ...] | None = (
-            float(start_payload.mass_kg), _plain_list(start_payload.com_m),
-            _plain_list(start_payload.inertia_kgm2))
+            float(start_payload.mass_kg),
+            _plain_list(start_payload.com_m),
+            _plain_list(start_payload.inertia_kgm2),
+        )
         self._payload_refused: tuple[Any, ...] | None = None
         #: why the robot controller's latest PAYLOAD stands refused (None: accepted / none):
         #: evidence every cycle, so the judge trips and a re-arm waits for a payload it can take
         self._bus_payload_doubt: str | None = None
         lockstep = cfg.cycle.clock == "lockstep"
-        latched_why = (start_latched if isinstance(start_latched, str)
-                       else "previous run did not end cleanly; re-arm explicitly"
-                       if start_latched else None)
+        latched_why = (
+            start_latched
+            if isinstance(start_latched, str)
+            else "previous run did not end cleanly; re-arm explicitly"
+            if start_latched
+            else None
+        )
         self.start_latched = latched_why is not None
         self.supervisor = Supervisor(
-            period_s=period, arm_after_on_time=1 if lockstep else ARM_ON_TIME_CYCLES,
-            startup_timeout_s=cfg.faults.startup_frame_timeout_s, emit=self._event,
-            facts=facts, latched_why=latched_why, latched_reason=latched_reason,
-            latched_record_kept=latched_record_kept)
+            period_s=period,
+            arm_after_on_time=1 if lockstep else ARM_ON_TIME_CYCLES,
+            startup_timeout_s=cfg.faults.startup_frame_timeout_s,
+            emit=self._event,
+            facts=facts,
+            latched_why=latched_why,
+            latched_reason=latched_reason,
+            latched_record_kept=latched_record_kept,
+        )
         #: the STOP whose first successful send was logged (``stop_sent``)
         self._stop_said: tuple[int, int, int] | None = None
         self._trips_dumped = 0
@@ -299,30 +344,43 @@ class CycleLoop:
         # refuse to arm while it fails: a daemon deaf to bus-off and missing ACKs must not be
         # relied on
         self.faults.set_self_test(ok, error_frames)
-        self._event("start", config_sha256=self.cfg.sha256, config_path=self.cfg.source_path,
-                    robot=self.cfg.robot.name, n_joints=self.n, period_s=self.period_s,
-                    clock=self.cfg.cycle.clock, granted_rt=self.clock.granted,
-                    audit_writer=writer,
-                    observer=self.primary.name,
-                    shadow_observer=self.shadow.name if self.shadow else None,
-                    thresholds_nm=list(self.cfg.detection.thresholds_nm),
-                    detection=dataclasses.asdict(self.cfg.detection),
-                    friction_compensated=self.pipeline.friction.enabled,
-                    bus={"interface": self.cfg.bus.interface, "channel": self.cfg.bus.channel,
-                         "fd": self.fd,
-                         "receive_own_messages": self.cfg.bus.receive_own_messages},
-                    error_frames=error_frames, self_test_passed=ok,
-                    local_frames=self._local_policy,
-                    plausibility_bounds=self.plausibility.as_fields(),
-                    fault_bounds=_bounds(self.cfg), frame_budget_per_cycle=self._frame_budget,
-                    start_latched=self.start_latched,
-                    latched_reason=(self.supervisor.latched_reason.name if self.start_latched
-                                    else None),
-                    software=software_identity(self.cfg, self.codec.frame_set.path,
-                                               self.codec.frame_set.sha256 or None))
+        self._event(
+            "start",
+            config_sha256=self.cfg.sha256,
+            config_path=self.cfg.source_path,
+            robot=self.cfg.robot.name,
+            n_joints=self.n,
+            period_s=self.period_s,
+            clock=self.cfg.cycle.clock,
+            granted_rt=self.clock.granted,
+            audit_writer=writer,
+            observer=self.primary.name,
+            shadow_observer=self.shadow.name if self.shadow else None,
+            thresholds_nm=list(self.cfg.detection.thresholds_nm),
+            detection=dataclasses.asdict(self.cfg.detection),
+            friction_compensated=self.pipeline.friction.enabled,
+            bus={
+                "interface": self.cfg.bus.interface,
+                "channel": self.cfg.bus.channel,
+                "fd": self.fd,
+                "receive_own_messages": self.cfg.bus.receive_own_messages,
+            },
+            error_frames=error_frames,
+            self_test_passed=ok,
+            local_frames=self._local_policy,
+            plausibility_bounds=self.plausibility.as_fields(),
+            fault_bounds=_bounds(self.cfg),
+            frame_budget_per_cycle=self._frame_budget,
+            start_latched=self.start_latched,
+            latched_reason=(self.supervisor.latched_reason.name if self.start_latched else None),
+            software=software_identity(
+                self.cfg, self.codec.frame_set.path, self.codec.frame_set.sha256 or None
+            ),
+        )
         self._t0 = t0
-        self.notifier.ready("rtdaemon " + ("STOPPED (latched)" if self.start_latched
-                                           else self.state.name))
+        self.notifier.ready(
+            "rtdaemon " + ("STOPPED (latched)" if self.start_latched else self.state.name)
+        )
 
     def run(self, n_cycles: int | None = None, duration_s: float | None = None) -> None:
         """Run cycles until ``n_cycles``, ``duration_s`` of clock time, or a requested
@@ -349,10 +407,10 @@ class CycleLoop:
             blocker = f"not stopped (state {sup.state.name})"
         else:
             if self.faults.self_test_failure is not None:
-                self.faults.set_self_test(*error_frame_self_test(self.bus,
-                                                                 bus_interface(self.bus)))
-            crossed = (self.primary.residual is not None
-                       and bool(self.detector.crossed(self.primary.residual)))
+                self.faults.set_self_test(*error_frame_self_test(self.bus, bus_interface(self.bus)))
+            crossed = self.primary.residual is not None and bool(
+                self.detector.crossed(self.primary.residual)
+            )
             blocker = self.faults.rearm_blocker(sup.latched_fault, crossed)
         ok, why = sup.rearm(self.clock.cycle, who, blocker)
         if ok:
@@ -362,16 +420,22 @@ class CycleLoop:
     def close(self) -> None:
         """The shutdown event; the caller closes the bus and the trail."""
         sup = self.supervisor
-        self._event("shutdown", cycles=self.cycles_run, state=self.state.name,
-                    trips=len(self.trips), overruns=self.overruns,
-                    observer_cycles=self.observer_cycles,
-                    frames_accepted=self.collector.accepted,
-                    frames_rejected=dict(self.collector.rejected),
-                    fault_onsets=dict(sup.fault_onsets),
-                    latched=self.state is _STOPPED and sup.trip is not None
-                    and sup.trip.reason is not StopReason.SHUTDOWN,
-                    **self.fieldbus.counters(),
-                    **{k: v for k, v in self.faults.counters().items() if k != "overruns"})
+        self._event(
+            "shutdown",
+            cycles=self.cycles_run,
+            state=self.state.name,
+            trips=len(self.trips),
+            overruns=self.overruns,
+            observer_cycles=self.observer_cycles,
+            frames_accepted=self.collector.accepted,
+            frames_rejected=dict(self.collector.rejected),
+            fault_onsets=dict(sup.fault_onsets),
+            latched=self.state is _STOPPED
+            and sup.trip is not None
+            and sup.trip.reason is not StopReason.SHUTDOWN,
+            **self.fieldbus.counters(),
+            **{k: v for k, v in self.faults.counters().items() if k != "overruns"},
+        )
         self.notifier.stopping()
         self.clock.close()
 
@@ -426,15 +490,24 @@ class CycleLoop:
         cycle = ev.cycle
         ev.t_s = self.clock.now()
         verdict = self.faults.check(ev)
-        if collector.rejected_this_cycle and cycle - self._rejection_logged >= \
-                REJECTION_EVENT_EVERY_CYCLES:
+        if (
+            collector.rejected_this_cycle
+            and cycle - self._rejection_logged >= REJECTION_EVENT_EVERY_CYCLES
+        ):
             self._log_rejections(cycle)
         level = self.pipeline.level if ran else 0
         crossed = level == LEVEL_COLLISION
         sup = self.supervisor
-        sup.decide(cycle, self._times.t_cycle, verdict, crossed, self._collision_fields,
-                   self.detector.joint_mask, collector.all_ever_got,
-                   sup.shutdown_requested and self._drives_quick_stopped())
+        sup.decide(
+            cycle,
+            self._times.t_cycle,
+            verdict,
+            crossed,
+            self._collision_fields,
+            self.detector.joint_mask,
+            collector.all_ever_got,
+            sup.shutdown_requested and self._drives_quick_stopped(),
+        )
         if level or self._in_contact:
             self._contact_episode(cycle, level)
         self._times.t_done = time.perf_counter()
@@ -467,15 +540,27 @@ class CycleLoop:
         clock = self.clock
         # overrun: this cycle's work ended after the next cycle's start (judged next cycle).
         # A cycle already counted late is not counted again: one miss per cycle gone wrong.
-        self._overrun = (tm.lateness <= self._lateness_max_s
-                         and clock.now() > tm.t_cycle - tm.lateness + self.period_s)
+        self._overrun = (
+            tm.lateness <= self._lateness_max_s
+            and clock.now() > tm.t_cycle - tm.lateness + self.period_s
+        )
         if self._overrun:
             self.overruns += 1
         wait = self.last_wait_s  # spinning on an empty queue: CPU burnt, but no work
         work = (time.perf_counter() - tm.cpu1) + tm.cpu_before_wait - wait
         cpu_ns = (_thread_ns() - tm.thr1) + (tm.thr_sync - tm.thr0) - int(wait * 1e9)
-        self._record(clock.cycle, tm.t_cycle, tm.t_sync, tm.t_last, tm.t_done, tm.t_stop,
-                     tm.lateness, code, work, cpu_ns)
+        self._record(
+            clock.cycle,
+            tm.t_cycle,
+            tm.t_sync,
+            tm.t_last,
+            tm.t_done,
+            tm.t_stop,
+            tm.lateness,
+            code,
+            work,
+            cpu_ns,
+        )
         self.cycles_run += 1
         if self._wd_interval is not None:
             now = time.monotonic()
@@ -515,8 +600,7 @@ class CycleLoop:
         reduced-speed request) and closes after CONTACT_EPISODE_END_CYCLES quiet cycles."""
         if level:
             self._quiet_cycles = 0
-            if not self._in_contact and level == LEVEL_CONTACT and \
-                    self.supervisor.state is _ARMED:
+            if not self._in_contact and level == LEVEL_CONTACT and self.supervisor.state is _ARMED:
                 self._in_contact = True
                 self.contacts += 1
                 det = self.detector
@@ -526,13 +610,17 @@ class CycleLoop:
                     sent = bool(self._speed_request(CONTACT_SPEED_SCALE, mask))
                     if not sent:
                         self._send_failed(None)
-                self._event("contact", cycle, episode=self.contacts,
-                            joints=[i + 1 for i in range(self.n) if mask >> i & 1],
-                            residual_nm=[round(float(r), 4) for r in self.pipeline.residual_nm],
-                            contact_threshold_nm=[round(float(t), 4) for t in det.contact_nm],
-                            collision_threshold_nm=[round(float(t), 4)
-                                                    for t in det.thresholds_nm],
-                            speed_scale=CONTACT_SPEED_SCALE, speed_request_sent=sent)
+                self._event(
+                    "contact",
+                    cycle,
+                    episode=self.contacts,
+                    joints=[i + 1 for i in range(self.n) if mask >> i & 1],
+                    residual_nm=[round(float(r), 4) for r in self.pipeline.residual_nm],
+                    contact_threshold_nm=[round(float(t), 4) for t in det.contact_nm],
+                    collision_threshold_nm=[round(float(t), 4) for t in det.thresholds_nm],
+                    speed_scale=CONTACT_SPEED_SCALE,
+                    speed_request_sent=sent,
+                )
             return
         self._quiet_cycles += 1
         if self._quiet_cycles >= CONTACT_EPISODE_END_CYCLES:
@@ -542,20 +630,32 @@ class CycleLoop:
                 sent = bool(self._speed_request(1.0, 0))
                 if not sent:
                     self._send_failed(None)
-            self._event("contact_ended", cycle, episode=self.contacts,
-                        quiet_cycles=self._quiet_cycles, speed_request_sent=sent)
+            self._event(
+                "contact_ended",
+                cycle,
+                episode=self.contacts,
+                quiet_cycles=self._quiet_cycles,
+                speed_request_sent=sent,
+            )
 
     # ------------------------------------------------------------------ payload
 
-    def request_payload(self, mass_kg: float, com_m: Any, inertia_kgm2: Any,
-                        who: str) -> tuple[bool, str]:
+    def request_payload(
+        self, mass_kg: float, com_m: Any, inertia_kgm2: Any, who: str
+    ) -> tuple[bool, str]:
         """Ask for a new payload in the model; checked now, applied at the start of the next
         cycle (between two pipeline steps). Returns (accepted, why)."""
         why = self._payload_refusal(mass_kg, com_m, inertia_kgm2)
         if why is not None:
-            self._event("payload_refused", self.clock.cycle, who=who, mass_kg=mass_kg,
-                        com_m=_plain_list(com_m), inertia_kgm2=_plain_list(inertia_kgm2),
-                        why=why)
+            self._event(
+                "payload_refused",
+                self.clock.cycle,
+                who=who,
+                mass_kg=mass_kg,
+                com_m=_plain_list(com_m),
+                inertia_kgm2=_plain_list(inertia_kgm2),
+                why=why,
+            )
             return False, why
         com, inertia = _plain_list(com_m), _plain_list(inertia_kgm2)
         assert com is not None and inertia is not None  # check_payload took them: numbers
@@ -564,8 +664,13 @@ class CycleLoop:
 
     def _payload_refusal(self, mass_kg: float, com_m: Any, inertia_kgm2: Any) -> str | None:
         robot = self.cfg.robot
-        return check_payload(mass_kg, com_m, inertia_kgm2, rated_kg=robot.rated_payload_kg,
-                             max_com_m=robot.payload_max_com_m)
+        return check_payload(
+            mass_kg,
+            com_m,
+            inertia_kgm2,
+            rated_kg=robot.rated_payload_kg,
+            max_com_m=robot.payload_max_com_m,
+        )
 
     def _payload_from_bus(self, announced: Any) -> None:
         """A PAYLOAD announcement the collector decoded: the same path as a request. The
@@ -573,8 +678,9 @@ class CycleLoop:
         pending) is a change."""
         mass, com, inertia = announced.mass_kg, announced.com_m, announced.inertia_kgm2
         key = (float(mass), _plain_list(com), _plain_list(inertia))
-        if key == self._payload_now or (self._payload_pending is not None
-                                        and key == self._payload_pending[:3]):
+        if key == self._payload_now or (
+            self._payload_pending is not None and key == self._payload_pending[:3]
+        ):
             self._bus_payload_doubt = None
             return
         if key == self._payload_refused:
@@ -592,16 +698,28 @@ class CycleLoop:
             self.pipeline.set_payload(mass, com, inertia)
         except Exception as exc:  # noqa: BLE001 - a model that cannot take it keeps the old
             why = f"{type(exc).__name__}: {exc}"[:300]
-            self._event("payload_refused", self.clock.cycle, who=who, mass_kg=mass, com_m=com,
-                        inertia_kgm2=inertia, why=why)
+            self._event(
+                "payload_refused",
+                self.clock.cycle,
+                who=who,
+                mass_kg=mass,
+                com_m=com,
+                inertia_kgm2=inertia,
+                why=why,
+            )
             if who == "bus":
                 self._bus_payload_doubt = f"{float(mass):g} kg: {why}"
             return
         self._payload_now = (mass, com, inertia)
-        self._event("payload_changed", self.clock.cycle, who=who,
-                    old=None if old is None else {"mass_kg": old[0], "com_m": old[1],
-                                                  "inertia_kgm2": old[2]},
-                    new={"mass_kg": mass, "com_m": com, "inertia_kgm2": inertia})
+        self._event(
+            "payload_changed",
+            self.clock.cycle,
+            who=who,
+            old=None
+            if old is None
+            else {"mass_kg": old[0], "com_m": old[1], "inertia_kgm2": old[2]},
+            new={"mass_kg": mass, "com_m": com, "inertia_kgm2": inertia},
+        )
 
     def _collision_fields(self) -> dict[str, Any]:
         fields = self.detector.isolate(self.primary.residual).as_fields()
@@ -617,18 +735,29 @@ class CycleLoop:
         """The first STOP of a trip (or of a latched start, or a shutdown) is on the bus."""
         self._stop_said = stop
         reason, mask, trip_cycle = stop
-        self._event("stop_sent", cycle=cycle, t_s=t_cycle, reason=StopReason(reason).name,
-                    joint_mask=mask, trip_cycle=trip_cycle, lag_cycles=cycle - trip_cycle)
+        self._event(
+            "stop_sent",
+            cycle=cycle,
+            t_s=t_cycle,
+            reason=StopReason(reason).name,
+            joint_mask=mask,
+            trip_cycle=trip_cycle,
+            lag_cycles=cycle - trip_cycle,
+        )
 
     def _log_rejections(self, cycle: int) -> None:
         """Rejected frames into the audit trail: every one is counted (and in the trace's
         ``frames_bad``), the reasons logged at most once per REJECTION_EVENT_EVERY_CYCLES so a
         babbling node cannot flood the trail."""
         c = self.collector
-        self._event("frames_rejected", cycle, this_cycle=c.rejected_this_cycle,
-                    last_reason=c.last_rejection[0] if c.last_rejection else None,
-                    last_can_id=(f"0x{c.last_rejection[1]:03X}" if c.last_rejection else None),
-                    totals=dict(c.rejected))
+        self._event(
+            "frames_rejected",
+            cycle,
+            this_cycle=c.rejected_this_cycle,
+            last_reason=c.last_rejection[0] if c.last_rejection else None,
+            last_can_id=(f"0x{c.last_rejection[1]:03X}" if c.last_rejection else None),
+            totals=dict(c.rejected),
+        )
         self._rejection_logged = cycle
 
     def _collect(self, ev: CycleEvidence) -> None:
@@ -728,15 +857,26 @@ class CycleLoop:
             if is_stop:
                 fields["safe_state"] = HEARTBEAT_LOSS_NOTE
                 self._stop_failed_said = True
-            self._event("stop_send_failed" if is_stop else "bus_send_error",
-                        self.clock.cycle, **fields)
+            self._event(
+                "stop_send_failed" if is_stop else "bus_send_error", self.clock.cycle, **fields
+            )
         self._sending_failed = True
         self._failed_this_cycle = True
         fb.last_send_error = None
 
-    def _record(self, cycle: int, t_cycle: float, t_sync: float, t_last: float, t_done: float,
-                t_stop: float, lateness: float, fault: FaultCode, work_s: float,
-                cpu_ns: int) -> None:
+    def _record(
+        self,
+        cycle: int,
+        t_cycle: float,
+        t_sync: float,
+        t_last: float,
+        t_done: float,
+        t_stop: float,
+        lateness: float,
+        fault: FaultCode,
+        work_s: float,
+        cpu_ns: int,
+    ) -> None:
         if self._sending_failed and not self._failed_this_cycle:
             self._sending_failed = False
             self._stop_failed_said = False

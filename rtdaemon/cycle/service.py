@@ -39,15 +39,32 @@ from rtdaemon.cycle.control import ControlServer, PayloadControl, control_socket
 from rtdaemon.cycle.latch import SafetyFacts, state_directory
 from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, CycleLoop
 
-__all__ = ["RunOutcome", "run_daemon", "safety_facts", "describe_event", "status_text",
-           "status_fields", "CONTROL_POLL_CYCLES"]
+__all__ = [
+    "RunOutcome",
+    "run_daemon",
+    "safety_facts",
+    "describe_event",
+    "status_text",
+    "status_fields",
+    "CONTROL_POLL_CYCLES",
+]
 
 #: the control socket is polled once every this many cycles (20 ms at 1 kHz)
 CONTROL_POLL_CYCLES = 20
 
 #: the events that are news for the journal and STATUS (state changes, trips, re-arms)
-SAID_EVENTS = frozenset({"arm", "fault", "collision", "rearm", "rearm_refused",
-                         "latched_at_start", "shutdown_stop", "latch_persist_failed"})
+SAID_EVENTS = frozenset(
+    {
+        "arm",
+        "fault",
+        "collision",
+        "rearm",
+        "rearm_refused",
+        "latched_at_start",
+        "shutdown_stop",
+        "latch_persist_failed",
+    }
+)
 
 
 @dataclass
@@ -88,39 +105,61 @@ def describe_event(kind: str, cycle: int | None, fields: dict[str, Any]) -> str 
     if kind == "fault":
         code = fields.get("code")
         rc = fields.get("reason_code")
-        reason = (StopReason(rc).name if isinstance(rc, int) and rc in StopReason._value2member_map_
-                  else rc)
-        detail = ", ".join(f"{k} {_fmt(v)}" for k, v in fields.items()
-                           if k not in ("code", "reason_code", "t_s", "while_stopped")
-                           and isinstance(v, (str, int, float, bool)))[:400]
-        return (f"TRIPPED{at}: STOP {reason} (fault {code})"
-                + (f": {detail}" if detail else "") + " — STOPPED, latched until a re-arm")
+        reason = (
+            StopReason(rc).name
+            if isinstance(rc, int) and rc in StopReason._value2member_map_
+            else rc
+        )
+        detail = ", ".join(
+            f"{k} {_fmt(v)}"
+            for k, v in fields.items()
+            if k not in ("code", "reason_code", "t_s", "while_stopped")
+            and isinstance(v, (str, int, float, bool))
+        )[:400]
+        return (
+            f"TRIPPED{at}: STOP {reason} (fault {code})"
+            + (f": {detail}" if detail else "")
+            + " — STOPPED, latched until a re-arm"
+        )
     if kind == "collision":
         joints = list(fields.get("joints") or [])
         res = fields.get("residual_nm") or []
         thr = fields.get("threshold_nm") or []
         # joints are 1-based
-        over = ", ".join(f"joint {j} residual {res[j - 1]:+.2f} Nm vs threshold "
-                         f"{thr[j - 1]:g} Nm" for j in joints
-                         if 0 < j <= len(res) and j <= len(thr))
+        over = ", ".join(
+            f"joint {j} residual {res[j - 1]:+.2f} Nm vs threshold {thr[j - 1]:g} Nm"
+            for j in joints
+            if 0 < j <= len(res) and j <= len(thr)
+        )
         link = fields.get("link")
         note = fields.get("link_note")
-        return (f"TRIPPED{at}: STOP COLLISION, joints {joints}, link {link}"
-                + (f" ({note})" if note else "") + (f"; {over}" if over else "")
-                + " — STOPPED, latched until a re-arm")
+        return (
+            f"TRIPPED{at}: STOP COLLISION, joints {joints}, link {link}"
+            + (f" ({note})" if note else "")
+            + (f"; {over}" if over else "")
+            + " — STOPPED, latched until a re-arm"
+        )
     if kind == "rearm":
         cleared = fields.get("cleared") or {}
-        was = (f", cleared the trip of cycle {cleared.get('cycle')} ({cleared.get('reason')}/"
-               f"{cleared.get('fault')})" if cleared else "")
+        was = (
+            f", cleared the trip of cycle {cleared.get('cycle')} ({cleared.get('reason')}/"
+            f"{cleared.get('fault')})"
+            if cleared
+            else ""
+        )
         return f"re-arm granted{at} ({fields.get('who')}){was}: ARMED"
     if kind == "rearm_refused":
         return f"re-arm refused{at} ({fields.get('who')}): {fields.get('reason')}"
     if kind == "latched_at_start":
-        return (f"LATCHED at start{at}: {fields.get('reason')} — STOPPED, sending STOP every "
-                f"cycle; {fields.get('rearm')}")
+        return (
+            f"LATCHED at start{at}: {fields.get('reason')} — STOPPED, sending STOP every "
+            f"cycle; {fields.get('rearm')}"
+        )
     if kind == "shutdown_stop":
-        return (f"shutting down{at} ({fields.get('why')}; was {fields.get('state_before')}): "
-                f"STOP {fields.get('stop_reason')}")
+        return (
+            f"shutting down{at} ({fields.get('why')}; was {fields.get('state_before')}): "
+            f"STOP {fields.get('stop_reason')}"
+        )
     if kind == "latch_persist_failed":
         return f"the latch could not be persisted{at}: {fields.get('error')}"
     return None
@@ -128,8 +167,9 @@ def describe_event(kind: str, cycle: int | None, fields: dict[str, Any]) -> str 
 
 def _latched(loop: CycleLoop) -> bool:
     trip = loop.trip
-    return (loop.state.name == "STOPPED" and trip is not None
-            and trip.reason is not StopReason.SHUTDOWN)
+    return (
+        loop.state.name == "STOPPED" and trip is not None and trip.reason is not StopReason.SHUTDOWN
+    )
 
 
 def status_text(loop: CycleLoop) -> str:
@@ -142,47 +182,73 @@ def status_text(loop: CycleLoop) -> str:
     return text
 
 
-def status_fields(loop: CycleLoop, trail: Any, control: ControlServer | None,
-                  payload: PayloadControl | None = None) -> dict[str, Any]:
+def status_fields(
+    loop: CycleLoop,
+    trail: Any,
+    control: ControlServer | None,
+    payload: PayloadControl | None = None,
+) -> dict[str, Any]:
     """The control socket's ``status`` reply."""
     last = None
     if loop.trips:
         t = loop.trips[-1]
-        last = {"cycle": t.cycle, "t_s": t.t_s, "reason": t.reason.name, "fault": t.fault.name,
-                "joint_mask": t.joint_mask,
-                "fields": {k: v for k, v in t.fields.items()
-                           if isinstance(v, (str, int, float, bool, list, type(None)))}}
+        last = {
+            "cycle": t.cycle,
+            "t_s": t.t_s,
+            "reason": t.reason.name,
+            "fault": t.fault.name,
+            "joint_mask": t.joint_mask,
+            "fields": {
+                k: v
+                for k, v in t.fields.items()
+                if isinstance(v, (str, int, float, bool, list, type(None)))
+            },
+        }
     audit = trail.stats()
     sup = loop.supervisor
-    return {"ok": True, "robot": loop.cfg.robot.name, "state": loop.state.name,
-            "latched": _latched(loop), "cycle": loop.clock.cycle,
-            "cycles_run": loop.cycles_run, "trips": len(loop.trips), "last_trip": last,
-            "shutting_down": bool(sup.shutdown_requested), "run_dir": str(trail.run_dir),
-            "counters": {"overruns": loop.overruns, "observer_cycles": loop.observer_cycles,
-                         "frames_accepted": loop.collector.accepted,
-                         "frames_rejected": dict(loop.collector.rejected),
-                         "fault_onsets": dict(sup.fault_onsets),
-                         **loop.fieldbus.counters(),
-                         **{k: v for k, v in loop.faults.counters().items()
-                            if k != "overruns"},
-                         "control_requests": control.requests if control else 0,
-                         "control_errors": control.errors if control else 0},
-            "audit": {"complete": audit.get("complete"),
-                      # lost for good so far (rows overwritten, frames shed, events lost), as
-                      # opposed to what is merely still on its way to disk in a live run
-                      "lost_so_far": sum(int(st.get("dropped_rows", 0) or 0) for st in
-                                         (audit.get("streams") or {}).values())
-                      + int(audit.get("frames_dropped", 0) or 0)
-                      + int(audit.get("events_lost", 0) or 0),
-                      "degraded_now": audit.get("degraded_now"),
-                      "degraded_onsets": audit.get("degraded_onsets"),
-                      "frames_lost": audit.get("frames_lost"),
-                      "events_lost": audit.get("events_lost")},
-            **(payload.fields() if payload is not None else {})}
+    return {
+        "ok": True,
+        "robot": loop.cfg.robot.name,
+        "state": loop.state.name,
+        "latched": _latched(loop),
+        "cycle": loop.clock.cycle,
+        "cycles_run": loop.cycles_run,
+        "trips": len(loop.trips),
+        "last_trip": last,
+        "shutting_down": bool(sup.shutdown_requested),
+        "run_dir": str(trail.run_dir),
+        "counters": {
+            "overruns": loop.overruns,
+            "observer_cycles": loop.observer_cycles,
+            "frames_accepted": loop.collector.accepted,
+            "frames_rejected": dict(loop.collector.rejected),
+            "fault_onsets": dict(sup.fault_onsets),
+            **loop.fieldbus.counters(),
+            **{k: v for k, v in loop.faults.counters().items() if k != "overruns"},
+            "control_requests": control.requests if control else 0,
+            "control_errors": control.errors if control else 0,
+        },
+        "audit": {
+            "complete": audit.get("complete"),
+            # lost for good so far (rows overwritten, frames shed, events lost), as
+            # opposed to what is merely still on its way to disk in a live run
+            "lost_so_far": sum(
+                int(st.get("dropped_rows", 0) or 0) for st in (audit.get("streams") or {}).values()
+            )
+            + int(audit.get("frames_dropped", 0) or 0)
+            + int(audit.get("events_lost", 0) or 0),
+            "degraded_now": audit.get("degraded_now"),
+            "degraded_onsets": audit.get("degraded_onsets"),
+            "frames_lost": audit.get("frames_lost"),
+            "events_lost": audit.get("events_lost"),
+        },
+        **(payload.fields() if payload is not None else {}),
+    }
 
 
-def run_daemon(cfg: Config, *, duration_s: float | None = None,
-               audit_dir: str | Path | None = None) -> RunOutcome:
+def run_daemon(
+    cfg: Config, *, duration_s: float | None = None, audit_dir: str | Path | None = None
+) -> RunOutcome:
     # The service's clock is the monotonic one whatever cycle.clock says (that key chooses
     # for simulate / demo): the config the loop, the supervisor and the audit see must say so,
     # or a run would arm after one on-time cycle as in lockstep and record "lockstep".
@@ -197,13 +263,24 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
     latched_reason = StopReason.INTERNAL_ERROR
     if record is not None and record.get("reason") in StopReason.__members__:
         latched_reason = StopReason[record["reason"]]
-    bus = open_bus(cfg.bus.interface, cfg.bus.channel, fd=cfg.bus.fd, bitrate=cfg.bus.bitrate,
-                   data_bitrate=cfg.bus.data_bitrate,
-                   receive_own_messages=cfg.bus.receive_own_messages)
+    bus = open_bus(
+        cfg.bus.interface,
+        cfg.bus.channel,
+        fd=cfg.bus.fd,
+        bitrate=cfg.bus.bitrate,
+        data_bitrate=cfg.bus.data_bitrate,
+        receive_own_messages=cfg.bus.receive_own_messages,
+    )
     clock = RealtimeClock(cfg.cycle.period_s, cfg.cycle.spin_s, cfg.cycle.rt_priority)
     try:
-        trail = AuditTrail.from_config(cfg, "run", parent_dir=audit_dir, lossless=False,
-                                       clock=clock.now, extra_fields=TRACE_EXTRA_FIELDS)
+        trail = AuditTrail.from_config(
+            cfg,
+            "run",
+            parent_dir=audit_dir,
+            lossless=False,
+            clock=clock.now,
+            extra_fields=TRACE_EXTRA_FIELDS,
+        )
     except BaseException:
         bus.shutdown()
         raise
@@ -218,9 +295,17 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
         if kind in SAID_EVENTS:  # queue only: said between cycles
             news.append((kind, cycle, fields))
 
-    loop = CycleLoop(cfg, bus, clock, trail, start_latched=latched_why or False, facts=facts,
-                     latched_reason=latched_reason, latched_record_kept=record is not None,
-                     on_event=on_event)
+    loop = CycleLoop(
+        cfg,
+        bus,
+        clock,
+        trail,
+        start_latched=latched_why or False,
+        facts=facts,
+        latched_reason=latched_reason,
+        latched_record_kept=record is not None,
+        on_event=on_event,
+    )
     rearm_requested = False
 
     def on_term(signum: int, frame: object) -> None:
@@ -231,9 +316,13 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
         rearm_requested = True
 
     def on_hup(signum: int, frame: object) -> None:
-        trail.event("signal_ignored", loop.clock.cycle, signal="SIGHUP",
-                    why="no configuration reload while supervising; restart the service "
-                        "to load a new config")
+        trail.event(
+            "signal_ignored",
+            loop.clock.cycle,
+            signal="SIGHUP",
+            why="no configuration reload while supervising; restart the service "
+            "to load a new config",
+        )
 
     control: ControlServer | None = None
     # the payload command and the resting estimate, where the loop can take a payload
@@ -244,12 +333,19 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
 
     def ctl_rearm() -> dict[str, Any]:
         ok, why = loop.rearm("control socket")
-        return {"ok": True, "granted": ok, "why": why, "state": loop.state.name,
-                "cycle": loop.clock.cycle}
+        return {
+            "ok": True,
+            "granted": ok,
+            "why": why,
+            "state": loop.state.name,
+            "cycle": loop.clock.cycle,
+        }
 
-    control = ControlServer(control_socket_path(cfg.robot.name, facts.directory),
-                            {"status": ctl_status, "rearm": ctl_rearm},
-                            {"payload": payload.handle} if payload is not None else None)
+    control = ControlServer(
+        control_socket_path(cfg.robot.name, facts.directory),
+        {"status": ctl_status, "rearm": ctl_rearm},
+        {"payload": payload.handle} if payload is not None else None,
+    )
     try:
         control.open()
         control_said = f"control socket {control.path}"
@@ -268,16 +364,22 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
                 _say(line)
         loop.notifier.status("rtdaemon " + status_text(loop))
 
-    handlers = {signal.SIGTERM: on_term, signal.SIGINT: on_term, signal.SIGUSR1: on_usr1,
-                signal.SIGHUP: on_hup}
+    handlers = {
+        signal.SIGTERM: on_term,
+        signal.SIGINT: on_term,
+        signal.SIGUSR1: on_usr1,
+        signal.SIGHUP: on_hup,
+    }
     old = {s: signal.signal(s, h) for s, h in handlers.items()}
     clean = False
     try:
         loop.start()
-        _say(f"started ({cfg.robot.name}, {cfg.n_joints} joints, {cfg.cycle.period_s * 1e3:g} ms"
-             f" cycle, state {loop.state.name}"
-             + (f": latched, {latched_why}" if latched_why else "")
-             + f"); audit {trail.run_dir}; {control_said}")
+        _say(
+            f"started ({cfg.robot.name}, {cfg.n_joints} joints, {cfg.cycle.period_s * 1e3:g} ms"
+            f" cycle, state {loop.state.name}"
+            + (f": latched, {latched_why}" if latched_why else "")
+            + f"); audit {trail.run_dir}; {control_said}"
+        )
         n_cycles = None if duration_s is None else int(round(duration_s / cfg.cycle.period_s))
         k = 0
         while not loop.done:
@@ -308,9 +410,17 @@ def run_daemon(cfg: Config, *, duration_s: float | None = None,
         if clean and writable:
             ok, clear_err = facts.clear_running()
             if not ok:
-                _say(f"could not clear the running fact ({clear_err}): the next start comes up "
-                     "latched")
+                _say(
+                    f"could not clear the running fact ({clear_err}): the next start comes up "
+                    "latched"
+                )
     latched = _latched(loop) or (loop.state.name == "STOPPED" and facts.read()[1] is not None)
     _say(f"exiting after {loop.cycles_run} cycles: {status_text(loop)}")
-    return RunOutcome(trail.run_dir, loop.cycles_run, loop.state.name, len(loop.trips),
-                      loop.start_latched, latched)
+    return RunOutcome(
+        trail.run_dir,
+        loop.cycles_run,
+        loop.state.name,
+        len(loop.trips),
+        loop.start_latched,
+        latched,
+    )

@@ -35,8 +35,14 @@ from typing import Any
 from drivers import StopReason
 from rtdaemon.cycle.faults import FAULT_STOP_REASON, FaultCode, Verdict
 
-__all__ = ["State", "Trip", "Supervisor", "ARM_ON_TIME_CYCLES", "SHUTDOWN_STOP_MAX_S",
-           "SHUTDOWN_STOP_MIN_CYCLES"]
+__all__ = [
+    "State",
+    "Trip",
+    "Supervisor",
+    "ARM_ON_TIME_CYCLES",
+    "SHUTDOWN_STOP_MAX_S",
+    "SHUTDOWN_STOP_MIN_CYCLES",
+]
 
 #: realtime: cycles on time in a row before the daemon arms (lockstep: 1); a count, not a
 #: time, so a fast cycle needs no longer a perfect run than a slow one
@@ -84,10 +90,18 @@ class Supervisor:
     start is latched (from the persisted facts), or None for a normal start.
     """
 
-    def __init__(self, *, period_s: float, arm_after_on_time: int, startup_timeout_s: float,
-                 emit: Emit, facts: Any = None, latched_why: str | None = None,
-                 latched_reason: StopReason = StopReason.INTERNAL_ERROR,
-                 latched_record_kept: bool = False) -> None:
+    def __init__(
+        self,
+        *,
+        period_s: float,
+        arm_after_on_time: int,
+        startup_timeout_s: float,
+        emit: Emit,
+        facts: Any = None,
+        latched_why: str | None = None,
+        latched_reason: StopReason = StopReason.INTERNAL_ERROR,
+        latched_record_kept: bool = False,
+    ) -> None:
         """``latched_record_kept``: the persisted latch of an earlier trip is still there (a
         latched start then keeps that record rather than writing its own over it)."""
         self.period_s = period_s
@@ -126,19 +140,37 @@ class Supervisor:
         self.t_start_s = t_s
         if self._latched_why is not None:
             reason = self._latched_reason
-            fields = {"code": FaultCode.LATCHED_AT_START.name, "reason_code": int(reason),
-                      "reason": self._latched_why,
-                      "rearm": "explicit re-arm required (SIGUSR1)"}
+            fields = {
+                "code": FaultCode.LATCHED_AT_START.name,
+                "reason_code": int(reason),
+                "reason": self._latched_why,
+                "rearm": "explicit re-arm required (SIGUSR1)",
+            }
             self._emit("latched_at_start", cycle, t_s=t_s, **fields)
             self.fault_onsets.setdefault(FaultCode.LATCHED_AT_START.name, cycle)
-            self._enter_stopped(cycle, t_s, FaultCode.LATCHED_AT_START, reason, 0, fields,
-                                persist=not self._latched_record_kept)
+            self._enter_stopped(
+                cycle,
+                t_s,
+                FaultCode.LATCHED_AT_START,
+                reason,
+                0,
+                fields,
+                persist=not self._latched_record_kept,
+            )
 
     # ------------------------------------------------------------------ per cycle
 
-    def decide(self, cycle: int, t_s: float, verdict: Verdict, crossed: bool,
-               collision_fields: Callable[[], dict[str, Any]], joint_mask: Callable[[], int],
-               all_sources_seen: bool, drives_quick_stopped: bool) -> None:
+    def decide(
+        self,
+        cycle: int,
+        t_s: float,
+        verdict: Verdict,
+        crossed: bool,
+        collision_fields: Callable[[], dict[str, Any]],
+        joint_mask: Callable[[], int],
+        all_sources_seen: bool,
+        drives_quick_stopped: bool,
+    ) -> None:
         """One cycle's decision. ``collision_fields``/``joint_mask`` are called only on a
         crossing (isolation is not free)."""
         fault = verdict.code
@@ -149,8 +181,11 @@ class Supervisor:
             if state is _STARTING:
                 if fault is not _NO_FAULT:
                     self._trip_fault(cycle, t_s, fault, verdict.detail)
-                elif (all_sources_seen and self.on_time >= self.arm_after_on_time
-                      and not self.shutdown_requested):
+                elif (
+                    all_sources_seen
+                    and self.on_time >= self.arm_after_on_time
+                    and not self.shutdown_requested
+                ):
                     self.state = _ARMED
                     self._emit("arm", cycle, on_time_cycles=self.on_time)
         elif state is _ARMED:
@@ -162,17 +197,26 @@ class Supervisor:
             # STOPPED: keep saying what happens (onsets only, so nothing floods)
             if crossed:
                 if self._quiet_crossing >= QUIET_CYCLES_BEFORE_NEW_EVENT:
-                    self._emit("collision", cycle, t_s=t_s, while_stopped=True,
-                               **collision_fields())
+                    self._emit(
+                        "collision", cycle, t_s=t_s, while_stopped=True, **collision_fields()
+                    )
                 self._quiet_crossing = 0
             else:
                 self._quiet_crossing += 1
             if fault is not _NO_FAULT and not verdict.expected_when_stopped:
-                if fault is not self._fault_before or \
-                        self._quiet_fault >= QUIET_CYCLES_BEFORE_NEW_EVENT:
+                if (
+                    fault is not self._fault_before
+                    or self._quiet_fault >= QUIET_CYCLES_BEFORE_NEW_EVENT
+                ):
                     self.fault_onsets.setdefault(fault.name, cycle)
-                    self._emit("fault", cycle, t_s=t_s, code=fault.name, while_stopped=True,
-                               **verdict.detail)
+                    self._emit(
+                        "fault",
+                        cycle,
+                        t_s=t_s,
+                        code=fault.name,
+                        while_stopped=True,
+                        **verdict.detail,
+                    )
                     self._fault_before = fault
                 self._quiet_fault = 0
             else:
@@ -180,8 +224,9 @@ class Supervisor:
         if self.shutdown_requested:
             self._shutdown_step(cycle, t_s, drives_quick_stopped)
 
-    def _starting(self, cycle: int, t_s: float, verdict: Verdict,
-                  all_sources_seen: bool) -> FaultCode:
+    def _starting(
+        self, cycle: int, t_s: float, verdict: Verdict, all_sources_seen: bool
+    ) -> FaultCode:
         """Before arming, what may wait waits: late cycles (cold caches, page faults before
         mlockall settles) reset the on-time streak, a drive not yet OPERATIONAL delays the
         arming. The wait is bounded: not armed by ``startup_timeout_s`` is STARTUP_TIMEOUT."""
@@ -197,35 +242,49 @@ class Supervisor:
             if not all_sources_seen:
                 return self._startup_timeout(verdict, "not every source sent a valid frame")
             if self.on_time < self.arm_after_on_time:
-                return self._startup_timeout(verdict, "cycle timing never settled before the "
-                                             "start-up timeout (or a drive never became "
-                                             "ready)")
+                return self._startup_timeout(
+                    verdict,
+                    "cycle timing never settled before the "
+                    "start-up timeout (or a drive never became "
+                    "ready)",
+                )
         return fault
 
     def _startup_timeout(self, verdict: Verdict, why: str) -> FaultCode:
-        verdict.detail = {"reason": why, "timeout_s": self.startup_timeout_s,
-                          "on_time_cycles": self.on_time, "needed": self.arm_after_on_time,
-                          **verdict.startup_detail}
+        verdict.detail = {
+            "reason": why,
+            "timeout_s": self.startup_timeout_s,
+            "on_time_cycles": self.on_time,
+            "needed": self.arm_after_on_time,
+            **verdict.startup_detail,
+        }
         return FaultCode.STARTUP_TIMEOUT
 
     # ------------------------------------------------------------------ trips
 
-    def _trip_fault(self, cycle: int, t_s: float, fault: FaultCode,
-                    detail: dict[str, Any]) -> None:
+    def _trip_fault(self, cycle: int, t_s: float, fault: FaultCode, detail: dict[str, Any]) -> None:
         reason = FAULT_STOP_REASON[fault]
         fields = {"code": fault.name, "reason_code": int(reason), **detail}
         self.fault_onsets.setdefault(fault.name, cycle)
         self._emit("fault", cycle, t_s=t_s, **fields)
         self._enter_stopped(cycle, t_s, fault, reason, 0, fields)
 
-    def _trip_collision(self, cycle: int, t_s: float, fields: dict[str, Any],
-                        mask: int) -> None:
+    def _trip_collision(self, cycle: int, t_s: float, fields: dict[str, Any], mask: int) -> None:
         self._emit("collision", cycle, t_s=t_s, **fields)
-        self._enter_stopped(cycle, t_s, _NO_FAULT, StopReason.COLLISION, mask,
-                            {"t_s": t_s, **fields})
+        self._enter_stopped(
+            cycle, t_s, _NO_FAULT, StopReason.COLLISION, mask, {"t_s": t_s, **fields}
+        )
 
-    def _enter_stopped(self, cycle: int, t_s: float, fault: FaultCode, reason: StopReason,
-                       mask: int, fields: dict[str, Any], persist: bool = True) -> None:
+    def _enter_stopped(
+        self,
+        cycle: int,
+        t_s: float,
+        fault: FaultCode,
+        reason: StopReason,
+        mask: int,
+        fields: dict[str, Any],
+        persist: bool = True,
+    ) -> None:
         self.trip = Trip(cycle, t_s, reason, fault, mask, fields)
         self.trips.append(self.trip)
         self.state = _STOPPED
@@ -274,10 +333,14 @@ class Supervisor:
         self.stop_args = None
         self._fault_before = _NO_FAULT
         self._quiet_crossing = self._quiet_fault = QUIET_CYCLES_BEFORE_NEW_EVENT
-        self._emit("rearm", cycle, who=who,
-                   cleared=None if was is None else {"cycle": was.cycle,
-                                                     "reason": was.reason.name,
-                                                     "fault": was.fault.name})
+        self._emit(
+            "rearm",
+            cycle,
+            who=who,
+            cleared=None
+            if was is None
+            else {"cycle": was.cycle, "reason": was.reason.name, "fault": was.fault.name},
+        )
         return True, "armed"
 
     @property
@@ -306,14 +369,23 @@ class Supervisor:
                 # a clean stop: the arm is stopped on purpose, nothing latched
                 self.state = _STOPPED
                 self.stop_args = (int(StopReason.SHUTDOWN), 0, cycle)
-            self._emit("shutdown_stop", cycle, why=self.shutdown_reason, state_before=was.name,
-                       stop_reason=StopReason(self.stop_args[0]).name if self.stop_args
-                       else None)
+            self._emit(
+                "shutdown_stop",
+                cycle,
+                why=self.shutdown_reason,
+                state_before=was.name,
+                stop_reason=StopReason(self.stop_args[0]).name if self.stop_args else None,
+            )
             return
         sent = cycle - self._shutdown_cycle + 1
         if sent >= SHUTDOWN_STOP_MIN_CYCLES and (
-                drives_quick_stopped or t_s - self._shutdown_t_s >= SHUTDOWN_STOP_MAX_S):
+            drives_quick_stopped or t_s - self._shutdown_t_s >= SHUTDOWN_STOP_MAX_S
+        ):
             if not self.done:
                 self.done = True
-                self._emit("shutdown_stop_done", cycle, stop_cycles=sent,
-                           drives_quick_stopped=drives_quick_stopped)
+                self._emit(
+                    "shutdown_stop_done",
+                    cycle,
+                    stop_cycles=sent,
+                    drives_quick_stopped=drives_quick_stopped,
+                )

@@ -54,10 +54,14 @@ class BusBudget:
         return self.total_s <= MAX_BUS_LOAD * self.period_s and self.sensor_s <= self.deadline_s
 
     def describe(self) -> str:
-        nominal = (f"{self.bitrate / 1e6:g} Mbit/s" if self.bitrate else
-                   f"{ASSUMED_BITRATE / 1e6:g} Mbit/s (assumed: the config names no bitrate)")
-        rate = nominal + (f" / {self.data_bitrate / 1e6:g} Mbit/s data"
-                          if self.fd and self.data_bitrate else "")
+        nominal = (
+            f"{self.bitrate / 1e6:g} Mbit/s"
+            if self.bitrate
+            else f"{ASSUMED_BITRATE / 1e6:g} Mbit/s (assumed: the config names no bitrate)"
+        )
+        rate = nominal + (
+            f" / {self.data_bitrate / 1e6:g} Mbit/s data" if self.fd and self.data_bitrate else ""
+        )
         per_cycle = sum(f.per_cycle for f in self.frames)
         lines = [
             f"frame set: {'CAN FD' if self.fd else 'classical CAN'} at {rate}, "
@@ -69,26 +73,52 @@ class BusBudget:
             f"{self.deadline_s * 1e6:.0f} us",
         ]
         if not self.applies:
-            lines.append(f"interface {self.interface!r} has no bitrate: the figures are what "
-                         "the configured bitrate needs on a real bus; the check does not apply")
+            lines.append(
+                f"interface {self.interface!r} has no bitrate: the figures are what "
+                "the configured bitrate needs on a real bus; the check does not apply"
+            )
         else:
-            lines.append("fits" if self.fits else "DOES NOT FIT: lower the rate, use CAN FD, or "
-                         "lengthen the period")
+            lines.append(
+                "fits"
+                if self.fits
+                else "DOES NOT FIT: lower the rate, use CAN FD, or lengthen the period"
+            )
         return "\n".join(lines)
 
 
 def bus_budget(cfg: Config, heartbeat_period_s: float = 0.010) -> BusBudget:
     b = cfg.bus
     period = cfg.cycle.period_s
-    frames = cycle_frames(cfg.n_joints, fd=b.fd, cycle_period_s=period,
-                          heartbeat_period_s=heartbeat_period_s,
-                          frame_set=frame_codec(cfg).frame_set)
+    frames = cycle_frames(
+        cfg.n_joints,
+        fd=b.fd,
+        cycle_period_s=period,
+        heartbeat_period_s=heartbeat_period_s,
+        frame_set=frame_codec(cfg).frame_set,
+    )
     bitrate = b.bitrate or ASSUMED_BITRATE
     data_bitrate = b.data_bitrate if b.fd else None
     rows = [(f.dlc_bytes, f.is_fd, f.per_cycle) for f in frames]
     total = cycle_bus_time_s(rows, bitrate, data_bitrate)
-    sensor = cycle_bus_time_s([(f.dlc_bytes, f.is_fd, f.per_cycle) for f in frames
-                               if f.name.startswith(_SENSOR_PREFIXES)], bitrate, data_bitrate)
+    sensor = cycle_bus_time_s(
+        [
+            (f.dlc_bytes, f.is_fd, f.per_cycle)
+            for f in frames
+            if f.name.startswith(_SENSOR_PREFIXES)
+        ],
+        bitrate,
+        data_bitrate,
+    )
     applies = b.interface == "socketcan" and not b.channel.startswith("vcan")
-    return BusBudget(period, b.bitrate, data_bitrate, b.fd, tuple(frames), total, sensor,
-                     cfg.cycle.collect_deadline_fraction * period, applies, b.interface)
+    return BusBudget(
+        period,
+        b.bitrate,
+        data_bitrate,
+        b.fd,
+        tuple(frames),
+        total,
+        sensor,
+        cfg.cycle.collect_deadline_fraction * period,
+        applies,
+        b.interface,
+    )

@@ -75,17 +75,21 @@ class ErrorFrame:
 
     __slots__ = ("can_id", "classes", "trip", "crtl")
 
-    def __init__(self, can_id: int, classes: tuple[str, ...], trip: str | None,
-                 crtl: tuple[str, ...]) -> None:
+    def __init__(
+        self, can_id: int, classes: tuple[str, ...], trip: str | None, crtl: tuple[str, ...]
+    ) -> None:
         self.can_id = can_id
         self.classes = classes
         self.trip = trip
         self.crtl = crtl
 
     def as_fields(self) -> dict[str, Any]:
-        return {"error_class": self.trip or (self.classes[0] if self.classes else "unknown"),
-                "classes": list(self.classes), "controller": list(self.crtl),
-                "can_id": f"0x{self.can_id:X}"}
+        return {
+            "error_class": self.trip or (self.classes[0] if self.classes else "unknown"),
+            "classes": list(self.classes),
+            "controller": list(self.crtl),
+            "can_id": f"0x{self.can_id:X}",
+        }
 
 
 def _name(flag: IntFlag) -> str:
@@ -146,6 +150,8 @@ def error_frame_self_test(bus: Any, interface: str) -> tuple[bool, str]:
     (mask,) = struct.unpack("=I", raw[:4].ljust(4, b"\0"))
     needed = int(CAN_ERR.BUSOFF | CAN_ERR.CRTL | CAN_ERR.ACK)
     if mask & needed != needed:
-        return False, (f"CAN_RAW_ERR_FILTER is 0x{mask:X}: bus-off, controller and no-ACK "
-                       f"error frames (0x{needed:X}) not requested")
+        return False, (
+            f"CAN_RAW_ERR_FILTER is 0x{mask:X}: bus-off, controller and no-ACK "
+            f"error frames (0x{needed:X}) not requested"
+        )
     return True, f"enabled (CAN_RAW_ERR_FILTER 0x{mask:X})"

@@ -29,8 +29,11 @@ from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
 __all__ = ["NativeFieldbus", "bus_interface", "local_frames_policy"]
 
 #: python-can bus class -> the interface name of the config
-_BUS_CLASS_INTERFACE = {"SocketcanBus": "socketcan", "VirtualBus": "virtual",
-                        "UdpMulticastBus": "udp_multicast"}
+_BUS_CLASS_INTERFACE = {
+    "SocketcanBus": "socketcan",
+    "VirtualBus": "virtual",
+    "UdpMulticastBus": "udp_multicast",
+}
 
 
 def bus_interface(bus: can.BusABC) -> str:
@@ -71,8 +74,14 @@ def _error_text(exc: BaseException) -> str:
 class NativeFieldbus:
     """SYNC, STOP and heartbeat out, frames in, on one python-can bus; never raises."""
 
-    def __init__(self, bus: can.BusABC, codec: FrameCodec, *, fd: bool,
-                 log_frame: Callable[[can.Message], None] | None = None) -> None:
+    def __init__(
+        self,
+        bus: can.BusABC,
+        codec: FrameCodec,
+        *,
+        fd: bool,
+        log_frame: Callable[[can.Message], None] | None = None,
+    ) -> None:
         self.bus = bus
         self.codec = codec
         self.fd = fd
@@ -83,8 +92,13 @@ class NativeFieldbus:
         # channel id, socketcan the interface name; udp_multicast passes on the sender's (our
         # peers send none)
         kind = bus_interface(bus)
-        self.channel: Any = (getattr(bus, "channel_id", None) if kind == "virtual"
-                             else getattr(bus, "channel", None) if kind == "socketcan" else None)
+        self.channel: Any = (
+            getattr(bus, "channel_id", None)
+            if kind == "virtual"
+            else getattr(bus, "channel", None)
+            if kind == "socketcan"
+            else None
+        )
         if not isinstance(self.channel, (str, int)):
             self.channel = None
         self._sync_counter = 0
@@ -135,8 +149,9 @@ class NativeFieldbus:
         return True
 
     def send_sync(self, cycle: int) -> bool:
-        ok = self._put(self.codec.sync_id,
-                       self.codec.encode_sync(cycle & 0xFFFF, self._sync_counter))
+        ok = self._put(
+            self.codec.sync_id, self.codec.encode_sync(cycle & 0xFFFF, self._sync_counter)
+        )
         self._sync_counter = next_counter(self._sync_counter)
         self._cycle = cycle
         return ok
@@ -155,12 +170,20 @@ class NativeFieldbus:
         if sent is not None and self._cycle - sent < SPEED_REQUEST_MIN_INTERVAL_CYCLES:
             self.speed_requests_held += 1
             return True
-        level = (SpeedRequestLevel.NONE if joint_mask == 0 and scale >= 1.0
-                 else SpeedRequestLevel.CONTACT)
+        level = (
+            SpeedRequestLevel.NONE
+            if joint_mask == 0 and scale >= 1.0
+            else SpeedRequestLevel.CONTACT
+        )
         try:
-            data = self.codec.encode_speed_request(scale, joint_mask & self._joint_bits, level,
-                                                   self._cycle & 0xFFFF, self._speed_counter,
-                                                   allow_clipping=True)
+            data = self.codec.encode_speed_request(
+                scale,
+                joint_mask & self._joint_bits,
+                level,
+                self._cycle & 0xFFFF,
+                self._speed_counter,
+                allow_clipping=True,
+            )
         except Exception as exc:  # noqa: BLE001 - a frame set without it, a NaN: evidence
             self.send_failures += 1
             self.last_send_error = (self.codec.speed_request_id or -1, _error_text(exc))
@@ -173,15 +196,19 @@ class NativeFieldbus:
         return ok
 
     def send_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
-        ok = self._put(self.codec.stop_id,
-                       self.codec.encode_stop(reason_code, joint_mask, trip_cycle & 0xFFFF,
-                                              self._stop_counter))
+        ok = self._put(
+            self.codec.stop_id,
+            self.codec.encode_stop(
+                reason_code, joint_mask, trip_cycle & 0xFFFF, self._stop_counter
+            ),
+        )
         self._stop_counter = next_counter(self._stop_counter)
         return ok
 
     def send_heartbeat(self, nmt_state: int) -> bool:
-        ok = self._put(self._hb_id, self.codec.encode_heartbeat(self._hb_node, nmt_state,
-                                                                self._hb_counter))
+        ok = self._put(
+            self._hb_id, self.codec.encode_heartbeat(self._hb_node, nmt_state, self._hb_counter)
+        )
         self._hb_counter = next_counter(self._hb_counter)
         return ok
 
@@ -199,5 +226,8 @@ class NativeFieldbus:
         return None
 
     def counters(self) -> dict[str, int]:
-        return {"send_failures": self.send_failures, "receive_errors": self.receive_errors,
-                "speed_requests_held": self.speed_requests_held}
+        return {
+            "send_failures": self.send_failures,
+            "receive_errors": self.receive_errors,
+            "speed_requests_held": self.speed_requests_held,
+        }

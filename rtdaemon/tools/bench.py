@@ -36,9 +36,14 @@ def machine_info() -> dict[str, str | int]:
         pass
     import pinocchio
 
-    return {"cpu": cpu, "cores": os.cpu_count() or 0, "python": platform.python_version(),
-            "numpy": np.__version__, "pinocchio": pinocchio.__version__,
-            "system": f"{platform.system()} {platform.release()}"}
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count() or 0,
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "pinocchio": pinocchio.__version__,
+        "system": f"{platform.system()} {platform.release()}",
+    }
 
 
 def time_calls(fn: Callable[[int], object], n_calls: int, warmup: int = 500) -> Percentiles:
@@ -63,13 +68,19 @@ def time_calls(fn: Callable[[int], object], n_calls: int, warmup: int = 500) -> 
         if was_enabled:
             gc.enable()
     us = samples / 1e3
-    return {"median": float(np.median(us)), "p90": float(np.percentile(us, 90)),
-            "p99": float(np.percentile(us, 99)), "p99.9": float(np.percentile(us, 99.9)),
-            "max": float(us.max()), "n": n_calls}
+    return {
+        "median": float(np.median(us)),
+        "p90": float(np.percentile(us, 90)),
+        "p99": float(np.percentile(us, 99)),
+        "p99.9": float(np.percentile(us, 99.9)),
+        "max": float(us.max()),
+        "n": n_calls,
+    }
 
 
-def observer_step_us(cfg: Config, kind: str, n_calls: int = 20_000, seed: int = 0,
-                     inverse: str = "aba") -> Percentiles:
+def observer_step_us(
+    cfg: Config, kind: str, n_calls: int = 20_000, seed: int = 0, inverse: str = "aba"
+) -> Percentiles:
     """One observer update including the rigid-body terms it needs, on ``cfg``'s robot.
 
     Each call computes the dynamics terms for a fresh (q, qd, tau) — drawn once in advance
@@ -79,9 +90,14 @@ def observer_step_us(cfg: Config, kind: str, n_calls: int = 20_000, seed: int = 
     if kind not in OBSERVER_KINDS:
         raise ValueError(f"unknown observer {kind!r}")
     n = cfg.n_joints
-    ob = make_observer(kind, n, cfg.cycle.period_s, omega_o_rad_s=cfg.observer.omega_o_rad_s,
-                       gm_gain_1_s=cfg.observer.gm_gain_1_s,
-                       discretization=cfg.observer.discretization)
+    ob = make_observer(
+        kind,
+        n,
+        cfg.cycle.period_s,
+        omega_o_rad_s=cfg.observer.omega_o_rad_s,
+        gm_gain_1_s=cfg.observer.gm_gain_1_s,
+        discretization=cfg.observer.discretization,
+    )
     dyn = RigidBodyModel.from_config(cfg, ob.needs, inverse=inverse)
     rng = np.random.default_rng(seed)
     lo, hi = cfg.joint_array("position_min_rad"), cfg.joint_array("position_max_rad")
@@ -100,16 +116,25 @@ def observer_step_us(cfg: Config, kind: str, n_calls: int = 20_000, seed: int = 
 def observer_table(config_paths: dict[str, Path], n_calls: int = 20_000) -> dict:
     """µs per observer update for each robot config: ``{kind: {robot: percentiles}}``."""
     cfgs = {name: load_config(path) for name, path in config_paths.items()}
-    table = {kind: {name: observer_step_us(cfg, kind, n_calls) for name, cfg in cfgs.items()}
-             for kind in OBSERVER_KINDS}
+    table = {
+        kind: {name: observer_step_us(cfg, kind, n_calls) for name, cfg in cfgs.items()}
+        for kind in OBSERVER_KINDS
+    }
     # RESO as the paper costs it: a generic O(n^3) inverse instead of Pinocchio's O(n^2) ABA
-    table["RESO-lapack"] = {name: observer_step_us(cfg, "RESO", n_calls, inverse="lapack")
-                            for name, cfg in cfgs.items()}
+    table["RESO-lapack"] = {
+        name: observer_step_us(cfg, "RESO", n_calls, inverse="lapack") for name, cfg in cfgs.items()
+    }
     return table
 
 
-def cycle_us(cfg: Config, n_cycles: int = 20_000, audit_dir: str | Path | None = None,
-             shadow: bool = True, raw_bus_log: bool = True, audit: bool = True) -> dict:
+def cycle_us(
+    cfg: Config,
+    n_cycles: int = 20_000,
+    audit_dir: str | Path | None = None,
+    shadow: bool = True,
+    raw_bus_log: bool = True,
+    audit: bool = True,
+) -> dict:
     """One full daemon cycle on ``virtual`` in lockstep against drives holding the arm still.
 
     Per cycle: SYNC out, all frames in and decoded with their counters and CRCs, θ→q, dynamics,
@@ -149,9 +174,17 @@ def cycle_us(cfg: Config, n_cycles: int = 20_000, audit_dir: str | Path | None =
 
     wall = np.empty(n_cycles)
     cpu = np.empty(n_cycles)
-    with tempfile.TemporaryDirectory() as tmp, \
-            Rig(cfg, clock=clock, audit=audit, audit_parent=audit_dir or tmp, run_name="bench",
-                lossless=False) as rig:
+    with (
+        tempfile.TemporaryDirectory() as tmp,
+        Rig(
+            cfg,
+            clock=clock,
+            audit=audit,
+            audit_parent=audit_dir or tmp,
+            run_name="bench",
+            lossless=False,
+        ) as rig,
+    ):
         loop = rig.loop
         rig.start()
         for _ in range(500):
@@ -175,19 +208,35 @@ def cycle_us(cfg: Config, n_cycles: int = 20_000, audit_dir: str | Path | None =
 
     def pct(x: np.ndarray) -> Percentiles:
         us = x / 1e3
-        return {"median": float(np.median(us)), "p90": float(np.percentile(us, 90)),
-                "p99": float(np.percentile(us, 99)), "p99.9": float(np.percentile(us, 99.9)),
-                "max": float(us.max()), "n": n_cycles}
+        return {
+            "median": float(np.median(us)),
+            "p90": float(np.percentile(us, 90)),
+            "p99": float(np.percentile(us, 99)),
+            "p99.9": float(np.percentile(us, 99.9)),
+            "max": float(us.max()),
+            "n": n_cycles,
+        }
 
-    return {"cpu": pct(cpu), "wall": pct(wall), "state_at_end": state,
-            "shadow": shadow, "raw_bus_log": raw_bus_log and audit, "audit": audit,
-            "fd": cfg.bus.fd,
-            "n_joints": cfg.n_joints}
+    return {
+        "cpu": pct(cpu),
+        "wall": pct(wall),
+        "state_at_end": state,
+        "shadow": shadow,
+        "raw_bus_log": raw_bus_log and audit,
+        "audit": audit,
+        "fd": cfg.bus.fd,
+        "n_joints": cfg.n_joints,
+    }
 
 
-def realtime_run(cfg: Config, period_s: float, duration_s: float,
-                 audit_dir: str | Path | None = None, raw_bus_log: bool = True,
-                 progress: Callable[[int, int], None] | None = None) -> dict:
+def realtime_run(
+    cfg: Config,
+    period_s: float,
+    duration_s: float,
+    audit_dir: str | Path | None = None,
+    raw_bus_log: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
     """The daemon on the realtime clock at ``period_s`` for ``duration_s``, on ``virtual``.
 
     The drives are a :class:`~sim_bus.responder.HoldingArm` answering inside the cycle (an
@@ -212,8 +261,11 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
     from rtdaemon.config import replace
     from rtdaemon.tools.rig import Rig
 
-    cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, period_s=period_s, clock="realtime"),
-                  audit=dataclasses.replace(cfg.audit, raw_bus_log=raw_bus_log))
+    cfg = replace(
+        cfg,
+        cycle=dataclasses.replace(cfg.cycle, period_s=period_s, clock="realtime"),
+        audit=dataclasses.replace(cfg.audit, raw_bus_log=raw_bus_log),
+    )
     keep = audit_dir is not None
     tmp = None if keep else tempfile.TemporaryDirectory()
     parent = audit_dir if tmp is None else tmp.name
@@ -247,22 +299,33 @@ def realtime_run(cfg: Config, period_s: float, duration_s: float,
     # after the next cycle should have begun, from the trace's times
     decided_late = late + np.nan_to_num(work, nan=0.0)
     out = {
-        "period_s": period_s, "duration_s": duration_s, "wall_s": wall,
-        "cycles_run": int(shutdown["cycles"]), "trace_rows": int(len(trace)),
+        "period_s": period_s,
+        "duration_s": duration_s,
+        "wall_s": wall,
+        "cycles_run": int(shutdown["cycles"]),
+        "trace_rows": int(len(trace)),
         "cycles_skipped": int(shutdown["skipped_cycles"]),
         "deadline_misses": int(shutdown["deadline_misses"]),
         "overruns": int(shutdown["overruns"]),
         "decided_after_next_start": int(np.count_nonzero(decided_late > period_us)),
-        "lateness_us": {k: float(np.percentile(late, q)) for k, q in
-                        (("p50", 50), ("p99", 99), ("p99.9", 99.9))} | {"max": float(late.max())},
-        "cpu_us": {k: float(np.percentile(cpu, q)) for k, q in
-                   (("p50", 50), ("p99", 99), ("p99.9", 99.9))} | {"max": float(cpu.max())},
-        "work_us": {k: float(np.percentile(work_us, q)) for k, q in
-                    (("p50", 50), ("p99", 99), ("p99.9", 99.9))} | {"max": float(work_us.max())},
+        "lateness_us": {
+            k: float(np.percentile(late, q)) for k, q in (("p50", 50), ("p99", 99), ("p99.9", 99.9))
+        }
+        | {"max": float(late.max())},
+        "cpu_us": {
+            k: float(np.percentile(cpu, q)) for k, q in (("p50", 50), ("p99", 99), ("p99.9", 99.9))
+        }
+        | {"max": float(cpu.max())},
+        "work_us": {
+            k: float(np.percentile(work_us, q))
+            for k, q in (("p50", 50), ("p99", 99), ("p99.9", 99.9))
+        }
+        | {"max": float(work_us.max())},
         "raw_bus_log": raw_bus_log,
         "state_at_end": loop.state.name,
-        "trips": [{"cycle": t.cycle, "reason": t.reason.name, "fault": t.fault.name}
-                  for t in loop.trips],
+        "trips": [
+            {"cycle": t.cycle, "reason": t.reason.name, "fault": t.fault.name} for t in loop.trips
+        ],
         "granted_rt": granted,
         "run_dir": str(trail.run_dir) if keep else None,
     }

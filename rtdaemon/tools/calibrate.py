@@ -58,10 +58,23 @@ from rtdaemon.audit.reader import open_run
 from rtdaemon.config import Config, config_from_mapping, merge_mappings, read_yaml_file
 
 __all__ = [
-    "CalibrationError", "BadRunError", "RunData", "OfflineResult", "Calibration",
-    "read_run", "run_pipeline_offline", "friction_features", "payload_gravity_regressor",
-    "identify", "envelope", "calibrate", "write_fragment", "format_table",
-    "load_config_with_fragment", "with_friction", "n_sources",
+    "CalibrationError",
+    "BadRunError",
+    "RunData",
+    "OfflineResult",
+    "Calibration",
+    "read_run",
+    "run_pipeline_offline",
+    "friction_features",
+    "payload_gravity_regressor",
+    "identify",
+    "envelope",
+    "calibrate",
+    "write_fragment",
+    "format_table",
+    "load_config_with_fragment",
+    "with_friction",
+    "n_sources",
 ]
 
 #: a run must have at least this much computed motion to identify anything from
@@ -111,25 +124,31 @@ def load_config_with_fragment(config_path: str | Path, fragment_path: str | Path
     if frag is None:
         frag = {}
     merged = merge_mappings(base, frag)
-    cfg = config_from_mapping(merged, source_path=str(config_path),
-                              sha256=hashlib.sha256(raw_base + raw_frag).hexdigest())
+    cfg = config_from_mapping(
+        merged, source_path=str(config_path), sha256=hashlib.sha256(raw_base + raw_frag).hexdigest()
+    )
     check_named_files(cfg)
     return cfg
 
 
-def with_friction(cfg: Config, coulomb_nm: Sequence[float] | np.ndarray,
-                  stribeck_nm: Sequence[float] | np.ndarray,
-                  stribeck_velocity_rad_s: Sequence[float] | np.ndarray,
-                  viscous_nms_rad: Sequence[float] | np.ndarray) -> Config:
+def with_friction(
+    cfg: Config,
+    coulomb_nm: Sequence[float] | np.ndarray,
+    stribeck_nm: Sequence[float] | np.ndarray,
+    stribeck_velocity_rad_s: Sequence[float] | np.ndarray,
+    viscous_nms_rad: Sequence[float] | np.ndarray,
+) -> Config:
     """``cfg`` with its link-side friction compensation replaced (smoothing kept)."""
     from rtdaemon.config import replace
 
     comp = cfg.compensation
     fr = dataclasses.replace(
-        comp.friction, coulomb_nm=tuple(float(x) for x in coulomb_nm),
+        comp.friction,
+        coulomb_nm=tuple(float(x) for x in coulomb_nm),
         stribeck_nm=tuple(float(x) for x in stribeck_nm),
         stribeck_velocity_rad_s=tuple(float(x) for x in stribeck_velocity_rad_s),
-        viscous_nms_rad=tuple(float(x) for x in viscous_nms_rad))
+        viscous_nms_rad=tuple(float(x) for x in viscous_nms_rad),
+    )
     return replace(cfg, compensation=dataclasses.replace(comp, friction=fr))
 
 
@@ -163,14 +182,15 @@ class RunData:
     q_rad: np.ndarray
     qd_rad_s: np.ndarray
     torque_nm: np.ndarray
-    complete: np.ndarray          # the loop computed this cycle (every source answered)
+    complete: np.ndarray  # the loop computed this cycle (every source answered)
     live_residual_nm: np.ndarray
     state: np.ndarray
     period_s: float
     #: the live loop's detection level per cycle, when the trace records it
     live_level: np.ndarray | None = None
-    payload_changes: list[tuple[int, float, tuple[float, float, float],
-                                tuple[float, float, float]]] = field(default_factory=list)
+    payload_changes: list[
+        tuple[int, float, tuple[float, float, float], tuple[float, float, float]]
+    ] = field(default_factory=list)
     events: list[dict[str, Any]] = field(default_factory=list)
 
     @property
@@ -191,9 +211,9 @@ def _events(run_dir: Path) -> list[dict[str, Any]]:
     return out
 
 
-def payload_changes(events: Iterable[dict[str, Any]]
-                    ) -> list[tuple[int, float, tuple[float, float, float],
-                                    tuple[float, float, float]]]:
+def payload_changes(
+    events: Iterable[dict[str, Any]],
+) -> list[tuple[int, float, tuple[float, float, float], tuple[float, float, float]]]:
     """``(cycle, mass_kg, com_m, inertia_kgm2)`` of each ``payload_changed`` event, in order."""
     from rtdaemon.core.payload import vec3
 
@@ -204,13 +224,25 @@ def payload_changes(events: Iterable[dict[str, Any]]
         given = e.get("new")
         new: dict[str, Any] = given if isinstance(given, dict) else e
         inertia = new.get("inertia_kgm2") or (0.0, 0.0, 0.0)
-        out.append((int(e["cycle"]), float(new["mass_kg"]),
-                    vec3(new.get("com_m", (0.0, 0.0, 0.0))), vec3(inertia)))
+        out.append(
+            (
+                int(e["cycle"]),
+                float(new["mass_kg"]),
+                vec3(new.get("com_m", (0.0, 0.0, 0.0))),
+                vec3(inertia),
+            )
+        )
     return out
 
 
-def read_run(run_dir: str | Path, cfg: Config, *, refuse_alarms: bool = True,
-             refuse_contacts: bool = True, for_identification: bool = True) -> RunData:
+def read_run(
+    run_dir: str | Path,
+    cfg: Config,
+    *,
+    refuse_alarms: bool = True,
+    refuse_contacts: bool = True,
+    for_identification: bool = True,
+) -> RunData:
     """A run directory's trace as :class:`RunData`; :class:`BadRunError` naming why not.
 
     ``refuse_alarms``: refuse a run whose events show a collision; ``refuse_contacts``: refuse
@@ -230,44 +262,60 @@ def read_run(run_dir: str | Path, cfg: Config, *, refuse_alarms: bool = True,
         raise BadRunError(f"{d}: trace has {meta.get('n_joints')} joints, the config {n}")
     period = float(meta.get("period_s", cfg.cycle.period_s))
     if abs(period - cfg.cycle.period_s) > 1e-12:
-        raise BadRunError(f"{d}: recorded at a {period} s period, the config runs "
-                          f"{cfg.cycle.period_s} s")
+        raise BadRunError(
+            f"{d}: recorded at a {period} s period, the config runs {cfg.cycle.period_s} s"
+        )
     events = _events(d)
     if refuse_alarms:
         hits = [e for e in events if e.get("event") == "collision"]
         if hits:
-            raise BadRunError(f"{d}: the daemon detected a collision at cycle "
-                              f"{hits[0].get('cycle')}: not a free-motion run")
+            raise BadRunError(
+                f"{d}: the daemon detected a collision at cycle "
+                f"{hits[0].get('cycle')}: not a free-motion run"
+            )
     if refuse_contacts:
         if (d / "sim_truth.bin").is_file():
             truth, _ = reader.stream("sim_truth")
-            if len(truth) and (np.any(truth["contact_active"])
-                               or np.any(np.abs(truth["tau_ext_nm"]) > 0.0)):
-                k = int(np.flatnonzero(np.any(np.abs(truth["tau_ext_nm"]) > 0.0, axis=1)
-                                       | np.any(truth["contact_active"] != 0, axis=1))[0])
-                raise BadRunError(f"{d}: ground truth has a contact (from cycle "
-                                  f"{int(truth['cycle'][k])}): not a free-motion run")
+            if len(truth) and (
+                np.any(truth["contact_active"]) or np.any(np.abs(truth["tau_ext_nm"]) > 0.0)
+            ):
+                k = int(
+                    np.flatnonzero(
+                        np.any(np.abs(truth["tau_ext_nm"]) > 0.0, axis=1)
+                        | np.any(truth["contact_active"] != 0, axis=1)
+                    )[0]
+                )
+                raise BadRunError(
+                    f"{d}: ground truth has a contact (from cycle "
+                    f"{int(truth['cycle'][k])}): not a free-motion run"
+                )
     complete = trace["frames_ok"] >= n_sources(cfg)
     run = RunData(
-        path=d, trace_sha256=reader.sha256("trace"),
+        path=d,
+        trace_sha256=reader.sha256("trace"),
         cycle=trace["cycle"].astype(np.int64),
         q_rad=np.ascontiguousarray(trace["q_rad"], dtype=float),
         qd_rad_s=np.ascontiguousarray(trace["qd_rad_s"], dtype=float),
         torque_nm=np.ascontiguousarray(trace["torque_nm"], dtype=float),
         complete=complete,
         live_residual_nm=np.ascontiguousarray(trace["residual_nm"], dtype=float),
-        state=trace["state"].copy(), period_s=period,
-        live_level=trace["level"].astype(np.int8) if "level" in (trace.dtype.names or ())
-        else None,
-        payload_changes=payload_changes(events), events=events)
+        state=trace["state"].copy(),
+        period_s=period,
+        live_level=trace["level"].astype(np.int8) if "level" in (trace.dtype.names or ()) else None,
+        payload_changes=payload_changes(events),
+        events=events,
+    )
     if not for_identification:
         return run
     if run.duration_s < MIN_RUN_S:
-        raise BadRunError(f"{d}: too short: {run.duration_s:.2f} s of computed cycles, at "
-                          f"least {MIN_RUN_S:g} s needed")
+        raise BadRunError(
+            f"{d}: too short: {run.duration_s:.2f} s of computed cycles, at "
+            f"least {MIN_RUN_S:g} s needed"
+        )
     if not np.any(np.abs(run.qd_rad_s[complete]) > MOVING_RAD_S):
-        raise BadRunError(f"{d}: too little motion: no joint ever moves faster than "
-                          f"{MOVING_RAD_S} rad/s")
+        raise BadRunError(
+            f"{d}: too little motion: no joint ever moves faster than {MOVING_RAD_S} rad/s"
+        )
     return run
 
 
@@ -286,8 +334,9 @@ class OfflineResult:
     computed: np.ndarray
 
 
-def run_pipeline_offline(cfg: Config, run: RunData, *, apply_payload_changes: bool = True
-                         ) -> OfflineResult:
+def run_pipeline_offline(
+    cfg: Config, run: RunData, *, apply_payload_changes: bool = True
+) -> OfflineResult:
     """The daemon's pipeline over a recorded trace, cycle by cycle, as the loop ran it.
 
     ``apply_payload_changes``: the run's ``payload_changed`` events are applied before the
@@ -298,11 +347,14 @@ def run_pipeline_offline(cfg: Config, run: RunData, *, apply_payload_changes: bo
     pipe = ResidualPipeline.from_config(cfg)
     rows = len(run.cycle)
     n = cfg.n_joints
-    out = OfflineResult(residual_nm=np.zeros((rows, n)), shadow_residual_nm=np.zeros((rows, n)),
-                        qdd_estimate_rad_s2=np.zeros((rows, n)),
-                        collision_threshold_nm=np.zeros((rows, n)),
-                        level=np.zeros(rows, dtype=np.int8),
-                        computed=np.zeros(rows, dtype=bool))
+    out = OfflineResult(
+        residual_nm=np.zeros((rows, n)),
+        shadow_residual_nm=np.zeros((rows, n)),
+        qdd_estimate_rad_s2=np.zeros((rows, n)),
+        collision_threshold_nm=np.zeros((rows, n)),
+        level=np.zeros(rows, dtype=np.int8),
+        computed=np.zeros(rows, dtype=bool),
+    )
     changes = list(run.payload_changes) if apply_payload_changes else []
     ci = 0
     q, qd, tau, complete, cyc = run.q_rad, run.qd_rad_s, run.torque_nm, run.complete, run.cycle
@@ -327,8 +379,9 @@ def run_pipeline_offline(cfg: Config, run: RunData, *, apply_payload_changes: bo
 # --------------------------------------------------------------------------- regressors
 
 
-def friction_features(qd_rad_s: np.ndarray, stribeck_velocity_rad_s: float,
-                      smoothing_velocity_rad_s: float) -> np.ndarray:
+def friction_features(
+    qd_rad_s: np.ndarray, stribeck_velocity_rad_s: float, smoothing_velocity_rad_s: float
+) -> np.ndarray:
     """``(len(qd), 3)`` features of one joint's friction, linear in (Fc, Fs, Fv).
 
     ``tau_f = Fc * f[:, 0] + Fs * f[:, 1] + Fv * f[:, 2]`` with ``f = [tanh(qd/eps),
@@ -337,7 +390,7 @@ def friction_features(qd_rad_s: np.ndarray, stribeck_velocity_rad_s: float,
     """
     qd = np.asarray(qd_rad_s, dtype=float)
     s = np.tanh(qd / smoothing_velocity_rad_s)
-    return np.column_stack([s, np.exp(-(qd / stribeck_velocity_rad_s) ** 2) * s, qd])
+    return np.column_stack([s, np.exp(-((qd / stribeck_velocity_rad_s) ** 2)) * s, qd])
 
 
 class PayloadRegressor:
@@ -368,8 +421,9 @@ class PayloadRegressor:
         q = np.asarray(q_rad, dtype=float)
         pin.forwardKinematics(self.model, self.data, q)
         pin.updateFramePlacements(self.model, self.data)
-        J = pin.computeFrameJacobian(self.model, self.data, q, self.frame,
-                                     pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        J = pin.computeFrameJacobian(
+            self.model, self.data, q, self.frame, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+        )
         R = self.data.oMf[self.frame].rotation
         y = np.empty((self.model.nv, 4))
         y[:, 0] = -J[:3].T @ self._g
@@ -396,7 +450,7 @@ class Identified:
     stribeck_velocity_rad_s: np.ndarray
     viscous_nms_rad: np.ndarray
     offset_nm: np.ndarray
-    friction_se: np.ndarray            # (n, 3) standard errors of Fc, Fs, Fv
+    friction_se: np.ndarray  # (n, 3) standard errors of Fc, Fs, Fv
     payload_mass_kg: float
     payload_mass_se_kg: float
     payload_com_m: np.ndarray
@@ -406,23 +460,28 @@ class Identified:
     samples: int
 
 
-def _design(qd: np.ndarray, ypl: np.ndarray, vs: np.ndarray, eps: float
-            ) -> np.ndarray:
+def _design(qd: np.ndarray, ypl: np.ndarray, vs: np.ndarray, eps: float) -> np.ndarray:
     """The stacked design matrix: rows (sample, joint); columns 3 friction per joint, one
     offset per joint, 4 payload. Model: ``r = -(friction + offset + payload gravity)``."""
     s, n = qd.shape
     a = np.zeros((s, n, 4 * n + 4))
     for j in range(n):
-        a[:, j, 3 * j:3 * j + 3] = -friction_features(qd[:, j], vs[j], eps)
+        a[:, j, 3 * j : 3 * j + 3] = -friction_features(qd[:, j], vs[j], eps)
         a[:, j, 3 * n + j] = -1.0
-    a[:, :, 4 * n:] = -ypl
+    a[:, :, 4 * n :] = -ypl
     return a.reshape(s * n, 4 * n + 4)
 
 
-def identify(qd_rad_s: np.ndarray, payload_regressor: np.ndarray, residual_nm: np.ndarray,
-             smoothing_velocity_rad_s: float, period_s: float, *,
-             fit_payload: bool = True,
-             joint_names: Sequence[str] | None = None) -> Identified:
+def identify(
+    qd_rad_s: np.ndarray,
+    payload_regressor: np.ndarray,
+    residual_nm: np.ndarray,
+    smoothing_velocity_rad_s: float,
+    period_s: float,
+    *,
+    fit_payload: bool = True,
+    joint_names: Sequence[str] | None = None,
+) -> Identified:
     """Least squares of friction, offsets and payload from raw residuals (see the module doc).
 
     ``qd_rad_s``, ``residual_nm``: ``(samples, n)``; ``payload_regressor``: ``(samples, n, 4)``
@@ -438,15 +497,19 @@ def identify(qd_rad_s: np.ndarray, payload_regressor: np.ndarray, residual_nm: n
         pos = int(np.sum(qd[:, j] > MOVING_RAD_S))
         neg = int(np.sum(qd[:, j] < -MOVING_RAD_S))
         if min(pos, neg) < int(MIN_MOVING_S / period_s):
-            short.append(f"joint {names[j]}: too little motion to identify its friction: "
-                         f"{pos * period_s:.2f} s forward, {neg * period_s:.2f} s backward")
+            short.append(
+                f"joint {names[j]}: too little motion to identify its friction: "
+                f"{pos * period_s:.2f} s forward, {neg * period_s:.2f} s backward"
+            )
     if short:
-        raise CalibrationError("; ".join(short) + f" (above {MOVING_RAD_S} rad/s, "
-                               f"{MIN_MOVING_S} s each way needed)")
+        raise CalibrationError(
+            "; ".join(short) + f" (above {MOVING_RAD_S} rad/s, {MIN_MOVING_S} s each way needed)"
+        )
     ypl = payload_regressor if fit_payload else np.zeros((s, n, 4))
     y = r.reshape(-1)
     # the Stribeck velocity enters nonlinearly: it is chosen per joint on a grid
     best_vs = np.full(n, STRIBECK_GRID_RAD_S[0])
+
     def solve(vs: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         # friction coefficients are >= 0 (the config and FrictionModel refuse less): a
         # coefficient the free fit makes negative is held at 0 and the rest refitted (an
@@ -458,7 +521,7 @@ def identify(qd_rad_s: np.ndarray, payload_regressor: np.ndarray, residual_nm: n
             theta[:] = 0.0
             sol, *_ = np.linalg.lstsq(a[:, keep], y, rcond=None)
             theta[keep] = sol
-            negative = np.flatnonzero(theta[:3 * n] < 0.0)
+            negative = np.flatnonzero(theta[: 3 * n] < 0.0)
             if not len(negative):
                 break
             keep[negative[np.argmin(theta[negative])]] = False
@@ -470,12 +533,13 @@ def identify(qd_rad_s: np.ndarray, payload_regressor: np.ndarray, residual_nm: n
     # four-column problem of its own (three friction coefficients and its offset); then one
     # full solve at the chosen velocities.
     theta0, _, _ = solve(np.full(n, STRIBECK_GRID_RAD_S[len(STRIBECK_GRID_RAD_S) // 2]))
-    r_wo_payload = r + np.einsum("sjk,k->sj", ypl, theta0[4 * n:])
+    r_wo_payload = r + np.einsum("sjk,k->sj", ypl, theta0[4 * n :])
     for j in range(n):
         sse = []
         for v in STRIBECK_GRID_RAD_S:
-            a_j = np.column_stack([-friction_features(qd[:, j], v, smoothing_velocity_rad_s),
-                                   -np.ones(s)])
+            a_j = np.column_stack(
+                [-friction_features(qd[:, j], v, smoothing_velocity_rad_s), -np.ones(s)]
+            )
             cols = np.ones(4, dtype=bool)
             for _round in range(4):
                 sol = np.zeros(4)
@@ -497,34 +561,43 @@ def identify(qd_rad_s: np.ndarray, payload_regressor: np.ndarray, residual_nm: n
     cov = np.full((len(keep), len(keep)), np.nan)
     ata = at.T @ at
     if np.linalg.cond(ata) > 1e12:
-        raise CalibrationError("the least-squares problem is singular: friction, offsets and "
-                               "payload cannot be told apart from these runs (move every "
-                               "joint both ways, through more postures)")
+        raise CalibrationError(
+            "the least-squares problem is singular: friction, offsets and "
+            "payload cannot be told apart from these runs (move every "
+            "joint both ways, through more postures)"
+        )
     cov_k = sigma2 * np.linalg.inv(ata)
     idx = np.flatnonzero(keep)
     cov[np.ix_(idx, idx)] = cov_k
     se = np.sqrt(np.clip(np.diag(cov), 0.0, None))
-    fr = theta[:3 * n].reshape(n, 3)
+    fr = theta[: 3 * n].reshape(n, 3)
     m = float(theta[4 * n]) if fit_payload else 0.0
-    mc = theta[4 * n + 1:4 * n + 4] if fit_payload else np.zeros(3)
+    mc = theta[4 * n + 1 : 4 * n + 4] if fit_payload else np.zeros(3)
     if fit_payload and abs(m) > 1e-9:
         com = mc / m
         # first-order propagation of (m, m c) -> c
         j_ = np.zeros((3, 4))
-        j_[:, 0] = -mc / m ** 2
+        j_[:, 0] = -mc / m**2
         j_[:, 1:] = np.eye(3) / m
-        cov_p = cov[4 * n:, 4 * n:]
+        cov_p = cov[4 * n :, 4 * n :]
         com_se = np.sqrt(np.clip(np.diag(j_ @ cov_p @ j_.T), 0.0, None))
     else:
         com, com_se = np.zeros(3), np.full(3, np.nan)
     return Identified(
-        coulomb_nm=fr[:, 0].copy(), stribeck_nm=fr[:, 1].copy(),
-        stribeck_velocity_rad_s=best_vs, viscous_nms_rad=fr[:, 2].copy(),
-        offset_nm=theta[3 * n:4 * n].copy(), friction_se=se[:3 * n].reshape(n, 3),
-        payload_mass_kg=m, payload_mass_se_kg=float(se[4 * n]) if fit_payload else np.nan,
-        payload_com_m=com, payload_com_se_m=com_se,
-        rms_before_nm=np.sqrt(np.mean(r ** 2, axis=0)),
-        rms_after_nm=np.sqrt(np.mean(err ** 2, axis=0)), samples=s)
+        coulomb_nm=fr[:, 0].copy(),
+        stribeck_nm=fr[:, 1].copy(),
+        stribeck_velocity_rad_s=best_vs,
+        viscous_nms_rad=fr[:, 2].copy(),
+        offset_nm=theta[3 * n : 4 * n].copy(),
+        friction_se=se[: 3 * n].reshape(n, 3),
+        payload_mass_kg=m,
+        payload_mass_se_kg=float(se[4 * n]) if fit_payload else np.nan,
+        payload_com_m=com,
+        payload_com_se_m=com_se,
+        rms_before_nm=np.sqrt(np.mean(r**2, axis=0)),
+        rms_after_nm=np.sqrt(np.mean(err**2, axis=0)),
+        samples=s,
+    )
 
 
 # --------------------------------------------------------------------------- thresholds
@@ -542,8 +615,9 @@ class Envelope:
     floor_nm: np.ndarray
 
     def level(self, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarray) -> np.ndarray:
-        acc = np.minimum(self.acceleration_gain_nms2_rad * np.abs(qdd_rad_s2),
-                         self.acceleration_term_max_nm)
+        acc = np.minimum(
+            self.acceleration_gain_nms2_rad * np.abs(qdd_rad_s2), self.acceleration_term_max_nm
+        )
         return self.static_nm + self.velocity_gain_nms_rad * np.abs(qd_rad_s) + acc
 
 
@@ -554,8 +628,7 @@ def _moving_average(x: np.ndarray, w: int) -> np.ndarray:
     ma = (c[w:] - c[:-w]) / w
     pad_l = (w - 1) // 2
     pad_r = len(x) - len(ma) - pad_l
-    return np.concatenate([np.repeat(ma[:1], pad_l, axis=0), ma,
-                           np.repeat(ma[-1:], pad_r, axis=0)])
+    return np.concatenate([np.repeat(ma[:1], pad_l, axis=0), ma, np.repeat(ma[-1:], pad_r, axis=0)])
 
 
 #: the (|qd|, |qdd|) plane is cut into this many bins per axis for the envelope's search
@@ -564,8 +637,15 @@ ENVELOPE_BINS = 24
 ENVELOPE_GAIN_STEPS = 41
 
 
-def envelope(residual_nm: np.ndarray, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarray,
-             margin: float, period_s: float, *, fixed: bool = False) -> Envelope:
+def envelope(
+    residual_nm: np.ndarray,
+    qd_rad_s: np.ndarray,
+    qdd_rad_s2: np.ndarray,
+    margin: float,
+    period_s: float,
+    *,
+    fixed: bool = False,
+) -> Envelope:
     """The level ``static + kv |qd| + min(ka |qdd|, cap)`` above ``margin * |r|`` at every
     sample, lowest on average over the samples.
 
@@ -588,8 +668,12 @@ def envelope(residual_nm: np.ndarray, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarr
     w = max(2, int(round(NOISE_WINDOW_S / period_s)))
     raw = np.asarray(residual_nm, dtype=float)
     dev = raw - _moving_average(raw, w)
-    noise = np.array([float(np.std(dev[rest[:, j], j])) if rest[:, j].sum() > w else
-                      float(np.std(dev[:, j])) for j in range(n)])
+    noise = np.array(
+        [
+            float(np.std(dev[rest[:, j], j])) if rest[:, j].sum() > w else float(np.std(dev[:, j]))
+            for j in range(n)
+        ]
+    )
     floor = NOISE_FLOOR_SIGMAS * noise
     need = margin * r
     static = np.empty(n)
@@ -602,10 +686,8 @@ def envelope(residual_nm: np.ndarray, qd_rad_s: np.ndarray, qdd_rad_s2: np.ndarr
             continue
         v_edges = np.linspace(0.0, aqd[:, j].max() + 1e-12, ENVELOPE_BINS + 1)
         a_edges = np.linspace(0.0, aqdd[:, j].max() + 1e-12, ENVELOPE_BINS + 1)
-        iv = np.clip(np.searchsorted(v_edges, aqd[:, j], side="right") - 1, 0,
-                     ENVELOPE_BINS - 1)
-        ia = np.clip(np.searchsorted(a_edges, aqdd[:, j], side="right") - 1, 0,
-                     ENVELOPE_BINS - 1)
+        iv = np.clip(np.searchsorted(v_edges, aqd[:, j], side="right") - 1, 0, ENVELOPE_BINS - 1)
+        ia = np.clip(np.searchsorted(a_edges, aqdd[:, j], side="right") - 1, 0, ENVELOPE_BINS - 1)
         cell = iv * ENVELOPE_BINS + ia
         top = np.full(ENVELOPE_BINS * ENVELOPE_BINS, -np.inf)
         np.maximum.at(top, cell, need[:, j])
@@ -643,7 +725,7 @@ class Calibration:
     margin: float
     identified: Identified
     envelope: Envelope
-    false_alarm_margin: np.ndarray       # min over samples of level / |r| (identified comp.)
+    false_alarm_margin: np.ndarray  # min over samples of level / |r| (identified comp.)
     max_abs_residual_nm: np.ndarray
     detectable_rest_nm: np.ndarray
     detectable_half_speed_nm: np.ndarray
@@ -661,23 +743,30 @@ def _usable(run: RunData, res: OfflineResult) -> np.ndarray:
     return use
 
 
-def _usable_samples(cfg: Config, runs: list[RunData]
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _usable_samples(
+    cfg: Config, runs: list[RunData]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The pipeline of ``cfg`` offline over every run: (qd, q, qdd estimate, residual) of
     the usable cycles, stacked."""
     parts: list[tuple[np.ndarray, ...]] = []
     for run in runs:
         res = run_pipeline_offline(cfg, run)
         use = _usable(run, res)
-        parts.append((run.qd_rad_s[use], run.q_rad[use], res.qdd_estimate_rad_s2[use],
-                      res.residual_nm[use]))
+        parts.append(
+            (run.qd_rad_s[use], run.q_rad[use], res.qdd_estimate_rad_s2[use], res.residual_nm[use])
+        )
     qd, q, qdd, r = (np.vstack(col) for col in zip(*parts, strict=True))
     return qd, q, qdd, r
 
 
-def calibrate(cfg: Config, run_dirs: Sequence[str | Path], margin: float = 1.5, *,
-              accept_false_alarms: bool = False,
-              progress: Callable[[int, int], None] | None = None) -> Calibration:
+def calibrate(
+    cfg: Config,
+    run_dirs: Sequence[str | Path],
+    margin: float = 1.5,
+    *,
+    accept_false_alarms: bool = False,
+    progress: Callable[[int, int], None] | None = None,
+) -> Calibration:
     """Identify and propose (see the module doc). ``BadRunError`` / ``CalibrationError``.
 
     ``progress(runs read, runs)`` after each run is read and replayed offline (the long part).
@@ -690,15 +779,18 @@ def calibrate(cfg: Config, run_dirs: Sequence[str | Path], margin: float = 1.5, 
     from rtdaemon.identity import software_version
 
     if not margin >= 1.0:
-        raise BadRunError(f"--margin {margin}: must be >= 1 (a threshold below the observed "
-                          "residual would false-alarm on the very runs it was set from)")
+        raise BadRunError(
+            f"--margin {margin}: must be >= 1 (a threshold below the observed "
+            "residual would false-alarm on the very runs it was set from)"
+        )
     if not run_dirs:
         raise BadRunError("no run directory given")
     runs = []
     for d in run_dirs:
         if accept_false_alarms and not (Path(d) / "sim_truth.bin").is_file():
-            raise BadRunError(f"{d}: no sim_truth.bin: without ground truth an alarm cannot "
-                              "be told false")
+            raise BadRunError(
+                f"{d}: no sim_truth.bin: without ground truth an alarm cannot be told false"
+            )
         runs.append(read_run(d, cfg, refuse_alarms=not accept_false_alarms))
         if progress is not None:
             progress(len(runs), len(run_dirs))
@@ -709,22 +801,33 @@ def calibrate(cfg: Config, run_dirs: Sequence[str | Path], margin: float = 1.5, 
         raise CalibrationError("the offline pipeline produced non-finite residuals")
     ypl = payload_gravity_regressor(cfg, q)
     ident = identify(qd, ypl, r, eps, cfg.cycle.period_s, joint_names=names)
-    comp_cfg = with_friction(cfg, ident.coulomb_nm, ident.stribeck_nm,
-                             ident.stribeck_velocity_rad_s, ident.viscous_nms_rad)
+    comp_cfg = with_friction(
+        cfg,
+        ident.coulomb_nm,
+        ident.stribeck_nm,
+        ident.stribeck_velocity_rad_s,
+        ident.viscous_nms_rad,
+    )
     qd, _, qdd, r = _usable_samples(comp_cfg, runs)
     env = envelope(r, qd, qdd, margin, cfg.cycle.period_s)
     level = env.level(qd, qdd)
     fam = np.min(level / np.maximum(np.abs(r), 1e-12), axis=0)
     vmax = cfg.joint_array("max_velocity_rad_s")
     return Calibration(
-        runs=[(str(run.path), run.trace_sha256) for run in runs], margin=float(margin),
-        identified=ident, envelope=env, false_alarm_margin=fam,
+        runs=[(str(run.path), run.trace_sha256) for run in runs],
+        margin=float(margin),
+        identified=ident,
+        envelope=env,
+        false_alarm_margin=fam,
         max_abs_residual_nm=np.max(np.abs(r), axis=0),
         detectable_rest_nm=env.static_nm.copy(),
         detectable_half_speed_nm=env.static_nm + env.velocity_gain_nms_rad * 0.5 * vmax,
-        joint_names=names, smoothing_velocity_rad_s=eps, config_path=str(cfg.source_path),
+        joint_names=names,
+        smoothing_velocity_rad_s=eps,
+        config_path=str(cfg.source_path),
         version=software_version(),
-        date_utc=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"))
+        date_utc=_dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
+    )
 
 
 def _fmt_list(values: Iterable[float], digits: int = 4) -> str:
@@ -742,12 +845,16 @@ def payload_significant(idn: Identified) -> bool:
 
 def payload_text(idn: Identified) -> str:
     """The payload estimate in words, with its standard errors."""
-    est = (f"mass {idn.payload_mass_kg:.3f} +/- {idn.payload_mass_se_kg:.3f} kg, CoM "
-           f"{_fmt_list(idn.payload_com_m, 3)} +/- {_fmt_list(idn.payload_com_se_m, 2)} m")
+    est = (
+        f"mass {idn.payload_mass_kg:.3f} +/- {idn.payload_mass_se_kg:.3f} kg, CoM "
+        f"{_fmt_list(idn.payload_com_m, 3)} +/- {_fmt_list(idn.payload_com_se_m, 2)} m"
+    )
     if payload_significant(idn):
         return est
-    return (f"none identified (mass not {PAYLOAD_SIGNIFICANCE_SE:g} standard errors above 0: "
-            f"{idn.payload_mass_kg:.3f} +/- {idn.payload_mass_se_kg:.3f} kg)")
+    return (
+        f"none identified (mass not {PAYLOAD_SIGNIFICANCE_SE:g} standard errors above 0: "
+        f"{idn.payload_mass_kg:.3f} +/- {idn.payload_mass_se_kg:.3f} kg)"
+    )
 
 
 def fragment_text(cal: Calibration) -> str:
@@ -775,10 +882,15 @@ def fragment_text(cal: Calibration) -> str:
         f"    smoothing_velocity_rad_s: {cal.smoothing_velocity_rad_s:g}",
         "# Payload identified from gravity (a proposal: check it, then set it yourself):",
         f"#   {payload_text(idn)}",
-        *([] if not payload_significant(idn) else [
-            "# robot:",
-            f"#   payload: {{mass_kg: {idn.payload_mass_kg:.3f}, com_m: "
-            f"{_fmt_list(idn.payload_com_m, 3)}}}"]),
+        *(
+            []
+            if not payload_significant(idn)
+            else [
+                "# robot:",
+                f"#   payload: {{mass_kg: {idn.payload_mass_kg:.3f}, com_m: "
+                f"{_fmt_list(idn.payload_com_m, 3)}}}",
+            ]
+        ),
         "# Torque offsets identified (not compensated by any key; inside the static part): "
         f"{_fmt_list(idn.offset_nm, 3)} Nm",
     ]
@@ -792,31 +904,63 @@ def write_fragment(cal: Calibration, path: str | Path) -> None:
 def format_table(cal: Calibration) -> str:
     """The per-joint table printed by the command."""
     idn, env = cal.identified, cal.envelope
-    head = ("joint", "Fc Nm", "Fs Nm", "vs rad/s", "Fv Nms/rad", "offset Nm", "rms r raw/comp",
-            "static Nm", "kv Nms/rad", "ka Nms2/rad", "max|r| Nm", "FA margin",
-            "min det. rest Nm", "min det. 50% vmax Nm")
+    head = (
+        "joint",
+        "Fc Nm",
+        "Fs Nm",
+        "vs rad/s",
+        "Fv Nms/rad",
+        "offset Nm",
+        "rms r raw/comp",
+        "static Nm",
+        "kv Nms/rad",
+        "ka Nms2/rad",
+        "max|r| Nm",
+        "FA margin",
+        "min det. rest Nm",
+        "min det. 50% vmax Nm",
+    )
     rows = []
     for j, name in enumerate(cal.joint_names):
-        rows.append((name, f"{idn.coulomb_nm[j]:.3f}", f"{idn.stribeck_nm[j]:.3f}",
-                     f"{idn.stribeck_velocity_rad_s[j]:g}", f"{idn.viscous_nms_rad[j]:.3f}",
-                     f"{idn.offset_nm[j]:.3f}",
-                     f"{idn.rms_before_nm[j]:.2f}/{idn.rms_after_nm[j]:.2f}",
-                     f"{env.static_nm[j]:.2f}", f"{env.velocity_gain_nms_rad[j]:.2f}",
-                     f"{env.acceleration_gain_nms2_rad[j]:.3f}",
-                     f"{cal.max_abs_residual_nm[j]:.2f}", f"{cal.false_alarm_margin[j]:.2f}",
-                     f"{cal.detectable_rest_nm[j]:.2f}", f"{cal.detectable_half_speed_nm[j]:.2f}"))
+        rows.append(
+            (
+                name,
+                f"{idn.coulomb_nm[j]:.3f}",
+                f"{idn.stribeck_nm[j]:.3f}",
+                f"{idn.stribeck_velocity_rad_s[j]:g}",
+                f"{idn.viscous_nms_rad[j]:.3f}",
+                f"{idn.offset_nm[j]:.3f}",
+                f"{idn.rms_before_nm[j]:.2f}/{idn.rms_after_nm[j]:.2f}",
+                f"{env.static_nm[j]:.2f}",
+                f"{env.velocity_gain_nms_rad[j]:.2f}",
+                f"{env.acceleration_gain_nms2_rad[j]:.3f}",
+                f"{cal.max_abs_residual_nm[j]:.2f}",
+                f"{cal.false_alarm_margin[j]:.2f}",
+                f"{cal.detectable_rest_nm[j]:.2f}",
+                f"{cal.detectable_half_speed_nm[j]:.2f}",
+            )
+        )
     out = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     out += ["| " + " | ".join(r) + " |" for r in rows]
-    out.append(f"payload (a proposal, not applied): {payload_text(idn)}; {idn.samples} "
-               f"samples; margin {cal.margin:g}")
-    out.append("rms r raw/comp: residual RMS before / after the identified friction, offset "
-               "and payload; FA margin: min over the runs of level / |r| (compensated); min "
-               "det.: the collision level there (a contact torque must exceed it)")
+    out.append(
+        f"payload (a proposal, not applied): {payload_text(idn)}; {idn.samples} "
+        f"samples; margin {cal.margin:g}"
+    )
+    out.append(
+        "rms r raw/comp: residual RMS before / after the identified friction, offset "
+        "and payload; FA margin: min over the runs of level / |r| (compensated); min "
+        "det.: the collision level there (a contact torque must exceed it)"
+    )
     return "\n".join(out)
 
 
-def command(run_dirs: Sequence[str], config_path: str, margin: float,
-            out: str | None, accept_false_alarms: bool = False) -> int:
+def command(
+    run_dirs: Sequence[str],
+    config_path: str,
+    margin: float,
+    out: str | None,
+    accept_false_alarms: bool = False,
+) -> int:
     """``rtdaemon calibrate``: prints the table, writes the fragment; the exit code."""
     import sys
 
@@ -827,8 +971,13 @@ def command(run_dirs: Sequence[str], config_path: str, margin: float,
     cfg = load_config(config_path)
     bar = Progress("calibrate: runs read", len(run_dirs))
     try:
-        cal = calibrate(cfg, run_dirs, margin, accept_false_alarms=accept_false_alarms,
-                        progress=lambda done, _total: bar.update(done))
+        cal = calibrate(
+            cfg,
+            run_dirs,
+            margin,
+            accept_false_alarms=accept_false_alarms,
+            progress=lambda done, _total: bar.update(done),
+        )
     except BadRunError as exc:
         bar.done()
         print(f"rtdaemon: calibrate: bad input: {exc}", file=sys.stderr)

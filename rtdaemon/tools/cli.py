@@ -56,22 +56,36 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from rtdaemon.tools.bench import cycle_us, machine_info, observer_table, realtime_run
 
     m = machine_info()
-    print(f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy "
-          f"{m['numpy']}, pinocchio {m['pinocchio']}")
+    print(
+        f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy "
+        f"{m['numpy']}, pinocchio {m['pinocchio']}"
+    )
     if args.what == "cycle":
         cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"))
-        r = cycle_us(cfg, args.calls, shadow=not args.no_shadow,
-                     raw_bus_log=not args.no_frame_log, audit=not args.no_audit)
-        print(f"one full cycle, {cfg.n_joints} joints, {'CAN FD' if cfg.bus.fd else 'classical'}"
-              f" on virtual, lockstep, {cfg.observer.primary}"
-              f"{'' if args.no_shadow else ' + ' + str(cfg.observer.shadow) + ' shadow'}, "
-              + ("no audit trail" if args.no_audit else
-                 "trace" + ("" if args.no_frame_log else " + frame log"))
-              + f"; {args.calls} cycles")
+        r = cycle_us(
+            cfg,
+            args.calls,
+            shadow=not args.no_shadow,
+            raw_bus_log=not args.no_frame_log,
+            audit=not args.no_audit,
+        )
+        print(
+            f"one full cycle, {cfg.n_joints} joints, {'CAN FD' if cfg.bus.fd else 'classical'}"
+            f" on virtual, lockstep, {cfg.observer.primary}"
+            f"{'' if args.no_shadow else ' + ' + str(cfg.observer.shadow) + ' shadow'}, "
+            + (
+                "no audit trail"
+                if args.no_audit
+                else "trace" + ("" if args.no_frame_log else " + frame log")
+            )
+            + f"; {args.calls} cycles"
+        )
         for key, label in (("cpu", "loop thread CPU"), ("wall", "wall (incl. writer's GIL)")):
             p = r[key]
-            print(f"  {label:27} median {p['median']:7.1f}  p90 {p['p90']:7.1f}  p99 "
-                  f"{p['p99']:7.1f}  p99.9 {p['p99.9']:7.1f}  max {p['max']:8.1f} µs")
+            print(
+                f"  {label:27} median {p['median']:7.1f}  p90 {p['p90']:7.1f}  p99 "
+                f"{p['p99']:7.1f}  p99.9 {p['p99.9']:7.1f}  max {p['max']:8.1f} µs"
+            )
         if args.json:
             write_json(args.json, {"machine": m, "cycle_us": r})
         return EXIT_OK
@@ -85,20 +99,33 @@ def cmd_bench(args: argparse.Namespace) -> int:
             bar.total = total
             bar.update(done)
 
-        r = realtime_run(cfg, args.period_s, args.duration_s, args.audit_dir,
-                         raw_bus_log=not args.no_frame_log, progress=tick)
+        r = realtime_run(
+            cfg,
+            args.period_s,
+            args.duration_s,
+            args.audit_dir,
+            raw_bus_log=not args.no_frame_log,
+            progress=tick,
+        )
         bar.done()
-        print(f"realtime run: {r['cycles_run']} cycles at {1 / r['period_s']:g} Hz over "
-              f"{r['wall_s']:.1f} s ({r['trace_rows']} trace rows kept); skipped "
-              f"{r['cycles_skipped']}, deadline misses {r['deadline_misses']} (late wake-ups, "
-              f"overruns {r['overruns']}, skipped periods), decided after the next cycle's "
-              f"start {r['decided_after_next_start']}; state {r['state_at_end']}; granted "
-              f"{r['granted_rt']}")
-        for key, label in (("lateness_us", "wake-up lateness"), ("work_us", "own work, wall"),
-                           ("cpu_us", "own work, CPU")):
+        print(
+            f"realtime run: {r['cycles_run']} cycles at {1 / r['period_s']:g} Hz over "
+            f"{r['wall_s']:.1f} s ({r['trace_rows']} trace rows kept); skipped "
+            f"{r['cycles_skipped']}, deadline misses {r['deadline_misses']} (late wake-ups, "
+            f"overruns {r['overruns']}, skipped periods), decided after the next cycle's "
+            f"start {r['decided_after_next_start']}; state {r['state_at_end']}; granted "
+            f"{r['granted_rt']}"
+        )
+        for key, label in (
+            ("lateness_us", "wake-up lateness"),
+            ("work_us", "own work, wall"),
+            ("cpu_us", "own work, CPU"),
+        ):
             p = r[key]
-            print(f"  {label:17} p50 {p['p50']:7.1f}  p99 {p['p99']:7.1f}  p99.9 "
-                  f"{p['p99.9']:8.1f}  max {p['max']:8.1f} µs")
+            print(
+                f"  {label:17} p50 {p['p50']:7.1f}  p99 {p['p99']:7.1f}  p99.9 "
+                f"{p['p99.9']:8.1f}  max {p['max']:8.1f} µs"
+            )
         if r["trips"]:
             print(f"  trips: {r['trips']}")
         if args.json:
@@ -116,8 +143,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
     print(f"{'observer':11} {'robot':8} {'median':>8} {'p90':>8} {'p99':>8} {'p99.9':>8}")
     for kind, robots in table.items():
         for robot, p in robots.items():
-            print(f"{kind:11} {robot:8} {p['median']:8.2f} {p['p90']:8.2f} {p['p99']:8.2f} "
-                  f"{p['p99.9']:8.2f}")
+            print(
+                f"{kind:11} {robot:8} {p['median']:8.2f} {p['p90']:8.2f} {p['p99']:8.2f} "
+                f"{p['p99.9']:8.2f}"
+            )
     if args.json:
         write_json(args.json, {"machine": m, "observer_step_us": table})
     return EXIT_OK
@@ -129,11 +158,15 @@ def _bench_detection(args: argparse.Namespace) -> int:
 
     script = Path(__file__).resolve().parents[2] / "benchmarks" / "detection_tradeoff.py"
     if not script.is_file():
-        print(f"rtdaemon: bench detection: {script} not found (a source checkout has it; an "
-              "installed wheel does not)", file=sys.stderr)
+        print(
+            f"rtdaemon: bench detection: {script} not found (a source checkout has it; an "
+            "installed wheel does not)",
+            file=sys.stderr,
+        )
         return EXIT_BAD_INPUT
-    argv = (["--config", args.config or str(CONFIG_DIR / "dcra7.yaml")]
-            + (["--quick"] if args.quick else []))
+    argv = ["--config", args.config or str(CONFIG_DIR / "dcra7.yaml")] + (
+        ["--quick"] if args.quick else []
+    )
     argv += ["--json", args.json] if args.json else []
     # imported by name (not run as a path): its worker processes must find its functions
     sys.path.insert(0, str(script.parent))
@@ -158,8 +191,10 @@ def cmd_check_config(args: argparse.Namespace) -> int:
     cfg = _load(args.config)
     RigidBodyModel.from_config(cfg)  # the URDF matches the joints
     budget = bus_budget(cfg)
-    print(f"{cfg.source_path}: valid ({cfg.robot.name}, {cfg.n_joints} joints, "
-          f"{cfg.cycle.period_s * 1e3:g} ms cycle, sha256 {cfg.sha256[:16]})")
+    print(
+        f"{cfg.source_path}: valid ({cfg.robot.name}, {cfg.n_joints} joints, "
+        f"{cfg.cycle.period_s * 1e3:g} ms cycle, sha256 {cfg.sha256[:16]})"
+    )
     print(budget.describe())
     return EXIT_OK if (budget.fits or not budget.applies) else EXIT_CHECK_FAILED
 
@@ -178,9 +213,12 @@ def cmd_config_from_urdf(args: argparse.Namespace) -> int:
         where = "stdout (bus.dbc unset: write the frame set with `rtdaemon frameset`)"
     else:
         where = f"{args.out} and {Path(args.out).with_suffix('.dbc')}"
-    print(f"rtdaemon: config from-urdf: {len(gen.joint_names)} joints "
-          f"({', '.join(gen.joint_names)}) to {where}; {assumed} lines marked `# assumed:`: "
-          "review them", file=sys.stderr)
+    print(
+        f"rtdaemon: config from-urdf: {len(gen.joint_names)} joints "
+        f"({', '.join(gen.joint_names)}) to {where}; {assumed} lines marked `# assumed:`: "
+        "review them",
+        file=sys.stderr,
+    )
     return EXIT_OK
 
 
@@ -190,8 +228,10 @@ def cmd_frameset(args: argparse.Namespace) -> int:
     text = frameset_text(args.config)
     if args.out:
         Path(args.out).write_text(text, encoding="ascii")
-        print(f"{args.out}: frame set of {args.config} written; name it in the config's "
-              "bus.dbc", file=sys.stderr)
+        print(
+            f"{args.out}: frame set of {args.config} written; name it in the config's bus.dbc",
+            file=sys.stderr,
+        )
     else:
         sys.stdout.write(text)
     return EXIT_OK
@@ -204,13 +244,17 @@ def cmd_run(args: argparse.Namespace) -> int:
     cfg = _load(args.config, args.period_s)
     budget = bus_budget(cfg)
     if budget.applies and not budget.fits:
-        print(f"rtdaemon: refusing to run: the cycle does not fit the bus\n{budget.describe()}",
-              file=sys.stderr)
+        print(
+            f"rtdaemon: refusing to run: the cycle does not fit the bus\n{budget.describe()}",
+            file=sys.stderr,
+        )
         return EXIT_CHECK_FAILED
     out = run_daemon(cfg, duration_s=args.duration_s, audit_dir=args.audit_dir)
-    print(f"rtdaemon: {out.cycles} cycles, state {out.state}, {out.trips} trip(s)"
-          f"{' (started latched)' if out.start_latched else ''}"
-          f"{'; ended latched' if out.latched else ''}; audit: {out.run_dir}")
+    print(
+        f"rtdaemon: {out.cycles} cycles, state {out.state}, {out.trips} trip(s)"
+        f"{' (started latched)' if out.start_latched else ''}"
+        f"{'; ended latched' if out.latched else ''}; audit: {out.run_dir}"
+    )
     return EXIT_LATCHED if out.latched else EXIT_OK
 
 
@@ -243,39 +287,51 @@ def cmd_status(args: argparse.Namespace) -> int:
         return EXIT_BAD_INPUT
     if args.json:
         return EXIT_OK
-    print(f"{r['robot']}: {r['state']}{' (latched)' if r['latched'] else ''}, cycle "
-          f"{r['cycle']}, {r['trips']} trip(s){', shutting down' if r['shutting_down'] else ''}")
+    print(
+        f"{r['robot']}: {r['state']}{' (latched)' if r['latched'] else ''}, cycle "
+        f"{r['cycle']}, {r['trips']} trip(s){', shutting down' if r['shutting_down'] else ''}"
+    )
     t = r.get("last_trip")
     if t:
         print(f"  last trip: cycle {t['cycle']}, {t['reason']} ({t['fault']})")
     c = r["counters"]
-    print("  counters: " + ", ".join(f"{k} {v}" for k, v in c.items()
-                                     if not isinstance(v, dict)))
+    print("  counters: " + ", ".join(f"{k} {v}" for k, v in c.items() if not isinstance(v, dict)))
     a = r["audit"]
     # a live run always has rows and frames on their way to disk: judge what is lost for good
     lost = a.get("lost_so_far")
-    health = ("writing, nothing lost" if not lost and not a["degraded_now"]
-              else f"LOSING: {lost} lost so far" if lost else "DEGRADED")
-    print(f"  audit: {health}"
-          f"{', degraded: ' + ', '.join(a['degraded_now']) if a['degraded_now'] else ''}; "
-          f"{r['run_dir']}")
+    health = (
+        "writing, nothing lost"
+        if not lost and not a["degraded_now"]
+        else f"LOSING: {lost} lost so far"
+        if lost
+        else "DEGRADED"
+    )
+    print(
+        f"  audit: {health}"
+        f"{', degraded: ' + ', '.join(a['degraded_now']) if a['degraded_now'] else ''}; "
+        f"{r['run_dir']}"
+    )
     return EXIT_OK
 
 
 def _say_payload(r: dict) -> None:
     p = r.get("payload")
     if p is not None:
-        print(f"payload: {p['mass_kg']:.3f} kg, CoM {_vec(p['com_m'])} m (flange frame), "
-              f"inertia {_vec(p['inertia_kgm2'])} kg m^2")
+        print(
+            f"payload: {p['mass_kg']:.3f} kg, CoM {_vec(p['com_m'])} m (flange frame), "
+            f"inertia {_vec(p['inertia_kgm2'])} kg m^2"
+        )
     e = r.get("payload_estimate")
     if e is None:
         print("resting estimate: none yet (the arm has not rested long enough)")
         return
     mass_se = "unknown" if e["mass_se_kg"] is None else f"{e['mass_se_kg']:.3f}"
-    print(f"resting estimate: {e['mass_kg']:.3f} +- {mass_se} kg, CoM "
-          f"{_vec(e['com_m'])} +- {_vec(e['com_se_m'])} m, {e['postures']} posture(s), "
-          f"{e['samples']} sample(s), rank {e['rank']} of 4"
-          + ("" if e["complete"] else " (incomplete: rest in more postures)"))
+    print(
+        f"resting estimate: {e['mass_kg']:.3f} +- {mass_se} kg, CoM "
+        f"{_vec(e['com_m'])} +- {_vec(e['com_se_m'])} m, {e['postures']} posture(s), "
+        f"{e['samples']} sample(s), rank {e['rank']} of 4"
+        + ("" if e["complete"] else " (incomplete: rest in more postures)")
+    )
 
 
 def _vec(v: list) -> str:
@@ -293,8 +349,10 @@ def cmd_payload(args: argparse.Namespace) -> int:
             fields["inertia_kgm2"] = args.inertia_kgm2
         r = _control_request(args, "payload", **fields)
     else:
-        print("rtdaemon: payload: give --mass-kg (and --com-m), --show or --confirm-estimate",
-              file=sys.stderr)
+        print(
+            "rtdaemon: payload: give --mass-kg (and --com-m), --show or --confirm-estimate",
+            file=sys.stderr,
+        )
         return EXIT_BAD_INPUT
     if r is None:
         return EXIT_BAD_INPUT
@@ -342,13 +400,28 @@ def cmd_report(args: argparse.Namespace) -> int:
     text = write_report(run_dir)
     if not args.quiet:
         print(text)
-    print(f"rtdaemon: report: {run_dir / 'report.md'} and {run_dir / 'report.html'} (PNGs "
-          "embedded) written", file=sys.stderr)
+    print(
+        f"rtdaemon: report: {run_dir / 'report.md'} and {run_dir / 'report.html'} (PNGs "
+        "embedded) written",
+        file=sys.stderr,
+    )
     return EXIT_OK
 
 
-_DEMO_COLUMNS = ("scenario", "onset s", "detected s", "delay ms", "joints", "link", "STOP",
-                 "lag", "F@det N", "peak N", "force ms", "expect")
+_DEMO_COLUMNS = (
+    "scenario",
+    "onset s",
+    "detected s",
+    "delay ms",
+    "joints",
+    "link",
+    "STOP",
+    "lag",
+    "F@det N",
+    "peak N",
+    "force ms",
+    "expect",
+)
 
 
 def _demo_row(e: dict) -> list[str]:
@@ -356,13 +429,25 @@ def _demo_row(e: dict) -> list[str]:
         return "—" if v is None else format(v, fmt)
 
     stop = "yes" if e["stop_sent_s"] is not None else "no"
-    ok = "ok" if e["expect"]["ok"] else "FAILED: " + ", ".join(
-        k for k, v in e["expect"]["checks"].items() if not v)
-    return [e["name"], f(e["contact_onset_s"], ".3f"), f(e["detected_s"], ".3f"),
-            f(e["detection_delay_ms"], ".0f"), ",".join(map(str, e["joints"])) or "—",
-            f(e["link"], "d"), stop, f(e["stop_cycle_lag"], "d"),
-            f(e.get("force_at_detection_n"), ".0f"), f(e["peak_force_n"], ".0f"),
-            f(e["force_duration_ms"], ".0f"), ok]
+    ok = (
+        "ok"
+        if e["expect"]["ok"]
+        else "FAILED: " + ", ".join(k for k, v in e["expect"]["checks"].items() if not v)
+    )
+    return [
+        e["name"],
+        f(e["contact_onset_s"], ".3f"),
+        f(e["detected_s"], ".3f"),
+        f(e["detection_delay_ms"], ".0f"),
+        ",".join(map(str, e["joints"])) or "—",
+        f(e["link"], "d"),
+        stop,
+        f(e["stop_cycle_lag"], "d"),
+        f(e.get("force_at_detection_n"), ".0f"),
+        f(e["peak_force_n"], ".0f"),
+        f(e["force_duration_ms"], ".0f"),
+        ok,
+    ]
 
 
 def _print_table(rows: list[list[str]]) -> None:
@@ -396,9 +481,14 @@ def _run_scenarios(cfg: Any, scenarios: list[Any], out: str, json_path: str | No
     for e in entries:
         if "cushion" in e:
             for ep in e["cushion"]["episodes"]:
-                print(f"cushion impact at {ep['onset_s']:.3f} s: RMS error vs true tau_ext "
-                      + ", ".join(f"{k.split('_')[-1]} {v:.2f} Nm" for k, v in ep.items()
-                                  if k.startswith("rms_vs_true")))
+                print(
+                    f"cushion impact at {ep['onset_s']:.3f} s: RMS error vs true tau_ext "
+                    + ", ".join(
+                        f"{k.split('_')[-1]} {v:.2f} Nm"
+                        for k, v in ep.items()
+                        if k.startswith("rms_vs_true")
+                    )
+                )
     if json_path:
         write_json(json_path, {"scenarios": entries, "config_sha256": cfg.sha256})
         print(f"\nJSON: {json_path}")
@@ -416,28 +506,37 @@ def cmd_demo(args: argparse.Namespace) -> int:
     try:
         if args.write_scenarios:
             paths = write_scenarios(cfg, args.write_scenarios, seed=args.seed)
-            print(f"rtdaemon demo: {len(paths)} generated scenarios written to "
-                  f"{args.write_scenarios}")
+            print(
+                f"rtdaemon demo: {len(paths)} generated scenarios written to {args.write_scenarios}"
+            )
             return EXIT_OK
         if generated:
             scenarios = list(generate_scenarios(cfg, seed=args.seed))
     except GenerationError as err:
         print(f"rtdaemon: demo: {cfg.source_path}: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    _say_setup("demo", cfg, f"{len(scenarios)} scenarios generated for it (seed {args.seed})"
-               if generated else "the shipped scenarios")
+    _say_setup(
+        "demo",
+        cfg,
+        f"{len(scenarios)} scenarios generated for it (seed {args.seed})"
+        if generated
+        else "the shipped scenarios",
+    )
     return _run_scenarios(cfg, scenarios, args.out, args.json)
 
 
 def _say_setup(command: str, cfg: Any, what: str) -> None:
     """The header of `demo` and `simulate`: what ran against what (config, bus, clock,
     observers, thresholds), so a table is never read without its settings."""
-    print(f"rtdaemon {command}: simulated {cfg.robot.name} and the daemon in one process on "
-          f"'virtual' ({'CAN FD' if cfg.bus.fd else 'classical CAN'}), lockstep, "
-          f"{cfg.cycle.period_s * 1e3:g} ms cycle, "
-          f"{cfg.observer.primary} (shadow {cfg.observer.shadow}), thresholds "
-          f"{', '.join(f'{t:g}' for t in cfg.detection.thresholds_nm)} Nm; config "
-          f"{cfg.source_path} (sha256 {cfg.sha256[:12]}); {what}", flush=True)
+    print(
+        f"rtdaemon {command}: simulated {cfg.robot.name} and the daemon in one process on "
+        f"'virtual' ({'CAN FD' if cfg.bus.fd else 'classical CAN'}), lockstep, "
+        f"{cfg.cycle.period_s * 1e3:g} ms cycle, "
+        f"{cfg.observer.primary} (shadow {cfg.observer.shadow}), thresholds "
+        f"{', '.join(f'{t:g}' for t in cfg.detection.thresholds_nm)} Nm; config "
+        f"{cfg.source_path} (sha256 {cfg.sha256[:12]}); {what}",
+        flush=True,
+    )
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -456,21 +555,30 @@ def cmd_calibrate(args: argparse.Namespace) -> int:
 
 def _control_socket_args(parser: argparse.ArgumentParser) -> None:
     """The arguments every command that talks to a running daemon takes."""
-    parser.add_argument("--socket", default=None, help="the daemon's control socket (default: "
-                        "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)")
-    parser.add_argument("--config", default=None,
-                        help="the daemon's config, for the default socket path (default: the "
-                        "shipped dcra7; read and checked whenever given)")
-    parser.add_argument("--timeout-s", type=float, default=5.0,
-                        help="wait this long for the answer")
+    parser.add_argument(
+        "--socket",
+        default=None,
+        help="the daemon's control socket (default: "
+        "<robot>.sock in $RUNTIME_DIRECTORY, else the state directory)",
+    )
+    parser.add_argument(
+        "--config",
+        default=None,
+        help="the daemon's config, for the default socket path (default: the "
+        "shipped dcra7; read and checked whenever given)",
+    )
+    parser.add_argument(
+        "--timeout-s", type=float, default=5.0, help="wait this long for the answer"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
-        prog="rtdaemon", description="Real-time collision detection for collaborative robot "
-        "arms: MESO observer on CAN, with a simulated arm to run against.")
-    parser.add_argument("--version", action="version",
-                        version=f"%(prog)s {software_version()}")
+        prog="rtdaemon",
+        description="Real-time collision detection for collaborative robot "
+        "arms: MESO observer on CAN, with a simulated arm to run against.",
+    )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {software_version()}")
     sub = parser.add_subparsers(dest="command", required=True)
 
     paper = sub.add_parser("paper", help="reproduce the paper's simulation results")
@@ -478,60 +586,112 @@ def build_parser() -> argparse.ArgumentParser:
     t1 = paper_sub.add_parser("table1", help="Sec. 4 / Table 1 / Fig. 3 on the planar 2-DOF arm")
     t1.add_argument("--json", metavar="FILE", help="write the figures as JSON ('-' for stdout)")
     t1.add_argument("--plot", metavar="FILE.png", help="write the Fig. 3 style plot")
-    t1.add_argument("--bench-calls", type=int, default=20_000,
-                    help="observer updates timed per observer and robot (default 20000)")
+    t1.add_argument(
+        "--bench-calls",
+        type=int,
+        default=20_000,
+        help="observer updates timed per observer and robot (default 20000)",
+    )
     t1.set_defaults(func=cmd_paper_table1)
 
-    bench = sub.add_parser("bench", help="benchmarks: observer updates, one full cycle, a "
-                           "realtime run (µs percentiles)")
-    bench.add_argument("what", nargs="?", choices=("observers", "cycle", "realtime",
-                                                   "detection"),
-                       default="observers", help="observers (default): one observer update "
-                       "per kind and robot; cycle: one full daemon cycle; realtime: the daemon "
-                       "on the realtime clock; detection: the detection trade-off benchmark")
-    bench.add_argument("--quick", action="store_true",
-                       help="detection: the ~1-minute smoke version of the trade-off benchmark")
+    bench = sub.add_parser(
+        "bench",
+        help="benchmarks: observer updates, one full cycle, a realtime run (µs percentiles)",
+    )
+    bench.add_argument(
+        "what",
+        nargs="?",
+        choices=("observers", "cycle", "realtime", "detection"),
+        default="observers",
+        help="observers (default): one observer update "
+        "per kind and robot; cycle: one full daemon cycle; realtime: the daemon "
+        "on the realtime clock; detection: the detection trade-off benchmark",
+    )
+    bench.add_argument(
+        "--quick",
+        action="store_true",
+        help="detection: the ~1-minute smoke version of the trade-off benchmark",
+    )
     bench.add_argument("--calls", type=int, default=20_000, help="updates / cycles timed")
-    bench.add_argument("--config", default=None, help="the robot's config (default: "
-                       "observers both shipped robots, planar2 and dcra7; the others dcra7)")
+    bench.add_argument(
+        "--config",
+        default=None,
+        help="the robot's config (default: "
+        "observers both shipped robots, planar2 and dcra7; the others dcra7)",
+    )
     bench.add_argument("--period-s", type=float, default=0.00025, help="realtime: the period")
     bench.add_argument("--duration-s", type=float, default=10.0, help="realtime: how long")
     bench.add_argument("--audit-dir", default=None, help="realtime: keep the run's audit here")
-    bench.add_argument("--no-frame-log", action="store_true",
-                       help="cycle, realtime: without the raw frame log (shows what it costs)")
-    bench.add_argument("--no-shadow", action="store_true",
-                       help="cycle: without the shadow observer")
-    bench.add_argument("--no-audit", action="store_true",
-                       help="cycle: without the audit trail at all (shows what it costs)")
-    bench.add_argument("--json", metavar="FILE", help="write the figures as JSON ('-' for "
-                       "stdout, the text then on stderr)")
+    bench.add_argument(
+        "--no-frame-log",
+        action="store_true",
+        help="cycle, realtime: without the raw frame log (shows what it costs)",
+    )
+    bench.add_argument(
+        "--no-shadow", action="store_true", help="cycle: without the shadow observer"
+    )
+    bench.add_argument(
+        "--no-audit",
+        action="store_true",
+        help="cycle: without the audit trail at all (shows what it costs)",
+    )
+    bench.add_argument(
+        "--json",
+        metavar="FILE",
+        help="write the figures as JSON ('-' for stdout, the text then on stderr)",
+    )
     bench.set_defaults(func=cmd_bench)
 
-    demo = sub.add_parser("demo", help="the simulated arm and the daemon through the paper's "
-                          "impacts, clamp and free motion (dcra7), or through scenarios "
-                          "generated for the robot (any other); prints the detection table")
-    demo.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
-                      help="the robot's config (default: the shipped dcra7)")
+    demo = sub.add_parser(
+        "demo",
+        help="the simulated arm and the daemon through the paper's "
+        "impacts, clamp and free motion (dcra7), or through scenarios "
+        "generated for the robot (any other); prints the detection table",
+    )
+    demo.add_argument(
+        "--config",
+        default=str(CONFIG_DIR / "dcra7.yaml"),
+        help="the robot's config (default: the shipped dcra7)",
+    )
     demo.add_argument("--out", default="runs", help="parent of the audit directories")
-    demo.add_argument("--json", metavar="FILE", help="write the detection table as JSON ('-' "
-                      "for stdout, the text then on stderr)")
-    demo.add_argument("--generated", action="store_true", help="the scenarios generated from "
-                      "the config (sim_bus/generated.py) even for dcra7 (any other robot gets "
-                      "them anyway)")
-    demo.add_argument("--seed", type=int, default=0, help="seed of the generator's posture "
-                      "search (default 0)")
-    demo.add_argument("--write-scenarios", metavar="DIR", default=None, help="write the "
-                      "generated scenarios as YAML into DIR (to read, edit, `simulate "
-                      "--scenario FILE`) and exit")
+    demo.add_argument(
+        "--json",
+        metavar="FILE",
+        help="write the detection table as JSON ('-' for stdout, the text then on stderr)",
+    )
+    demo.add_argument(
+        "--generated",
+        action="store_true",
+        help="the scenarios generated from "
+        "the config (sim_bus/generated.py) even for dcra7 (any other robot gets "
+        "them anyway)",
+    )
+    demo.add_argument(
+        "--seed", type=int, default=0, help="seed of the generator's posture search (default 0)"
+    )
+    demo.add_argument(
+        "--write-scenarios",
+        metavar="DIR",
+        default=None,
+        help="write the "
+        "generated scenarios as YAML into DIR (to read, edit, `simulate "
+        "--scenario FILE`) and exit",
+    )
     demo.set_defaults(func=cmd_demo)
 
     sim = sub.add_parser("simulate", help="one scenario against the simulated arm")
-    sim.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
-                     help="the robot's config (default: the shipped dcra7)")
+    sim.add_argument(
+        "--config",
+        default=str(CONFIG_DIR / "dcra7.yaml"),
+        help="the robot's config (default: the shipped dcra7)",
+    )
     sim.add_argument("--scenario", required=True, help="a name under config/scenarios or a path")
     sim.add_argument("--out", default="runs", help="parent of the audit directory")
-    sim.add_argument("--json", metavar="FILE", help="write the result as JSON ('-' for stdout, "
-                     "the text then on stderr)")
+    sim.add_argument(
+        "--json",
+        metavar="FILE",
+        help="write the result as JSON ('-' for stdout, the text then on stderr)",
+    )
     sim.set_defaults(func=cmd_simulate)
 
     check = sub.add_parser("check-config", help="validate a config; print the bus budget")
@@ -545,37 +705,72 @@ def build_parser() -> argparse.ArgumentParser:
 
     run = sub.add_parser("run", help="the daemon on the configured bus, realtime clock")
     run.add_argument("--config", required=True, help="the daemon's config")
-    run.add_argument("--duration-s", type=float, default=None,
-                     help="stop after this long (default: until SIGTERM)")
+    run.add_argument(
+        "--duration-s",
+        type=float,
+        default=None,
+        help="stop after this long (default: until SIGTERM)",
+    )
     run.add_argument("--period-s", type=float, default=None, help="override cycle.period_s")
-    run.add_argument("--audit-dir", default=None, help="parent of the run directory "
-                     "(default: the config's audit.directory)")
+    run.add_argument(
+        "--audit-dir",
+        default=None,
+        help="parent of the run directory (default: the config's audit.directory)",
+    )
     run.set_defaults(func=cmd_run)
 
-    for name, fn, text in (("status", cmd_status, "ask a running daemon for its state, latch, "
-                            "cycle, last trip, counters and audit health"),
-                           ("rearm", cmd_rearm, "ask a running daemon to re-arm (the same "
-                            "checks as SIGUSR1); exit 1 with the reason when refused")):
+    for name, fn, text in (
+        (
+            "status",
+            cmd_status,
+            "ask a running daemon for its state, latch, "
+            "cycle, last trip, counters and audit health",
+        ),
+        (
+            "rearm",
+            cmd_rearm,
+            "ask a running daemon to re-arm (the same "
+            "checks as SIGUSR1); exit 1 with the reason when refused",
+        ),
+    ):
         c = sub.add_parser(name, help=text)
         _control_socket_args(c)
         if name == "status":
             c.add_argument("--json", action="store_true", help="the reply as JSON on stdout")
         c.set_defaults(func=fn)
 
-    pay = sub.add_parser("payload", help="set the running daemon's payload, show it and the "
-                         "resting estimate, or apply the estimate; exit 1 with the reason when "
-                         "refused")
+    pay = sub.add_parser(
+        "payload",
+        help="set the running daemon's payload, show it and the "
+        "resting estimate, or apply the estimate; exit 1 with the reason when "
+        "refused",
+    )
     what = pay.add_mutually_exclusive_group(required=True)
     what.add_argument("--mass-kg", type=float, default=None, help="payload mass")
-    what.add_argument("--show", action="store_true", help="print the current payload and the "
-                      "resting estimate")
-    what.add_argument("--confirm-estimate", action="store_true", help="apply the current "
-                      "resting estimate (refused when there is none or it is incomplete)")
-    pay.add_argument("--com-m", type=float, nargs=3, default=None, metavar=("X", "Y", "Z"),
-                     help="centre of mass in the flange frame (default 0 0 0)")
-    pay.add_argument("--inertia-kgm2", type=float, nargs=3, default=None,
-                     metavar=("IXX", "IYY", "IZZ"), help="principal moments about the CoM "
-                     "(default 0 0 0: a point mass)")
+    what.add_argument(
+        "--show", action="store_true", help="print the current payload and the resting estimate"
+    )
+    what.add_argument(
+        "--confirm-estimate",
+        action="store_true",
+        help="apply the current resting estimate (refused when there is none or it is incomplete)",
+    )
+    pay.add_argument(
+        "--com-m",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("X", "Y", "Z"),
+        help="centre of mass in the flange frame (default 0 0 0)",
+    )
+    pay.add_argument(
+        "--inertia-kgm2",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("IXX", "IYY", "IZZ"),
+        help="principal moments about the CoM (default 0 0 0: a point mass)",
+    )
     _control_socket_args(pay)
     pay.set_defaults(func=cmd_payload)
 
@@ -583,44 +778,84 @@ def build_parser() -> argparse.ArgumentParser:
 
     add_replay_parser(sub)
 
-    cal = sub.add_parser("calibrate", help="identify link friction and payload from "
-                         "free-motion runs; propose thresholds as a config fragment")
-    cal.add_argument("runs", nargs="+", metavar="RUN_DIR",
-                     help="run directories (trace.bin + trace.dtype.json)")
-    cal.add_argument("--config", default=str(CONFIG_DIR / "dcra7.yaml"),
-                     help="the config the runs were recorded with (default: the shipped dcra7)")
-    cal.add_argument("--margin", type=float, default=1.5,
-                     help="threshold = margin x the residual envelope (default 1.5)")
-    cal.add_argument("--out", metavar="FRAGMENT.yaml", default=None,
-                     help="write the fragment here (default: print it)")
-    cal.add_argument("--accept-false-alarms", action="store_true",
-                     help="use simulated runs in which the daemon alarmed while the ground "
-                     "truth (sim_truth.bin) shows no contact")
+    cal = sub.add_parser(
+        "calibrate",
+        help="identify link friction and payload from "
+        "free-motion runs; propose thresholds as a config fragment",
+    )
+    cal.add_argument(
+        "runs", nargs="+", metavar="RUN_DIR", help="run directories (trace.bin + trace.dtype.json)"
+    )
+    cal.add_argument(
+        "--config",
+        default=str(CONFIG_DIR / "dcra7.yaml"),
+        help="the config the runs were recorded with (default: the shipped dcra7)",
+    )
+    cal.add_argument(
+        "--margin",
+        type=float,
+        default=1.5,
+        help="threshold = margin x the residual envelope (default 1.5)",
+    )
+    cal.add_argument(
+        "--out",
+        metavar="FRAGMENT.yaml",
+        default=None,
+        help="write the fragment here (default: print it)",
+    )
+    cal.add_argument(
+        "--accept-false-alarms",
+        action="store_true",
+        help="use simulated runs in which the daemon alarmed while the ground "
+        "truth (sim_truth.bin) shows no contact",
+    )
     cal.set_defaults(func=cmd_calibrate)
 
     conf = sub.add_parser("config", help="make configs")
     conf_sub = conf.add_subparsers(dest="config_command", required=True)
-    fu = conf_sub.add_parser("from-urdf", help="a complete config from a URDF: its joints, "
-                             "limits, velocities and efforts; every other value a stated "
-                             "default marked `# assumed:`")
+    fu = conf_sub.add_parser(
+        "from-urdf",
+        help="a complete config from a URDF: its joints, "
+        "limits, velocities and efforts; every other value a stated "
+        "default marked `# assumed:`",
+    )
     fu.add_argument("urdf", metavar="URDF", help="the robot's URDF file")
-    fu.add_argument("--lock", action="append", default=[], metavar="JOINT[=POS]",
-                    help="fix this joint (a finger) at POS (rad or m; default 0, clamped into "
-                    "its range) through Pinocchio's reduced model; repeatable")
-    fu.add_argument("--out", metavar="FILE.yaml", default=None,
-                    help="write the config here and its frame set to FILE.dbc, naming the "
-                    "URDF relative to FILE (default: the config on stdout)")
+    fu.add_argument(
+        "--lock",
+        action="append",
+        default=[],
+        metavar="JOINT[=POS]",
+        help="fix this joint (a finger) at POS (rad or m; default 0, clamped into "
+        "its range) through Pinocchio's reduced model; repeatable",
+    )
+    fu.add_argument(
+        "--out",
+        metavar="FILE.yaml",
+        default=None,
+        help="write the config here and its frame set to FILE.dbc, naming the "
+        "URDF relative to FILE (default: the config on stdout)",
+    )
     fu.add_argument("--force", action="store_true", help="overwrite --out and its .dbc")
     fu.set_defaults(func=cmd_config_from_urdf)
 
-    report = sub.add_parser("report", help="the run's report: summary, every trip zoomed and "
-                            "in full, latencies, timeline, plots (report.md, report.html)")
-    report.add_argument("dir", help="a run directory (exit 2 for anything else: an empty "
-                        "directory, or the parent of runs, whose runs are listed)")
-    report.add_argument("--latest", action="store_true",
-                        help="DIR is the parent of runs (audit.directory): report its newest")
-    report.add_argument("--quiet", action="store_true",
-                        help="write the files only; print nothing to stdout")
+    report = sub.add_parser(
+        "report",
+        help="the run's report: summary, every trip zoomed and "
+        "in full, latencies, timeline, plots (report.md, report.html)",
+    )
+    report.add_argument(
+        "dir",
+        help="a run directory (exit 2 for anything else: an empty "
+        "directory, or the parent of runs, whose runs are listed)",
+    )
+    report.add_argument(
+        "--latest",
+        action="store_true",
+        help="DIR is the parent of runs (audit.directory): report its newest",
+    )
+    report.add_argument(
+        "--quiet", action="store_true", help="write the files only; print nothing to stdout"
+    )
     report.set_defaults(func=cmd_report)
     return parser
 

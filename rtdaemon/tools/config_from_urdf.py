@@ -137,14 +137,23 @@ def parse_locks(specs: Sequence[str], joints: dict[str, UrdfJoint]) -> dict[str,
         if not math.isfinite(value):
             raise FromUrdfError(f"--lock {spec}: not a finite position")
         if uj.lower is not None and uj.upper is not None and not uj.lower <= value <= uj.upper:
-            raise FromUrdfError(f"--lock {spec}: {value:g} {uj.unit} is outside the joint's "
-                                f"range [{uj.lower:g}, {uj.upper:g}] {uj.unit}")
+            raise FromUrdfError(
+                f"--lock {spec}: {value:g} {uj.unit} is outside the joint's "
+                f"range [{uj.lower:g}, {uj.upper:g}] {uj.unit}"
+            )
         locks[name] = value
     return locks
 
 
-def _fastest_mode_rad_s(model: Any, q_mid: np.ndarray, k: np.ndarray, b: np.ndarray,
-                        d: np.ndarray, kp: np.ndarray, kd: np.ndarray) -> float:
+def _fastest_mode_rad_s(
+    model: Any,
+    q_mid: np.ndarray,
+    k: np.ndarray,
+    b: np.ndarray,
+    d: np.ndarray,
+    kp: np.ndarray,
+    kd: np.ndarray,
+) -> float:
     """The largest |eigenvalue| of the linearized closed loop (link on spring, motor on PD).
 
     ``M q'' = K (theta - q)``, ``B theta'' = -(D + Kd) theta' - K (theta - q) - Kp theta``:
@@ -156,13 +165,13 @@ def _fastest_mode_rad_s(model: Any, q_mid: np.ndarray, k: np.ndarray, b: np.ndar
     m_inv = np.linalg.inv(pin.crba(model, model.createData(), q_mid))
     a = np.zeros((4 * n, 4 * n))
     i_n = np.eye(n)
-    a[:n, n:2 * n] = i_n
-    a[2 * n:3 * n, 3 * n:] = i_n
-    a[n:2 * n, :n] = -m_inv @ np.diag(k)
-    a[n:2 * n, 2 * n:3 * n] = m_inv @ np.diag(k)
-    a[3 * n:, :n] = np.diag(k / b)
-    a[3 * n:, 2 * n:3 * n] = -np.diag((k + kp) / b)
-    a[3 * n:, 3 * n:] = -np.diag((d + kd) / b)
+    a[:n, n : 2 * n] = i_n
+    a[2 * n : 3 * n, 3 * n :] = i_n
+    a[n : 2 * n, :n] = -m_inv @ np.diag(k)
+    a[n : 2 * n, 2 * n : 3 * n] = m_inv @ np.diag(k)
+    a[3 * n :, :n] = np.diag(k / b)
+    a[3 * n :, 2 * n : 3 * n] = -np.diag((k + kp) / b)
+    a[3 * n :, 3 * n :] = -np.diag((d + kd) / b)
     return float(np.max(np.abs(np.linalg.eigvals(a))))
 
 
@@ -170,8 +179,14 @@ def _list(values: Sequence[str]) -> str:
     return "[" + ", ".join(values) + "]"
 
 
-def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str,
-                    dbc_ref: str | None = None, name: str | None = None) -> Generated:
+def generate_config(
+    urdf: Path,
+    lock_specs: Sequence[str] = (),
+    *,
+    urdf_ref: str,
+    dbc_ref: str | None = None,
+    name: str | None = None,
+) -> Generated:
     """The config text for ``urdf``; ``urdf_ref`` is how the config names it (``robot.urdf``),
     ``dbc_ref`` its frame set (``bus.dbc``; None: unset).
 
@@ -198,9 +213,11 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
     for jn in order:
         uj = joints[jn]
         if uj.effort is None:
-            raise FromUrdfError(f"{urdf}: joint {jn!r} has no effort limit: every assumed "
-                                "value (thresholds, sensor range, K, B, gains) scales with "
-                                f"it; give it one in the URDF, or lock it (--lock {jn})")
+            raise FromUrdfError(
+                f"{urdf}: joint {jn!r} has no effort limit: every assumed "
+                "value (thresholds, sensor range, K, B, gains) scales with "
+                f"it; give it one in the URDF, or lock it (--lock {jn})"
+            )
         lines = [f"  - name: {jn}   # the URDF's {uj.type} joint"]
         unit = uj.unit
         torque = "N" if uj.type == "prismatic" else "Nm"
@@ -210,8 +227,10 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
         e_line = f"    peak_torque_nm: {_exact(e)}   # the URDF's effort"
         if e > SCHEMA_EFFORT_MAX:
             e = SCHEMA_EFFORT_MAX
-            e_line = (f"    peak_torque_nm: {_exact(e)}   # assumed: the URDF's effort "
-                      f"{uj.effort:g} {torque} narrowed to the schema's bound")
+            e_line = (
+                f"    peak_torque_nm: {_exact(e)}   # assumed: the URDF's effort "
+                f"{uj.effort:g} {torque} narrowed to the schema's bound"
+            )
         k = STIFFNESS_PER_NM * e
         b = k / (RESONANCE_OVER_BANDWIDTH * OMEGA_O_RAD_S) ** 2
         lines += [
@@ -219,8 +238,7 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
             "to the link side",
             f"    motor_inertia_kgm2: {_num(b)}   # assumed: B = K / (2 omega_o)^2, the motor "
             "on its spring at twice the observer bandwidth",
-            f"    motor_damping_nms_rad: {_num(MOTOR_DAMPING_NMS_RAD)}   # assumed: the "
-            "paper's D",
+            f"    motor_damping_nms_rad: {_num(MOTOR_DAMPING_NMS_RAD)}   # assumed: the paper's D",
             f"    stiffness_nm_rad: {_num(k)}   # assumed: K = {STIFFNESS_PER_NM:g} per Nm of "
             "effort (the paper's DCRA shoulder and elbow)",
             "    coulomb_friction_nm: 0.0   # assumed: no motor friction known",
@@ -231,44 +249,59 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
             "measured",
         ]
         if uj.velocity is None:
-            lines.append(f"    max_velocity_rad_s: {_num(MISSING_VELOCITY_RAD_S)}   # assumed: "
-                         "the URDF gives no velocity; a slow default")
+            lines.append(
+                f"    max_velocity_rad_s: {_num(MISSING_VELOCITY_RAD_S)}   # assumed: "
+                "the URDF gives no velocity; a slow default"
+            )
         elif uj.velocity > SCHEMA_VELOCITY_MAX:
-            lines.append(f"    max_velocity_rad_s: {_num(SCHEMA_VELOCITY_MAX)}   # assumed: "
-                         f"the URDF's {uj.velocity:g} {unit}/s narrowed to the schema's bound")
+            lines.append(
+                f"    max_velocity_rad_s: {_num(SCHEMA_VELOCITY_MAX)}   # assumed: "
+                f"the URDF's {uj.velocity:g} {unit}/s narrowed to the schema's bound"
+            )
         else:
-            lines.append(f"    max_velocity_rad_s: {_exact(uj.velocity)}   # the URDF's "
-                         "velocity")
-        for key, value, bound in (("position_min_rad", uj.lower, -1.0),
-                                  ("position_max_rad", uj.upper, 1.0)):
+            lines.append(f"    max_velocity_rad_s: {_exact(uj.velocity)}   # the URDF's velocity")
+        for key, value, bound in (
+            ("position_min_rad", uj.lower, -1.0),
+            ("position_max_rad", uj.upper, 1.0),
+        ):
             if value is None:
-                what = ("continuous: one turn each way" if uj.type == "continuous"
-                        else "the URDF gives no range: one turn each way")
+                what = (
+                    "continuous: one turn each way"
+                    if uj.type == "continuous"
+                    else "the URDF gives no range: one turn each way"
+                )
                 value = bound * CONTINUOUS_RANGE_RAD
                 lines.append(f"    {key}: {_num(value)}   # assumed: {what}")
             elif abs(value) > SCHEMA_POSITION_MAX:
-                lines.append(f"    {key}: {_num(bound * SCHEMA_POSITION_MAX)}   # assumed: the "
-                             f"URDF's {value:g} {unit} narrowed to the schema's bound")
+                lines.append(
+                    f"    {key}: {_num(bound * SCHEMA_POSITION_MAX)}   # assumed: the "
+                    f"URDF's {value:g} {unit} narrowed to the schema's bound"
+                )
                 value = bound * SCHEMA_POSITION_MAX
             else:
-                lines.append(f"    {key}: {_exact(value)}   # the URDF's "
-                             f"{'lower' if bound < 0 else 'upper'} limit")
+                lines.append(
+                    f"    {key}: {_exact(value)}   # the URDF's "
+                    f"{'lower' if bound < 0 else 'upper'} limit"
+                )
             (lowers if bound < 0 else uppers).append(float(value))
         efforts.append(e)
         rows.append(lines)
 
     eff = np.array(efforts)
     k_arr = STIFFNESS_PER_NM * eff
-    b_arr = np.array([float(_num(x)) for x in k_arr / (RESONANCE_OVER_BANDWIDTH
-                                                        * OMEGA_O_RAD_S) ** 2])
+    b_arr = np.array(
+        [float(_num(x)) for x in k_arr / (RESONANCE_OVER_BANDWIDTH * OMEGA_O_RAD_S) ** 2]
+    )
     k_arr = np.array([float(_num(x)) for x in k_arr])
     kp = np.array([float(_num(x)) for x in KP_PER_NM * eff])
-    kd = np.array([float(_num(x)) for x in np.minimum(KD_OVER_KP * kp,
-                                                       KD_T_OVER_B_MAX * b_arr / PERIOD_S)])
+    kd = np.array(
+        [float(_num(x)) for x in np.minimum(KD_OVER_KP * kp, KD_T_OVER_B_MAX * b_arr / PERIOD_S)]
+    )
     ki = np.array([float(_num(x)) for x in KI_OVER_KP * kp])
     q_mid = 0.5 * (np.array(lowers) + np.array(uppers))
-    omega = _fastest_mode_rad_s(model, q_mid, k_arr, b_arr,
-                                np.full(eff.size, MOTOR_DAMPING_NMS_RAD), kp, kd)
+    omega = _fastest_mode_rad_s(
+        model, q_mid, k_arr, b_arr, np.full(eff.size, MOTOR_DAMPING_NMS_RAD), kp, kd
+    )
     needed = omega * PERIOD_S / OMEGA_H_MAX
     substeps = next(k for k in SUBSTEP_COUNTS if k >= needed)
     substep = PERIOD_S / substeps
@@ -276,13 +309,14 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
     locked = ""
     if locks:
         locked = "  locked_joints:   # fixed through Pinocchio's reduced model, URDF untouched\n"
-        locked += "".join(f"    {n}: {_exact(p)}   # --lock {n}={p:g}\n"
-                          for n, p in locks.items())
+        locked += "".join(f"    {n}: {_exact(p)}   # --lock {n}={p:g}\n" for n, p in locks.items())
     thresholds = _list([_num(THRESHOLD_FRACTION * x) for x in eff])
-    dbc_line = (f"  dbc: {dbc_ref}   # generated with this file (rtdaemon frameset)\n"
-                if dbc_ref else
-                "  # dbc unset: the shipped 7-joint dcra7.dbc; write this robot's with\n"
-                "  # `rtdaemon frameset THIS.yaml --out ROBOT.dbc` and name it here\n")
+    dbc_line = (
+        f"  dbc: {dbc_ref}   # generated with this file (rtdaemon frameset)\n"
+        if dbc_ref
+        else "  # dbc unset: the shipped 7-joint dcra7.dbc; write this robot's with\n"
+        "  # `rtdaemon frameset THIS.yaml --out ROBOT.dbc` and name it here\n"
+    )
     text = (
         f"# {robot}: generated by `rtdaemon config from-urdf` from {urdf.name}.\n"
         "# Joint names, position limits, velocities and efforts are the URDF's; every line\n"
@@ -298,9 +332,7 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
         f"  rated_payload_kg: {_num(RATED_PAYLOAD_KG)}   # assumed: the arm's rating is not in "
         "a URDF; heavier payloads are refused\n"
         "  payload_max_com_m: 0.3   # assumed: a gripper and its part within 0.3 m\n"
-        "joints:\n"
-        + "".join("\n".join(r) + "\n" for r in rows) +
-        "observer:\n"
+        "joints:\n" + "".join("\n".join(r) + "\n" for r in rows) + "observer:\n"
         "  primary: MESO   # assumed: the paper's recommendation\n"
         "  shadow: GM   # assumed: the paper's baseline, run for the audit\n"
         f"  omega_o_rad_s: {_num(OMEGA_O_RAD_S)}   # assumed: the paper's bandwidth\n"
@@ -351,7 +383,8 @@ def generate_config(urdf: Path, lock_specs: Sequence[str] = (), *, urdf_ref: str
         "ratio\n"
         f"  kd_nms_rad: {_list([_num(x) for x in kd])}   # assumed: {KD_OVER_KP:g} x Kp, dcra7's "
         f"ratio, at most Kd T / B = {KD_T_OVER_B_MAX:g} (the 1 ms hold)\n"
-        "  seed: 1   # assumed: any seed; runs are reproducible\n")
+        "  seed: 1   # assumed: any seed; runs are reproducible\n"
+    )
     return Generated(text, None, tuple(order))
 
 
@@ -362,8 +395,9 @@ def _robot_name(urdf: Path) -> str:
     return name or urdf.stem
 
 
-def write_config(urdf: str | Path, lock_specs: Sequence[str] = (), *, out: str | Path | None,
-                 force: bool = False) -> Generated:
+def write_config(
+    urdf: str | Path, lock_specs: Sequence[str] = (), *, out: str | Path | None, force: bool = False
+) -> Generated:
     """Generate, validate and write (``out``) or return (``out`` None) the config.
 
     With ``out``: the frame set goes to ``out`` with suffix ``.dbc``; neither file is
@@ -379,8 +413,9 @@ def write_config(urdf: str | Path, lock_specs: Sequence[str] = (), *, out: str |
 
     urdf = Path(urdf)
     if not urdf.is_file():
-        raise FromUrdfError(f"{urdf}: " + ("is a directory, not a file" if urdf.is_dir()
-                                           else "not found"))
+        raise FromUrdfError(
+            f"{urdf}: " + ("is a directory, not a file" if urdf.is_dir() else "not found")
+        )
     if out is None:
         gen = generate_config(urdf, lock_specs, urdf_ref=str(urdf.resolve()))
         source = str(Path.cwd() / "<stdout>.yaml")
@@ -389,16 +424,20 @@ def write_config(urdf: str | Path, lock_specs: Sequence[str] = (), *, out: str |
         dbc = out.with_suffix(".dbc")
         for p in (out, dbc):
             if p.exists() and not force:
-                raise FromUrdfError(f"{p}: exists; --force to overwrite it (a calibrated "
-                                    "config would lose its measured values)")
+                raise FromUrdfError(
+                    f"{p}: exists; --force to overwrite it (a calibrated "
+                    "config would lose its measured values)"
+                )
         out.parent.mkdir(parents=True, exist_ok=True)  # the relative path goes through it
         ref = os.path.relpath(urdf.resolve(), out.resolve().parent)
         gen = generate_config(urdf, lock_specs, urdf_ref=ref, dbc_ref=dbc.name)
         source = str(out)
     # Validate before writing: the schema, the cross-checks, the URDF's limits.
     try:
-        cfg = config_from_mapping(yaml.load(gen.yaml_text, Loader=StrictLoader),  # noqa: S506
-                                  source_path=source)
+        cfg = config_from_mapping(
+            yaml.load(gen.yaml_text, Loader=StrictLoader),  # noqa: S506
+            source_path=source,
+        )
         check_against_urdf(cfg)
     except ConfigError as exc:  # a rule above made a value the loader refuses: a bug here
         raise RuntimeError(f"generated config does not load: {exc}") from exc

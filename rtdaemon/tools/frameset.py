@@ -20,8 +20,12 @@ __all__ = ["frameset_for_config", "frameset_text"]
 def frameset_for_config(cfg: Config) -> str:
     """The DBC text of ``cfg``'s robot (its name, its joints)."""
     try:
-        return generate_dbc(cfg.robot.name, cfg.joints, source=Path(cfg.source_path).name,
-                            cycle_period_s=cfg.cycle.period_s)
+        return generate_dbc(
+            cfg.robot.name,
+            cfg.joints,
+            source=Path(cfg.source_path).name,
+            cycle_period_s=cfg.cycle.period_s,
+        )
     except FrameSetGenError as exc:
         raise ConfigError(cfg.source_path, exc.key, exc.message) from None
 
@@ -29,6 +33,7 @@ def frameset_for_config(cfg: Config) -> str:
 def frameset_text(config_path: str | Path) -> str:
     """Read the config at ``config_path`` (files it names not checked) and generate its DBC."""
     data, raw = read_yaml_file(config_path)
-    cfg = config_from_mapping(data, source_path=str(config_path),
-                              sha256=hashlib.sha256(raw).hexdigest())
+    cfg = config_from_mapping(
+        data, source_path=str(config_path), sha256=hashlib.sha256(raw).hexdigest()
+    )
     return frameset_for_config(cfg)

@@ -60,8 +60,12 @@ class Completeness:
         return not self.missing
 
     def as_dict(self) -> dict[str, Any]:
-        return {"complete": self.complete, "missing": list(self.missing),
-                "notes": list(self.notes), "facts": self.facts}
+        return {
+            "complete": self.complete,
+            "missing": list(self.missing),
+            "notes": list(self.notes),
+            "facts": self.facts,
+        }
 
 
 def blf_objects(path: str | Path) -> dict[str, Any]:
@@ -78,10 +82,14 @@ def blf_objects(path: str | Path) -> dict[str, Any]:
         raise ValueError("not a BLF file (no LOGG header)")
     header = FILE_HEADER_STRUCT.unpack_from(raw)
     header_len, header_size, header_objects = header[1], header[10], header[12]
-    out: dict[str, Any] = {"header_objects": int(header_objects),
-                           "header_size_bytes": int(header_size), "size_bytes": len(raw),
-                           "objects": 0, "torn_container_bytes": 0,
-                           "finished": header_objects > 0 and header_size == len(raw)}
+    out: dict[str, Any] = {
+        "header_objects": int(header_objects),
+        "header_size_bytes": int(header_size),
+        "size_bytes": len(raw),
+        "objects": 0,
+        "torn_container_bytes": 0,
+        "finished": header_objects > 0 and header_size == len(raw),
+    }
     pos, tail, objects = header_len, b"", 0
     while pos + _OBJ.size <= len(raw):
         signature, _, _, obj_size, obj_type = _OBJ.unpack_from(raw, pos)
@@ -93,7 +101,7 @@ def blf_objects(path: str | Path) -> dict[str, Any]:
             out["torn_container_bytes"] = len(raw) - pos
         if obj_type == LOG_CONTAINER:
             method, _ = LOG_CONTAINER_STRUCT.unpack_from(raw, pos + _OBJ.size)
-            body = raw[pos + _OBJ.size + LOG_CONTAINER_STRUCT.size:end]
+            body = raw[pos + _OBJ.size + LOG_CONTAINER_STRUCT.size : end]
             if method == ZLIB_DEFLATE:
                 # a torn container's first part still inflates: count what a reader gets
                 body = zlib.decompressobj().decompress(body)
@@ -154,8 +162,9 @@ def _audit_totals(run_dir: Path) -> dict[str, Any]:
     return out
 
 
-def check_log(path: str | Path, *, log_cycles: int, read_from: str | Path | None = None
-              ) -> Completeness:
+def check_log(
+    path: str | Path, *, log_cycles: int, read_from: str | Path | None = None
+) -> Completeness:
     """Compare every count ``path``'s log and run directory hold with what was read.
 
     :param log_cycles: the daemon SYNCs found in the log (recorded cycles).
@@ -169,20 +178,25 @@ def check_log(path: str | Path, *, log_cycles: int, read_from: str | Path | None
     totals = _audit_totals(run_dir) if run_dir is not None else {}
     audit = totals.get("audit") or {}
     if source.is_dir() or source.name == "frames.bin":
-        _check_frames_bin(c, source if source.is_dir() else source.parent, audit,
-                          totals.get("audit_from"))
+        _check_frames_bin(
+            c, source if source.is_dir() else source.parent, audit, totals.get("audit_from")
+        )
     elif source.suffix.lower() == ".blf":
         _check_blf(c, source)
     if run_dir is not None:
         _check_cycles(c, run_dir, log_cycles, totals)
         lost = int(audit.get("frames_lost", 0) or 0)
         if lost:
-            c.missing.append(f"the live audit trail lost {lost} frames (frames_lost in "
-                             f"{totals.get('audit_from')}): the log lacks them")
+            c.missing.append(
+                f"the live audit trail lost {lost} frames (frames_lost in "
+                f"{totals.get('audit_from')}): the log lacks them"
+            )
         if not totals.get("audit_from"):
-            c.notes.append("the run has no shutdown event (killed?): no totals to compare the "
-                           "log with; the trace and the frames end within "
-                           "audit.trace_flush_s of each other")
+            c.notes.append(
+                "the run has no shutdown event (killed?): no totals to compare the "
+                "log with; the trace and the frames end within "
+                "audit.trace_flush_s of each other"
+            )
     return c
 
 
@@ -190,24 +204,33 @@ def _check_blf(c: Completeness, path: Path) -> None:
     b = blf_objects(path)
     c.facts["blf"] = b
     if not b["finished"] and b["header_objects"] == 0:
-        c.missing.append(f"{path.name}: never closed (its header still has the placeholder "
-                         f"count): it ends at its last whole container, after {b['objects']} "
-                         "objects; how many followed is unknown")
+        c.missing.append(
+            f"{path.name}: never closed (its header still has the placeholder "
+            f"count): it ends at its last whole container, after {b['objects']} "
+            "objects; how many followed is unknown"
+        )
     else:
         if b["size_bytes"] < b["header_size_bytes"]:
-            c.missing.append(f"{path.name}: truncated: {b['size_bytes']} of the "
-                             f"{b['header_size_bytes']} bytes its header states")
+            c.missing.append(
+                f"{path.name}: truncated: {b['size_bytes']} of the "
+                f"{b['header_size_bytes']} bytes its header states"
+            )
         if b["objects"] < b["header_objects"]:
-            c.missing.append(f"{path.name}: {b['header_objects'] - b['objects']} of the "
-                             f"{b['header_objects']} objects its header counts are missing "
-                             f"({b['objects']} read)")
+            c.missing.append(
+                f"{path.name}: {b['header_objects'] - b['objects']} of the "
+                f"{b['header_objects']} objects its header counts are missing "
+                f"({b['objects']} read)"
+            )
     if b["torn_container_bytes"]:
-        c.missing.append(f"{path.name}: a torn container at the end "
-                         f"({b['torn_container_bytes']} bytes, its frames unreadable)")
+        c.missing.append(
+            f"{path.name}: a torn container at the end "
+            f"({b['torn_container_bytes']} bytes, its frames unreadable)"
+        )
 
 
-def _check_frames_bin(c: Completeness, run_dir: Path, audit: dict[str, Any],
-                      audit_from: str | None) -> None:
+def _check_frames_bin(
+    c: Completeness, run_dir: Path, audit: dict[str, Any], audit_from: str | None
+) -> None:
     """Every segment's ``frames.bin`` (a segmented run: ``segments/<n>/`` and the top level,
     :mod:`rtdaemon.audit.reader`), each in whole records, their sum against the run's total."""
     from rtdaemon.audit.reader import open_run
@@ -225,20 +248,27 @@ def _check_frames_bin(c: Completeness, run_dir: Path, audit: dict[str, Any],
         if torn:
             where = "frames.bin" if seg.name == "." else f"{seg.name}/frames.bin"
             torn_in.append(where)
-            c.missing.append(f"{where}: a torn last record ({torn} of {itemsize} bytes): the "
-                             "file was cut mid-write")
-    c.facts["frames_bin"] = {"records": records, "record_bytes": itemsize,
-                             "segments": len(run.segments), "torn_in": torn_in,
-                             "frames_written": audit.get("frames_written")}
+            c.missing.append(
+                f"{where}: a torn last record ({torn} of {itemsize} bytes): the "
+                "file was cut mid-write"
+            )
+    c.facts["frames_bin"] = {
+        "records": records,
+        "record_bytes": itemsize,
+        "segments": len(run.segments),
+        "torn_in": torn_in,
+        "frames_written": audit.get("frames_written"),
+    }
     written = audit.get("frames_written")
     if written is not None and records < int(written):
-        c.missing.append(f"frames.bin: {int(written) - records} of the {int(written)} frames "
-                         f"the live run wrote ({audit_from}) are missing ({records} whole "
-                         f"records in {len(run.segments)} segment(s))")
+        c.missing.append(
+            f"frames.bin: {int(written) - records} of the {int(written)} frames "
+            f"the live run wrote ({audit_from}) are missing ({records} whole "
+            f"records in {len(run.segments)} segment(s))"
+        )
 
 
-def _check_cycles(c: Completeness, run_dir: Path, log_cycles: int,
-                  totals: dict[str, Any]) -> None:
+def _check_cycles(c: Completeness, run_dir: Path, log_cycles: int, totals: dict[str, Any]) -> None:
     from rtdaemon.audit.reader import open_run
 
     facts: dict[str, Any] = {"log_cycles": log_cycles, "run_cycles": totals.get("cycles")}
@@ -246,10 +276,14 @@ def _check_cycles(c: Completeness, run_dir: Path, log_cycles: int,
     if run.has("trace"):
         facts["trace_rows"] = run.count("trace")  # every segment's, from the file sizes
     c.facts["cycles"] = facts
-    for what, n in (("trace rows (trace.bin)", facts.get("trace_rows")),
-                    ("cycles of the shutdown event", facts["run_cycles"])):
+    for what, n in (
+        ("trace rows (trace.bin)", facts.get("trace_rows")),
+        ("cycles of the shutdown event", facts["run_cycles"]),
+    ):
         if n is not None and log_cycles < int(n):
-            c.missing.append(f"the log holds {log_cycles} cycles (daemon SYNCs), the run "
-                             f"{int(n)} {what}: the frames of "
-                             f"{int(n) - log_cycles} cycles are missing")
+            c.missing.append(
+                f"the log holds {log_cycles} cycles (daemon SYNCs), the run "
+                f"{int(n)} {what}: the frames of "
+                f"{int(n) - log_cycles} cycles are missing"
+            )
             return

@@ -22,8 +22,16 @@ from typing import Any, TextIO
 
 from rtdaemon.jsonsafe import json_default, plain
 
-__all__ = ["EXIT_OK", "EXIT_CHECK_FAILED", "EXIT_BAD_INPUT", "EXIT_LATCHED", "EXIT_INCOMPLETE",
-           "EXIT_DIFFERS", "json_on_stdout", "write_json"]
+__all__ = [
+    "EXIT_OK",
+    "EXIT_CHECK_FAILED",
+    "EXIT_BAD_INPUT",
+    "EXIT_LATCHED",
+    "EXIT_INCOMPLETE",
+    "EXIT_DIFFERS",
+    "json_on_stdout",
+    "write_json",
+]
 
 EXIT_OK, EXIT_CHECK_FAILED, EXIT_BAD_INPUT, EXIT_LATCHED = 0, 1, 2, 3
 EXIT_INCOMPLETE, EXIT_DIFFERS = 4, 5
@@ -51,8 +59,9 @@ def json_on_stdout(json_path: object) -> Iterator[None]:
 
 def write_json(path: str | Path, data: Any) -> None:
     """``data`` as JSON to ``path`` ("-": stdout); NaN is refused, never written as a token."""
-    text = json.dumps(plain(data, drop_private=True), indent=2, default=json_default,
-                      allow_nan=False)
+    text = json.dumps(
+        plain(data, drop_private=True), indent=2, default=json_default, allow_nan=False
+    )
     if str(path) == "-":
         out = _JSON_STDOUT[-1] if _JSON_STDOUT else sys.stdout
         out.write(text + "\n")

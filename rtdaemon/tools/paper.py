@@ -35,20 +35,35 @@ from sim_bus.plant import FlexibleJointPlant
 from sim_bus.sensors import JointSensors
 from sim_bus.trajectory import paper_square_wave
 
-__all__ = ["Table1Setup", "Table1Run", "simulate_table1", "table1_metrics", "run_table1",
-           "format_table1", "plot_table1", "PAPER_TABLE1", "THEORY_TABLE1"]
+__all__ = [
+    "Table1Setup",
+    "Table1Run",
+    "simulate_table1",
+    "table1_metrics",
+    "run_table1",
+    "format_table1",
+    "plot_table1",
+    "PAPER_TABLE1",
+    "THEORY_TABLE1",
+]
 
 CONFIG_DIR = SHIPPED_CONFIG_DIR
 
 #: Table 1 of the paper: (delay in J1 ms, rising time in J2 ms, computational time µs)
-PAPER_TABLE1 = {"GM": (24.0, 55.0, 11.6), "RESO": (10.0, 16.0, 26.6), "MESO": (10.0, 16.0, 15.5),
-                "ESO": (None, None, None)}
+PAPER_TABLE1 = {
+    "GM": (24.0, 55.0, 11.6),
+    "RESO": (10.0, 16.0, 26.6),
+    "MESO": (10.0, 16.0, 15.5),
+    "ESO": (None, None, None),
+}
 
 #: continuous-time theory at K = 45 /s and w = 200 rad/s: (ramp delay ms, 10-90 % rise ms)
-THEORY_TABLE1 = {"GM": (1e3 / 45, 1e3 * math.log(9) / 45),
-                 "RESO": (1e3 * 2 / 200, 1e3 * 3.3577 / 200),
-                 "MESO": (1e3 * 2 / 200, 1e3 * 3.3577 / 200),
-                 "ESO": (1e3 * 3 / 200, 1e3 * 4.2198 / 200)}
+THEORY_TABLE1 = {
+    "GM": (1e3 / 45, 1e3 * math.log(9) / 45),
+    "RESO": (1e3 * 2 / 200, 1e3 * 3.3577 / 200),
+    "MESO": (1e3 * 2 / 200, 1e3 * 3.3577 / 200),
+    "ESO": (1e3 * 3 / 200, 1e3 * 4.2198 / 200),
+}
 
 
 @dataclass(frozen=True)
@@ -120,17 +135,21 @@ def simulate_table1(cfg: Config | None = None, setup: Table1Setup | None = None)
     plant = FlexibleJointPlant.from_config(cfg, q0=np.zeros(cfg.n_joints))
     sensors = JointSensors.from_config(cfg)
     controller = PidGravityController.from_config(cfg)
-    reference = paper_square_wave(setup.reference_amplitude_rad,
-                                  edges_s=setup.reference_edges_s)
-    estimator = LinkStateEstimator(cfg.joint_array("gear_ratio"),
-                                   cfg.joint_array("stiffness_nm_rad"), period)
+    reference = paper_square_wave(setup.reference_amplitude_rad, edges_s=setup.reference_edges_s)
+    estimator = LinkStateEstimator(
+        cfg.joint_array("gear_ratio"), cfg.joint_array("stiffness_nm_rad"), period
+    )
     dyn = RigidBodyModel.from_config(cfg, Terms.ALL)
     observers = {}
     for kind in OBSERVER_KINDS:
-        observers[kind] = make_observer(kind, cfg.n_joints, period,
-                                        omega_o_rad_s=cfg.observer.omega_o_rad_s,
-                                        gm_gain_1_s=cfg.observer.gm_gain_1_s,
-                                        discretization=cfg.observer.discretization)
+        observers[kind] = make_observer(
+            kind,
+            cfg.n_joints,
+            period,
+            omega_o_rad_s=cfg.observer.omega_o_rad_s,
+            gm_gain_1_s=cfg.observer.gm_gain_1_s,
+            discretization=cfg.observer.discretization,
+        )
     residual = {kind: np.zeros((n_steps, cfg.n_joints)) for kind in observers}
     tau_ext = np.zeros((n_steps, cfg.n_joints))
     q_hist = np.zeros((n_steps, cfg.n_joints))
@@ -141,8 +160,9 @@ def simulate_table1(cfg: Config | None = None, setup: Table1Setup | None = None)
     for k in range(n_steps):
         t = k * period
         reading = sensors.sample(t, plant.theta, plant.joint_torque_nm)
-        estimator.update(reading.motor_position_rad, reading.motor_velocity_rad_s,
-                         reading.joint_torque_nm)
+        estimator.update(
+            reading.motor_position_rad, reading.motor_velocity_rad_s, reading.joint_torque_nm
+        )
         dyn.step(estimator.q_rad, estimator.qd_rad_s, reading.joint_torque_nm)
         for kind, ob in observers.items():
             residual[kind][k] = ob.step(dyn, estimator.q_rad, estimator.qd_rad_s)
@@ -196,8 +216,14 @@ def rise_times_s(run: Table1Run, residual: np.ndarray) -> list[dict]:
         x = (residual[m, j] - before) / (after - before)  # 0 -> 1 whatever the direction
         tt = t[m]
         rise = _crossing_s(tt, x, 0.9) - _crossing_s(tt, x, 0.1)
-        out.append({"edge_s": t_edge, "direction": "rising" if sign > 0 else "falling",
-                    "clean": clean, "rise_time_ms": None if math.isnan(rise) else rise * 1e3})
+        out.append(
+            {
+                "edge_s": t_edge,
+                "direction": "rising" if sign > 0 else "falling",
+                "clean": clean,
+                "rise_time_ms": None if math.isnan(rise) else rise * 1e3,
+            }
+        )
     return out
 
 
@@ -221,8 +247,9 @@ def table1_metrics(run: Table1Run) -> dict[str, dict]:
 
 def noise_free(cfg: Config) -> Config:
     """The same robot with exact sensors (no encoder or strain-gauge noise)."""
-    return replace(cfg, sim=dataclasses.replace(cfg.sim, encoder_noise_rad=0.0,
-                                                torque_noise_nm=0.0))
+    return replace(
+        cfg, sim=dataclasses.replace(cfg.sim, encoder_noise_rad=0.0, torque_noise_nm=0.0)
+    )
 
 
 def run_table1(*, n_bench_calls: int = 20_000, cfg: Config | None = None) -> dict:
@@ -253,22 +280,30 @@ def run_table1(*, n_bench_calls: int = 20_000, cfg: Config | None = None) -> dic
         m["step_us_7dof"] = b7["median"]
         m["step_us_2dof_p99"] = b2["p99"]
         m["step_us_7dof_p99"] = b7["p99"]
-        m["paper"] = dict(zip(("ramp_delay_ms", "rise_time_ms", "step_us"), PAPER_TABLE1[kind],
-                              strict=True))
-        m["theory"] = dict(zip(("ramp_delay_ms", "rise_time_ms"), THEORY_TABLE1[kind],
-                               strict=True))
+        m["paper"] = dict(
+            zip(("ramp_delay_ms", "rise_time_ms", "step_us"), PAPER_TABLE1[kind], strict=True)
+        )
+        m["theory"] = dict(zip(("ramp_delay_ms", "rise_time_ms"), THEORY_TABLE1[kind], strict=True))
     s = run.setup
-    return {"dt_s": run.period_s, "observers": metrics, "_run": run,
-            "setup": {"triangle_joint": s.triangle_joint + 1, "square_joint": s.square_joint + 1,
-                      "ramp_windows_s": s.ramp_windows_s, "noise_window_s": s.noise_window_s,
-                      "reference_amplitude_rad": s.reference_amplitude_rad,
-                      "triangle_peak_nm": s.triangle_peak_nm,
-                      "square_amplitude_nm": s.square_amplitude_nm,
-                      "bench_calls": n_bench_calls,
-                      "gm_gain_1_s": cfg.observer.gm_gain_1_s[0],
-                      "omega_o_rad_s": cfg.observer.omega_o_rad_s[0],
-                      "discretization": cfg.observer.discretization},
-            "machine": machine_info()}
+    return {
+        "dt_s": run.period_s,
+        "observers": metrics,
+        "_run": run,
+        "setup": {
+            "triangle_joint": s.triangle_joint + 1,
+            "square_joint": s.square_joint + 1,
+            "ramp_windows_s": s.ramp_windows_s,
+            "noise_window_s": s.noise_window_s,
+            "reference_amplitude_rad": s.reference_amplitude_rad,
+            "triangle_peak_nm": s.triangle_peak_nm,
+            "square_amplitude_nm": s.square_amplitude_nm,
+            "bench_calls": n_bench_calls,
+            "gm_gain_1_s": cfg.observer.gm_gain_1_s[0],
+            "omega_o_rad_s": cfg.observer.omega_o_rad_s[0],
+            "discretization": cfg.observer.discretization,
+        },
+        "machine": machine_info(),
+    }
 
 
 def _fmt(v: float | None, unit: str = "") -> str:
@@ -295,23 +330,25 @@ def format_table1(result: dict) -> str:
         r = f"{m['rise_time_ms']:.1f} ({_fmt(p['rise_time_ms'])}|{th['rise_time_ms']:.1f})"
         nz = f"{m['noise_rms_nm'][0]:.2f} / {m['noise_rms_nm'][1]:.2f}"
         s2 = f"{m['step_us_2dof']:.1f} ({_fmt(p['step_us'])})"
-        lines.append(f"{kind:6} | {d:>18} | {r:>18} | {nz:>18} | {s2:>14} | "
-                     f"{m['step_us_7dof']:>13.1f}")
+        lines.append(
+            f"{kind:6} | {d:>18} | {r:>18} | {nz:>18} | {s2:>14} | {m['step_us_7dof']:>13.1f}"
+        )
     clean = ", ".join(f"{e['edge_s']:g}" for e in obs["MESO"]["rise_time_edges"] if e["clean"])
-    dirty = ", ".join(f"{e['edge_s']:g}" for e in obs["MESO"]["rise_time_edges"]
-                      if not e["clean"])
+    dirty = ", ".join(f"{e['edge_s']:g}" for e in obs["MESO"]["rise_time_edges"] if not e["clean"])
     lines += [
         "",
         "delay: mean shift on the triangle's straight parts "
         f"{result['setup']['ramp_windows_s']} s (J{result['setup']['triangle_joint']}); rise: "
         f"10-90 % on the clean square edges at {clean} s "
         f"(J{result['setup']['square_joint']}); "
-        + (f"the edge at {dirty} s falls on a reference "
-           "step and is left out." if dirty else ""),
+        + (f"the edge at {dirty} s falls on a reference step and is left out." if dirty else ""),
         "delay and rise from the run with exact sensors; with the paper's encoder noise "
         "(JSON *_noisy): "
-        + ", ".join(f"{k} {obs[k]['ramp_delay_ms_noisy']:.1f}/{obs[k]['rise_time_ms_noisy']:.1f}"
-                    for k in ("GM", "ESO", "RESO", "MESO")) + " ms.",
+        + ", ".join(
+            f"{k} {obs[k]['ramp_delay_ms_noisy']:.1f}/{obs[k]['rise_time_ms_noisy']:.1f}"
+            for k in ("GM", "ESO", "RESO", "MESO")
+        )
+        + " ms.",
         f"noise: RMS residual in {result['setup']['noise_window_s']} s, the arm moving after "
         "the step at 1 s, no external torque. µs/step: median over "
         f"{result['setup']['bench_calls']} updates incl. the dynamics terms each needs.",

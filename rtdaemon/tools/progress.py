@@ -25,9 +25,16 @@ class Progress:
     :param force: write even when the stream is not a tty (tests).
     """
 
-    def __init__(self, label: str, total: float | None = None, unit: str = "", *,
-                 stream: TextIO | None = None, interval_s: float = 1.0,
-                 force: bool = False) -> None:
+    def __init__(
+        self,
+        label: str,
+        total: float | None = None,
+        unit: str = "",
+        *,
+        stream: TextIO | None = None,
+        interval_s: float = 1.0,
+        force: bool = False,
+    ) -> None:
         self.label = label
         self.total = total
         self.unit = unit
@@ -50,8 +57,10 @@ class Progress:
         self._next = now + self.interval_s
         unit = f" {self.unit}" if self.unit else ""
         if self.total:
-            text = (f"{self.label}: {done:g}/{self.total:g}{unit} "
-                    f"({100.0 * done / self.total:.0f} %), {now - self._t0:.0f} s")
+            text = (
+                f"{self.label}: {done:g}/{self.total:g}{unit} "
+                f"({100.0 * done / self.total:.0f} %), {now - self._t0:.0f} s"
+            )
         else:
             text = f"{self.label}: {done:g}{unit}, {now - self._t0:.0f} s"
         if note:

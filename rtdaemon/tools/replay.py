@@ -151,17 +151,24 @@ class LogReplayBus(can.BusABC):
         is the recorded cycle its last SYNC released (-1 before its first SYNC).
     """
 
-    def __init__(self, messages: Iterable[can.Message], *, codec: FrameCodec | None = None,
-                 direction: Direction = "auto", channel: str = "replay",
-                 can_filters: can.typechecking.CanFilters | None = None,
-                 **kwargs: object) -> None:
+    def __init__(
+        self,
+        messages: Iterable[can.Message],
+        *,
+        codec: FrameCodec | None = None,
+        direction: Direction = "auto",
+        channel: str = "replay",
+        can_filters: can.typechecking.CanFilters | None = None,
+        **kwargs: object,
+    ) -> None:
         self.codec = codec or default_codec()
         msgs = list(messages)
         c = self.codec
         self.daemon_ids = frozenset({c.sync_id, c.stop_id, c.heartbeat_ids[c.daemon_node_id]})
         if direction == "auto":
-            direction = ("flags" if any(not m.is_rx and not m.is_error_frame for m in msgs)
-                         else "ids")
+            direction = (
+                "flags" if any(not m.is_rx and not m.is_error_frame for m in msgs) else "ids"
+            )
         if direction not in ("flags", "ids"):
             raise ValueError(f"direction must be 'auto', 'flags' or 'ids', got {direction!r}")
         self.direction: Direction = direction
@@ -173,8 +180,9 @@ class LogReplayBus(can.BusABC):
             if self.is_daemon_frame(m):
                 if m.arbitration_id == c.sync_id:
                     d = c.decode(m.arbitration_id, m.data)
-                    self.sync_fields.append(int(d.values[0]) if d.status is FrameStatus.OK
-                                            else None)
+                    self.sync_fields.append(
+                        int(d.values[0]) if d.status is FrameStatus.OK else None
+                    )
                     self.rx_cycles.append([])
                     self.tx_cycles.append([])
                 if self.tx_cycles:
@@ -195,8 +203,9 @@ class LogReplayBus(can.BusABC):
         self.frames_released = 0
         self._queue: collections.deque[can.Message] = collections.deque()
         self.channel_info = f"replay of {len(self.rx_cycles)} recorded cycles"
-        self._can_protocol = (can.CanProtocol.CAN_FD if any(m.is_fd for m in msgs)
-                              else can.CanProtocol.CAN_20)
+        self._can_protocol = (
+            can.CanProtocol.CAN_FD if any(m.is_fd for m in msgs) else can.CanProtocol.CAN_20
+        )
         super().__init__(channel, can_filters=can_filters, **kwargs)
         self.channel = channel
 
@@ -219,8 +228,11 @@ class LogReplayBus(can.BusABC):
         return not msg.is_extended_id and msg.arbitration_id in self.daemon_ids
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        if (msg.arbitration_id == self.codec.sync_id and not msg.is_error_frame
-                and not msg.is_remote_frame):
+        if (
+            msg.arbitration_id == self.codec.sync_id
+            and not msg.is_error_frame
+            and not msg.is_remote_frame
+        ):
             k = self.syncs_sent
             self.syncs_sent += 1
             if k < len(self.rx_cycles):
@@ -244,8 +256,9 @@ class LogReplayBus(can.BusABC):
 
     def recorded_of_kind(self, can_id: int) -> list[tuple[int, can.Message]]:
         """``(cycle index, message)`` of the recorded daemon's frames with ``can_id``."""
-        return [(k, m) for k, tx in enumerate(self.tx_cycles) for m in tx
-                if m.arbitration_id == can_id]
+        return [
+            (k, m) for k, tx in enumerate(self.tx_cycles) for m in tx if m.arbitration_id == can_id
+        ]
 
 
 @dataclasses.dataclass
@@ -287,24 +300,35 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
             out[-1]["count"] += 1
             out[-1]["last_log_cycle"] = k
             continue
-        entry: dict[str, Any] = {"_key": key, "first_log_cycle": k, "last_log_cycle": k,
-                                 "count": 1}
+        entry: dict[str, Any] = {"_key": key, "first_log_cycle": k, "last_log_cycle": k, "count": 1}
         if key[0] == "invalid":
             entry.update(valid=False, status=d.status.name)
         else:
             reason, mask, field = key
             trip = next((j for j in range(k, -1, -1) if bus.sync_fields[j] == field), None)
-            entry.update(valid=True, cycle_field=field, trip_cycle=trip,
-                         reason=_reason_name(reason), reason_code=reason, joint_mask=mask,
-                         joints=_joints(mask))
+            entry.update(
+                valid=True,
+                cycle_field=field,
+                trip_cycle=trip,
+                reason=_reason_name(reason),
+                reason_code=reason,
+                joint_mask=mask,
+                joints=_joints(mask),
+            )
         out.append(entry)
     return out
 
 
-def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
-               out_dir: str | Path | None = None, name: str = "replay",
-               direction: Direction = "auto", start_latched: bool | str = False,
-               latched_reason: StopReason = StopReason.INTERNAL_ERROR) -> ReplayRun:
+def run_replay(
+    log: Sequence[can.Message] | LogReplayBus,
+    cfg: Config,
+    *,
+    out_dir: str | Path | None = None,
+    name: str = "replay",
+    direction: Direction = "auto",
+    start_latched: bool | str = False,
+    latched_reason: StopReason = StopReason.INTERNAL_ERROR,
+) -> ReplayRun:
     """Replay a log (its messages, or a :class:`LogReplayBus` made of them) through a
     :class:`CycleLoop` in lockstep, one cycle per recorded SYNC.
 
@@ -321,16 +345,27 @@ def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
     # that never comes on a clock that only moves between cycles.
     if cfg.cycle.clock != "lockstep":
         cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, clock="lockstep"))
-    bus = (log if isinstance(log, LogReplayBus)
-           else LogReplayBus(log, codec=frame_codec(cfg), direction=direction))
+    bus = (
+        log
+        if isinstance(log, LogReplayBus)
+        else LogReplayBus(log, codec=frame_codec(cfg), direction=direction)
+    )
     codec = bus.codec
     clock = LockstepClock(cfg.cycle.period_s)
     trail = None
     if out_dir is not None:
-        trail = AuditTrail.from_config(cfg, name, parent_dir=out_dir,
-                                       extra_fields=TRACE_EXTRA_FIELDS)
-    loop = CycleLoop(cfg, bus, clock, trail, codec=codec, start_latched=start_latched,
-                     latched_reason=latched_reason)
+        trail = AuditTrail.from_config(
+            cfg, name, parent_dir=out_dir, extra_fields=TRACE_EXTRA_FIELDS
+        )
+    loop = CycleLoop(
+        cfg,
+        bus,
+        clock,
+        trail,
+        codec=codec,
+        start_latched=start_latched,
+        latched_reason=latched_reason,
+    )
     try:
         loop.start()
         loop.run(n_cycles=bus.n_cycles)
@@ -344,11 +379,22 @@ def run_replay(log: Sequence[can.Message] | LogReplayBus, cfg: Config, *,
 
 
 def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> dict[str, Any]:
-    trips = [{"cycle": t.cycle, "t_s": round(t.t_s, 9), "reason": t.reason.name,
-              "fault": t.fault.name, "joint_mask": t.joint_mask,
-              "joints": (list(t.fields.get("joints", [])) if t.fault is FaultCode.NONE
-                         else _joints(t.joint_mask)),
-              "link": t.fields.get("link")} for t in loop.trips]
+    trips = [
+        {
+            "cycle": t.cycle,
+            "t_s": round(t.t_s, 9),
+            "reason": t.reason.name,
+            "fault": t.fault.name,
+            "joint_mask": t.joint_mask,
+            "joints": (
+                list(t.fields.get("joints", []))
+                if t.fault is FaultCode.NONE
+                else _joints(t.joint_mask)
+            ),
+            "link": t.fields.get("link"),
+        }
+        for t in loop.trips
+    ]
     hit = next((t for t in loop.trips if t.reason is StopReason.COLLISION), None)
     stops = bus.sent_of_kind(bus.codec.stop_id)
     stop_cycle = stops[0][0] if stops else None
@@ -362,8 +408,11 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
         "joints": list(hit.fields.get("joints", [])) if hit is not None else [],
         "link": hit.fields.get("link") if hit is not None else None,
         "stop_sent_s": stop_cycle * period_s if stop_cycle is not None else None,
-        "stop_cycle_lag": (stop_cycle - detected_cycle
-                           if stop_cycle is not None and detected_cycle is not None else None),
+        "stop_cycle_lag": (
+            stop_cycle - detected_cycle
+            if stop_cycle is not None and detected_cycle is not None
+            else None
+        ),
         "peak_force_n": None,
         "force_duration_ms": None,
         # as in `rtdaemon simulate`: no ground truth in a log; fault trips by name
@@ -374,30 +423,47 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
     first_orig = next((s for s in orig if s.get("valid")), None)
     first_trip = loop.trips[0] if loop.trips else None
     agreement: dict[str, Any] = {
-        "original_first_stop": (None if first_orig is None else
-                                {"trip_cycle": first_orig["trip_cycle"],
-                                 "reason": first_orig["reason"],
-                                 "joint_mask": first_orig["joint_mask"]}),
-        "replay_first_stop": (None if first_trip is None else
-                              {"trip_cycle": first_trip.cycle,
-                               "reason": first_trip.reason.name,
-                               "joint_mask": first_trip.joint_mask}),
+        "original_first_stop": (
+            None
+            if first_orig is None
+            else {
+                "trip_cycle": first_orig["trip_cycle"],
+                "reason": first_orig["reason"],
+                "joint_mask": first_orig["joint_mask"],
+            }
+        ),
+        "replay_first_stop": (
+            None
+            if first_trip is None
+            else {
+                "trip_cycle": first_trip.cycle,
+                "reason": first_trip.reason.name,
+                "joint_mask": first_trip.joint_mask,
+            }
+        ),
     }
     # the STOP frames themselves: the first one's recorded cycle and bytes (reason, mask,
     # cycle field, alive counter, CRC), recorded against replayed
     rec_stop = next(iter(bus.recorded_of_kind(bus.codec.stop_id)), None)
     rep_stop = next(iter(bus.sent_of_kind(bus.codec.stop_id)), None)
-    agreement["original_first_stop_frame"] = (None if rec_stop is None else
-                                              {"log_cycle": rec_stop[0],
-                                               "data": _renumbered(bus, rec_stop[1], rep_stop)})
-    agreement["replay_first_stop_frame"] = (None if rep_stop is None else
-                                            {"log_cycle": rep_stop[0],
-                                             "data": bytes(rep_stop[1].data).hex()})
+    agreement["original_first_stop_frame"] = (
+        None
+        if rec_stop is None
+        else {"log_cycle": rec_stop[0], "data": _renumbered(bus, rec_stop[1], rep_stop)}
+    )
+    agreement["replay_first_stop_frame"] = (
+        None
+        if rep_stop is None
+        else {"log_cycle": rep_stop[0], "data": bytes(rep_stop[1].data).hex()}
+    )
     agreement["differences"] = [
         f"{what}: recorded {agreement['original_' + key]}, replayed {agreement['replay_' + key]}"
-        for what, key in (("first trip (cycle, reason, joint mask)", "first_stop"),
-                          ("first STOP frame (cycle, bytes)", "first_stop_frame"))
-        if agreement["original_" + key] != agreement["replay_" + key]]
+        for what, key in (
+            ("first trip (cycle, reason, joint mask)", "first_stop"),
+            ("first STOP frame (cycle, bytes)", "first_stop_frame"),
+        )
+        if agreement["original_" + key] != agreement["replay_" + key]
+    ]
     agreement["same"] = not agreement["differences"]
     c = loop.collector
     return {
@@ -418,8 +484,9 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
     }
 
 
-def _renumbered(bus: LogReplayBus, recorded: can.Message,
-                replayed: tuple[int, can.Message] | None) -> str:
+def _renumbered(
+    bus: LogReplayBus, recorded: can.Message, replayed: tuple[int, can.Message] | None
+) -> str:
     """The recorded STOP's bytes (hex) as the replay would number them: the replaying daemon
     counts cycles from 0, a live run that started later or skipped cycles does not (the module
     docstring), so a recorded cycle field other than the replay's is re-encoded with the
@@ -453,9 +520,11 @@ def _run_dir_facts(path: Path) -> dict[str, Any]:
             frame_set = (e.get("software") or {}).get("frame_set") or {}
             facts["frame_set_sha256"] = frame_set.get("sha256")
         elif kind == "stop_sent" and "live_first_stop" not in facts:
-            facts["live_first_stop"] = {"trip_cycle": e.get("trip_cycle", e.get("cycle")),
-                                        "reason": e.get("reason"),
-                                        "joint_mask": e.get("joint_mask")}
+            facts["live_first_stop"] = {
+                "trip_cycle": e.get("trip_cycle", e.get("cycle")),
+                "reason": e.get("reason"),
+                "joint_mask": e.get("joint_mask"),
+            }
         elif kind == "rearm":
             facts["rearms"] = facts.get("rearms", 0) + 1
         elif kind == "shutdown":
@@ -464,8 +533,14 @@ def _run_dir_facts(path: Path) -> dict[str, Any]:
     return facts
 
 
-def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None = None,
-               direction: Direction = "auto", accept_incomplete: bool = True) -> dict[str, Any]:
+def replay_log(
+    log_path: str | Path,
+    cfg: Config,
+    *,
+    out_dir: str | Path | None = None,
+    direction: Direction = "auto",
+    accept_incomplete: bool = True,
+) -> dict[str, Any]:
     """Replay a run directory or a log file; the ``rtdaemon simulate`` JSON shape plus
     ``trips``, ``original_stops``, ``agreement`` and ``completeness``
     (:func:`rtdaemon.tools.logcheck.check_log`; see the module docstring).
@@ -477,8 +552,11 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
     path = Path(log_path)
     bus = LogReplayBus(read_log(path), codec=frame_codec(cfg), direction=direction)
     # the file the frames came from (read_log's order of preference)
-    source = (next((path / n for n in _RUN_DIR_LOGS if (path / n).exists()), path)
-              if path.is_dir() else path)
+    source = (
+        next((path / n for n in _RUN_DIR_LOGS if (path / n).exists()), path)
+        if path.is_dir()
+        else path
+    )
     if bus.n_cycles == 0:
         bus.shutdown()
         raise LogReadError(path, "no SYNC frame of this frame set: nothing to replay")
@@ -490,11 +568,21 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
         bus.shutdown()
         raise IncompleteLogError(path, completeness.as_dict())
     # a run directory's own log is named after the run, not "frames"
-    name = (path.name if path.is_dir() else
-            path.parent.name if path.stem.startswith("frames") else path.stem)
-    run = run_replay(bus, cfg, out_dir=out_dir, name=name,
-                     start_latched=facts.get("start_latched", False),
-                     latched_reason=facts.get("latched_reason", StopReason.INTERNAL_ERROR))
+    name = (
+        path.name
+        if path.is_dir()
+        else path.parent.name
+        if path.stem.startswith("frames")
+        else path.stem
+    )
+    run = run_replay(
+        bus,
+        cfg,
+        out_dir=out_dir,
+        name=name,
+        start_latched=facts.get("start_latched", False),
+        latched_reason=facts.get("latched_reason", StopReason.INTERNAL_ERROR),
+    )
     result = run.result
     result["log"] = str(path)
     result["completeness"] = completeness.as_dict()
@@ -503,24 +591,28 @@ def replay_log(log_path: str | Path, cfg: Config, *, out_dir: str | Path | None 
         result["replay_audit_dir"] = str(run.run_dir)
     notes = result["notes"]
     if facts.get("frames_dropped"):
-        notes.append(f"the live trail dropped {facts['frames_dropped']} frames: the replay "
-                     "sees them as missing")
+        notes.append(
+            f"the live trail dropped {facts['frames_dropped']} frames: the replay "
+            "sees them as missing"
+        )
     if facts.get("rearms"):
-        notes.append(f"the live run was re-armed {facts['rearms']} time(s); the replay does "
-                     "not re-arm, so trips after the first are not reproduced")
-    if (facts.get("config_sha256") and facts["config_sha256"] != cfg.sha256):
+        notes.append(
+            f"the live run was re-armed {facts['rearms']} time(s); the replay does "
+            "not re-arm, so trips after the first are not reproduced"
+        )
+    if facts.get("config_sha256") and facts["config_sha256"] != cfg.sha256:
         notes.append("the config differs from the live run's (sha256): decisions may differ")
-    if (facts.get("frame_set_sha256")
-            and facts["frame_set_sha256"] != bus.codec.frame_set.sha256):
-        notes.append("the frame set (bus.dbc) differs from the live run's (sha256): frames may "
-                     "be decoded otherwise than they were sent")
+    if facts.get("frame_set_sha256") and facts["frame_set_sha256"] != bus.codec.frame_set.sha256:
+        notes.append(
+            "the frame set (bus.dbc) differs from the live run's (sha256): frames may "
+            "be decoded otherwise than they were sent"
+        )
     if cfg.cycle.clock != "lockstep":
         notes.append("realtime log replayed in simulated time: timing faults do not reproduce")
     return result
 
 
-def _compare_with_events(result: dict[str, Any], live: dict[str, Any] | None,
-                         path: Path) -> None:
+def _compare_with_events(result: dict[str, Any], live: dict[str, Any] | None, path: Path) -> None:
     """The run's events say what the live daemon decided even where its log is cut short:
     its first ``stop_sent`` (the live cycle mapped to the log's order through the trace)."""
     if live is None:
@@ -533,11 +625,16 @@ def _compare_with_events(result: dict[str, Any], live: dict[str, Any] | None,
 
         rows = np.flatnonzero(read_trace(run_dir)[0]["cycle"] == int(cycle))
         cycle = int(rows[0]) if len(rows) else None
-    a["live_first_stop"] = {"trip_cycle": cycle, "reason": live["reason"],
-                            "joint_mask": live["joint_mask"]}
+    a["live_first_stop"] = {
+        "trip_cycle": cycle,
+        "reason": live["reason"],
+        "joint_mask": live["joint_mask"],
+    }
     if a["live_first_stop"] != a["replay_first_stop"]:
-        a["differences"].append(f"first trip of the live run (events.jsonl): "
-                                f"{a['live_first_stop']}, replayed {a['replay_first_stop']}")
+        a["differences"].append(
+            f"first trip of the live run (events.jsonl): "
+            f"{a['live_first_stop']}, replayed {a['replay_first_stop']}"
+        )
         a["same"] = False
 
 
@@ -546,14 +643,19 @@ def _compare_with_events(result: dict[str, Any], live: dict[str, Any] | None,
 
 def add_replay_parser(sub: Any) -> argparse.ArgumentParser:
     """``rtdaemon replay LOG --config C [--json FILE]`` on the CLI's subparsers."""
-    p = sub.add_parser("replay", help="replay a recorded bus log (run dir or .blf) through "
-                       "the daemon's decision path")
+    p = sub.add_parser(
+        "replay",
+        help="replay a recorded bus log (run dir or .blf) through the daemon's decision path",
+    )
     p.add_argument("log", help="a run directory (frames.bin) or a .blf / python-can log file")
     p.add_argument("--config", required=True, help="the config the log was recorded with")
     p.add_argument("--json", metavar="FILE", help="write the result as JSON ('-' for stdout)")
-    p.add_argument("--accept-incomplete", action="store_true",
-                   help="replay a log that is not whole (a cut BLF, a torn frames.bin, fewer "
-                   "cycles than the trace) instead of exiting 4")
+    p.add_argument(
+        "--accept-incomplete",
+        action="store_true",
+        help="replay a log that is not whole (a cut BLF, a torn frames.bin, fewer "
+        "cycles than the trace) instead of exiting 4",
+    )
     p.set_defaults(func=cmd_replay)
     return p
 
@@ -575,16 +677,20 @@ def cmd_replay(args: argparse.Namespace) -> int:
     cfg = load_config(args.config)  # ConfigError: the CLI's main turns it into exit 2
     json_path = getattr(args, "json", None)
     try:
-        result = replay_log(args.log, cfg,
-                            accept_incomplete=getattr(args, "accept_incomplete", False))
+        result = replay_log(
+            args.log, cfg, accept_incomplete=getattr(args, "accept_incomplete", False)
+        )
     except LogReadError as err:
         print(f"rtdaemon: replay: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except IncompleteLogError as err:
         done = err.completeness
-        print(f"rtdaemon: replay: {args.log}: the log is not whole, not replayed "
-              "(--accept-incomplete to replay it anyway):\n"
-              + "\n".join(f"  missing: {m}" for m in done["missing"]), file=sys.stderr)
+        print(
+            f"rtdaemon: replay: {args.log}: the log is not whole, not replayed "
+            "(--accept-incomplete to replay it anyway):\n"
+            + "\n".join(f"  missing: {m}" for m in done["missing"]),
+            file=sys.stderr,
+        )
         if json_path:  # for a script: what is missing ("completeness"), beside exit 4
             write_json(json_path, {"log": str(args.log), "completeness": done})
         return EXIT_INCOMPLETE
@@ -597,23 +703,29 @@ def cmd_replay(args: argparse.Namespace) -> int:
 
 def format_summary(result: dict[str, Any]) -> str:
     """A few lines for the terminal."""
-    lines = [f"replay of {result.get('log', '?')}: {result['cycles']} cycles, "
-             f"{result['frames_released']} frames released, final state "
-             f"{result['final_state']}"]
+    lines = [
+        f"replay of {result.get('log', '?')}: {result['cycles']} cycles, "
+        f"{result['frames_released']} frames released, final state "
+        f"{result['final_state']}"
+    ]
     rejected = result["frames_rejected"]
     if rejected:
         lines.append("  rejected: " + ", ".join(f"{k} {v}" for k, v in sorted(rejected.items())))
     for t in result["trips"]:
         where = f", link {t['link']}" if t.get("link") else ""
-        lines.append(f"  trip at cycle {t['cycle']}: {t['reason']} ({t['fault']}), "
-                     f"joints {t['joints']}{where}")
+        lines.append(
+            f"  trip at cycle {t['cycle']}: {t['reason']} ({t['fault']}), "
+            f"joints {t['joints']}{where}"
+        )
     if not result["trips"]:
         lines.append("  no trip")
     a = result["agreement"]
     o = a["original_first_stop"]
-    lines.append("  original first STOP: " + ("none" if o is None else
-                                              f"cycle {o['trip_cycle']} {o['reason']}")
-                 + f"; {'same' if a['same'] else 'DIFFERENT'} in the replay")
+    lines.append(
+        "  original first STOP: "
+        + ("none" if o is None else f"cycle {o['trip_cycle']} {o['reason']}")
+        + f"; {'same' if a['same'] else 'DIFFERENT'} in the replay"
+    )
     lines.extend(f"  differs: {d}" for d in a.get("differences", []))
     done = result.get("completeness") or {"missing": [], "notes": []}
     lines.extend(f"  INCOMPLETE LOG: {m}" for m in done["missing"])

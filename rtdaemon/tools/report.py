@@ -43,20 +43,46 @@ from rtdaemon.audit.framelog import BLF_FILE, FRAMES_NAME, RECOVERED_BLF_FILE
 from rtdaemon.audit.reader import open_run
 from rtdaemon.identity import file_sha256
 
-__all__ = ["Report", "TimelineEntry", "TripInfo", "PlotMark", "RunFiles", "build_report",
-           "write_report", "read_run", "run_dir_problem", "runs_under", "stage_latencies",
-           "cycle_times_s", "final_audit_counts", "frames_completeness", "audit_loss_notes",
-           "overview_marks", "trip_window", "STAGES", "PERCENTILES", "RUN_MARKERS"]
+__all__ = [
+    "Report",
+    "TimelineEntry",
+    "TripInfo",
+    "PlotMark",
+    "RunFiles",
+    "build_report",
+    "write_report",
+    "read_run",
+    "run_dir_problem",
+    "runs_under",
+    "stage_latencies",
+    "cycle_times_s",
+    "final_audit_counts",
+    "frames_completeness",
+    "audit_loss_notes",
+    "overview_marks",
+    "trip_window",
+    "STAGES",
+    "PERCENTILES",
+    "RUN_MARKERS",
+]
 
 #: (key, label, start field, end field); an end field alone is a duration already.
 STAGES: tuple[tuple[str, str, str | None, str], ...] = (
     ("sync_to_last_frame", "SYNC sent -> last frame in", "t_sync_s", "t_last_frame_s"),
-    ("last_frame_to_compute", "last frame in -> compute done", "t_last_frame_s",
-     "t_compute_done_s"),
+    (
+        "last_frame_to_compute",
+        "last frame in -> compute done",
+        "t_last_frame_s",
+        "t_compute_done_s",
+    ),
     ("compute_to_stop", "compute done -> STOP sent", "t_compute_done_s", "t_stop_sent_s"),
     ("wakeup_lateness", "wake-up lateness", None, "lateness_s"),
-    ("work", "daemon's own work per cycle, wall (no sleep, no frame wait, no simulator)", None,
-     "work_us"),
+    (
+        "work",
+        "daemon's own work per cycle, wall (no sleep, no frame wait, no simulator)",
+        None,
+        "work_us",
+    ),
     ("cpu", "the same, loop thread CPU time", None, "cpu_us"),
 )
 #: fields already in µs (the others are seconds)
@@ -64,8 +90,14 @@ _US_FIELDS = frozenset({"cpu_us", "work_us"})
 PERCENTILES = (50.0, 99.0, 99.9)
 _MAX_PLOT_POINTS = 20_000
 #: files any run directory holds at least one of (the trail creates them at open)
-RUN_MARKERS = ("events.jsonl", "trace.dtype.json", "trace.bin", "frames.dtype.json",
-               "frames.bin", "index.json")
+RUN_MARKERS = (
+    "events.jsonl",
+    "trace.dtype.json",
+    "trace.bin",
+    "frames.dtype.json",
+    "frames.bin",
+    "index.json",
+)
 #: cycles shown before the first and after the last mark of a trip's zoomed plot (at least)
 TRIP_MARGIN_CYCLES = 40
 #: trips plotted zoomed (each plot costs ~0.5 s); every trip beyond is still tabled in full
@@ -128,8 +160,7 @@ class TripInfo:
     onset_t_rel_s: float | None = None
     onset_contact: str | None = None
     #: per joint at the trip cycle: (name, primary residual, shadow residual, threshold)
-    joints: list[tuple[str, float | None, float | None, float | None]] = field(
-        default_factory=list)
+    joints: list[tuple[str, float | None, float | None, float | None]] = field(default_factory=list)
     values_from: str = ""
     stop_frame: dict[str, Any] | None = None
     stop_frame_note: str = ""
@@ -188,8 +219,7 @@ class Report:
     trace_meta: dict[str, Any] = field(default_factory=dict, repr=False)
     sim_truth: np.ndarray | None = field(default=None, repr=False)
     sim_meta: dict[str, Any] = field(default_factory=dict, repr=False)
-    frames_near: Callable[[tuple[int, int]], np.ndarray] | None = field(default=None,
-                                                                      repr=False)
+    frames_near: Callable[[tuple[int, int]], np.ndarray] | None = field(default=None, repr=False)
     events: list[dict[str, Any]] = field(default_factory=list, repr=False)
     trips: list[TripInfo] = field(default_factory=list)
     plots: list[str] = field(default_factory=list)
@@ -214,13 +244,13 @@ class Report:
 
     @property
     def primary_name(self) -> str:
-        return str(self.trace_meta.get("observer") or (self.start or {}).get("observer")
-                   or "primary")
+        return str(
+            self.trace_meta.get("observer") or (self.start or {}).get("observer") or "primary"
+        )
 
     @property
     def shadow_name(self) -> str | None:
-        name = self.trace_meta.get("shadow_observer") or (self.start or {}).get(
-            "shadow_observer")
+        name = self.trace_meta.get("shadow_observer") or (self.start or {}).get("shadow_observer")
         return str(name) if name else None
 
     @property
@@ -230,8 +260,9 @@ class Report:
         configured one."""
         start = self.start or {}
         granted = start.get("granted_rt") or {}
-        return str(granted.get("clock") or start.get("clock") or self.trace_meta.get("clock")
-                   or "unknown")
+        return str(
+            granted.get("clock") or start.get("clock") or self.trace_meta.get("clock") or "unknown"
+        )
 
     def contact_name(self, j: int) -> str:
         names = self.sim_meta.get("contact_names") or []
@@ -250,9 +281,12 @@ def run_dir_problem(path: str | Path) -> str | None:
         return None
     runs = runs_under(path)
     if runs:
-        return (f"{path} is not a run directory but holds {len(runs)} run directories "
-                "(newest last): " + ", ".join(r.name for r in runs)
-                + f"; name one, e.g. `rtdaemon report {runs[-1]}`, or pass --latest")
+        return (
+            f"{path} is not a run directory but holds {len(runs)} run directories "
+            "(newest last): "
+            + ", ".join(r.name for r in runs)
+            + f"; name one, e.g. `rtdaemon report {runs[-1]}`, or pass --latest"
+        )
     if not any(path.iterdir()):
         return f"{path}: empty directory, not a run directory (no {', '.join(RUN_MARKERS)})"
     return f"{path}: not a run directory (none of {', '.join(RUN_MARKERS)} in it)"
@@ -264,8 +298,9 @@ def runs_under(path: str | Path) -> list[Path]:
     path = Path(path)
     if not path.is_dir():
         return []
-    return sorted(p for p in path.iterdir()
-                  if p.is_dir() and any((p / m).exists() for m in RUN_MARKERS))
+    return sorted(
+        p for p in path.iterdir() if p.is_dir() and any((p / m).exists() for m in RUN_MARKERS)
+    )
 
 
 def read_run(run_dir: Path) -> RunFiles:
@@ -294,8 +329,10 @@ def read_run(run_dir: Path) -> RunFiles:
         except (OSError, ValueError, KeyError) as exc:
             rf.notes.append(f"frames.bin unreadable: {exc!r}")
     if reader.has(FRAMES_NAME):
-        rf.blfs = [(seg.name, blf_status(seg.path / BLF_FILE), seg.rows(FRAMES_NAME))
-                   for seg in reader.segments]
+        rf.blfs = [
+            (seg.name, blf_status(seg.path / BLF_FILE), seg.rows(FRAMES_NAME))
+            for seg in reader.segments
+        ]
     for d in reader.deleted:
         rf.notes.append(f"retention deleted part of this run: {_value_text(d)}")
     return rf
@@ -320,8 +357,11 @@ def stage_latencies(trace: np.ndarray) -> list[StageLatency]:
             out.append(StageLatency(key, label, 0))
             continue
         p = np.percentile(d, PERCENTILES)
-        out.append(StageLatency(key, label, int(d.size), float(p[0]), float(p[1]),
-                                float(p[2]), float(d.max())))
+        out.append(
+            StageLatency(
+                key, label, int(d.size), float(p[0]), float(p[1]), float(p[2]), float(d.max())
+            )
+        )
     return out
 
 
@@ -350,8 +390,7 @@ def _value_text(v: Any) -> str:
 _EVENT_KEYS = frozenset({"event", "ts_wall", "t_mono_s", "cycle", "t_clock_s"})
 
 
-def _detail(ev: dict[str, Any], t0_clock: float | None = None,
-            t0_mono: float | None = None) -> str:
+def _detail(ev: dict[str, Any], t0_clock: float | None = None, t0_mono: float | None = None) -> str:
     """Every field of an event but its stamps, never shortened; the daemon-clock time ``t_s``
     and monotonic ``*_mono_s`` fields are said from the run's start, like the timeline."""
     kind = ev.get("event")
@@ -380,8 +419,7 @@ def final_audit_counts(events: list[dict[str, Any]]) -> tuple[dict[str, Any] | N
     closed = [e for e in events if e.get("event") == "audit_closed"]
     if closed:
         return {k: v for k, v in closed[-1].items() if k not in _EVENT_KEYS}, "audit_closed"
-    shut = [e for e in events if e.get("event") == "shutdown" and isinstance(e.get("audit"),
-                                                                            dict)]
+    shut = [e for e in events if e.get("event") == "shutdown" and isinstance(e.get("audit"), dict)]
     if shut:
         return dict(shut[-1]["audit"]), "shutdown"
     return None, None
@@ -390,8 +428,10 @@ def final_audit_counts(events: list[dict[str, Any]]) -> tuple[dict[str, Any] | N
 def frames_completeness(audit: dict[str, Any] | None) -> str:
     """One phrase: what frames.bin holds of the frames logged, from the final counters."""
     if audit is None or "frames_seen" not in audit:
-        return ("frames.bin's completeness is unknown, run did not end cleanly (no `shutdown` "
-                "event; up to audit.trace_flush_s before the end may be missing)")
+        return (
+            "frames.bin's completeness is unknown, run did not end cleanly (no `shutdown` "
+            "event; up to audit.trace_flush_s before the end may be missing)"
+        )
     if not audit.get("raw_bus_log", True):
         return "the raw bus log was off"
     seen = int(audit.get("frames_seen") or 0)
@@ -411,8 +451,10 @@ def audit_loss_notes(events: list[dict[str, Any]], audit: dict[str, Any] | None)
         if e.get("event") == "audit_degraded":
             onsets.setdefault(str(e.get("target")), []).append(e)
     for target, evs in onsets.items():
-        notes.append(f"audit: writing {target} failed ({len(evs)} failure onset(s); first: "
-                     f"{evs[0].get('error')}); what was lost is counted below")
+        notes.append(
+            f"audit: writing {target} failed ({len(evs)} failure onset(s); first: "
+            f"{evs[0].get('error')}); what was lost is counted below"
+        )
     if audit is None:
         return notes
     for name, st in (audit.get("streams") or {}).items():
@@ -425,7 +467,8 @@ def audit_loss_notes(events: list[dict[str, Any]], audit: dict[str, Any] | None)
             notes.append(
                 f"{name}.bin: {lost} of {st.get('committed')} committed rows are not on disk "
                 f"({st.get('dropped_rows', 0)} overwritten in the ring before the writer could "
-                f"write them, {st.get('unwritten_rows', 0)} still unwritten at close)")
+                f"write them, {st.get('unwritten_rows', 0)} still unwritten at close)"
+            )
     if audit.get("raw_bus_log", True):
         lost = audit.get("frames_lost")
         if lost:
@@ -433,21 +476,25 @@ def audit_loss_notes(events: list[dict[str, Any]], audit: dict[str, Any] | None)
                 f"frames.bin: {lost} of {audit.get('frames_seen')} frames logged are not in it "
                 f"({audit.get('frames_dropped', 0)} shed while the writer was behind or the "
                 f"disk refused writes, {audit.get('frames_unwritten', 0)} still unwritten at "
-                "close)")
+                "close)"
+            )
         elif lost is None and audit.get("frames_dropped"):
             notes.append(f"frames: {audit['frames_dropped']} frames dropped by the writer")
     n_ev = int(audit.get("events_lost") or 0) + int(audit.get("events_unwritten") or 0)
     if n_ev:
         notes.append(f"events.jsonl: {n_ev} event(s) never written (the disk refused them)")
     n_fd = int(audit.get("flight_dumps_unwritten") or 0) + int(
-        audit.get("flight_dumps_failed") or 0)
+        audit.get("flight_dumps_failed") or 0
+    )
     if n_fd:
         notes.append(f"flight recorder: {n_fd} dump(s) never written")
     if audit.get("degraded_now"):
         notes.append("audit: still failing at close: " + ", ".join(audit["degraded_now"]))
     if audit.get("writer_errors") and not onsets:
-        notes.append(f"audit writer errors: {audit['writer_errors']} "
-                     f"(last: {audit.get('last_writer_error')})")
+        notes.append(
+            f"audit writer errors: {audit['writer_errors']} "
+            f"(last: {audit.get('last_writer_error')})"
+        )
     return notes
 
 
@@ -457,11 +504,14 @@ def _on_disk_mismatch(rep: Report) -> list[str]:
     out = []
     trace_written = ((audit.get("streams") or {}).get("trace") or {}).get("written")
     if trace_written is not None and rep.trace is not None and len(rep.trace) != trace_written:
-        out.append(f"trace.bin holds {len(rep.trace)} rows but the writer wrote "
-                   f"{trace_written}")
+        out.append(f"trace.bin holds {len(rep.trace)} rows but the writer wrote {trace_written}")
     fw = audit.get("frames_written")
-    if fw is not None and rep.n_frames is not None and audit.get("raw_bus_log", True) \
-            and rep.n_frames != fw:
+    if (
+        fw is not None
+        and rep.n_frames is not None
+        and audit.get("raw_bus_log", True)
+        and rep.n_frames != fw
+    ):
         out.append(f"frames.bin holds {rep.n_frames} frames but the writer wrote {fw}")
     return out
 
@@ -479,12 +529,15 @@ def build_report(run_dir: str | Path) -> Report:
     if not rf.has_events_file:
         rep.notes.append("events.jsonl is missing: no timeline")
     if rf.bad_event_lines:
-        rep.notes.append(f"events.jsonl: {rf.bad_event_lines} unreadable line(s) (torn by a "
-                         "crash?)")
+        rep.notes.append(
+            f"events.jsonl: {rf.bad_event_lines} unreadable line(s) (torn by a crash?)"
+        )
     kinds = [e.get("event") for e in rf.events]
     if "shutdown" not in kinds:
-        rep.notes.append("no `shutdown` event: the run did not end cleanly (killed or crashed);"
-                         " up to audit.trace_flush_s before the end may be missing")
+        rep.notes.append(
+            "no `shutdown` event: the run did not end cleanly (killed or crashed);"
+            " up to audit.trace_flush_s before the end may be missing"
+        )
     rep.audit, rep.audit_source = final_audit_counts(rf.events)
     rep.notes += audit_loss_notes(rf.events, rep.audit)
     rep.notes += rf.notes
@@ -494,8 +547,9 @@ def build_report(run_dir: str | Path) -> Report:
         rep.trace, rep.trace_meta = trace, rf.trace_meta
         rep.period_s = rf.trace_meta.get("period_s")
         if rf.trace_meta.get("torn_bytes"):
-            rep.notes.append(f"trace.bin: torn last record ({rf.trace_meta['torn_bytes']} "
-                             "bytes) dropped")
+            rep.notes.append(
+                f"trace.bin: torn last record ({rf.trace_meta['torn_bytes']} bytes) dropped"
+            )
     if rep.period_s is None and rep.start and isinstance(rep.start.get("period_s"), float):
         rep.period_s = rep.start["period_s"]
     if trace is not None and len(trace):
@@ -503,8 +557,10 @@ def build_report(run_dir: str | Path) -> Report:
         rep.first_cycle, rep.last_cycle = int(trace["cycle"][0]), int(trace["cycle"][-1])
         gaps = int(np.count_nonzero(np.diff(trace["cycle"].astype(np.int64)) != 1))
         if gaps:
-            rep.notes.append(f"trace: {gaps} gap(s) in the cycle sequence (cycles the "
-                             "realtime clock skipped, or rows lost)")
+            rep.notes.append(
+                f"trace: {gaps} gap(s) in the cycle sequence (cycles the "
+                "realtime clock skipped, or rows lost)"
+            )
         rep.latencies = stage_latencies(trace)
     elif trace is not None:
         rep.notes.append("trace.bin holds no records")
@@ -522,15 +578,20 @@ def build_report(run_dir: str | Path) -> Report:
             rep.notes.append(
                 f"{where} was not written (the run never closed its trail, or it logged more "
                 f"frames than are converted at close); {frames_state}, and `rtdaemon report` "
-                "writes frames.recovered.blf from it")
+                "writes frames.recovered.blf from it"
+            )
         if blf["exists"] and not blf["finished"] and (rows or blf["size_bytes"] > 144):
             rep.blf_missing.append(where)
             fixed = (run_dir / RECOVERED_BLF_FILE).exists()
             rep.notes.append(
                 f"{where} is unfinished (the writer never stopped: header counts unset, last "
                 f"container lost); {frames_state}"
-                + ("; frames.recovered.blf exists" if fixed else
-                   "; `rtdaemon.audit.recover_blf(run_dir)` rebuilds a replayable BLF from it"))
+                + (
+                    "; frames.recovered.blf exists"
+                    if fixed
+                    else "; `rtdaemon.audit.recover_blf(run_dir)` rebuilds a replayable BLF from it"
+                )
+            )
 
     _timeline(rep)
     _trips(rep)
@@ -607,11 +668,22 @@ def _sim_onsets(rep: Report, clock: _Clock) -> list[TimelineEntry]:
             force = ""
             if "contact_force_n" in names:
                 f = sim["contact_force_n"].reshape(len(sim), -1)[:, j]
-                end = i + int(np.argmax(~active[i:, j].astype(bool))) if not active[i:, j].all() \
+                end = (
+                    i + int(np.argmax(~active[i:, j].astype(bool)))
+                    if not active[i:, j].all()
                     else len(sim)
+                )
                 force = f", peak force {_num(float(f[i:end].max()))} N"
-            out.append(TimelineEntry("contact onset (sim)", cyc, t_rel, base, "sim_truth",
-                                     f"{rep.contact_name(j)} (ground truth){force}"))
+            out.append(
+                TimelineEntry(
+                    "contact onset (sim)",
+                    cyc,
+                    t_rel,
+                    base,
+                    "sim_truth",
+                    f"{rep.contact_name(j)} (ground truth){force}",
+                )
+            )
     return out
 
 
@@ -623,8 +695,14 @@ def _timeline(rep: Report) -> None:
     t0_clock = None if clock.use_mono else clock.t0
     for n, e in enumerate(rep.events):
         t, base = clock.of_event(e)
-        entry = TimelineEntry(str(e.get("event", "?")), e.get("cycle"), t, base, "events",
-                              _detail(e, t0_clock, t0_mono))
+        entry = TimelineEntry(
+            str(e.get("event", "?")),
+            e.get("cycle"),
+            t,
+            base,
+            "events",
+            _detail(e, t0_clock, t0_mono),
+        )
         rows.append((t if t is not None else float("inf"), 1, n, entry))
     onsets = _sim_onsets(rep, clock)
     for n, o in enumerate(onsets):
@@ -682,21 +760,29 @@ def _trips(rep: Report) -> None:
     clock = _Clock(rep)
     onsets = [o for o in rep.timeline if o.kind == "contact onset (sim)" and o.cycle is not None]
     stops = [e for e in rep.events if e.get("event") == "stop_sent"]
-    n = len(rep.trace_meta.get("joint_names") or []) or int(
-        (rep.start or {}).get("n_joints") or 0)
+    n = len(rep.trace_meta.get("joint_names") or []) or int((rep.start or {}).get("n_joints") or 0)
     names = list(rep.trace_meta.get("joint_names") or [f"j{i + 1}" for i in range(n)])
-    static_thr = _floats(rep.trace_meta.get("thresholds_nm")) or _floats(
-        (rep.start or {}).get("thresholds_nm")) or []
-    trip_events = [e for e in rep.events if e.get("event") in TRIP_EVENTS
-                   and not e.get("while_stopped") and isinstance(e.get("cycle"), int)]
+    static_thr = (
+        _floats(rep.trace_meta.get("thresholds_nm"))
+        or _floats((rep.start or {}).get("thresholds_nm"))
+        or []
+    )
+    trip_events = [
+        e
+        for e in rep.events
+        if e.get("event") in TRIP_EVENTS
+        and not e.get("while_stopped")
+        and isinstance(e.get("cycle"), int)
+    ]
     for k, ev in enumerate(trip_events, start=1):
         cyc = int(ev["cycle"])
         t, _ = clock.of_event(ev)
         trip = TripInfo(k, _trip_kind(ev), cyc, t, ev)
         stop = next((s for s in stops if s.get("trip_cycle") == cyc), None)
         if stop is None:  # an older trail without trip_cycle: the first STOP at or after
-            stop = next((s for s in stops if isinstance(s.get("cycle"), int)
-                         and s["cycle"] >= cyc), None)
+            stop = next(
+                (s for s in stops if isinstance(s.get("cycle"), int) and s["cycle"] >= cyc), None
+            )
         if stop is not None:
             trip.stop_event = stop
             trip.stop_cycle = stop.get("cycle")
@@ -721,17 +807,20 @@ def _trips(rep: Report) -> None:
             trip.values_from = "the trace row of the trip cycle"
         if sh is None and row is not None and "shadow_residual_nm" in (row.dtype.names or ()):
             sh = [float(x) for x in np.atleast_1d(row["shadow_residual_nm"])]
-        if thr is None and row is not None and "collision_threshold_nm" in (row.dtype.names
-                                                                           or ()):
+        if thr is None and row is not None and "collision_threshold_nm" in (row.dtype.names or ()):
             thr = [float(x) for x in np.atleast_1d(row["collision_threshold_nm"])]
         if thr is None:
             thr = static_thr or None
         width = max(len(names), len(res or []), len(thr or []))
         for j in range(width):
-            trip.joints.append((names[j] if j < len(names) else f"j{j + 1}",
-                                res[j] if res and j < len(res) else None,
-                                sh[j] if sh and j < len(sh) else None,
-                                thr[j] if thr and j < len(thr) else None))
+            trip.joints.append(
+                (
+                    names[j] if j < len(names) else f"j{j + 1}",
+                    res[j] if res and j < len(res) else None,
+                    sh[j] if sh and j < len(sh) else None,
+                    thr[j] if thr and j < len(thr) else None,
+                )
+            )
         if res is None:
             trip.values_from = "none: no residuals in the event or the trace at this cycle"
         _stop_frame(rep, trip)
@@ -755,8 +844,10 @@ def _stop_codec(rep: Report) -> tuple[Any, str]:
     if fs.get("sha256") and sha and sha != fs["sha256"]:
         # the file changed since (a comment, cycle times): decoded with it all the same, the
         # frame's E2E CRC over its id and bytes says whether the layout still fits
-        return codec, (f"decoded with the frame set at {path} as it is now (sha256 {sha}), "
-                       f"not the run's ({fs['sha256']}); its E2E CRC checked")
+        return codec, (
+            f"decoded with the frame set at {path} as it is now (sha256 {sha}), "
+            f"not the run's ({fs['sha256']}); its E2E CRC checked"
+        )
     return codec, ""
 
 
@@ -778,27 +869,35 @@ def _stop_frame(rep: Report, trip: TripInfo) -> None:
         trip.stop_frame_note = why
         return
     rx_bit = 64  # framelog's "rx" flag: frames received, not sent by the daemon
-    idx = np.flatnonzero((frames["arbitration_id"] == codec.stop_id)
-                         & ((frames["flags"] & rx_bit) == 0))
+    idx = np.flatnonzero(
+        (frames["arbitration_id"] == codec.stop_id) & ((frames["flags"] & rx_bit) == 0)
+    )
     want = int(trip.stop_cycle) % (1 << 16)
     for i in idx:
         r = frames[i]
-        data = bytes(r["data"][:int(r["dlc"])])
+        data = bytes(r["data"][: int(r["dlc"])])
         dec = codec.decode(int(r["arbitration_id"]), data)
         if not dec.values or len(dec.values) < 3 or int(dec.values[2]) != want:
             continue
         t = float(r["t_s"])
-        trip.stop_frame = {"t_s": t, "id": int(r["arbitration_id"]), "data_hex": data.hex(),
-                           "reason": _stop_reason_name(dec.values[0]),
-                           "joint_mask": int(dec.values[1]), "cycle_mod_2_16": want}
+        trip.stop_frame = {
+            "t_s": t,
+            "id": int(r["arbitration_id"]),
+            "data_hex": data.hex(),
+            "reason": _stop_reason_name(dec.values[0]),
+            "joint_mask": int(dec.values[1]),
+            "cycle_mod_2_16": want,
+        }
         if why:
             trip.stop_frame["decoded_with"] = why
         ev_wall = _wall_s(trip.event.get("ts_wall"))
         if ev_wall is not None:
             trip.stop_frame["after_trip_event_ms"] = (t - ev_wall) * 1e3
         return
-    trip.stop_frame_note = (f"no STOP frame with cycle {want} (cycle {trip.stop_cycle} mod "
-                            f"2^16) in frames.bin ({len(idx)} STOP frames sent)")
+    trip.stop_frame_note = (
+        f"no STOP frame with cycle {want} (cycle {trip.stop_cycle} mod "
+        f"2^16) in frames.bin ({len(idx)} STOP frames sent)"
+    )
 
 
 def _wall_s(ts: Any) -> float | None:
@@ -811,8 +910,7 @@ def _wall_s(ts: Any) -> float | None:
 
 
 def _utc(t: float) -> str:
-    return datetime.fromtimestamp(t, UTC).isoformat(timespec="microseconds").replace(
-        "+00:00", "Z")
+    return datetime.fromtimestamp(t, UTC).isoformat(timespec="microseconds").replace("+00:00", "Z")
 
 
 # ---------------------------------------------------------------------- plots
@@ -855,12 +953,14 @@ def overview_marks(rep: Report) -> list[PlotMark]:
     out: list[PlotMark] = []
     for e in rep.timeline:
         if e.kind == "contact onset (sim)" and e.t_rel_s is not None:
-            out.append(PlotMark(e.t_rel_s, "onset", "onset " + e.detail.split(" (")[0],
-                                "tab:green"))
+            out.append(
+                PlotMark(e.t_rel_s, "onset", "onset " + e.detail.split(" (")[0], "tab:green")
+            )
     for trip in rep.trips:
         if trip.t_rel_s is not None:
-            out.append(PlotMark(trip.t_rel_s, "trip", f"trip: {trip.kind}",
-                                _trip_colour(trip.kind)))
+            out.append(
+                PlotMark(trip.t_rel_s, "trip", f"trip: {trip.kind}", _trip_colour(trip.kind))
+            )
     for a, b in _stopped_spans(rep):
         out.append(PlotMark(a, "stopped_span", "STOPPED", "tab:red", b))
     return out
@@ -872,13 +972,23 @@ def trip_window(rep: Report, trip: TripInfo) -> tuple[float, float, list[PlotMar
     period = rep.period_s or 1e-3
     marks: list[PlotMark] = []
     if trip.onset_t_rel_s is not None:
-        marks.append(PlotMark(trip.onset_t_rel_s, "onset",
-                              f"onset {trip.onset_contact} (cycle {trip.onset_cycle})",
-                              "tab:green"))
+        marks.append(
+            PlotMark(
+                trip.onset_t_rel_s,
+                "onset",
+                f"onset {trip.onset_contact} (cycle {trip.onset_cycle})",
+                "tab:green",
+            )
+        )
     if trip.t_rel_s is not None:
-        marks.append(PlotMark(trip.t_rel_s, "trip",
-                              f"detection: {trip.kind} (cycle {trip.cycle})",
-                              _trip_colour(trip.kind)))
+        marks.append(
+            PlotMark(
+                trip.t_rel_s,
+                "trip",
+                f"detection: {trip.kind} (cycle {trip.cycle})",
+                _trip_colour(trip.kind),
+            )
+        )
     if trip.stop_cycle is not None:
         ts = clock.of_cycle(int(trip.stop_cycle))
         if ts is not None:
@@ -899,13 +1009,24 @@ def _legend(ax: Any, **kw: Any) -> None:
 def _draw_marks(ax: Any, marks: list[PlotMark]) -> None:
     for m in marks:
         if m.kind == "stopped_span":
-            ax.axvspan(m.t_rel_s, m.t_end_s if m.t_end_s is not None else m.t_rel_s,
-                       color=m.colour, alpha=0.08, lw=0, label="STOPPED")
+            ax.axvspan(
+                m.t_rel_s,
+                m.t_end_s if m.t_end_s is not None else m.t_rel_s,
+                color=m.colour,
+                alpha=0.08,
+                lw=0,
+                label="STOPPED",
+            )
         else:
             # a trip's line wider than the STOP's dash-dot: both show when they share a cycle
-            ax.axvline(m.t_rel_s, color=m.colour, lw=2.4 if m.kind == "trip" else 1.0,
-                       alpha=0.7 if m.kind == "trip" else 1.0,
-                       ls={"stop": "-.", "onset": "--"}.get(m.kind, "-"), label=m.label)
+            ax.axvline(
+                m.t_rel_s,
+                color=m.colour,
+                lw=2.4 if m.kind == "trip" else 1.0,
+                alpha=0.7 if m.kind == "trip" else 1.0,
+                ls={"stop": "-.", "onset": "--"}.get(m.kind, "-"),
+                label=m.label,
+            )
 
 
 def plot_residuals(rep: Report, path: Path) -> bool:
@@ -922,10 +1043,16 @@ def plot_residuals(rep: Report, path: Path) -> bool:
     res = trace["residual_nm"].reshape(len(trace), -1)
     n = res.shape[1]
     fields = trace.dtype.names or ()
-    shadow = trace["shadow_residual_nm"].reshape(len(trace), -1) \
-        if "shadow_residual_nm" in fields else None
-    thr_t = trace["collision_threshold_nm"].reshape(len(trace), -1) \
-        if "collision_threshold_nm" in fields else None
+    shadow = (
+        trace["shadow_residual_nm"].reshape(len(trace), -1)
+        if "shadow_residual_nm" in fields
+        else None
+    )
+    thr_t = (
+        trace["collision_threshold_nm"].reshape(len(trace), -1)
+        if "collision_threshold_nm" in fields
+        else None
+    )
     names = rep.trace_meta.get("joint_names") or [f"j{i + 1}" for i in range(n)]
     thr = rep.trace_meta.get("thresholds_nm") or []
     marks = overview_marks(rep)
@@ -934,26 +1061,53 @@ def plot_residuals(rep: Report, path: Path) -> bool:
     for j, ax in enumerate(axes):
         _draw_marks(ax, marks)
         if shadow is not None and np.isfinite(shadow[:, j]).any():
-            ax.plot(*_envelope(t, shadow[:, j]), lw=0.6, color="0.55",
-                    label=f"{rep.shadow_name or 'shadow'} residual (shadow)")
-        ax.plot(*_envelope(t, res[:, j]), lw=0.8, color="tab:blue",
-                label=f"{rep.primary_name} residual (decides)")
+            ax.plot(
+                *_envelope(t, shadow[:, j]),
+                lw=0.6,
+                color="0.55",
+                label=f"{rep.shadow_name or 'shadow'} residual (shadow)",
+            )
+        ax.plot(
+            *_envelope(t, res[:, j]),
+            lw=0.8,
+            color="tab:blue",
+            label=f"{rep.primary_name} residual (decides)",
+        )
         if thr_t is not None and np.isfinite(thr_t[:, j]).any() and thr_t[:, j].any():
             for s in (1, -1):
-                ax.plot(*_envelope(t, s * thr_t[:, j]), color="k", ls="--", lw=0.7,
-                        label="+/- threshold (as applied)")
+                ax.plot(
+                    *_envelope(t, s * thr_t[:, j]),
+                    color="k",
+                    ls="--",
+                    lw=0.7,
+                    label="+/- threshold (as applied)",
+                )
         elif j < len(thr):
             for s in (1, -1):
                 ax.axhline(s * thr[j], color="k", ls="--", lw=0.7, label="+/- threshold")
         ax.set_ylabel(f"{names[j] if j < len(names) else j} [Nm]")
     for m in marks:  # the trip's kind written beside its line, not only in the legend
         if m.kind == "trip":
-            axes[0].text(m.t_rel_s, 0.95, " " + m.label.removeprefix("trip: "),
-                         transform=axes[0].get_xaxis_transform(), va="top", ha="left",
-                         fontsize="small", color=m.colour, fontweight="bold",
-                         bbox={"facecolor": "white", "alpha": 0.8, "lw": 0, "pad": 1})
-    _legend(axes[0], loc="lower left", fontsize="small", ncol=3,
-            bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0)
+            axes[0].text(
+                m.t_rel_s,
+                0.95,
+                " " + m.label.removeprefix("trip: "),
+                transform=axes[0].get_xaxis_transform(),
+                va="top",
+                ha="left",
+                fontsize="small",
+                color=m.colour,
+                fontweight="bold",
+                bbox={"facecolor": "white", "alpha": 0.8, "lw": 0, "pad": 1},
+            )
+    _legend(
+        axes[0],
+        loc="lower left",
+        fontsize="small",
+        ncol=3,
+        bbox_to_anchor=(0.0, 1.02),
+        borderaxespad=0.0,
+    )
     axes[-1].set_xlabel("t from the run's start [s] (daemon clock)")
     fig.suptitle(f"{rep.name}: residuals vs threshold, every trip marked")
     fig.savefig(path, dpi=90)
@@ -966,12 +1120,17 @@ def _sim_times(rep: Report, clock: _Clock) -> np.ndarray | None:
     if sim is None:
         return None
     names = sim.dtype.names or ()
-    if "cycle" in names and clock.cycles is not None and clock.t_cycles is not None \
-            and len(clock.cycles) > 1:
+    if (
+        "cycle" in names
+        and clock.cycles is not None
+        and clock.t_cycles is not None
+        and len(clock.cycles) > 1
+    ):
         # the traced cycles' times, extended by the period past the trace's ends
         c = sim["cycle"].astype(np.float64)
-        return np.interp(c, clock.cycles.astype(np.float64), clock.t_cycles,
-                         left=np.nan, right=np.nan)
+        return np.interp(
+            c, clock.cycles.astype(np.float64), clock.t_cycles, left=np.nan, right=np.nan
+        )
     return sim["t_s"] - sim["t_s"][0] if "t_s" in names else None
 
 
@@ -1018,15 +1177,20 @@ def plot_trip(rep: Report, trip: TripInfo, path: Path) -> bool:
     fields = trace.dtype.names or ()
     res = trace["residual_nm"].reshape(len(trace), -1)[sel]
     n = res.shape[1]
-    shadow = trace["shadow_residual_nm"].reshape(len(trace), -1)[sel] \
-        if "shadow_residual_nm" in fields else None
-    thr_t = trace["collision_threshold_nm"].reshape(len(trace), -1)[sel] \
-        if "collision_threshold_nm" in fields else None
+    shadow = (
+        trace["shadow_residual_nm"].reshape(len(trace), -1)[sel]
+        if "shadow_residual_nm" in fields
+        else None
+    )
+    thr_t = (
+        trace["collision_threshold_nm"].reshape(len(trace), -1)[sel]
+        if "collision_threshold_nm" in fields
+        else None
+    )
     names = [j[0] for j in trip.joints] or [f"j{i + 1}" for i in range(n)]
     sim = rep.sim_truth
     ts = _sim_times(rep, clock)
-    has_force = sim is not None and ts is not None and "contact_force_n" in (sim.dtype.names
-                                                                              or ())
+    has_force = sim is not None and ts is not None and "contact_force_n" in (sim.dtype.names or ())
     # a fault is about timing and frames, not residuals: its plot shows those first
     has_timing = trip.kind != "COLLISION" and "lateness_s" in fields
     rows = n + (1 if has_force else 0) + (1 if has_timing else 0)
@@ -1035,18 +1199,36 @@ def plot_trip(rep: Report, trip: TripInfo, path: Path) -> bool:
     if has_timing:
         ax = axes.pop(0)
         _draw_marks(ax, marks)
-        ax.plot(t, trace["lateness_s"][sel] * 1e3, lw=1.0, color="tab:purple", marker=".",
-                ms=2, label="wake-up lateness [ms]")
+        ax.plot(
+            t,
+            trace["lateness_s"][sel] * 1e3,
+            lw=1.0,
+            color="tab:purple",
+            marker=".",
+            ms=2,
+            label="wake-up lateness [ms]",
+        )
         if "work_us" in fields:
-            ax.plot(t, trace["work_us"][sel] * 1e-3, lw=0.8, color="tab:brown",
-                    label="daemon's work [ms]")
+            ax.plot(
+                t,
+                trace["work_us"][sel] * 1e-3,
+                lw=0.8,
+                color="tab:brown",
+                label="daemon's work [ms]",
+            )
         if rep.period_s:
             ax.axhline(rep.period_s * 1e3, color="0.3", lw=0.7, ls=":", label="cycle period")
         ax.set_ylabel("timing [ms]")
         if "frames_ok" in fields:
             ax2 = ax.twinx()
-            ax2.plot(t, trace["frames_ok"][sel], lw=0.8, color="tab:olive",
-                     drawstyle="steps-post", label="frames accepted per cycle")
+            ax2.plot(
+                t,
+                trace["frames_ok"][sel],
+                lw=0.8,
+                color="tab:olive",
+                drawstyle="steps-post",
+                label="frames accepted per cycle",
+            )
             ax2.set_ylabel("frames")
             ax2.set_ylim(-0.5, max(1.0, float(trace["frames_ok"][sel].max())) * 1.15 + 0.5)
     if has_force:
@@ -1057,31 +1239,51 @@ def plot_trip(rep: Report, trip: TripInfo, path: Path) -> bool:
         _draw_marks(ax, marks)
         for j in range(f.shape[1]):
             # a sample holds for its cycle: steps, so the onset is not drawn a cycle early
-            ax.plot(ts[fsel], f[fsel, j], lw=1.0, drawstyle="steps-post",
-                    label=rep.contact_name(j))
+            ax.plot(ts[fsel], f[fsel, j], lw=1.0, drawstyle="steps-post", label=rep.contact_name(j))
         ax.set_ylabel("force [N]")
         _legend(ax, fontsize="x-small", loc="upper left")
     for j, ax in enumerate(axes):
         _draw_marks(ax, marks)
         if shadow is not None and np.isfinite(shadow[:, j]).any():
-            ax.plot(t, shadow[:, j], lw=0.8, color="0.55",
-                    label=f"{rep.shadow_name or 'shadow'} (shadow)")
-        ax.plot(t, res[:, j], lw=1.0, color="tab:blue", marker=".", ms=2,
-                label=f"{rep.primary_name} (decides)")
+            ax.plot(
+                t,
+                shadow[:, j],
+                lw=0.8,
+                color="0.55",
+                label=f"{rep.shadow_name or 'shadow'} (shadow)",
+            )
+        ax.plot(
+            t,
+            res[:, j],
+            lw=1.0,
+            color="tab:blue",
+            marker=".",
+            ms=2,
+            label=f"{rep.primary_name} (decides)",
+        )
         if thr_t is not None:
             for s in (1, -1):
                 ax.plot(t, s * thr_t[:, j], color="k", ls="--", lw=0.7, label="+/- threshold")
         over = j + 1 in (trip.event.get("joints") or [])  # the joints the trip names
-        ax.set_ylabel(f"{names[j] if j < len(names) else j} [Nm]" + (" TRIP" if over else ""),
-                      color="tab:red" if over else "k",
-                      fontweight="bold" if over else "normal")
+        ax.set_ylabel(
+            f"{names[j] if j < len(names) else j} [Nm]" + (" TRIP" if over else ""),
+            color="tab:red" if over else "k",
+            fontweight="bold" if over else "normal",
+        )
     first = fig.axes[0]  # the top panel (a twin axis is added after every subplot)
     handles: dict[str, Any] = {}
     for ax in fig.axes:
         h, lab = ax.get_legend_handles_labels()
         handles.update(zip(lab, h, strict=True))
-    first.legend(handles.values(), handles.keys(), loc="lower left", fontsize="x-small",
-                 ncol=3, bbox_to_anchor=(0.0, 1.02), borderaxespad=0.0)
+    first.legend(
+        handles.values(),
+        handles.keys(),
+        loc="lower left",
+        fontsize="x-small",
+        ncol=3,
+        bbox_to_anchor=(0.0, 1.02),
+        borderaxespad=0.0,
+    )
     axes[-1].set_xlabel("t from the run's start [s] (daemon clock)")
     axes[-1].set_xlim(lo, hi)
     period = rep.period_s
@@ -1090,8 +1292,10 @@ def plot_trip(rep: Report, trip: TripInfo, path: Path) -> bool:
         delays.append(f"onset -> detection {_ms(trip.cycle - trip.onset_cycle, period)}")
     if trip.stop_cycle is not None:
         delays.append(f"detection -> STOP sent {_ms(int(trip.stop_cycle) - trip.cycle, period)}")
-    fig.suptitle(f"{rep.name}: trip {trip.index}, {trip.kind} at cycle {trip.cycle}"
-                 + ("\n" + "; ".join(delays) if delays else ""))
+    fig.suptitle(
+        f"{rep.name}: trip {trip.index}, {trip.kind} at cycle {trip.cycle}"
+        + ("\n" + "; ".join(delays) if delays else "")
+    )
     fig.savefig(path, dpi=90)
     rep.plot_marks[path.name] = marks
     return True
@@ -1119,22 +1323,34 @@ def _realtime_lines(start: dict[str, Any]) -> list[str]:
     if not g:
         return ["not recorded in the start event"]
     if g.get("clock") == "lockstep":
-        return ["lockstep clock: simulated time, no realtime scheduling requested (timing "
-                "figures below are not the host's realtime behaviour)"]
+        return [
+            "lockstep clock: simulated time, no realtime scheduling requested (timing "
+            "figures below are not the host's realtime behaviour)"
+        ]
     out = []
     sf = g.get("sched_fifo")
-    out.append(f"scheduler: SCHED_FIFO priority {sf}" if sf not in (False, None)
-               else f"scheduler: SCHED_FIFO NOT granted ({g.get('sched_fifo_error', 'unknown')})")
+    out.append(
+        f"scheduler: SCHED_FIFO priority {sf}"
+        if sf not in (False, None)
+        else f"scheduler: SCHED_FIFO NOT granted ({g.get('sched_fifo_error', 'unknown')})"
+    )
     if "sched_policy" in g:
-        out.append(f"scheduler read back after the request: {g['sched_policy']} priority "
-                   f"{g.get('sched_priority')}")
+        out.append(
+            f"scheduler read back after the request: {g['sched_policy']} priority "
+            f"{g.get('sched_priority')}"
+        )
     ml = g.get("mlockall")
     if ml is not None:
-        out.append("memory: mlockall granted" if ml
-                   else f"memory: mlockall NOT granted ({g.get('mlockall_error', 'unknown')})")
+        out.append(
+            "memory: mlockall granted"
+            if ml
+            else f"memory: mlockall NOT granted ({g.get('mlockall_error', 'unknown')})"
+        )
     if "cpu_affinity" in g:
-        out.append(f"CPU affinity: {_value_text(g['cpu_affinity'])}"
-                   + (f" of {g['cpus_online']} online" if g.get("cpus_online") else ""))
+        out.append(
+            f"CPU affinity: {_value_text(g['cpu_affinity'])}"
+            + (f" of {g['cpus_online']} online" if g.get("cpus_online") else "")
+        )
     else:
         out.append("CPU affinity: not recorded by this version")
     for k in ("gc", "switch_interval_s"):
@@ -1142,14 +1358,33 @@ def _realtime_lines(start: dict[str, Any]) -> list[str]:
             out.append(f"{k}: {_value_text(g[k])}")
     aw = start.get("audit_writer") or {}
     if aw:
-        out.append("audit writer: " + (f"SCHED_FIFO {aw.get('writer_sched_fifo')}"
-                   if aw.get("writer_sched_fifo") not in (False, None)
-                   else f"no SCHED_FIFO ({aw.get('writer_sched_error', 'unknown')})")
-                   + (f", boost {aw['writer_boost']}" if aw.get("writer_boost") else ""))
-    rest = {k: v for k, v in g.items() if k not in {"clock", "sched_fifo", "sched_fifo_error",
-                                                  "mlockall", "mlockall_error", "cpu_affinity",
-                                                  "cpus_online", "gc", "switch_interval_s",
-                                                  "sched_policy", "sched_priority"}}
+        out.append(
+            "audit writer: "
+            + (
+                f"SCHED_FIFO {aw.get('writer_sched_fifo')}"
+                if aw.get("writer_sched_fifo") not in (False, None)
+                else f"no SCHED_FIFO ({aw.get('writer_sched_error', 'unknown')})"
+            )
+            + (f", boost {aw['writer_boost']}" if aw.get("writer_boost") else "")
+        )
+    rest = {
+        k: v
+        for k, v in g.items()
+        if k
+        not in {
+            "clock",
+            "sched_fifo",
+            "sched_fifo_error",
+            "mlockall",
+            "mlockall_error",
+            "cpu_affinity",
+            "cpus_online",
+            "gc",
+            "switch_interval_s",
+            "sched_policy",
+            "sched_priority",
+        }
+    }
     if rest:
         out.append("also: " + _value_text(rest))
     return out
@@ -1159,25 +1394,38 @@ def _audit_completeness(rep: Report) -> list[str]:
     audit = rep.audit
     if audit is None:
         return ["audit completeness: unknown, run did not end cleanly"]
-    head = "audit completeness: " + (
-        ("complete (nothing handed to the trail is missing)" if audit["complete"]
-         else "INCOMPLETE (see below)") if audit.get("complete") is not None else "unrecorded"
-    ) + f", from the `{rep.audit_source}` event"
+    head = (
+        "audit completeness: "
+        + (
+            (
+                "complete (nothing handed to the trail is missing)"
+                if audit["complete"]
+                else "INCOMPLETE (see below)"
+            )
+            if audit.get("complete") is not None
+            else "unrecorded"
+        )
+        + f", from the `{rep.audit_source}` event"
+    )
     parts = []
     for name, st in (audit.get("streams") or {}).items():
         lost = st.get("lost_rows", st.get("dropped_rows", 0))
         parts.append(f"{name}: {lost} of {st.get('committed')} rows lost")
     if audit.get("raw_bus_log", True) and "frames_seen" in audit:
-        parts.append(f"frames: {audit.get('frames_lost', audit.get('frames_dropped', 0))} of "
-                     f"{audit.get('frames_seen')} lost")
+        parts.append(
+            f"frames: {audit.get('frames_lost', audit.get('frames_dropped', 0))} of "
+            f"{audit.get('frames_seen')} lost"
+        )
     elif not audit.get("raw_bus_log", True):
         parts.append("frames: raw bus log off")
     if "events_written" in audit:
         lost = int(audit.get("events_lost") or 0) + int(audit.get("events_unwritten") or 0)
         parts.append(f"events: {lost} lost, {audit['events_written']} written")
     if "flight_dumps" in audit:
-        parts.append(f"flight dumps: {audit['flight_dumps']} written, "
-                     f"{int(audit.get('flight_dumps_failed') or 0)} failed")
+        parts.append(
+            f"flight dumps: {audit['flight_dumps']} written, "
+            f"{int(audit.get('flight_dumps_failed') or 0)} failed"
+        )
     return [head] + (["  " + "; ".join(parts)] if parts else [])
 
 
@@ -1189,59 +1437,88 @@ def _summary(rep: Report) -> list[str]:
     scen = next((e for e in rep.events if e.get("event") == "scenario"), None)
     robot = start.get("robot") or rep.trace_meta.get("robot") or "unknown"
     period = rep.period_s
-    lines.append(f"- run: `{rep.name}`; robot {robot}"
-                 + (f", {start['n_joints']} joints" if start.get("n_joints") else "")
-                 + (f", {period * 1e3:g} ms cycle" if period else "")
-                 + f", clock {rep.clock_kind}")
+    lines.append(
+        f"- run: `{rep.name}`; robot {robot}"
+        + (f", {start['n_joints']} joints" if start.get("n_joints") else "")
+        + (f", {period * 1e3:g} ms cycle" if period else "")
+        + f", clock {rep.clock_kind}"
+    )
     if scen:
-        lines.append(f"- scenario: {scen.get('name')}: {scen.get('description')} "
-                     f"({scen.get('source')})")
-    lines.append(f"- observers: {rep.primary_name} decides"
-                 + (f", {rep.shadow_name} runs beside it as the shadow" if rep.shadow_name
-                    else ", no shadow"))
+        lines.append(
+            f"- scenario: {scen.get('name')}: {scen.get('description')} ({scen.get('source')})"
+        )
+    lines.append(
+        f"- observers: {rep.primary_name} decides"
+        + (
+            f", {rep.shadow_name} runs beside it as the shadow"
+            if rep.shadow_name
+            else ", no shadow"
+        )
+    )
     thr = _floats(start.get("thresholds_nm")) or _floats(rep.trace_meta.get("thresholds_nm"))
     if thr:
         lines.append("- static thresholds [Nm]: " + ", ".join(_num(x) for x in thr))
-    lines.append(f"- software: rtdaemon {soft.get('rtdaemon_version', 'unknown')}, commit "
-                 f"{soft.get('git_commit') or 'unknown'}")
+    lines.append(
+        f"- software: rtdaemon {soft.get('rtdaemon_version', 'unknown')}, commit "
+        f"{soft.get('git_commit') or 'unknown'}"
+    )
     for key, label in (("config", "config"), ("urdf", "URDF"), ("frame_set", "frame set")):
         f = soft.get(key) or {}
         if key == "config" and not f:
             f = {"path": start.get("config_path"), "sha256": start.get("config_sha256")}
         now = file_sha256(f.get("path")) if f.get("path") else None
-        check = ("" if not f.get("sha256") or not f.get("path") else
-                 "; the file is no longer there" if now is None else
-                 "; the file on disk still has it" if now == f["sha256"] else
-                 f"; the file on disk has CHANGED since the run (now {now})")
-        lines.append(f"- {label}: {f.get('path') or 'unknown'}, sha256 "
-                     f"{f.get('sha256') or 'unknown'}{check}")
+        check = (
+            ""
+            if not f.get("sha256") or not f.get("path")
+            else "; the file is no longer there"
+            if now is None
+            else "; the file on disk still has it"
+            if now == f["sha256"]
+            else f"; the file on disk has CHANGED since the run (now {now})"
+        )
+        lines.append(
+            f"- {label}: {f.get('path') or 'unknown'}, sha256 {f.get('sha256') or 'unknown'}{check}"
+        )
     lines.append(f"- started: {start.get('ts_wall', 'no start event')}")
     dur = []
     if rep.n_cycles:
         dur.append(f"{rep.n_cycles} cycles traced ({rep.first_cycle}..{rep.last_cycle})")
         if period and rep.first_cycle is not None and rep.last_cycle is not None:
             dur.append(f"{(rep.last_cycle - rep.first_cycle + 1) * period:.3f} s of cycles")
-    if shut and start and isinstance(shut.get("t_mono_s"), float) \
-            and isinstance(start.get("t_mono_s"), float):
-        dur.append(f"{shut['t_mono_s'] - start['t_mono_s']:.3f} s wall from start to "
-                   "shutdown")
+    if (
+        shut
+        and start
+        and isinstance(shut.get("t_mono_s"), float)
+        and isinstance(start.get("t_mono_s"), float)
+    ):
+        dur.append(f"{shut['t_mono_s'] - start['t_mono_s']:.3f} s wall from start to shutdown")
     lines.append("- duration: " + ("; ".join(dur) if dur else "unknown"))
     if shut:
-        lines.append(f"- ended: state {shut.get('state')}"
-                     + (", latched (the next start comes up latched until a re-arm)"
-                        if shut.get("latched") else "")
-                     + f"; {shut.get('cycles')} cycles run, overruns {shut.get('overruns')}, "
-                     f"deadline misses {shut.get('deadline_misses')}, skipped cycles "
-                     f"{shut.get('skipped_cycles')}")
+        lines.append(
+            f"- ended: state {shut.get('state')}"
+            + (
+                ", latched (the next start comes up latched until a re-arm)"
+                if shut.get("latched")
+                else ""
+            )
+            + f"; {shut.get('cycles')} cycles run, overruns {shut.get('overruns')}, "
+            f"deadline misses {shut.get('deadline_misses')}, skipped cycles "
+            f"{shut.get('skipped_cycles')}"
+        )
     else:
         lines.append("- ended: no `shutdown` event: the run did not end cleanly")
     if rep.trips:
         lines.append(f"- trips: {len(rep.trips)}")
         for tr in rep.trips:
-            what = tr.kind + (f", joints {tr.event.get('joints')}, link {tr.event.get('link')}"
-                              if tr.kind == "COLLISION" else "")
-            lines.append(f"  - trip {tr.index}: {what} at cycle {tr.cycle} "
-                         f"(t = {_fmt(tr.t_rel_s, '.4f')} s), STOP {tr.stop_reason or '?'}")
+            what = tr.kind + (
+                f", joints {tr.event.get('joints')}, link {tr.event.get('link')}"
+                if tr.kind == "COLLISION"
+                else ""
+            )
+            lines.append(
+                f"  - trip {tr.index}: {what} at cycle {tr.cycle} "
+                f"(t = {_fmt(tr.t_rel_s, '.4f')} s), STOP {tr.stop_reason or '?'}"
+            )
     else:
         lines.append("- trips: none")
     faults = [e for e in rep.events if e.get("event") == "fault"]
@@ -1249,22 +1526,29 @@ def _summary(rep: Report) -> list[str]:
         counts: dict[str, list[int]] = {}
         for e in faults:
             counts.setdefault(str(e.get("code")), []).append(int(e.get("cycle") or -1))
-        lines.append("- faults: " + "; ".join(
-            f"{code} x{len(c)} (first cycle {c[0]})" for code, c in counts.items()))
+        lines.append(
+            "- faults: "
+            + "; ".join(f"{code} x{len(c)} (first cycle {c[0]})" for code, c in counts.items())
+        )
     else:
         lines.append("- faults: none")
     onsets = (shut or {}).get("fault_onsets")
     if onsets:
         lines.append(f"  - fault onsets by code (shutdown event): {_value_text(onsets)}")
     lat = {s.key: s for s in rep.latencies}
-    shown = [k for k in ("work", "cpu", "compute_to_stop", "sync_to_last_frame",
-                         "wakeup_lateness") if k in lat and lat[k].n]
+    shown = [
+        k
+        for k in ("work", "cpu", "compute_to_stop", "sync_to_last_frame", "wakeup_lateness")
+        if k in lat and lat[k].n
+    ]
     if shown:
         lines.append("- latency (µs, p50 / p99 / p99.9 / max):")
         for k in shown:
             s = lat[k]
-            lines.append(f"  - {s.label}: {_fmt(s.p50_us)} / {_fmt(s.p99_us)} / "
-                         f"{_fmt(s.p999_us)} / {_fmt(s.max_us)} (n {s.n})")
+            lines.append(
+                f"  - {s.label}: {_fmt(s.p50_us)} / {_fmt(s.p99_us)} / "
+                f"{_fmt(s.p999_us)} / {_fmt(s.max_us)} (n {s.n})"
+            )
     ac = _audit_completeness(rep)
     lines.append("- " + ac[0])
     lines += [f"  - {x.strip()}" for x in ac[1:]]
@@ -1273,8 +1557,9 @@ def _summary(rep: Report) -> list[str]:
     rt = _realtime_lines(start) if start else ["no start event"]
     lines.append("- realtime settings as granted: " + rt[0])
     lines += [f"  - {x}" for x in rt[1:]]
-    lines.append(f"- notes: {len(rep.notes)}" + (" (see *What is missing or suspect*)"
-                                                  if rep.notes else ""))
+    lines.append(
+        f"- notes: {len(rep.notes)}" + (" (see *What is missing or suspect*)" if rep.notes else "")
+    )
     return lines + [""]
 
 
@@ -1287,62 +1572,90 @@ def _detail_of(rep: Report, ev: dict[str, Any]) -> str:
 def _trip_section(rep: Report, tr: TripInfo) -> list[str]:
     p = rep.period_s
     ev = tr.event
-    lines = [f"### Trip {tr.index}: {tr.kind} at cycle {tr.cycle} "
-             f"(t = {_fmt(tr.t_rel_s, '.4f')} s)", "", "| | |", "|---|---|"]
-    lines.append(f"| kind | {tr.kind} (`{ev.get('event')}` event); STOP reason "
-                 f"{tr.stop_reason or 'unknown'} |")
+    lines = [
+        f"### Trip {tr.index}: {tr.kind} at cycle {tr.cycle} (t = {_fmt(tr.t_rel_s, '.4f')} s)",
+        "",
+        "| | |",
+        "|---|---|",
+    ]
+    lines.append(
+        f"| kind | {tr.kind} (`{ev.get('event')}` event); STOP reason "
+        f"{tr.stop_reason or 'unknown'} |"
+    )
     if tr.kind == "COLLISION":
-        lines.append(f"| joints over threshold | {_value_text(ev.get('joints'))} "
-                     f"(active: {_value_text(ev.get('joints_active'))}) |")
+        lines.append(
+            f"| joints over threshold | {_value_text(ev.get('joints'))} "
+            f"(active: {_value_text(ev.get('joints_active'))}) |"
+        )
         lines.append(f"| link | {ev.get('link')}: {_cell(ev.get('link_note') or '')} |")
     else:
         lines.append(f"| fault detail | {_cell(_detail_of(rep, ev))} |")
     if tr.onset_cycle is not None:
-        lines.append(f"| contact onset (ground truth) | {_cell(tr.onset_contact)} at cycle "
-                     f"{tr.onset_cycle} (t = {_fmt(tr.onset_t_rel_s, '.4f')} s) |")
+        lines.append(
+            f"| contact onset (ground truth) | {_cell(tr.onset_contact)} at cycle "
+            f"{tr.onset_cycle} (t = {_fmt(tr.onset_t_rel_s, '.4f')} s) |"
+        )
         lines.append(f"| onset -> detection | {_ms(tr.cycle - tr.onset_cycle, p)} |")
     elif tr.kind == "COLLISION":
-        lines.append("| contact onset (ground truth) | none recorded (no simulator ground "
-                     "truth, or no contact before the trip) |")
+        lines.append(
+            "| contact onset (ground truth) | none recorded (no simulator ground "
+            "truth, or no contact before the trip) |"
+        )
     if tr.stop_cycle is not None:
         lag = (tr.stop_event or {}).get("lag_cycles")
-        lines.append(f"| detection -> STOP sent | {_ms(int(tr.stop_cycle) - tr.cycle, p)} "
-                     f"(stop_sent at cycle {tr.stop_cycle}, lag_cycles {lag}) |")
+        lines.append(
+            f"| detection -> STOP sent | {_ms(int(tr.stop_cycle) - tr.cycle, p)} "
+            f"(stop_sent at cycle {tr.stop_cycle}, lag_cycles {lag}) |"
+        )
         if tr.onset_cycle is not None:
-            lines.append(f"| onset -> STOP sent | {_ms(int(tr.stop_cycle) - tr.onset_cycle, p)}"
-                         " |")
+            lines.append(f"| onset -> STOP sent | {_ms(int(tr.stop_cycle) - tr.onset_cycle, p)} |")
         row = _row_at(rep.trace, int(tr.stop_cycle))
-        if row is not None and "t_stop_sent_s" in (row.dtype.names or ()) \
-                and np.isfinite(row["t_stop_sent_s"]):
-            lines.append(f"| within the STOP cycle | compute done -> STOP sent "
-                         f"{(row['t_stop_sent_s'] - row['t_compute_done_s']) * 1e6:.1f} µs; "
-                         f"SYNC -> STOP sent {(row['t_stop_sent_s'] - row['t_sync_s']) * 1e6:.1f}"
-                         " µs |")
+        if (
+            row is not None
+            and "t_stop_sent_s" in (row.dtype.names or ())
+            and np.isfinite(row["t_stop_sent_s"])
+        ):
+            lines.append(
+                f"| within the STOP cycle | compute done -> STOP sent "
+                f"{(row['t_stop_sent_s'] - row['t_compute_done_s']) * 1e6:.1f} µs; "
+                f"SYNC -> STOP sent {(row['t_stop_sent_s'] - row['t_sync_s']) * 1e6:.1f}"
+                " µs |"
+            )
     else:
         lines.append("| STOP sent | no stop_sent event for this trip |")
     sf = tr.stop_frame
     if sf:
         after = sf.get("after_trip_event_ms")
-        lines.append(f"| STOP frame on the bus | t = {sf['t_s']:.6f} s ({_utc(sf['t_s'])}), "
-                     f"id 0x{sf['id']:03X}, data {sf['data_hex']}: reason {sf['reason']}, "
-                     f"joint mask 0b{sf['joint_mask']:b}, cycle {sf['cycle_mod_2_16']} (mod "
-                     "2^16), from frames.bin"
-                     + (f"; {after:+.3f} ms after the trip event's wall stamp"
-                        if after is not None else "")
-                     + (f"; {sf['decoded_with']}" if sf.get("decoded_with") else "") + " |")
+        lines.append(
+            f"| STOP frame on the bus | t = {sf['t_s']:.6f} s ({_utc(sf['t_s'])}), "
+            f"id 0x{sf['id']:03X}, data {sf['data_hex']}: reason {sf['reason']}, "
+            f"joint mask 0b{sf['joint_mask']:b}, cycle {sf['cycle_mod_2_16']} (mod "
+            "2^16), from frames.bin"
+            + (f"; {after:+.3f} ms after the trip event's wall stamp" if after is not None else "")
+            + (f"; {sf['decoded_with']}" if sf.get("decoded_with") else "")
+            + " |"
+        )
     else:
         lines.append(f"| STOP frame on the bus | not found: {_cell(tr.stop_frame_note)} |")
-    lines += ["", f"Every joint at the trip cycle (from {tr.values_from}; threshold as the "
-              "detector applied it that cycle):", ""]
+    lines += [
+        "",
+        f"Every joint at the trip cycle (from {tr.values_from}; threshold as the "
+        "detector applied it that cycle):",
+        "",
+    ]
     sh = rep.shadow_name or "shadow"
-    lines += [f"| joint | {rep.primary_name} residual [Nm] | {sh} residual [Nm] | "
-              "threshold [Nm] | abs(residual) / threshold | over |",
-              "|---|---:|---:|---:|---:|---|"]
+    lines += [
+        f"| joint | {rep.primary_name} residual [Nm] | {sh} residual [Nm] | "
+        "threshold [Nm] | abs(residual) / threshold | over |",
+        "|---|---:|---:|---:|---:|---|",
+    ]
     for name, r, s, t in tr.joints:
         ratio = abs(r) / t if r is not None and t else None
         over = "yes" if ratio is not None and ratio >= 1.0 else ""
-        lines.append(f"| {name} | {_fmt(r, '+.4f')} | {_fmt(s, '+.4f')} | {_fmt(t, '.4f')} | "
-                     f"{_fmt(ratio, '.3f')} | {over} |")
+        lines.append(
+            f"| {name} | {_fmt(r, '+.4f')} | {_fmt(s, '+.4f')} | {_fmt(t, '.4f')} | "
+            f"{_fmt(ratio, '.3f')} | {over} |"
+        )
     if tr.plot:
         lines += ["", f"![trip {tr.index} zoomed]({tr.plot})"]
     return lines + [""]
@@ -1363,21 +1676,29 @@ def _render(rep: Report) -> str:
     if rep.latencies:
         lines += ["| stage | n | p50 | p99 | p99.9 | max |", "|---|---:|---:|---:|---:|---:|"]
         for s in rep.latencies:
-            lines.append(f"| {s.label} | {s.n} | {_fmt(s.p50_us)} | {_fmt(s.p99_us)} | "
-                         f"{_fmt(s.p999_us)} | {_fmt(s.max_us)} |")
+            lines.append(
+                f"| {s.label} | {s.n} | {_fmt(s.p50_us)} | {_fmt(s.p99_us)} | "
+                f"{_fmt(s.p999_us)} | {_fmt(s.max_us)} |"
+            )
     else:
         lines.append("no trace records")
     if rep.clock_kind == "lockstep":
-        lines += ["", "Lockstep run: the simulated drives answer inside the cycle, so *SYNC sent "
-                  "-> last frame in* holds the simulator's work (the plant's integration), not a "
-                  "bus latency; the daemon's own work is in the last two rows. Realtime figures "
-                  "come from `rtdaemon run` and the realtime benchmark."]
+        lines += [
+            "",
+            "Lockstep run: the simulated drives answer inside the cycle, so *SYNC sent "
+            "-> last frame in* holds the simulator's work (the plant's integration), not a "
+            "bus latency; the daemon's own work is in the last two rows. Realtime figures "
+            "come from `rtdaemon run` and the realtime benchmark.",
+        ]
     lines += ["", "## Timeline", ""]
     if rep.timeline:
-        lines += ["t [s] is the time from the run's `start` event on the daemon's clock "
-                  "(simulated in lockstep, monotonic in a realtime run): a row with a cycle at "
-                  "that cycle's start, a row without one when it was emitted. Rows in time "
-                  "order, every field shown.", ""]
+        lines += [
+            "t [s] is the time from the run's `start` event on the daemon's clock "
+            "(simulated in lockstep, monotonic in a realtime run): a row with a cycle at "
+            "that cycle's start, a row without one when it was emitted. Rows in time "
+            "order, every field shown.",
+            "",
+        ]
         lines += ["| t [s] | cycle | what | detail |", "|---:|---:|---|---|"]
         for e in rep.timeline:
             cyc = "-" if e.cycle is None else str(e.cycle)
@@ -1385,14 +1706,22 @@ def _render(rep: Report) -> str:
     else:
         lines.append("no events")
     if rep.detection:
-        lines += [""] + [f"- {k}: {_fmt(v, '.3g') if isinstance(v, float) else v}"
-                         for k, v in rep.detection.items()]
+        lines += [""] + [
+            f"- {k}: {_fmt(v, '.3g') if isinstance(v, float) else v}"
+            for k, v in rep.detection.items()
+        ]
     overview = [p for p in rep.plots if not p.startswith("trip_")]
     if overview:
         lines += ["", "## Plots", ""] + [f"![{p}]({p})" for p in overview]
     if rep.start:
-        lines += ["", "## Appendix: the start event in full", "", "```json",
-                  json.dumps(rep.start, indent=1, sort_keys=False, default=str), "```"]
+        lines += [
+            "",
+            "## Appendix: the start event in full",
+            "",
+            "```json",
+            json.dumps(rep.start, indent=1, sort_keys=False, default=str),
+            "```",
+        ]
     return "\n".join(lines) + "\n"
 
 
@@ -1428,7 +1757,7 @@ def to_html(markdown: str, run_dir: Path) -> str:
             j = i + 1
             while j < len(lines) and not lines[j].startswith("```"):
                 j += 1
-            body.append("<pre>" + html.escape("\n".join(lines[i + 1:j])) + "</pre>")
+            body.append("<pre>" + html.escape("\n".join(lines[i + 1 : j])) + "</pre>")
             i = j + 1
             continue
         m = re.match(r"^(#{1,4}) (.*)$", line)
@@ -1449,9 +1778,14 @@ def to_html(markdown: str, run_dir: Path) -> str:
             if any(head):
                 out.append("<tr>" + "".join(f"<th>{_inline(c)}</th>" for c in head) + "</tr>")
             for r in rows[2:]:
-                out.append("<tr>" + "".join(
-                    f"<td class=\"{align[k] if k < len(align) else ''}\">{_inline(c)}</td>"
-                    for k, c in enumerate(r)) + "</tr>")
+                out.append(
+                    "<tr>"
+                    + "".join(
+                        f'<td class="{align[k] if k < len(align) else ""}">{_inline(c)}</td>'
+                        for k, c in enumerate(r)
+                    )
+                    + "</tr>"
+                )
             body.append("\n".join(out) + "</table>")
             i = j
             continue
@@ -1465,8 +1799,9 @@ def to_html(markdown: str, run_dir: Path) -> str:
                 if sub:  # a sub-list lives inside its parent's <li>
                     out.append(("" if nested else "<ul>") + f"<li>{text}</li>")
                 else:
-                    out.append(("</ul></li>" if nested else "</li>" if j > i else "")
-                               + f"<li>{text}")
+                    out.append(
+                        ("</ul></li>" if nested else "</li>" if j > i else "") + f"<li>{text}"
+                    )
                 nested = sub
                 j += 1
             out.append(("</ul></li>" if nested else "</li>") + "</ul>")
@@ -1479,16 +1814,21 @@ def to_html(markdown: str, run_dir: Path) -> str:
                 png = run_dir / m.group(2)
                 if png.is_file():
                     data = base64.b64encode(png.read_bytes()).decode("ascii")
-                    body.append(f"<p><img alt=\"{html.escape(m.group(1))}\" "
-                                f"src=\"data:image/png;base64,{data}\"></p>")
+                    body.append(
+                        f'<p><img alt="{html.escape(m.group(1))}" '
+                        f'src="data:image/png;base64,{data}"></p>'
+                    )
                 else:
                     body.append(f"<p>[{html.escape(m.group(2))} missing]</p>")
             elif line.strip():
                 body.append(f"<p>{_inline(line)}</p>")
         i += 1
-    return ("<!DOCTYPE html>\n<html><head><meta charset=\"utf-8\">"
-            f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>\n"
-            + "\n".join(body) + "\n</body></html>\n")
+    return (
+        '<!DOCTYPE html>\n<html><head><meta charset="utf-8">'
+        f"<title>{html.escape(title)}</title><style>{_CSS}</style></head><body>\n"
+        + "\n".join(body)
+        + "\n</body></html>\n"
+    )
 
 
 def write_report(run_dir: str | Path) -> str:
@@ -1497,16 +1837,20 @@ def write_report(run_dir: str | Path) -> str:
     rep = build_report(run_dir)
     run_dir = Path(run_dir)
     if run_dir.is_dir():
-        for name, fn in (("residuals.png", plot_residuals),
-                         ("contact_force.png", plot_contact_force)):
+        for name, fn in (
+            ("residuals.png", plot_residuals),
+            ("contact_force.png", plot_contact_force),
+        ):
             try:
                 if fn(rep, run_dir / name):
                     rep.plots.append(name)
             except Exception as exc:  # noqa: BLE001 - a plot must never cost the report
                 rep.notes.append(f"{name} not drawn: {exc!r}")
         if len(rep.trips) > TRIP_PLOTS_MAX:
-            rep.notes.append(f"{len(rep.trips)} trips: the first {TRIP_PLOTS_MAX} are plotted "
-                             "zoomed, every one is tabled in full")
+            rep.notes.append(
+                f"{len(rep.trips)} trips: the first {TRIP_PLOTS_MAX} are plotted "
+                "zoomed, every one is tabled in full"
+            )
         for tr in rep.trips[:TRIP_PLOTS_MAX]:
             name = f"trip_{tr.index}_cycle_{tr.cycle}.png"
             try:
@@ -1518,8 +1862,10 @@ def write_report(run_dir: str | Path) -> str:
         if rep.n_frames and rep.blf_missing and not (run_dir / RECOVERED_BLF_FILE).exists():
             try:
                 recover_blf(run_dir)
-                rep.notes.append("frames.recovered.blf written from frames.bin (replayable with "
-                                 "`python -m can.player`)")
+                rep.notes.append(
+                    "frames.recovered.blf written from frames.bin (replayable with "
+                    "`python -m can.player`)"
+                )
             except Exception as exc:  # noqa: BLE001
                 rep.notes.append(f"frames.recovered.blf not written: {exc!r}")
     text = rep.markdown()

@@ -97,19 +97,29 @@ class Rig:
     :param codec, start_latched, latched_reason, notifier: for :class:`CycleLoop`.
     """
 
-    def __init__(self, cfg: Config, *, scenario: Scenario | None = None,
-                 hold_q: np.ndarray | None = None, tamper: Tamper | None = None,
-                 responder: Callable[[Config, can.BusABC], Responder] | None = None,
-                 bus_channel: str | None = None, receive_own_messages: bool = False,
-                 sniffer: bool = False,
-                 wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None,
-                 clock: ClockFactory | None = None,
-                 peers: Iterable[Callable[[Rig], bool]] = (),
-                 audit: bool = True, audit_parent: str | Path | None = None,
-                 run_name: str | None = None, lossless: bool | None = None,
-                 codec: FrameCodec | None = None, start_latched: bool | str = False,
-                 latched_reason: StopReason = StopReason.INTERNAL_ERROR,
-                 notifier: Notifier | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Config,
+        *,
+        scenario: Scenario | None = None,
+        hold_q: np.ndarray | None = None,
+        tamper: Tamper | None = None,
+        responder: Callable[[Config, can.BusABC], Responder] | None = None,
+        bus_channel: str | None = None,
+        receive_own_messages: bool = False,
+        sniffer: bool = False,
+        wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None,
+        clock: ClockFactory | None = None,
+        peers: Iterable[Callable[[Rig], bool]] = (),
+        audit: bool = True,
+        audit_parent: str | Path | None = None,
+        run_name: str | None = None,
+        lossless: bool | None = None,
+        codec: FrameCodec | None = None,
+        start_latched: bool | str = False,
+        latched_reason: StopReason = StopReason.INTERNAL_ERROR,
+        notifier: Notifier | None = None,
+    ) -> None:
         self.cfg = cfg
         self.channel = bus_channel or f"rtdaemon-rig-{os.getpid()}-{next(_channels)}"
         self.bus_daemon: can.BusABC | None = None
@@ -122,8 +132,9 @@ class Rig:
         self._closed = False
         fd = cfg.bus.fd
         try:
-            self.bus_daemon = open_bus("virtual", self.channel, fd=fd,
-                                       receive_own_messages=receive_own_messages)
+            self.bus_daemon = open_bus(
+                "virtual", self.channel, fd=fd, receive_own_messages=receive_own_messages
+            )
             self.bus_sim = bus_sim = open_bus("virtual", self.channel, fd=fd)
             if sniffer:
                 self.bus_sniffer = open_bus("virtual", self.channel, fd=fd)
@@ -131,26 +142,47 @@ class Rig:
             self.codec = codec if codec is not None else frame_codec(cfg)
             self.node: Any = self._drives(bus_sim, scenario, hold_q, tamper, responder)
             extra = [(lambda p=p: p(self)) for p in peers]
-            self.clock: Clock = (clock or default_clock(cfg))(cfg.cycle.period_s,
-                                                              [self.node.service, *extra])
+            self.clock: Clock = (clock or default_clock(cfg))(
+                cfg.cycle.period_s, [self.node.service, *extra]
+            )
             self.bus = wrap_bus(self.bus_daemon) if wrap_bus is not None else self.bus_daemon
             if audit:
                 name = run_name or (scenario.name if scenario is not None else "rig")
                 self.trail = AuditTrail.from_config(
-                    cfg, name, parent_dir=audit_parent, lossless=lossless,
-                    clock=self.clock.now, extra_fields=TRACE_EXTRA_FIELDS)
-            self._loop = CycleLoop(cfg, self.bus, self.clock, self.trail, codec=self.codec,
-                                  start_latched=start_latched, notifier=notifier,
-                                  latched_reason=latched_reason)
+                    cfg,
+                    name,
+                    parent_dir=audit_parent,
+                    lossless=lossless,
+                    clock=self.clock.now,
+                    extra_fields=TRACE_EXTRA_FIELDS,
+                )
+            self._loop = CycleLoop(
+                cfg,
+                self.bus,
+                self.clock,
+                self.trail,
+                codec=self.codec,
+                start_latched=start_latched,
+                notifier=notifier,
+                latched_reason=latched_reason,
+            )
         except BaseException:
             self.close()
             raise
 
-    def _drives(self, bus_sim: can.BusABC, scenario: Scenario | None, hold_q: np.ndarray | None,
-                tamper: Tamper | None,
-                responder: Callable[[Config, can.BusABC], Responder] | None) -> Any:
-        if sum(x is not None for x in (scenario, responder)) + (
-                hold_q is not None or tamper is not None) > 1:
+    def _drives(
+        self,
+        bus_sim: can.BusABC,
+        scenario: Scenario | None,
+        hold_q: np.ndarray | None,
+        tamper: Tamper | None,
+        responder: Callable[[Config, can.BusABC], Responder] | None,
+    ) -> Any:
+        if (
+            sum(x is not None for x in (scenario, responder))
+            + (hold_q is not None or tamper is not None)
+            > 1
+        ):
             raise ValueError("give one of scenario, hold_q/tamper, responder")
         if responder is not None:
             return responder(self.cfg, bus_sim)

@@ -29,8 +29,13 @@ from rtdaemon.tools.report import write_report
 from rtdaemon.tools.rig import Rig
 from sim_bus.scenario import Scenario, load_scenario
 
-__all__ = ["DEMO_SCENARIOS", "SHIPPED_SCENARIOS_ROBOT", "simulate", "scenario_path",
-           "check_expectations"]
+__all__ = [
+    "DEMO_SCENARIOS",
+    "SHIPPED_SCENARIOS_ROBOT",
+    "simulate",
+    "scenario_path",
+    "check_expectations",
+]
 
 SCENARIO_DIR = SHIPPED_CONFIG_DIR / "scenarios"
 DEMO_SCENARIOS = ("free_motion", "impact_fast", "impact_outstretched", "clamp")
@@ -52,14 +57,23 @@ def scenario_path(name_or_path: str) -> Path:
     path = SCENARIO_DIR / f"{name_or_path}.yaml"
     if not path.exists():
         known = ", ".join(sorted(f.stem for f in SCENARIO_DIR.glob("*.yaml")))
-        raise ConfigError(str(SCENARIO_DIR), "scenario", f"unknown scenario {name_or_path!r}; "
-                          f"the shipped ones: {known} (or give a path to a .yaml file)")
+        raise ConfigError(
+            str(SCENARIO_DIR),
+            "scenario",
+            f"unknown scenario {name_or_path!r}; "
+            f"the shipped ones: {known} (or give a path to a .yaml file)",
+        )
     return path
 
 
-def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str | Path = "runs",
-             report: bool = True,
-             progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+def simulate(
+    cfg: Config,
+    scenario: Scenario | str | Path,
+    *,
+    audit_parent: str | Path = "runs",
+    report: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict[str, Any]:
     """Run one scenario; returns its JSON entry (plus ``run_dir`` and ``_truth``).
 
     ``progress(cycles done, cycles)`` is called every :data:`PROGRESS_CYCLES` cycles (a
@@ -75,9 +89,14 @@ def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str 
     n_cycles = int(round(scenario.duration_s / cfg.cycle.period_s))
     with rig:
         rig.start()
-        trail.event("scenario", name=scenario.name, description=scenario.description,
-                    duration_s=scenario.duration_s, obey_stop=scenario.obey_stop,
-                    source=str(scenario.source_path))
+        trail.event(
+            "scenario",
+            name=scenario.name,
+            description=scenario.description,
+            duration_s=scenario.duration_s,
+            obey_stop=scenario.obey_stop,
+            source=str(scenario.source_path),
+        )
         done = 0
         while done < n_cycles and not loop.supervisor.done:
             step = min(PROGRESS_CYCLES, n_cycles - done)
@@ -91,8 +110,12 @@ def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str 
         _write_truth(trail, cfg, arrays)
         for i, ep in enumerate(truth.get("episodes", [])):
             # onset_s is a sampled plant time: the SYNC of that cycle first sees the contact
-            trail.event("contact", cycle=int(round(ep["onset_s"] / cfg.cycle.period_s)),
-                        episode=i, **{k: v for k, v in ep.items() if k != "peak_tau_ext_nm"})
+            trail.event(
+                "contact",
+                cycle=int(round(ep["onset_s"] / cfg.cycle.period_s)),
+                episode=i,
+                **{k: v for k, v in ep.items() if k != "peak_tau_ext_nm"},
+            )
     entry = _entry(scenario, cfg, loop, truth, trail.run_dir)
     entry["force_at_detection_n"] = None
     if entry["detected_cycle"] is not None and len(arrays["t_s"]):
@@ -112,12 +135,16 @@ def simulate(cfg: Config, scenario: Scenario | str | Path, *, audit_parent: str 
 
 
 def _write_truth(trail: Any, cfg: Config, arrays: dict[str, np.ndarray]) -> None:
-    n_contacts = max(1, arrays["contact_force_n"].shape[1] if arrays["contact_force_n"].ndim > 1
-                     else 1)
-    stream = trail.open_stream("sim_truth", sim_truth_dtype(cfg.n_joints, n_contacts),
-                               period_s=cfg.cycle.period_s,
-                               meta={"contact_names": list(arrays.get("contact_names", []))},
-                               capacity_rows=len(arrays["t_s"]) + 16)
+    n_contacts = max(
+        1, arrays["contact_force_n"].shape[1] if arrays["contact_force_n"].ndim > 1 else 1
+    )
+    stream = trail.open_stream(
+        "sim_truth",
+        sim_truth_dtype(cfg.n_joints, n_contacts),
+        period_s=cfg.cycle.period_s,
+        meta={"contact_names": list(arrays.get("contact_names", []))},
+        capacity_rows=len(arrays["t_s"]) + 16,
+    )
     forces = arrays["contact_force_n"].reshape(len(arrays["t_s"]), -1)
     active = arrays["contact_active"].reshape(len(arrays["t_s"]), -1)
     for k, t in enumerate(arrays["t_s"]):
@@ -139,16 +166,22 @@ def _write_truth(trail: Any, cfg: Config, arrays: dict[str, np.ndarray]) -> None
         stream.commit()
 
 
-def _entry(scenario: Scenario, cfg: Config, loop: CycleLoop, truth: dict, run_dir: Path
-           ) -> dict[str, Any]:
+def _entry(
+    scenario: Scenario, cfg: Config, loop: CycleLoop, truth: dict, run_dir: Path
+) -> dict[str, Any]:
     period = cfg.cycle.period_s
     trip = next((t for t in loop.trips if t.reason is StopReason.COLLISION), None)
     onset = truth.get("contact_onset_s")
     entry: dict[str, Any] = {
         "name": scenario.name,
         "contact_onset_s": onset,
-        "detected_s": None, "detection_delay_ms": None, "detected_cycle": None,
-        "joints": [], "link": None, "stop_sent_s": None, "stop_cycle_lag": None,
+        "detected_s": None,
+        "detection_delay_ms": None,
+        "detected_cycle": None,
+        "joints": [],
+        "link": None,
+        "stop_sent_s": None,
+        "stop_cycle_lag": None,
         "peak_force_n": float(truth.get("peak_force_n") or 0.0),
         "force_duration_ms": float(truth.get("force_duration_ms") or 0.0),
         "truth_link": truth.get("truth_link"),
@@ -190,8 +223,9 @@ def check_expectations(entry: dict[str, Any], scenario: Scenario) -> dict[str, A
     return {"ok": all(checks.values()), "checks": checks}
 
 
-def cushion_errors(run_dir: Path, arrays: dict[str, np.ndarray], truth: dict, cfg: Config
-                   ) -> dict[str, Any]:
+def cushion_errors(
+    run_dir: Path, arrays: dict[str, np.ndarray], truth: dict, cfg: Config
+) -> dict[str, Any]:
     """The paper's Fig. 6/7 comparison: RMS error of GM and MESO on J1 around each impact.
 
     The paper, without ground truth, takes the measured joint torque as the reference in the

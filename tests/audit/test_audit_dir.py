@@ -26,8 +26,10 @@ def immutable_dir(tmp_path):
     """A directory even root cannot write into (chattr +i); skipped where chattr can't."""
     d = tmp_path / "ro"
     d.mkdir()
-    if shutil.which("chattr") is None or subprocess.run(
-            ["chattr", "+i", str(d)], capture_output=True).returncode != 0:
+    if (
+        shutil.which("chattr") is None
+        or subprocess.run(["chattr", "+i", str(d)], capture_output=True).returncode != 0
+    ):
         pytest.skip("chattr +i not available here")
     try:
         yield d
@@ -38,8 +40,9 @@ def immutable_dir(tmp_path):
 def test_read_only_parent(immutable_dir):
     with pytest.raises(AuditError) as err:
         AuditTrail.create(immutable_dir, "x")
-    assert str(err.value) == \
-        f"audit directory {immutable_dir}: not writable (Operation not permitted)"
+    assert (
+        str(err.value) == f"audit directory {immutable_dir}: not writable (Operation not permitted)"
+    )
     with pytest.raises(AuditError):  # a parent to create under it
         AuditTrail.create(immutable_dir / "audit", "x")
     assert list(immutable_dir.iterdir()) == []
@@ -49,5 +52,7 @@ def test_cli_says_one_line_and_exits_2(immutable_dir, capsys):
     rc = cli.main(["simulate", "--scenario", "clamp", "--out", str(immutable_dir)])
     assert rc == EXIT_BAD_INPUT
     err = capsys.readouterr().err
-    assert err == f"rtdaemon: audit directory {immutable_dir}: not writable " \
-                  "(Operation not permitted)\n"
+    assert (
+        err == f"rtdaemon: audit directory {immutable_dir}: not writable "
+        "(Operation not permitted)\n"
+    )

@@ -54,9 +54,14 @@ def _wait(pred, timeout=5.0):
 
 
 def _msg(k):
-    return can.Message(timestamp=1.7e9 + k * 1e-3, arbitration_id=0x100 + k % 50,
-                       is_extended_id=False, data=int(k).to_bytes(4, "little") + b"\xaa" * 4,
-                       is_rx=True, channel=0)
+    return can.Message(
+        timestamp=1.7e9 + k * 1e-3,
+        arbitration_id=0x100 + k % 50,
+        is_extended_id=False,
+        data=int(k).to_bytes(4, "little") + b"\xaa" * 4,
+        is_rx=True,
+        channel=0,
+    )
 
 
 def test_partial_write_leaves_no_torn_record(tmp_path, monkeypatch):
@@ -119,8 +124,12 @@ def test_full_disk_is_said_once_and_losses_are_exact(tmp_path, monkeypatch, capf
 
     trail.event("start")
     produce(300, 300, 300)
-    assert _wait(lambda: trail.stats()["frames_written"] == 300
-                 and trail.stats()["streams"]["s"]["written"] == 300)
+    assert _wait(
+        lambda: (
+            trail.stats()["frames_written"] == 300
+            and trail.stats()["streams"]["s"]["written"] == 300
+        )
+    )
     capfd.readouterr()
 
     disk.full, disk.partial_once = True, True
@@ -151,8 +160,12 @@ def test_full_disk_is_said_once_and_losses_are_exact(tmp_path, monkeypatch, capf
     degraded = [e for e in events if e["event"] == "audit_degraded"]
     assert sorted(e["target"] for e in degraded) == ["events", "frames", "s", "trace"]
     assert {e["errno"] for e in degraded} == {"ENOSPC"}
-    assert {e["target"] for e in events if e["event"] == "audit_recovered"} == \
-        {"events", "frames", "s", "trace"}
+    assert {e["target"] for e in events if e["event"] == "audit_recovered"} == {
+        "events",
+        "frames",
+        "s",
+        "trace",
+    }
 
     # what is on disk, whole records only, each one intact
     rec_s, meta_s = read_stream(trail.run_dir, "s")
@@ -201,5 +214,6 @@ def test_clean_run_reports_complete(tmp_path, synth):
     assert "audit completeness: complete" in rep.markdown()
     # frames.blf gone (as after a crash that kept events): the note says what frames.bin holds
     (trail.run_dir / "frames.blf").unlink()
-    assert any("frames.bin holds all 100 frames logged" in n for n in build_report(
-        trail.run_dir).notes)
+    assert any(
+        "frames.bin holds all 100 frames logged" in n for n in build_report(trail.run_dir).notes
+    )

@@ -7,8 +7,15 @@ def test_events_round_trip(tmp_path):
     trail = AuditTrail.create(tmp_path, "ev", trace_flush_s=0.05, clock=lambda: 12.5)
     r = np.array([1.0, 20.0, 3.0])
     trail.event("start", config_hash="abc", config_path="x.yaml", rt={"sched_fifo": False})
-    trail.event("collision", cycle=42, residual_nm=r, thresholds_nm=(15, 15, 8), link=2,
-                joints=[2], peak=np.float32(20.0))
+    trail.event(
+        "collision",
+        cycle=42,
+        residual_nm=r,
+        thresholds_nm=(15, 15, 8),
+        link=2,
+        joints=[2],
+        peak=np.float32(20.0),
+    )
     r[:] = 0.0  # the loop reuses its arrays: the event must hold the values at the call
     trail.event("shutdown", cycles=43)
     trail.close()

@@ -7,13 +7,38 @@ T0 = 1.7e9  # BLF stores a SYSTEMTIME start; python-can maps early epochs to zer
 
 
 def _msgs():
-    out = [can.Message(timestamp=T0 + k * 1e-3, arbitration_id=0x100 + k % 7,
-                       is_extended_id=False, data=bytes([k % 256, 1, 2, 3, 4, 5, 6, 7]),
-                       is_rx=k % 2 == 0, channel=0) for k in range(500)]
-    out.append(can.Message(timestamp=T0 + 0.6, arbitration_id=0x080, is_error_frame=True,
-                           is_extended_id=True, dlc=8, data=bytes(8), channel=0))
-    out.append(can.Message(timestamp=T0 + 0.7, arbitration_id=0x001, is_extended_id=False,
-                           data=b"\x01", is_rx=False, channel=0))  # STOP sent
+    out = [
+        can.Message(
+            timestamp=T0 + k * 1e-3,
+            arbitration_id=0x100 + k % 7,
+            is_extended_id=False,
+            data=bytes([k % 256, 1, 2, 3, 4, 5, 6, 7]),
+            is_rx=k % 2 == 0,
+            channel=0,
+        )
+        for k in range(500)
+    ]
+    out.append(
+        can.Message(
+            timestamp=T0 + 0.6,
+            arbitration_id=0x080,
+            is_error_frame=True,
+            is_extended_id=True,
+            dlc=8,
+            data=bytes(8),
+            channel=0,
+        )
+    )
+    out.append(
+        can.Message(
+            timestamp=T0 + 0.7,
+            arbitration_id=0x001,
+            is_extended_id=False,
+            data=b"\x01",
+            is_rx=False,
+            channel=0,
+        )
+    )  # STOP sent
     return out
 
 

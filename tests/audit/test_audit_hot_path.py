@@ -44,15 +44,17 @@ def test_commit_allocates_nothing_after_warmup(tmp_path, synth):
 
 
 def test_flight_dump_holds_last_cycles_and_frames(tmp_path, synth):
-    trail = AuditTrail.create(tmp_path, "fl", trace_flush_s=0.05, flight_recorder_cycles=100,
-                              frames_per_cycle=2)
+    trail = AuditTrail.create(
+        tmp_path, "fl", trace_flush_s=0.05, flight_recorder_cycles=100, frames_per_cycle=2
+    )
     tr = trail.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
     for k in range(1000):
         synth.fill(tr.next_record(), k)
         tr.commit()
         trail.frame(can.Message(timestamp=1.7e9 + k, arbitration_id=0x80, data=[k % 256]))
-        trail.frame(can.Message(timestamp=1.7e9 + k + 0.5, arbitration_id=0x81,
-                                is_error_frame=k == 999))
+        trail.frame(
+            can.Message(timestamp=1.7e9 + k + 0.5, arbitration_id=0x81, is_error_frame=k == 999)
+        )
     t0 = time.perf_counter()
     trail.dump("residual over threshold", 999)
     assert time.perf_counter() - t0 < 0.01  # a copy, no disk
@@ -68,8 +70,7 @@ def test_flight_dump_holds_last_cycles_and_frames(tmp_path, synth):
 
 def test_lossless_stream_waits_instead_of_dropping(tmp_path, synth):
     trail = AuditTrail.create(tmp_path, "ll", trace_flush_s=0.5, lossless=True)
-    s = trail.open_stream("sim_truth", np.dtype([("cycle", "<u4")]), period_s=1.0,
-                          capacity_rows=64)
+    s = trail.open_stream("sim_truth", np.dtype([("cycle", "<u4")]), period_s=1.0, capacity_rows=64)
     for k in range(5000):  # 80 rings' worth, far faster than the 250 ms writer tick
         s.next_record().cycle[0] = k
         s.commit()

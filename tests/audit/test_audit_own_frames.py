@@ -21,22 +21,56 @@ def _handover(channel):
     out = []
     for k in range(N_CYCLES):
         t = T0 + k * PERIOD
-        out.append(can.Message(timestamp=t + 2e-5, arbitration_id=0x080, data=b"",
-                               is_rx=False, channel=channel))  # SYNC, stamped after send()
-        out.append(can.Message(timestamp=t - 1e-4, arbitration_id=0x701, data=b"\x05",
-                               is_rx=True, channel=channel))  # heartbeat, read late
+        out.append(
+            can.Message(
+                timestamp=t + 2e-5, arbitration_id=0x080, data=b"", is_rx=False, channel=channel
+            )
+        )  # SYNC, stamped after send()
+        out.append(
+            can.Message(
+                timestamp=t - 1e-4, arbitration_id=0x701, data=b"\x05", is_rx=True, channel=channel
+            )
+        )  # heartbeat, read late
         for j in range(3):
-            out.append(can.Message(timestamp=t + 1e-4 * (j + 2), arbitration_id=0x181 + j,
-                                   data=bytes([k % 256, j] * 4), is_rx=True, channel=channel))
+            out.append(
+                can.Message(
+                    timestamp=t + 1e-4 * (j + 2),
+                    arbitration_id=0x181 + j,
+                    data=bytes([k % 256, j] * 4),
+                    is_rx=True,
+                    channel=channel,
+                )
+            )
         if k == 0:  # two frames of one timestamp: the BLF keeps their hand-over order
             for can_id in (0x301, 0x300):
-                out.append(can.Message(timestamp=t + 7e-4, arbitration_id=can_id, data=b"\0",
-                                       is_rx=True, channel=channel))
+                out.append(
+                    can.Message(
+                        timestamp=t + 7e-4,
+                        arbitration_id=can_id,
+                        data=b"\0",
+                        is_rx=True,
+                        channel=channel,
+                    )
+                )
         if k % 10 == 9:
-            out.append(can.Message(timestamp=t + 6e-4, arbitration_id=0x77F, data=b"\x05\x01",
-                                   is_rx=False, channel=channel))  # the daemon's heartbeat
-    out.append(can.Message(timestamp=T0 + N_CYCLES * PERIOD, arbitration_id=0x001,
-                           data=b"\x01\x00\x00", is_rx=False, channel=channel))  # STOP
+            out.append(
+                can.Message(
+                    timestamp=t + 6e-4,
+                    arbitration_id=0x77F,
+                    data=b"\x05\x01",
+                    is_rx=False,
+                    channel=channel,
+                )
+            )  # the daemon's heartbeat
+    out.append(
+        can.Message(
+            timestamp=T0 + N_CYCLES * PERIOD,
+            arbitration_id=0x001,
+            data=b"\x01\x00\x00",
+            is_rx=False,
+            channel=channel,
+        )
+    )  # STOP
     return out
 
 
@@ -82,14 +116,20 @@ def test_blf_plays_through_as_recorded(tmp_path):
     path = trail.run_dir / "frames.blf"
 
     # python-can's player, as an operator runs it
-    out = subprocess.run([sys.executable, "-m", "can.player", "-i", "virtual", "-c", "p",
-                          str(path)], capture_output=True, text=True, timeout=60)
+    out = subprocess.run(
+        [sys.executable, "-m", "can.player", "-i", "virtual", "-c", "p", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert out.returncode == 0, out.stderr
 
     # and in-process, to see what it sends: every frame, in time order, at the recorded pace
     span = max(m.timestamp for m in msgs) - min(m.timestamp for m in msgs)
-    with can.Bus(interface="virtual", channel="play", receive_own_messages=False) as tx, \
-            can.Bus(interface="virtual", channel="play") as rx:
+    with (
+        can.Bus(interface="virtual", channel="play", receive_own_messages=False) as tx,
+        can.Bus(interface="virtual", channel="play") as rx,
+    ):
         t_start = time.monotonic()
         with can.LogReader(path) as reader:
             for m in can.MessageSync(reader, timestamps=True, gap=0.0):
@@ -99,7 +139,7 @@ def test_blf_plays_through_as_recorded(tmp_path):
         while (m := rx.recv(0.2)) is not None:
             got.append(m)
     assert len(got) == len(msgs)
-    assert [(m.arbitration_id, bytes(m.data)) for m in got] == \
-        [(m.arbitration_id, bytes(m.data))
-         for m in sorted(msgs, key=lambda m: m.timestamp)]
+    assert [(m.arbitration_id, bytes(m.data)) for m in got] == [
+        (m.arbitration_id, bytes(m.data)) for m in sorted(msgs, key=lambda m: m.timestamp)
+    ]
     assert took >= 0.8 * span, (took, span)

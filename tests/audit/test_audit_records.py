@@ -26,8 +26,10 @@ def test_round_trip_and_sidecar(trail, synth):
     assert np.allclose(rec["residual_nm"][10], np.sin(10 / 50.0 + np.arange(7)), atol=1e-6)
     # Unset times are NaN, never a stale value of a previous cycle.
     assert np.isnan(rec["t_stop_sent_s"]).all()
-    assert json.loads((trail.run_dir / "trace.dtype.json").read_text())["itemsize"] == \
-        rec.dtype.itemsize
+    assert (
+        json.loads((trail.run_dir / "trace.dtype.json").read_text())["itemsize"]
+        == rec.dtype.itemsize
+    )
 
 
 def test_torn_last_record_is_dropped(trail, synth):

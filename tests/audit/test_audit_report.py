@@ -33,8 +33,14 @@ def _run(tmp_path, synth):
         s.contact_force_n[:] = [40.0 * (ONSET <= k < 2000), 0.0]
         sim.commit()
         if k == COLLISION:
-            trail.event("collision", cycle=k, joints=[3], link=3, residual_nm=rec.residual_nm,
-                        thresholds_nm=synth.THRESHOLDS_NM)
+            trail.event(
+                "collision",
+                cycle=k,
+                joints=[3],
+                link=3,
+                residual_nm=rec.residual_nm,
+                thresholds_nm=synth.THRESHOLDS_NM,
+            )
             trail.event("stop_sent", cycle=k)
     now[0] = N * 1e-3
     trail.event("shutdown", cycles=N)
@@ -55,8 +61,15 @@ def test_percentiles_timeline_and_plots(tmp_path, synth):
     assert np.isclose(stages["wakeup_lateness"].p99_us, np.percentile(lat, 99))
     assert stages["compute_to_stop"].n == 1 and np.isclose(stages["compute_to_stop"].max_us, 5)
     kinds = [e.kind for e in rep.timeline]
-    assert kinds == ["start", "arm", "contact onset (sim)", "collision", "stop_sent", "shutdown",
-                     "audit_closed"]
+    assert kinds == [
+        "start",
+        "arm",
+        "contact onset (sim)",
+        "collision",
+        "stop_sent",
+        "shutdown",
+        "audit_closed",
+    ]
     onset = rep.timeline[2]
     assert onset.cycle == ONSET and np.isclose(onset.t_rel_s, ONSET * 1e-3)
     assert rep.detection["onset_to_collision_cycles"] == COLLISION - ONSET

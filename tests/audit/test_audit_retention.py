@@ -16,8 +16,9 @@ SEG_BYTES = 100_000
 def _make_run(parent, synth, name, cycles, trip_at=None):
     """A closed run of several segments; each segment's wall times are 1 s apart (rewritten
     in the index so the test does not wait)."""
-    t = AuditTrail.create(parent, name, trace_flush_s=0.05, flight_recorder_cycles=100,
-                          segment_max_bytes=SEG_BYTES)
+    t = AuditTrail.create(
+        parent, name, trace_flush_s=0.05, flight_recorder_cycles=100, segment_max_bytes=SEG_BYTES
+    )
     tr = t.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
     for k in range(cycles):
         synth.fill(tr.next_record(), k)
@@ -38,8 +39,11 @@ def _age(run, t_base):
     for i, s in enumerate(index["segments"]):
         s["t_start_wall"], s["t_end_wall"] = t_base + i, t_base + i + 1
     for trip in index["trips"]:
-        i = next(i for i, s in enumerate(index["segments"])
-                 if s["cycle_first"] <= trip["cycle"] <= s["cycle_last"])
+        i = next(
+            i
+            for i, s in enumerate(index["segments"])
+            if s["cycle_first"] <= trip["cycle"] <= s["cycle_last"]
+        )
         trip["t_wall"] = t_base + i + 0.5
     path.write_text(json.dumps(index))
     return index
@@ -69,8 +73,7 @@ def test_size_limit_deletes_the_oldest_and_keeps_trips(tmp_path, synth):
     assert f"{old.name}/{trip_seg}" not in gone
     assert sum(d.bytes for d in done if d.why == "size") >= before - before // 3 - SEG_BYTES * 3
     index = json.loads((old / "index.json").read_text())
-    assert {d["segment"] for d in index["deleted"]} == {
-        d.segment for d in done if d.run_dir == old}
+    assert {d["segment"] for d in index["deleted"]} == {d.segment for d in done if d.run_dir == old}
 
 
 def test_margin_keeps_the_segments_around_a_trip(tmp_path, synth):
@@ -83,7 +86,7 @@ def test_margin_keeps_the_segments_around_a_trip(tmp_path, synth):
     policy = RetentionPolicy(max_bytes=1 << 40, max_age_s=10.0, trip_margin_s=1.2)
     done = retention_pass(tmp_path, None, policy, now=5_000.0)
     kept = {s for s in segs if (run / s).is_dir() and s != "."}
-    want = {s for s in segs[max(0, i - 1):i + 2] if s != "."}
+    want = {s for s in segs[max(0, i - 1) : i + 2] if s != "."}
     assert kept == want
     assert {d.why for d in done} == {"age"}
     assert not any((run / s).exists() for s in segs if s not in want and s != ".")
@@ -101,16 +104,20 @@ def test_a_run_without_trip_whose_segments_all_went_is_removed(tmp_path, synth):
 def test_old_layout_run_with_a_dump_is_kept(tmp_path, synth):
     run = _make_run(tmp_path, synth, "legacy", 200, trip_at=100)
     (run / "index.json").unlink()  # as a run written before segments existed
-    done = retention_pass(tmp_path, None, RetentionPolicy(1 << 20, 1.0, 0.0),
-                          now=time.time() + 1e6)
+    done = retention_pass(tmp_path, None, RetentionPolicy(1 << 20, 1.0, 0.0), now=time.time() + 1e6)
     assert done == [] and (run / "trace.bin").is_file()
 
 
 def test_the_trail_runs_retention_and_says_what_it_deleted(tmp_path, synth):
     old = _make_run(tmp_path, synth, "old", 1500)
     _age(old, 1_000.0)
-    t = AuditTrail.create(tmp_path, "new", trace_flush_s=0.05, segment_max_bytes=SEG_BYTES,
-                          retention=RetentionPolicy(1 << 40, 3600.0, 600.0))
+    t = AuditTrail.create(
+        tmp_path,
+        "new",
+        trace_flush_s=0.05,
+        segment_max_bytes=SEG_BYTES,
+        retention=RetentionPolicy(1 << 40, 3600.0, 600.0),
+    )
     t.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
     t.close()
     events, _ = read_events(t.run_dir)
@@ -128,8 +135,9 @@ def test_the_run_being_written_keeps_its_open_segment(tmp_path, synth, margin):
         synth.fill(tr.next_record(), k)
         tr.commit()
     time.sleep(0.2)
-    retention_pass(tmp_path, t.run_dir, RetentionPolicy(1 << 20, 1.0, margin),
-                   now=time.time() + 1e6)
+    retention_pass(
+        tmp_path, t.run_dir, RetentionPolicy(1 << 20, 1.0, margin), now=time.time() + 1e6
+    )
     assert (t.run_dir / "trace.bin").is_file()
     t.close()
 
@@ -137,8 +145,13 @@ def test_the_run_being_written_keeps_its_open_segment(tmp_path, synth, margin):
 def test_over_budget_with_only_kept_segments_is_said_once(tmp_path, synth, capfd):
     old = _make_run(tmp_path, synth, "trip", 3000, trip_at=1500)
     _age(old, time.time() - 10.0)
-    t = AuditTrail.create(tmp_path, "new", trace_flush_s=0.05, segment_max_bytes=SEG_BYTES,
-                          retention=RetentionPolicy(100_000, 1e9, 1e6))  # all near the trip
+    t = AuditTrail.create(
+        tmp_path,
+        "new",
+        trace_flush_s=0.05,
+        segment_max_bytes=SEG_BYTES,
+        retention=RetentionPolicy(100_000, 1e9, 1e6),
+    )  # all near the trip
     tr = t.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
     for k in range(1500):  # a few rollovers: the pass runs again, the warning does not
         synth.fill(tr.next_record(), k)

@@ -44,9 +44,14 @@ def _run(trail, synth, cycles, *, trip_at=None, pause_every=500, pause_s=0.06, t
         synth.fill(tr.next_record(), k)
         tr.commit()
         for j in range(FRAMES_PER_CYCLE):
-            trail.frame(can.Message(timestamp=t0 + k * 1e-3 + j * 1e-5,
-                                    arbitration_id=0x100 + j, data=[k % 256] * 8,
-                                    is_rx=j != 0))
+            trail.frame(
+                can.Message(
+                    timestamp=t0 + k * 1e-3 + j * 1e-5,
+                    arbitration_id=0x100 + j,
+                    data=[k % 256] * 8,
+                    is_rx=j != 0,
+                )
+            )
         if k == trip_at:
             trail.event("collision", cycle=k, link=3)
             trail.dump("collision", k)
@@ -60,8 +65,9 @@ def _closed(run_dir):
 
 @pytest.fixture
 def seg_trail(tmp_path, synth):
-    t = AuditTrail.create(tmp_path, "seg", trace_flush_s=0.05, flight_recorder_cycles=200,
-                          segment_max_bytes=150_000)
+    t = AuditTrail.create(
+        tmp_path, "seg", trace_flush_s=0.05, flight_recorder_cycles=200, segment_max_bytes=150_000
+    )
     t.open_trace(synth.JOINTS, synth.THRESHOLDS_NM, 1e-3)
     yield t
     t.close()
@@ -80,8 +86,9 @@ def test_rollover_by_size_each_segment_blf_complete(seg_trail, synth):
         blf = list(can.BLFReader(seg / "frames.blf"))
         assert len(blf) == len(fr), seg
         assert len(fr) or seg == run  # the top level may be empty: the last tick rolled over
-        assert [m.arbitration_id for m in blf] == \
-            list(fr["arbitration_id"][np.argsort(fr["t_s"], kind="stable")])
+        assert [m.arbitration_id for m in blf] == list(
+            fr["arbitration_id"][np.argsort(fr["t_s"], kind="stable")]
+        )
         all_frames.append(fr)
         trace, _ = read_stream(seg, "trace")
         # the size is checked at every writer tick: a closed segment is over the limit by what
@@ -117,9 +124,17 @@ def test_index_lists_segments_and_trips(seg_trail, synth):
         cycle = s["cycle_last"] + 1
         assert s["rows"]["trace"] == len(tr) and s["frames"] == len(fr)
         assert s["blf"] is True
-        assert s["bytes"] == sum(p.stat().st_size for p in d.iterdir()
-                                 if p.is_file() and p.suffix in (".bin", ".blf", ".json")
-                                 and p.name not in ("index.json",)) or s["dir"] == "."
+        assert (
+            s["bytes"]
+            == sum(
+                p.stat().st_size
+                for p in d.iterdir()
+                if p.is_file()
+                and p.suffix in (".bin", ".blf", ".json")
+                and p.name not in ("index.json",)
+            )
+            or s["dir"] == "."
+        )
     assert cycle == 5000
     (trip,) = index["trips"]
     assert trip["cycle"] == 2600 and trip["reason"] == "collision"
@@ -191,8 +206,9 @@ def test_blf_is_python_cans_bytes_and_converts(tmp_path, fd_share):
     r["arbitration_id"] = rng.integers(0, 0x7FF, n)
     fd = rng.random(n) < fd_share
     flags = rng.choice([0, EXTENDED, RX, RX | EXTENDED], n)
-    r["flags"] = np.where(fd, flags | FD | rng.choice([0, BRS, ESI, BRS | ESI], n),
-                          flags | rng.choice([0, REMOTE], n))
+    r["flags"] = np.where(
+        fd, flags | FD | rng.choice([0, BRS, ESI, BRS | ESI], n), flags | rng.choice([0, REMOTE], n)
+    )
     fd_lengths = [0, 1, 7, 8, 12, 16, 20, 24, 32, 48, 64]
     r["dlc"] = np.where(fd, rng.choice(fd_lengths, n), rng.integers(0, 9, n))
     r["channel"] = rng.choice([0, 1, 0xFF], n)
@@ -204,9 +220,18 @@ def test_blf_is_python_cans_bytes_and_converts(tmp_path, fd_share):
         for m in records_to_messages(r):
             w.on_message_received(m)
     assert (tmp_path / "fast.blf").read_bytes() == (tmp_path / "ref.blf").read_bytes()
-    out = subprocess.run([sys.executable, "-m", "can.logconvert", str(tmp_path / "fast.blf"),
-                          str(tmp_path / "fast.asc")], capture_output=True, text=True,
-                         timeout=120)
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "can.logconvert",
+            str(tmp_path / "fast.blf"),
+            str(tmp_path / "fast.asc"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert out.returncode == 0, out.stderr
     assert len(list(can.ASCReader(tmp_path / "fast.asc"))) == n
 
@@ -219,9 +244,13 @@ def test_config_keys_are_checked(tmp_path):
     path.write_text(yaml.safe_dump(data))
     cfg = load_config(path)
     assert cfg.audit.segment_max_bytes == 64 << 20 and cfg.audit.segment_max_s == 600.0
-    for key, value in (("segment_max_bytes", 10), ("segment_max_s", 0.0),
-                       ("retention_max_age_s", -1.0), ("retention_trip_margin_s", "x"),
-                       ("retention_max_bytes", 1 << 20)):
+    for key, value in (
+        ("segment_max_bytes", 10),
+        ("segment_max_s", 0.0),
+        ("retention_max_age_s", -1.0),
+        ("retention_trip_margin_s", "x"),
+        ("retention_max_bytes", 1 << 20),
+    ):
         bad = {**data, "audit": {**data.get("audit", {}), key: value}}
         path.write_text(yaml.safe_dump(bad))
         with pytest.raises(ConfigError) as info:
@@ -254,8 +283,9 @@ while True:
 
 
 def test_sigkill_leaves_closed_segments_valid_and_the_open_one_readable(tmp_path):
-    proc = subprocess.Popen([sys.executable, "-c", KILLED, str(tmp_path)],
-                            stdout=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", KILLED, str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
     try:
         run_dir = Path(proc.stdout.readline().strip())
         time.sleep(2.5)  # ~0.3 s a segment at 1 kHz
@@ -285,8 +315,9 @@ def test_sigkill_leaves_closed_segments_valid_and_the_open_one_readable(tmp_path
     recover_blf(run_dir)
     for seg in closed:
         assert len(list(can.BLFReader(seg / "frames.blf"))) == len(read_stream(seg, "frames")[0])
-    assert len(list(can.BLFReader(run_dir / "frames.recovered.blf"))) == \
-        len(read_stream(run_dir, "frames")[0])
+    assert len(list(can.BLFReader(run_dir / "frames.recovered.blf"))) == len(
+        read_stream(run_dir, "frames")[0]
+    )
 
 
 def test_rollovers_in_a_paced_run_lose_nothing(tmp_path, synth):
@@ -299,8 +330,7 @@ def test_rollovers_in_a_paced_run_lose_nothing(tmp_path, synth):
         synth.fill(tr.next_record(), k)
         tr.commit()
         for j in range(8):
-            t.frame(can.Message(timestamp=1.7e9 + k * 1e-3, arbitration_id=0x100 + j,
-                                data=[j] * 8))
+            t.frame(can.Message(timestamp=1.7e9 + k * 1e-3, arbitration_id=0x100 + j, data=[j] * 8))
         t_next += 1e-3
         d = t_next - time.monotonic()
         if d > 0:

@@ -49,8 +49,12 @@ while True:
 
 def test_sigkill_loses_at_most_the_flush_period(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path), str(FLUSH_S)],
-                            stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(tmp_path), str(FLUSH_S)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
     try:
         run_dir = Path(proc.stdout.readline().strip())
         time.sleep(1.5)
@@ -100,8 +104,13 @@ print(trail.run_dir, flush=True)
 
 
 def test_normal_exit_without_close_flushes_everything(tmp_path):
-    out = subprocess.run([sys.executable, "-c", NORMAL_EXIT, str(tmp_path)], check=True,
-                         capture_output=True, text=True, timeout=30)
+    out = subprocess.run(
+        [sys.executable, "-c", NORMAL_EXIT, str(tmp_path)],
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
     run_dir = Path(out.stdout.strip())
     trace, _ = read_trace(run_dir)
     assert len(trace) == 10_000

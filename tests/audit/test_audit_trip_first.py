@@ -41,8 +41,9 @@ while True:
 
 def test_trip_events_survive_sigkill_right_after_the_trip(tmp_path):
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, str(tmp_path)],
-                            stdout=subprocess.PIPE, text=True, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(tmp_path)], stdout=subprocess.PIPE, text=True, env=env
+    )
     try:
         run_dir = Path(proc.stdout.readline().strip())
         time.sleep(0.1)  # well under the writer's work for the dump and the frame backlog
@@ -112,20 +113,24 @@ def test_set_writer_priority(tmp_path, monkeypatch):
     trail = AuditTrail.create(tmp_path, "prio")
     try:
         calls = []
-        monkeypatch.setattr(os, "sched_setscheduler",
-                            lambda tid, policy, param: calls.append(
-                                (tid, policy, param.sched_priority)))
+        monkeypatch.setattr(
+            os,
+            "sched_setscheduler",
+            lambda tid, policy, param: calls.append((tid, policy, param.sched_priority)),
+        )
         got = trail.set_writer_priority(80)
         tid = trail._thread.native_id
         # tried once (so the start event says whether it is granted), then back to normal
         assert calls == [(tid, os.SCHED_FIFO, 70), (tid, os.SCHED_OTHER, 0)]
-        assert got == {"writer_tid": tid, "writer_sched_fifo": 70,
-                       "writer_boost": "while a trip's events are written"}
+        assert got == {
+            "writer_tid": tid,
+            "writer_sched_fifo": 70,
+            "writer_boost": "while a trip's events are written",
+        }
         assert trail.set_writer_priority(5)["writer_sched_fifo"] == 1  # >= 1, still below
         calls.clear()
         assert "not requested" in trail.set_writer_priority(0)["writer_sched_error"]
-        assert "no SCHED_FIFO priority below" in \
-            trail.set_writer_priority(1)["writer_sched_error"]
+        assert "no SCHED_FIFO priority below" in trail.set_writer_priority(1)["writer_sched_error"]
         assert calls == []
 
         def refuse(*a):
@@ -157,8 +162,9 @@ def test_set_writer_priority_for_real(tmp_path):
             assert boosted == (os.SCHED_FIFO, 20) or not trail._boosted
             assert os.sched_getscheduler(0) != os.SCHED_FIFO  # the caller's thread untouched
             deadline = time.monotonic() + 5
-            while (trail._boosted or os.sched_getscheduler(tid) != os.SCHED_OTHER) \
-                    and time.monotonic() < deadline:
+            while (
+                trail._boosted or os.sched_getscheduler(tid) != os.SCHED_OTHER
+            ) and time.monotonic() < deadline:
                 time.sleep(0.005)
             assert os.sched_getscheduler(tid) == os.SCHED_OTHER and trail.boosts == 1
         else:

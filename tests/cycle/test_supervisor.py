@@ -49,21 +49,45 @@ class Facts:
 class Run:
     def __init__(self, arm_after: int = 3, timeout_s: float = 0.05, **kw: Any) -> None:
         self.events: list[tuple[str, int | None, dict]] = []
-        self.sup = Supervisor(period_s=T, arm_after_on_time=arm_after, startup_timeout_s=timeout_s,
-                              emit=lambda kind, cycle=None, **f: self.events.append((kind, cycle,
-                                                                                      f)),
-                              **kw)
+        self.sup = Supervisor(
+            period_s=T,
+            arm_after_on_time=arm_after,
+            startup_timeout_s=timeout_s,
+            emit=lambda kind, cycle=None, **f: self.events.append((kind, cycle, f)),
+            **kw,
+        )
         self.cycle = -1
         self.sup.begin(0, 0.0)
 
-    def step(self, code: FaultCode = FaultCode.NONE, *, crossed: bool = False, late: bool = False,
-             may_wait: bool = False, seen: bool = True, quick_stopped: bool = False,
-             expected_when_stopped: bool = False) -> State:
+    def step(
+        self,
+        code: FaultCode = FaultCode.NONE,
+        *,
+        crossed: bool = False,
+        late: bool = False,
+        may_wait: bool = False,
+        seen: bool = True,
+        quick_stopped: bool = False,
+        expected_when_stopped: bool = False,
+    ) -> State:
         self.cycle += 1
-        v = Verdict(code=code, detail={"x": 1} if code is not FaultCode.NONE else {}, late=late,
-                    may_wait=may_wait, expected_when_stopped=expected_when_stopped)
-        self.sup.decide(self.cycle, self.cycle * T, v, crossed,
-                        lambda: {"joints": [4], "link": 4}, lambda: 0b1000, seen, quick_stopped)
+        v = Verdict(
+            code=code,
+            detail={"x": 1} if code is not FaultCode.NONE else {},
+            late=late,
+            may_wait=may_wait,
+            expected_when_stopped=expected_when_stopped,
+        )
+        self.sup.decide(
+            self.cycle,
+            self.cycle * T,
+            v,
+            crossed,
+            lambda: {"joints": [4], "link": 4},
+            lambda: 0b1000,
+            seen,
+            quick_stopped,
+        )
         self.sup.after_write(self.cycle)
         return self.sup.state
 
@@ -187,8 +211,12 @@ def test_rearm_when_not_stopped_is_refused():
 
 def test_a_latched_start_is_stopped_from_the_first_cycle_and_never_arms_by_itself():
     facts = Facts()
-    r = Run(arm_after=1, facts=facts, latched_why="the previous run did not end cleanly",
-            latched_reason=StopReason.FRAME_TIMEOUT)
+    r = Run(
+        arm_after=1,
+        facts=facts,
+        latched_why="the previous run did not end cleanly",
+        latched_reason=StopReason.FRAME_TIMEOUT,
+    )
     assert r.sup.state is State.STOPPED and r.sup.start_latched
     assert r.sup.stop_args == (int(StopReason.FRAME_TIMEOUT), 0, 0)
     assert r.kinds() == ["latched_at_start"]

@@ -97,9 +97,11 @@ def test_payload_is_amortised_at_10_hz_on_fd():
     fd = cycle_frames(7, fd=True, cycle_period_s=1e-3, heartbeat_period_s=0.1)
     (payload,) = [f for f in fd if f.name == "PAYLOAD"]
     assert (payload.dlc_bytes, payload.is_fd, payload.per_cycle) == (12, True, pytest.approx(0.01))
-    slow = cycle_frames(7, fd=True, cycle_period_s=1e-3, heartbeat_period_s=0.1,
-                        payload_period_s=1e-3)
-    extra = cycle_bus_time_s(slow, 1_000_000, 5_000_000) - cycle_bus_time_s(fd, 1_000_000,
-                                                                            5_000_000)
+    slow = cycle_frames(
+        7, fd=True, cycle_period_s=1e-3, heartbeat_period_s=0.1, payload_period_s=1e-3
+    )
+    extra = cycle_bus_time_s(slow, 1_000_000, 5_000_000) - cycle_bus_time_s(
+        fd, 1_000_000, 5_000_000
+    )
     nominal, data = frame_bits_worst_case(12, fd=True)
     assert extra == pytest.approx(0.99 * (nominal / 1e6 + data / 5e6))

@@ -215,5 +215,3 @@ def test_decode_equals_cantools(frame):
     assert decoded.alive_counter == reference["alive_counter"]
     if layout.status_signal:
         assert decoded.status_nibble == reference[layout.status_signal]
-
-

@@ -81,8 +81,14 @@ GOLDEN = [
         5,
     ),
     # SPEED_REQUEST withdrawn: scale 1 = 255 = 0xFF, no joints, NONE, cycle 0, alive 14
-    (0x020, lambda: C.encode_speed_request(1.0, 0, 0, 0, 14), "FF 00 00 00 00 00 0E 13",
-     (1.0, 0, 0, 0), 0, 14),
+    (
+        0x020,
+        lambda: C.encode_speed_request(1.0, 0, 0, 0, 14),
+        "FF 00 00 00 00 00 0E 13",
+        (1.0, 0, 0, 0),
+        0,
+        14,
+    ),
     # PAYLOAD 2 kg = 2000 g = 0x07D0; CoM 12.3 mm = 123 = 0x007B, -4.5 mm = -45 = 0xFFD3,
     # 80 mm = 800 = 0x0320 (0.1 mm steps); reserved 0; alive 3
     (
@@ -138,10 +144,18 @@ def test_payload_is_a_ready_fd_frame_and_refuses_what_it_cannot_carry():
 
     msg = C.encode_payload(7.0, (0.0, 0.0, 0.3), 0)
     assert (msg.arbitration_id, msg.is_fd, msg.is_extended_id, len(msg.data)) == (
-        C.payload_id, True, False, 12)
+        C.payload_id,
+        True,
+        False,
+        12,
+    )
     assert C.decode_payload(msg.data).values == pytest.approx((7.0, 0.0, 0.0, 0.3), abs=1e-12)
-    for mass, com in ((-0.001, (0, 0, 0)), (66.0, (0, 0, 0)), (1.0, (0, 0, 3.3)),
-                      (float("nan"), (0, 0, 0))):
+    for mass, com in (
+        (-0.001, (0, 0, 0)),
+        (66.0, (0, 0, 0)),
+        (1.0, (0, 0, 3.3)),
+        (float("nan"), (0, 0, 0)),
+    ):
         with pytest.raises(FrameValueError):
             C.encode_payload(mass, com, 0)
     with pytest.raises(FrameValueError, match="com_m"):
@@ -153,4 +167,8 @@ def test_payload_is_a_ready_fd_frame_and_refuses_what_it_cannot_carry():
     assert C.decode_payload(bad).status is FrameStatus.BAD_CRC
     assert C.decode_payload(bytes(msg.data)[:8]).status is FrameStatus.WRONG_LENGTH
     assert C.decode_speed_request(C.encode_speed_request(0.0, 0x7F, 1, 7, 2)).values == (
-        0.0, 0x7F, 1, 7)
+        0.0,
+        0x7F,
+        1,
+        7,
+    )

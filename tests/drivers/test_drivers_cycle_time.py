@@ -23,10 +23,15 @@ def _cycle_times(db: cantools.database.can.Database) -> dict[str, int | None]:
 
 
 def _expected(n: int, cycle_ms: int | None) -> dict[str, int | None]:
-    cyc: dict[str, int | None] = {"STOP": None, "SPEED_REQUEST": None, "SYNC": cycle_ms,
-                                  "TORQUE_FD": cycle_ms, "PAYLOAD": PAYLOAD_CYCLE_MS,
-                                  "HEARTBEAT_DAQ": NODE_HEARTBEAT_MS,
-                                  "HEARTBEAT_DAEMON": DAEMON_HEARTBEAT_MS}
+    cyc: dict[str, int | None] = {
+        "STOP": None,
+        "SPEED_REQUEST": None,
+        "SYNC": cycle_ms,
+        "TORQUE_FD": cycle_ms,
+        "PAYLOAD": PAYLOAD_CYCLE_MS,
+        "HEARTBEAT_DAQ": NODE_HEARTBEAT_MS,
+        "HEARTBEAT_DAEMON": DAEMON_HEARTBEAT_MS,
+    }
     for j in range(1, n + 1):
         cyc[f"ENCODER_J{j}"] = cycle_ms
         cyc[f"HEARTBEAT_J{j}"] = NODE_HEARTBEAT_MS

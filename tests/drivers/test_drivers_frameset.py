@@ -51,8 +51,11 @@ def test_robot_controller_frames_sit_in_the_priority_plan():
     fs = load_frame_set()
     stop, sync = fs.by_name("STOP").frame_id, fs.by_name("SYNC").frame_id
     speed, payload = fs.by_name("SPEED_REQUEST").frame_id, fs.by_name("PAYLOAD").frame_id
-    sensors = [m.frame_id for m in fs.messages
-               if m.kind in (FrameKind.ENCODER, FrameKind.TORQUE, FrameKind.TORQUE_FD)]
+    sensors = [
+        m.frame_id
+        for m in fs.messages
+        if m.kind in (FrameKind.ENCODER, FrameKind.TORQUE, FrameKind.TORQUE_FD)
+    ]
     beats = [m.frame_id for m in fs.of_kind(FrameKind.HEARTBEAT)]
     assert stop < speed < sync < min(sensors)
     assert max(sensors) < payload < min(beats)
@@ -60,17 +63,26 @@ def test_robot_controller_frames_sit_in_the_priority_plan():
     assert payload == 0x280 + 9 and fs.by_name("HEARTBEAT_DAQ").index == 8
     p = fs.by_name("PAYLOAD")
     assert [(v.name, v.scale) for v in p.values] == [
-        ("mass_kg", 0.001), ("com_x_m", 0.0001), ("com_y_m", 0.0001), ("com_z_m", 0.0001)]
+        ("mass_kg", 0.001),
+        ("com_x_m", 0.0001),
+        ("com_y_m", 0.0001),
+        ("com_z_m", 0.0001),
+    ]
     assert fs.by_name("SPEED_REQUEST").values[0].raw_max == 255
 
 
 def test_speed_request_level_table_matches_the_dbc():
     from drivers.tables import SpeedRequestLevel
 
-    choices = load_frame_set().database.get_message_by_name("SPEED_REQUEST") \
-        .get_signal_by_name("level").choices
+    choices = (
+        load_frame_set()
+        .database.get_message_by_name("SPEED_REQUEST")
+        .get_signal_by_name("level")
+        .choices
+    )
     assert {int(k): str(v) for k, v in choices.items()} == {
-        int(m): m.name for m in SpeedRequestLevel}
+        int(m): m.name for m in SpeedRequestLevel
+    }
 
 
 def test_default_is_cached_and_path_accepted():

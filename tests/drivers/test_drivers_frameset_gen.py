@@ -34,8 +34,13 @@ def _compile(text: str):
 
 def _layouts(frame_set):
     """Everything a layout is, the struct by its format (Struct has no value equality)."""
-    return [tuple((f.name, m.struct.format if f.name == "struct" else getattr(m, f.name))
-                  for f in dataclasses.fields(m)) for m in frame_set.messages]
+    return [
+        tuple(
+            (f.name, m.struct.format if f.name == "struct" else getattr(m, f.name))
+            for f in dataclasses.fields(m)
+        )
+        for m in frame_set.messages
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -58,22 +63,29 @@ def test_dcra7_generated_encodes_the_same_bytes(dcra7_joints):
         torques = [rng.uniform(-300, 300) for _ in range(7)]
         for fd in (False, True):
             assert gen.encode_torques(torques, 2, counter, fd=fd) == shipped.encode_torques(
-                torques, 2, counter, fd=fd)
+                torques, 2, counter, fd=fd
+            )
         for j in range(7):
             args = (j, rng.uniform(-290, 290), rng.uniform(-600, 600), 1, counter)
             assert gen.encode_encoder(*args) == shipped.encode_encoder(*args)
         mask = rng.randrange(128)
-        assert gen.encode_stop(1, mask, 4242, counter) == shipped.encode_stop(1, mask, 4242,
-                                                                                counter)
-        assert gen.encode_sync(counter * 1000, counter) == shipped.encode_sync(counter * 1000,
-                                                                                 counter)
-        assert (gen.encode_speed_request(0.4, mask, 1, 77, counter)
-                == shipped.encode_speed_request(0.4, mask, 1, 77, counter))
+        assert gen.encode_stop(1, mask, 4242, counter) == shipped.encode_stop(
+            1, mask, 4242, counter
+        )
+        assert gen.encode_sync(counter * 1000, counter) == shipped.encode_sync(
+            counter * 1000, counter
+        )
+        assert gen.encode_speed_request(0.4, mask, 1, 77, counter) == shipped.encode_speed_request(
+            0.4, mask, 1, 77, counter
+        )
         for node in (*range(1, 9), 127):
             assert gen.encode_heartbeat(node, 5, counter) == shipped.encode_heartbeat(
-                node, 5, counter)
-        assert (gen.encode_payload(2.5, (0.01, -0.02, 0.1), counter).data
-                == shipped.encode_payload(2.5, (0.01, -0.02, 0.1), counter).data)
+                node, 5, counter
+            )
+        assert (
+            gen.encode_payload(2.5, (0.01, -0.02, 0.1), counter).data
+            == shipped.encode_payload(2.5, (0.01, -0.02, 0.1), counter).data
+        )
 
 
 @pytest.mark.parametrize("n", range(1, MAX_JOINTS + 1))
@@ -103,7 +115,7 @@ def test_every_joint_count_compiles_and_round_trips(n):
         got = [0.0] * n
         for can_id, data in frames:
             d = codec.decode(can_id, data).raise_for_status()
-            got[d.index:d.index + len(d.values)] = d.values
+            got[d.index : d.index + len(d.values)] = d.values
         assert got == pytest.approx(torques, abs=0.005)
     mask = 2**n - 1
     d = codec.decode(codec.stop_id, codec.encode_stop(1, mask, 9, 0)).raise_for_status()
@@ -128,9 +140,19 @@ def test_joint_counts_beyond_the_limit_are_refused(n):
     assert err.value.key == "joints" and str(MAX_JOINTS) in err.value.message
 
 
-@pytest.mark.parametrize("range_nm,step", [(60.0, "0.01"), (327.67, "0.01"), (327.68, "0.02"),
-                                            (500.0, "0.02"), (1000.0, "0.05"), (3000.0, "0.1"),
-                                            (6000.0, "0.2"), (20000.0, "1")])
+@pytest.mark.parametrize(
+    "range_nm,step",
+    [
+        (60.0, "0.01"),
+        (327.67, "0.01"),
+        (327.68, "0.02"),
+        (500.0, "0.02"),
+        (1000.0, "0.05"),
+        (3000.0, "0.1"),
+        (6000.0, "0.2"),
+        (20000.0, "1"),
+    ],
+)
 def test_torque_step_is_the_finest_1_2_5_step_that_holds_the_range(range_nm, step):
     assert str(torque_step_nm(range_nm)) == step
     fs = _compile(generate_dbc("big", [Joint(), Joint(torque_sensor_range_nm=range_nm)]))
@@ -142,8 +164,9 @@ def test_torque_step_is_the_finest_1_2_5_step_that_holds_the_range(range_nm, ste
 
 
 def test_encoder_step_coarsens_for_a_motor_range_the_shipped_step_cannot_hold():
-    fs = _compile(generate_dbc("geared", [Joint(), Joint(gear_ratio=1000.0,
-                                                         max_velocity_rad_s=0.5)]))
+    fs = _compile(
+        generate_dbc("geared", [Joint(), Joint(gear_ratio=1000.0, max_velocity_rad_s=0.5)])
+    )
     pos, vel = fs.by_name("ENCODER_J1").values
     # 2.9 rad x 1000 = 2900 motor rad > 2147 at 1e-6; 2 x 0.5 x 1000 = 1000 rad/s > 655 at 0.02
     assert pos.scale == 2e-6 and pos.maximum >= 2900
@@ -164,16 +187,22 @@ def test_random_arms_compile_and_carry_their_full_ranges(seed):
     """Any joints (ranges, gears, speeds drawn at random): the frame set compiles, each torque
     signal holds its sensor range at the rule's step, and the extremes survive the wire."""
     rng = random.Random(seed)
-    joints = [Joint(torque_sensor_range_nm=10 ** rng.uniform(0, 4.5),
-                    gear_ratio=10 ** rng.uniform(0, 3), max_velocity_rad_s=rng.uniform(0.1, 10),
-                    position_min_rad=-rng.uniform(0.1, 6.3), position_max_rad=rng.uniform(0.1, 6.3))
-              for _ in range(rng.randint(1, MAX_JOINTS))]
+    joints = [
+        Joint(
+            torque_sensor_range_nm=10 ** rng.uniform(0, 4.5),
+            gear_ratio=10 ** rng.uniform(0, 3),
+            max_velocity_rad_s=rng.uniform(0.1, 10),
+            position_min_rad=-rng.uniform(0.1, 6.3),
+            position_max_rad=rng.uniform(0.1, 6.3),
+        )
+        for _ in range(rng.randint(1, MAX_JOINTS))
+    ]
     codec = FrameCodec(_compile(generate_dbc("random", joints)))
     torques = [j.torque_sensor_range_nm * rng.choice((-1, 1)) for j in joints]
     got = [0.0] * len(joints)
     for can_id, data in codec.encode_torques(torques, 0, 0, fd=False):
         d = codec.decode(can_id, data).raise_for_status()
-        got[d.index:d.index + len(d.values)] = d.values
+        got[d.index : d.index + len(d.values)] = d.values
     for j, (want, value) in enumerate(zip(torques, got, strict=True)):
         step = float(torque_step_nm(joints[j].torque_sensor_range_nm))
         assert value == pytest.approx(want, abs=step / 2 + 1e-9)
@@ -183,5 +212,6 @@ def test_random_arms_compile_and_carry_their_full_ranges(seed):
         omega = 2 * j.max_velocity_rad_s * j.gear_ratio
         d = codec.decode(codec.encoder_ids[i], codec.encode_encoder(i, -theta, omega, 0, 0))
         pos_lsb, vel_lsb = codec.encoder_resolution()
-        assert d.raise_for_status().values == pytest.approx((-theta, omega),
-                                                            abs=max(pos_lsb, vel_lsb))
+        assert d.raise_for_status().values == pytest.approx(
+            (-theta, omega), abs=max(pos_lsb, vel_lsb)
+        )

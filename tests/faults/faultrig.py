@@ -24,8 +24,12 @@ class TapBus(can.BusABC):
     """The daemon's bus: records the cycle of every frame the bus accepted, and raises in
     ``send`` (interface down, buffer full) when ``fail`` says so."""
 
-    def __init__(self, inner: can.BusABC, fail: Callable[[can.Message], bool] | None = None,
-                 fail_recv: Callable[[], bool] | None = None) -> None:
+    def __init__(
+        self,
+        inner: can.BusABC,
+        fail: Callable[[can.Message], bool] | None = None,
+        fail_recv: Callable[[], bool] | None = None,
+    ) -> None:
         self.inner = inner
         self.fail = fail
         self.fail_recv = fail_recv
@@ -77,35 +81,52 @@ class FaultRig(Rig):
     (``tap``) a :class:`TapBus` between the loop and its bus. ``injectors`` run as in-process
     peers every settle, after the drives answered; ``setup`` runs before the loop starts."""
 
-    def __init__(self, tmp_path: Path, *, tamper: Tamper | None = None, cfg: Config | None = None,
-                 clock: type[LockstepClock] = LockstepClock, clock_kw: dict | None = None,
-                 fail_send: Callable[[FaultRig, can.Message], bool] | None = None,
-                 fail_recv: Callable[[FaultRig], bool] | None = None,
-                 start_latched: bool | str = False,
-                 receive_own_messages: bool = False, err_filter_mask: int | None = None,
-                 tap: bool = True,
-                 injectors: tuple[Callable[[FaultRig], bool], ...] = (),
-                 setup: Callable[[FaultRig], None] | None = None) -> None:
+    def __init__(
+        self,
+        tmp_path: Path,
+        *,
+        tamper: Tamper | None = None,
+        cfg: Config | None = None,
+        clock: type[LockstepClock] = LockstepClock,
+        clock_kw: dict | None = None,
+        fail_send: Callable[[FaultRig, can.Message], bool] | None = None,
+        fail_recv: Callable[[FaultRig], bool] | None = None,
+        start_latched: bool | str = False,
+        receive_own_messages: bool = False,
+        err_filter_mask: int | None = None,
+        tap: bool = True,
+        injectors: tuple[Callable[[FaultRig], bool], ...] = (),
+        setup: Callable[[FaultRig], None] | None = None,
+    ) -> None:
         self.tap: TapBus | None = None
 
         def wrap(raw: can.BusABC) -> can.BusABC:
             if err_filter_mask is not None:
                 self.tap = SocketcanBus(raw, err_filter_mask)
             elif tap:
-                self.tap = TapBus(raw, None if fail_send is None
-                                  else (lambda m: fail_send(self, m)),
-                                  None if fail_recv is None else (lambda: fail_recv(self)))
+                self.tap = TapBus(
+                    raw,
+                    None if fail_send is None else (lambda m: fail_send(self, m)),
+                    None if fail_recv is None else (lambda: fail_recv(self)),
+                )
             if self.tap is None:
                 return raw
             self.tap.clock = self.clock
             return self.tap
 
-        super().__init__(cfg or load_config(CONFIG_DIR / "dcra7.yaml"), hold_q=Q_HOLD,
-                         tamper=tamper, receive_own_messages=receive_own_messages, sniffer=True,
-                         wrap_bus=wrap,
-                         clock=lambda period_s, peers: clock(period_s, peers, **(clock_kw or {})),
-                         peers=injectors, audit_parent=tmp_path, run_name="fault",
-                         start_latched=start_latched)
+        super().__init__(
+            cfg or load_config(CONFIG_DIR / "dcra7.yaml"),
+            hold_q=Q_HOLD,
+            tamper=tamper,
+            receive_own_messages=receive_own_messages,
+            sniffer=True,
+            wrap_bus=wrap,
+            clock=lambda period_s, peers: clock(period_s, peers, **(clock_kw or {})),
+            peers=injectors,
+            audit_parent=tmp_path,
+            run_name="fault",
+            start_latched=start_latched,
+        )
         self.on_bus: list[can.Message] = []
         if setup is not None:
             setup(self)
@@ -138,8 +159,11 @@ class FaultRig(Rig):
 
     def stops_on_bus(self) -> list[bytes]:
         """Payloads of the STOP frames the sniffer saw on the channel."""
-        return [bytes(m.data) for m in self.on_bus
-                if m.arbitration_id == CODEC.stop_id and not m.is_error_frame]
+        return [
+            bytes(m.data)
+            for m in self.on_bus
+            if m.arbitration_id == CODEC.stop_id and not m.is_error_frame
+        ]
 
     def daemon_frames_after(self, cycle: int) -> int:
         """Frames the daemon got onto the bus after ``cycle``."""

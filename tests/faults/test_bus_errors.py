@@ -27,26 +27,37 @@ from rtdaemon.fieldbus.bus_errors import (  # noqa: E402
 def test_class_table_is_linux_can_error_h():
     # golden values from linux/can/error.h
     assert {c.name: int(c) for c in CAN_ERR} == {
-        "TX_TIMEOUT": 0x1, "LOSTARB": 0x2, "CRTL": 0x4, "PROT": 0x8, "TRX": 0x10, "ACK": 0x20,
-        "BUSOFF": 0x40, "BUSERROR": 0x80, "RESTARTED": 0x100}
+        "TX_TIMEOUT": 0x1,
+        "LOSTARB": 0x2,
+        "CRTL": 0x4,
+        "PROT": 0x8,
+        "TRX": 0x10,
+        "ACK": 0x20,
+        "BUSOFF": 0x40,
+        "BUSERROR": 0x80,
+        "RESTARTED": 0x100,
+    }
     assert int(CAN_ERR_CRTL.RX_PASSIVE) == 0x10 and int(CAN_ERR_CRTL.TX_PASSIVE) == 0x20
     assert int(CAN_ERR_CRTL.RX_WARNING) == 0x04 and int(CAN_ERR_CRTL.TX_WARNING) == 0x08
 
 
-@pytest.mark.parametrize("can_id,data,trip,classes", [
-    (0x040, b"", "bus_off", ("busoff",)),
-    (0x020, b"", "no_ack", ("ack",)),
-    (0x004, bytes([0, 0x10]), "error_passive", ("crtl",)),
-    (0x004, bytes([0, 0x20]), "error_passive", ("crtl",)),
-    (0x004, bytes([0, 0x08]), None, ("crtl",)),   # TX warning: counts, no trip
-    (0x004, b"", None, ("crtl",)),                # truncated: class counts, detail unknown
-    (0x008, bytes(8), None, ("prot",)),
-    (0x080, bytes(8), None, ("buserror",)),
-    (0x100, bytes(8), None, ("restarted",)),
-    (0x001, bytes(8), None, ("tx_timeout",)),
-    (0x064, bytes(8), "bus_off", ("crtl", "ack", "busoff")),  # several classes: bus-off wins
-    (0x000, bytes(8), None, ("unspecified",)),
-])
+@pytest.mark.parametrize(
+    "can_id,data,trip,classes",
+    [
+        (0x040, b"", "bus_off", ("busoff",)),
+        (0x020, b"", "no_ack", ("ack",)),
+        (0x004, bytes([0, 0x10]), "error_passive", ("crtl",)),
+        (0x004, bytes([0, 0x20]), "error_passive", ("crtl",)),
+        (0x004, bytes([0, 0x08]), None, ("crtl",)),  # TX warning: counts, no trip
+        (0x004, b"", None, ("crtl",)),  # truncated: class counts, detail unknown
+        (0x008, bytes(8), None, ("prot",)),
+        (0x080, bytes(8), None, ("buserror",)),
+        (0x100, bytes(8), None, ("restarted",)),
+        (0x001, bytes(8), None, ("tx_timeout",)),
+        (0x064, bytes(8), "bus_off", ("crtl", "ack", "busoff")),  # several classes: bus-off wins
+        (0x000, bytes(8), None, ("unspecified",)),
+    ],
+)
 def test_decode(can_id, data, trip, classes):
     ef = decode_error_frame(can_id, data)
     assert ef.trip == trip and ef.classes == classes
@@ -82,10 +93,10 @@ class _Bus:
 
 
 def test_self_test():
-    assert error_frame_self_test(None, "virtual") == (True,
-                                                      "not available on virtual (simulation)")
+    assert error_frame_self_test(None, "virtual") == (True, "not available on virtual (simulation)")
     assert error_frame_self_test(None, "udp_multicast")[1] == (
-        "not available on udp_multicast (simulation)")
+        "not available on udp_multicast (simulation)"
+    )
     ok, text = error_frame_self_test(_Bus(_Sock(0x1FFFFFFF)), "socketcan")
     assert ok and "0x1FFFFFFF" in text
     for sock in (_Sock(0), _Sock(0x8), _Sock(None), None):

@@ -32,9 +32,18 @@ from rtdaemon.tools.output import EXIT_CHECK_FAILED, EXIT_LATCHED
 
 
 def test_collision_line_names_residuals_and_thresholds_of_the_joints_over():
-    line = describe_event("collision", 812, {"joints": [2], "link": 2, "link_note": "on link 2",
-                                             "residual_nm": [1.0, -7.5, 0.2],
-                                             "threshold_nm": [5.0, 6.0, 4.0], "t_s": 0.81})
+    line = describe_event(
+        "collision",
+        812,
+        {
+            "joints": [2],
+            "link": 2,
+            "link_note": "on link 2",
+            "residual_nm": [1.0, -7.5, 0.2],
+            "threshold_nm": [5.0, 6.0, 4.0],
+            "t_s": 0.81,
+        },
+    )
     assert "cycle 812" in line and "COLLISION" in line and "link 2" in line
     assert "joint 2 residual -7.50 Nm vs threshold 6 Nm" in line and "joint 1" not in line
     assert describe_event("fault", 3, {"code": "DEADLINE_MISS", "while_stopped": True}) is None
@@ -42,8 +51,9 @@ def test_collision_line_names_residuals_and_thresholds_of_the_joints_over():
 
 
 def _cli(*args, env):
-    return subprocess.run([*rtdaemon_cmd(), *args], capture_output=True, text=True, env=env,
-                          timeout=COMMAND_TIMEOUT_S)
+    return subprocess.run(
+        [*rtdaemon_cmd(), *args], capture_output=True, text=True, env=env, timeout=COMMAND_TIMEOUT_S
+    )
 
 
 def test_status_rearm_garbage_notify_and_exit_code(tmp_path):
@@ -54,19 +64,36 @@ def test_status_rearm_garbage_notify_and_exit_code(tmp_path):
     notify = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     notify.bind(str(short / "notify"))
     notify.setblocking(False)
-    env = dict(os.environ, STATE_DIRECTORY=str(tmp_path / "state"),
-               RUNTIME_DIRECTORY=str(short), NOTIFY_SOCKET=str(short / "notify"),
-               PYTHONUNBUFFERED="1")
+    env = dict(
+        os.environ,
+        STATE_DIRECTORY=str(tmp_path / "state"),
+        RUNTIME_DIRECTORY=str(short),
+        NOTIFY_SOCKET=str(short / "notify"),
+        PYTHONUNBUFFERED="1",
+    )
     env.pop("WATCHDOG_USEC", None)
     sock = short / "dcra7.sock"
-    proc = subprocess.Popen([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
-                             str(audit)], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir", str(audit)],
+        env=env,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        run_dir = wait_for(lambda: next((p for p in audit.iterdir() if p.is_dir()), None),
-                           START_TIMEOUT_S, "the run directory", proc)
-        wait_for(lambda: any(e["event"] == "stop_sent" for e in events_of(run_dir)),
-                 START_TIMEOUT_S, "the STARTUP_TIMEOUT trip", proc)
+        run_dir = wait_for(
+            lambda: next((p for p in audit.iterdir() if p.is_dir()), None),
+            START_TIMEOUT_S,
+            "the run directory",
+            proc,
+        )
+        wait_for(
+            lambda: any(e["event"] == "stop_sent" for e in events_of(run_dir)),
+            START_TIMEOUT_S,
+            "the STARTUP_TIMEOUT trip",
+            proc,
+        )
         wait_for(sock.exists, 10, "the control socket", proc)
         assert stat.S_IMODE(sock.stat().st_mode) == 0o660
 
@@ -89,18 +116,25 @@ def test_status_rearm_garbage_notify_and_exit_code(tmp_path):
         assert "payload refused" in heavy.stdout and "above the rated" in heavy.stdout
         none = _cli("payload", "--socket", str(sock), "--confirm-estimate", env=env)
         assert none.returncode == EXIT_CHECK_FAILED and "no estimate" in none.stdout, none
-        put = _cli("payload", "--socket", str(sock), "--mass-kg", "2", "--com-m", "0", "0",
-                   "0.08", env=env)
+        put = _cli(
+            "payload", "--socket", str(sock), "--mass-kg", "2", "--com-m", "0", "0", "0.08", env=env
+        )
         assert put.returncode == 0 and "payload accepted: 2.000 kg" in put.stdout, put
-        wait_for(lambda: request(sock, "status")["payload"]["mass_kg"] == 2.0, 10,
-                 "the payload applied", proc)
+        wait_for(
+            lambda: request(sock, "status")["payload"]["mass_kg"] == 2.0,
+            10,
+            "the payload applied",
+            proc,
+        )
         show = _cli("payload", "--socket", str(sock), "--show", env=env)
         assert show.returncode == 0, show.stderr
         assert "payload: 2.000 kg, CoM [0.0000, 0.0000, 0.0800]" in show.stdout, show.stdout
         assert "resting estimate: none yet" in show.stdout  # no drive answers: no rest seen
         assert request(sock, "status")["payload_estimate"] is None
-        assert any(e["event"] == "payload_changed" and e["who"] == "control socket"
-                   for e in events_of(run_dir))
+        assert any(
+            e["event"] == "payload_changed" and e["who"] == "control socket"
+            for e in events_of(run_dir)
+        )
 
         # garbage: error replies, the daemon goes on
         with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
@@ -170,9 +204,13 @@ class _FakeLoop:
         from rtdaemon.core.payload import check_payload
 
         self.requests.append((mass_kg, list(com_m), list(inertia_kgm2), who))
-        why = check_payload(mass_kg, com_m, inertia_kgm2,
-                            rated_kg=self.cfg.robot.rated_payload_kg,
-                            max_com_m=self.cfg.robot.payload_max_com_m)
+        why = check_payload(
+            mass_kg,
+            com_m,
+            inertia_kgm2,
+            rated_kg=self.cfg.robot.rated_payload_kg,
+            max_com_m=self.cfg.robot.payload_max_com_m,
+        )
         if why is not None:
             return False, why
         self.dynamics.set_payload(mass_kg, com_m, inertia_kgm2)
@@ -212,9 +250,11 @@ def test_payload_command_sets_shows_refuses_and_confirms_the_estimate():
     assert control.handle({"cmd": "payload"})["ok"] is False  # no mass: an error reply
 
     truth = Payload(2.0, (0.01, -0.02, 0.08))
-    postures = [np.array([0.0, 0.6, 0.0, -0.9, 0.0, 0.5, 0.0]),
-                np.array([0.5, 1.0, 0.3, -0.5, 0.8, -0.7, 0.4]),
-                np.array([-0.4, 0.3, -0.6, -1.4, -0.9, 1.1, -0.5])]
+    postures = [
+        np.array([0.0, 0.6, 0.0, -0.9, 0.0, 0.5, 0.0]),
+        np.array([0.5, 1.0, 0.3, -0.5, 0.8, -0.7, 0.4]),
+        np.array([-0.4, 0.3, -0.6, -1.4, -0.9, 1.1, -0.5]),
+    ]
     _rest_in(loop, control, postures[:1], truth)
     partial = control.handle({"cmd": "payload", "confirm_estimate": True})
     assert partial["granted"] is False and "incomplete" in partial["why"]
@@ -229,12 +269,21 @@ def test_payload_command_sets_shows_refuses_and_confirms_the_estimate():
     # the model now carries it: from the next cycle the estimator starts again, against it
     control.observe()
     assert control.fields()["payload_estimate"] is None
-    set_ = control.handle({"cmd": "payload", "mass_kg": 1.5, "com_m": [0, 0, 0.1],
-                           "inertia_kgm2": [0.002, 0.002, 0.001]})
+    set_ = control.handle(
+        {
+            "cmd": "payload",
+            "mass_kg": 1.5,
+            "com_m": [0, 0, 0.1],
+            "inertia_kgm2": [0.002, 0.002, 0.001],
+        }
+    )
     assert set_["granted"] is True
     control.observe()
-    assert control.fields()["payload"] == {"mass_kg": 1.5, "com_m": [0.0, 0.0, 0.1],
-                                           "inertia_kgm2": [0.002, 0.002, 0.001]}
+    assert control.fields()["payload"] == {
+        "mass_kg": 1.5,
+        "com_m": [0.0, 0.0, 0.1],
+        "inertia_kgm2": [0.002, 0.002, 0.001],
+    }
 
 
 def test_payload_over_the_socket_with_arguments(tmp_path):
@@ -245,8 +294,9 @@ def test_payload_over_the_socket_with_arguments(tmp_path):
     short = Path(tempfile.mkdtemp(prefix="rtd", dir="/tmp"))
     loop = _FakeLoop()
     payload = PayloadControl(loop)
-    server = ControlServer(short / "t.sock", {"status": lambda: {"ok": True}},
-                           {"payload": payload.handle})
+    server = ControlServer(
+        short / "t.sock", {"status": lambda: {"ok": True}}, {"payload": payload.handle}
+    )
     server.open()
     replies: dict = {}
 
@@ -274,11 +324,21 @@ def test_payload_over_the_socket_with_arguments(tmp_path):
 def test_payload_show_says_what_an_incomplete_estimate_leaves_open(capsys):
     from rtdaemon.tools.cli import _say_payload
 
-    _say_payload({"payload": {"mass_kg": 0.0, "com_m": [0, 0, 0], "inertia_kgm2": [0, 0, 0]},
-                  "payload_estimate": {"mass_kg": 1.9993, "com_m": [-0.027, -0.0199, 0.0155],
-                                       "mass_se_kg": 0.0004, "com_se_m": [None, 1e-4, None],
-                                       "postures": 1, "samples": 2, "rank": 3,
-                                       "complete": False}})
+    _say_payload(
+        {
+            "payload": {"mass_kg": 0.0, "com_m": [0, 0, 0], "inertia_kgm2": [0, 0, 0]},
+            "payload_estimate": {
+                "mass_kg": 1.9993,
+                "com_m": [-0.027, -0.0199, 0.0155],
+                "mass_se_kg": 0.0004,
+                "com_se_m": [None, 1e-4, None],
+                "postures": 1,
+                "samples": 2,
+                "rank": 3,
+                "complete": False,
+            },
+        }
+    )
     out = capsys.readouterr().out
     assert "payload: 0.000 kg" in out
     assert "1.999 +- 0.000 kg" in out and "[unknown, 0.0001, unknown]" in out

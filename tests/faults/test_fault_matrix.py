@@ -37,78 +37,258 @@ CONFIG = Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml"
 #: fault, how injected, reaction (STOP reason_code / event code), cycles to STOP, audit contents
 MATRIX: list[tuple[str, str, str, str, int | None, str]] = [
     # id, fault (event code), injection, STOP reason, cycles to STOP, audit afterwards
-    ("collision", "COLLISION", "DAQ reports -20 Nm more on j4 from cycle N (tamper)",
-     "COLLISION", 0, "collision (joints, link 4), stop_sent, flight dump"),
-    ("frame_missing", "FRAME_MISSING", "encoder j7 frames dropped from N",
-     "FRAME_TIMEOUT", 2, "fault {sources: [encoder_j7], cycles: 3}, stop_sent, flight dump"),
-    ("startup_timeout", "STARTUP_TIMEOUT", "encoder j2 never answers (N = 0)",
-     "FRAME_TIMEOUT", 501, "no arm event; fault {sources: [encoder_j2]}, flight dump"),
-    ("stale_data", "STALE_DATA", "encoder j7 dropped from N; missing_frame_cycles 10, "
-     "stale_s 5.5 ms", "FRAME_TIMEOUT", 5, "fault {age_s: 0.006}, stop_sent, flight dump"),
-    ("bad_frames", "BAD_FRAMES", "encoder j1 frame sent twice every cycle from N",
-     "E2E_FAULT", 2, "fault {counts: duplicate_in_cycle}, stop_sent, flight dump"),
-    ("own_frame", "BAD_FRAMES", "receive_own_messages on; a forged encoder j1 frame sent from "
-     "the daemon's own bus every cycle from N", "E2E_FAULT", 2,
-     "fault {last: own_frame}, own echoes counted, flight dump"),
-    ("error_frames_protocol", "BAD_FRAMES", "CAN_ERR_PROT error frame every cycle from N",
-     "E2E_FAULT", 2, "fault {error_classes: prot}, flight dump"),
-    ("drive_fault", "DRIVE_FAULT", "drive j3 status FAULT from N", "DRIVE_FAULT", 0,
-     "fault {joint: 3, drive_status: FAULT}, flight dump"),
-    ("sensor_fault", "SENSOR_FAULT", "DAQ status SENSOR_FAULT from N", "DRIVE_FAULT", 0,
-     "fault {daq_status: 3}, flight dump"),
-    ("deadline_late", "DEADLINE_MISS", "clock wakes 2.5 ms late every cycle from N",
-     "DEADLINE_MISS", 4, "fault {consecutive: 5}, flight dump"),
-    ("deadline_overrun", "DEADLINE_MISS", "clock: each cycle's work ends 1.5 periods after its "
-     "start from N (judged in the next cycle)", "DEADLINE_MISS", 5,
-     "fault {overrun: true}, flight dump"),
-    ("deadline_skipped", "DEADLINE_MISS", "clock skips 5 whole periods before cycle N",
-     "DEADLINE_MISS", 0, "fault {skipped_cycles: 5}, flight dump"),
-    ("foreign_master", "FOREIGN_MASTER", "a second SYNC on the bus at N", "E2E_FAULT", 0,
-     "fault {last: foreign_master_frame}, flight dump"),
-    ("bus_off", "BUS_ERROR", "CAN_ERR_BUSOFF error frame at N", "E2E_FAULT", 0,
-     "fault {error_class: bus_off}, flight dump"),
-    ("error_passive", "BUS_ERROR", "CAN_ERR_CRTL error frame, data[1] TX_PASSIVE, at N",
-     "E2E_FAULT", 0, "fault {error_class: error_passive}, flight dump"),
-    ("no_ack", "BUS_ERROR", "CAN_ERR_ACK error frame at N", "E2E_FAULT", 0,
-     "fault {error_class: no_ack}, flight dump"),
-    ("send_fails_once", "BUS_ERROR", "bus.send raises CanOperationError for the SYNC of N",
-     "E2E_FAULT", 0, "bus_send_error, fault {error_class: send_failed, safe_state}, dump"),
-    ("interface_down", "BUS_ERROR", "bus.send raises for every frame from N", "(none: STOP "
-     "cannot go out)", None, "bus_send_error, fault, stop_send_failed {safe_state: drives' "
-     "heartbeat-loss reaction}, flight dump; no daemon frame after N-1"),
-    ("self_test", "BUS_ERROR", "socketcan socket without CAN_RAW_ERR_FILTER (N = 0)",
-     "E2E_FAULT", 0, "start {self_test_passed: false}, no arm event, fault {self_test}"),
-    ("implausible_torque", "IMPLAUSIBLE", "DAQ reports 61 Nm on j5 (range 60 Nm) at N",
-     "E2E_FAULT", 0, "fault {joint: 5, quantity: torque_nm, value, bound}, flight dump"),
-    ("implausible_jump", "IMPLAUSIBLE", "encoder j3 position +1 rad (motor) at N",
-     "E2E_FAULT", 0, "fault {joint: 3, quantity: position_jump_rad}, flight dump"),
-    ("implausible_velocity", "IMPLAUSIBLE", "encoder j2 reports 10 rad/s (motor) with its "
-     "position frozen, from N", "E2E_FAULT", 0,
-     "fault {joint: 2, quantity: velocity_vs_position_change_rad_s}, flight dump"),
-    ("internal_error", "INTERNAL_ERROR", "the primary observer's step raises at N",
-     "INTERNAL_ERROR", 0, "fault {error: FloatingPointError}, flight dump"),
-    ("receive_raises", "BUS_ERROR", "bus.recv raises CanOperationError (an undecodable "
-     "datagram) once at N", "E2E_FAULT", 0,
-     "fault {error_class: receive_failed, error}, flight dump; the loop keeps cycling"),
-    ("flood", "BAD_FRAMES", "5000 unknown-id frames queued in cycle N", "E2E_FAULT", 0,
-     "fault {reason: flood, frames_over_budget: 64}; the rest left unread, flight dump"),
-    ("foreign_heartbeat", "FOREIGN_MASTER", "a second producer of the daemon's heartbeat "
-     "(0x77F) at N", "E2E_FAULT", 0, "fault {last: foreign_master_frame}, flight dump"),
-    ("node_boot_up", "DRIVE_FAULT", "drive j3 heartbeat BOOT_UP at N (it restarted)",
-     "DRIVE_FAULT", 0, "fault {node: 3, nmt_state: BOOT_UP}, flight dump"),
-    ("heartbeat_silent", "DRIVE_FAULT", "no drive or DAQ heartbeat from N (node 1 last at 0; "
-     "consumer time 0.3 s)", "DRIVE_FAULT", 201,
-     "fault {node: 1, heartbeat: silent, consumer_s: 0.3}, flight dump"),
-    ("foreign_quick_stop", "DRIVE_FAULT", "drive j2 status QUICK_STOP_ACTIVE from N (someone "
-     "else stopped it)", "DRIVE_FAULT", 0,
-     "fault {joint: 2, drive_status: QUICK_STOP_ACTIVE}, flight dump"),
-    ("latched_at_start", "LATCHED_AT_START", "start latched (a persisted latch, an unclean "
-     "exit, an unreadable state file; N = 0)", "INTERNAL_ERROR", 0,
-     "latched_at_start {reason}, no arm event, STOP every cycle, flight dump"),
+    (
+        "collision",
+        "COLLISION",
+        "DAQ reports -20 Nm more on j4 from cycle N (tamper)",
+        "COLLISION",
+        0,
+        "collision (joints, link 4), stop_sent, flight dump",
+    ),
+    (
+        "frame_missing",
+        "FRAME_MISSING",
+        "encoder j7 frames dropped from N",
+        "FRAME_TIMEOUT",
+        2,
+        "fault {sources: [encoder_j7], cycles: 3}, stop_sent, flight dump",
+    ),
+    (
+        "startup_timeout",
+        "STARTUP_TIMEOUT",
+        "encoder j2 never answers (N = 0)",
+        "FRAME_TIMEOUT",
+        501,
+        "no arm event; fault {sources: [encoder_j2]}, flight dump",
+    ),
+    (
+        "stale_data",
+        "STALE_DATA",
+        "encoder j7 dropped from N; missing_frame_cycles 10, stale_s 5.5 ms",
+        "FRAME_TIMEOUT",
+        5,
+        "fault {age_s: 0.006}, stop_sent, flight dump",
+    ),
+    (
+        "bad_frames",
+        "BAD_FRAMES",
+        "encoder j1 frame sent twice every cycle from N",
+        "E2E_FAULT",
+        2,
+        "fault {counts: duplicate_in_cycle}, stop_sent, flight dump",
+    ),
+    (
+        "own_frame",
+        "BAD_FRAMES",
+        "receive_own_messages on; a forged encoder j1 frame sent from "
+        "the daemon's own bus every cycle from N",
+        "E2E_FAULT",
+        2,
+        "fault {last: own_frame}, own echoes counted, flight dump",
+    ),
+    (
+        "error_frames_protocol",
+        "BAD_FRAMES",
+        "CAN_ERR_PROT error frame every cycle from N",
+        "E2E_FAULT",
+        2,
+        "fault {error_classes: prot}, flight dump",
+    ),
+    (
+        "drive_fault",
+        "DRIVE_FAULT",
+        "drive j3 status FAULT from N",
+        "DRIVE_FAULT",
+        0,
+        "fault {joint: 3, drive_status: FAULT}, flight dump",
+    ),
+    (
+        "sensor_fault",
+        "SENSOR_FAULT",
+        "DAQ status SENSOR_FAULT from N",
+        "DRIVE_FAULT",
+        0,
+        "fault {daq_status: 3}, flight dump",
+    ),
+    (
+        "deadline_late",
+        "DEADLINE_MISS",
+        "clock wakes 2.5 ms late every cycle from N",
+        "DEADLINE_MISS",
+        4,
+        "fault {consecutive: 5}, flight dump",
+    ),
+    (
+        "deadline_overrun",
+        "DEADLINE_MISS",
+        "clock: each cycle's work ends 1.5 periods after its "
+        "start from N (judged in the next cycle)",
+        "DEADLINE_MISS",
+        5,
+        "fault {overrun: true}, flight dump",
+    ),
+    (
+        "deadline_skipped",
+        "DEADLINE_MISS",
+        "clock skips 5 whole periods before cycle N",
+        "DEADLINE_MISS",
+        0,
+        "fault {skipped_cycles: 5}, flight dump",
+    ),
+    (
+        "foreign_master",
+        "FOREIGN_MASTER",
+        "a second SYNC on the bus at N",
+        "E2E_FAULT",
+        0,
+        "fault {last: foreign_master_frame}, flight dump",
+    ),
+    (
+        "bus_off",
+        "BUS_ERROR",
+        "CAN_ERR_BUSOFF error frame at N",
+        "E2E_FAULT",
+        0,
+        "fault {error_class: bus_off}, flight dump",
+    ),
+    (
+        "error_passive",
+        "BUS_ERROR",
+        "CAN_ERR_CRTL error frame, data[1] TX_PASSIVE, at N",
+        "E2E_FAULT",
+        0,
+        "fault {error_class: error_passive}, flight dump",
+    ),
+    (
+        "no_ack",
+        "BUS_ERROR",
+        "CAN_ERR_ACK error frame at N",
+        "E2E_FAULT",
+        0,
+        "fault {error_class: no_ack}, flight dump",
+    ),
+    (
+        "send_fails_once",
+        "BUS_ERROR",
+        "bus.send raises CanOperationError for the SYNC of N",
+        "E2E_FAULT",
+        0,
+        "bus_send_error, fault {error_class: send_failed, safe_state}, dump",
+    ),
+    (
+        "interface_down",
+        "BUS_ERROR",
+        "bus.send raises for every frame from N",
+        "(none: STOP cannot go out)",
+        None,
+        "bus_send_error, fault, stop_send_failed {safe_state: drives' "
+        "heartbeat-loss reaction}, flight dump; no daemon frame after N-1",
+    ),
+    (
+        "self_test",
+        "BUS_ERROR",
+        "socketcan socket without CAN_RAW_ERR_FILTER (N = 0)",
+        "E2E_FAULT",
+        0,
+        "start {self_test_passed: false}, no arm event, fault {self_test}",
+    ),
+    (
+        "implausible_torque",
+        "IMPLAUSIBLE",
+        "DAQ reports 61 Nm on j5 (range 60 Nm) at N",
+        "E2E_FAULT",
+        0,
+        "fault {joint: 5, quantity: torque_nm, value, bound}, flight dump",
+    ),
+    (
+        "implausible_jump",
+        "IMPLAUSIBLE",
+        "encoder j3 position +1 rad (motor) at N",
+        "E2E_FAULT",
+        0,
+        "fault {joint: 3, quantity: position_jump_rad}, flight dump",
+    ),
+    (
+        "implausible_velocity",
+        "IMPLAUSIBLE",
+        "encoder j2 reports 10 rad/s (motor) with its position frozen, from N",
+        "E2E_FAULT",
+        0,
+        "fault {joint: 2, quantity: velocity_vs_position_change_rad_s}, flight dump",
+    ),
+    (
+        "internal_error",
+        "INTERNAL_ERROR",
+        "the primary observer's step raises at N",
+        "INTERNAL_ERROR",
+        0,
+        "fault {error: FloatingPointError}, flight dump",
+    ),
+    (
+        "receive_raises",
+        "BUS_ERROR",
+        "bus.recv raises CanOperationError (an undecodable datagram) once at N",
+        "E2E_FAULT",
+        0,
+        "fault {error_class: receive_failed, error}, flight dump; the loop keeps cycling",
+    ),
+    (
+        "flood",
+        "BAD_FRAMES",
+        "5000 unknown-id frames queued in cycle N",
+        "E2E_FAULT",
+        0,
+        "fault {reason: flood, frames_over_budget: 64}; the rest left unread, flight dump",
+    ),
+    (
+        "foreign_heartbeat",
+        "FOREIGN_MASTER",
+        "a second producer of the daemon's heartbeat (0x77F) at N",
+        "E2E_FAULT",
+        0,
+        "fault {last: foreign_master_frame}, flight dump",
+    ),
+    (
+        "node_boot_up",
+        "DRIVE_FAULT",
+        "drive j3 heartbeat BOOT_UP at N (it restarted)",
+        "DRIVE_FAULT",
+        0,
+        "fault {node: 3, nmt_state: BOOT_UP}, flight dump",
+    ),
+    (
+        "heartbeat_silent",
+        "DRIVE_FAULT",
+        "no drive or DAQ heartbeat from N (node 1 last at 0; consumer time 0.3 s)",
+        "DRIVE_FAULT",
+        201,
+        "fault {node: 1, heartbeat: silent, consumer_s: 0.3}, flight dump",
+    ),
+    (
+        "foreign_quick_stop",
+        "DRIVE_FAULT",
+        "drive j2 status QUICK_STOP_ACTIVE from N (someone else stopped it)",
+        "DRIVE_FAULT",
+        0,
+        "fault {joint: 2, drive_status: QUICK_STOP_ACTIVE}, flight dump",
+    ),
+    (
+        "latched_at_start",
+        "LATCHED_AT_START",
+        "start latched (a persisted latch, an unclean exit, an unreadable state file; N = 0)",
+        "INTERNAL_ERROR",
+        0,
+        "latched_at_start {reason}, no arm event, STOP every cycle, flight dump",
+    ),
 ]
 
-COLUMNS = ("fault", "how injected", "reaction (STOP reason_code)", "cycles to STOP",
-           "audit afterwards")
+COLUMNS = (
+    "fault",
+    "how injected",
+    "reaction (STOP reason_code)",
+    "cycles to STOP",
+    "audit afterwards",
+)
 
 
 def markdown_table() -> str:
@@ -123,14 +303,16 @@ def markdown_table() -> str:
 # ---------------------------------------------------------------------------- injections
 
 
-def _tamper_encoder(joint: int, change: Callable[[float, float], tuple[float, float]],
-                    cycles: Callable[[int], bool]) -> Callable:
+def _tamper_encoder(
+    joint: int, change: Callable[[float, float], tuple[float, float]], cycles: Callable[[int], bool]
+) -> Callable:
     def tamper(cycle: int, can_id: int, data: bytes) -> list[tuple[int, bytes]]:
         if can_id == CODEC.encoder_ids[joint] and cycles(cycle):
             d = CODEC.decode(can_id, data)
             pos, vel = change(*d.values)
-            return [(can_id, CODEC.encode_encoder(joint, pos, vel, d.status_nibble,
-                                                  d.alive_counter))]
+            return [
+                (can_id, CODEC.encode_encoder(joint, pos, vel, d.status_nibble, d.alive_counter))
+            ]
         return [(can_id, data)]
 
     return tamper
@@ -172,8 +354,11 @@ def _error_frame(err_class: int, data: bytes = bytes(8), every: bool = False) ->
         c = rig.arm.cycle
         if (c == N or (every and c >= N)) and c not in done:
             done.add(c)
-            rig.arm_bus.send(can.Message(arbitration_id=err_class, is_error_frame=True,
-                                         is_extended_id=False, data=data))
+            rig.arm_bus.send(
+                can.Message(
+                    arbitration_id=err_class, is_error_frame=True, is_extended_id=False, data=data
+                )
+            )
         return False
 
     return inject
@@ -208,16 +393,18 @@ def _foreign_heartbeat(rig: Any) -> bool:
     if rig.arm.cycle == N and not getattr(rig, "_hb_forged", False):
         rig._hb_forged = True
         node = CODEC.daemon_node_id
-        rig.arm_bus.send(make_message(CODEC.heartbeat_ids[node],
-                                      CODEC.encode_heartbeat(node, 5, 0), fd=True))
+        rig.arm_bus.send(
+            make_message(CODEC.heartbeat_ids[node], CODEC.encode_heartbeat(node, 5, 0), fd=True)
+        )
     return False
 
 
 def _boot_up(rig: Any) -> bool:
     if rig.arm.cycle == N and not getattr(rig, "_booted", False):
         rig._booted = True
-        rig.arm_bus.send(make_message(CODEC.heartbeat_ids[3],
-                                      CODEC.encode_heartbeat(3, 0, 0), fd=True))
+        rig.arm_bus.send(
+            make_message(CODEC.heartbeat_ids[3], CODEC.encode_heartbeat(3, 0, 0), fd=True)
+        )
     return False
 
 
@@ -302,8 +489,9 @@ def _raise_in_observer(rig: Any) -> None:
 
 def _stale_cfg() -> Any:
     cfg = load_config(CONFIG)
-    return dataclasses.replace(cfg, faults=dataclasses.replace(
-        cfg.faults, missing_frame_cycles=10, stale_s=0.0055))
+    return dataclasses.replace(
+        cfg, faults=dataclasses.replace(cfg.faults, missing_frame_cycles=10, stale_s=0.0055)
+    )
 
 
 @dataclass
@@ -328,30 +516,44 @@ INJECT: dict[str, Injection] = {
     "deadline_skipped": Injection({"clock": SkipClock}),
     "foreign_master": Injection({"injectors": (_foreign_sync,)}),
     "bus_off": Injection({"injectors": (_error_frame(CAN_ERR.BUSOFF),)}),
-    "error_passive": Injection({"injectors": (_error_frame(
-        CAN_ERR.CRTL, bytes([0, CAN_ERR_CRTL.TX_PASSIVE, 0, 0, 0, 0, 0, 0])),)}),
+    "error_passive": Injection(
+        {
+            "injectors": (
+                _error_frame(CAN_ERR.CRTL, bytes([0, CAN_ERR_CRTL.TX_PASSIVE, 0, 0, 0, 0, 0, 0])),
+            )
+        }
+    ),
     "no_ack": Injection({"injectors": (_error_frame(CAN_ERR.ACK),)}),
-    "send_fails_once": Injection({"fail_send": lambda rig, m: (
-        m.arbitration_id == CODEC.sync_id and rig.clock.cycle == N)}),
+    "send_fails_once": Injection(
+        {"fail_send": lambda rig, m: m.arbitration_id == CODEC.sync_id and rig.clock.cycle == N}
+    ),
     "interface_down": Injection({"fail_send": lambda rig, m: rig.clock.cycle >= N}),
     "self_test": Injection({"err_filter_mask": 0}, inject_cycle=0),
     "implausible_torque": Injection({"tamper": _tamper_torque(4, lambda t: 61.0)}),
-    "implausible_jump": Injection({"tamper": _tamper_encoder(
-        2, lambda p, v: (p + 1.0, v), lambda c: c == N)}),
-    "implausible_velocity": Injection({"tamper": _tamper_encoder(
-        1, lambda p, v: (p, 10.0), lambda c: c >= N)}),
+    "implausible_jump": Injection(
+        {"tamper": _tamper_encoder(2, lambda p, v: (p + 1.0, v), lambda c: c == N)}
+    ),
+    "implausible_velocity": Injection(
+        {"tamper": _tamper_encoder(1, lambda p, v: (p, 10.0), lambda c: c >= N)}
+    ),
     "internal_error": Injection({"setup": _raise_in_observer}),
-    "receive_raises": Injection({"fail_recv": lambda rig: (
-        rig.clock.cycle == N and not rig.__dict__.setdefault("_recv_failed", []).append(1)
-        and len(rig._recv_failed) == 1)}),
+    "receive_raises": Injection(
+        {
+            "fail_recv": lambda rig: (
+                rig.clock.cycle == N
+                and not rig.__dict__.setdefault("_recv_failed", []).append(1)
+                and len(rig._recv_failed) == 1
+            )
+        }
+    ),
     "flood": Injection({"injectors": (_flood,)}),
     "foreign_heartbeat": Injection({"injectors": (_foreign_heartbeat,)}),
     "node_boot_up": Injection({"injectors": (_boot_up,)}),
     "heartbeat_silent": Injection({"injectors": (_heartbeats_off,)}),
-    "foreign_quick_stop": Injection({"injectors": (
-        _set_status("drive_j2", DriveStatus.QUICK_STOP_ACTIVE),)}),
-    "latched_at_start": Injection({"start_latched": "a persisted latch (test)"},
-                                  inject_cycle=0),
+    "foreign_quick_stop": Injection(
+        {"injectors": (_set_status("drive_j2", DriveStatus.QUICK_STOP_ACTIVE),)}
+    ),
+    "latched_at_start": Injection({"start_latched": "a persisted latch (test)"}, inject_cycle=0),
 }
 
 _AFTER = 30  #: cycles run after the expected STOP, to see it stay latched
@@ -399,8 +601,7 @@ def test_fault_matrix(fault_rig, row):
     run_dir = r.trail.run_dir
     events, _ = read_events(run_dir)
     kinds = [e["event"] for e in events]
-    ev_kind = {"COLLISION": "collision", "LATCHED_AT_START": "latched_at_start"}.get(
-        code, "fault")
+    ev_kind = {"COLLISION": "collision", "LATCHED_AT_START": "latched_at_start"}.get(code, "fault")
     # the trip's event; what happens while latched is recorded too, marked while_stopped
     hits = [e for e in events if e["event"] == ev_kind and not e.get("while_stopped")]
     assert len(hits) == 1 and hits[0]["cycle"] == trip.cycle
@@ -467,10 +668,11 @@ def _check_row_details(name: str, events: list[dict], hit: dict, loop: Any) -> N
         assert start["self_test_passed"] is False and "arm" not in kinds
         assert hit["error_class"] == "self_test" and "CAN_RAW_ERR_FILTER" in hit["reason"]
     elif name.startswith("implausible"):
-        joint, quantity = {"implausible_torque": (5, "torque_nm"),
-                           "implausible_jump": (3, "position_jump_rad"),
-                           "implausible_velocity": (2, "velocity_vs_position_change_rad_s"),
-                           }[name]
+        joint, quantity = {
+            "implausible_torque": (5, "torque_nm"),
+            "implausible_jump": (3, "position_jump_rad"),
+            "implausible_velocity": (2, "velocity_vs_position_change_rad_s"),
+        }[name]
         assert (hit["joint"], hit["quantity"]) == (joint, quantity)
         assert abs(hit["value"]) > hit["bound"]
     elif name == "internal_error":

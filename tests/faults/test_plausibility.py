@@ -38,8 +38,7 @@ def test_legitimate_motion_at_max_velocity_passes():
     pos = 0.0
     for k in range(10):
         c.begin_cycle()
-        assert c.accept(CODEC.encoder_ids[0], CODEC.encode_encoder(0, pos, vmax_motor, 0, k),
-                        0.0)
+        assert c.accept(CODEC.encoder_ids[0], CODEC.encode_encoder(0, pos, vmax_motor, 0, k), 0.0)
         c.end_cycle()
         pos += vmax_motor * 1e-3
     assert c.implausible is None

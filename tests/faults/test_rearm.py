@@ -36,29 +36,44 @@ def _passthrough(_c: int, i: int, d: bytes) -> list[tuple[int, bytes]]:
 
 def _setup(cause: str, sw: _Switch) -> dict[str, Any]:
     if cause == "DRIVE_FAULT":
+
         def inject(rig: Any) -> bool:
             rig.arm.drive_status[4] = DriveStatus.FAULT if sw.on else rig.arm.drive_status[4]
             return False
+
         return {"tamper": _passthrough, "injectors": (inject,)}
     if cause == "SENSOR_FAULT":
+
         def inject(rig: Any) -> bool:
             if sw.on:
                 rig.arm.daq_status = DaqStatus.SENSOR_FAULT
             return False
+
         return {"tamper": _passthrough, "injectors": (inject,)}
     if cause == "BAD_FRAMES":
+
         def tamper(c: int, i: int, d: bytes) -> list[tuple[int, bytes]]:
             return [(i, d), (i, d)] if sw.on and i == CODEC.encoder_ids[0] and c > 20 else [(i, d)]
+
         return {"tamper": tamper}
     if cause == "BUS_ERROR":
+
         def inject(rig: Any) -> bool:
             if sw.on and rig.arm.cycle > 20 and getattr(rig, "_sent", -1) != rig.arm.cycle:
                 rig._sent = rig.arm.cycle
-                rig.arm_bus.send(can.Message(arbitration_id=CAN_ERR.BUSOFF, is_error_frame=True,
-                                             is_extended_id=False, data=bytes(8)))
+                rig.arm_bus.send(
+                    can.Message(
+                        arbitration_id=CAN_ERR.BUSOFF,
+                        is_error_frame=True,
+                        is_extended_id=False,
+                        data=bytes(8),
+                    )
+                )
             return False
+
         return {"injectors": (inject,)}
     if cause == "IMPLAUSIBLE":
+
         def tamper(c: int, i: int, d: bytes) -> list[tuple[int, bytes]]:
             if sw.on and i == CODEC.torque_fd_id and c > 20:
                 x = CODEC.decode(i, d)
@@ -66,18 +81,24 @@ def _setup(cause: str, sw: _Switch) -> dict[str, Any]:
                 t[6] = 70.0
                 return list(CODEC.encode_torques(t, x.status_nibble, x.alive_counter, fd=True))
             return [(i, d)]
+
         return {"tamper": tamper}
     if cause == "FRAME_MISSING":
+
         def tamper(c: int, i: int, d: bytes) -> list[tuple[int, bytes]]:
             return [] if sw.on and i == CODEC.encoder_ids[6] and c > 20 else [(i, d)]
+
         return {"tamper": tamper}
     if cause == "DEADLINE_MISS":
+
         class Late(LockstepClock):
             def wait_next_cycle(self) -> float:
                 super().wait_next_cycle()
                 return 0.0025 if sw.on and self.cycle > 20 else 0.0
+
         return {"clock": Late}
     if cause == "INTERNAL_ERROR":
+
         def setup(rig: Any) -> None:
             ob = rig.loop.primary
             orig = ob.step
@@ -86,7 +107,9 @@ def _setup(cause: str, sw: _Switch) -> dict[str, Any]:
                 if sw.on and rig.clock.cycle > 20:
                     raise ZeroDivisionError("injected")
                 orig(*a)
+
             ob.step = step
+
         return {"setup": setup}
     if cause == "BUS_ERROR_SELF_TEST":
         return {"err_filter_mask": 0}

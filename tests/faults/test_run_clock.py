@@ -24,10 +24,23 @@ def test_run_records_the_realtime_clock_it_runs_on(tmp_path):
     audit, state = tmp_path / "audit", tmp_path / "state"
     audit.mkdir()
     state.mkdir()
-    out = subprocess.run([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
-                          str(audit), "--duration-s", "0.3"], cwd=tmp_path,
-                         env=dict(os.environ, STATE_DIRECTORY=str(state)),
-                         capture_output=True, text=True, timeout=COMMAND_TIMEOUT_S)
+    out = subprocess.run(
+        [
+            *rtdaemon_cmd(),
+            "run",
+            "--config",
+            str(cfg_path),
+            "--audit-dir",
+            str(audit),
+            "--duration-s",
+            "0.3",
+        ],
+        cwd=tmp_path,
+        env=dict(os.environ, STATE_DIRECTORY=str(state)),
+        capture_output=True,
+        text=True,
+        timeout=COMMAND_TIMEOUT_S,
+    )
     assert out.returncode in (0, 3), out.stderr
     (run_dir,) = [p for p in audit.iterdir() if p.is_dir()]
     events, _ = read_events(run_dir)

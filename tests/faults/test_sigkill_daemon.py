@@ -56,14 +56,27 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     env = dict(os.environ, STATE_DIRECTORY=str(state), PYTHONUNBUFFERED="1")
     flush_s = float(cfg.get("audit", {}).get("trace_flush_s", 0.2))
 
-    proc = subprocess.Popen([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
-                             str(audit)], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir", str(audit)],
+        env=env,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
-        run_dir = wait_for(lambda: next((p for p in audit.iterdir() if p.is_dir()), None),
-                            START_TIMEOUT_S, "the run directory", proc)
-        start = wait_for(lambda: next((e for e in events_of(run_dir) if e["event"] == "start"),
-                                       None), START_TIMEOUT_S, "the start event", proc)
+        run_dir = wait_for(
+            lambda: next((p for p in audit.iterdir() if p.is_dir()), None),
+            START_TIMEOUT_S,
+            "the run directory",
+            proc,
+        )
+        start = wait_for(
+            lambda: next((e for e in events_of(run_dir) if e["event"] == "start"), None),
+            START_TIMEOUT_S,
+            "the start event",
+            proc,
+        )
         assert start["start_latched"] is False
         assert f'"pid": {proc.pid}' in marker.read_text()
         # the start event's t_clock_s is the daemon's monotonic clock (the same as ours)
@@ -84,8 +97,10 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     cycles = trace["cycle"].astype(np.int64)
     assert np.all(np.diff(cycles) >= 1)  # nothing torn or reordered (skipped cycles may gap)
     lost_s = t_kill - float(trace["t_cycle_s"][-1])
-    print(f"\n[sigkill] {len(trace)} trace rows; last row {lost_s * 1e3:.0f} ms before the "
-          f"kill (bound trace_flush_s {flush_s:g} s + slack {SLACK_S:g} s)")
+    print(
+        f"\n[sigkill] {len(trace)} trace rows; last row {lost_s * 1e3:.0f} ms before the "
+        f"kill (bound trace_flush_s {flush_s:g} s + slack {SLACK_S:g} s)"
+    )
     assert 0 <= lost_s <= flush_s + SLACK_S, lost_s
     assert len(read_frames(run_dir)["t_s"]) > 500  # the SYNCs and STOPs it sent
 
@@ -99,8 +114,13 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
     assert stop["reason"] == "FRAME_TIMEOUT", stop
     assert (trace["state"][cycles >= fault["cycle"]] == 2).all()  # STOPPED, latched to the end
 
-    rep = subprocess.run([*rtdaemon_cmd(), "report", str(run_dir)], capture_output=True, text=True,
-                         timeout=COMMAND_TIMEOUT_S, env=env)
+    rep = subprocess.run(
+        [*rtdaemon_cmd(), "report", str(run_dir)],
+        capture_output=True,
+        text=True,
+        timeout=COMMAND_TIMEOUT_S,
+        env=env,
+    )
     assert rep.returncode == 0, rep.stderr
     assert "no `shutdown` event" in rep.stdout, rep.stdout
     assert "STARTUP_TIMEOUT" in rep.stdout, rep.stdout
@@ -108,9 +128,23 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
 
     # --- the facts survived the kill: the next start comes up latched
     assert marker.exists() and latched.exists()
-    again = subprocess.run([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
-                            str(audit), "--duration-s", "0.3"], capture_output=True, text=True,
-                           timeout=COMMAND_TIMEOUT_S, env=env, cwd=tmp_path)
+    again = subprocess.run(
+        [
+            *rtdaemon_cmd(),
+            "run",
+            "--config",
+            str(cfg_path),
+            "--audit-dir",
+            str(audit),
+            "--duration-s",
+            "0.3",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=COMMAND_TIMEOUT_S,
+        env=env,
+        cwd=tmp_path,
+    )
     assert again.returncode == EXIT_LATCHED, again.stderr  # it ended latched, as it began
     assert "(started latched)" in again.stdout, again.stdout
     runs = sorted(p for p in audit.iterdir() if p.is_dir() and p != run_dir)

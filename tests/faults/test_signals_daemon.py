@@ -37,20 +37,32 @@ def _setup(tmp_path):
     audit = tmp_path / "audit"
     audit.mkdir()
     state = tmp_path / "state"
-    return cfg_path, audit, state, dict(os.environ, STATE_DIRECTORY=str(state),
-                                        PYTHONUNBUFFERED="1")
+    return (
+        cfg_path,
+        audit,
+        state,
+        dict(os.environ, STATE_DIRECTORY=str(state), PYTHONUNBUFFERED="1"),
+    )
 
 
 def _start(cfg_path, audit, env, cwd):
-    return subprocess.Popen([*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir",
-                             str(audit)], env=env, cwd=cwd, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(
+        [*rtdaemon_cmd(), "run", "--config", str(cfg_path), "--audit-dir", str(audit)],
+        env=env,
+        cwd=cwd,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
 
 
 def _run_dir(audit, proc, known=()):
-    return wait_for(lambda: next((p for p in sorted(audit.iterdir())
-                                  if p.is_dir() and p not in known), None),
-                    START_TIMEOUT_S, "the run directory", proc)
+    return wait_for(
+        lambda: next((p for p in sorted(audit.iterdir()) if p.is_dir() and p not in known), None),
+        START_TIMEOUT_S,
+        "the run directory",
+        proc,
+    )
 
 
 def _stop_reasons(run_dir):
@@ -63,11 +75,19 @@ def test_sighup_is_ignored_and_sigterm_sends_stop_shutdown_and_exits_0(tmp_path)
     proc = _start(cfg_path, audit, env, tmp_path)
     try:
         run_dir = _run_dir(audit, proc)
-        wait_for(lambda: any(e["event"] == "start" for e in events_of(run_dir)),
-                 START_TIMEOUT_S, "the start event", proc)
+        wait_for(
+            lambda: any(e["event"] == "start" for e in events_of(run_dir)),
+            START_TIMEOUT_S,
+            "the start event",
+            proc,
+        )
         proc.send_signal(signal.SIGHUP)
-        wait_for(lambda: any(e["event"] == "signal_ignored" for e in events_of(run_dir)),
-                 10, "the signal_ignored event", proc)
+        wait_for(
+            lambda: any(e["event"] == "signal_ignored" for e in events_of(run_dir)),
+            10,
+            "the signal_ignored event",
+            proc,
+        )
         time.sleep(0.05)
         assert proc.poll() is None  # SIGHUP's default action would have killed it
         # before the start-up timeout (0.5 s) trips: a clean stop from STARTING
@@ -101,8 +121,12 @@ def test_the_latch_survives_sigterm_and_a_clean_restart(tmp_path):
             runs.append(run_dir)
             kind = "stop_sent" if k == 0 else "latched_at_start"
             # run 0: let it trip STARTUP_TIMEOUT (no drive on a per-process virtual bus)
-            wait_for(lambda d=run_dir, kind=kind: any(e["event"] == kind for e in events_of(d)),
-                     START_TIMEOUT_S, kind, proc)
+            wait_for(
+                lambda d=run_dir, kind=kind: any(e["event"] == kind for e in events_of(d)),
+                START_TIMEOUT_S,
+                kind,
+                proc,
+            )
             if k:
                 time.sleep(0.3)
             proc.send_signal(signal.SIGTERM)

@@ -51,8 +51,7 @@ def test_late_start_delays_arming_without_a_trip(tmp_path):
         need = ARM_ON_TIME_CYCLES
         events = rig.trail.run_dir / "events.jsonl"
         rig.trail.close()
-        arm = [json.loads(line) for line in events.read_text().splitlines()
-               if '"arm"' in line]
+        arm = [json.loads(line) for line in events.read_text().splitlines() if '"arm"' in line]
         assert arm and arm[0]["cycle"] == LATE_UNTIL + need - 1
     finally:
         rig.close()

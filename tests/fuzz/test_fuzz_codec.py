@@ -48,14 +48,23 @@ CANTOOLS_CHECKS = 2_000
 #: STOP joint_mask of 255: counted and reported, not failed (see the report's
 #: ``ok_beyond_dbc_range``). SPEED_REQUEST's mask and level likewise (the daemon only sends it;
 #: received, it is a foreign master whatever it carries).
-BEYOND_DBC_RANGE_ALLOWED = {(FrameKind.STOP, "joint_mask"), (FrameKind.HEARTBEAT, "state"),
-                            (FrameKind.SPEED_REQUEST, "joint_mask"),
-                            (FrameKind.SPEED_REQUEST, "level")}
+BEYOND_DBC_RANGE_ALLOWED = {
+    (FrameKind.STOP, "joint_mask"),
+    (FrameKind.HEARTBEAT, "state"),
+    (FrameKind.SPEED_REQUEST, "joint_mask"),
+    (FrameKind.SPEED_REQUEST, "level"),
+}
 
-_TYPE_RANGE = {"b": (-(1 << 7), (1 << 7) - 1), "B": (0, (1 << 8) - 1),
-               "h": (-(1 << 15), (1 << 15) - 1), "H": (0, (1 << 16) - 1),
-               "i": (-(1 << 31), (1 << 31) - 1), "I": (0, (1 << 32) - 1),
-               "q": (-(1 << 63), (1 << 63) - 1), "Q": (0, (1 << 64) - 1)}
+_TYPE_RANGE = {
+    "b": (-(1 << 7), (1 << 7) - 1),
+    "B": (0, (1 << 8) - 1),
+    "h": (-(1 << 15), (1 << 15) - 1),
+    "H": (0, (1 << 16) - 1),
+    "i": (-(1 << 31), (1 << 31) - 1),
+    "I": (0, (1 << 32) - 1),
+    "q": (-(1 << 63), (1 << 63) - 1),
+    "Q": (0, (1 << 64) - 1),
+}
 
 
 def _slot_codes(layout) -> list[str]:
@@ -78,24 +87,34 @@ def make_batch(seed: int, valid_share: float, n: int = BATCH) -> tuple[list, lis
     """``n`` random frames: (ids, payloads, is_error_frame flags)."""
     rng = np.random.default_rng(seed)
     pick = rng.random(n)
-    ids = np.where(pick < 0.6, rng.choice(KNOWN_IDS, n),
-                   np.where(pick < 0.75, rng.choice(KNOWN_IDS, n) + rng.integers(-2, 3, n),
-                            np.where(pick < 0.97, rng.integers(0, 0x800, n),
-                                     rng.integers(0x800, 1 << 29, n))))
+    ids = np.where(
+        pick < 0.6,
+        rng.choice(KNOWN_IDS, n),
+        np.where(
+            pick < 0.75,
+            rng.choice(KNOWN_IDS, n) + rng.integers(-2, 3, n),
+            np.where(pick < 0.97, rng.integers(0, 0x800, n), rng.integers(0x800, 1 << 29, n)),
+        ),
+    )
     ids = np.clip(ids, 0, None)
     true_len = np.where(ids < 0x800, _LENGTH_OF[np.minimum(ids, 0x7FF)], 0)
     r = rng.random(n)
-    lengths = np.where((true_len > 0) & (r < 0.5), true_len,
-                       np.where((true_len > 0) & (r < 0.6),
-                                np.clip(true_len + rng.choice([-1, 1], n), 0, 64),
-                                rng.integers(0, 65, n)))
+    lengths = np.where(
+        (true_len > 0) & (r < 0.5),
+        true_len,
+        np.where(
+            (true_len > 0) & (r < 0.6),
+            np.clip(true_len + rng.choice([-1, 1], n), 0, 64),
+            rng.integers(0, 65, n),
+        ),
+    )
     fix_crc = (true_len > 0) & (lengths == true_len) & (rng.random(n) < valid_share)
     kind = rng.random(n)  # payload type: bytes, bytearray, memoryview, not bytes at all
     blob = rng.integers(0, 256, n * 64, dtype=np.uint8).tobytes()
     payloads = []
     for i in range(n):
         length = int(lengths[i])
-        data = blob[i * 64:i * 64 + length]
+        data = blob[i * 64 : i * 64 + length]
         if fix_crc[i]:
             cid = int(ids[i])
             data = data[:-1] + bytes([e2e_p01_crc(cid, data[:-1])])
@@ -159,8 +178,9 @@ def _check_decoded(d, cid: int, data, tally: Tally) -> None:
 
 def _cantools_agrees(d, cid: int, data) -> None:
     layout = LAYOUTS[cid]
-    ref = CODEC.frame_set.database.decode_message(cid, bytes(data), decode_choices=False,
-                                                  scaling=True)
+    ref = CODEC.frame_set.database.decode_message(
+        cid, bytes(data), decode_choices=False, scaling=True
+    )
     for v, f in zip(d.values, layout.values, strict=True):
         assert math.isclose(v, ref[f.name], rel_tol=1e-12, abs_tol=1e-12), (f.name, v, ref)
     assert ref["alive_counter"] == d.alive_counter
@@ -172,8 +192,10 @@ def run_batch(seed: int, valid_share: float, tally: Tally, cantools_budget: int)
     ids, payloads, error_frames = make_batch(seed, valid_share)
     rng = np.random.default_rng(seed ^ 0x5EED)
     # two collectors: the CAN FD frame set and the classical one (3 torque frames)
-    collectors = [FrameCollector(CODEC, N_JOINTS, fd=True),
-                  FrameCollector(CODEC, N_JOINTS, fd=False)]
+    collectors = [
+        FrameCollector(CODEC, N_JOINTS, fd=True),
+        FrameCollector(CODEC, N_JOINTS, fd=False),
+    ]
     cycle_ends = set(np.cumsum(rng.integers(1, 20, len(ids))).tolist())
     decode = CODEC.decode
     fed = 0
@@ -218,7 +240,12 @@ def run_batch(seed: int, valid_share: float, tally: Tally, cantools_budget: int)
     for c in collectors:
         rejected = sum(c.rejected.values())
         assert c.accepted + rejected + heartbeats == fed + errors, (
-            c.accepted, dict(c.rejected), heartbeats, fed, errors)
+            c.accepted,
+            dict(c.rejected),
+            heartbeats,
+            fed,
+            errors,
+        )
         assert c.rejected["error_frame"] == errors
         tally.accepted += c.accepted
         tally.rejected.update(c.rejected)
@@ -233,8 +260,12 @@ def test_random_frames_never_raise_and_are_all_counted():
     budget = max(1, CANTOOLS_CHECKS // n_batches)
     t0 = time.perf_counter()
 
-    @settings(max_examples=n_batches, deadline=None, database=None,
-              suppress_health_check=[HealthCheck.too_slow])
+    @settings(
+        max_examples=n_batches,
+        deadline=None,
+        database=None,
+        suppress_health_check=[HealthCheck.too_slow],
+    )
     @given(seed=st.integers(0, 2**63 - 1), valid_share=st.floats(0.05, 0.95))
     def batch(seed, valid_share):
         run_batch(seed, valid_share, tally, budget)
@@ -251,16 +282,22 @@ def test_random_frames_never_raise_and_are_all_counted():
     assert set(tally.status) >= {s.name for s in FrameStatus}
     assert tally.status["OK"] > tally.frames // 20
     assert tally.accepted > 0 and tally.cantools_checked > 0
-    write_report("codec_collector", {
-        "frames_tried": tally.frames, "exceptions_escaped": tally.escaped,
-        "batches": tally.batches, "seconds": round(elapsed, 2),
-        "frames_per_s": round(tally.frames / elapsed),
-        "decoder_status": dict(tally.status), "collector_accepted": tally.accepted,
-        "collector_rejected": dict(tally.rejected),
-        "cantools_cross_checked": tally.cantools_checked,
-        "ok_beyond_dbc_range": dict(tally.ok_beyond_dbc_range),
-        "ok_with_reserved_nibble_nonzero": tally.reserved_nibble_nonzero,
-    })
+    write_report(
+        "codec_collector",
+        {
+            "frames_tried": tally.frames,
+            "exceptions_escaped": tally.escaped,
+            "batches": tally.batches,
+            "seconds": round(elapsed, 2),
+            "frames_per_s": round(tally.frames / elapsed),
+            "decoder_status": dict(tally.status),
+            "collector_accepted": tally.accepted,
+            "collector_rejected": dict(tally.rejected),
+            "cantools_cross_checked": tally.cantools_checked,
+            "ok_beyond_dbc_range": dict(tally.ok_beyond_dbc_range),
+            "ok_with_reserved_nibble_nonzero": tally.reserved_nibble_nonzero,
+        },
+    )
 
 
 def test_every_frame_kind_with_a_valid_crc_decodes_in_range():

@@ -70,16 +70,24 @@ class Garbler:
             window.append(bad)
             if len(window) > lim.bad_frame_window_cycles:
                 window.pop(0)
-            if (consecutive >= lim.bad_frame_consecutive
-                    or sum(window) > lim.bad_frame_max_in_window):
+            if (
+                consecutive >= lim.bad_frame_consecutive
+                or sum(window) > lim.bad_frame_max_in_window
+            ):
                 return k
         return None
 
 
 def run_fuzzed(tmp: Path, seed: int, start: int, rate: float, n_cycles: int) -> dict:
     garbler = Garbler(seed, start, rate)
-    with Rig(CFG, hold_q=Q_HOLD, tamper=garbler, clock=LockstepClock, audit_parent=tmp,
-             run_name=f"fuzz-{seed}") as rig:
+    with Rig(
+        CFG,
+        hold_q=Q_HOLD,
+        tamper=garbler,
+        clock=LockstepClock,
+        audit_parent=tmp,
+        run_name=f"fuzz-{seed}",
+    ) as rig:
         rig.run(n_cycles)  # an exception here fails the test: none may escape
     loop, trail = rig.loop, rig.trail
     trace, _ = read_trace(trail.run_dir)
@@ -92,15 +100,21 @@ def run_fuzzed(tmp: Path, seed: int, start: int, rate: float, n_cycles: int) -> 
     assert latest is not None  # every example garbles enough to trip
     assert start <= first.cycle <= latest, (start, first.cycle, latest)
     # latched: STOPPED and a STOP on the wire in every cycle from the trip on
-    after = trace[first.cycle:]
+    after = trace[first.cycle :]
     assert np.all(after["state"] == State.STOPPED)
     assert np.all(np.isfinite(after["t_stop_sent_s"]))
-    assert not np.any(trace["state"][first.cycle:] == State.ARMED)
-    return {"frames_seen": garbler.frames_seen, "garbled": sum(garbler.per_cycle.values()),
-            "kinds": garbler.kinds, "fault": first.fault.name,
-            "trip_after_cycles": first.cycle - start, "trip_cycle": first.cycle,
-            "latest_trip": latest, "ever_armed": bool(np.any(trace["state"] == State.ARMED)),
-            "rejected": loop.collector.rejected}
+    assert not np.any(trace["state"][first.cycle :] == State.ARMED)
+    return {
+        "frames_seen": garbler.frames_seen,
+        "garbled": sum(garbler.per_cycle.values()),
+        "kinds": garbler.kinds,
+        "fault": first.fault.name,
+        "trip_after_cycles": first.cycle - start,
+        "trip_cycle": first.cycle,
+        "latest_trip": latest,
+        "ever_armed": bool(np.any(trace["state"] == State.ARMED)),
+        "rejected": loop.collector.rejected,
+    }
 
 
 def test_garbage_frames_trip_a_fault_and_never_leave_the_arm_armed(tmp_path):
@@ -125,11 +139,17 @@ def test_garbage_frames_trip_a_fault_and_never_leave_the_arm_armed(tmp_path):
         worst_trip_after = max(worst_trip_after, out["trip_after_cycles"])
 
     # garbage from the first cycle (the daemon must never arm on it) and after arming
-    @settings(max_examples=n_runs, deadline=None, database=None,
-              suppress_health_check=[HealthCheck.too_slow])
-    @given(seed=st.integers(0, 2**63 - 1),
-           start=st.one_of(st.just(0), st.integers(1, 600)),
-           rate=st.floats(0.02, 0.6))
+    @settings(
+        max_examples=n_runs,
+        deadline=None,
+        database=None,
+        suppress_health_check=[HealthCheck.too_slow],
+    )
+    @given(
+        seed=st.integers(0, 2**63 - 1),
+        start=st.one_of(st.just(0), st.integers(1, 600)),
+        rate=st.floats(0.02, 0.6),
+    )
     def fuzz(seed, start, rate):
         one(seed, start, rate)
 
@@ -139,10 +159,18 @@ def test_garbage_frames_trip_a_fault_and_never_leave_the_arm_armed(tmp_path):
         one(k, 100, 0.1)
         k += 1
     elapsed = time.perf_counter() - t0
-    write_report("loop", {**totals, "exceptions_escaped": 0, "seconds": round(elapsed, 2),
-                          "garbage_kinds": dict(kinds), "first_trip_fault": dict(faults),
-                          "worst_cycles_from_garbage_to_trip": worst_trip_after,
-                          "collector_rejected": dict(rejected)})
+    write_report(
+        "loop",
+        {
+            **totals,
+            "exceptions_escaped": 0,
+            "seconds": round(elapsed, 2),
+            "garbage_kinds": dict(kinds),
+            "first_trip_fault": dict(faults),
+            "worst_cycles_from_garbage_to_trip": worst_trip_after,
+            "collector_rejected": dict(rejected),
+        },
+    )
 
 
 def test_garbage_from_cycle_zero_never_arms(tmp_path):

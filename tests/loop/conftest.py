@@ -18,11 +18,20 @@ Q_HOLD = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
 class Rig(_Rig):
     """Started at once; ``arm`` is the drives."""
 
-    def __init__(self, tmp_path, tamper=None, start_latched=False, audit=True, cfg=None,
-                 notifier=None):
-        super().__init__(cfg or load_config(CONFIG_DIR / "dcra7.yaml"), hold_q=Q_HOLD,
-                         tamper=tamper, clock=LockstepClock, audit=audit, audit_parent=tmp_path,
-                         run_name="test", start_latched=start_latched, notifier=notifier)
+    def __init__(
+        self, tmp_path, tamper=None, start_latched=False, audit=True, cfg=None, notifier=None
+    ):
+        super().__init__(
+            cfg or load_config(CONFIG_DIR / "dcra7.yaml"),
+            hold_q=Q_HOLD,
+            tamper=tamper,
+            clock=LockstepClock,
+            audit=audit,
+            audit_parent=tmp_path,
+            run_name="test",
+            start_latched=start_latched,
+            notifier=notifier,
+        )
         self.start()
 
     arm = property(lambda self: self.node)

@@ -41,8 +41,10 @@ def test_contact_level_is_one_episode_without_a_stop_then_collision_stops(rig):
     # J4 (8 Nm collision level, 0.6 x 8 = 4.8 Nm contact level, both fixed, stated here: not
     # the shipped calibrated levels): 6 Nm twice, flickering off for 20 cycles in between (one
     # episode), gone for good, then 12 Nm
-    r = rig(cfg=paper_config(contact_fraction=0.6),
-            tamper=_pulses(3, [(100, 200, -6.0), (220, 300, -6.0), (600, 700, -12.0)]))
+    r = rig(
+        cfg=paper_config(contact_fraction=0.6),
+        tamper=_pulses(3, [(100, 200, -6.0), (220, 300, -6.0), (600, 700, -12.0)]),
+    )
     r.run(500)
     loop = r.loop
     assert loop.state is State.ARMED and loop.trips == []
@@ -66,19 +68,17 @@ def test_contact_level_is_one_episode_without_a_stop_then_collision_stops(rig):
     ended = _events(r, "contact_ended")
     # the second ends after the collision's torque is gone, the arm stopped
     assert len(ended) == 2 and ended[0]["quiet_cycles"] == CONTACT_EPISODE_END_CYCLES
-    assert 300 + CONTACT_EPISODE_END_CYCLES <= ended[0]["cycle"] <= 320 + \
-        CONTACT_EPISODE_END_CYCLES
+    assert 300 + CONTACT_EPISODE_END_CYCLES <= ended[0]["cycle"] <= 320 + CONTACT_EPISODE_END_CYCLES
     trace, _ = read_trace(r.trail.run_dir)
     level = dict(zip(trace["cycle"].tolist(), trace["level"].tolist(), strict=True))
     assert level[180] == 1 and level[50] == 0 and level[400] == 0 and level[trip.cycle] == 2
-    assert np.all(trace["collision_threshold_nm"] == np.float32(
-        loop.cfg.detection.thresholds_nm))
+    assert np.all(trace["collision_threshold_nm"] == np.float32(loop.cfg.detection.thresholds_nm))
     frames = read_frames(r.trail.run_dir)
     speed = frames[frames["arbitration_id"] == CODEC.speed_request_id]
     assert len(speed) == 4  # slow down at an episode's start, full speed at its end
-    scale, mask = CODEC.decode_speed_request(bytes(speed[0]["data"][:speed[0]["dlc"]])).values[:2]
+    scale, mask = CODEC.decode_speed_request(bytes(speed[0]["data"][: speed[0]["dlc"]])).values[:2]
     assert abs(scale - CONTACT_SPEED_SCALE) <= 1 / 255 and mask == 1 << 3
-    scale, mask = CODEC.decode_speed_request(bytes(speed[1]["data"][:speed[1]["dlc"]])).values[:2]
+    scale, mask = CODEC.decode_speed_request(bytes(speed[1]["data"][: speed[1]["dlc"]])).values[:2]
     assert scale == 1.0 and mask == 0
 
 

@@ -47,7 +47,9 @@ def test_planar2_runs_on_the_bus_no_false_alarm_and_a_contact_detected(tmp_path,
     start = next(e for e in events if e["event"] == "start")
     dbc = SHIPPED_CONFIG_DIR / "planar2.dbc"
     assert start["software"]["frame_set"] == {
-        "path": str(dbc), "sha256": hashlib.sha256(dbc.read_bytes()).hexdigest()}
+        "path": str(dbc),
+        "sha256": hashlib.sha256(dbc.read_bytes()).hexdigest(),
+    }
     assert start["n_joints"] == 2
 
     # the recording replays through the same decision path, to the same first STOP
@@ -59,8 +61,17 @@ def test_planar2_runs_on_the_bus_no_false_alarm_and_a_contact_detected(tmp_path,
 
 def test_planar2_from_the_command_line(tmp_path, capsys):
     cfg = _planar2(tmp_path, fd=False)
-    rc = main(["simulate", "--config", str(cfg), "--scenario", str(SCENARIOS / "planar2_push.yaml"),
-               "--out", str(tmp_path / "runs")])
+    rc = main(
+        [
+            "simulate",
+            "--config",
+            str(cfg),
+            "--scenario",
+            str(SCENARIOS / "planar2_push.yaml"),
+            "--out",
+            str(tmp_path / "runs"),
+        ]
+    )
     assert rc == 0, capsys.readouterr()
     run = next((tmp_path / "runs").glob("*planar2_push"))
     assert main(["replay", str(run), "--config", str(cfg)]) == 0
@@ -74,8 +85,9 @@ def _six_joint_arm(tmp_path: Path) -> Path:
     """dcra7 with its last joint fixed in a copy of the URDF (not a DCRA any more): 6 joints,
     every per-joint list cut to 6, and the frame set written by `rtdaemon frameset`."""
     urdf = (SHIPPED_CONFIG_DIR / "dcra7.urdf").read_text()
-    fixed, count = re.subn(r'<joint name="j7" type="revolute">', '<joint name="j7" type="fixed">',
-                           urdf)
+    fixed, count = re.subn(
+        r'<joint name="j7" type="revolute">', '<joint name="j7" type="fixed">', urdf
+    )
     assert count == 1
     (tmp_path / "arm6.urdf").write_text(fixed)
     data, _ = read_yaml_file(SHIPPED_CONFIG_DIR / "dcra7.yaml")
@@ -83,8 +95,11 @@ def _six_joint_arm(tmp_path: Path) -> Path:
     def cut(node):
         if isinstance(node, dict):
             return {k: cut(v) for k, v in node.items()}
-        if isinstance(node, list) and len(node) == 7 and all(
-                isinstance(x, (int, float)) for x in node):
+        if (
+            isinstance(node, list)
+            and len(node) == 7
+            and all(isinstance(x, (int, float)) for x in node)
+        ):
             return node[:6]
         return node
 
@@ -157,17 +172,26 @@ def _chain_urdf(n: int) -> str:
         axis = "0 0 1" if i % 2 else "0 1 0"
         parts += [
             f'  <joint name="j{i}" type="revolute">',
-            f'    <parent link="{parent}"/>', f'    <child link="l{i}"/>',
+            f'    <parent link="{parent}"/>',
+            f'    <child link="l{i}"/>',
             f'    <origin xyz="{0.0 if i == 1 else 0.1} 0 0" rpy="0 0 0"/>',
             f'    <axis xyz="{axis}"/>',
-            '    <limit lower="-3.1416" upper="3.1416" effort="80" velocity="5"/>', "  </joint>",
+            '    <limit lower="-3.1416" upper="3.1416" effort="80" velocity="5"/>',
+            "  </joint>",
             f'  <link name="l{i}"><inertial><origin xyz="0.05 0 0" rpy="0 0 0"/>'
             '<mass value="1.0"/><inertia ixx="1e-3" ixy="0" ixz="0" iyy="1e-3" iyz="0" '
-            'izz="1e-3"/></inertial></link>']
+            'izz="1e-3"/></inertial></link>',
+        ]
         parent = f"l{i}"
-    parts += ['  <link name="flange"/>', '  <joint name="flange_fixed" type="fixed">',
-              f'    <parent link="{parent}"/>', '    <child link="flange"/>',
-              '    <origin xyz="0.1 0 0" rpy="0 0 0"/>', "  </joint>", "</robot>"]
+    parts += [
+        '  <link name="flange"/>',
+        '  <joint name="flange_fixed" type="fixed">',
+        f'    <parent link="{parent}"/>',
+        '    <child link="flange"/>',
+        '    <origin xyz="0.1 0 0" rpy="0 0 0"/>',
+        "  </joint>",
+        "</robot>",
+    ]
     return "\n".join(parts) + "\n"
 
 
@@ -199,9 +223,14 @@ def test_a_ten_joint_arm_stops_with_a_16_bit_joint_mask(tmp_path):
     assert codec.n_joints == n and len(codec.torque_ids) == 4  # 3 + 3 + 3 + 1
 
     # the DAQ reports 20 Nm more on joint 10 from cycle 50: a collision the daemon names
-    with Rig(cfg, hold_q=np.zeros(n), tamper=torque_offset(n - 1, 50, 20.0, fd=False,
-                                                           codec=codec),
-             clock=LockstepClock, audit_parent=tmp_path, run_name="chain10") as rig:
+    with Rig(
+        cfg,
+        hold_q=np.zeros(n),
+        tamper=torque_offset(n - 1, 50, 20.0, fd=False, codec=codec),
+        clock=LockstepClock,
+        audit_parent=tmp_path,
+        run_name="chain10",
+    ) as rig:
         rig.start()
         rig.run(120)
         run_dir = rig.trail.run_dir

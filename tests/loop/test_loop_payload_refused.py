@@ -35,8 +35,10 @@ def _run(tmp_path: Path, name: str, mass: float) -> tuple[dict, list[dict]]:
     path = tmp_path / f"{name}.yaml"
     path.write_text(SCENARIO.format(name=name, mass=mass))
     entry = simulate(DCRA7, path, audit_parent=tmp_path, report=False)
-    events = [json.loads(line) for line in
-              (Path(entry["run_dir"]) / "events.jsonl").read_text().splitlines()]
+    events = [
+        json.loads(line)
+        for line in (Path(entry["run_dir"]) / "events.jsonl").read_text().splitlines()
+    ]
     return entry, events
 
 

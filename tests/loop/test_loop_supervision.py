@@ -156,8 +156,12 @@ def test_the_bus_log_is_one_monotonic_time_line_on_one_channel(tmp_path):
     from rtdaemon.audit import read_frames
     from rtdaemon.audit.framelog import RX
 
-    with Rig(load_config(CONFIG), hold_q=Q_HOLD, audit_parent=tmp_path,
-             tamper=torque_offset(3, 100, -20.0)) as r:
+    with Rig(
+        load_config(CONFIG),
+        hold_q=Q_HOLD,
+        audit_parent=tmp_path,
+        tamper=torque_offset(3, 100, -20.0),
+    ) as r:
         r.run(300)
         assert r.loop.state is State.STOPPED
     frames = read_frames(r.trail.run_dir)

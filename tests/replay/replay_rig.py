@@ -24,8 +24,14 @@ ERROR_FRAME_ID = 0x080
 
 
 def error_frame() -> can.Message:
-    return can.Message(arbitration_id=ERROR_FRAME_ID, is_error_frame=True, is_extended_id=False,
-                       dlc=8, data=bytes(8), check=False)
+    return can.Message(
+        arbitration_id=ERROR_FRAME_ID,
+        is_error_frame=True,
+        is_extended_id=False,
+        dlc=8,
+        data=bytes(8),
+        check=False,
+    )
 
 
 def add_torque(joint, from_cycle, extra_nm):
@@ -49,8 +55,14 @@ def corrupt(kind: str, target_id: int, cycles: set[int]):
 class Recorded:
     """A finished live run: its trips, trace and run directory."""
 
-    def __init__(self, tmp_path: Path, n_cycles: int, tamper=None,
-                 error_frames: dict[int, int] | None = None, cfg=None) -> None:
+    def __init__(
+        self,
+        tmp_path: Path,
+        n_cycles: int,
+        tamper=None,
+        error_frames: dict[int, int] | None = None,
+        cfg=None,
+    ) -> None:
         self.cfg = cfg if cfg is not None else CFG
         plan = dict(error_frames or {})
         done: set[int] = set()
@@ -65,8 +77,15 @@ class Recorded:
                 return True
             return False
 
-        rig = Rig(self.cfg, hold_q=Q_HOLD, tamper=tamper, clock=LockstepClock, peers=[inject],
-                  audit_parent=tmp_path / "live", run_name="live")
+        rig = Rig(
+            self.cfg,
+            hold_q=Q_HOLD,
+            tamper=tamper,
+            clock=LockstepClock,
+            peers=[inject],
+            audit_parent=tmp_path / "live",
+            run_name="live",
+        )
         self.trail = rig.trail
         self.loop = rig.loop
         with rig:
@@ -76,5 +95,11 @@ class Recorded:
 
 
 def trip_key(t) -> tuple:
-    return (t.cycle, t.reason.name, t.fault.name, t.joint_mask, t.fields.get("link"),
-            tuple(t.fields.get("joints", ())))
+    return (
+        t.cycle,
+        t.reason.name,
+        t.fault.name,
+        t.joint_mask,
+        t.fields.get("link"),
+        tuple(t.fields.get("joints", ())),
+    )

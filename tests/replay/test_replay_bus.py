@@ -42,8 +42,16 @@ def _drain(bus):
 def test_cycles_by_id_preamble_and_error_frames():
     early = _enc(99)
     err = error_frame()  # id 0x080 like SYNC: not a cycle boundary
-    log = [early, _sync(0), _enc(0), err, _m(DAEMON_HB, CODEC.encode_heartbeat(127, 5, 0)),
-           _sync(1), _enc(1), _m(STOP, CODEC.encode_stop(1, 1, 1, 0))]
+    log = [
+        early,
+        _sync(0),
+        _enc(0),
+        err,
+        _m(DAEMON_HB, CODEC.encode_heartbeat(127, 5, 0)),
+        _sync(1),
+        _enc(1),
+        _m(STOP, CODEC.encode_stop(1, 1, 1, 0)),
+    ]
     bus = LogReplayBus(log)
     assert isinstance(bus, can.BusABC)
     assert bus.direction == "ids" and bus.n_cycles == 2 and bus.sync_fields == [0, 1]
@@ -103,9 +111,21 @@ def test_cmd_replay_prints_a_summary_and_writes_json(record, tmp_path, capsys):
     data = json.loads(out.read_text())
     s = data["scenarios"][0]
     assert s["detected_cycle"] == 100 and s["link"] == 4 and s["detection_delay_ms"] is None
-    assert set(s) == {"name", "contact_onset_s", "detected_s", "detection_delay_ms",
-                      "detected_cycle", "joints", "link", "stop_sent_s", "stop_cycle_lag",
-                      "peak_force_n", "force_duration_ms", "truth_link", "faults"}
+    assert set(s) == {
+        "name",
+        "contact_onset_s",
+        "detected_s",
+        "detection_delay_ms",
+        "detected_cycle",
+        "joints",
+        "link",
+        "stop_sent_s",
+        "stop_cycle_lag",
+        "peak_force_n",
+        "force_duration_ms",
+        "truth_link",
+        "faults",
+    }
     assert data["original_stops"][0]["trip_cycle"] == 100
     assert data["trips"][0]["reason"] == "COLLISION"
 

@@ -24,8 +24,9 @@ CFG_PATH = CONFIG_DIR / "dcra7.yaml"
 
 
 def _args(log, accept=False, json_path=None):
-    return argparse.Namespace(log=str(log), config=str(CFG_PATH), json=json_path,
-                              accept_incomplete=accept)
+    return argparse.Namespace(
+        log=str(log), config=str(CFG_PATH), json=json_path, accept_incomplete=accept
+    )
 
 
 @pytest.fixture
@@ -39,7 +40,7 @@ def tripped(record):
 
 def _cut(path, fraction=0.5):
     raw = path.read_bytes()
-    path.write_bytes(raw[:int(len(raw) * fraction)])
+    path.write_bytes(raw[: int(len(raw) * fraction)])
 
 
 def test_half_a_blf_is_not_replayed_as_no_trip(tripped, tmp_path, capsys):
@@ -105,7 +106,7 @@ def test_a_torn_or_short_frames_bin_is_incomplete(tripped, capsys):
     assert "frames.bin: a torn last record (5 of" in capsys.readouterr().err
     n = len(read_log(tripped.run_dir))
     itemsize = len(whole) // n
-    frames.write_bytes(whole[:itemsize * (n - 100)])
+    frames.write_bytes(whole[: itemsize * (n - 100)])
     assert cmd_replay(_args(tripped.run_dir)) == EXIT_INCOMPLETE
     err = capsys.readouterr().err
     assert f"frames.bin: 100 of the {n} frames the live run wrote (audit_closed)" in err
@@ -122,8 +123,9 @@ def test_a_replay_that_decides_otherwise_exits_5(tripped, tmp_path, capsys):
         if m.arbitration_id == CODEC.stop_id:
             d = CODEC.decode(m.arbitration_id, m.data)
             _, mask, field = (int(v) for v in d.values)
-            m.data = bytearray(CODEC.encode_stop(int(StopReason.E2E_FAULT), mask, field,
-                                                 d.alive_counter))
+            m.data = bytearray(
+                CODEC.encode_stop(int(StopReason.E2E_FAULT), mask, field, d.alive_counter)
+            )
     log = tmp_path / "edited.blf"
     write_blf(msgs, log)
     assert cmd_replay(_args(log)) == EXIT_DIFFERS

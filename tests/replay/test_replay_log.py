@@ -46,8 +46,16 @@ def test_collision_replays_cycle_for_cycle(record, tmp_path, which):
     live, _ = read_trace(rec.run_dir)
     again, _ = read_trace(run.run_dir)
     assert len(again) == len(live) == 300
-    for name in ("residual_nm", "shadow_residual_nm", "torque_nm", "q_rad", "state",
-                 "fault_code", "frames_ok", "frames_bad"):
+    for name in (
+        "residual_nm",
+        "shadow_residual_nm",
+        "torque_nm",
+        "q_rad",
+        "state",
+        "fault_code",
+        "frames_ok",
+        "frames_bad",
+    ):
         np.testing.assert_array_equal(again[name], live[name], err_msg=name)
     s = run.result["scenarios"][0]
     trip = run.loop.trips[0]
@@ -132,10 +140,19 @@ def _renumber(msgs, offset):
         else:
             out.append(m)
             continue
-        out.append(can.Message(timestamp=m.timestamp, arbitration_id=m.arbitration_id,
-                               data=data, is_fd=m.is_fd, bitrate_switch=m.bitrate_switch,
-                               is_extended_id=False, is_rx=m.is_rx, channel=m.channel,
-                               check=False))
+        out.append(
+            can.Message(
+                timestamp=m.timestamp,
+                arbitration_id=m.arbitration_id,
+                data=data,
+                is_fd=m.is_fd,
+                bitrate_switch=m.bitrate_switch,
+                is_extended_id=False,
+                is_rx=m.is_rx,
+                channel=m.channel,
+                check=False,
+            )
+        )
     return out
 
 
@@ -181,12 +198,18 @@ def test_a_run_that_started_latched_replays_as_latched_with_its_stop_reason(tmp_
     from rtdaemon.tools.replay import replay_log
     from rtdaemon.tools.rig import Rig
 
-    with Rig(CFG, hold_q=Q_HOLD, audit_parent=tmp_path, run_name="latched",
-             start_latched="a persisted latch (test)",
-             latched_reason=StopReason.COLLISION) as r:  # as the persisted trip said
+    with Rig(
+        CFG,
+        hold_q=Q_HOLD,
+        audit_parent=tmp_path,
+        run_name="latched",
+        start_latched="a persisted latch (test)",
+        latched_reason=StopReason.COLLISION,
+    ) as r:  # as the persisted trip said
         r.run(200)
         run_dir = r.trail.run_dir
     result = replay_log(run_dir, CFG)
     assert [(t["cycle"], t["fault"], t["reason"]) for t in result["trips"]] == [
-        (0, "LATCHED_AT_START", "COLLISION")]
+        (0, "LATCHED_AT_START", "COLLISION")
+    ]
     assert result["agreement"]["same"] is True

@@ -22,4 +22,3 @@ def net_bytes(call: Callable[[], object], calls: int = 20_000) -> int:
     finally:
         tracemalloc.stop()
     return after - before
-

@@ -189,8 +189,11 @@ def test_fault_bounds_are_split_into_timing_and_integrity():
     bounds = {f.name for f in dataclasses.fields(FaultSection)} - {"profile"}
     assert set(TIMING_BOUNDS) | set(INTEGRITY_BOUNDS) == bounds
     assert not set(TIMING_BOUNDS) & set(INTEGRITY_BOUNDS)
-    assert set(INTEGRITY_BOUNDS) == {"bad_frame_consecutive", "bad_frame_window_cycles",
-                                     "bad_frame_max_in_window"}
+    assert set(INTEGRITY_BOUNDS) == {
+        "bad_frame_consecutive",
+        "bad_frame_window_cycles",
+        "bad_frame_max_in_window",
+    }
 
 
 @pytest.mark.parametrize("profile", ["standard", "noisy_host"])
@@ -219,8 +222,12 @@ def test_shipped_configs_use_the_standard_profile():
             assert getattr(f, key) == value
     # the judge reads these attributes
     f = load_config(CONFIG_DIR / "dcra7.yaml").faults
-    assert (f.missing_frame_cycles, f.stale_s, f.deadline_misses_max, f.lateness_max_s) == \
-        (3, 0.005, 5, 0.002)
+    assert (f.missing_frame_cycles, f.stale_s, f.deadline_misses_max, f.lateness_max_s) == (
+        3,
+        0.005,
+        5,
+        0.002,
+    )
 
 
 def test_noisy_host_widens_timing_only(tmp_path, dcra7):
@@ -250,9 +257,14 @@ def test_unknown_profile(tmp_path, dcra7):
     assert "'standard', 'noisy_host'" in err.message
 
 
-@pytest.mark.parametrize("key,value", [("bad_frame_consecutive", 1000),
-                                       ("bad_frame_window_cycles", 1000),
-                                       ("bad_frame_max_in_window", 100000)])
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("bad_frame_consecutive", 1000),
+        ("bad_frame_window_cycles", 1000),
+        ("bad_frame_max_in_window", 100000),
+    ],
+)
 def test_integrity_bound_in_yaml_is_refused_as_fixed(tmp_path, dcra7, key, value):
     # even the shipped value: the key itself is not settable
     dcra7["faults"] = {"profile": "noisy_host", key: value}
@@ -263,10 +275,17 @@ def test_integrity_bound_in_yaml_is_refused_as_fixed(tmp_path, dcra7, key, value
     assert "second sender" in err.message  # why
 
 
-@pytest.mark.parametrize("key,value", [("lateness_max_s", 0.2), ("deadline_misses_max", 1000),
-                                       ("missing_frame_cycles", 200), ("stale_s", 0.5),
-                                       ("startup_frame_timeout_s", 5.0),
-                                       ("heartbeat_consumer_s", 1.0)])
+@pytest.mark.parametrize(
+    "key,value",
+    [
+        ("lateness_max_s", 0.2),
+        ("deadline_misses_max", 1000),
+        ("missing_frame_cycles", 200),
+        ("stale_s", 0.5),
+        ("startup_frame_timeout_s", 5.0),
+        ("heartbeat_consumer_s", 1.0),
+    ],
+)
 def test_timing_bound_in_yaml_names_the_profile(tmp_path, dcra7, key, value):
     dcra7["faults"] = {key: value}
     err = _error(tmp_path, dcra7)
@@ -307,8 +326,9 @@ def test_integrity_bounds_cannot_be_changed_in_code_either():
 def _shipped_text(name="dcra7.yaml"):
     text = (CONFIG_DIR / name).read_text()
     # the named files exist where the test writes the config
-    return (text.replace("urdf: dcra7.urdf", f"urdf: {CONFIG_DIR / 'dcra7.urdf'}")
-            .replace("dbc: dcra7.dbc", f"dbc: {CONFIG_DIR / 'dcra7.dbc'}"))
+    return text.replace("urdf: dcra7.urdf", f"urdf: {CONFIG_DIR / 'dcra7.urdf'}").replace(
+        "dbc: dcra7.dbc", f"dbc: {CONFIG_DIR / 'dcra7.dbc'}"
+    )
 
 
 def _text_error(tmp_path, text) -> ConfigError:
@@ -352,11 +372,23 @@ def test_the_same_key_in_two_mappings_is_not_a_duplicate(tmp_path):
     assert _read_text(tmp_path, "a: {x: 1}\nb: {x: 2}\n") == {"a": {"x": 1}, "b": {"x": 2}}
 
 
-@pytest.mark.parametrize("text, value", [
-    ("6e4", 6e4), ("1e-3", 1e-3), ("-2.5E+3", -2500.0), ("+1e2", 100.0), (".5e1", 5.0),
-    ("1.5", 1.5), ("12", 12), ("0x1F", 31), ("1_000", 1000), ("e4", "e4"), ("6e", "6e"),
-    ("'6e4'", "6e4"),
-])
+@pytest.mark.parametrize(
+    "text, value",
+    [
+        ("6e4", 6e4),
+        ("1e-3", 1e-3),
+        ("-2.5E+3", -2500.0),
+        ("+1e2", 100.0),
+        (".5e1", 5.0),
+        ("1.5", 1.5),
+        ("12", 12),
+        ("0x1F", 31),
+        ("1_000", 1000),
+        ("e4", "e4"),
+        ("6e", "6e"),
+        ("'6e4'", "6e4"),
+    ],
+)
 def test_yaml_12_numbers(tmp_path, text, value):
     got = _read_text(tmp_path, f"v: {text}\n")["v"]
     assert got == value and type(got) is type(value)

@@ -68,8 +68,11 @@ def test_a_dbc_that_does_not_compile_names_bus_dbc_the_file_and_why(tmp_path, pl
 
     # a DBC that parses but breaks a layout rule: the rule is named
     broken = tmp_path / "broken.dbc"
-    broken.write_text(PLANAR2_DBC.read_text().replace(
-        "SG_ motor_velocity_rad_s : 32|16@1-", "SG_ motor_velocity_rad_s : 33|15@1-", 1))
+    broken.write_text(
+        PLANAR2_DBC.read_text().replace(
+            "SG_ motor_velocity_rad_s : 32|16@1-", "SG_ motor_velocity_rad_s : 33|15@1-", 1
+        )
+    )
     planar2["bus"]["dbc"] = str(broken)
     err = _load_error(tmp_path, planar2)
     assert err.key == "bus.dbc" and str(broken) in err.message
@@ -109,8 +112,10 @@ def test_frame_codec_is_compiled_once_per_file_content(tmp_path, planar2):
     edited = frame_codec(a)  # compiled again: another sha256; b names the same file
     assert edited is not before and edited is frame_codec(b)
     assert edited.frame_set.sha256 != before.frame_set.sha256
-    assert before.frame_set.sha256 == frame_codec(load_config(
-        SHIPPED_CONFIG_DIR / "planar2.yaml")).frame_set.sha256
+    assert (
+        before.frame_set.sha256
+        == frame_codec(load_config(SHIPPED_CONFIG_DIR / "planar2.yaml")).frame_set.sha256
+    )
 
 
 def test_frameset_command_prints_the_shipped_planar2_dbc(capsys):
@@ -131,8 +136,7 @@ def _n_joint_mapping(planar2: dict, n: int) -> dict:
     return data
 
 
-def test_frameset_command_refuses_more_joints_than_a_frame_set_carries(tmp_path, planar2,
-                                                                       capsys):
+def test_frameset_command_refuses_more_joints_than_a_frame_set_carries(tmp_path, planar2, capsys):
     path = _write(tmp_path, _n_joint_mapping(planar2, 17))
     assert main(["frameset", str(path)]) == EXIT_BAD_INPUT
     err = capsys.readouterr().err
@@ -146,10 +150,14 @@ def test_frameset_command_refuses_more_joints_than_a_frame_set_carries(tmp_path,
 def test_the_bus_budget_counts_the_configured_frame_set():
     from rtdaemon.fieldbus.budget import bus_budget
 
-    frames = {f.name: f for f in bus_budget(load_config(SHIPPED_CONFIG_DIR /
-                                                        "planar2.yaml")).frames}
+    frames = {
+        f.name: f for f in bus_budget(load_config(SHIPPED_CONFIG_DIR / "planar2.yaml")).frames
+    }
     # planar2.dbc: two encoders, one 6-byte torque frame (dcra7.dbc's TORQUE_A has 8 bytes)
     assert [n for n in frames if n.startswith(("ENCODER", "TORQUE"))] == [
-        "ENCODER_J1", "ENCODER_J2", "TORQUE_A"]
+        "ENCODER_J1",
+        "ENCODER_J2",
+        "TORQUE_A",
+    ]
     assert frames["TORQUE_A"].dlc_bytes == 6
     assert {"HEARTBEAT_J1", "HEARTBEAT_J2", "HEARTBEAT_DAQ", "HEARTBEAT_DAEMON"} <= set(frames)

@@ -46,18 +46,38 @@ def _urdf_with(tmp_path, old: str, new: str) -> Path:
     return path
 
 
-@pytest.mark.parametrize("joint, key, value, message", [
-    (0, "peak_torque_nm", 160.0, "160 Nm is wider than the effort limit of joint 'j1' in "
-                                 "dcra7.urdf (150 Nm)"),
-    (2, "max_velocity_rad_s", 2.5, "2.5 rad/s is wider than the velocity limit of joint 'j3' "
-                                   "in dcra7.urdf (2 rad/s)"),
-    (1, "position_min_rad", -2.1, "-2.1 rad is wider than the lower limit of joint 'j2' in "
-                                  "dcra7.urdf (-2 rad)"),
-    (6, "position_max_rad", 3.0, "3 rad is wider than the upper limit of joint 'j7' in "
-                                 "dcra7.urdf (2.9 rad)"),
-])
-def test_a_limit_wider_than_the_urdfs_names_both_values(tmp_path, dcra7, joint, key, value,
-                                                         message):
+@pytest.mark.parametrize(
+    "joint, key, value, message",
+    [
+        (
+            0,
+            "peak_torque_nm",
+            160.0,
+            "160 Nm is wider than the effort limit of joint 'j1' in dcra7.urdf (150 Nm)",
+        ),
+        (
+            2,
+            "max_velocity_rad_s",
+            2.5,
+            "2.5 rad/s is wider than the velocity limit of joint 'j3' in dcra7.urdf (2 rad/s)",
+        ),
+        (
+            1,
+            "position_min_rad",
+            -2.1,
+            "-2.1 rad is wider than the lower limit of joint 'j2' in dcra7.urdf (-2 rad)",
+        ),
+        (
+            6,
+            "position_max_rad",
+            3.0,
+            "3 rad is wider than the upper limit of joint 'j7' in dcra7.urdf (2.9 rad)",
+        ),
+    ],
+)
+def test_a_limit_wider_than_the_urdfs_names_both_values(
+    tmp_path, dcra7, joint, key, value, message
+):
     dcra7["joints"][joint][key] = value
     err = _error(tmp_path, dcra7)
     assert err.key == f"joints[{joint}].{key}"
@@ -66,18 +86,24 @@ def test_a_limit_wider_than_the_urdfs_names_both_values(tmp_path, dcra7, joint, 
 
 def test_narrower_than_the_urdf_is_fine(tmp_path, dcra7):
     j = dcra7["joints"][0]
-    j.update(peak_torque_nm=100.0, max_velocity_rad_s=1.0, position_min_rad=-1.0,
-             position_max_rad=1.0)
+    j.update(
+        peak_torque_nm=100.0, max_velocity_rad_s=1.0, position_min_rad=-1.0, position_max_rad=1.0
+    )
     assert load_config(_write(tmp_path, dcra7)).joints[0].peak_torque_nm == 100.0
 
 
 def test_what_the_urdf_does_not_limit_is_not_checked(tmp_path, dcra7):
     """effort and velocity 0, no lower/upper: nothing to be wider than."""
-    dcra7["robot"]["urdf"] = str(_urdf_with(
-        tmp_path, '<limit lower="-2.9" upper="2.9" effort="150" velocity="2.0"/>',
-        '<limit effort="0" velocity="0"/>'))
-    dcra7["joints"][0].update(peak_torque_nm=200.0, max_velocity_rad_s=10.0,
-                              position_min_rad=-6.0, position_max_rad=6.0)
+    dcra7["robot"]["urdf"] = str(
+        _urdf_with(
+            tmp_path,
+            '<limit lower="-2.9" upper="2.9" effort="150" velocity="2.0"/>',
+            '<limit effort="0" velocity="0"/>',
+        )
+    )
+    dcra7["joints"][0].update(
+        peak_torque_nm=200.0, max_velocity_rad_s=10.0, position_min_rad=-6.0, position_max_rad=6.0
+    )
     assert load_config(_write(tmp_path, dcra7)).joints[0].peak_torque_nm == 200.0
 
 
@@ -94,13 +120,19 @@ def test_a_joint_not_in_the_urdf(tmp_path, dcra7):
 
 
 def test_a_urdf_joint_neither_driven_nor_locked(tmp_path, dcra7):
-    dcra7["robot"]["urdf"] = str(_urdf_with(
-        tmp_path, '<joint name="flange_fixed" type="fixed">',
-        '<joint name="flange_fixed" type="revolute"><limit effort="5" velocity="1"/>'))
+    dcra7["robot"]["urdf"] = str(
+        _urdf_with(
+            tmp_path,
+            '<joint name="flange_fixed" type="fixed">',
+            '<joint name="flange_fixed" type="revolute"><limit effort="5" velocity="1"/>',
+        )
+    )
     err = _error(tmp_path, dcra7)
     assert err.key == "joints"
-    assert "moves flange_fixed too: list each in joints, or fix it in robot.locked_joints" \
+    assert (
+        "moves flange_fixed too: list each in joints, or fix it in robot.locked_joints"
         in err.message
+    )
 
 
 def test_a_urdf_that_is_not_xml_names_the_key_and_prints_nothing(tmp_path, dcra7, capfd):
@@ -147,8 +179,9 @@ def test_a_locked_joint_is_fixed_in_the_reduced_model(tmp_path, dcra7):
     g_full = pin.computeGeneralizedGravity(full, full.createData(), q_full)
     m_full = pin.crba(full, full.createData(), q_full)
     np.testing.assert_allclose(dyn.gravity(q), g_full[keep], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(dyn.mass_matrix(q), m_full[np.ix_(keep, keep)], rtol=1e-12,
-                               atol=1e-12)
+    np.testing.assert_allclose(
+        dyn.mass_matrix(q), m_full[np.ix_(keep, keep)], rtol=1e-12, atol=1e-12
+    )
     # ... and not the arm with j6 at 0 (the position is used)
     g_zero = pin.computeGeneralizedGravity(full, full.createData(), np.r_[q[:5], 0.0, q[5]])
     assert np.abs(g_zero[keep] - g_full[keep]).max() > 1e-3
@@ -164,18 +197,33 @@ def _locked_error(tmp_path, dcra7, locked: dict) -> ConfigError:
     return info.value
 
 
-@pytest.mark.parametrize("locked, key, message", [
-    ({"j6": 0.0, "j9": 0.0}, "robot.locked_joints.j9",
-     "no joint of that name in dcra7.urdf (movable joints: j1, j2, j3, j4, j5, j6, j7)"),
-    ({"j6": 0.0, "flange_fixed": 0.0}, "robot.locked_joints.flange_fixed",
-     "a fixed joint, nothing to lock"),
-    ({"j6": 0.0, "j3": 0.0}, "robot.locked_joints.j3",
-     "also listed in joints (joints[2]): a joint is either driven or locked"),
-    ({"j6": 2.5}, "robot.locked_joints.j6",
-     "2.5 rad is outside the joint's range in dcra7.urdf [-2, 2] rad"),
-    ({}, "joints", "dcra7.urdf moves j6 too"),
-    ({"j6": "open"}, "robot.locked_joints.j6", "must be a number"),
-])
+@pytest.mark.parametrize(
+    "locked, key, message",
+    [
+        (
+            {"j6": 0.0, "j9": 0.0},
+            "robot.locked_joints.j9",
+            "no joint of that name in dcra7.urdf (movable joints: j1, j2, j3, j4, j5, j6, j7)",
+        ),
+        (
+            {"j6": 0.0, "flange_fixed": 0.0},
+            "robot.locked_joints.flange_fixed",
+            "a fixed joint, nothing to lock",
+        ),
+        (
+            {"j6": 0.0, "j3": 0.0},
+            "robot.locked_joints.j3",
+            "also listed in joints (joints[2]): a joint is either driven or locked",
+        ),
+        (
+            {"j6": 2.5},
+            "robot.locked_joints.j6",
+            "2.5 rad is outside the joint's range in dcra7.urdf [-2, 2] rad",
+        ),
+        ({}, "joints", "dcra7.urdf moves j6 too"),
+        ({"j6": "open"}, "robot.locked_joints.j6", "must be a number"),
+    ],
+)
 def test_locked_joint_errors_name_the_key(tmp_path, dcra7, locked, key, message):
     err = _locked_error(tmp_path, dcra7, locked)
     assert err.key == key and message in err.message
@@ -196,8 +244,11 @@ def test_joint_order_is_the_models(tmp_path, dcra7):
 
 
 def test_a_continuous_joint_is_an_angle_with_the_revolute_dynamics(tmp_path, dcra7):
-    dcra7["robot"]["urdf"] = str(_urdf_with(tmp_path, '<joint name="j1" type="revolute">',
-                                            '<joint name="j1" type="continuous">'))
+    dcra7["robot"]["urdf"] = str(
+        _urdf_with(
+            tmp_path, '<joint name="j1" type="revolute">', '<joint name="j1" type="continuous">'
+        )
+    )
     dcra7["joints"][0].update(position_min_rad=-6.0, position_max_rad=6.0)  # not bounded
     cont = RigidBodyModel.from_config(load_config(_write(tmp_path, dcra7)))
     assert cont.model.nq == cont.model.nv == 7

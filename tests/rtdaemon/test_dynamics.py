@@ -31,12 +31,15 @@ def test_planar2_matches_eq_33():
         m22 = m2 * l2**2
         np.testing.assert_allclose(dyn.mass_matrix(q), [[m11, m12], [m12, m22]], atol=1e-5)
         c12 = m2 * l1 * l2 * np.sin(q[1])
-        cq = np.array([-c12 * qd[1] * qd[0] - c12 * (qd[0] + qd[1]) * qd[1],
-                       c12 * qd[0] ** 2])
+        cq = np.array([-c12 * qd[1] * qd[0] - c12 * (qd[0] + qd[1]) * qd[1], c12 * qd[0] ** 2])
         np.testing.assert_allclose(dyn.coriolis_matrix(q, qd) @ qd, cq, atol=1e-9)
         # eq. 32 writes gravity loosely as m g; the full form for a vertical plane:
-        grav = g0 * np.array([(m1 + m2) * l1 * np.cos(q[0]) + m2 * l2 * np.cos(q[0] + q[1]),
-                              m2 * l2 * np.cos(q[0] + q[1])])
+        grav = g0 * np.array(
+            [
+                (m1 + m2) * l1 * np.cos(q[0]) + m2 * l2 * np.cos(q[0] + q[1]),
+                m2 * l2 * np.cos(q[0] + q[1]),
+            ]
+        )
         np.testing.assert_allclose(dyn.gravity(q), grav, atol=1e-9)
 
 

@@ -20,15 +20,22 @@ FV = np.array([3.0, 0.0, 0.0])
 
 
 def _model(**kw):
-    return FrictionModel(3, coulomb_nm=FC, stribeck_nm=FS, stribeck_velocity_rad_s=VS,
-                         viscous_nms_rad=FV, smoothing_velocity_rad_s=0.01, **kw)
+    return FrictionModel(
+        3,
+        coulomb_nm=FC,
+        stribeck_nm=FS,
+        stribeck_velocity_rad_s=VS,
+        viscous_nms_rad=FV,
+        smoothing_velocity_rad_s=0.01,
+        **kw,
+    )
 
 
 def test_torque_is_the_documented_formula():
     m = _model()
     for qd in ([0.0, 0.0, 0.0], [0.5, -0.05, 1.0], [-2.0, 0.005, -0.3]):
         qd = np.array(qd)
-        want = (FC + FS * np.exp(-(qd / VS) ** 2)) * np.tanh(qd / 0.01) + FV * qd
+        want = (FC + FS * np.exp(-((qd / VS) ** 2))) * np.tanh(qd / 0.01) + FV * qd
         assert np.allclose(m.torque(qd), want, rtol=0, atol=1e-12)
     # at rest it is zero (no chattering +-Fc on a joint standing still), far out Coulomb +
     # viscous (the Stribeck bump gone)
@@ -70,21 +77,25 @@ def test_config_section_loads_per_joint_and_scalar():
     data = _dcra7()
     del data["compensation"]  # the schema's default: nothing compensated
     assert not FrictionModel.from_config(config_from_mapping(data, source_path="x.yaml")).enabled
-    data["compensation"] = {"friction": {"coulomb_nm": 1.0, "viscous_nms_rad":
-                                         [0.5, 0.5, 0.2, 0.2, 0.1, 0.1, 0.1]}}
+    data["compensation"] = {
+        "friction": {"coulomb_nm": 1.0, "viscous_nms_rad": [0.5, 0.5, 0.2, 0.2, 0.1, 0.1, 0.1]}
+    }
     cfg = config_from_mapping(data, source_path="x.yaml")
     m = FrictionModel.from_config(cfg)
     assert m.enabled and np.all(m.coulomb_nm == 1.0) and m.viscous_nms_rad[2] == 0.2
     assert m.smoothing_velocity_rad_s == 0.01
 
 
-@pytest.mark.parametrize("key, value, message", [
-    ("coulomb_nm", -1.0, "must be >= 0"),
-    ("viscous_nms_rad", [0.1, 0.2], "one value per joint"),
-    ("smoothing_velocity_rad_s", 0.0, "must be > 0"),
-    ("stribeck_velocity_rad_s", 0.0, "must be > 0"),
-    ("typo_nm", 1.0, "unknown key"),
-])
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("coulomb_nm", -1.0, "must be >= 0"),
+        ("viscous_nms_rad", [0.1, 0.2], "one value per joint"),
+        ("smoothing_velocity_rad_s", 0.0, "must be > 0"),
+        ("stribeck_velocity_rad_s", 0.0, "must be > 0"),
+        ("typo_nm", 1.0, "unknown key"),
+    ],
+)
 def test_bad_friction_config_names_file_and_key(key, value, message):
     data = copy.deepcopy(_dcra7())
     data["compensation"] = {"friction": {key: value}}

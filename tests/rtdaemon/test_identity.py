@@ -20,8 +20,11 @@ def cfg():
 def test_identity_hashes_the_three_files(cfg):
     sw = identity.software_identity(cfg)
     assert sw["rtdaemon_version"] == __version__
-    for key, name in (("urdf", "dcra7.urdf"), ("frame_set", "dcra7.dbc"),
-                      ("config_dbc", "dcra7.dbc")):
+    for key, name in (
+        ("urdf", "dcra7.urdf"),
+        ("frame_set", "dcra7.dbc"),
+        ("config_dbc", "dcra7.dbc"),
+    ):
         assert sw[key]["sha256"] == hashlib.sha256((CONFIG_DIR / name).read_bytes()).hexdigest()
     assert sw["config"]["sha256"] == cfg.sha256
     assert sw["frame_set"]["path"] == str(cfg.dbc_path)
@@ -37,8 +40,9 @@ def test_commit_of_the_checkout_is_git_head(monkeypatch):
     root = Path(identity.__file__).resolve().parents[1]
     if not (root / ".git").exists():
         pytest.skip("not a git checkout")
-    head = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True,
-                          text=True, check=True).stdout.strip()
+    head = subprocess.run(
+        ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+    ).stdout.strip()
     assert identity.git_commit() == head
 
 
@@ -54,8 +58,12 @@ def _repo(tmp_path, head, files=None):
 
 def test_head_read_from_loose_packed_and_detached_refs(tmp_path):
     sha = "a" * 40
-    assert identity._read_head(_repo(tmp_path / "1", "ref: refs/heads/main\n",
-                                     {"refs/heads/main": sha + "\n"})) == sha
+    assert (
+        identity._read_head(
+            _repo(tmp_path / "1", "ref: refs/heads/main\n", {"refs/heads/main": sha + "\n"})
+        )
+        == sha
+    )
     packed = {"packed-refs": f"# pack-refs\n{sha} refs/heads/main\n"}
     assert identity._read_head(_repo(tmp_path / "2", "ref: refs/heads/main\n", packed)) == sha
     assert identity._read_head(_repo(tmp_path / "3", sha + "\n")) == sha

@@ -33,10 +33,12 @@ THEORY = {
 
 def _unit_mass_response(kind, period_s, profile, duration_s=0.6, discretization="exact"):
     """Residual of one observer on q'' = tau_ext (M = 1, no gravity), integrated exactly."""
-    ob = make_observer(kind, 1, period_s, omega_o_rad_s=200.0, gm_gain_1_s=45.0,
-                       discretization=discretization)
-    dyn = types.SimpleNamespace(p=np.zeros(1), tau_p=np.zeros(1), M=np.eye(1),
-                                m_inv=np.eye(1), tau_a=np.zeros(1))
+    ob = make_observer(
+        kind, 1, period_s, omega_o_rad_s=200.0, gm_gain_1_s=45.0, discretization=discretization
+    )
+    dyn = types.SimpleNamespace(
+        p=np.zeros(1), tau_p=np.zeros(1), M=np.eye(1), m_inv=np.eye(1), tau_a=np.zeros(1)
+    )
     n = int(round(duration_s / period_s))
     q = v = 0.0
     res, ext = np.zeros(n), np.zeros(n)
@@ -72,8 +74,9 @@ def test_step_and_ramp_match_theory(kind, period_s):
 @pytest.mark.parametrize("kind", ["GM", "MESO", "RESO", "ESO"])
 def test_euler_is_close_but_faster_and_lower(kind):
     _, r_exact, _ = _unit_mass_response(kind, 1e-3, lambda t: 1.0 * (t >= 0.1))
-    t, r_euler, _ = _unit_mass_response(kind, 1e-3, lambda t: 1.0 * (t >= 0.1),
-                                        discretization="euler")
+    t, r_euler, _ = _unit_mass_response(
+        kind, 1e-3, lambda t: 1.0 * (t >= 0.1), discretization="euler"
+    )
     rise_exact = THEORY[kind][1]
     rise_euler = _crossing(t, r_euler, 0.9) - _crossing(t, r_euler, 0.1)
     # Euler's poles sit at 1 - wT < e^{-wT}: a faster, slightly different response at 1 kHz
@@ -84,8 +87,9 @@ def test_euler_is_close_but_faster_and_lower(kind):
 
 @pytest.mark.parametrize("kind", ["GM", "MESO", "RESO", "ESO"])
 def test_discrete_poles_are_the_image_of_the_continuous_ones(kind):
-    ob = make_observer(kind, 3, 1e-3, omega_o_rad_s=[100.0, 200.0, 300.0],
-                       gm_gain_1_s=[20.0, 45.0, 80.0])
+    ob = make_observer(
+        kind, 3, 1e-3, omega_o_rad_s=[100.0, 200.0, 300.0], gm_gain_1_s=[20.0, 45.0, 80.0]
+    )
     w = np.array([20.0, 45.0, 80.0]) if kind == "GM" else np.array([100.0, 200.0, 300.0])
     poles = ob.discrete_poles()
     for j in range(3):
@@ -123,8 +127,17 @@ def test_bad_parameters_raise():
 # ------------------------------------------------------------------ rigid-body simulations
 
 
-def _rigid_run(dyn_model: pin.Model, observers, duration_s, tau_ext_fn, period_s=1e-3,
-               substeps=20, noise_rad=0.0, seed=0, q0=None):
+def _rigid_run(
+    dyn_model: pin.Model,
+    observers,
+    duration_s,
+    tau_ext_fn,
+    period_s=1e-3,
+    substeps=20,
+    noise_rad=0.0,
+    seed=0,
+    q0=None,
+):
     """A rigid arm under PD + gravity compensation; returns residual histories per observer.
 
     The torque the observers read is the applied joint torque (a perfect torque sensor); the
@@ -147,8 +160,11 @@ def _rigid_run(dyn_model: pin.Model, observers, duration_s, tau_ext_fn, period_s
         qd_meas = (q_meas - q_meas_prev) / period_s if k else np.zeros(n)
         q_meas_prev = q_meas
         q_ref = 0.3 * np.sin(2 * np.pi * 0.5 * t) * np.ones(n)
-        tau = (pin.computeGeneralizedGravity(dyn_model, data, q_meas)
-               + 400.0 * (q_ref - q_meas) - 40.0 * qd_meas)
+        tau = (
+            pin.computeGeneralizedGravity(dyn_model, data, q_meas)
+            + 400.0 * (q_ref - q_meas)
+            - 40.0 * qd_meas
+        )
         dyn.step(q_meas, qd_meas, tau)
         for ob in observers:
             hist[ob.name][k] = ob.step(dyn, q_meas, qd_meas)
@@ -213,8 +229,14 @@ def test_free_motion_residuals_at_noise_level(planar2_model):
 def _step_leak(model, kind, period_s):
     """Joint 1's residual change after a 10 Nm step on joint 2 at t = 0.4 s."""
     ob = make_observer(kind, 2, period_s)
-    hist, _ = _rigid_run(model, [ob], 1.0, lambda t: np.array([0.0, 10.0 if t >= 0.4 else 0.0]),
-                         period_s=period_s, substeps=int(round(period_s / 5e-5)))
+    hist, _ = _rigid_run(
+        model,
+        [ob],
+        1.0,
+        lambda t: np.array([0.0, 10.0 if t >= 0.4 else 0.0]),
+        period_s=period_s,
+        substeps=int(round(period_s / 5e-5)),
+    )
     r = hist[kind]
     k = int(round(0.4 / period_s))
     return np.max(np.abs(r[k:, 0] - r[k - 1, 0])), r[-1, 1]
@@ -249,15 +271,20 @@ def test_reso_and_meso_agree_when_m_is_constant(tmp_path):
     </robot>""")
     model = build_model(urdf, (0.0, -9.81, 0.0))
     obs = [RESO(1, 1e-3, 200.0), MESO(1, 1e-3, 200.0)]
-    hist, _ = _rigid_run(model, obs, 1.0,
-                         lambda t: np.array([3.0 * np.sin(8 * t) if t > 0.3 else 0.0]),
-                         noise_rad=2.75e-5)
+    hist, _ = _rigid_run(
+        model,
+        obs,
+        1.0,
+        lambda t: np.array([3.0 * np.sin(8 * t) if t > 0.3 else 0.0]),
+        noise_rad=2.75e-5,
+    )
     np.testing.assert_allclose(hist["RESO"], hist["MESO"], atol=1e-9)
 
 
 def test_reso_and_meso_differ_when_m_varies(planar2_model):
     """The converse, so the test above can fail: planar2's M depends on q2."""
     obs = [make_observer(k, 2, 1e-3) for k in ("RESO", "MESO")]
-    hist, _ = _rigid_run(planar2_model, obs, 1.0,
-                         lambda t: np.array([5.0 if t > 0.3 else 0.0, 0.0]))
+    hist, _ = _rigid_run(
+        planar2_model, obs, 1.0, lambda t: np.array([5.0 if t > 0.3 else 0.0, 0.0])
+    )
     assert np.max(np.abs(hist["RESO"] - hist["MESO"])) > 1e-4

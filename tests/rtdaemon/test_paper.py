@@ -11,8 +11,21 @@ from rtdaemon.tools.cli import main
 def table1(tmp_path_factory):
     out = tmp_path_factory.mktemp("table1")
     path = out / "t1.json"
-    assert main(["paper", "table1", "--json", str(path), "--plot", str(out / "fig3.png"),
-                 "--bench-calls", "2000"]) == 0
+    assert (
+        main(
+            [
+                "paper",
+                "table1",
+                "--json",
+                str(path),
+                "--plot",
+                str(out / "fig3.png"),
+                "--bench-calls",
+                "2000",
+            ]
+        )
+        == 0
+    )
     assert (out / "fig3.png").stat().st_size > 10_000
     return json.loads(path.read_text())
 
@@ -21,14 +34,21 @@ def test_json_shape(table1):
     assert table1["dt_s"] == 0.001
     for kind in ("GM", "ESO", "RESO", "MESO"):
         m = table1["observers"][kind]
-        for key in ("ramp_delay_ms", "rise_time_ms", "noise_rms_nm", "step_us_2dof",
-                    "step_us_7dof"):
+        for key in (
+            "ramp_delay_ms",
+            "rise_time_ms",
+            "noise_rms_nm",
+            "step_us_2dof",
+            "step_us_7dof",
+        ):
             assert key in m
         assert len(m["noise_rms_nm"]) == 2
 
 
-@pytest.mark.parametrize("kind,delay_ms,rise_ms", [("GM", 22.2, 48.8), ("RESO", 10.0, 16.8),
-                                                     ("MESO", 10.0, 16.8), ("ESO", 15.0, 21.1)])
+@pytest.mark.parametrize(
+    "kind,delay_ms,rise_ms",
+    [("GM", 22.2, 48.8), ("RESO", 10.0, 16.8), ("MESO", 10.0, 16.8), ("ESO", 15.0, 21.1)],
+)
 def test_closed_loop_figures_match_theory(table1, kind, delay_ms, rise_ms):
     # In closed loop on the flexible plant, with the paper's actuator coupling: within 1 ms of
     # the continuous-time theory (the sampling adds at most one period).

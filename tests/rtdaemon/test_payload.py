@@ -30,11 +30,13 @@ def _plain_model() -> pin.Model:
 
 def _terms(model: pin.Model, q, qd, qdd):
     data = model.createData()
-    return [pin.crba(model, data, q).copy(),
-            pin.computeCoriolisMatrix(model, data, q, qd).copy(),
-            pin.computeGeneralizedGravity(model, data, q).copy(),
-            pin.rnea(model, data, q, qd, qdd).copy(),
-            pin.computeMinverse(model, data, q).copy()]
+    return [
+        pin.crba(model, data, q).copy(),
+        pin.computeCoriolisMatrix(model, data, q, qd).copy(),
+        pin.computeGeneralizedGravity(model, data, q).copy(),
+        pin.rnea(model, data, q, qd, qdd).copy(),
+        pin.computeMinverse(model, data, q).copy(),
+    ]
 
 
 def test_zero_payload_is_bit_identical_to_the_urdf_model():
@@ -81,16 +83,19 @@ def test_point_mass_at_the_flange_origin_as_before():
     assert abs(dyn.gravity(q)[1]) - abs(bare) == pytest.approx(2 * 9.81 * 1.28, rel=1e-6)
 
 
-@pytest.mark.parametrize("args, why", [
-    ((float("nan"), (0, 0, 0), (0, 0, 0)), "finite"),
-    ((1.0, (0, 0, float("inf")), (0, 0, 0)), "finite"),
-    ((-0.1, (0, 0, 0), (0, 0, 0)), "negative"),
-    ((7.5, (0, 0, 0), (0, 0, 0)), "above the rated"),
-    ((2.0, (0.2, 0.2, 0.2), (0, 0, 0)), "farther than"),
-    ((2.0, (0, 0, 0), (-0.01, 0.01, 0.01)), "negative"),
-    ((2.0, (0, 0, 0), (0.001, 0.001, 0.01)), "triangle"),
-    ((2.0, (0, 0), (0, 0, 0)), "3 values"),
-])
+@pytest.mark.parametrize(
+    "args, why",
+    [
+        ((float("nan"), (0, 0, 0), (0, 0, 0)), "finite"),
+        ((1.0, (0, 0, float("inf")), (0, 0, 0)), "finite"),
+        ((-0.1, (0, 0, 0), (0, 0, 0)), "negative"),
+        ((7.5, (0, 0, 0), (0, 0, 0)), "above the rated"),
+        ((2.0, (0.2, 0.2, 0.2), (0, 0, 0)), "farther than"),
+        ((2.0, (0, 0, 0), (-0.01, 0.01, 0.01)), "negative"),
+        ((2.0, (0, 0, 0), (0.001, 0.001, 0.01)), "triangle"),
+        ((2.0, (0, 0), (0, 0, 0)), "3 values"),
+    ],
+)
 def test_implausible_payloads_are_refused_with_the_reason(args, why):
     reason = check_payload(*args, rated_kg=7.0, max_com_m=0.3)
     assert reason is not None and why in reason
@@ -116,22 +121,31 @@ def _load(tmp_path, data):
 
 def test_config_payload_reaches_the_model(tmp_path):
     data = _dcra7_data()
-    data["robot"]["payload"] = {"mass_kg": 2.0, "com_m": [0.0, 0.0, 0.08],
-                                "inertia_kgm2": [0.004, 0.004, 0.002]}
+    data["robot"]["payload"] = {
+        "mass_kg": 2.0,
+        "com_m": [0.0, 0.0, 0.08],
+        "inertia_kgm2": [0.004, 0.004, 0.002],
+    }
     dyn = RigidBodyModel.from_config(_load(tmp_path, data))
     assert dyn.payload == Payload(2.0, (0.0, 0.0, 0.08), (0.004, 0.004, 0.002))
 
 
-@pytest.mark.parametrize("robot, key, why", [
-    ({"payload_kg": 1.0, "payload": {"mass_kg": 2.0}}, "robot.payload", "one payload only"),
-    ({"payload": {"mass_kg": 8.0}}, "robot.payload", "above the rated"),
-    ({"payload": {"mass_kg": 2.0, "com_m": [0, 0]}}, "robot.payload.com_m", "3 values"),
-    ({"payload": {"mass_kg": 2.0, "inertia_kgm2": [0.001, 0.001, 0.01]}}, "robot.payload",
-     "triangle"),
-    ({"payload": {"mass_kg": 2.0, "colour": "red"}}, "robot.payload.colour", "unknown key"),
-    ({"payload_kg": 9.0}, "robot.payload_kg", "above the rated"),
-    ({"rated_payload_kg": None}, "robot.rated_payload_kg", ""),
-])
+@pytest.mark.parametrize(
+    "robot, key, why",
+    [
+        ({"payload_kg": 1.0, "payload": {"mass_kg": 2.0}}, "robot.payload", "one payload only"),
+        ({"payload": {"mass_kg": 8.0}}, "robot.payload", "above the rated"),
+        ({"payload": {"mass_kg": 2.0, "com_m": [0, 0]}}, "robot.payload.com_m", "3 values"),
+        (
+            {"payload": {"mass_kg": 2.0, "inertia_kgm2": [0.001, 0.001, 0.01]}},
+            "robot.payload",
+            "triangle",
+        ),
+        ({"payload": {"mass_kg": 2.0, "colour": "red"}}, "robot.payload.colour", "unknown key"),
+        ({"payload_kg": 9.0}, "robot.payload_kg", "above the rated"),
+        ({"rated_payload_kg": None}, "robot.rated_payload_kg", ""),
+    ],
+)
 def test_bad_payload_config_names_file_and_key(tmp_path, robot, key, why):
     data = _dcra7_data()
     data["robot"].update(robot)
@@ -152,15 +166,18 @@ def test_regressor_is_the_gravity_difference_of_two_models():
     theta = np.array([payload.mass_kg, *(payload.mass_kg * np.array(payload.com_m))])
     for _ in range(10):
         q = rng.uniform(-2, 2, 7)
-        diff = (pin.computeGeneralizedGravity(loaded, loaded.createData(), q)
-                - pin.computeGeneralizedGravity(bare, bare.createData(), q))
+        diff = pin.computeGeneralizedGravity(
+            loaded, loaded.createData(), q
+        ) - pin.computeGeneralizedGravity(bare, bare.createData(), q)
         payload_gravity_regressor(bare, bare.createData(), q, flange_frame_id(bare), y)
         np.testing.assert_allclose(y @ theta, diff, atol=1e-10)
 
 
-POSTURES = [np.array([0.0, 0.6, 0.0, -0.9, 0.0, 0.5, 0.0]),
-            np.array([0.5, 1.0, 0.3, -0.5, 0.8, -0.7, 0.4]),
-            np.array([-0.4, 0.3, -0.6, -1.4, -0.9, 1.1, -0.5])]
+POSTURES = [
+    np.array([0.0, 0.6, 0.0, -0.9, 0.0, 0.5, 0.0]),
+    np.array([0.5, 1.0, 0.3, -0.5, 0.8, -0.7, 0.4]),
+    np.array([-0.4, 0.3, -0.6, -1.4, -0.9, 1.1, -0.5]),
+]
 
 
 def _rest(est, truth_model, q, noise_nm, rng, cycles):
@@ -198,8 +215,9 @@ def test_estimate_ignores_motion_and_adds_to_the_model_payload():
     assumed = Payload(1.0, (0.0, 0.0, 0.1))
     truth_model = build_model(DCRA7.urdf_path, G, payload=truth)
     model = build_model(DCRA7.urdf_path, G, payload=assumed)
-    est = RestingPayloadEstimator(model, flange_frame_id(model), rest_cycles=50,
-                                  model_payload=assumed)
+    est = RestingPayloadEstimator(
+        model, flange_frame_id(model), rest_cycles=50, model_payload=assumed
+    )
     rng = np.random.default_rng(6)
     moving = np.full(7, 0.5)
     for _ in range(500):  # moving: nothing accumulates
@@ -241,10 +259,13 @@ def test_collector_exposes_the_cycles_newest_valid_payload_and_clears_it():
     assert c.payload_announced is None  # cleared each cycle
 
 
-@pytest.mark.parametrize("spoil, reason", [
-    (lambda d: d[:-1] + bytes((d[-1] ^ 0xFF,)), "bad_crc"),
-    (lambda d: d[:8], "wrong_length"),
-])
+@pytest.mark.parametrize(
+    "spoil, reason",
+    [
+        (lambda d: d[:-1] + bytes((d[-1] ^ 0xFF,)), "bad_crc"),
+        (lambda d: d[:8], "wrong_length"),
+    ],
+)
 def test_collector_rejects_a_bad_payload_frame_by_the_usual_reasons(spoil, reason):
     from drivers import default_codec
 
@@ -369,8 +390,11 @@ def test_estimate_on_the_simulated_arm_recovers_an_unannounced_2kg_payload(tmp_p
     est = RestingPayloadEstimator(model, flange_frame_id(model), rest_cycles=200)
     first_rest = None
     for i, row in enumerate(trace):
-        est.update(row["q_rad"].astype(float), row["qd_rad_s"].astype(float),
-                   row["residual_nm"].astype(float))
+        est.update(
+            row["q_rad"].astype(float),
+            row["qd_rad_s"].astype(float),
+            row["residual_nm"].astype(float),
+        )
         if i == 999:  # the end of the first rest: one posture
             first_rest = est.estimate()
     assert first_rest.postures == 1 and first_rest.rank == 3 and not first_rest.complete
@@ -417,8 +441,10 @@ def test_an_announced_payload_reaches_the_model_over_the_bus(tmp_path):
     del data["compensation"]  # the schema's default: nothing compensated
     entry = simulate(_load(tmp_path, data), path, audit_parent=tmp_path, report=False)
     assert entry["detected_cycle"] is None
-    events = [json.loads(line) for line in
-              (Path(entry["run_dir"]) / "events.jsonl").read_text().splitlines()]
+    events = [
+        json.loads(line)
+        for line in (Path(entry["run_dir"]) / "events.jsonl").read_text().splitlines()
+    ]
     changed = [e for e in events if e["event"] == "payload_changed"]
     assert len(changed) == 1 and changed[0]["who"] == "bus", changed
     assert changed[0]["new"]["mass_kg"] == 2.0

@@ -37,8 +37,7 @@ W = np.array([2.0, 2.5, 1.5, 3.0, 2.0, 2.5, 3.0])  # rad/s: qd up to 1.5 rad/s
 
 def _trajectory(k):
     t = k * T
-    return (Q0 + AMP * np.sin(W * t), AMP * W * np.cos(W * t),
-            -AMP * W ** 2 * np.sin(W * t))
+    return (Q0 + AMP * np.sin(W * t), AMP * W * np.cos(W * t), -AMP * W**2 * np.sin(W * t))
 
 
 def _torque(model, data, k):
@@ -55,8 +54,17 @@ def test_with_defaults_it_is_the_chain_the_loop_ran_before():
     pipe = ResidualPipeline.from_config(CFG)
     # the loop's own construction before the pipeline (MESO + GM shadow, fixed thresholds)
     obs = CFG.observer
-    old = [make_observer(k, 7, T, omega_o_rad_s=obs.omega_o_rad_s, gm_gain_1_s=obs.gm_gain_1_s,
-                         discretization=obs.discretization) for k in (obs.primary, obs.shadow)]
+    old = [
+        make_observer(
+            k,
+            7,
+            T,
+            omega_o_rad_s=obs.omega_o_rad_s,
+            gm_gain_1_s=obs.gm_gain_1_s,
+            discretization=obs.discretization,
+        )
+        for k in (obs.primary, obs.shadow)
+    ]
     dyn = RigidBodyModel.from_config(CFG, Terms.MOMENTUM)
     det = Detector(np.array(CFG.detection.thresholds_nm), CFG.detection.isolation_fraction)
     model, data = dyn.model, dyn.model.createData()
@@ -95,11 +103,13 @@ def test_contact_level_below_the_collision_level():
     assert pipe.level == 2 and pipe.detector.contact_mask() == 1 << 3
 
 
-FRICTION = {"coulomb_nm": [3.0, 3.0, 2.0, 2.0, 0.5, 0.5, 0.5],
-            "stribeck_nm": [1.0, 1.0, 0.5, 0.5, 0.2, 0.2, 0.2],
-            "stribeck_velocity_rad_s": 0.1,
-            "viscous_nms_rad": [4.0, 4.0, 2.0, 2.0, 0.5, 0.5, 0.5],
-            "smoothing_velocity_rad_s": 0.01}
+FRICTION = {
+    "coulomb_nm": [3.0, 3.0, 2.0, 2.0, 0.5, 0.5, 0.5],
+    "stribeck_nm": [1.0, 1.0, 0.5, 0.5, 0.2, 0.2, 0.2],
+    "stribeck_velocity_rad_s": 0.1,
+    "viscous_nms_rad": [4.0, 4.0, 2.0, 2.0, 0.5, 0.5, 0.5],
+    "smoothing_velocity_rad_s": 0.01,
+}
 
 
 def test_friction_compensation_removes_a_known_link_friction():
@@ -131,7 +141,8 @@ def test_friction_compensation_removes_a_known_link_friction():
 def _heavier_last_link(model):
     last = model.njoints - 1
     model.inertias[last] = model.inertias[last] + pin.Inertia(
-        2.0, np.array([0.0, 0.0, 0.08]), np.diag([0.004, 0.004, 0.002]))
+        2.0, np.array([0.0, 0.0, 0.08]), np.diag([0.004, 0.004, 0.002])
+    )
 
 
 @pytest.mark.parametrize("rebase", [True, False])
@@ -184,8 +195,9 @@ def test_set_payload_goes_through_the_model_and_rebases():
 def test_step_allocates_nothing():
     data = yaml.safe_load((CONFIG_DIR / "dcra7.yaml").read_text())
     data["compensation"] = {"friction": FRICTION}
-    data["detection"].update(velocity_gain_nms_rad=1.0, acceleration_gain_nms2_rad=0.1,
-                             acceleration_term_max_nm=3.0)
+    data["detection"].update(
+        velocity_gain_nms_rad=1.0, acceleration_gain_nms2_rad=0.1, acceleration_term_max_nm=3.0
+    )
     cfg = config_from_mapping(data, source_path=str(CONFIG_DIR / "x.yaml"))
     pipe = ResidualPipeline.from_config(cfg)
     model, pdata = pipe.dynamics.model, pipe.dynamics.model.createData()
@@ -195,6 +207,7 @@ def test_step_allocates_nothing():
 
 
 # ---------------------------------------------------------------- lost cycles: predict vs hold
+
 
 class _DropEncoder(can.BusABC):
     """The daemon's bus, losing one drive's encoder frame in the cycles of ``drop``."""
@@ -212,8 +225,11 @@ class _DropEncoder(can.BusABC):
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         while True:
             msg = self.inner.recv(timeout)
-            if msg is None or msg.arbitration_id != self.can_id or \
-                    self.clock.cycle not in self.drop:
+            if (
+                msg is None
+                or msg.arbitration_id != self.can_id
+                or self.clock.cycle not in self.drop
+            ):
                 return msg, False
 
     def shutdown(self) -> None:
@@ -269,12 +285,16 @@ def test_lost_cycles_predicted_leave_a_smaller_residual_step_than_held():
         r, lost = _lost_cycles_run(policy, drop)
         assert lost == lost_ref + len(drop)
         assert np.array_equal(r[:first], ref[:first])
-        steps[policy] = [float(np.max(np.abs(r[c + g:c + g + WINDOW] - ref[c + g:c + g + WINDOW])
-                                      / thr)) for g, c in GAPS]
+        steps[policy] = [
+            float(np.max(np.abs(r[c + g : c + g + WINDOW] - ref[c + g : c + g + WINDOW]) / thr))
+            for g, c in GAPS
+        ]
     for i, (g, c) in enumerate(GAPS):
-        level = float(np.max(np.abs(ref[c - WINDOW:c]) / thr))
-        print(f"{g} lost cycle(s) at {c * T:.2f} s (|r|/threshold {level:.3f} before): step "
-              f"hold {steps['hold'][i]:.4f}, predict {steps['predict'][i]:.4f} of a threshold")
+        level = float(np.max(np.abs(ref[c - WINDOW : c]) / thr))
+        print(
+            f"{g} lost cycle(s) at {c * T:.2f} s (|r|/threshold {level:.3f} before): step "
+            f"hold {steps['hold'][i]:.4f}, predict {steps['predict'][i]:.4f} of a threshold"
+        )
     for i in range(len(GAPS)):
         assert steps["hold"][i] > 2 * steps["predict"][i]
         assert steps["predict"][i] < 0.05

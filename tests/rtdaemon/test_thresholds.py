@@ -54,8 +54,11 @@ def test_velocity_term_and_contact_fraction():
 def _ramp_response(filter_hz, accel=5.0, cycles=400):
     """qd ramping at ``accel`` from cycle 100: the estimate's 50 % crossing delay, ms, and its
     noise (std, rad/s^2) with a 1e-3 rad/s velocity noise at rest."""
-    th = _levels(acceleration_gain_nms2_rad=1.0, acceleration_term_max_nm=100.0,
-                 acceleration_filter_hz=filter_hz)
+    th = _levels(
+        acceleration_gain_nms2_rad=1.0,
+        acceleration_term_max_nm=100.0,
+        acceleration_filter_hz=filter_hz,
+    )
     est = []
     for k in range(cycles):
         qd = max(0, k - 100) * T * accel
@@ -63,8 +66,11 @@ def _ramp_response(filter_hz, accel=5.0, cycles=400):
         est.append(th.qdd_estimate_rad_s2[0])
     est = np.array(est)
     half = int(np.argmax(est >= 0.5 * accel)) - 100
-    noisy = _levels(acceleration_gain_nms2_rad=1.0, acceleration_term_max_nm=100.0,
-                    acceleration_filter_hz=filter_hz)
+    noisy = _levels(
+        acceleration_gain_nms2_rad=1.0,
+        acceleration_term_max_nm=100.0,
+        acceleration_filter_hz=filter_hz,
+    )
     rng = np.random.default_rng(3)
     n = []
     for _ in range(2000):
@@ -77,8 +83,10 @@ def test_acceleration_estimate_lag_and_noise_of_the_filter():
     # the trade-off the cutoff sets: measured here, printed with -s
     rows = {hz: _ramp_response(hz) for hz in (5.0, 20.0, 50.0, 200.0)}
     for hz, (lag_ms, noise, final) in rows.items():
-        print(f"acceleration filter {hz:5.0f} Hz: 50 % of a step in qdd after {lag_ms:4.0f} ms, "
-              f"noise {noise:6.3f} rad/s^2 at 1e-3 rad/s velocity noise")
+        print(
+            f"acceleration filter {hz:5.0f} Hz: 50 % of a step in qdd after {lag_ms:4.0f} ms, "
+            f"noise {noise:6.3f} rad/s^2 at 1e-3 rad/s velocity noise"
+        )
         assert final == pytest.approx(5.0, rel=0.02)  # a steady acceleration: no bias
     # the shipped 20 Hz: a step in acceleration half-seen within 6 ms (first order: ln 2 /
     # (2 pi 20 Hz) = 5.5 ms), at under a fifth of the noise of the 200 Hz one
@@ -87,8 +95,11 @@ def test_acceleration_estimate_lag_and_noise_of_the_filter():
 
 
 def test_acceleration_term_is_capped():
-    th = _levels(acceleration_gain_nms2_rad=[1.0, 1.0], acceleration_term_max_nm=[4.0, 2.0],
-                 acceleration_filter_hz=200.0)
+    th = _levels(
+        acceleration_gain_nms2_rad=[1.0, 1.0],
+        acceleration_term_max_nm=[4.0, 2.0],
+        acceleration_filter_hz=200.0,
+    )
     for k in range(200):
         th.update(np.array([k * T * 50.0, -k * T * 1.0]), np.zeros(2))  # 50 and 1 rad/s^2
     assert np.allclose(th.collision_nm, STATIC + [4.0, 1.0], atol=0.01)
@@ -96,8 +107,12 @@ def test_acceleration_term_is_capped():
 
 def test_a_joint_above_its_contact_level_cannot_raise_its_own_level():
     # an impact decelerates the link: its qdd would raise the level it has to cross
-    kw = dict(acceleration_gain_nms2_rad=[1.0, 1.0], acceleration_term_max_nm=[10.0, 10.0],
-              acceleration_filter_hz=50.0, contact_fraction=0.6)
+    kw = dict(
+        acceleration_gain_nms2_rad=[1.0, 1.0],
+        acceleration_term_max_nm=[10.0, 10.0],
+        acceleration_filter_hz=50.0,
+        contact_fraction=0.6,
+    )
     guarded, free = _levels(**kw), _levels(**kw)
     residual = np.zeros(2)
     levels = []
@@ -117,8 +132,9 @@ def test_a_joint_above_its_contact_level_cannot_raise_its_own_level():
 
 
 def test_a_gap_differences_over_the_elapsed_time():
-    th = _levels(acceleration_gain_nms2_rad=1.0, acceleration_term_max_nm=100.0,
-                 acceleration_filter_hz=20.0)
+    th = _levels(
+        acceleration_gain_nms2_rad=1.0, acceleration_term_max_nm=100.0, acceleration_filter_hz=20.0
+    )
     for k in range(300):
         th.update(np.array([k * T * 5.0, 0.0]), np.zeros(2))
     steady = th.qdd_estimate_rad_s2[0]
@@ -129,8 +145,12 @@ def test_a_gap_differences_over_the_elapsed_time():
 
 
 def test_update_allocates_nothing():
-    th = _levels(velocity_gain_nms_rad=1.0, acceleration_gain_nms2_rad=1.0,
-                 acceleration_term_max_nm=5.0, contact_fraction=0.5)
+    th = _levels(
+        velocity_gain_nms_rad=1.0,
+        acceleration_gain_nms2_rad=1.0,
+        acceleration_term_max_nm=5.0,
+        contact_fraction=0.5,
+    )
     qd, r = np.array([0.2, -0.1]), np.array([1.0, 9.0])
     assert net_bytes(lambda: th.update(qd, r)) < 2_000
 
@@ -141,21 +161,28 @@ def _dcra7():
 
 def test_config_keys_load():
     data = _dcra7()
-    data["detection"].update(velocity_gain_nms_rad=2.0, acceleration_gain_nms2_rad=0.1,
-                             acceleration_term_max_nm=[5.0] * 7, contact_fraction=0.5)
+    data["detection"].update(
+        velocity_gain_nms_rad=2.0,
+        acceleration_gain_nms2_rad=0.1,
+        acceleration_term_max_nm=[5.0] * 7,
+        contact_fraction=0.5,
+    )
     th = StateThresholds.from_config(config_from_mapping(data, source_path="x.yaml"))
     assert not th.fixed and np.all(th.velocity_gain_nms_rad == 2.0)
     assert th.contact_fraction == 0.5
 
 
-@pytest.mark.parametrize("key, value, message", [
-    ("contact_fraction", 0.0, "must be > 0"),
-    ("contact_fraction", 1.5, "must be <= 1"),
-    ("velocity_gain_nms_rad", [1.0, 2.0], "one value per joint"),
-    ("acceleration_gain_nms2_rad", -1.0, "must be >= 0"),
-    ("acceleration_filter_hz", 0.0, "must be > 0"),
-    ("acceleration_term_max_nm", "big", "must be a number"),
-])
+@pytest.mark.parametrize(
+    "key, value, message",
+    [
+        ("contact_fraction", 0.0, "must be > 0"),
+        ("contact_fraction", 1.5, "must be <= 1"),
+        ("velocity_gain_nms_rad", [1.0, 2.0], "one value per joint"),
+        ("acceleration_gain_nms2_rad", -1.0, "must be >= 0"),
+        ("acceleration_filter_hz", 0.0, "must be > 0"),
+        ("acceleration_term_max_nm", "big", "must be a number"),
+    ],
+)
 def test_bad_detection_config_names_file_and_key(key, value, message):
     data = copy.deepcopy(_dcra7())
     data["detection"][key] = value

@@ -33,8 +33,7 @@ def margins(run_dir: Path) -> dict[str, Any]:
     ratio = np.abs(tr["residual_nm"]) / tr["collision_threshold_nm"]
     worst = ratio.max(axis=0)
     at = tr["cycle"][ratio.argmax(axis=0)]
-    return {"max_ratio": [round(float(v), 3) for v in worst],
-            "at_cycle": [int(c) for c in at]}
+    return {"max_ratio": [round(float(v), 3) for v in worst], "at_cycle": [int(c) for c in at]}
 
 
 def run(scenario: str, plant: str, out: Path, config: Path) -> dict[str, Any]:
@@ -43,14 +42,23 @@ def run(scenario: str, plant: str, out: Path, config: Path) -> dict[str, Any]:
     if plant == "exact":
         sc = dataclasses.replace(sc, plant=None)
     else:
-        spec = build_plant_spec(yaml.safe_load(plant), n_joints=cfg.n_joints,
-                                robot_name=cfg.robot.name, source_path=str(sc.source_path))
+        spec = build_plant_spec(
+            yaml.safe_load(plant),
+            n_joints=cfg.n_joints,
+            robot_name=cfg.robot.name,
+            source_path=str(sc.source_path),
+        )
         sc = dataclasses.replace(sc, plant=spec)
     entry = simulate(cfg, sc, audit_parent=out, report=False)
     m = margins(Path(entry["run_dir"]))
-    return {"scenario": scenario, "plant": plant, "detected_s": entry["detected_s"],
-            "expect_ok": entry["expect"]["ok"], "frames_lost": entry["_truth"]["frames_lost"],
-            **m}
+    return {
+        "scenario": scenario,
+        "plant": plant,
+        "detected_s": entry["detected_s"],
+        "expect_ok": entry["expect"]["ok"],
+        "frames_lost": entry["_truth"]["frames_lost"],
+        **m,
+    }
 
 
 def main() -> None:

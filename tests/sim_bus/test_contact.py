@@ -19,9 +19,17 @@ def model():
 
 
 def _plane(**kw):
-    base = dict(kind="obstacle", name="wall", link="flange", point_m=(0.0, 0.0, 0.0),
-                shape="plane", position_m=(0.0, 0.0, 0.0), normal=(0.0, 0.0, 1.0),
-                stiffness_n_m=10000.0, damping_ns_m=100.0)
+    base = dict(
+        kind="obstacle",
+        name="wall",
+        link="flange",
+        point_m=(0.0, 0.0, 0.0),
+        shape="plane",
+        position_m=(0.0, 0.0, 0.0),
+        normal=(0.0, 0.0, 1.0),
+        stiffness_n_m=10000.0,
+        damping_ns_m=100.0,
+    )
     base.update(kw)
     return ObstacleSpec(**base)
 
@@ -86,13 +94,23 @@ def test_sphere_pushes_radially(model):
     probe = _contacts(model, _plane())
     p = probe.point_position_m(0, Q)
     centre = p + np.array([0.1, 0.0, 0.0])
-    c = _contacts(model, ObstacleSpec(kind="obstacle", link="flange", point_m=(0, 0, 0),
-                                      shape="sphere", position_m=tuple(centre), radius_m=0.105,
-                                      stiffness_n_m=1000.0))
+    c = _contacts(
+        model,
+        ObstacleSpec(
+            kind="obstacle",
+            link="flange",
+            point_m=(0, 0, 0),
+            shape="sphere",
+            position_m=tuple(centre),
+            radius_m=0.105,
+            stiffness_n_m=1000.0,
+        ),
+    )
     c.end_cycle(0.0, Q, np.zeros(7), stepped=True)
     assert c.force_n[0] == pytest.approx(5.0)
-    np.testing.assert_allclose(c.tau_ext_nm, c.point_jacobian(0, Q).T @ np.array([-5.0, 0, 0]),
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        c.tau_ext_nm, c.point_jacobian(0, Q).T @ np.array([-5.0, 0, 0]), atol=1e-9
+    )
 
 
 def test_mounted_body_takes_the_impulse_and_moves_away(model):
@@ -103,8 +121,11 @@ def test_mounted_body_takes_the_impulse_and_moves_away(model):
     col = probe.point_jacobian(0, Q)[:, 3]
     ahead = -col / np.linalg.norm(col)  # the flange's direction of motion as q4 decreases
     p = probe.point_position_m(0, Q) + 0.0005 * ahead
-    c = _contacts(model, _plane(position_m=tuple(p), normal=tuple(-ahead), body_mass_kg=2.0,
-                                damping_ns_m=50.0), period_s=1e-4)
+    c = _contacts(
+        model,
+        _plane(position_m=tuple(p), normal=tuple(-ahead), body_mass_kg=2.0, damping_ns_m=50.0),
+        period_s=1e-4,
+    )
     tau_m = plant.gravity_nm(plant.q) + np.array([0, 0, 0, -30.0, 0, 0, 0])
     impulse = 0.0
     for _ in range(400):
@@ -132,14 +153,17 @@ def test_profiles_shapes():
 
 
 def test_profiles_add_on_their_joint_and_skip_outside_their_window(model):
-    c = _contacts(model, ProfileSpec(kind="step", joint=3, start_s=0.5, end_s=1.0,
-                                     amplitude_nm=2.0),
-                  ProfileSpec(kind="step", joint=3, start_s=0.0, end_s=2.0, amplitude_nm=1.0))
+    c = _contacts(
+        model,
+        ProfileSpec(kind="step", joint=3, start_s=0.5, end_s=1.0, amplitude_nm=2.0),
+        ProfileSpec(kind="step", joint=3, start_s=0.0, end_s=2.0, amplitude_nm=1.0),
+    )
     q = np.zeros(7)
     c.end_cycle(0.7, q, q, stepped=True)
     np.testing.assert_allclose(c.tau_ext_nm, [0, 0, 3.0, 0, 0, 0, 0])
-    c2 = _contacts(model, ProfileSpec(kind="step", joint=3, start_s=0.5, end_s=1.0,
-                                      amplitude_nm=2.0))
+    c2 = _contacts(
+        model, ProfileSpec(kind="step", joint=3, start_s=0.5, end_s=1.0, amplitude_nm=2.0)
+    )
     assert c2.begin_cycle(0.2, q, q) is None
     assert c2.begin_cycle(0.4995, q, q) is c2
 

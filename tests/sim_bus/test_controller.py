@@ -12,8 +12,10 @@ from sim_bus.plant import FlexibleJointPlant
 from sim_bus.sensors import JointSensors
 from sim_bus.trajectory import TrapezoidProfile, deg
 
-START = {"planar2": np.zeros(2),  # fully extended, horizontal: the paper's start
-         "dcra7": np.array([0.0, 0.5, 0.0, 1.2, 0.0, 0.8, 0.0])}
+START = {
+    "planar2": np.zeros(2),  # fully extended, horizontal: the paper's start
+    "dcra7": np.array([0.0, 0.5, 0.0, 1.2, 0.0, 0.8, 0.0]),
+}
 
 
 def _closed_loop(cfg, reference, duration_s, q0=None, on_cycle=None):
@@ -37,8 +39,9 @@ def _closed_loop(cfg, reference, duration_s, q0=None, on_cycle=None):
     return np.arange(1, len(qs) + 1) * dt, np.array(qs), np.array(taus), plant, ctrl
 
 
-@pytest.mark.parametrize("path,step_rad", [("config/planar2.yaml", [0.2, -0.2]),
-                                           ("config/dcra7.yaml", [0.1] * 7)])
+@pytest.mark.parametrize(
+    "path,step_rad", [("config/planar2.yaml", [0.2, -0.2]), ("config/dcra7.yaml", [0.1] * 7)]
+)
 def test_step_settles_within_0p35_s_without_large_overshoot(path, step_rad):
     cfg = load_config(path)
     q0 = START[cfg.robot.name]

@@ -49,8 +49,7 @@ def _by_name(gens):
 def test_one_free_motion_and_one_contact_per_link(robot):
     cfg, gens = robot
     names = [g.scenario.name for g in gens]
-    assert names == ["free_motion_all"] + [f"contact_link{k}" for k in
-                                           range(1, cfg.n_joints + 1)]
+    assert names == ["free_motion_all"] + [f"contact_link{k}" for k in range(1, cfg.n_joints + 1)]
     for g in gens:
         assert 0.5 <= g.scenario.duration_s <= 2.0, (g.scenario.name, g.scenario.duration_s)
 
@@ -80,8 +79,9 @@ def test_free_motion_moves_every_joint_within_its_limits(robot):
     # away from the limits: a quarter of the range (the start is the middle, the move a quarter)
     assert np.all(q >= lo + 0.24 * span) and np.all(q <= hi - 0.24 * span)
     assert np.all(np.ptp(q, axis=0) > 0.1 * span)  # every joint really moves
-    assert np.all(np.abs(qd) <= generated.VELOCITY_FRACTION * cfg.joint_array(
-        "max_velocity_rad_s") + 1e-9)
+    assert np.all(
+        np.abs(qd) <= generated.VELOCITY_FRACTION * cfg.joint_array("max_velocity_rad_s") + 1e-9
+    )
 
 
 def test_free_motion_within_the_drives_effort(robot):
@@ -89,12 +89,22 @@ def test_free_motion_within_the_drives_effort(robot):
     sc = _by_name(gens)["free_motion_all"].scenario
     model = model_from_config(cfg)
     data = model.createData()
-    profs = [(mv.joint - 1, TrapezoidProfile(
-        [sc.initial_q_rad[mv.joint - 1]], [math.radians(mv.to_deg)],
-        math.radians(mv.velocity_deg_s), math.radians(mv.acceleration_deg_s2),
-        t_start_s=mv.start_s)) for mv in sc.trajectory]
-    limit = generated.EFFORT_FRACTION * np.minimum(cfg.joint_array("peak_torque_nm"),
-                                                   cfg.joint_array("torque_sensor_range_nm"))
+    profs = [
+        (
+            mv.joint - 1,
+            TrapezoidProfile(
+                [sc.initial_q_rad[mv.joint - 1]],
+                [math.radians(mv.to_deg)],
+                math.radians(mv.velocity_deg_s),
+                math.radians(mv.acceleration_deg_s2),
+                t_start_s=mv.start_s,
+            ),
+        )
+        for mv in sc.trajectory
+    ]
+    limit = generated.EFFORT_FRACTION * np.minimum(
+        cfg.joint_array("peak_torque_nm"), cfg.joint_array("torque_sensor_range_nm")
+    )
     b = cfg.joint_array("motor_inertia_kgm2")
     worst = 0.0
     for t in np.arange(0.0, sc.duration_s, 0.001):
@@ -166,15 +176,17 @@ def test_the_yaml_loads_back_to_the_same_scenario(robot, tmp_path):
         text = generated.scenario_yaml(g)
         back = scenario_from_mapping(yaml.safe_load(text), cfg, source_path="x.yaml")
         assert dataclasses.replace(back, source_path="") == dataclasses.replace(
-            g.scenario, source_path="")
+            g.scenario, source_path=""
+        )
     paths = generated.write_scenarios(cfg, tmp_path)
     assert sorted(p.stem for p in paths) == sorted(g.scenario.name for g in gens)
 
 
 def test_a_posture_gravity_cannot_hold_is_refused(robot):
     cfg, _ = robot
-    weak = dataclasses.replace(cfg, joints=tuple(
-        dataclasses.replace(j, peak_torque_nm=0.01) for j in cfg.joints))
+    weak = dataclasses.replace(
+        cfg, joints=tuple(dataclasses.replace(j, peak_torque_nm=0.01) for j in cfg.joints)
+    )
     with pytest.raises(generated.GenerationError, match="gravity alone"):
         generated.generate(weak)
 
@@ -202,19 +214,26 @@ def test_with_collision_meshes_the_point_is_a_vertex_of_the_links_mesh(tmp_path)
     cfg = load_config(path)
     model = model_from_config(cfg)
     full = pin.buildModelFromUrdf(str(urdf.locate()))
-    geom = pin.buildGeomFromUrdf(full, str(urdf.locate()), pin.GeometryType.COLLISION,
-                                 package_dirs=[str(p) for p in Path(str(urdf.locate())).parents])
+    geom = pin.buildGeomFromUrdf(
+        full,
+        str(urdf.locate()),
+        pin.GeometryType.COLLISION,
+        package_dirs=[str(p) for p in Path(str(urdf.locate())).parents],
+    )
     for g in generated.generate(cfg)[1:]:
         k = g.plan["link"]
         assert g.plan["point_source"] == "collision geometry", g.plan
         (ob,) = g.scenario.contacts
         frame = model.frames[model.getFrameId(ob.link)]
         p_joint = frame.placement.act(np.asarray(ob.point_m))
-        verts = np.vstack([
-            np.asarray(o.geometry.vertices()) @ np.asarray(o.placement.rotation).T
-            + np.asarray(o.placement.translation)
-            for o in geom.geometryObjects
-            if full.names[o.parentJoint] == model.names[k] and hasattr(o.geometry, "vertices")])
+        verts = np.vstack(
+            [
+                np.asarray(o.geometry.vertices()) @ np.asarray(o.placement.rotation).T
+                + np.asarray(o.placement.translation)
+                for o in geom.geometryObjects
+                if full.names[o.parentJoint] == model.names[k] and hasattr(o.geometry, "vertices")
+            ]
+        )
         assert np.min(np.linalg.norm(verts - p_joint, axis=1)) < 1e-4, (k, ob.point_m)
 
 
@@ -222,7 +241,8 @@ def test_a_posture_the_servo_cannot_hold_still_is_refused():
     # planar2 with J1's motor-side D gain far above what a 1 kHz loop on its 3.7 kg m^2 rotor
     # takes (Kd T / B = 2.7): the arm at rest oscillates, growing; no scenario starts there
     cfg = load_config(SHIPPED_CONFIG_DIR / "planar2.yaml")
-    bad = dataclasses.replace(cfg, sim=dataclasses.replace(
-        cfg.sim, kd_nms_rad=(10000.0, cfg.sim.kd_nms_rad[1])))
+    bad = dataclasses.replace(
+        cfg, sim=dataclasses.replace(cfg.sim, kd_nms_rad=(10000.0, cfg.sim.kd_nms_rad[1]))
+    )
     with pytest.raises(generated.GenerationError, match="does not hold the posture"):
         generated.generate(bad)

@@ -48,7 +48,6 @@ OPERATIONAL = int(NmtState.OPERATIONAL)
 _channels = itertools.count()
 
 
-
 class DroppingBus:
     """The drives' end of the bus, losing the frames ``drop(msg)`` names (a broken link)."""
 
@@ -80,9 +79,13 @@ class LockstepRig(Rig):
             # answered names the cycle it was sent in. Only the daemon's valid heartbeats are
             # lost: a test may forge corrupt ones, which must reach the drives.
             last = node_ref[0].last_sync_cycle
-            return (drop_after is not None and msg.arbitration_id == DAEMON_HB_ID
-                    and last is not None and last > drop_after
-                    and CODEC.decode(msg.arbitration_id, msg.data).status is FrameStatus.OK)
+            return (
+                drop_after is not None
+                and msg.arbitration_id == DAEMON_HB_ID
+                and last is not None
+                and last > drop_after
+                and CODEC.decode(msg.arbitration_id, msg.data).status is FrameStatus.OK
+            )
 
         def drives(cfg, bus: can.BusABC) -> SimNode:
             self.link = DroppingBus(bus, drop)
@@ -90,8 +93,13 @@ class LockstepRig(Rig):
             node_ref.append(node)
             return node
 
-        super().__init__(CFG, responder=drives, clock=LockstepClock, audit=False,
-                         bus_channel=f"hb-watch-{next(_channels)}")
+        super().__init__(
+            CFG,
+            responder=drives,
+            clock=LockstepClock,
+            audit=False,
+            bus_channel=f"hb-watch-{next(_channels)}",
+        )
         self.daemon_bus = self.bus_daemon
         self.node_bus = self.bus_sim
         self.start()
@@ -228,15 +236,22 @@ def _play_daemon(master: can.BusABC, n_sync: int, heartbeats: bool) -> tuple[flo
         sync_alive = next_counter(sync_alive)
         if heartbeats and k % 5 == 0:
             t_hb = time.monotonic()
-            master.send(make_message(DAEMON_HB_ID, CODEC.encode_heartbeat(
-                CODEC.daemon_node_id, OPERATIONAL, hb_alive), fd=True))
+            master.send(
+                make_message(
+                    DAEMON_HB_ID,
+                    CODEC.encode_heartbeat(CODEC.daemon_node_id, OPERATIONAL, hb_alive),
+                    fd=True,
+                )
+            )
             hb_alive = next_counter(hb_alive)
         deadline = time.monotonic() + 2.0
         got = 0
         while got < 8 and time.monotonic() < deadline:  # wait for the answer: stay in step
             msg = master.recv(timeout=0.1)
             if msg is not None and CODEC.decode(msg.arbitration_id, msg.data).kind in (
-                    FrameKind.ENCODER, FrameKind.TORQUE_FD):
+                FrameKind.ENCODER,
+                FrameKind.TORQUE_FD,
+            ):
                 got += 1
         assert got == 8
     return t_sync, t_hb

@@ -30,7 +30,6 @@ CODEC = default_codec()
 _channels = itertools.count()
 
 
-
 @pytest.fixture
 def buses():
     channel = f"sim_node_test_{next(_channels)}"
@@ -161,7 +160,8 @@ def test_stop_ignored_when_the_scenario_takes_no_reaction(buses):
     frames = master.sync()
     assert node.stops_received == 1 and node.brake_applied_s is None
     assert {f.status_nibble for f in frames if f.kind is FrameKind.ENCODER} == {
-        DriveStatus.OPERATION_ENABLED}
+        DriveStatus.OPERATION_ENABLED
+    }
 
 
 def test_free_motion_has_no_contact():
@@ -194,8 +194,14 @@ def test_truth_summary_fields_of_an_impact():
     ep = s["episodes"][0]
     assert ep["contact"] == "forearm" and ep["onset_s"] == s["contact_onset_s"]
     a = node.truth_arrays()
-    assert set(a) >= {"t_s", "tau_ext_nm", "contact_force_n", "contact_active", "brake",
-                      "tcp_speed_m_s"}
+    assert set(a) >= {
+        "t_s",
+        "tau_ext_nm",
+        "contact_force_n",
+        "contact_active",
+        "brake",
+        "tcp_speed_m_s",
+    }
     assert a["contact_force_n"].shape == (950, 1) and a["tau_ext_nm"].shape == (950, 7)
 
 
@@ -214,7 +220,9 @@ def test_run_standalone_answers_until_stopped(buses):
             while got < 8 and time.monotonic() < deadline:
                 msg = daemon.recv(timeout=0.1)
                 if msg is not None and CODEC.decode(msg.arbitration_id, msg.data).kind in (
-                        FrameKind.ENCODER, FrameKind.TORQUE_FD):
+                    FrameKind.ENCODER,
+                    FrameKind.TORQUE_FD,
+                ):
                     got += 1
             assert got == 8
     finally:
@@ -239,9 +247,23 @@ def test_main_writes_truth_and_summary(tmp_path):
     daemon = open_bus("virtual", CFG.bus.channel, fd=True)
     out = tmp_path / "run"
     result = {}
-    runner = threading.Thread(target=lambda: result.setdefault("code", sim_main(
-        ["--config", "config/dcra7.yaml", "--scenario", "config/scenarios/free_motion.yaml",
-         "--out", str(out), "--duration-s", "0.02"])))
+    runner = threading.Thread(
+        target=lambda: result.setdefault(
+            "code",
+            sim_main(
+                [
+                    "--config",
+                    "config/dcra7.yaml",
+                    "--scenario",
+                    "config/scenarios/free_motion.yaml",
+                    "--out",
+                    str(out),
+                    "--duration-s",
+                    "0.02",
+                ]
+            ),
+        )
+    )
     runner.start()
     try:
         time.sleep(0.3)  # let it open the bus
@@ -254,7 +276,9 @@ def test_main_writes_truth_and_summary(tmp_path):
             while got < 8 and time.monotonic() < deadline:
                 msg = daemon.recv(timeout=0.1)
                 if msg is not None and CODEC.decode(msg.arbitration_id, msg.data).kind in (
-                        FrameKind.ENCODER, FrameKind.TORQUE_FD):
+                    FrameKind.ENCODER,
+                    FrameKind.TORQUE_FD,
+                ):
                     got += 1
         runner.join(timeout=10)
     finally:

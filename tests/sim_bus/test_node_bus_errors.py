@@ -138,8 +138,9 @@ def test_send_raising_loses_the_frame_not_the_cycle(rig, capsys):
     _sync(daemon, 1)
     assert node.service()
     assert _answers(daemon).count(FrameKind.ENCODER) == 7
-    assert node.frames_sent == 5 + 8 + sum(1 for k in range(2) for h in range(8)
-                                            if k % node.heartbeat_period_cycles == h)
+    assert node.frames_sent == 5 + 8 + sum(
+        1 for k in range(2) for h in range(8) if k % node.heartbeat_period_cycles == h
+    )
     assert "sim_bus: bus send error" in capsys.readouterr().err
     assert node.truth_summary()["bus_errors"] == {"recv": 0, "send": 3}
 

@@ -10,8 +10,7 @@ from rtdaemon.config import load_config
 from sim_bus.plant import FlexibleJointPlant
 
 CONFIGS = ["config/planar2.yaml", "config/dcra7.yaml"]
-POSES = {"planar2": np.array([0.3, 0.4]),
-         "dcra7": np.array([0.3, 0.6, -0.2, 1.1, 0.4, -0.7, 0.2])}
+POSES = {"planar2": np.array([0.3, 0.4]), "dcra7": np.array([0.3, 0.6, -0.2, 1.1, 0.4, -0.7, 0.2])}
 
 
 def _cfg(path):
@@ -21,9 +20,13 @@ def _cfg(path):
 def _lossless(cfg, substep_s=None):
     """The config's arm with D and friction removed: a conservative system."""
     p = FlexibleJointPlant.from_config(cfg)
-    return FlexibleJointPlant(p.model, stiffness_nm_rad=p.K, motor_inertia_kgm2=p.B,
-                              motor_damping_nms_rad=np.zeros(p.n),
-                              substep_s=substep_s or cfg.sim.substep_s)
+    return FlexibleJointPlant(
+        p.model,
+        stiffness_nm_rad=p.K,
+        motor_inertia_kgm2=p.B,
+        motor_damping_nms_rad=np.zeros(p.n),
+        substep_s=substep_s or cfg.sim.substep_s,
+    )
 
 
 @pytest.mark.parametrize("path", CONFIGS)
@@ -129,13 +132,14 @@ def _linear_modes_rad_s(plant, q):
     return np.sort(np.sqrt(np.abs(w2)))
 
 
-@pytest.mark.parametrize("path,expected_rad_s", [("config/planar2.yaml", (400.0, 600.0)),
-                                                 ("config/dcra7.yaml", (3500.0, 6000.0))])
+@pytest.mark.parametrize(
+    "path,expected_rad_s",
+    [("config/planar2.yaml", (400.0, 600.0)), ("config/dcra7.yaml", (3500.0, 6000.0))],
+)
 def test_stiffest_mode_is_well_inside_rk4_accuracy(path, expected_rad_s):
     cfg = _cfg(path)
     plant = FlexibleJointPlant.from_config(cfg)
-    top = max(_linear_modes_rad_s(plant, q)[-1]
-              for q in (np.zeros(plant.n), POSES[cfg.robot.name]))
+    top = max(_linear_modes_rad_s(plant, q)[-1] for q in (np.zeros(plant.n), POSES[cfg.robot.name]))
     lo, hi = expected_rad_s
     assert lo < top < hi
     # RK4 is stable to omega h < 2.83; the default is chosen for accuracy, far inside.
@@ -155,8 +159,10 @@ def _hard_motion(cfg, substep_s, duration_s=0.5):
     return plant.q.copy(), plant.joint_torque_nm
 
 
-@pytest.mark.parametrize("path,q_tol_rad,tau_tol_nm", [("config/planar2.yaml", 1e-8, 1e-3),
-                                                       ("config/dcra7.yaml", 2e-5, 5e-3)])
+@pytest.mark.parametrize(
+    "path,q_tol_rad,tau_tol_nm",
+    [("config/planar2.yaml", 1e-8, 1e-3), ("config/dcra7.yaml", 2e-5, 5e-3)],
+)
 def test_halving_the_substep_changes_little(path, q_tol_rad, tau_tol_nm):
     cfg = _cfg(path)
     h = cfg.sim.substep_s

@@ -26,9 +26,14 @@ PLANAR = load_config("config/planar2.yaml")
 Q = np.radians([-30.0, 34.95, 10.0, 40.0, 20.0, -30.0, 15.0])
 
 #: at rest at Q, nothing moves (the plant's truths are judged without controller motion)
-STILL = {"name": "still", "description": "at rest", "duration_s": 0.3,
-         "initial_q_deg": [float(v) for v in np.degrees(Q)],
-         "obey_stop": True, "expect": {"detect": False}}
+STILL = {
+    "name": "still",
+    "description": "at rest",
+    "duration_s": 0.3,
+    "initial_q_deg": [float(v) for v in np.degrees(Q)],
+    "obey_stop": True,
+    "expect": {"detect": False},
+}
 
 
 def scenario(plant=None, **extra):
@@ -40,8 +45,9 @@ def scenario(plant=None, **extra):
 
 
 def spec(plant):
-    return build_plant_spec(plant, n_joints=CFG.n_joints, robot_name=CFG.robot.name,
-                            source_path="test.yaml")
+    return build_plant_spec(
+        plant, n_joints=CFG.n_joints, robot_name=CFG.robot.name, source_path="test.yaml"
+    )
 
 
 def urdf_model():
@@ -54,35 +60,57 @@ def urdf_model():
 # ------------------------------------------------------------------ schema
 
 
-@pytest.mark.parametrize(("plant", "key", "words"), [
-    ({"payload": {"mas_kg": 1.0}}, "plant.payload.mas_kg", "unknown key"),
-    ({"payload": {"mass_kg": "1"}}, "plant.payload.mass_kg", "must be a number"),
-    ({"payload": {"mass_kg": 60.0}}, "plant.payload.mass_kg", "<= 50"),
-    ({"payload": {"mass_kg": 1.0, "com_m": [0, 0]}}, "plant.payload.com_m", "3 values"),
-    ({"payload": {"mass_kg": 1.0, "inertia_kgm2": [1.0, 0.1, 0.1]}},
-     "plant.payload.inertia_kgm2", "triangle"),
-    ({"payload": {"changes": [{"at_s": 2.0, "mass_kg": 1.0}, {"at_s": 1.0, "mass_kg": 0.0}]}},
-     "plant.payload.changes[1].at_s", "after the previous"),
-    ({"payload": {"changes": [{"mass_kg": 1.0}]}}, "plant.payload.changes[0].at_s",
-     "missing required key"),
-    ({"link_mass_scale": [1.0, 1.0]}, "plant.link_mass_scale", "one value per joint"),
-    ({"link_mass_scale": 0.5}, "plant.link_mass_scale[0]", "> 0.5"),
-    ({"link_inertia_scale": True}, "plant.link_inertia_scale[0]", "must be a number"),
-    ({"link_com_offset_m": 0.2}, "plant.link_com_offset_m", "[-0.1, 0.1]"),
-    ({"link_com_offset_m": [[0, 0, 0]] * 6 + [[0, 0]]}, "plant.link_com_offset_m[6]",
-     "[x, y, z]"),
-    ({"friction": {"coulomb_nm": -1.0}}, "plant.friction.coulomb_nm[0]", ">= 0"),
-    ({"friction": {"stribeck_velocity_rad_s": 0.0}},
-     "plant.friction.stribeck_velocity_rad_s[0]", "> 0"),
-    ({"friction": {"load_coefficient": 0.5}}, "plant.friction.load_coefficient[0]", "<= 0.2"),
-    ({"torque_sensor": {"gain_error": 0.2}}, "plant.torque_sensor.gain_error[0]", "<= 0.1"),
-    ({"torque_sensor": {"noise": 0.1}}, "plant.torque_sensor.noise", "unknown key"),
-    ({"encoder": {"counts_per_rev": 1.5}}, "plant.encoder.counts_per_rev", "integer"),
-    ({"lost_frames": {"probability": 0.9}}, "plant.lost_frames.probability", "<= 0.5"),
-    ({"base": "nowhere.yaml"}, "plant.base", "not found"),
-    ({"bogus": 1}, "plant.bogus", "unknown key"),
-    ([], "plant", "mapping"),
-])
+@pytest.mark.parametrize(
+    ("plant", "key", "words"),
+    [
+        ({"payload": {"mas_kg": 1.0}}, "plant.payload.mas_kg", "unknown key"),
+        ({"payload": {"mass_kg": "1"}}, "plant.payload.mass_kg", "must be a number"),
+        ({"payload": {"mass_kg": 60.0}}, "plant.payload.mass_kg", "<= 50"),
+        ({"payload": {"mass_kg": 1.0, "com_m": [0, 0]}}, "plant.payload.com_m", "3 values"),
+        (
+            {"payload": {"mass_kg": 1.0, "inertia_kgm2": [1.0, 0.1, 0.1]}},
+            "plant.payload.inertia_kgm2",
+            "triangle",
+        ),
+        (
+            {
+                "payload": {
+                    "changes": [{"at_s": 2.0, "mass_kg": 1.0}, {"at_s": 1.0, "mass_kg": 0.0}]
+                }
+            },
+            "plant.payload.changes[1].at_s",
+            "after the previous",
+        ),
+        (
+            {"payload": {"changes": [{"mass_kg": 1.0}]}},
+            "plant.payload.changes[0].at_s",
+            "missing required key",
+        ),
+        ({"link_mass_scale": [1.0, 1.0]}, "plant.link_mass_scale", "one value per joint"),
+        ({"link_mass_scale": 0.5}, "plant.link_mass_scale[0]", "> 0.5"),
+        ({"link_inertia_scale": True}, "plant.link_inertia_scale[0]", "must be a number"),
+        ({"link_com_offset_m": 0.2}, "plant.link_com_offset_m", "[-0.1, 0.1]"),
+        (
+            {"link_com_offset_m": [[0, 0, 0]] * 6 + [[0, 0]]},
+            "plant.link_com_offset_m[6]",
+            "[x, y, z]",
+        ),
+        ({"friction": {"coulomb_nm": -1.0}}, "plant.friction.coulomb_nm[0]", ">= 0"),
+        (
+            {"friction": {"stribeck_velocity_rad_s": 0.0}},
+            "plant.friction.stribeck_velocity_rad_s[0]",
+            "> 0",
+        ),
+        ({"friction": {"load_coefficient": 0.5}}, "plant.friction.load_coefficient[0]", "<= 0.2"),
+        ({"torque_sensor": {"gain_error": 0.2}}, "plant.torque_sensor.gain_error[0]", "<= 0.1"),
+        ({"torque_sensor": {"noise": 0.1}}, "plant.torque_sensor.noise", "unknown key"),
+        ({"encoder": {"counts_per_rev": 1.5}}, "plant.encoder.counts_per_rev", "integer"),
+        ({"lost_frames": {"probability": 0.9}}, "plant.lost_frames.probability", "<= 0.5"),
+        ({"base": "nowhere.yaml"}, "plant.base", "not found"),
+        ({"bogus": 1}, "plant.bogus", "unknown key"),
+        ([], "plant", "mapping"),
+    ],
+)
 def test_schema_errors_name_file_and_key(plant, key, words):
     with pytest.raises(ConfigError) as err:
         scenario(plant)
@@ -102,9 +130,14 @@ def test_a_bad_base_file_is_named_with_its_own_key(tmp_path):
 
 def test_keys_override_the_base_and_mappings_merge(tmp_path):
     (tmp_path / "arm.yaml").write_text(
-        "link_mass_scale: 1.1\nfriction: {coulomb_nm: 2.0, viscous_nms_rad: 0.5}\n")
-    s = build_plant_spec({"base": "arm.yaml", "friction": {"coulomb_nm": 1.0}},
-                         n_joints=7, robot_name="dcra7", source_path=str(tmp_path / "s.yaml"))
+        "link_mass_scale: 1.1\nfriction: {coulomb_nm: 2.0, viscous_nms_rad: 0.5}\n"
+    )
+    s = build_plant_spec(
+        {"base": "arm.yaml", "friction": {"coulomb_nm": 1.0}},
+        n_joints=7,
+        robot_name="dcra7",
+        source_path=str(tmp_path / "s.yaml"),
+    )
     assert s.link_mass_scale == (1.1,) * 7
     assert s.friction.coulomb_nm == (1.0,) * 7 and s.friction.viscous_nms_rad == (0.5,) * 7
 
@@ -174,9 +207,15 @@ def test_com_offset_and_inertia_scale_change_the_links():
 
 
 def test_payload_changes_at_run_time_in_place():
-    plant = {"payload": {"mass_kg": 0.0,
-                         "changes": [{"at_s": 0.050, "mass_kg": 3.0, "com_m": [0, 0, 0.05]},
-                                     {"at_s": 0.120, "mass_kg": 0.0}]}}
+    plant = {
+        "payload": {
+            "mass_kg": 0.0,
+            "changes": [
+                {"at_s": 0.050, "mass_kg": 3.0, "com_m": [0, 0, 0.05]},
+                {"at_s": 0.120, "mass_kg": 0.0},
+            ],
+        }
+    }
     node = SimNode(CFG, scenario(plant), None)
     data = node.plant.data
     node.run_cycles(200)
@@ -218,19 +257,29 @@ def test_controller_holds_a_payload_it_does_not_know():
 
 def _friction(**kw):
     n = 7
-    base = dict(coulomb_nm=np.zeros(n), viscous_nms_rad=np.zeros(n), stribeck_nm=np.zeros(n),
-                stribeck_velocity_rad_s=np.full(n, 0.05), load_coefficient=np.zeros(n))
+    base = dict(
+        coulomb_nm=np.zeros(n),
+        viscous_nms_rad=np.zeros(n),
+        stribeck_nm=np.zeros(n),
+        stribeck_velocity_rad_s=np.full(n, 0.05),
+        load_coefficient=np.zeros(n),
+    )
     base.update({k: np.full(n, v) for k, v in kw.items()})
     return LinkFriction(**base)
 
 
 def test_friction_formula_and_sign():
-    f = _friction(coulomb_nm=1.0, viscous_nms_rad=0.5, stribeck_nm=0.3,
-                  stribeck_velocity_rad_s=0.05, load_coefficient=0.01)
+    f = _friction(
+        coulomb_nm=1.0,
+        viscous_nms_rad=0.5,
+        stribeck_nm=0.3,
+        stribeck_velocity_rad_s=0.05,
+        load_coefficient=0.01,
+    )
     qd = np.array([-1.0, -0.05, -1e-3, 0.0, 1e-3, 0.05, 1.0])
     tau = np.array([100.0, -50.0, 0.0, 20.0, -20.0, 0.0, 10.0])
     got = f.torque_nm(qd, tau)
-    level = 1.0 + 0.3 * np.exp(-(qd / 0.05) ** 2) + 0.01 * np.abs(tau)
+    level = 1.0 + 0.3 * np.exp(-((qd / 0.05) ** 2)) + 0.01 * np.abs(tau)
     want = level * np.tanh(qd / COULOMB_SMOOTHING_RAD_S) + 0.5 * qd
     np.testing.assert_allclose(got, want, rtol=1e-14)
     assert np.all(got * qd >= 0.0) and got[3] == 0.0  # it opposes motion, dissipates
@@ -242,10 +291,14 @@ def _free_plant(link_friction):
     """planar2, no motor-side losses: only the link friction takes energy out."""
     model = pin.buildModelFromUrdf(str(PLANAR.urdf_path))
     model.gravity.linear = np.array(PLANAR.robot.gravity_m_s2)
-    p = FlexibleJointPlant(model, stiffness_nm_rad=PLANAR.joint_array("stiffness_nm_rad"),
-                           motor_inertia_kgm2=PLANAR.joint_array("motor_inertia_kgm2"),
-                           motor_damping_nms_rad=np.zeros(2), substep_s=1e-4,
-                           link_friction=link_friction)
+    p = FlexibleJointPlant(
+        model,
+        stiffness_nm_rad=PLANAR.joint_array("stiffness_nm_rad"),
+        motor_inertia_kgm2=PLANAR.joint_array("motor_inertia_kgm2"),
+        motor_damping_nms_rad=np.zeros(2),
+        substep_s=1e-4,
+        link_friction=link_friction,
+    )
     p.reset_to_equilibrium(np.array([0.3, -0.4]))
     p.set_state(p.q, np.array([1.5, -2.0]), p.theta, np.array([1.5, -2.0]))
     return p
@@ -285,20 +338,28 @@ def test_link_friction_is_in_the_slope():
 
 
 def test_gauge_offset_gain_drift_read_as_specified():
-    s = JointSensors(gear_ratio=np.full(3, 100.0), period_s=1e-3,
-                     torque_offset_nm=[0.5, -0.2, 0.0], torque_gain_error=[0.01, 0.0, -0.02],
-                     torque_drift_nm_per_min=[0.06, 0.0, -0.6])
+    s = JointSensors(
+        gear_ratio=np.full(3, 100.0),
+        period_s=1e-3,
+        torque_offset_nm=[0.5, -0.2, 0.0],
+        torque_gain_error=[0.01, 0.0, -0.02],
+        torque_drift_nm_per_min=[0.06, 0.0, -0.6],
+    )
     tau = np.array([100.0, -40.0, 10.0])
     for t in (0.0, 30.0, 120.0):
         r = s.sample(t, np.zeros(3), tau)
-        want = tau * np.array([1.01, 1.0, 0.98]) + np.array([0.5, -0.2, 0.0]) + \
-            np.array([0.06, 0.0, -0.6]) * t / 60.0
+        want = (
+            tau * np.array([1.01, 1.0, 0.98])
+            + np.array([0.5, -0.2, 0.0])
+            + np.array([0.06, 0.0, -0.6]) * t / 60.0
+        )
         np.testing.assert_allclose(r.joint_torque_nm, want, rtol=1e-14, atol=1e-12)
 
 
 def test_plant_section_overrides_noise_and_encoder():
-    s = JointSensors.from_config(CFG, spec({"torque_sensor": {"noise_nm": 0.0},
-                                            "encoder": {"counts_per_rev": 4096}}))
+    s = JointSensors.from_config(
+        CFG, spec({"torque_sensor": {"noise_nm": 0.0}, "encoder": {"counts_per_rev": 4096}})
+    )
     assert s.torque_noise_nm == 0.0 and s.encoder_step_rad == pytest.approx(2 * math.pi / 4096)
     exact = JointSensors.from_config(CFG)
     assert exact.torque_noise_nm == CFG.sim.torque_noise_nm
@@ -325,8 +386,12 @@ class _ListBus(can.BusABC):
 def test_lost_frames_rate_within_binomial_bounds():
     p, cycles = 0.05, 2000
     bus = _ListBus()
-    node = SimNode(CFG, scenario({"lost_frames": {"probability": p, "seed": 3}},
-                                 duration_s=2.0), bus, heartbeat_period_cycles=0)
+    node = SimNode(
+        CFG,
+        scenario({"lost_frames": {"probability": p, "seed": 3}}, duration_s=2.0),
+        bus,
+        heartbeat_period_cycles=0,
+    )
     codec = node.codec
     for _ in range(cycles):
         node.on_sync()
@@ -369,13 +434,22 @@ def _payload_codec():
 
 
 def test_announced_payload_is_published_cyclically():
-    plant = {"payload": {"mass_kg": 1.0, "com_m": [0, 0, 0.05], "announce": True,
-                         "changes": [{"at_s": 0.250, "mass_kg": 2.0, "announce": True},
-                                     {"at_s": 0.400, "mass_kg": 0.5}]}}
+    plant = {
+        "payload": {
+            "mass_kg": 1.0,
+            "com_m": [0, 0, 0.05],
+            "announce": True,
+            "changes": [
+                {"at_s": 0.250, "mass_kg": 2.0, "announce": True},
+                {"at_s": 0.400, "mass_kg": 0.5},
+            ],
+        }
+    }
     bus = _ListBus()
     codec = _payload_codec()
-    node = SimNode(CFG, scenario(plant, duration_s=0.6), bus, codec=codec,
-                   heartbeat_period_cycles=0)
+    node = SimNode(
+        CFG, scenario(plant, duration_s=0.6), bus, codec=codec, heartbeat_period_cycles=0
+    )
     cycles_sent = []
     for _ in range(600):
         before = len(codec.calls)
@@ -406,15 +480,21 @@ class _NoPayloadCodec:
 
 
 def test_no_payload_frame_without_announce_or_encode_payload():
-    node = SimNode(CFG, scenario({"payload": {"mass_kg": 1.0}}), bus := _ListBus(),
-                   heartbeat_period_cycles=0)
+    node = SimNode(
+        CFG, scenario({"payload": {"mass_kg": 1.0}}), bus := _ListBus(), heartbeat_period_cycles=0
+    )
     for _ in range(10):
         node.on_sync()
     assert node.payload_frames_sent == 0 and len(bus.sent) == 10 * (CFG.n_joints + 1)
     hidden = _NoPayloadCodec()
     assert not hasattr(hidden, "encode_payload")
-    node = SimNode(CFG, scenario({"payload": {"mass_kg": 1.0, "announce": True}}), _ListBus(),
-                   codec=hidden, heartbeat_period_cycles=0)
+    node = SimNode(
+        CFG,
+        scenario({"payload": {"mass_kg": 1.0, "announce": True}}),
+        _ListBus(),
+        codec=hidden,
+        heartbeat_period_cycles=0,
+    )
     for _ in range(10):
         node.on_sync()
     assert node.payload_frames_sent == 0
@@ -425,11 +505,14 @@ def test_the_shipped_codec_carries_the_announced_payload():
     if not hasattr(codec, "encode_payload"):
         pytest.fail("drivers' FrameCodec has no encode_payload")
     bus = _ListBus()
-    node = SimNode(CFG, scenario({"payload": {"mass_kg": 1.234, "com_m": [0.01, -0.02, 0.05],
-                                              "announce": True}}),
-                   bus, heartbeat_period_cycles=0)
+    node = SimNode(
+        CFG,
+        scenario({"payload": {"mass_kg": 1.234, "com_m": [0.01, -0.02, 0.05], "announce": True}}),
+        bus,
+        heartbeat_period_cycles=0,
+    )
     node.on_sync()
-    sensor_ids = set(codec.encoder_ids) | {m.arbitration_id for m in bus.sent[:CFG.n_joints + 1]}
+    sensor_ids = set(codec.encoder_ids) | {m.arbitration_id for m in bus.sent[: CFG.n_joints + 1]}
     (msg,) = [m for m in bus.sent if m.arbitration_id not in sensor_ids]
     dec = codec.decode_payload(msg.data)
     assert dec.status.name == "OK"
@@ -441,9 +524,11 @@ def test_the_shipped_codec_carries_the_announced_payload():
 
 def test_truth_tau_ext_is_the_contacts_only():
     contact = [{"kind": "step", "joint": 2, "start_s": 0.1, "end_s": 0.2, "amplitude_nm": 7.0}]
-    plant = {"payload": {"mass_kg": 2.0},
-             "friction": {"coulomb_nm": 1.0, "viscous_nms_rad": 0.5},
-             "link_mass_scale": 1.05}
+    plant = {
+        "payload": {"mass_kg": 2.0},
+        "friction": {"coulomb_nm": 1.0, "viscous_nms_rad": 0.5},
+        "link_mass_scale": 1.05,
+    }
     runs = {}
     for name, p in (("exact", None), ("true", plant)):
         node = SimNode(CFG, scenario(p, contacts=contact), None)
@@ -472,8 +557,9 @@ def test_as_built_loads_for_dcra7():
     TrueArm(CFG, s)
 
 
-@pytest.mark.parametrize("name", ["free_motion", "impact_fast", "impact_outstretched",
-                                  "clamp", "cushion"])
+@pytest.mark.parametrize(
+    "name", ["free_motion", "impact_fast", "impact_outstretched", "clamp", "cushion"]
+)
 def test_shipped_scenarios_run_the_as_built_arm(name):
     sc = load_scenario(SHIPPED_CONFIG_DIR / "scenarios" / f"{name}.yaml", CFG)
     assert sc.plant is not None and sc.plant.base == "as_built"
@@ -494,8 +580,9 @@ def test_speed_request_slows_the_trajectory_time_base():
     assert node._qd_d[0] == pytest.approx(v)
 
     def request(scale, alive):
-        data = codec.encode_speed_request(scale, 0x7F, int(SpeedRequestLevel.CONTACT),
-                                          node.cycle, alive)
+        data = codec.encode_speed_request(
+            scale, 0x7F, int(SpeedRequestLevel.CONTACT), node.cycle, alive
+        )
         node.handle(make_message(codec.speed_request_id, data, fd=True))
 
     request(0.5, 0)

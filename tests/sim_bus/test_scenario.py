@@ -20,15 +20,28 @@ PAPER_TCP_SPEED_M_S = {"impact_fast": 0.9, "impact_outstretched": 0.5}
 
 
 def _minimal(**over):
-    d = {"name": "t", "description": "d", "duration_s": 1.0, "initial_q_deg": 0.0,
-         "obey_stop": True, "expect": {"detect": False}}
+    d = {
+        "name": "t",
+        "description": "d",
+        "duration_s": 1.0,
+        "initial_q_deg": 0.0,
+        "obey_stop": True,
+        "expect": {"detect": False},
+    }
     d.update(over)
     return d
 
 
 def _obstacle(**over):
-    d = {"kind": "obstacle", "link": "flange", "point_m": [0, 0, 0], "shape": "plane",
-         "position_m": [0, 0, 0], "normal": [0, 0, 1], "stiffness_n_m": 1000.0}
+    d = {
+        "kind": "obstacle",
+        "link": "flange",
+        "point_m": [0, 0, 0],
+        "shape": "plane",
+        "position_m": [0, 0, 0],
+        "normal": [0, 0, 1],
+        "stiffness_n_m": 1000.0,
+    }
     d.update(over)
     return d
 
@@ -42,39 +55,94 @@ def test_all_shipped_scenarios_load():
         assert 1.0 <= sc.duration_s <= 4.0, "keep the demo short"
 
 
-@pytest.mark.parametrize("data, key, words", [
-    (_minimal(speed=3), "speed", "unknown key"),
-    (_minimal(duration_s=-1), "duration_s", "must be > 0"),
-    (_minimal(initial_q_deg=[0, 0, 0]), "initial_q_deg", "one value per joint"),
-    (_minimal(initial_q_deg=[0, 0, 0, 170, 0, 0, 0]), "initial_q_deg[3]", "limits"),
-    (_minimal(obey_stop="yes"), "obey_stop", "true or false"),
-    ({k: v for k, v in _minimal().items() if k != "expect"}, "expect", "missing"),
-    (_minimal(expect={"detect": False, "link": 2}), "expect.link", "null"),
-    (_minimal(expect={"detect": True, "link": 9}), "expect.link", "1..7"),
-    (_minimal(trajectory=[{"joint": 8, "to_deg": 1, "velocity_deg_s": 1,
-                           "acceleration_deg_s2": 1}]), "trajectory[0].joint", "1..7"),
-    (_minimal(trajectory=[{"joint": 1, "to_deg": 1, "velocity_deg_s": 500,
-                           "acceleration_deg_s2": 1}]), "trajectory[0].velocity_deg_s", "limit"),
-    (_minimal(trajectory=[{"joint": 1, "to_deg": 1, "velocity_deg_s": 1,
-                           "acceleration_deg_s2": 1}] * 2), "trajectory[1].joint", "already"),
-    (_minimal(trajectory=[{"joint": 1, "to_deg": 1, "velocity_deg_s": 1,
-                           "acceleration_deg_s2": 1, "dwell_s": 1}]),
-     "trajectory[0].dwell_s", "back_and_forth"),
-    (_minimal(contacts=[{"kind": "spring"}]), "contacts[0].kind", "must be one of"),
-    (_minimal(contacts=[{"kind": "square", "joint": 1, "start_s": 0, "end_s": 1,
-                         "amplitude_nm": 1}]), "contacts[0].period_s", "required"),
-    (_minimal(contacts=[{"kind": "step", "joint": 1, "start_s": 2, "end_s": 1,
-                         "amplitude_nm": 1}]), "contacts[0].end_s", "after start_s"),
-    (_minimal(contacts=[_obstacle(link="hand")]), "contacts[0].link", "'hand'"),
-    (_minimal(contacts=[_obstacle(normal=None)]), "contacts[0].normal", "required"),
-    (_minimal(contacts=[_obstacle(normal=[0, 0, 0])]), "contacts[0].normal", "not all zero"),
-    (_minimal(contacts=[_obstacle(point_m=[0, 0])]), "contacts[0].point_m", "3 values"),
-    (_minimal(contacts=[_obstacle(shape="sphere")]), "contacts[0].radius_m", "required"),
-    (_minimal(contacts=[_obstacle(mount_stiffness_n_m=5.0)]),
-     "contacts[0].mount_stiffness_n_m", "mounted body"),
-    (_minimal(contacts=[_obstacle(stiffness_n_m=float("nan"))]),
-     "contacts[0].stiffness_n_m", "finite"),
-])
+@pytest.mark.parametrize(
+    "data, key, words",
+    [
+        (_minimal(speed=3), "speed", "unknown key"),
+        (_minimal(duration_s=-1), "duration_s", "must be > 0"),
+        (_minimal(initial_q_deg=[0, 0, 0]), "initial_q_deg", "one value per joint"),
+        (_minimal(initial_q_deg=[0, 0, 0, 170, 0, 0, 0]), "initial_q_deg[3]", "limits"),
+        (_minimal(obey_stop="yes"), "obey_stop", "true or false"),
+        ({k: v for k, v in _minimal().items() if k != "expect"}, "expect", "missing"),
+        (_minimal(expect={"detect": False, "link": 2}), "expect.link", "null"),
+        (_minimal(expect={"detect": True, "link": 9}), "expect.link", "1..7"),
+        (
+            _minimal(
+                trajectory=[
+                    {"joint": 8, "to_deg": 1, "velocity_deg_s": 1, "acceleration_deg_s2": 1}
+                ]
+            ),
+            "trajectory[0].joint",
+            "1..7",
+        ),
+        (
+            _minimal(
+                trajectory=[
+                    {"joint": 1, "to_deg": 1, "velocity_deg_s": 500, "acceleration_deg_s2": 1}
+                ]
+            ),
+            "trajectory[0].velocity_deg_s",
+            "limit",
+        ),
+        (
+            _minimal(
+                trajectory=[
+                    {"joint": 1, "to_deg": 1, "velocity_deg_s": 1, "acceleration_deg_s2": 1}
+                ]
+                * 2
+            ),
+            "trajectory[1].joint",
+            "already",
+        ),
+        (
+            _minimal(
+                trajectory=[
+                    {
+                        "joint": 1,
+                        "to_deg": 1,
+                        "velocity_deg_s": 1,
+                        "acceleration_deg_s2": 1,
+                        "dwell_s": 1,
+                    }
+                ]
+            ),
+            "trajectory[0].dwell_s",
+            "back_and_forth",
+        ),
+        (_minimal(contacts=[{"kind": "spring"}]), "contacts[0].kind", "must be one of"),
+        (
+            _minimal(
+                contacts=[
+                    {"kind": "square", "joint": 1, "start_s": 0, "end_s": 1, "amplitude_nm": 1}
+                ]
+            ),
+            "contacts[0].period_s",
+            "required",
+        ),
+        (
+            _minimal(
+                contacts=[{"kind": "step", "joint": 1, "start_s": 2, "end_s": 1, "amplitude_nm": 1}]
+            ),
+            "contacts[0].end_s",
+            "after start_s",
+        ),
+        (_minimal(contacts=[_obstacle(link="hand")]), "contacts[0].link", "'hand'"),
+        (_minimal(contacts=[_obstacle(normal=None)]), "contacts[0].normal", "required"),
+        (_minimal(contacts=[_obstacle(normal=[0, 0, 0])]), "contacts[0].normal", "not all zero"),
+        (_minimal(contacts=[_obstacle(point_m=[0, 0])]), "contacts[0].point_m", "3 values"),
+        (_minimal(contacts=[_obstacle(shape="sphere")]), "contacts[0].radius_m", "required"),
+        (
+            _minimal(contacts=[_obstacle(mount_stiffness_n_m=5.0)]),
+            "contacts[0].mount_stiffness_n_m",
+            "mounted body",
+        ),
+        (
+            _minimal(contacts=[_obstacle(stiffness_n_m=float("nan"))]),
+            "contacts[0].stiffness_n_m",
+            "finite",
+        ),
+    ],
+)
 def test_bad_scenarios_name_the_key(data, key, words):
     with pytest.raises(ConfigError) as err:
         scenario_from_mapping(data, CFG, source_path="bad.yaml")
@@ -97,15 +165,24 @@ def test_file_errors_name_the_file(tmp_path):
 
 
 def test_reference_equals_the_trapezoid_profile():
-    moves = [{"joint": 1, "to_deg": 30, "velocity_deg_s": 60, "acceleration_deg_s2": 280,
-              "start_s": 0.3, "back_and_forth": True, "dwell_s": 0.1},
-             {"joint": 4, "to_deg": 2, "velocity_deg_s": 80, "acceleration_deg_s2": 280,
-              "start_s": 0.1}]  # J4's move is triangular
+    moves = [
+        {
+            "joint": 1,
+            "to_deg": 30,
+            "velocity_deg_s": 60,
+            "acceleration_deg_s2": 280,
+            "start_s": 0.3,
+            "back_and_forth": True,
+            "dwell_s": 0.1,
+        },
+        {"joint": 4, "to_deg": 2, "velocity_deg_s": 80, "acceleration_deg_s2": 280, "start_s": 0.1},
+    ]  # J4's move is triangular
     q0 = [-30, 10, 0, 0, 0, 0, 0]
     sc = scenario_from_mapping(_minimal(initial_q_deg=q0, trajectory=moves), CFG)
     ref = ScenarioReference(sc)
-    j1 = TrapezoidProfile(deg([-30]), deg([30]), deg(60), deg(280), t_start_s=0.3,
-                          back_and_forth=True, dwell_s=0.1)
+    j1 = TrapezoidProfile(
+        deg([-30]), deg([30]), deg(60), deg(280), t_start_s=0.3, back_and_forth=True, dwell_s=0.1
+    )
     j4 = TrapezoidProfile(deg([0]), deg([2]), deg(80), deg(280), t_start_s=0.1)
     for t in np.linspace(0.0, 6.0, 601):
         q, qd = ref.sample(t)
@@ -138,9 +215,11 @@ def first_contacts():
 def test_tcp_speed_at_impact_matches_the_paper(first_contacts):
     for name, (_sc, node) in sorted(first_contacts.items()):
         s = node.truth_summary()
-        print(f"{name}: onset {s['contact_onset_s']} s, TCP speed at impact "
-              f"{s['tcp_speed_at_onset_m_s']} m/s, peak force {s['peak_force_n']:.0f} N, "
-              f"truth link {s['truth_link']}")
+        print(
+            f"{name}: onset {s['contact_onset_s']} s, TCP speed at impact "
+            f"{s['tcp_speed_at_onset_m_s']} m/s, peak force {s['peak_force_n']:.0f} N, "
+            f"truth link {s['truth_link']}"
+        )
         if name in PAPER_TCP_SPEED_M_S:
             want = PAPER_TCP_SPEED_M_S[name]
             assert s["tcp_speed_at_onset_m_s"] == pytest.approx(want, rel=0.10)

@@ -12,8 +12,9 @@ from sim_bus.sensors import JointSensors
 
 
 def _sensors(**kw):
-    args = dict(gear_ratio=np.array([100.0, 50.0]), period_s=1e-3, encoder_noise_rad=2.75e-5,
-                seed=7)
+    args = dict(
+        gear_ratio=np.array([100.0, 50.0]), period_s=1e-3, encoder_noise_rad=2.75e-5, seed=7
+    )
     args.update(kw)
     return JointSensors(**args)
 

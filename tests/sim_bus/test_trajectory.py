@@ -33,8 +33,9 @@ def test_step_reference_rejects_unordered_times():
 
 def test_paper_j1_back_and_forth_hits_its_limits():
     # Sec. 5: J1 back and forth at 280 deg/s^2 and 60 deg/s, here over 90 deg.
-    ref = TrapezoidProfile(deg([0.0]), deg([90.0]), deg(60.0), deg(280.0),
-                           back_and_forth=True, dwell_s=0.2)
+    ref = TrapezoidProfile(
+        deg([0.0]), deg([90.0]), deg(60.0), deg(280.0), back_and_forth=True, dwell_s=0.2
+    )
     ts, q, qd, qdd = _sampled(ref, 2 * ref.period_s)
     assert np.abs(qd).max() == pytest.approx(float(deg(60.0)), rel=1e-9)
     assert np.abs(qdd).max() == pytest.approx(float(deg(280.0)), rel=1e-9)

@@ -98,8 +98,9 @@ def _as_dict(row: np.ndarray) -> dict[str, float]:
 
 
 def _pct(x: np.ndarray) -> dict[str, float]:
-    return {k: float(np.percentile(x, q)) for k, q in
-            (("p50", 50), ("p99", 99), ("p99.9", 99.9))} | {"max": float(x.max())}
+    return {
+        k: float(np.percentile(x, q)) for k, q in (("p50", 50), ("p99", 99), ("p99.9", 99.9))
+    } | {"max": float(x.max())}
 
 
 def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
@@ -113,8 +114,12 @@ def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
         tracemalloc.start(1)
     n = int(round(duration_s / PERIOD_S))
     every = int(round(SAMPLE_EVERY_S / PERIOD_S))
-    fill_s = (cfg.audit.flight_recorder_cycles * FLIGHT_FRAMES_PER_CYCLE
-              / LOGGED_FRAMES_PER_CYCLE * PERIOD_S)
+    fill_s = (
+        cfg.audit.flight_recorder_cycles
+        * FLIGHT_FRAMES_PER_CYCLE
+        / LOGGED_FRAMES_PER_CYCLE
+        * PERIOD_S
+    )
     warm = int(round((fill_s + WARMUP_SLACK_S) / PERIOD_S))
     rows = np.full((n // every + 2, len(SAMPLE_FIELDS)), np.nan)
     k = 0
@@ -158,28 +163,39 @@ def soak(duration_s: float, audit_parent: Path) -> dict[str, Any]:
     decided_late = int(np.count_nonzero(late + work > PERIOD_S * 1e6))
     rss = rows[:k, 1]
     return {
-        "period_s": PERIOD_S, "duration_s": duration_s, "wall_s": wall,
-        "cycles_target": n, "cycles_run": loop.cycles_run,
-        "cycles_skipped": clock.skipped_cycles, "last_cycle": clock.cycle,
-        "trace_rows": int(len(trace)), "trace_last_cycle": int(trace["cycle"][-1]),
-        "trace_dropped_rows": sum(s["dropped_rows"] for s in
-                                  closed.get("streams", {}).values()),
-        "frames_dropped": closed.get("frames_dropped"), "event_lines_bad": bad_lines,
+        "period_s": PERIOD_S,
+        "duration_s": duration_s,
+        "wall_s": wall,
+        "cycles_target": n,
+        "cycles_run": loop.cycles_run,
+        "cycles_skipped": clock.skipped_cycles,
+        "last_cycle": clock.cycle,
+        "trace_rows": int(len(trace)),
+        "trace_last_cycle": int(trace["cycle"][-1]),
+        "trace_dropped_rows": sum(s["dropped_rows"] for s in closed.get("streams", {}).values()),
+        "frames_dropped": closed.get("frames_dropped"),
+        "event_lines_bad": bad_lines,
         "deadline_misses": shutdown.get("deadline_misses"),
         "decided_after_next_start": decided_late,
-        "lateness_us": _pct(late), "cpu_us": _pct(trace["cpu_us"].astype(float)),
+        "lateness_us": _pct(late),
+        "cpu_us": _pct(trace["cpu_us"].astype(float)),
         "work_us": _pct(trace["work_us"].astype(float)),
         "state_at_end": loop.state.name,
-        "trips": [{"cycle": t.cycle, "reason": t.reason.name, "fault": t.fault.name}
-                  for t in loop.trips],
+        "trips": [
+            {"cycle": t.cycle, "reason": t.reason.name, "fault": t.fault.name} for t in loop.trips
+        ],
         "arm_syncs_seen": arm.syncs_seen,
         "granted_rt": granted,
-        "memory": {"warmup_s": warm * PERIOD_S, "start": start, "end": end,
-                   "rss_max_kib": int(rss.max()),
-                   "rss_growth_kib": end["rss_kib"] - start["rss_kib"],
-                   "blocks_growth": end["blocks"] - start["blocks"],
-                   "gc_gen0_growth": end["gc_gen0"] - start["gc_gen0"],
-                   "samples": samples},
+        "memory": {
+            "warmup_s": warm * PERIOD_S,
+            "start": start,
+            "end": end,
+            "rss_max_kib": int(rss.max()),
+            "rss_growth_kib": end["rss_kib"] - start["rss_kib"],
+            "blocks_growth": end["blocks"] - start["blocks"],
+            "gc_gen0_growth": end["gc_gen0"] - start["gc_gen0"],
+            "samples": samples,
+        },
     }
 
 
@@ -187,14 +203,16 @@ def readme_line(r: dict[str, Any]) -> str:
     m, lat = r["memory"], r["lateness_us"]
     g = r["granted_rt"]
     fifo = f"SCHED_FIFO {g.get('sched_fifo')}" if g.get("sched_fifo") else "no SCHED_FIFO"
-    return (f"soak {r['duration_s']:g} s at {1 / r['period_s']:g} Hz on virtual (daemon + "
-            f"HoldingArm, {fifo}, mlockall {g.get('mlockall')}): {r['cycles_run']} cycles, "
-            f"{r['cycles_skipped']} skipped, {r['deadline_misses']} deadline misses; "
-            f"wake-up lateness p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} / p99.9 "
-            f"{lat['p99.9']:.0f} / max {lat['max']:.0f} µs; RSS {m['start']['rss_kib'] / 1024:.1f}"
-            f" -> {m['end']['rss_kib'] / 1024:.1f} MiB ({m['rss_growth_kib']:+d} KiB), Python "
-            f"blocks {m['blocks_growth']:+d}; state {r['state_at_end']}, {len(r['trips'])} "
-            f"trip(s)")
+    return (
+        f"soak {r['duration_s']:g} s at {1 / r['period_s']:g} Hz on virtual (daemon + "
+        f"HoldingArm, {fifo}, mlockall {g.get('mlockall')}): {r['cycles_run']} cycles, "
+        f"{r['cycles_skipped']} skipped, {r['deadline_misses']} deadline misses; "
+        f"wake-up lateness p50 {lat['p50']:.0f} / p99 {lat['p99']:.0f} / p99.9 "
+        f"{lat['p99.9']:.0f} / max {lat['max']:.0f} µs; RSS {m['start']['rss_kib'] / 1024:.1f}"
+        f" -> {m['end']['rss_kib'] / 1024:.1f} MiB ({m['rss_growth_kib']:+d} KiB), Python "
+        f"blocks {m['blocks_growth']:+d}; state {r['state_at_end']}, {len(r['trips'])} "
+        f"trip(s)"
+    )
 
 
 def _write_report(label: str, r: dict[str, Any]) -> None:

@@ -26,9 +26,17 @@ def test_systemd_analyze_verify(tmp_path):
     for name in ("rtdaemon.service", "rtdaemon-can-link.service"):
         text = (UNITS / name).read_text().replace("/opt/rtdaemon/.venv/bin/rtdaemon", str(exe))
         (tmp_path / name).write_text(text)
-    proc = subprocess.run(["systemd-analyze", "verify", str(tmp_path / "rtdaemon.service"),
-                           str(tmp_path / "rtdaemon-can-link.service")],
-                          capture_output=True, text=True, timeout=60)
+    proc = subprocess.run(
+        [
+            "systemd-analyze",
+            "verify",
+            str(tmp_path / "rtdaemon.service"),
+            str(tmp_path / "rtdaemon-can-link.service"),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     ours = [line for line in (proc.stdout + proc.stderr).splitlines() if "rtdaemon" in line]
     assert proc.returncode == 0 and not ours, proc.stdout + proc.stderr
 

@@ -10,8 +10,9 @@ from rtdaemon.tools.bench import realtime_run
 
 def test_realtime_counters_are_the_shutdown_events(tmp_path):
     # 10 kHz on a shared VM: periods are skipped and cycles overrun, so the counts are not 0
-    r = realtime_run(load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml"), 0.0001, 0.3,
-                     audit_dir=tmp_path)
+    r = realtime_run(
+        load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml"), 0.0001, 0.3, audit_dir=tmp_path
+    )
     events, _ = read_events(r["run_dir"])
     shutdown = next(e for e in events if e["event"] == "shutdown")
     assert r["deadline_misses"] == shutdown["deadline_misses"] > 0

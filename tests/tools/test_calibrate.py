@@ -30,8 +30,9 @@ def test_friction_features_are_the_friction_models_regressor():
     qd = np.linspace(-2.0, 2.0, 401)
     fm = FrictionModel(N, stribeck_velocity_rad_s=0.07, smoothing_velocity_rad_s=0.01)
     for j in (0, 4):
-        assert np.allclose(cal.friction_features(qd, 0.07, 0.01), fm.joint_regressor(j, qd),
-                           rtol=0, atol=1e-15)
+        assert np.allclose(
+            cal.friction_features(qd, 0.07, 0.01), fm.joint_regressor(j, qd), rtol=0, atol=1e-15
+        )
 
 
 def test_payload_regressor_is_the_gravity_of_a_payload_body():
@@ -61,8 +62,9 @@ def _synthetic(rng, samples=20000):
     fs = np.array([0.6, 0.5, 0.3, 0.2, 0.1, 0.1, 0.05])
     fv = np.array([0.8, 0.7, 0.4, 0.4, 0.1, 0.1, 0.08])
     vs = np.full(N, 0.05)
-    fm = FrictionModel(N, coulomb_nm=fc, stribeck_nm=fs, stribeck_velocity_rad_s=vs,
-                       viscous_nms_rad=fv)
+    fm = FrictionModel(
+        N, coulomb_nm=fc, stribeck_nm=fs, stribeck_velocity_rad_s=vs, viscous_nms_rad=fv
+    )
     tau_f = np.stack([fm.torque(row).copy() for row in qd])
     offset = np.array([0.4, -0.3, 0.2, -0.2, 0.06, -0.05, 0.05])
     m, com = 1.2, np.array([0.01, -0.02, 0.06])
@@ -119,8 +121,11 @@ def test_merge_mappings_merges_sections_and_replaces_lists():
     base = {"detection": {"thresholds_nm": [1, 2], "isolation_fraction": 0.5}, "a": 1}
     frag = {"detection": {"thresholds_nm": [3, 4]}, "compensation": {"friction": {}}}
     got = merge_mappings(base, frag)
-    assert got == {"detection": {"thresholds_nm": [3, 4], "isolation_fraction": 0.5}, "a": 1,
-                   "compensation": {"friction": {}}}
+    assert got == {
+        "detection": {"thresholds_nm": [3, 4], "isolation_fraction": 0.5},
+        "a": 1,
+        "compensation": {"friction": {}},
+    }
 
 
 # --------------------------------------------------------------------------- simulated arm
@@ -129,14 +134,28 @@ def test_merge_mappings_merges_sections_and_replaces_lists():
 def _motion(name, duration_s, phase):
     """Every joint back and forth on the as-built arm; ``phase`` shifts starts and dwells."""
     moves = [(40, 60), (35, 40), (40, 70), (25, 80), (50, 100), (60, 100), (60, 120)]
-    return {"name": name, "description": "all joints back and forth", "duration_s": duration_s,
-            "initial_q_deg": [0, 20, 0, 60, 0, 30, 0],
-            "trajectory": [{"joint": j + 1, "to_deg": to, "velocity_deg_s": v,
-                            "acceleration_deg_s2": 300.0, "start_s": 0.1 + phase * (j + 1),
-                            "back_and_forth": True, "dwell_s": 0.15 + phase}
-                           for j, (to, v) in enumerate(moves)],
-            "contacts": [], "plant": {"base": "as_built"}, "obey_stop": False,
-            "expect": {"detect": False}}
+    return {
+        "name": name,
+        "description": "all joints back and forth",
+        "duration_s": duration_s,
+        "initial_q_deg": [0, 20, 0, 60, 0, 30, 0],
+        "trajectory": [
+            {
+                "joint": j + 1,
+                "to_deg": to,
+                "velocity_deg_s": v,
+                "acceleration_deg_s2": 300.0,
+                "start_s": 0.1 + phase * (j + 1),
+                "back_and_forth": True,
+                "dwell_s": 0.15 + phase,
+            }
+            for j, (to, v) in enumerate(moves)
+        ],
+        "contacts": [],
+        "plant": {"base": "as_built"},
+        "obey_stop": False,
+        "expect": {"detect": False},
+    }
 
 
 def _simulate(cfg, mapping, parent):
@@ -153,8 +172,9 @@ def calibration_run(tmp_path_factory):
     return Path(_simulate(CFG, _motion("calibrate_me", 8.0, 0.0), parent)["run_dir"])
 
 
-def test_end_to_end_fragment_loads_and_a_held_out_motion_has_no_alarm(calibration_run,
-                                                                      tmp_path, capsys):
+def test_end_to_end_fragment_loads_and_a_held_out_motion_has_no_alarm(
+    calibration_run, tmp_path, capsys
+):
     frag = tmp_path / "fragment.yaml"
     assert cal.command([str(calibration_run)], str(CONFIG), 1.5, str(frag)) == EXIT_OK
     table = capsys.readouterr().out
@@ -192,11 +212,15 @@ def test_refuses_a_run_whose_ground_truth_has_a_contact(tmp_path, capsys):
 
     run = Path(simulate(CFG, "impact_fast", audit_parent=tmp_path, report=False)["run_dir"])
     # the live daemon's collision event is dropped: the ground truth alone must refuse it
-    events = [ln for ln in (run / "events.jsonl").read_text().splitlines()
-              if json.loads(ln).get("event") != "collision"]
+    events = [
+        ln
+        for ln in (run / "events.jsonl").read_text().splitlines()
+        if json.loads(ln).get("event") != "collision"
+    ]
     (run / "events.jsonl").write_text("\n".join(events) + "\n")
-    assert cal.command([str(run)], str(CONFIG), 1.5, None,
-                       accept_false_alarms=True) == EXIT_BAD_INPUT
+    assert (
+        cal.command([str(run)], str(CONFIG), 1.5, None, accept_false_alarms=True) == EXIT_BAD_INPUT
+    )
     err = capsys.readouterr().err
     assert str(run) in err and "ground truth has a contact" in err
 
@@ -206,13 +230,14 @@ def test_refuses_a_short_run(calibration_run, tmp_path, capsys):
     shutil.copytree(calibration_run, short)
     raw = (short / "trace.bin").read_bytes()
     meta = json.loads((short / "trace.dtype.json").read_text())
-    (short / "trace.bin").write_bytes(raw[:meta["itemsize"] * 1500])
+    (short / "trace.bin").write_bytes(raw[: meta["itemsize"] * 1500])
     assert cal.command([str(short)], str(CONFIG), 1.5, None) == EXIT_BAD_INPUT
     assert "too short" in capsys.readouterr().err
 
 
-def test_identification_failure_is_exit_1_naming_the_joint(calibration_run, tmp_path,
-                                                           capsys, monkeypatch):
+def test_identification_failure_is_exit_1_naming_the_joint(
+    calibration_run, tmp_path, capsys, monkeypatch
+):
     """A run in which J7 stands still cannot give J7's friction: exit 1, J7 named."""
     still = tmp_path / "j7_still"
     shutil.copytree(calibration_run, still)

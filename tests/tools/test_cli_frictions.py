@@ -31,19 +31,24 @@ def _actions(parser: argparse.ArgumentParser, path: str):
 
 
 def test_every_option_of_every_subcommand_has_help():
-    missing = [f"{path} {a.option_strings or a.dest}" for path, a in
-               _actions(build_parser(), "rtdaemon") if not (a.help or "").strip()]
+    missing = [
+        f"{path} {a.option_strings or a.dest}"
+        for path, a in _actions(build_parser(), "rtdaemon")
+        if not (a.help or "").strip()
+    ]
     assert not missing
 
 
 def test_bench_observers_honours_config_and_json_stdout_is_json_alone(capsys):
     planar2 = SHIPPED_CONFIG_DIR / "planar2.yaml"
-    assert main(["bench", "observers", "--calls", "50", "--config", str(planar2),
-                 "--json", "-"]) == 0
+    assert (
+        main(["bench", "observers", "--calls", "50", "--config", str(planar2), "--json", "-"]) == 0
+    )
     out, err = capsys.readouterr()
     data = json.loads(out)  # nothing but the JSON
     assert {robot for robots in data["observer_step_us"].values() for robot in robots} == {
-        "planar2"}
+        "planar2"
+    }
     assert "machine:" in err and "observer" in err
 
 
@@ -62,15 +67,33 @@ def _short_scenario(tmp_path: Path) -> Path:
 
 
 def test_simulate_says_its_settings_and_json_stdout_is_json_alone(tmp_path, capsys):
-    code = main(["simulate", "--scenario", str(_short_scenario(tmp_path)), "--out",
-                 str(tmp_path / "runs"), "--json", "-"])
+    code = main(
+        [
+            "simulate",
+            "--scenario",
+            str(_short_scenario(tmp_path)),
+            "--out",
+            str(tmp_path / "runs"),
+            "--json",
+            "-",
+        ]
+    )
     out, err = capsys.readouterr()
     assert code == 0, err
     assert json.loads(out)["scenarios"][0]["name"] == "free_motion"
     header = err.splitlines()[0]
     # the header demo prints: config, bus, clock, cycle, observers, thresholds
-    for part in ("rtdaemon simulate: simulated dcra7", "'virtual' (", "lockstep", "1 ms cycle",
-                 "MESO (shadow", "thresholds", "Nm; config", "dcra7.yaml", "short.yaml"):
+    for part in (
+        "rtdaemon simulate: simulated dcra7",
+        "'virtual' (",
+        "lockstep",
+        "1 ms cycle",
+        "MESO (shadow",
+        "thresholds",
+        "Nm; config",
+        "dcra7.yaml",
+        "short.yaml",
+    ):
         assert part in header, part
     assert "\r" not in err  # not a terminal: no progress line
 
@@ -85,9 +108,18 @@ def test_an_unknown_scenario_lists_the_known_ones(capsys):
 
 def test_a_closed_pipe_ends_quietly():
     """`rtdaemon frameset ... | head -0`: the reader is gone before the first write."""
-    proc = subprocess.Popen([sys.executable, "-m", "rtdaemon.tools.cli", "frameset",
-                             str(SHIPPED_CONFIG_DIR / "dcra7.yaml")], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "rtdaemon.tools.cli",
+            "frameset",
+            str(SHIPPED_CONFIG_DIR / "dcra7.yaml"),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     proc.stdout.close()
     err = proc.stderr.read().decode()
     code = proc.wait(timeout=120)
@@ -114,8 +146,12 @@ def test_bench_realtime_reports_progress(tmp_path):
     from rtdaemon.tools.bench import realtime_run
 
     calls: list[tuple[int, int]] = []
-    realtime_run(load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml"), 0.001, 1.2,
-                 progress=lambda done, total: calls.append((done, total)))
+    realtime_run(
+        load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml"),
+        0.001,
+        1.2,
+        progress=lambda done, total: calls.append((done, total)),
+    )
     assert calls and all(total == 1200 for _, total in calls)
     assert [d for d, _ in calls] == sorted(d for d, _ in calls)
 
@@ -137,13 +173,19 @@ def test_demo_and_simulate_report_progress(monkeypatch, tmp_path, command):
     monkeypatch.setattr(simulate_mod, "simulate", spy)
     scenario = _short_scenario(tmp_path)
     if command == "simulate":
-        assert main(["simulate", "--scenario", str(scenario), "--out",
-                     str(tmp_path / "runs")]) == 0
+        assert main(["simulate", "--scenario", str(scenario), "--out", str(tmp_path / "runs")]) == 0
     else:
         from rtdaemon.tools import cli
 
-        assert cli._run_scenarios(cli._load(str(SHIPPED_CONFIG_DIR / "dcra7.yaml")),
-                                  [str(scenario)], str(tmp_path / "runs"), None) == 0
+        assert (
+            cli._run_scenarios(
+                cli._load(str(SHIPPED_CONFIG_DIR / "dcra7.yaml")),
+                [str(scenario)],
+                str(tmp_path / "runs"),
+                None,
+            )
+            == 0
+        )
     assert seen[-1] == (250, 250)
 
 
@@ -152,6 +194,5 @@ def test_control_commands_read_a_config_given_beside_socket(tmp_path, capsys, co
     """--socket names the socket, but a --config given is still read: a missing one is exit 2,
     not ignored."""
     missing = tmp_path / "nope.yaml"
-    assert main([*command, "--socket", str(tmp_path / "no.sock"), "--config",
-                 str(missing)]) == 2
+    assert main([*command, "--socket", str(tmp_path / "no.sock"), "--config", str(missing)]) == 2
     assert str(missing) in capsys.readouterr().err

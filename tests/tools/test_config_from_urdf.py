@@ -25,9 +25,12 @@ from rtdaemon.tools.output import EXIT_BAD_INPUT, EXIT_OK
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 PANDA_LOCKS = ("panda_finger_joint1", "panda_finger_joint2")
 #: keys whose value is the URDF's, and the comment that says so
-FROM_URDF = {"peak_torque_nm": "the URDF's effort", "max_velocity_rad_s": "the URDF's velocity",
-             "position_min_rad": "the URDF's lower limit",
-             "position_max_rad": "the URDF's upper limit"}
+FROM_URDF = {
+    "peak_torque_nm": "the URDF's effort",
+    "max_velocity_rad_s": "the URDF's velocity",
+    "position_min_rad": "the URDF's lower limit",
+    "position_max_rad": "the URDF's upper limit",
+}
 
 
 def _urdf(tail: str) -> Path:
@@ -62,8 +65,7 @@ def test_the_config_loads_and_builds_the_reduced_model(generated):
     cfg = load_config(out)
     dyn = RigidBodyModel.from_config(cfg)
     assert dyn.n == dyn.model.nv == dyn.model.nq == n == cfg.n_joints
-    assert [dyn.model.names[i] for i in range(1, dyn.model.njoints)] == [j.name for j in
-                                                                        cfg.joints]
+    assert [dyn.model.names[i] for i in range(1, dyn.model.njoints)] == [j.name for j in cfg.joints]
     assert dict(cfg.robot.locked_joints) == dict.fromkeys(locks, 0.0)
     assert cfg.dbc_path == out.with_suffix(".dbc") and cfg.dbc_path.is_file()
 
@@ -130,16 +132,29 @@ def test_the_pair_moves_together(tmp_path):
     (a / "urdf").mkdir(parents=True)
     shutil.copy(CONFIG_DIR / "planar2.urdf", a / "urdf" / "arm.urdf")
     assert _from_urdf(a / "urdf" / "arm.urdf", a / "cfg" / "arm.yaml") == EXIT_OK
-    assert yaml.safe_load((a / "cfg" / "arm.yaml").read_text())["robot"]["urdf"] == \
-        "../urdf/arm.urdf"
+    assert (
+        yaml.safe_load((a / "cfg" / "arm.yaml").read_text())["robot"]["urdf"] == "../urdf/arm.urdf"
+    )
     b = tmp_path / "b"
     shutil.move(a, b)
     assert load_config(b / "cfg" / "arm.yaml").urdf_path == b / "cfg" / ".." / "urdf" / "arm.urdf"
 
 
 def test_stdout_gives_the_urdfs_absolute_path(tmp_path, capfd):
-    assert main(["config", "from-urdf", str(PANDA), "--lock", "panda_finger_joint1",
-                 "--lock", "panda_finger_joint2"]) == EXIT_OK
+    assert (
+        main(
+            [
+                "config",
+                "from-urdf",
+                str(PANDA),
+                "--lock",
+                "panda_finger_joint1",
+                "--lock",
+                "panda_finger_joint2",
+            ]
+        )
+        == EXIT_OK
+    )
     out, err = capfd.readouterr()
     path = tmp_path / "elsewhere" / "panda.yaml"
     path.parent.mkdir()
@@ -150,20 +165,32 @@ def test_stdout_gives_the_urdfs_absolute_path(tmp_path, capfd):
 
 
 def test_a_missing_urdf_says_not_found_and_nothing_else(tmp_path, capfd):
-    assert main(["config", "from-urdf", str(tmp_path / "gone.urdf"), "--out",
-                 str(tmp_path / "x.yaml")]) == EXIT_BAD_INPUT
+    assert (
+        main(
+            ["config", "from-urdf", str(tmp_path / "gone.urdf"), "--out", str(tmp_path / "x.yaml")]
+        )
+        == EXIT_BAD_INPUT
+    )
     out, err = capfd.readouterr()
     assert out == "" and err == f"rtdaemon: config from-urdf: {tmp_path / 'gone.urdf'}: not found\n"
     assert not (tmp_path / "x.yaml").exists()
 
 
-@pytest.mark.parametrize("lock, message", [
-    ("panda_joint9", "--lock panda_joint9: no joint of that name (movable joints: panda_joint1"),
-    ("panda_hand_joint", "--lock panda_hand_joint: a fixed joint"),
-    ("panda_finger_joint1=abc", "'abc' is not a number"),
-    ("panda_finger_joint1=0.05", "--lock panda_finger_joint1=0.05: 0.05 m is outside the "
-                                 "joint's range [0, 0.04] m"),
-])
+@pytest.mark.parametrize(
+    "lock, message",
+    [
+        (
+            "panda_joint9",
+            "--lock panda_joint9: no joint of that name (movable joints: panda_joint1",
+        ),
+        ("panda_hand_joint", "--lock panda_hand_joint: a fixed joint"),
+        ("panda_finger_joint1=abc", "'abc' is not a number"),
+        (
+            "panda_finger_joint1=0.05",
+            "--lock panda_finger_joint1=0.05: 0.05 m is outside the joint's range [0, 0.04] m",
+        ),
+    ],
+)
 def test_bad_locks_are_refused(tmp_path, capfd, lock, message):
     assert _from_urdf(PANDA, tmp_path / "p.yaml", (lock,)) != EXIT_OK
     assert message in capfd.readouterr().err
@@ -172,11 +199,14 @@ def test_bad_locks_are_refused(tmp_path, capfd, lock, message):
 
 def test_a_lock_with_a_position(tmp_path):
     out = tmp_path / "p.yaml"
-    assert _from_urdf(PANDA, out, ("panda_finger_joint1=0.02", "panda_finger_joint2=0.02")) \
-        == EXIT_OK
+    assert (
+        _from_urdf(PANDA, out, ("panda_finger_joint1=0.02", "panda_finger_joint2=0.02")) == EXIT_OK
+    )
     cfg = load_config(out)
-    assert dict(cfg.robot.locked_joints) == {"panda_finger_joint1": 0.02,
-                                            "panda_finger_joint2": 0.02}
+    assert dict(cfg.robot.locked_joints) == {
+        "panda_finger_joint1": 0.02,
+        "panda_finger_joint2": 0.02,
+    }
     assert RigidBodyModel.from_config(cfg).n == 7
 
 
@@ -191,12 +221,14 @@ def test_without_locks_the_fingers_are_prismatic_joints(tmp_path):
 
 def test_a_continuous_joint_gets_one_turn_each_way(tmp_path):
     urdf = tmp_path / "arm.urdf"
-    urdf.write_text((CONFIG_DIR / "planar2.urdf").read_text().replace(
-        '<joint name="j2" type="revolute">', '<joint name="j2" type="continuous">'))
+    urdf.write_text(
+        (CONFIG_DIR / "planar2.urdf")
+        .read_text()
+        .replace('<joint name="j2" type="revolute">', '<joint name="j2" type="continuous">')
+    )
     out = tmp_path / "arm.yaml"
     assert _from_urdf(urdf, out) == EXIT_OK
-    assert "position_max_rad: 6.283   # assumed: continuous: one turn each way" in \
-        out.read_text()
+    assert "position_max_rad: 6.283   # assumed: continuous: one turn each way" in out.read_text()
     cfg = load_config(out)
     dyn = RigidBodyModel.from_config(cfg)
     assert dyn.model.nq == dyn.model.nv == 2  # an angle, not Pinocchio's (cos, sin)
@@ -210,8 +242,10 @@ def test_a_wider_limit_than_the_urdfs_is_refused(tmp_path):
         load_config(out)
     err = info.value
     assert err.key == "joints[3].peak_torque_nm"
-    assert "30 Nm is wider than the effort limit of joint 'wrist_1_joint' in ur5_robot.urdf " \
-           "(28 Nm)" in err.message
+    assert (
+        "30 Nm is wider than the effort limit of joint 'wrist_1_joint' in ur5_robot.urdf "
+        "(28 Nm)" in err.message
+    )
 
 
 def test_the_drives_damping_fits_the_1_ms_hold(generated):
@@ -236,9 +270,17 @@ def test_the_simulated_arm_holds_its_postures_still(generated):
     for _ in range(3):
         q0 = lo + (hi - lo) * (0.25 + 0.5 * rng.random(cfg.n_joints))
         rest = scenario_from_mapping(
-            {"name": "rest", "description": "at rest", "duration_s": 0.5,
-             "initial_q_deg": [float(np.degrees(x)) for x in q0], "obey_stop": True,
-             "expect": {"detect": False, "link": None}}, cfg, source_path="<rest>")
+            {
+                "name": "rest",
+                "description": "at rest",
+                "duration_s": 0.5,
+                "initial_q_deg": [float(np.degrees(x)) for x in q0],
+                "obey_stop": True,
+                "expect": {"detect": False, "link": None},
+            },
+            cfg,
+            source_path="<rest>",
+        )
         node = SimNode(cfg, rest, None)
         node.run_cycles(500)
         q = node.truth_arrays()["q_rad"][-200:]

@@ -39,32 +39,62 @@ T0_S = 500.0  # the daemon clock at the start event: times are said from here
 
 
 def _start_fields() -> dict:
-    return {"config_sha256": "c" * 64, "config_path": "/etc/rtdaemon/dcra7.yaml",
-            "robot": "dcra7", "n_joints": 7, "period_s": PERIOD_S, "clock": "lockstep",
-            "granted_rt": {"clock": "realtime", "sched_fifo": 80, "mlockall": True,
-                           "cpu_affinity": [1], "cpus_online": 2,
-                           "sched_policy": "SCHED_FIFO", "sched_priority": 80},
-            "audit_writer": {"writer_sched_fifo": 70},
-            "observer": "MESO", "shadow_observer": "GM", "thresholds_nm": THRESHOLDS_NM,
-            "software": {"rtdaemon_version": "9.8.7", "git_commit": "f" * 40,
-                         "config": {"path": "/etc/rtdaemon/dcra7.yaml", "sha256": "c" * 64},
-                         "urdf": {"path": "/etc/rtdaemon/dcra7.urdf", "sha256": "d" * 64},
-                         "frame_set": {"path": str(DBC), "sha256": file_sha256(DBC)}}}
+    return {
+        "config_sha256": "c" * 64,
+        "config_path": "/etc/rtdaemon/dcra7.yaml",
+        "robot": "dcra7",
+        "n_joints": 7,
+        "period_s": PERIOD_S,
+        "clock": "lockstep",
+        "granted_rt": {
+            "clock": "realtime",
+            "sched_fifo": 80,
+            "mlockall": True,
+            "cpu_affinity": [1],
+            "cpus_online": 2,
+            "sched_policy": "SCHED_FIFO",
+            "sched_priority": 80,
+        },
+        "audit_writer": {"writer_sched_fifo": 70},
+        "observer": "MESO",
+        "shadow_observer": "GM",
+        "thresholds_nm": THRESHOLDS_NM,
+        "software": {
+            "rtdaemon_version": "9.8.7",
+            "git_commit": "f" * 40,
+            "config": {"path": "/etc/rtdaemon/dcra7.yaml", "sha256": "c" * 64},
+            "urdf": {"path": "/etc/rtdaemon/dcra7.urdf", "sha256": "d" * 64},
+            "frame_set": {"path": str(DBC), "sha256": file_sha256(DBC)},
+        },
+    }
 
 
-def _run(parent: Path, *, fault: str | None = None, name: str = "rep",
-         segment_max_bytes: int | None = None) -> Path:
+def _run(
+    parent: Path,
+    *,
+    fault: str | None = None,
+    name: str = "rep",
+    segment_max_bytes: int | None = None,
+) -> Path:
     """1200 cycles; a contact on the forearm from ONSET; at TRIP a collision on joint 3 (or,
     with ``fault``, a fault of that code and no crossing); STOP sent the same cycle; the
     simulator's episode summary emitted at the end with the onset's cycle (as sim_bus does)."""
     now = [T0_S]
     seg = {} if segment_max_bytes is None else {"segment_max_bytes": segment_max_bytes}
     trail = AuditTrail.create(parent, name, trace_flush_s=0.05, clock=lambda: now[0], **seg)
-    tr = trail.open_trace(JOINTS, THRESHOLDS_NM, PERIOD_S,
-                          extra_fields=(("t_cycle_s", "<f8"),),
-                          meta={"observer": "MESO", "shadow_observer": "GM"})
-    sim = trail.open_stream("sim_truth", sim_truth_dtype(7, 2), period_s=PERIOD_S,
-                            meta={"contact_names": ["forearm", "elbow"]})
+    tr = trail.open_trace(
+        JOINTS,
+        THRESHOLDS_NM,
+        PERIOD_S,
+        extra_fields=(("t_cycle_s", "<f8"),),
+        meta={"observer": "MESO", "shadow_observer": "GM"},
+    )
+    sim = trail.open_stream(
+        "sim_truth",
+        sim_truth_dtype(7, 2),
+        period_s=PERIOD_S,
+        meta={"contact_names": ["forearm", "elbow"]},
+    )
     codec = codec_for_dbc(DBC)
     trail.event("start", **_start_fields())
     for k in range(N):
@@ -95,22 +125,51 @@ def _run(parent: Path, *, fault: str | None = None, name: str = "rep",
             trail.event("arm", cycle=0, on_time_cycles=1)
         if k == TRIP:
             if fault is None:
-                trail.event("collision", cycle=k, t_s=now[0], joints=[3], joints_active=[3],
-                            link=3, link_note="contact on link 3, or on a later link with the "
-                            "force through the axes of joints 4..7", residual_nm=TRIP_RES,
-                            threshold_nm=THRESHOLDS_NM, shadow_residual_nm=[0.5 * x for x in
-                                                                           TRIP_RES])
+                trail.event(
+                    "collision",
+                    cycle=k,
+                    t_s=now[0],
+                    joints=[3],
+                    joints_active=[3],
+                    link=3,
+                    link_note="contact on link 3, or on a later link with the "
+                    "force through the axes of joints 4..7",
+                    residual_nm=TRIP_RES,
+                    threshold_nm=THRESHOLDS_NM,
+                    shadow_residual_nm=[0.5 * x for x in TRIP_RES],
+                )
                 reason, mask = "COLLISION", 0b100
             else:
-                trail.event("fault", cycle=k, t_s=now[0], code=fault,
-                            reason_code=int(StopReason.DEADLINE_MISS),
-                            misses=6, window_cycles=1000)
+                trail.event(
+                    "fault",
+                    cycle=k,
+                    t_s=now[0],
+                    code=fault,
+                    reason_code=int(StopReason.DEADLINE_MISS),
+                    misses=6,
+                    window_cycles=1000,
+                )
                 reason, mask = "DEADLINE_MISS", 0
-            trail.event("stop_sent", cycle=k, t_s=now[0], reason=reason, joint_mask=mask,
-                        trip_cycle=k, lag_cycles=0)
+            trail.event(
+                "stop_sent",
+                cycle=k,
+                t_s=now[0],
+                reason=reason,
+                joint_mask=mask,
+                trip_cycle=k,
+                lag_cycles=0,
+            )
             stop = codec.encode_stop(int(StopReason[reason]), mask, k, 3)
-            trail.frame(can.Message(timestamp=1.8e9 + k * 1e-3, arbitration_id=codec.stop_id,
-                                    data=stop, is_extended_id=False, is_rx=False, check=False))
+            trail.frame(
+                can.Message(
+                    timestamp=1.8e9 + k * 1e-3,
+                    arbitration_id=codec.stop_id,
+                    data=stop,
+                    is_extended_id=False,
+                    is_rx=False,
+                    check=False,
+                )
+            )
     # the simulator's summary of the episode comes last, with the onset's cycle
     trail.event("contact", cycle=ONSET, episode=0, contact="forearm", peak_force_n=50.0)
     now[0] = T0_S + N * PERIOD_S
@@ -130,13 +189,25 @@ def test_summary_first_and_complete(coll_run):
     run_dir, rep, text = coll_run
     summary = text.split("## Summary", 1)[1].split("\n## ", 1)[0]
     assert text.index("## Summary") < text.index("## Trips") < text.index("## Timeline")
-    for want in ("robot dcra7", "MESO decides", "GM runs beside it", "rtdaemon 9.8.7",
-                 "f" * 40, "c" * 64, "d" * 64, file_sha256(DBC),
-                 "scheduler: SCHED_FIFO priority 80", "mlockall granted",
-                 "CPU affinity: [1] of 2 online", "audit writer: SCHED_FIFO 70",
-                 "trip 1: COLLISION, joints [3], link 3 at cycle 706",
-                 "audit completeness: complete", "faults: none",
-                 f"{N} cycles traced", "clock realtime"):
+    for want in (
+        "robot dcra7",
+        "MESO decides",
+        "GM runs beside it",
+        "rtdaemon 9.8.7",
+        "f" * 40,
+        "c" * 64,
+        "d" * 64,
+        file_sha256(DBC),
+        "scheduler: SCHED_FIFO priority 80",
+        "mlockall granted",
+        "CPU affinity: [1] of 2 online",
+        "audit writer: SCHED_FIFO 70",
+        "trip 1: COLLISION, joints [3], link 3 at cycle 706",
+        "audit completeness: complete",
+        "faults: none",
+        f"{N} cycles traced",
+        "clock realtime",
+    ):
         assert want in summary, want
 
 
@@ -144,14 +215,20 @@ def test_trip_in_full(coll_run):
     run_dir, rep, text = coll_run
     assert len(rep.trips) == 1
     trip = rep.trips[0]
-    assert (trip.kind, trip.cycle, trip.onset_cycle, trip.stop_cycle) == ("COLLISION", TRIP,
-                                                                           ONSET, TRIP)
+    assert (trip.kind, trip.cycle, trip.onset_cycle, trip.stop_cycle) == (
+        "COLLISION",
+        TRIP,
+        ONSET,
+        TRIP,
+    )
     assert trip.onset_contact == "forearm"
     section = text.split("### Trip 1:", 1)[1].split("\n## ", 1)[0]
     assert "onset -> detection | 6 cycles = 6.000 ms" in section
     assert "detection -> STOP sent | 0 cycles = 0.000 ms" in section
-    assert "link | 3: contact on link 3, or on a later link with the force through the axes " \
+    assert (
+        "link | 3: contact on link 3, or on a later link with the force through the axes "
         "of joints 4..7" in section
+    )
     # every joint's residual and threshold at the trip cycle, not only the tripping one
     for j, (r, t) in enumerate(zip(TRIP_RES, THRESHOLDS_NM, strict=True)):
         assert f"| j{j + 1} | {r:+.4f} | {0.5 * r:+.4f} | {t:.4f} |" in section, j
@@ -187,8 +264,12 @@ def test_timeline_one_base_in_order_never_cut(coll_run):
     assert times == sorted(times)
     kinds = [e.kind for e in rep.timeline]
     # the simulator's summary (emitted last) sits at its onset's cycle, after the onset itself
-    assert kinds.index("contact onset (sim)") < kinds.index("contact") < kinds.index(
-        "collision") < kinds.index("shutdown")
+    assert (
+        kinds.index("contact onset (sim)")
+        < kinds.index("contact")
+        < kinds.index("collision")
+        < kinds.index("shutdown")
+    )
     start = rep.timeline[0]
     assert start.kind == "start" and start.t_rel_s == 0.0
     coll = next(e for e in rep.timeline if e.kind == "collision")
@@ -224,8 +305,12 @@ def test_non_collision_trip_marked(tmp_path):
     assert rep.trips[0].stop_frame["reason"] == "DEADLINE_MISS"
     rp.plot_residuals(rep, run_dir / "r.png")
     marks = rep.plot_marks["r.png"]
-    assert any(m.kind == "trip" and m.label == "trip: DEADLINE_MISS"
-               and m.t_rel_s == pytest.approx(TRIP * PERIOD_S) for m in marks)
+    assert any(
+        m.kind == "trip"
+        and m.label == "trip: DEADLINE_MISS"
+        and m.t_rel_s == pytest.approx(TRIP * PERIOD_S)
+        for m in marks
+    )
     assert any(m.kind == "stopped_span" for m in marks)
     assert "### Trip 1: DEADLINE_MISS at cycle 706" in text
     assert "faults: DEADLINE_MISS x1 (first cycle 706)" in text
@@ -284,8 +369,10 @@ def test_realtime_clock_records_the_cpu_affinity_granted():
     # read back, whatever the process runs at (an earlier test may have left it SCHED_FIFO)
     policy = os.sched_getscheduler(0)
     assert clock.granted["sched_policy"] == next(
-        n for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
-        if getattr(os, n, None) == policy)
+        n
+        for n in ("SCHED_OTHER", "SCHED_FIFO", "SCHED_RR", "SCHED_BATCH", "SCHED_IDLE")
+        if getattr(os, n, None) == policy
+    )
     assert clock.granted["sched_priority"] == os.sched_getparam(0).sched_priority
     assert clock.granted["cpus_online"] == os.cpu_count()
 

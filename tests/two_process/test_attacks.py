@@ -52,20 +52,32 @@ def _needs_netns():
         pytest.skip("no rtdaemon console script next to the interpreter")
 
 
-def attack(tmp: Path, plan: list[dict], *, third_s: float = DAEMON_S + 1.0,
-           signals: str = "", restart_s: float | None = None,
-           daemon_s: float = DAEMON_S) -> dict:
-    env = {"THIRD_PLAN": json.dumps(plan), "THIRD_DURATION_S": str(third_s),
-           "THIRD_RT_PRIORITY": "60",
-           "SIM_DURATION_S": "30", "SIM_END_GRACE_S": "0.5"}
+def attack(
+    tmp: Path,
+    plan: list[dict],
+    *,
+    third_s: float = DAEMON_S + 1.0,
+    signals: str = "",
+    restart_s: float | None = None,
+    daemon_s: float = DAEMON_S,
+) -> dict:
+    env = {
+        "THIRD_PLAN": json.dumps(plan),
+        "THIRD_DURATION_S": str(third_s),
+        "THIRD_RT_PRIORITY": "60",
+        "SIM_DURATION_S": "30",
+        "SIM_END_GRACE_S": "0.5",
+    }
     if signals:
         env["DAEMON_SIGNALS"] = signals
     if restart_s is not None:
         env["DAEMON_RESTART_DURATION_S"] = str(restart_s)
-    r = pair_run(tmp, duration_s=daemon_s, timeout_s=RUN_TIMEOUT_S, scenario=FREE_MOTION,
-                 env_extra=env)
-    r["detail"] = f"pair.sh rc {r['rc']} timed out {r['timed_out']}\n{r['out']}\n" + \
-        logs_text(r["logs"])
+    r = pair_run(
+        tmp, duration_s=daemon_s, timeout_s=RUN_TIMEOUT_S, scenario=FREE_MOTION, env_extra=env
+    )
+    r["detail"] = f"pair.sh rc {r['rc']} timed out {r['timed_out']}\n{r['out']}\n" + logs_text(
+        r["logs"]
+    )
     assert r["rc"] == 0 and not r["timed_out"], r["detail"]
     third = r["logs"] / "third.json"
     r["third"] = json.loads(third.read_text()) if third.exists() else {}
@@ -89,8 +101,10 @@ def assert_tripped(r: dict, code: str, *, after_s: float = ATTACK_AT_S) -> None:
     events = r["events"][0]
     hit = faults(events, code)
     kinds = [e["event"] for e in events]
-    assert hit, (f"no fault {code}; faults {sorted({e.get('code') for e in faults(events)})}; "
-                 f"events {sorted(set(kinds))}\n{r['detail']}")
+    assert hit, (
+        f"no fault {code}; faults {sorted({e.get('code') for e in faults(events)})}; "
+        f"events {sorted(set(kinds))}\n{r['detail']}"
+    )
     i = events.index(hit[0])
     if hit[0].get("while_stopped"):
         assert "stop_sent" in kinds[:i], r["detail"]
@@ -114,8 +128,18 @@ def test_garbage_datagrams_are_a_bus_error_and_the_loop_goes_on(tmp_path):
 def test_flood_is_bounded_per_cycle(tmp_path):
     """20 kHz of frames for 0.5 s (10000 frames, ~20 per cycle): the loop keeps its cycle."""
     flood_s = 0.5
-    r = attack(tmp_path, [{"t": ATTACK_AT_S, "do": "flood", "duration_s": flood_s,
-                           "rate_hz": 20000, "can_id": 0x555}])
+    r = attack(
+        tmp_path,
+        [
+            {
+                "t": ATTACK_AT_S,
+                "do": "flood",
+                "duration_s": flood_s,
+                "rate_hz": 20000,
+                "can_id": 0x555,
+            }
+        ],
+    )
     events = r["events"][0]
     # 0, or 3 when the flood tripped it (its shutdown event says latched)
     assert r["daemon_rc"] == expected_daemon_rc(events), r["detail"]
@@ -138,8 +162,19 @@ def test_flood_is_bounded_per_cycle(tmp_path):
 
 
 def test_foreign_daemon_heartbeat_is_a_foreign_master(tmp_path):
-    r = attack(tmp_path, [{"t": ATTACK_AT_S, "do": "heartbeat", "node": "daemon",
-                           "state": "OPERATIONAL", "count": 20, "period_s": 0.01}])
+    r = attack(
+        tmp_path,
+        [
+            {
+                "t": ATTACK_AT_S,
+                "do": "heartbeat",
+                "node": "daemon",
+                "state": "OPERATIONAL",
+                "count": 20,
+                "period_s": 0.01,
+            }
+        ],
+    )
     assert_tripped(r, "FOREIGN_MASTER")
 
 
@@ -147,9 +182,13 @@ def _tripped_before(events: list[dict], t_attack_wall: float) -> list[str]:
     """What stopped the daemon before the attack (the host's timing on a loaded VM: a fault,
     or a false COLLISION on frames a pause made late): then "while ARMED" does not hold and
     the attack cannot be judged."""
-    return [str(e.get("reason")) for e in events
-            if e["event"] == "stop_sent" and e.get("reason") != "SHUTDOWN"
-            and _epoch(e["ts_wall"]) < t_attack_wall]
+    return [
+        str(e.get("reason"))
+        for e in events
+        if e["event"] == "stop_sent"
+        and e.get("reason") != "SHUTDOWN"
+        and _epoch(e["ts_wall"]) < t_attack_wall
+    ]
 
 
 def test_drive_boot_up_while_armed_is_a_drive_fault(tmp_path):
@@ -163,8 +202,10 @@ def test_drive_boot_up_while_armed_is_a_drive_fault(tmp_path):
         if not before:
             break
     else:
-        pytest.skip(f"the daemon tripped on {before} before the attack twice: host too noisy "
-                    "to judge 'while ARMED'")
+        pytest.skip(
+            f"the daemon tripped on {before} before the attack twice: host too noisy "
+            "to judge 'while ARMED'"
+        )
     assert_tripped(r, "DRIVE_FAULT")
 
 
@@ -177,10 +218,17 @@ def _epoch(ts_wall: str) -> float:
 def test_sighup_ignored_sigterm_stops_with_shutdown_and_exits_0(tmp_path):
     hup_at, term_at = 0.8, 1.8
     for attempt in range(2):  # bounded: a host pause may trip the daemon before the SIGTERM
-        r = attack(tmp_path / f"a{attempt}", [], third_s=DAEMON_S + 0.5,
-                   signals=f"{hup_at}:HUP {term_at}:TERM", daemon_s=DAEMON_S + 2.0)
-        sent = dict(reversed(line.split()[:2]) for line in
-                    (r["logs"] / "signals.txt").read_text().splitlines())
+        r = attack(
+            tmp_path / f"a{attempt}",
+            [],
+            third_s=DAEMON_S + 0.5,
+            signals=f"{hup_at}:HUP {term_at}:TERM",
+            daemon_s=DAEMON_S + 2.0,
+        )
+        sent = dict(
+            reversed(line.split()[:2])
+            for line in (r["logs"] / "signals.txt").read_text().splitlines()
+        )
         assert set(sent) == {"HUP", "TERM"}, r["detail"]
         t_hup, t_term = float(sent["HUP"]), float(sent["TERM"])
         events = r["events"][0]
@@ -204,22 +252,33 @@ def test_sighup_ignored_sigterm_stops_with_shutdown_and_exits_0(tmp_path):
     # SIGTERM: STOP frames with reason SHUTDOWN on the bus, a shutdown event, exit 0
     assert "shutdown" in kinds, r["detail"]
     reasons = [s["reason"] for s in r["third"]["stops"]]
-    assert "SHUTDOWN" in reasons, (f"STOP reasons on the bus: {sorted(set(reasons))}",
-                                   [e for e in events if "shutdown" in e["event"]], r["detail"])
-    assert any(e["event"] == "stop_sent" and e.get("reason") == "SHUTDOWN" for e in events), \
-        (kinds, r["detail"])
+    assert "SHUTDOWN" in reasons, (
+        f"STOP reasons on the bus: {sorted(set(reasons))}",
+        [e for e in events if "shutdown" in e["event"]],
+        r["detail"],
+    )
+    assert any(e["event"] == "stop_sent" and e.get("reason") == "SHUTDOWN" for e in events), (
+        kinds,
+        r["detail"],
+    )
 
 
 def test_after_sigkill_the_next_start_is_latched_and_sends_stop_every_cycle(tmp_path):
     kill_at, second_s = 1.5, 2.0
-    r = attack(tmp_path, [], third_s=kill_at + 3.0 + second_s, signals=f"{kill_at}:KILL",
-               restart_s=second_s)
+    r = attack(
+        tmp_path,
+        [],
+        third_s=kill_at + 3.0 + second_s,
+        signals=f"{kill_at}:KILL",
+        restart_s=second_s,
+    )
     assert r["daemon2_rc"] == EXIT_LATCHED, r["detail"]  # came up latched, ended latched
     assert len(r["events"]) == 2, r["detail"]
     second = r["events"][1]
     start = next(e for e in second if e["event"] == "start")
     latched = bool(start.get("start_latched")) or any(
-        e["event"] == "latched_at_start" for e in second)
+        e["event"] == "latched_at_start" for e in second
+    )
     assert latched, (start, r["detail"])
     # on the bus: the second daemon's SYNCs (after the restart gap), a STOP after each (the
     # STOP's cycle field names the trip's cycle, so count frames, per SYNC interval)
@@ -231,11 +290,14 @@ def test_after_sigkill_the_next_start_is_latched_and_sends_stop_every_cycle(tmp_
     second_syncs = [t for t in times if t >= cut]
     stop_times = sorted(s["t_s"] for s in r["third"]["stops"] if s["t_s"] >= cut)
     assert len(second_syncs) > 200, (len(second_syncs), r["detail"])
-    with_stop = sum(1 for a, b in zip(second_syncs, second_syncs[1:] + [float("inf")],
-                                      strict=True)
-                    if bisect.bisect_left(stop_times, a) < bisect.bisect_left(stop_times, b))
+    with_stop = sum(
+        1
+        for a, b in zip(second_syncs, second_syncs[1:] + [float("inf")], strict=True)
+        if bisect.bisect_left(stop_times, a) < bisect.bisect_left(stop_times, b)
+    )
     covered = with_stop / len(second_syncs)
-    assert covered > 0.9, (f"STOP in {covered:.0%} of the latched start's cycles",
-                           r["detail"])
-    print(f"\n[latched restart] {len(second_syncs)} SYNCs, STOP after {covered:.1%} of them; "
-          f"reasons {sorted({s['reason'] for s in r['third']['stops'] if s['t_s'] >= cut})}")
+    assert covered > 0.9, (f"STOP in {covered:.0%} of the latched start's cycles", r["detail"])
+    print(
+        f"\n[latched restart] {len(second_syncs)} SYNCs, STOP after {covered:.1%} of them; "
+        f"reasons {sorted({s['reason'] for s in r['third']['stops'] if s['t_s'] >= cut})}"
+    )

@@ -25,7 +25,7 @@ GARBAGE_PERIOD_S = 0.001
 #: bound on the whole namespace run
 RUN_TIMEOUT_S = 60.0
 
-SCRIPT = r'''
+SCRIPT = r"""
 set -u
 "$PY" -m sim_bus --config "$CFG" --scenario "$SCENARIO" --out "$OUT" --duration-s 60 \
     --heartbeat-consumer-s 5 > "$LOG_DIR/sim.out" 2> "$LOG_DIR/sim.err" &
@@ -41,7 +41,7 @@ if kill -0 $sim 2>/dev/null; then echo alive > "$LOG_DIR/sim_alive.txt"; fi
 kill -TERM $sim 2>/dev/null
 for _ in $(seq 1 200); do kill -0 $sim 2>/dev/null || break; sleep 0.05; done
 wait $sim; echo $? > "$LOG_DIR/sim.rc"
-'''
+"""
 
 
 @pytest.mark.netns
@@ -51,24 +51,47 @@ def test_sim_bus_survives_garbage_datagrams(tmp_path):
         pytest.skip(why)
     logs, out = tmp_path / "logs", tmp_path / "sim"
     logs.mkdir()
-    cfg = write_config(tmp_path / "dcra7.yaml", interface="udp_multicast", channel=GROUP,
-                       audit_dir=tmp_path / "audit")
-    plan = [{"t": 0.0, "do": "probe", "syncs": 5, "timeout_s": 2.0},
-            {"t": 1.0, "do": "garbage", "n": N_GARBAGE, "period_s": GARBAGE_PERIOD_S},
-            {"t": 1.5, "do": "probe", "syncs": 30, "first_cycle": 5, "timeout_s": 1.0}]
-    env = dict(os.environ, PY=sys.executable, CFG=str(cfg), SCENARIO=str(SCENARIO),
-               OUT=str(out), LOG_DIR=str(logs), GROUP=GROUP, GROUP_HEX=group_hex(GROUP),
-               PARENT_NETNS=os.readlink("/proc/self/ns/net"), HERE=str(HERE),
-               PLAN=json.dumps(plan), PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(["unshare", "-n", "bash", str(HERE / "netns_lo.sh"), "bash", "-c",
-                             SCRIPT], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    cfg = write_config(
+        tmp_path / "dcra7.yaml",
+        interface="udp_multicast",
+        channel=GROUP,
+        audit_dir=tmp_path / "audit",
+    )
+    plan = [
+        {"t": 0.0, "do": "probe", "syncs": 5, "timeout_s": 2.0},
+        {"t": 1.0, "do": "garbage", "n": N_GARBAGE, "period_s": GARBAGE_PERIOD_S},
+        {"t": 1.5, "do": "probe", "syncs": 30, "first_cycle": 5, "timeout_s": 1.0},
+    ]
+    env = dict(
+        os.environ,
+        PY=sys.executable,
+        CFG=str(cfg),
+        SCENARIO=str(SCENARIO),
+        OUT=str(out),
+        LOG_DIR=str(logs),
+        GROUP=GROUP,
+        GROUP_HEX=group_hex(GROUP),
+        PARENT_NETNS=os.readlink("/proc/self/ns/net"),
+        HERE=str(HERE),
+        PLAN=json.dumps(plan),
+        PYTHONUNBUFFERED="1",
+    )
+    proc = subprocess.Popen(
+        ["unshare", "-n", "bash", str(HERE / "netns_lo.sh"), "bash", "-c", SCRIPT],
+        env=env,
+        cwd=tmp_path,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     try:
         text, _ = proc.communicate(timeout=RUN_TIMEOUT_S)
     finally:
         kill_group(proc)
-    detail = text + "".join(f"\n--- {p.name}\n{p.read_text(errors='replace')[-3000:]}"
-                            for p in sorted(logs.glob("*")))
+    detail = text + "".join(
+        f"\n--- {p.name}\n{p.read_text(errors='replace')[-3000:]}" for p in sorted(logs.glob("*"))
+    )
     assert proc.returncode == 0, detail
     assert "links: lo " in (logs / "netns.txt").read_text()
     third = json.loads((logs / "third.json").read_text())
@@ -89,6 +112,8 @@ def test_sim_bus_survives_garbage_datagrams(tmp_path):
     assert 0.95 * N_GARBAGE <= summary["bus_errors"]["recv"] <= N_GARBAGE, summary
     assert summary["bus_error_onsets"] == 1
     assert summary["cycles"] == 35
-    print(f"\n[sim survives garbage] {N_GARBAGE} datagrams -> {summary['bus_errors']}; "
-          f"SYNCs answered before {before['answered']}/5, after "
-          f"{after['answered']}/{after['syncs']}")
+    print(
+        f"\n[sim survives garbage] {N_GARBAGE} datagrams -> {summary['bus_errors']}; "
+        f"SYNCs answered before {before['answered']}/5, after "
+        f"{after['answered']}/{after['syncs']}"
+    )

@@ -74,28 +74,45 @@ def run_pair(tmp: Path, *, interface: str, channel: str, netns: bool) -> dict:
     logs = tmp / "logs"
     for d in (audit, sim_out, logs):
         d.mkdir(parents=True)
-    cfg = write_config(tmp / "dcra7.yaml", interface=interface, channel=channel,
-                       audit_dir=audit)
+    cfg = write_config(tmp / "dcra7.yaml", interface=interface, channel=channel, audit_dir=audit)
     env = dict(os.environ)
-    env.update(PY=sys.executable, RTDAEMON=_rtdaemon_cmd(), SIM_CFG=str(cfg),
-               DAEMON_CFG=str(cfg), SCENARIO=str(SCENARIO), SIM_OUT=str(sim_out),
-               AUDIT_DIR=str(audit), DURATION_S=str(DAEMON_DURATION_S), LOG_DIR=str(logs),
-               NETNS="1" if netns else "0", PYTHONUNBUFFERED="1",
-               SIM_RT_PRIORITY=str(SIM_RT_PRIORITY),
-               SIM_HEARTBEAT_CONSUMER_S=str(SIM_HEARTBEAT_CONSUMER_S))
+    env.update(
+        PY=sys.executable,
+        RTDAEMON=_rtdaemon_cmd(),
+        SIM_CFG=str(cfg),
+        DAEMON_CFG=str(cfg),
+        SCENARIO=str(SCENARIO),
+        SIM_OUT=str(sim_out),
+        AUDIT_DIR=str(audit),
+        DURATION_S=str(DAEMON_DURATION_S),
+        LOG_DIR=str(logs),
+        NETNS="1" if netns else "0",
+        PYTHONUNBUFFERED="1",
+        SIM_RT_PRIORITY=str(SIM_RT_PRIORITY),
+        SIM_HEARTBEAT_CONSUMER_S=str(SIM_HEARTBEAT_CONSUMER_S),
+    )
     if netns:
-        env.update(GROUP=channel, PARENT_NETNS=os.readlink("/proc/self/ns/net"),
-                   GROUP_HEX=group_hex(channel))
+        env.update(
+            GROUP=channel,
+            PARENT_NETNS=os.readlink("/proc/self/ns/net"),
+            GROUP_HEX=group_hex(channel),
+        )
     cmd = (["unshare", "-n"] if netns else []) + ["bash", str(PAIR_SH)]
     t0 = time.monotonic()
-    proc = subprocess.Popen(cmd, env=env, cwd=tmp, stdout=subprocess.PIPE,
-                            stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    proc = subprocess.Popen(
+        cmd,
+        env=env,
+        cwd=tmp,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     try:
         out, _ = proc.communicate(timeout=PAIR_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         _kill_group(proc)
-        pytest.fail(f"the two-process run did not end within {PAIR_TIMEOUT_S} s\n"
-                    + _logs(logs))
+        pytest.fail(f"the two-process run did not end within {PAIR_TIMEOUT_S} s\n" + _logs(logs))
     finally:
         _kill_group(proc)
     wall = time.monotonic() - t0
@@ -104,8 +121,17 @@ def run_pair(tmp: Path, *, interface: str, channel: str, netns: bool) -> dict:
         p = logs / f"{name}.rc"
         return int(p.read_text()) if p.exists() else None
 
-    return {"rc": proc.returncode, "out": out, "wall_s": wall, "logs": logs, "audit": audit,
-            "sim_out": sim_out, "cfg": cfg, "sim_rc": rc("sim"), "daemon_rc": rc("daemon")}
+    return {
+        "rc": proc.returncode,
+        "out": out,
+        "wall_s": wall,
+        "logs": logs,
+        "audit": audit,
+        "sim_out": sim_out,
+        "cfg": cfg,
+        "sim_rc": rc("sim"),
+        "daemon_rc": rc("daemon"),
+    }
 
 
 def _logs(logs: Path) -> str:
@@ -136,7 +162,11 @@ def check_run(r: dict) -> None:
     own_sync = any(f.get("code") == "FOREIGN_MASTER" for f in faults)
     assert not faults, (
         "the daemon took its own SYNC, looped back by udp_multicast (IP_MULTICAST_LOOP), for "
-        "another master's: the bus must drop its own echoes" if own_sync else "", faults)
+        "another master's: the bus must drop its own echoes"
+        if own_sync
+        else "",
+        faults,
+    )
     coll = [e for e in events if e["event"] == "collision"]
     stops = [e for e in events if e["event"] == "stop_sent"]
     assert coll and stops, f"no collision / stop_sent event: {kinds}\n{detail}"
@@ -186,8 +216,9 @@ def check_run(r: dict) -> None:
     lost_before_stop = idx + 1 - answered
 
     # `rtdaemon report DIR` as the operator runs it
-    rep_proc = subprocess.run([_rtdaemon_cmd(), "report", str(run_dir)], capture_output=True,
-                              text=True, timeout=60)
+    rep_proc = subprocess.run(
+        [_rtdaemon_cmd(), "report", str(run_dir)], capture_output=True, text=True, timeout=60
+    )
     assert rep_proc.returncode == 0, rep_proc.stderr
     text = rep_proc.stdout
     assert "## Latency per stage" in text
@@ -202,18 +233,22 @@ def check_run(r: dict) -> None:
 
     shutdown = next((e for e in events if e["event"] == "shutdown"), {})
     skipped = int(len(cycles) and (cycles[-1] - cycles[0] + 1 - len(cycles)))
-    print(f"\n[two-process {r['cfg'].name}] wall {r['wall_s']:.1f} s; onset {onset:.3f} s "
-          f"(plant), collision at daemon cycle {c['cycle']} ({idx + 1} SYNCs sent, "
-          f"{answered} answered by the STOP); "
-          f"detection delay {delay_ms:.0f} ms; STOP at drive {stop_at_drive_ms:.0f} ms after "
-          f"onset; brake at {summary['brake_applied_s']:.3f} s; {len(cycles)} cycles traced, "
-          f"{skipped} skipped by the clock; {lost_before_stop} SYNC(s) unanswered before the "
-          f"STOP; daemon rejected {shutdown.get('frames_rejected')}, "
-          f"deadline misses {shutdown.get('deadline_misses')}")
+    print(
+        f"\n[two-process {r['cfg'].name}] wall {r['wall_s']:.1f} s; onset {onset:.3f} s "
+        f"(plant), collision at daemon cycle {c['cycle']} ({idx + 1} SYNCs sent, "
+        f"{answered} answered by the STOP); "
+        f"detection delay {delay_ms:.0f} ms; STOP at drive {stop_at_drive_ms:.0f} ms after "
+        f"onset; brake at {summary['brake_applied_s']:.3f} s; {len(cycles)} cycles traced, "
+        f"{skipped} skipped by the clock; {lost_before_stop} SYNC(s) unanswered before the "
+        f"STOP; daemon rejected {shutdown.get('frames_rejected')}, "
+        f"deadline misses {shutdown.get('deadline_misses')}"
+    )
     print(f"{'stage':55} {'n':>6} {'p50':>8} {'p99':>8} {'p99.9':>8} {'max':>8}  (µs)")
     for s in rep.latencies:
-        print(f"{s.label:55} {s.n:6d} {s.p50_us:8.1f} {s.p99_us:8.1f} {s.p999_us:8.1f} "
-              f"{s.max_us:8.1f}")
+        print(
+            f"{s.label:55} {s.n:6d} {s.p50_us:8.1f} {s.p99_us:8.1f} {s.p999_us:8.1f} "
+            f"{s.max_us:8.1f}"
+        )
     notes = "; ".join(rep.notes)
     if notes:
         print(f"report notes: {notes}")
@@ -260,21 +295,29 @@ def test_two_process_vcan0(tmp_path):
         pytest.skip(why)
     created = False
     if not Path("/sys/class/net/vcan0").exists():
-        p = subprocess.run(["ip", "link", "add", "dev", "vcan0", "type", "vcan"],
-                           capture_output=True, text=True, timeout=10)
+        p = subprocess.run(
+            ["ip", "link", "add", "dev", "vcan0", "type", "vcan"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
         if p.returncode != 0:
-            pytest.skip(f"no vcan0 and `ip link add dev vcan0 type vcan` failed: "
-                        f"{p.stderr.strip()}")
+            pytest.skip(
+                f"no vcan0 and `ip link add dev vcan0 type vcan` failed: {p.stderr.strip()}"
+            )
         created = True
     try:
-        subprocess.run(["ip", "link", "set", "vcan0", "mtu", "72", "up"], check=False,
-                       capture_output=True, timeout=10)  # mtu 72: CAN FD frames
+        subprocess.run(
+            ["ip", "link", "set", "vcan0", "mtu", "72", "up"],
+            check=False,
+            capture_output=True,
+            timeout=10,
+        )  # mtu 72: CAN FD frames
         r = run_pair(tmp_path, interface="socketcan", channel="vcan0", netns=False)
         check_run(r)
     finally:
         if created:
-            subprocess.run(["ip", "link", "del", "dev", "vcan0"], capture_output=True,
-                           timeout=10)
+            subprocess.run(["ip", "link", "del", "dev", "vcan0"], capture_output=True, timeout=10)
 
 
 _netns_reason = netns_reason
@@ -294,7 +337,7 @@ def test_two_process_udp_multicast_netns(tmp_path):
         # detection. Integrity faults and a missed or late collision fail at once.
         print(f"\n[two-process] first run stopped on {why} before the contact: run again")
         r = run_pair(tmp_path / "a1", interface="udp_multicast", channel=GROUP, netns=True)
-    netns_txt = (r["logs"] / "netns.txt")
+    netns_txt = r["logs"] / "netns.txt"
     assert netns_txt.exists(), r["out"] + _logs(r["logs"])
     assert "links: lo " in netns_txt.read_text()
     check_run(r)

@@ -66,10 +66,19 @@ CODEC = default_codec()
 
 
 def _packed(**over: Any) -> bytes:
-    d = {"timestamp": 0.0, "arbitration_id": 0x123, "is_extended_id": False,
-         "is_remote_frame": False, "is_error_frame": False, "channel": None, "dlc": 8,
-         "data": bytes(8), "is_fd": False, "bitrate_switch": False,
-         "error_state_indicator": False}
+    d = {
+        "timestamp": 0.0,
+        "arbitration_id": 0x123,
+        "is_extended_id": False,
+        "is_remote_frame": False,
+        "is_error_frame": False,
+        "channel": None,
+        "dlc": 8,
+        "data": bytes(8),
+        "is_fd": False,
+        "bitrate_switch": False,
+        "error_state_indicator": False,
+    }
     d.update(over)
     return msgpack.packb(d, use_bin_type=True)
 
@@ -140,8 +149,14 @@ class ThirdNode:
                     except ValueError:
                         name = str(reason)
                     if len(self.stops) < 50_000:
-                        self.stops.append({"t_s": round(now, 6), "reason": name, "joint_mask": mask,
-                                           "cycle": cycle})
+                        self.stops.append(
+                            {
+                                "t_s": round(now, 6),
+                                "reason": name,
+                                "joint_mask": mask,
+                                "cycle": cycle,
+                            }
+                        )
                 elif dec.kind is FrameKind.SYNC:
                     self.syncs_heard += 1
                     if len(self.sync_log) < 50_000:
@@ -170,8 +185,7 @@ class ThirdNode:
                 time.sleep(period_s)
         return {"sent": n, "kinds": dict(sent)}
 
-    def flood(self, duration_s: float = 0.3, rate_hz: float = 20000.0,
-              can_id: int = 0x555) -> dict:
+    def flood(self, duration_s: float = 0.3, rate_hz: float = 20000.0, can_id: int = 0x555) -> dict:
         end = time.monotonic() + min(float(duration_s), 5.0)  # bounded whatever the plan says
         budget = int(rate_hz * duration_s)
         interval = 1.0 / rate_hz
@@ -186,8 +200,13 @@ class ThirdNode:
                 time.sleep(delay)
         return {"sent": sent, "can_id": f"0x{can_id:03X}"}
 
-    def heartbeat(self, node: int | str = "daemon", state: str = "OPERATIONAL", count: int = 1,
-                  period_s: float = 0.01) -> dict:
+    def heartbeat(
+        self,
+        node: int | str = "daemon",
+        state: str = "OPERATIONAL",
+        count: int = 1,
+        period_s: float = 0.01,
+    ) -> dict:
         node_id = CODEC.daemon_node_id if node == "daemon" else int(node)
         can_id = CODEC.heartbeat_ids[node_id]
         nmt = int(NmtState[state])
@@ -199,8 +218,9 @@ class ThirdNode:
             time.sleep(period_s)
         return {"sent": sent, "can_id": f"0x{can_id:03X}", "state": state}
 
-    def probe(self, syncs: int = 10, timeout_s: float = 1.0, first_cycle: int = 0,
-              give_up_after: int = 3) -> dict:
+    def probe(
+        self, syncs: int = 10, timeout_s: float = 1.0, first_cycle: int = 0, give_up_after: int = 3
+    ) -> dict:
         answered = 0
         alive = 0
         unanswered = 0
@@ -214,8 +234,7 @@ class ThirdNode:
             deadline = time.monotonic() + timeout_s
             while time.monotonic() < deadline:
                 with self._lock:
-                    if (self.encoders_heard - enc0 >= CODEC.n_joints
-                            and self.torques_heard > tq0):
+                    if self.encoders_heard - enc0 >= CODEC.n_joints and self.torques_heard > tq0:
                         answered += 1
                         unanswered = 0
                         break
@@ -252,8 +271,14 @@ class ThirdNode:
             what = step.pop("do")
             t_start = time.monotonic() - self.t0
             result = getattr(self, what)(**step)
-            self.actions.append({"do": what, "t_s": round(t_start, 4),
-                                 "t_end_s": round(time.monotonic() - self.t0, 4), **result})
+            self.actions.append(
+                {
+                    "do": what,
+                    "t_s": round(t_start, 4),
+                    "t_end_s": round(time.monotonic() - self.t0, 4),
+                    **result,
+                }
+            )
             print(f"third_node: {what} at {t_start:.3f} s: {result}", flush=True)
         rest = duration_s - (time.monotonic() - self.t0)
         if rest > 0:
@@ -261,11 +286,16 @@ class ThirdNode:
         self._stop.set()
         listener.join(timeout=2)
         with self._lock:
-            return {"t0_wall": self.t0_wall, "frames_by_id": dict(self.frames_by_id),
-                    "stops": list(self.stops),
-                    "syncs_heard": self.syncs_heard, "sync_log": self.sync_log,
-                    "recv_errors": self.recv_errors,
-                    "actions": self.actions, "probes": self.probes}
+            return {
+                "t0_wall": self.t0_wall,
+                "frames_by_id": dict(self.frames_by_id),
+                "stops": list(self.stops),
+                "syncs_heard": self.syncs_heard,
+                "sync_log": self.sync_log,
+                "recv_errors": self.recv_errors,
+                "actions": self.actions,
+                "probes": self.probes,
+            }
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -275,13 +305,21 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--duration-s", type=float, required=True)
     p.add_argument("--out", required=True)
     p.add_argument("--classical", action="store_true", help="CAN FD off")
-    p.add_argument("--wait-first-sync", type=float, default=0.0, metavar="S",
-                   help="count the plan's times from the first SYNC heard (wait at most S s)")
+    p.add_argument(
+        "--wait-first-sync",
+        type=float,
+        default=0.0,
+        metavar="S",
+        help="count the plan's times from the first SYNC heard (wait at most S s)",
+    )
     args = p.parse_args(argv)
     node = ThirdNode(args.group, fd=not args.classical)
     try:
-        result = node.run(json.loads(args.plan), min(args.duration_s, 120.0),
-                          wait_first_sync_s=min(args.wait_first_sync, 60.0))
+        result = node.run(
+            json.loads(args.plan),
+            min(args.duration_s, 120.0),
+            wait_first_sync_s=min(args.wait_first_sync, 60.0),
+        )
     finally:
         node.bus.shutdown()
         node.raw.close()
@@ -291,4 +329,3 @@ def main(argv: list[str] | None = None) -> int:
 
 if __name__ == "__main__":
     sys.exit(main())
-

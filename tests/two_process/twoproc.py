@@ -43,8 +43,9 @@ def group_hex(group: str) -> str:
 RIG_PERIOD_S = 0.002
 
 
-def write_config(path: Path, *, interface: str, channel: str, audit_dir: Path,
-                 profile: str | None = "noisy_host") -> Path:
+def write_config(
+    path: Path, *, interface: str, channel: str, audit_dir: Path, profile: str | None = "noisy_host"
+) -> Path:
     """A copy of config/dcra7.yaml for the two-process runs (the loader is strict: only keys
     it knows)."""
     data = yaml.safe_load(CONFIG.read_text())
@@ -101,8 +102,12 @@ def netns_reason() -> str | None:
     if shutil.which("unshare") is None or shutil.which("ip") is None:
         return "unshare or ip (iproute2) not installed"
     try:
-        p = subprocess.run(["unshare", "-n", "ip", "link", "set", "lo", "up"],
-                           capture_output=True, text=True, timeout=10)
+        p = subprocess.run(
+            ["unshare", "-n", "ip", "link", "set", "lo", "up"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        )
     except (OSError, subprocess.TimeoutExpired) as exc:
         return f"unshare -n failed: {exc}"
     if p.returncode != 0:
@@ -125,9 +130,16 @@ def rtdaemon_cmd() -> str | None:
     return str(exe) if exe.exists() else None
 
 
-def pair_run(tmp: Path, *, duration_s: float, timeout_s: float, profile: str = "noisy_host",
-             scenario: Path = SCENARIO, sim_heartbeat_consumer_s: float = 0.5,
-             env_extra: dict[str, str] | None = None) -> dict:
+def pair_run(
+    tmp: Path,
+    *,
+    duration_s: float,
+    timeout_s: float,
+    profile: str = "noisy_host",
+    scenario: Path = SCENARIO,
+    sim_heartbeat_consumer_s: float = 0.5,
+    env_extra: dict[str, str] | None = None,
+) -> dict:
     """One ``unshare -n bash pair.sh`` run on udp_multicast (no pytest here: the benchmark
     uses it too). Returns rc, output, paths and the processes' exit codes; never raises on a
     failed run, and kills its process group whatever happens."""
@@ -137,21 +149,44 @@ def pair_run(tmp: Path, *, duration_s: float, timeout_s: float, profile: str = "
     audit, sim_out, logs = tmp / "audit", tmp / "sim", tmp / "logs"
     for d in (audit, sim_out, logs):
         d.mkdir(parents=True, exist_ok=True)
-    cfg = write_config(tmp / "dcra7.yaml", interface="udp_multicast", channel=GROUP,
-                       audit_dir=audit, profile=profile)
+    cfg = write_config(
+        tmp / "dcra7.yaml",
+        interface="udp_multicast",
+        channel=GROUP,
+        audit_dir=audit,
+        profile=profile,
+    )
     env = dict(os.environ)
-    env.update(PY=sys.executable, RTDAEMON=rtdaemon_cmd() or "rtdaemon", SIM_CFG=str(cfg),
-               DAEMON_CFG=str(cfg), SCENARIO=str(scenario), SIM_OUT=str(sim_out),
-               AUDIT_DIR=str(audit), DURATION_S=str(duration_s), LOG_DIR=str(logs), NETNS="1",
-               PYTHONUNBUFFERED="1", SIM_RT_PRIORITY=str(SIM_RT_PRIORITY),
-               SIM_HEARTBEAT_CONSUMER_S=str(sim_heartbeat_consumer_s), GROUP=GROUP,
-               PARENT_NETNS=os.readlink("/proc/self/ns/net"), GROUP_HEX=group_hex(GROUP),
-               HERE=str(HERE))
+    env.update(
+        PY=sys.executable,
+        RTDAEMON=rtdaemon_cmd() or "rtdaemon",
+        SIM_CFG=str(cfg),
+        DAEMON_CFG=str(cfg),
+        SCENARIO=str(scenario),
+        SIM_OUT=str(sim_out),
+        AUDIT_DIR=str(audit),
+        DURATION_S=str(duration_s),
+        LOG_DIR=str(logs),
+        NETNS="1",
+        PYTHONUNBUFFERED="1",
+        SIM_RT_PRIORITY=str(SIM_RT_PRIORITY),
+        SIM_HEARTBEAT_CONSUMER_S=str(sim_heartbeat_consumer_s),
+        GROUP=GROUP,
+        PARENT_NETNS=os.readlink("/proc/self/ns/net"),
+        GROUP_HEX=group_hex(GROUP),
+        HERE=str(HERE),
+    )
     env.update(env_extra or {})
     t0 = time.monotonic()
-    proc = subprocess.Popen(["unshare", "-n", "bash", str(PAIR_SH)], env=env, cwd=tmp,
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            start_new_session=True)
+    proc = subprocess.Popen(
+        ["unshare", "-n", "bash", str(PAIR_SH)],
+        env=env,
+        cwd=tmp,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        start_new_session=True,
+    )
     timed_out = False
     try:
         out, _ = proc.communicate(timeout=timeout_s)
@@ -169,10 +204,21 @@ def pair_run(tmp: Path, *, duration_s: float, timeout_s: float, profile: str = "
             return None
 
     runs = sorted(p for p in audit.iterdir() if p.is_dir() and p.name != "state")
-    return {"rc": proc.returncode, "timed_out": timed_out, "out": out,
-            "wall_s": time.monotonic() - t0, "logs": logs, "audit": audit, "sim_out": sim_out,
-            "cfg": cfg, "run_dirs": runs, "sim_rc": rc("sim"), "daemon_rc": rc("daemon"),
-            "third_rc": rc("third"), "daemon2_rc": rc("daemon2")}
+    return {
+        "rc": proc.returncode,
+        "timed_out": timed_out,
+        "out": out,
+        "wall_s": time.monotonic() - t0,
+        "logs": logs,
+        "audit": audit,
+        "sim_out": sim_out,
+        "cfg": cfg,
+        "run_dirs": runs,
+        "sim_rc": rc("sim"),
+        "daemon_rc": rc("daemon"),
+        "third_rc": rc("third"),
+        "daemon2_rc": rc("daemon2"),
+    }
 
 
 def logs_text(logs: Path, tail: int = 3000) -> str:
