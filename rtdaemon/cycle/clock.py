@@ -106,11 +106,17 @@ class RealtimeClock(Clock):
         self.rt_priority = int(rt_priority)
         self.lock_memory = lock_memory
         self._gc_was_enabled = gc.isenabled()
+        self._before: tuple[int, int] | None = None
+        self._switch_before = sys.getswitchinterval()
 
     def now(self) -> float:
         return time.monotonic()
 
     def start(self) -> None:
+        # What the process had before, for close(): a tool or test that runs a realtime clock
+        # in-process must not leave everything after it at SCHED_FIFO with memory locked.
+        self._before = _scheduler_now()
+        self._switch_before = sys.getswitchinterval()
         self.granted = {"clock": "realtime", **request_realtime(self.rt_priority, self.lock_memory)}
         self._t0 = time.monotonic() + self.period_s
 
@@ -139,7 +145,29 @@ class RealtimeClock(Clock):
         if self._gc_was_enabled:
             gc.enable()
         gc.unfreeze()
-        sys.setswitchinterval(0.005)
+        sys.setswitchinterval(self._switch_before)
+        if self._before is not None:
+            _restore_scheduler(self._before)
+        if self.granted.get("mlockall") is True:
+            try:
+                ctypes.CDLL(ctypes.util.find_library("c"), use_errno=True).munlockall()
+            except OSError:
+                pass  # the lock then ends with the process, as it would have anyway
+
+
+def _scheduler_now() -> tuple[int, int] | None:
+    """This thread's scheduling policy and priority (None where the OS cannot say)."""
+    try:
+        return os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        return None
+
+
+def _restore_scheduler(before: tuple[int, int]) -> None:
+    try:
+        os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
+    except (OSError, AttributeError):
+        pass  # not restorable here: the process keeps what it was granted, as before
 
 
 def request_realtime(priority: int, lock_memory: bool = True) -> dict[str, object]:
