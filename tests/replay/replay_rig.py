@@ -4,6 +4,7 @@ cycles (tests import this module by name: two ``conftest`` modules would shadow 
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 
 import can
@@ -62,14 +63,19 @@ class Recorded:
         tamper=None,
         error_frames: dict[int, int] | None = None,
         cfg=None,
+        pause_every_cycles: int = 0,
     ) -> None:
         self.cfg = cfg if cfg is not None else CFG
         plan = dict(error_frames or {})
         done: set[int] = set()
+        paused: set[int] = set()
 
         def inject(rig: Rig) -> bool:
             # after the drives answered SYNC k, the bus reports errors in cycle k
             k = rig.node.cycle
+            if pause_every_cycles and k % pause_every_cycles == 0 and k not in paused:
+                paused.add(k)
+                time.sleep(0.06)  # let the audit writer tick (and roll over) mid-run
             if k in plan and k not in done:
                 done.add(k)
                 for _ in range(plan[k]):

@@ -143,7 +143,7 @@ def test_a_segmented_run_is_whole_and_a_torn_segment_is_not(record, capsys):
 
     base = load_config(CFG_PATH)
     cfg = replace(base, audit=dataclasses.replace(base.audit, segment_max_bytes=1 << 16))
-    rec = record(300, tamper=add_torque(3, 250, -20.0), cfg=cfg)
+    rec = record(300, tamper=add_torque(3, 250, -20.0), cfg=cfg, pause_every_cycles=50)
     run = open_run(rec.run_dir)
     assert run.segmented, "the run did not roll over: the test needs smaller segments"
     assert cmd_replay(_args(rec.run_dir)) == EXIT_OK
