@@ -56,42 +56,31 @@ from can.io.blf import (
 _CHUNK = 8192
 _CONTAINER = can.BLFWriter.max_container_size
 
-#: one CAN_MESSAGE object: base header, header v1, CAN_MSG_STRUCT ("<HBBL8s"); 48 bytes, no pad
-_OBJ = np.dtype(
-    [
-        ("sig", "S4"),
-        ("header_size", "<u2"),
-        ("header_version", "<u2"),
-        ("obj_size", "<u4"),
-        ("obj_type", "<u4"),
-        ("flags", "<u4"),
-        ("client_index", "<u2"),
-        ("object_version", "<u2"),
-        ("ts_ns", "<u8"),
-        ("channel", "<u2"),
-        ("msg_flags", "u1"),
-        ("dlc", "u1"),
-        ("arb_id", "<u4"),
-        ("data", "u1", (8,)),
-    ]
-)
+#: what CAN_MESSAGE and CAN_FD_MESSAGE objects share: the base header, header v1, and the
+#: message's channel, flags, dlc and id
+_OBJ_COMMON = [
+    ("sig", "S4"),
+    ("header_size", "<u2"),
+    ("header_version", "<u2"),
+    ("obj_size", "<u4"),
+    ("obj_type", "<u4"),
+    ("flags", "<u4"),
+    ("client_index", "<u2"),
+    ("object_version", "<u2"),
+    ("ts_ns", "<u8"),
+    ("channel", "<u2"),
+    ("msg_flags", "u1"),
+    ("dlc", "u1"),
+    ("arb_id", "<u4"),
+]
+
+#: one CAN_MESSAGE object: the common part, CAN_MSG_STRUCT ("<HBBL8s"); 48 bytes, no pad
+_OBJ = np.dtype([*_OBJ_COMMON, ("data", "u1", (8,))])
 
 #: one CAN_FD_MESSAGE object: the headers, CAN_FD_MSG_STRUCT ("<HBBLLBBB5x64s"); 116 bytes
 _OBJ_FD = np.dtype(
     [
-        ("sig", "S4"),
-        ("header_size", "<u2"),
-        ("header_version", "<u2"),
-        ("obj_size", "<u4"),
-        ("obj_type", "<u4"),
-        ("flags", "<u4"),
-        ("client_index", "<u2"),
-        ("object_version", "<u2"),
-        ("ts_ns", "<u8"),
-        ("channel", "<u2"),
-        ("msg_flags", "u1"),
-        ("dlc", "u1"),
-        ("arb_id", "<u4"),
+        *_OBJ_COMMON,
         ("frame_length", "<u4"),
         ("bit_count", "u1"),
         ("fd_flags", "u1"),

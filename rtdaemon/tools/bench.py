@@ -19,7 +19,7 @@ from rtdaemon.config import Config, load_config
 from rtdaemon.core.dynamics import RigidBodyModel
 from rtdaemon.core.observers import OBSERVER_KINDS, make_observer
 
-__all__ = ["machine_info", "time_calls", "observer_step_us", "Percentiles"]
+__all__ = ["machine_info", "time_calls", "percentiles_us", "observer_step_us", "Percentiles"]
 
 Percentiles = dict[str, float]
 
@@ -67,14 +67,19 @@ def time_calls(fn: Callable[[int], object], n_calls: int, warmup: int = 500) -> 
     finally:
         if was_enabled:
             gc.enable()
-    us = samples / 1e3
+    return percentiles_us(samples)
+
+
+def percentiles_us(samples_ns: np.ndarray) -> Percentiles:
+    """Median, p90, p99, p99.9 and max of ``samples_ns`` in µs, and their count ``n``."""
+    us = samples_ns / 1e3
     return {
         "median": float(np.median(us)),
         "p90": float(np.percentile(us, 90)),
         "p99": float(np.percentile(us, 99)),
         "p99.9": float(np.percentile(us, 99.9)),
         "max": float(us.max()),
-        "n": n_calls,
+        "n": int(us.size),
     }
 
 
@@ -206,20 +211,9 @@ def cycle_us(
                 gc.enable()
         state = loop.state.name
 
-    def pct(x: np.ndarray) -> Percentiles:
-        us = x / 1e3
-        return {
-            "median": float(np.median(us)),
-            "p90": float(np.percentile(us, 90)),
-            "p99": float(np.percentile(us, 99)),
-            "p99.9": float(np.percentile(us, 99.9)),
-            "max": float(us.max()),
-            "n": n_cycles,
-        }
-
     return {
-        "cpu": pct(cpu),
-        "wall": pct(wall),
+        "cpu": percentiles_us(cpu),
+        "wall": percentiles_us(wall),
         "state_at_end": state,
         "shadow": shadow,
         "raw_bus_log": raw_bus_log and audit,
