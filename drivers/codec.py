@@ -144,6 +144,8 @@ class FrameCodec:
         self._torque_fd = frame_set.of_kind(FrameKind.TORQUE_FD)[0]
         self._heartbeats = {m.index: m for m in frame_set.of_kind(FrameKind.HEARTBEAT)}
         self.stop_id = self._stop.frame_id
+        #: the STOP carries the reaction byte (drivers.tables.encode_reaction)
+        self.stop_has_reaction = len(self._stop.values) == 4
         self.sync_id = self._sync.frame_id
         self.encoder_ids = tuple(m.frame_id for m in self._encoders)
         self.torque_ids = tuple(m.frame_id for m in self._torques)
@@ -215,8 +217,21 @@ class FrameCodec:
         alive_counter: int,
         *,
         allow_clipping: bool = False,
+        reaction: int = 0,
     ) -> bytes:
-        """STOP: ``joint_mask`` bit i = joint i+1; ``cycle`` the SYNC cycle modulo 2^16."""
+        """STOP: ``joint_mask`` bit i = joint i+1; ``cycle`` the SYNC cycle modulo 2^16;
+        ``reaction`` the byte of :func:`drivers.tables.encode_reaction` (0: not said). A frame
+        set without the reaction signal takes only 0 (:attr:`stop_has_reaction`)."""
+        if self.stop_has_reaction:
+            return _encode(
+                self._stop,
+                (reason_code, joint_mask, cycle, reaction),
+                0,
+                alive_counter,
+                allow_clipping,
+            )
+        if reaction:
+            raise FrameValueError("STOP", "reaction", "this frame set's STOP has no reaction byte")
         return _encode(
             self._stop, (reason_code, joint_mask, cycle), 0, alive_counter, allow_clipping
         )

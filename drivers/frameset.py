@@ -93,6 +93,8 @@ _EXPECTED_VALUES: dict[FrameKind, tuple[str, ...]] = {
     FrameKind.PAYLOAD: ("mass_kg", "com_x_m", "com_y_m", "com_z_m"),
     FrameKind.SPEED_REQUEST: ("speed_scale", "joint_mask", "level", "cycle"),
 }
+#: STOP may carry the reaction asked of the drives after its three values (drivers.tables).
+_STOP_REACTION = ("reaction",)
 _EXPECTED_STATUS: dict[FrameKind, str | None] = {
     FrameKind.STOP: None,
     FrameKind.SYNC: None,
@@ -381,6 +383,8 @@ def _compile_message(message: cantools.database.can.Message) -> MessageLayout:
         )
     names = tuple(v.name for v in values)
     expected = _EXPECTED_VALUES.get(kind)
+    if kind is FrameKind.STOP and names == expected + _STOP_REACTION:
+        expected = names  # the optional reaction byte (a frame set from before it has none)
     if expected is None:  # torque frames
         expected = tuple(f"torque_j{j + 1}_nm" for j in _torque_joints(message))
     if names != expected:

@@ -18,8 +18,9 @@ The rules, each with the reason:
   the first torque frame 0x191, and a 16-bit joint mask then holds every joint.
 * **Joint masks** (STOP, SPEED_REQUEST): bit i = joint i + 1, range 0 .. 2^n - 1, so a bit
   beyond the last joint cannot be encoded. 8 bits up to 8 joints (the shipped layout); 9 to 16
-  joints take a 16-bit mask, and the following signals move one byte (STOP gives up a byte of
-  its reserved field, SPEED_REQUEST its reserved byte): both frames stay 8 bytes, so the bus
+  joints take a 16-bit mask, and the following signals move one byte (STOP gives up its
+  reserved byte, its ``reaction`` stays in byte 5 in both layouts; SPEED_REQUEST gives up
+  its reserved byte): both frames stay 8 bytes, so the bus
   budget does not change. A mask wider than its joints would be a silent truncation; a
   :class:`~drivers.errors.FrameSetError` was the other choice, and would refuse real arms
   (a 7-axis arm on a linear track has 8, a dual-arm cell more).
@@ -258,11 +259,12 @@ def generate_dbc(
     if wide_mask:
         out.append(sg("joint_mask", 8, 16, False, "1", "0", mask_max, "", drives_csv))
         out.append(sg("cycle", 24, 16, False, "1", "0", "65535", "", drives_csv))
-        out.append(sg("reserved", 40, 8, False, "1", "0", "0", "", drives_csv))
     else:
         out.append(sg("joint_mask", 8, 8, False, "1", "0", mask_max, "", drives_csv))
         out.append(sg("cycle", 16, 16, False, "1", "0", "65535", "", drives_csv))
-        out.append(sg("reserved", 32, 16, False, "1", "0", "0", "", drives_csv))
+        out.append(sg("reserved", 32, 8, False, "1", "0", "0", "", drives_csv))
+    # byte 5 in both layouts: the reaction asked of the drives (drivers.tables.encode_reaction)
+    out.append(sg("reaction", 40, 8, False, "1", "0", "255", "", drives_csv))
     out += trailer(48, None, drives_csv) + [""]
 
     # SPEED_REQUEST
@@ -393,8 +395,20 @@ def generate_dbc(
         '(drivers.tables.StopReason).";',
         f'CM_ SG_ {STOP_ID} joint_mask "Bit i set = joint i+1 concerned; bits {n} and above '
         'are not joints (zero).";',
-        f'CM_ SG_ {STOP_ID} reserved "Zero; kept so STOP stays 8 bytes and can grow without a '
-        'new identifier.";',
+        *(
+            []
+            if wide_mask
+            else [
+                f'CM_ SG_ {STOP_ID} reserved "Zero; kept so STOP stays 8 bytes and can grow '
+                'without a new identifier.";'
+            ]
+        ),
+        f'CM_ SG_ {STOP_ID} reaction "The reaction asked of the drives '
+        "(drivers.tables.encode_reaction): low nibble the stop category, 0 not said (the "
+        "drive's own stop), 1/2/3 = IEC 60204-1 category 0/1/2; high nibble the release after "
+        "the stop, 0 hold, 1 back off, 2 float (gravity-compensated, torque-free). It was the "
+        "second reserved byte: a sender that knows no reaction sends 0, which means what STOP "
+        'always meant.";',
         f'CM_ BO_ {SPEED_REQUEST_ID} "Slow-down request from the daemon to the robot controller '
         "when a residual reaches the contact level but not the stop threshold. Id 0x020: below "
         "STOP (a stop always wins arbitration), above SYNC and every sensor frame, so a queued "

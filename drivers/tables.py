@@ -11,7 +11,11 @@ __all__ = [
     "DriveStatus",
     "NmtState",
     "SpeedRequestLevel",
+    "StopCategory",
     "StopReason",
+    "StopRelease",
+    "decode_reaction",
+    "encode_reaction",
 ]
 
 #: CiA 301 pre-defined connection set: function code base + node id = COB-ID.
@@ -92,6 +96,42 @@ class StopReason(IntEnum):
     OPERATOR = 7
     SHUTDOWN = 8
     INTERNAL_ERROR = 9
+
+
+class StopCategory(IntEnum):
+    """Low nibble of the STOP frame's ``reaction``: the stop category asked (IEC 60204-1).
+
+    0 means *not said*: the drive applies its own configured stop (category 1 on the simulated
+    drives), so a STOP from a sender that knows no reaction means what it always meant.
+    """
+
+    DEFAULT = 0
+    CATEGORY_0 = 1  # uncontrolled: power removed at once (brakes)
+    CATEGORY_1 = 2  # controlled stop, then power removed
+    CATEGORY_2 = 3  # controlled stop, power kept (servo holds)
+
+
+class StopRelease(IntEnum):
+    """High nibble of the STOP frame's ``reaction``: what follows the stop (a clamp's release)."""
+
+    NONE = 0  # hold where stopped
+    BACK_OFF = 1  # retract along the external torque the drives measure, a configured distance
+    FLOAT = 2  # gravity-compensated, torque-free: the body pushes the arm away
+
+
+def encode_reaction(category: int | None, release: int = 0) -> int:
+    """The ``reaction`` byte: ``category`` 0/1/2 (None: not said) and a :class:`StopRelease`."""
+    cat = StopCategory.DEFAULT if category is None else StopCategory(int(category) + 1)
+    return int(cat) | (int(StopRelease(release)) << 4)
+
+
+def decode_reaction(value: int) -> tuple[int | None, StopRelease]:
+    """(stop category 0/1/2 or None when not said, release) of a ``reaction`` byte; unknown
+    codes read as not said / no release (the drive's own stop: the safe side)."""
+    low, high = value & 0x0F, (value >> 4) & 0x0F
+    category = low - 1 if 1 <= low <= 3 else None
+    release = StopRelease(high) if high in (0, 1, 2) else StopRelease.NONE
+    return category, release
 
 
 class SpeedRequestLevel(IntEnum):

@@ -164,8 +164,8 @@ def _encode(layout, values, status, alive):
         return C.encode_torque(C.torque_ids.index(layout.frame_id), values, status, alive)
     if kind is FrameKind.TORQUE_FD:
         return C.encode_torque_fd(values, status, alive)
-    if kind is FrameKind.STOP:
-        return C.encode_stop(*values, alive)
+    if kind is FrameKind.STOP:  # reason, mask, cycle and (the shipped layout) the reaction
+        return C.encode_stop(*values[:3], alive, reaction=values[3] if len(values) > 3 else 0)
     if kind is FrameKind.SYNC:
         return C.encode_sync(*values, alive)
     if kind is FrameKind.PAYLOAD:

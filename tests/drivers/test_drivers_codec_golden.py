@@ -21,7 +21,17 @@ GOLDEN = [
         0x010,
         lambda: C.encode_stop(1, 0x08, 0x1234, 5),
         "01 08 34 12 00 00 05 C4",
-        (1, 0x08, 0x1234),
+        (1, 0x08, 0x1234, 0),
+        0,
+        5,
+    ),
+    # the same STOP asking category 1 (code 2) and a back-off release (1 in the high nibble):
+    # byte 5, the reaction, 0x12; every other byte but the CRC as above
+    (
+        0x010,
+        lambda: C.encode_stop(1, 0x08, 0x1234, 5, reaction=0x12),
+        "01 08 34 12 00 12 05 E8",
+        (1, 0x08, 0x1234, 0x12),
         0,
         5,
     ),

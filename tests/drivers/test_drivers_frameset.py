@@ -10,7 +10,7 @@ from drivers.tables import DaqStatus, DriveStatus, NmtState, StopReason
 
 #: name: (id, length, is_fd, struct format) -- the frame set at a glance
 LAYOUTS = {
-    "STOP": (0x010, 8, False, "<BBHHBB"),
+    "STOP": (0x010, 8, False, "<BBHBBBB"),
     "SPEED_REQUEST": (0x020, 8, False, "<BBBHBBB"),
     "SYNC": (0x080, 4, False, "<HBB"),
     **{f"ENCODER_J{j}": (0x180 + j, 8, False, "<ihBB") for j in range(1, 8)},

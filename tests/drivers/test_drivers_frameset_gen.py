@@ -119,7 +119,9 @@ def test_every_joint_count_compiles_and_round_trips(n):
         assert got == pytest.approx(torques, abs=0.005)
     mask = 2**n - 1
     d = codec.decode(codec.stop_id, codec.encode_stop(1, mask, 9, 0)).raise_for_status()
-    assert d.values == (1, mask, 9)
+    assert d.values == (1, mask, 9, 0)  # reaction 0: not said
+    d = codec.decode(codec.stop_id, codec.encode_stop(1, mask, 9, 0, reaction=0x23))
+    assert d.raise_for_status().values == (1, mask, 9, 0x23)  # byte 5 in both mask widths
     for j in range(n):
         d = codec.decode(codec.encoder_ids[j], codec.encode_encoder(j, 1.5, -3.0, 0, 1))
         assert d.raise_for_status().values == pytest.approx((1.5, -3.0))
