@@ -336,10 +336,19 @@ class CycleSection:
     rt_priority: int = num(0, 99, default=80, doc="SCHED_FIFO priority asked for (0: don't ask)")
 
 
+#: ``bus.profile``: the fieldbus profiles (rtdaemon.fieldbus.open_fieldbus builds each)
+FieldbusProfile = Literal["native"]
+
+
 @dataclass(frozen=True, kw_only=True)
 class BusSection:
-    """How the CAN bus is opened; from this file only, never from ~/.canrc or the environment."""
+    """How the fieldbus is opened; from this file only, never from ~/.canrc or the environment."""
 
+    profile: FieldbusProfile = opt(
+        "native",
+        doc="what is spoken on the wire (rtdaemon.fieldbus.interface): native (this project's "
+        "DBC frame set on CAN)",
+    )
     interface: Literal["virtual", "socketcan", "udp_multicast"] = opt("virtual")
     channel: str = opt("rtdaemon0")
     fd: bool = opt(False, doc="CAN FD frame set (one torque frame) instead of classical")
