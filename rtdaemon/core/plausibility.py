@@ -2,7 +2,7 @@
 
 A frame with a valid CRC and alive counter can still carry a value no joint produces (a
 drive's firmware fault, an encoder glitch, a DAQ channel gone wild, a forger who knows the
-CRC). The collector (:mod:`rtdaemon.cycle.collect`) tests every decoded frame against the bounds
+CRC). The collector (:mod:`rtdaemon.fieldbus.collect`) tests every decoded frame against the bounds
 built here, as plain float comparisons on the values it has just unpacked (no numpy on the hot
 path); only a value outside a bound is looked at closer, by :meth:`PlausibilityBounds.explain`.
 

@@ -1,7 +1,8 @@
 """The cycle: read → compute → decide → write → record, at a fixed rate.
 
 :mod:`.loop` runs one cycle; :mod:`.supervisor` alone owns the safety state (STARTING / ARMED /
-STOPPED, the latch, re-arm); :mod:`.faults` judges one cycle's evidence; :mod:`.collect` checks and
-keeps the frames of a cycle; :mod:`.clock` says when cycles start; :mod:`.latch` persists the two
-facts that must survive the process; :mod:`.service` is ``rtdaemon run``.
+STOPPED, the latch, re-arm); :mod:`.faults` judges one cycle's evidence (with the fieldbus's book
+of the cycle's inputs, :mod:`rtdaemon.fieldbus.interface`); :mod:`.clock` says when cycles
+start; :mod:`.latch` persists the two facts that must survive the process; :mod:`.service` is
+``rtdaemon run``.
 """

@@ -30,7 +30,7 @@ import numpy as np
 
 from drivers import DaqStatus, DriveStatus, NmtState, StopReason
 from rtdaemon.config import FaultSection
-from rtdaemon.cycle.collect import FrameCollector
+from rtdaemon.fieldbus.interface import SourceBook
 
 __all__ = [
     "FaultCode",
@@ -123,8 +123,6 @@ _DRIVE_FAULT_STATES = frozenset(
 #: what a drive reports once it obeyed our STOP: no news while STOPPED
 _QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
 _OPERATIONAL = int(NmtState.OPERATIONAL)
-#: at most this many bus exceptions are taken in one cycle's collection; the first trips
-MAX_BUS_EXCEPTIONS_PER_CYCLE = 8
 
 
 @dataclass(slots=True)
@@ -192,7 +190,7 @@ class FaultMonitor:
     def __init__(
         self,
         limits: FaultSection,
-        collector: FrameCollector,
+        collector: SourceBook,
         period_s: float,
         *,
         node_ids: tuple[int, ...] = (),
@@ -217,6 +215,9 @@ class FaultMonitor:
         self._errors_seen = 0
         #: why the start-up self-test refused (error frames not enabled), else None
         self.self_test_failure: str | None = None
+        #: why the fieldbus could not bring its devices to operation (an SDO abort, a wrong
+        #: identity, a subdevice that stays out of OP): ``(FaultCode name, detail)``, else None
+        self.start_failure: tuple[str, dict[str, Any]] | None = None
         self.verdict = Verdict()
         self._t_start_s: float | None = None
         self._hb_deadline_s = -math.inf  # first cycle: judge the heartbeats
@@ -229,6 +230,11 @@ class FaultMonitor:
     def set_self_test(self, ok: bool, what: str) -> None:
         """The error-frame self-test's result (at start, and again before a re-arm)."""
         self.self_test_failure = None if ok else what
+
+    def set_start_failure(self, failure: tuple[str, dict[str, Any]] | None) -> None:
+        """The fieldbus start-up's result (at start, and again before a re-arm): a failure is
+        judged every cycle, so the daemon stays STOPPED saying why."""
+        self.start_failure = failure
 
     def check(self, ev: CycleEvidence) -> Verdict:
         """Judge one cycle: the first fault found, with its detail."""
@@ -269,6 +275,8 @@ class FaultMonitor:
             or c.bus_error is not None
             or c.implausible is not None
             or self.self_test_failure is not None
+            or self.start_failure is not None
+            or c.profile_fault is not None
             or ev.frames_over_budget
             or ev.internal_error is not None
             or ev.payload_refused is not None
@@ -441,6 +449,11 @@ class FaultMonitor:
             self.last_seen[FaultCode.BUS_ERROR] = cycle
             v.detail = {"error_class": "self_test", "reason": self.self_test_failure}
             return FaultCode.BUS_ERROR
+        if self.start_failure is not None:
+            code = FaultCode[self.start_failure[0]]
+            self.last_seen[code] = cycle
+            v.detail = {"error_class": "start_up", **self.start_failure[1]}
+            return code
         if ev.receive_errors:
             self.receive_errors += len(ev.receive_errors)
             self.last_seen[FaultCode.BUS_ERROR] = cycle
@@ -461,6 +474,12 @@ class FaultMonitor:
                 "safe_state": HEARTBEAT_LOSS_NOTE,
             }
             return FaultCode.BUS_ERROR
+        if c.profile_fault is not None:
+            name, detail = c.profile_fault
+            code = FaultCode[name]
+            self.last_seen[code] = cycle
+            v.detail = dict(detail)
+            return code
         if c.bus_error is not None:
             self.last_seen[FaultCode.BUS_ERROR] = cycle
             v.detail = {**c.bus_error.as_fields(), "counts": dict(c.error_classes)}
@@ -520,6 +539,8 @@ class FaultMonitor:
                 return f"node {node} heartbeat state {state}, not OPERATIONAL"
         if self.self_test_failure is not None:
             return f"error frames not enabled: {self.self_test_failure}"
+        if self.start_failure is not None:
+            return f"the fieldbus start-up failed: {self.start_failure[1].get('why', '')}"
         if fault is FaultCode.SENSOR_FAULT:
             for k, status in enumerate(c.daq_status):
                 if int(status) not in _DAQ_REARM_STATES:

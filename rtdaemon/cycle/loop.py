@@ -2,12 +2,14 @@
 
 The daemon owns the cycle, as a CANopen master does. Every cycle it
 
-1. waits for the cycle's start (:mod:`rtdaemon.cycle.clock`) and sends SYNC with the counter;
-2. **reads**: drains its receive queue *in this thread* (no Notifier thread) until every
-   expected frame is in or, waiting for more, the collection deadline passes; whatever arrives,
-   it stops after the frame budget or at the next cycle's start (a flood: the rest is left
-   unread, and the cycle trips BAD_FRAMES); every frame is checked
-   for length, CRC and alive counter (:mod:`rtdaemon.cycle.collect`);
+1. waits for the cycle's start (:mod:`rtdaemon.cycle.clock`) and starts the cycle on the wire
+   (:meth:`rtdaemon.fieldbus.interface.Fieldbus.begin_cycle`: SYNC with the counter on CAN);
+2. **reads**: the fieldbus (:mod:`rtdaemon.fieldbus.interface`, the profile ``bus.profile``
+   names) reads the cycle's inputs *in this thread* into its book until every source is in
+   or, waiting for more, the collection deadline passes; whatever arrives, it stops after its
+   budget or at the next cycle's start (a flood: the rest is left unread, and the cycle trips
+   BAD_FRAMES); on the native profile every frame is checked for length, CRC and alive
+   counter (:mod:`rtdaemon.fieldbus.collect`);
 3. **computes**: θ → q, q̇ (:mod:`rtdaemon.core.joint_state`), then the residual pipeline
    (:mod:`rtdaemon.core.pipeline`: the rigid-body terms, friction compensation, the observers —
    MESO primary, GM shadow — and the detection levels that follow the state);
@@ -18,7 +20,7 @@ The daemon owns the cycle, as a CANopen master does. Every cycle it
    and the daemon's heartbeat;
 6. **records** the cycle into the audit trail (a memcpy; the writer thread does the I/O).
 
-Nothing the bus does ends supervision: the fieldbus (:mod:`rtdaemon.fieldbus.native`) turns
+Nothing the bus does ends supervision: the fieldbus (:mod:`rtdaemon.fieldbus.interface`) turns
 every exception on receive or send into evidence (BUS_ERROR), and the loop keeps cycling and
 keeps trying to send STOP. An exception in the cycle's own computation is INTERNAL_ERROR. No
 counter on the cycle's path can overflow: Python integers are unbounded, and what goes into the
@@ -57,25 +59,24 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers import DriveStatus, FrameCodec, NmtState, StopReason
+from drivers import FrameCodec, NmtState, StopReason
 from rtdaemon.config import Config, check_frame_set, frame_codec
 from rtdaemon.core.joint_state import LinkStateEstimator
 from rtdaemon.core.payload import check_payload
 from rtdaemon.core.pipeline import LEVEL_COLLISION, LEVEL_CONTACT, ResidualPipeline
 from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.cycle.clock import Clock
-from rtdaemon.cycle.collect import FrameCollector
 from rtdaemon.cycle.faults import (
     HEARTBEAT_LOSS_NOTE,
-    MAX_BUS_EXCEPTIONS_PER_CYCLE,
     CycleEvidence,
     FaultCode,
     FaultMonitor,
 )
 from rtdaemon.cycle.sd_notify import Notifier
 from rtdaemon.cycle.supervisor import ARM_ON_TIME_CYCLES, State, Supervisor, Trip
-from rtdaemon.fieldbus.bus_errors import error_frame_self_test
-from rtdaemon.fieldbus.native import NativeFieldbus, bus_interface, local_frames_policy
+from rtdaemon.fieldbus import open_fieldbus
+from rtdaemon.fieldbus.interface import Fieldbus, ReadWindow, StartReport
+from rtdaemon.fieldbus.native import bus_interface, frame_budget_per_cycle, local_frames_policy
 from rtdaemon.identity import software_identity
 
 __all__ = [
@@ -118,19 +119,11 @@ CONTACT_SPEED_SCALE = 0.3
 REJECTION_EVENT_EVERY_CYCLES = 100
 
 
-def frame_budget_per_cycle(n_sources: int) -> int:
-    """Frames one cycle reads at most: four times what it expects (its sources, a heartbeat,
-    echoes), at least 64. More cannot come from healthy nodes on a real bus in one period (a
-    1 Mbit/s CAN bus carries ~20 frames per ms); the rest of a flood is left unread."""
-    return max(64, 4 * (n_sources + 2))
-
-
 # Enum members as module constants for the hot path: ``FaultCode.NONE`` is a class attribute
 # lookup through the enum's metaclass (~65 ns in CPython 3.11), a module global ~8 ns.
 _NO_FAULT = FaultCode.NONE
 _ARMED = State.ARMED
 _STOPPED = State.STOPPED
-_QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
 
 
 class _CycleTimes:
@@ -168,7 +161,10 @@ class _CycleTimes:
 
 
 class CycleLoop:
-    """The daemon's cycle on one bus, under one clock, recording into one audit trail.
+    """The daemon's cycle on one fieldbus, under one clock, recording into one audit trail.
+
+    ``bus``: a :class:`rtdaemon.fieldbus.interface.Fieldbus` (any profile), or a python-can bus
+    the profile ``bus.profile`` of ``cfg`` is opened on (:func:`rtdaemon.fieldbus.open_fieldbus`).
 
     ``start_latched``: come up STOPPED (True, or the reason as text); ``facts``: where the
     latch is persisted (:class:`rtdaemon.cycle.latch.SafetyFacts`; None in simulations).
@@ -177,7 +173,7 @@ class CycleLoop:
     def __init__(
         self,
         cfg: Config,
-        bus: can.BusABC,
+        bus: can.BusABC | Fieldbus,
         clock: Clock,
         trail: Any = None,
         *,
@@ -193,7 +189,6 @@ class CycleLoop:
         #: ``on_event(kind, cycle, fields)`` after every event is recorded (the service's
         #: journal lines and STATUS; it must only queue, never block)
         self._on_event = on_event
-        self.bus = bus
         self.clock = clock
         self.trail = trail
         # the config's bus.dbc, checked against its joints (a codec given by a test too)
@@ -208,30 +203,36 @@ class CycleLoop:
         period = cfg.cycle.period_s
         self.period_s = period
         self.fd = cfg.bus.fd
-        self.fieldbus = NativeFieldbus(
-            bus, self.codec, fd=self.fd, log_frame=trail.frame if trail is not None else None
-        )
         self.estimator = LinkStateEstimator(
             cfg.joint_array("gear_ratio"), cfg.joint_array("stiffness_nm_rad"), period
         )
         est = self.estimator
         self.plausibility = PlausibilityBounds.from_config(cfg, self.codec.encoder_resolution())
-        self.collector = FrameCollector(
-            self.codec,
-            n,
-            fd=self.fd,
-            motor_position_rad=est.motor_position_rad,
-            motor_velocity_rad_s=est.motor_velocity_rad_s,
-            torque_nm=est.torque_nm,
-            plausibility=self.plausibility,
+        if isinstance(bus, Fieldbus):
+            self.fieldbus: Fieldbus = bus
+        else:
+            self.fieldbus = open_fieldbus(
+                cfg,
+                bus,
+                codec=self.codec,
+                log_frame=trail.frame if trail is not None else None,
+                motor_position_rad=est.motor_position_rad,
+                motor_velocity_rad_s=est.motor_velocity_rad_s,
+                torque_nm=est.torque_nm,
+                plausibility=self.plausibility,
+            )
+        #: the transport the fieldbus runs on (a python-can bus for the CAN profiles)
+        self.bus = getattr(self.fieldbus, "bus", bus)
+        #: the fieldbus's book of the cycle's inputs (the frame collector on CAN)
+        self.collector = self.fieldbus.book
+        self.faults = FaultMonitor(
+            cfg.faults, self.collector, period, node_ids=self.fieldbus.node_ids
         )
-        nodes = tuple(range(1, n + 1)) + (self.codec.daq_node_id,)
-        self.faults = FaultMonitor(cfg.faults, self.collector, period, node_ids=nodes)
         self.evidence = CycleEvidence()
+        self._window = ReadWindow(clock.now)
+        self._window.lockstep = cfg.cycle.clock == "lockstep"
         self._times = _CycleTimes()
         self._t0: float | None = None  # set by start(); the supervisor begins in cycle one
-        self._frame_budget = frame_budget_per_cycle(self.collector.n_sources)
-        self._drop_local, self._local_policy = local_frames_policy(bus)
         # the realtime clock counts the periods it skipped; the lockstep clock has none
         self._has_skip = hasattr(clock, "skipped_cycles")
         self._skipped_seen = 0
@@ -340,10 +341,13 @@ class CycleLoop:
         self._wd_last = time.monotonic()
         if self._has_skip:
             self._skipped_seen = self.clock.skipped_cycles
-        ok, error_frames = error_frame_self_test(self.bus, bus_interface(self.bus))
+        fb = self.fieldbus
+        ok, error_frames = fb.self_test()
         # refuse to arm while it fails: a daemon deaf to bus-off and missing ACKs must not be
         # relied on
         self.faults.set_self_test(ok, error_frames)
+        # bring the devices to operation; a failure is judged every cycle (STOPPED, saying why)
+        report = self._start_fieldbus()
         self._event(
             "start",
             config_sha256=self.cfg.sha256,
@@ -360,6 +364,7 @@ class CycleLoop:
             detection=dataclasses.asdict(self.cfg.detection),
             friction_compensated=self.pipeline.friction.enabled,
             bus={
+                "profile": self.cfg.bus.profile,
                 "interface": self.cfg.bus.interface,
                 "channel": self.cfg.bus.channel,
                 "fd": self.fd,
@@ -367,10 +372,14 @@ class CycleLoop:
             },
             error_frames=error_frames,
             self_test_passed=ok,
-            local_frames=self._local_policy,
+            fieldbus={
+                **fb.describe(),
+                **report.fields,
+                "started": report.ok,
+                "why": report.why or None,
+            },
             plausibility_bounds=self.plausibility.as_fields(),
             fault_bounds=_bounds(self.cfg),
-            frame_budget_per_cycle=self._frame_budget,
             start_latched=self.start_latched,
             latched_reason=(self.supervisor.latched_reason.name if self.start_latched else None),
             software=software_identity(
@@ -407,7 +416,9 @@ class CycleLoop:
             blocker = f"not stopped (state {sup.state.name})"
         else:
             if self.faults.self_test_failure is not None:
-                self.faults.set_self_test(*error_frame_self_test(self.bus, bus_interface(self.bus)))
+                self.faults.set_self_test(*self.fieldbus.self_test())
+            if self.faults.start_failure is not None:
+                self._start_fieldbus()  # try again: the devices may have been fixed
             crossed = self.primary.residual is not None and bool(
                 self.detector.crossed(self.primary.residual)
             )
@@ -438,6 +449,20 @@ class CycleLoop:
         )
         self.notifier.stopping()
         self.clock.close()
+
+    def _start_fieldbus(self) -> Any:
+        """:meth:`Fieldbus.start`, never raising: a failure (or an exception from a profile)
+        is the fault judge's start failure until a later start succeeds."""
+        try:
+            report = self.fieldbus.start()
+        except Exception as exc:  # noqa: BLE001 - a profile's start must not end supervision
+            report = StartReport(
+                False, f"{type(exc).__name__}: {exc}"[:300], fault_code="BUS_ERROR"
+            )
+        self.faults.set_start_failure(
+            None if report.ok else (report.fault_code, {"why": report.why})
+        )
+        return report
 
     # ------------------------------------------------------------------ the cycle
 
@@ -474,7 +499,7 @@ class CycleLoop:
             self.collector.forget_previous()
         cpu0 = time.perf_counter()
         tm.thr0 = _thread_ns()
-        if not self.fieldbus.send_sync(cycle):
+        if not self.fieldbus.begin_cycle(cycle):
             self._send_failed(ev)
         tm.t_sync = t_sync = time.perf_counter()
         tm.cpu_before_wait = t_sync - cpu0
@@ -506,7 +531,7 @@ class CycleLoop:
             self._collision_fields,
             self.detector.joint_mask,
             collector.all_ever_got,
-            sup.shutdown_requested and self._drives_quick_stopped(),
+            sup.shutdown_requested and self.fieldbus.drives_quick_stopped(),
         )
         if level or self._in_contact:
             self._contact_episode(cycle, level)
@@ -520,7 +545,7 @@ class CycleLoop:
         tm.t_stop = np.nan
         stop = sup.stop_args
         if stop is not None:
-            if fb.send_stop(*stop):
+            if fb.write_stop(*stop):
                 tm.t_stop = time.perf_counter()
                 if stop != self._stop_said:
                     self._stop_sent(cycle, tm.t_cycle, stop)
@@ -532,7 +557,7 @@ class CycleLoop:
                 self.trail.dump(sup.trips[-1].reason.name.lower(), cycle)
         if cycle % self._hb_every == 0:
             state = NmtState.OPERATIONAL if sup.state is _ARMED else NmtState.PRE_OPERATIONAL
-            if not fb.send_heartbeat(int(state)):
+            if not fb.write_heartbeat(int(state)):
                 self._send_failed(None)
 
     def _record_cycle(self, code: FaultCode) -> None:
@@ -727,10 +752,6 @@ class CycleLoop:
             fields["shadow_residual_nm"] = [round(float(r), 4) for r in self.shadow.residual]
         return fields
 
-    def _drives_quick_stopped(self) -> bool:
-        c = self.collector
-        return c.complete and all(int(s) == _QUICK_STOP for s in c.drive_status)
-
     def _stop_sent(self, cycle: int, t_cycle: float, stop: tuple[int, int, int]) -> None:
         """The first STOP of a trip (or of a latched start, or a shutdown) is on the bus."""
         self._stop_said = stop
@@ -761,81 +782,14 @@ class CycleLoop:
         self._rejection_logged = cycle
 
     def _collect(self, ev: CycleEvidence) -> None:
-        """Drain the receive queue until the cycle's frames are in, the deadline passes, or
-        the frame budget is spent; bus exceptions become evidence."""
-        collector = self.collector
-        collector.begin_cycle()
-        t_cycle = self._times.t_cycle
-        read = self.fieldbus.read
-        clock = self.clock
-        trail = self.trail
-        lockstep = self._lockstep
-        drop_local = self._drop_local
-        # Two time bounds: waiting for frames still to come ends at the collection deadline;
-        # reading frames already queued ends one period after the collection began at the
-        # latest (a flood costs at most the period; the frame budget usually ends it sooner).
-        # Frames already queued are all read, even once the cycle's set is complete: after a
-        # hiccup the daemon catches up in one cycle (the collector lets a source's next frame
-        # supersede its previous one) instead of staying a cycle behind for good.
-        deadline = t_cycle + self._deadline_fraction * self.period_s
-        read_until = clock.now() + self.period_s
-        budget = self._frame_budget
-        n_read = 0
-        t_last = np.nan
-        # time spent polling an empty queue for frames still to come (realtime only): waiting,
-        # not work, so the trace's work figures leave it out
-        idle_since = None
-        wait = 0.0
-        while True:
-            msg, error = read()
-            if msg is None:
-                if error is not None:
-                    ev.receive_errors.append(error)
-                    if len(ev.receive_errors) >= MAX_BUS_EXCEPTIONS_PER_CYCLE:
-                        break
-                    continue
-                if lockstep or collector.complete:
-                    break
-                now = clock.now()
-                if now >= deadline:
-                    break
-                if idle_since is None:
-                    idle_since = now
-                continue
-            t_rx = clock.now()
-            if idle_since is not None:
-                wait += t_rx - idle_since
-                idle_since = None
-            n_read += 1
-            if trail is not None:
-                trail.frame(msg)
-            if msg.is_error_frame or not msg.is_rx:
-                # one test on the hot path for the rare cases
-                if msg.is_error_frame:
-                    collector.accept_error_frame(msg.arbitration_id, msg.data)
-                    fresh = False
-                elif drop_local:
-                    collector.accept_own_frame(msg.arbitration_id)
-                    fresh = False
-                else:
-                    fresh = collector.accept(msg.arbitration_id, msg.data, t_rx)
-            else:
-                fresh = collector.accept(msg.arbitration_id, msg.data, t_rx)
-            if fresh:
-                t_last = time.perf_counter()
-            if n_read >= budget:
-                # a flood: what the bus cannot carry in a period is not read in this one
-                ev.frames_over_budget = n_read
-                break
-            if not lockstep and t_rx >= read_until:
-                # a whole period spent reading: a timing matter (this cycle overruns, and the
-                # next one counts the miss), not an integrity one; only the count is a flood
-                break
-        if idle_since is not None:
-            wait += clock.now() - idle_since
-        self.last_wait_s = wait
-        collector.end_cycle()
-        self._times.t_last = t_last
+        """The fieldbus reads the cycle's inputs into its book, within the cycle's window."""
+        w = self._window
+        w.deadline_s = self._times.t_cycle + self._deadline_fraction * self.period_s
+        w.read_until_s = self.clock.now() + self.period_s
+        fb = self.fieldbus
+        fb.read(ev, w)
+        self.last_wait_s = fb.last_wait_s
+        self._times.t_last = fb.t_last_fresh
 
     def _send_failed(self, ev: CycleEvidence | None) -> None:
         """The bus refused a frame: evidence now (SYNC, before the decision) or next cycle.

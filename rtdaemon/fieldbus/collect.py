@@ -37,7 +37,7 @@ foreign master.
 from __future__ import annotations
 
 from collections import Counter
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -226,6 +226,8 @@ class FrameCollector:
         self._prev_pos: list[float] = list(self._nan_list)
         #: the first implausible value this cycle: (0-based joint, Quantity, value), else None
         self.implausible: tuple[int, str, float] | None = None
+        #: the native frame set's faults are all judged from the counters above
+        self.profile_fault: tuple[str, dict[str, Any]] | None = None
 
     @property
     def complete(self) -> bool:

@@ -29,7 +29,9 @@ Profiles (``bus.profile`` in the config, :func:`rtdaemon.fieldbus.open_fieldbus`
 
 from __future__ import annotations
 
+import time
 from collections import Counter
+from collections.abc import Callable
 from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -38,7 +40,17 @@ if TYPE_CHECKING:
     from rtdaemon.core.plausibility import PlausibilityBounds
     from rtdaemon.fieldbus.bus_errors import ErrorFrame
 
-__all__ = ["Fieldbus", "ReadEvidence", "ReadWindow", "SourceBook", "StartReport"]
+__all__ = [
+    "Fieldbus",
+    "MAX_BUS_EXCEPTIONS_PER_CYCLE",
+    "ReadEvidence",
+    "ReadWindow",
+    "SourceBook",
+    "StartReport",
+]
+
+#: at most this many transport exceptions are taken in one cycle's read; the first trips
+MAX_BUS_EXCEPTIONS_PER_CYCLE = 8
 
 
 class ReadEvidence(Protocol):
@@ -46,9 +58,9 @@ class ReadEvidence(Protocol):
     is one): the transport's exceptions as text, a flood's size."""
 
     #: exceptions the transport raised on receive this cycle (``Type: message``), at most
-    #: :data:`rtdaemon.cycle.faults.MAX_BUS_EXCEPTIONS_PER_CYCLE`
+    #: :data:`MAX_BUS_EXCEPTIONS_PER_CYCLE`
     receive_errors: list[str]
-    #: inputs read this cycle beyond the window's budget (a flood), else 0
+    #: inputs read this cycle beyond the profile's budget (a flood), else 0
     frames_over_budget: int
 
 
@@ -59,7 +71,7 @@ class SourceBook(Protocol):
     an EtherCAT subdevice's input image): ``n_sources`` of them, named ``source_names``.
     Values land in the arrays (views of the θ→q estimator's buffers), only from inputs that
     passed every check; a rejected input never updates a value and is counted by reason in
-    ``rejected`` (the reasons of :class:`rtdaemon.cycle.collect.Rejection`, and a profile's
+    ``rejected`` (the reasons of :class:`rtdaemon.fieldbus.collect.Rejection`, and a profile's
     own). ``drive_status`` holds :class:`drivers.DriveStatus` codes (a profile with a CiA 402
     statusword condenses it into them), ``heartbeat_state`` the CiA 301 NMT state per node.
     """
@@ -119,17 +131,19 @@ class SourceBook(Protocol):
 
 class ReadWindow:
     """When one cycle's :meth:`Fieldbus.read` may wait and until when it may read (clock
-    times, s), and how many inputs it may take: the loop's bounds, the profile's loop."""
+    times, s): the loop's bounds, the profile's loop. How many inputs one read takes at most
+    is the profile's (a flood beyond it is left unread and reported in
+    ``ev.frames_over_budget``)."""
 
-    __slots__ = ("deadline_s", "read_until_s", "budget", "lockstep")
+    __slots__ = ("now", "deadline_s", "read_until_s", "lockstep")
 
-    def __init__(self) -> None:
+    def __init__(self, now: Callable[[], float] = time.monotonic) -> None:
+        #: the cycle clock's time (simulated in lockstep): receive times and the bounds below
+        self.now = now
         #: waiting for inputs still to come ends here (the collection deadline)
         self.deadline_s = 0.0
         #: reading inputs already queued ends here (one period after the read began)
         self.read_until_s = 0.0
-        #: inputs read at most (a flood beyond it is left unread: BAD_FRAMES)
-        self.budget = 0
         #: lockstep: everything due is already queued; never wait
         self.lockstep = False
 
@@ -138,11 +152,22 @@ class StartReport:
     """What :meth:`Fieldbus.start` found: ``ok`` False refuses to arm (the daemon runs,
     STOPPED, saying ``why``); ``fields`` go into the start event."""
 
-    __slots__ = ("ok", "why", "fields")
+    __slots__ = ("ok", "why", "fault_code", "fields")
 
-    def __init__(self, ok: bool = True, why: str = "", fields: dict[str, Any] | None = None):
+    def __init__(
+        self,
+        ok: bool = True,
+        why: str = "",
+        fields: dict[str, Any] | None = None,
+        *,
+        fault_code: str = "DRIVE_FAULT",
+    ) -> None:
         self.ok = ok
         self.why = why
+        #: how a failure is judged (a :class:`rtdaemon.cycle.faults.FaultCode` member name):
+        #: DRIVE_FAULT for a device that refused (SDO abort, wrong identity, not operational),
+        #: BUS_ERROR for a transport that did not come up
+        self.fault_code = fault_code
         self.fields: dict[str, Any] = fields or {}
 
 
@@ -152,13 +177,19 @@ class Fieldbus(Protocol):
 
     #: the config's ``bus.profile`` this implements
     profile: str
-    #: the cycle's inputs and their evidence
-    book: SourceBook
+
+    @property
+    def book(self) -> SourceBook:
+        """The cycle's inputs and their evidence."""
+        ...
+
     #: the nodes whose heartbeats the judge consumes (drives, DAQ); () when the profile's
     #: life signs are judged otherwise (EtherCAT: the working counter, AL status)
     node_ids: tuple[int, ...]
     #: the last refused send: (identifier, error text); the loop clears it once reported
     last_send_error: tuple[int, str] | None
+    #: refused sends so far
+    send_failures: int
     #: wall time the last read spent waiting for inputs still to come, s (not work)
     last_wait_s: float
     #: perf_counter time of the last fresh input of the last read (NaN: none)

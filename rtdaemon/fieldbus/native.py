@@ -1,17 +1,21 @@
-"""The native profile: today's DBC frame set on a python-can bus, as the cycle uses it.
+"""The native profile: this project's DBC frame set on a python-can bus.
 
-The cycle talks to the bus only through :class:`NativeFieldbus`: :meth:`~NativeFieldbus.read`
-one frame, :meth:`~NativeFieldbus.send_sync`, :meth:`~NativeFieldbus.send_stop`,
-:meth:`~NativeFieldbus.send_heartbeat`, :meth:`~NativeFieldbus.send_speed_request` (to the robot
-controller), :meth:`~NativeFieldbus.shutdown`. Nothing the bus raises
-leaves this class: a receive that raises (python-can's ``CanOperationError`` for a udp datagram
-it cannot unpack, ``OSError`` ENETDOWN from SocketCAN, anything else a driver throws) is
-returned as an error text the fault judge turns into BUS_ERROR; a refused send returns False and
-says why. The loop keeps cycling and keeps trying to send STOP whatever the bus does.
+:class:`NativeFieldbus` is the :class:`rtdaemon.fieldbus.interface.Fieldbus` of the frame set
+the DBC describes (``bus.dbc``): :meth:`~NativeFieldbus.begin_cycle` sends SYNC,
+:meth:`~NativeFieldbus.read` drains the receive queue into the frame collector
+(:class:`rtdaemon.fieldbus.collect.FrameCollector`, its :class:`SourceBook`),
+:meth:`~NativeFieldbus.write_stop` and :meth:`~NativeFieldbus.write_heartbeat` send the
+daemon's frames, :meth:`~NativeFieldbus.send_speed_request` asks the robot controller to slow
+down. Nothing the bus raises leaves this class: a receive that raises (python-can's
+``CanOperationError`` for a udp datagram it cannot unpack, ``OSError`` ENETDOWN from SocketCAN,
+anything else a driver throws) is an error text in the cycle's evidence, which the fault judge
+turns into BUS_ERROR; a refused send returns False and says why. The loop keeps cycling and
+keeps trying to send STOP whatever the bus does.
 
-Every frame the daemon sends is handed to the audit trail with the time it was handed to the
-bus (``time.time()``, the base python-can stamps received frames with) and the channel received
-frames carry, so the bus log's time line is one monotonic line in both directions.
+Every frame, received or sent, is handed to the audit trail; a sent frame with the time it was
+handed to the bus (``time.time()``, the base python-can stamps received frames with) and the
+channel received frames carry, so the bus log's time line is one monotonic line in both
+directions.
 """
 
 from __future__ import annotations
@@ -22,11 +26,31 @@ from collections.abc import Callable
 from typing import Any
 
 import can
+import numpy as np
 
-from drivers import FrameCodec, SpeedRequestLevel, make_message, next_counter
+from drivers import DriveStatus, FrameCodec, SpeedRequestLevel, make_message, next_counter
 from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
+from rtdaemon.core.plausibility import PlausibilityBounds
+from rtdaemon.fieldbus.bus_errors import error_frame_self_test
+from rtdaemon.fieldbus.collect import FrameCollector
+from rtdaemon.fieldbus.interface import (
+    MAX_BUS_EXCEPTIONS_PER_CYCLE,
+    ReadEvidence,
+    ReadWindow,
+    StartReport,
+)
 
-__all__ = ["NativeFieldbus", "bus_interface", "local_frames_policy"]
+__all__ = ["NativeFieldbus", "bus_interface", "frame_budget_per_cycle", "local_frames_policy"]
+
+_QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
+
+
+def frame_budget_per_cycle(n_sources: int) -> int:
+    """Frames one cycle reads at most: four times what it expects (its sources, a heartbeat,
+    echoes), at least 64. More cannot come from healthy nodes on a real bus in one period (a
+    1 Mbit/s CAN bus carries ~20 frames per ms); the rest of a flood is left unread."""
+    return max(64, 4 * (n_sources + 2))
+
 
 #: python-can bus class -> the interface name of the config
 _BUS_CLASS_INTERFACE = {
@@ -72,7 +96,13 @@ def _error_text(exc: BaseException) -> str:
 
 
 class NativeFieldbus:
-    """SYNC, STOP and heartbeat out, frames in, on one python-can bus; never raises."""
+    """SYNC, STOP and heartbeat out, frames in, on one python-can bus; never raises.
+
+    ``motor_position_rad``, ``motor_velocity_rad_s``, ``torque_nm``: where the collector
+    decodes the values (views of the θ→q estimator's input buffer), else its own arrays;
+    ``plausibility``: the bounds the collector judges values by (None: not judged)."""
+
+    profile = "native"
 
     def __init__(
         self,
@@ -81,11 +111,31 @@ class NativeFieldbus:
         *,
         fd: bool,
         log_frame: Callable[[can.Message], None] | None = None,
+        motor_position_rad: np.ndarray | None = None,
+        motor_velocity_rad_s: np.ndarray | None = None,
+        torque_nm: np.ndarray | None = None,
+        plausibility: PlausibilityBounds | None = None,
     ) -> None:
         self.bus = bus
         self.codec = codec
         self.fd = fd
         self._log_frame = log_frame
+        n = codec.n_joints
+        self.book = self.collector = FrameCollector(
+            codec,
+            n,
+            fd=fd,
+            motor_position_rad=motor_position_rad,
+            motor_velocity_rad_s=motor_velocity_rad_s,
+            torque_nm=torque_nm,
+            plausibility=plausibility,
+        )
+        #: the CANopen nodes whose heartbeats are consumed: the drives and the DAQ
+        self.node_ids: tuple[int, ...] = tuple(range(1, n + 1)) + (codec.daq_node_id,)
+        self.frame_budget = frame_budget_per_cycle(self.book.n_sources)
+        self._drop_local, self.local_policy = local_frames_policy(bus)
+        self.last_wait_s = 0.0
+        self.t_last_fresh = float("nan")
         self._recv = bus.recv
         self._send = bus.send
         # the channel received frames carry, so a log has one channel: virtual stamps its
@@ -120,16 +170,109 @@ class NativeFieldbus:
         #: the last send failure: (can_id, error text), for the evidence of this cycle
         self.last_send_error: tuple[int, str] | None = None
 
+    # ------------------------------------------------------------------ start
+
+    def start(self) -> StartReport:
+        """Nothing to configure: the native nodes speak the frame set from power-on."""
+        return StartReport(fields={"frame_budget_per_cycle": self.frame_budget})
+
+    def self_test(self) -> tuple[bool, str]:
+        """Error frames enabled on SocketCAN (see :func:`error_frame_self_test`)."""
+        return error_frame_self_test(self.bus, bus_interface(self.bus))
+
+    def describe(self) -> dict[str, Any]:
+        return {"profile": self.profile, "local_frames": self.local_policy}
+
     # ------------------------------------------------------------------ receive
 
-    def read(self) -> tuple[can.Message | None, str | None]:
-        """One frame from the receive queue without waiting: ``(msg, None)``, ``(None, None)``
-        when the queue is empty, ``(None, error text)`` when the bus raised."""
+    def _recv_one(self) -> tuple[can.Message | None, str | None]:
         try:
             return self._recv(0), None
         except Exception as exc:  # noqa: BLE001 - anything from the bus is evidence, not a crash
             self.receive_errors += 1
             return None, _error_text(exc)
+
+    def read(self, ev: ReadEvidence, window: ReadWindow) -> None:
+        """Drain the receive queue into the collector until the cycle's frames are in, the
+        window's deadline passes, or its frame budget is spent; bus exceptions become
+        evidence.
+
+        Two time bounds: waiting for frames still to come ends at ``window.deadline_s``;
+        reading frames already queued ends at ``window.read_until_s`` at the latest (a flood
+        costs at most the period; the frame budget usually ends it sooner). Frames already
+        queued are all read, even once the cycle's set is complete: after a hiccup the daemon
+        catches up in one cycle (the collector lets a source's next frame supersede its
+        previous one) instead of staying a cycle behind for good."""
+        collector = self.collector
+        collector.begin_cycle()
+        recv_one = self._recv_one
+        now = window.now
+        log = self._log_frame
+        lockstep = window.lockstep
+        drop_local = self._drop_local
+        deadline = window.deadline_s
+        read_until = window.read_until_s
+        budget = self.frame_budget
+        n_read = 0
+        t_last = np.nan
+        # time spent polling an empty queue for frames still to come (realtime only): waiting,
+        # not work, so the trace's work figures leave it out
+        idle_since = None
+        wait = 0.0
+        while True:
+            msg, error = recv_one()
+            if msg is None:
+                if error is not None:
+                    ev.receive_errors.append(error)
+                    if len(ev.receive_errors) >= MAX_BUS_EXCEPTIONS_PER_CYCLE:
+                        break
+                    continue
+                if lockstep or collector.complete:
+                    break
+                t_now = now()
+                if t_now >= deadline:
+                    break
+                if idle_since is None:
+                    idle_since = t_now
+                continue
+            t_rx = now()
+            if idle_since is not None:
+                wait += t_rx - idle_since
+                idle_since = None
+            n_read += 1
+            if log is not None:
+                log(msg)
+            if msg.is_error_frame or not msg.is_rx:
+                # one test on the hot path for the rare cases
+                if msg.is_error_frame:
+                    collector.accept_error_frame(msg.arbitration_id, msg.data)
+                    fresh = False
+                elif drop_local:
+                    collector.accept_own_frame(msg.arbitration_id)
+                    fresh = False
+                else:
+                    fresh = collector.accept(msg.arbitration_id, msg.data, t_rx)
+            else:
+                fresh = collector.accept(msg.arbitration_id, msg.data, t_rx)
+            if fresh:
+                t_last = time.perf_counter()
+            if n_read >= budget:
+                # a flood: what the bus cannot carry in a period is not read in this one
+                ev.frames_over_budget = n_read
+                break
+            if not lockstep and t_rx >= read_until:
+                # a whole period spent reading: a timing matter (this cycle overruns, and the
+                # next one counts the miss), not an integrity one; only the count is a flood
+                break
+        if idle_since is not None:
+            wait += now() - idle_since
+        self.last_wait_s = wait
+        collector.end_cycle()
+        self.t_last_fresh = t_last
+
+    def drives_quick_stopped(self) -> bool:
+        c = self.collector
+        return c.complete and all(int(s) == _QUICK_STOP for s in c.drive_status)
 
     # ------------------------------------------------------------------ send
 
@@ -148,7 +291,8 @@ class NativeFieldbus:
             self._log_frame(msg)
         return True
 
-    def send_sync(self, cycle: int) -> bool:
+    def begin_cycle(self, cycle: int) -> bool:
+        """SYNC with the cycle number and its alive counter."""
         ok = self._put(
             self.codec.sync_id, self.codec.encode_sync(cycle & 0xFFFF, self._sync_counter)
         )
@@ -195,7 +339,7 @@ class NativeFieldbus:
         self._speed_sent_cycle = self._cycle
         return ok
 
-    def send_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
+    def write_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
         ok = self._put(
             self.codec.stop_id,
             self.codec.encode_stop(
@@ -205,7 +349,7 @@ class NativeFieldbus:
         self._stop_counter = next_counter(self._stop_counter)
         return ok
 
-    def send_heartbeat(self, nmt_state: int) -> bool:
+    def write_heartbeat(self, nmt_state: int) -> bool:
         ok = self._put(
             self._hb_id, self.codec.encode_heartbeat(self._hb_node, nmt_state, self._hb_counter)
         )

@@ -14,7 +14,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from faultrig import FakeErrFilterSocket  # noqa: E402
 
 from drivers import default_codec  # noqa: E402
-from rtdaemon.cycle.collect import FrameCollector  # noqa: E402
 from rtdaemon.cycle.loop import State  # noqa: E402
 from rtdaemon.fieldbus.bus_errors import (  # noqa: E402
     CAN_ERR,
@@ -22,6 +21,7 @@ from rtdaemon.fieldbus.bus_errors import (  # noqa: E402
     decode_error_frame,
     error_frame_self_test,
 )
+from rtdaemon.fieldbus.collect import FrameCollector  # noqa: E402
 
 
 def test_class_table_is_linux_can_error_h():

@@ -7,7 +7,7 @@ import pytest
 from drivers import default_codec
 from rtdaemon.config import load_config
 from rtdaemon.core.plausibility import ENCODER_NOISE_MARGIN_RAD, PlausibilityBounds
-from rtdaemon.cycle.collect import FrameCollector
+from rtdaemon.fieldbus.collect import FrameCollector
 
 CFG = load_config(Path(__file__).resolve().parents[2] / "config" / "dcra7.yaml")
 CODEC = default_codec()

@@ -30,7 +30,7 @@ from hypothesis import strategies as st
 
 from drivers import FrameKind, FrameStatus, default_codec
 from drivers.e2e import e2e_p01_crc
-from rtdaemon.cycle.collect import FrameCollector
+from rtdaemon.fieldbus.collect import FrameCollector
 
 CODEC = default_codec()
 N_JOINTS = CODEC.n_joints

@@ -236,7 +236,7 @@ def test_estimate_ignores_motion_and_adds_to_the_model_payload():
 
 def _collector():
     from drivers import default_codec
-    from rtdaemon.cycle.collect import FrameCollector
+    from rtdaemon.fieldbus.collect import FrameCollector
 
     return FrameCollector(default_codec(), 7, fd=True)
 
@@ -319,18 +319,18 @@ def test_send_speed_request_encodes_rate_limits_and_turns_errors_into_evidence()
     codec = default_codec()
     bus = _Bus()
     fb = NativeFieldbus(bus, codec, fd=True)
-    fb.send_sync(100)
+    fb.begin_cycle(100)
     assert fb.send_speed_request(0.25, 0x08) is True
     (msg,) = bus.sent[1:]
     d = codec.decode_speed_request(bytes(msg.data))
     assert d.values == (64 / 255, 0x08, 1, 100)  # 0.25 * 255 = 63.75 -> 64; CONTACT; the cycle
     # inside the window: held, not sent, not a failure
     for k in range(1, SPEED_REQUEST_MIN_INTERVAL_CYCLES):
-        fb.send_sync(100 + k)
+        fb.begin_cycle(100 + k)
         assert fb.send_speed_request(0.2, 0x08) is True
     assert len(bus.sent) == 1 + SPEED_REQUEST_MIN_INTERVAL_CYCLES
     assert fb.speed_requests_held == SPEED_REQUEST_MIN_INTERVAL_CYCLES - 1
-    fb.send_sync(100 + SPEED_REQUEST_MIN_INTERVAL_CYCLES)
+    fb.begin_cycle(100 + SPEED_REQUEST_MIN_INTERVAL_CYCLES)
     assert fb.send_speed_request(1.0, 0) is True  # withdrawn: level NONE
     assert codec.decode_speed_request(bytes(bus.sent[-1].data)).values == (1.0, 0, 0, 110)
     assert codec.decode_speed_request(bytes(bus.sent[-1].data)).alive_counter == 1
