@@ -55,10 +55,21 @@ def main(argv: list[str] | None = None) -> int:
         help="the drives brake when the daemon's heartbeat (or SYNC) is silent "
         "this long (default: the node's 30 ms)",
     )
+    parser.add_argument(
+        "--fault",
+        action="append",
+        default=[],
+        help="ethercat profile only: inject KIND@CYCLE[:SUBDEVICE] (sim_bus.ecat.network)",
+    )
     args = parser.parse_args(argv)
     try:
         cfg = load_config(args.config)
         scenario = load_scenario(args.scenario, cfg)
+        if cfg.bus.profile == "ethercat":
+            # a simulated EtherCAT line on the simulator's end of the veth pair, not a CAN bus
+            from sim_bus.ecat.network import main as ethercat_main
+
+            return ethercat_main(cfg, scenario, args)
         b = cfg.bus
         bus = open_bus(
             b.interface,

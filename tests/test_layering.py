@@ -30,7 +30,11 @@ def _module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-@pytest.mark.parametrize("path", sorted((ROOT / "sim_bus").glob("*.py")), ids=lambda p: p.name)
+@pytest.mark.parametrize(
+    "path",
+    sorted((ROOT / "sim_bus").rglob("*.py")),
+    ids=lambda p: str(p.relative_to(ROOT / "sim_bus")),
+)
 def test_sim_bus_never_imports_the_daemon_cycle(path):
     assert not {
         m
