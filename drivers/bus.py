@@ -10,6 +10,9 @@ shadow a name either) and instantiates that class with exactly the arguments giv
 Backends:
 
 * ``virtual``: in-process; ``fd`` selects the advertised protocol. No bitrate exists.
+* ``inprocess``: this project's in-process channel without ``virtual``'s deep copy per frame
+  (:mod:`drivers.inprocess`), for the lockstep rig and the cycle benchmark; not a config's
+  ``bus.interface`` (nothing outside the process can be on it).
 * ``socketcan``: ``channel`` is the netdev (``vcan0``, ``can0``). Error frames are requested
   (python-can's ``ignore_rx_error_frames=False`` sets ``CAN_RAW_ERR_FILTER`` to all error
   classes; the kernel delivers them as ``is_error_frame`` messages, and python-can only logs if
@@ -39,6 +42,7 @@ __all__ = ["SUPPORTED_INTERFACES", "make_message", "open_bus"]
 
 #: interface name -> (module, class), as in python-can's ``can.interfaces.BACKENDS``.
 _BACKENDS: dict[str, tuple[str, str]] = {
+    "inprocess": ("drivers.inprocess", "InProcessBus"),
     "socketcan": ("can.interfaces.socketcan", "SocketcanBus"),
     "udp_multicast": ("can.interfaces.udp_multicast", "UdpMulticastBus"),
     "virtual": ("can.interfaces.virtual", "VirtualBus"),
@@ -141,7 +145,10 @@ def open_bus(
         # these are set from the named arguments; a second source would be ambiguous
         raise BusConfigError(f"{interface}: pass {sorted(reserved)} as named arguments only")
     kwargs: dict[str, Any] = dict(extra)
-    if interface == "virtual":
+    if interface == "inprocess":
+        kwargs["fd"] = fd
+        kwargs["receive_own_messages"] = receive_own_messages
+    elif interface == "virtual":
         kwargs["protocol"] = can.CanProtocol.CAN_FD if fd else can.CanProtocol.CAN_20
         kwargs["receive_own_messages"] = receive_own_messages
     elif interface == "socketcan":

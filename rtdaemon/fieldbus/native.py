@@ -56,6 +56,7 @@ def frame_budget_per_cycle(n_sources: int) -> int:
 _BUS_CLASS_INTERFACE = {
     "SocketcanBus": "socketcan",
     "VirtualBus": "virtual",
+    "InProcessBus": "inprocess",
     "UdpMulticastBus": "udp_multicast",
 }
 

@@ -139,8 +139,11 @@ def cycle_us(
     shadow: bool = True,
     raw_bus_log: bool = True,
     audit: bool = True,
+    transport: str = "inprocess",
 ) -> dict:
-    """One full daemon cycle on ``virtual`` in lockstep against drives holding the arm still.
+    """One full daemon cycle in lockstep against drives holding the arm still, on ``transport``:
+    ``inprocess`` (:mod:`drivers.inprocess`, the default: what is measured is the daemon) or
+    python-can's ``virtual`` (which deep-copies every frame for every receiver).
 
     Per cycle: SYNC out, all frames in and decoded with their counters and CRCs, θ→q, dynamics,
     the primary and (``shadow``) the shadow observer, decision, trace record and raw frame log.
@@ -188,6 +191,7 @@ def cycle_us(
             audit_parent=audit_dir or tmp,
             run_name="bench",
             lossless=False,
+            transport=transport,  # type: ignore[arg-type]  # the CLI's choices
         ) as rig,
     ):
         loop = rig.loop
@@ -220,6 +224,7 @@ def cycle_us(
         "audit": audit,
         "fd": cfg.bus.fd,
         "n_joints": cfg.n_joints,
+        "transport": transport,
     }
 
 

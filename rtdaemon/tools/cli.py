@@ -68,10 +68,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
             shadow=not args.no_shadow,
             raw_bus_log=not args.no_frame_log,
             audit=not args.no_audit,
+            transport=args.transport,
         )
         print(
             f"one full cycle, {cfg.n_joints} joints, {'CAN FD' if cfg.bus.fd else 'classical'}"
-            f" on virtual, lockstep, {cfg.observer.primary}"
+            f" on {args.transport}, lockstep, {cfg.observer.primary}"
             f"{'' if args.no_shadow else ' + ' + str(cfg.observer.shadow) + ' shadow'}, "
             + (
                 "no audit trail"
@@ -629,6 +630,13 @@ def build_parser() -> argparse.ArgumentParser:
     )
     bench.add_argument(
         "--no-shadow", action="store_true", help="cycle: without the shadow observer"
+    )
+    bench.add_argument(
+        "--transport",
+        choices=("inprocess", "virtual"),
+        default="inprocess",
+        help="cycle: the in-process bus (default: no copy per frame; measures the daemon) or "
+        "python-can's virtual (deep-copies every frame)",
     )
     bench.add_argument(
         "--no-audit",

@@ -32,7 +32,7 @@ import itertools
 import os
 from collections.abc import Callable, Iterable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import numpy as np
 
@@ -83,7 +83,9 @@ class Rig:
     :param hold_q: otherwise a ``HoldingArm`` holding this pose (default :func:`holding_pose`),
         its frames passed through ``tamper``.
     :param responder: otherwise ``responder(cfg, bus_sim)`` makes the drives.
-    :param bus_channel: the ``virtual`` channel (default: one private to this rig).
+    :param bus_channel: the in-process channel (default: one private to this rig).
+    :param transport: ``virtual`` (python-can's, the default) or ``inprocess``
+        (:mod:`drivers.inprocess`: no deep copy per frame, for the cycle benchmark).
     :param receive_own_messages: for the daemon's bus.
     :param sniffer: open a third bus on the channel (:attr:`bus_sniffer`).
     :param wrap_bus: ``wrap_bus(bus_daemon)`` is the bus the loop gets (called once
@@ -106,6 +108,7 @@ class Rig:
         tamper: Tamper | None = None,
         responder: Callable[[Config, can.BusABC], Responder] | None = None,
         bus_channel: str | None = None,
+        transport: Literal["virtual", "inprocess"] = "virtual",
         receive_own_messages: bool = False,
         sniffer: bool = False,
         wrap_bus: Callable[[can.BusABC], can.BusABC] | None = None,
@@ -133,11 +136,11 @@ class Rig:
         fd = cfg.bus.fd
         try:
             self.bus_daemon = open_bus(
-                "virtual", self.channel, fd=fd, receive_own_messages=receive_own_messages
+                transport, self.channel, fd=fd, receive_own_messages=receive_own_messages
             )
-            self.bus_sim = bus_sim = open_bus("virtual", self.channel, fd=fd)
+            self.bus_sim = bus_sim = open_bus(transport, self.channel, fd=fd)
             if sniffer:
-                self.bus_sniffer = open_bus("virtual", self.channel, fd=fd)
+                self.bus_sniffer = open_bus(transport, self.channel, fd=fd)
             # one codec for both sides: the config's bus.dbc unless a test gives its own
             self.codec = codec if codec is not None else frame_codec(cfg)
             self.node: Any = self._drives(bus_sim, scenario, hold_q, tamper, responder)

@@ -135,4 +135,8 @@ def test_extra_cannot_override_named_arguments():
 
 def test_backend_table_matches_python_can():
     for name in SUPPORTED_INTERFACES:
+        if name == "inprocess":  # this project's own (drivers.inprocess), not python-can's
+            assert _BACKENDS[name] == ("drivers.inprocess", "InProcessBus")
+            assert name not in can.interfaces.BACKENDS
+            continue
         assert _BACKENDS[name] == can.interfaces.BACKENDS[name]
