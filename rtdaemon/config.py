@@ -337,7 +337,7 @@ class CycleSection:
 
 
 #: ``bus.profile``: the fieldbus profiles (rtdaemon.fieldbus.open_fieldbus builds each)
-FieldbusProfile = Literal["native", "ethercat"]
+FieldbusProfile = Literal["native", "cia402", "ethercat"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -359,6 +359,89 @@ class BusSection:
     receive_own_messages: bool = opt(False, doc="must stay false in production")
     dbc: str | None = opt(
         None, doc="frame set (DBC), relative to the config file; unset: the shipped dcra7.dbc"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class EthercatSection:
+    """The ``ethercat`` profile (rtdaemon.fieldbus.ethercat): the daemon as EtherCAT master
+    (pysoem) on ``bus.channel``, n CiA 402 drives then a strain-gauge DAQ in line order."""
+
+    sim_channel: str = opt(
+        "ecat1", doc="the simulator's end of the veth pair (python -m sim_bus); never the robot's"
+    )
+    drive_identity: tuple[int, ...] = num(
+        0,
+        2**32 - 1,
+        default=(0xE7C, 0x00402007, 0x00010000),
+        doc="SII/0x1018 vendor id, product code, revision every drive must report",
+    )
+    daq_identity: tuple[int, ...] = num(
+        0,
+        2**32 - 1,
+        default=(0xE7C, 0x0000DA07, 0x00010000),
+        doc="SII/0x1018 vendor id, product code, revision the DAQ must report",
+    )
+    position_increments_per_rev: int = num(
+        2, 2**31 - 1, default=524288, doc="0x6064/0x606C increments per motor revolution"
+    )
+    quick_stop_option_code: int = num(
+        5, 8, default=6, doc="0x605A written to every drive (5-8: the drive stays in Quick Stop)"
+    )
+    quick_stop_confirm_cycles: int = num(
+        1, 10_000, default=5, doc="every drive reports Quick Stop Active within this many cycles"
+    )
+    receive_timeout_us: int = num(
+        10, 1_000_000, default=2000, doc="receive_processdata timeout (a frame not back: lost)"
+    )
+    start_timeout_s: float = num(
+        0.0, 60.0, lo_open=True, default=5.0, doc="every state and Operation Enabled within this"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class Cia402Section:
+    """The ``cia402`` profile (rtdaemon.fieldbus.cia402): CANopen drives on node ids 1..n and a
+    torque DAQ, configured at start-up by SDO from this section and the EDS files."""
+
+    eds_drive: str = opt("cia402_drive.eds", doc="the drives' EDS, relative to the config file")
+    eds_daq: str = opt("cia402_daq.eds", doc="the torque DAQ's EDS, relative to the config file")
+    daq_node_id: int = num(1, 127, default=8, doc="the DAQ's node id (drives: 1..n)")
+    daemon_node_id: int = num(1, 127, default=127, doc="the daemon's heartbeat node id")
+    drive_identity: tuple[int, ...] = num(
+        0,
+        2**32 - 1,
+        default=(0x3A9, 0x00402001, 0x00010000),
+        doc="0x1018 vendor id, product code, revision every drive must report",
+    )
+    daq_identity: tuple[int, ...] = num(
+        0,
+        2**32 - 1,
+        default=(0x3A9, 0x00402002, 0x00010000),
+        doc="0x1018 vendor id, product code, revision the DAQ must report",
+    )
+    position_increments_per_rev: int = num(
+        2, 2**31 - 1, default=2**22, doc="0x6064/0x606C increments per motor revolution"
+    )
+    sync_counter_overflow: int = num(
+        0, 240, default=0, doc="0x1019: 0 a 0-byte SYNC, 2..240 a SYNC counter to this value"
+    )
+    heartbeat_ms: int = num(1, 65535, default=100, doc="0x1017 producer heartbeat of every node")
+    drive_consumer_ms: int = num(
+        1, 65535, default=30, doc="0x1016: the nodes' consumer time for the daemon's heartbeat"
+    )
+    quick_stop_option_code: int = num(
+        0, 8, default=6, doc="0x605A written to every drive (6: quick stop ramp, stay)"
+    )
+    quick_stop_confirm_s: float = num(
+        0.0, 1.0, lo_open=True, default=0.005, doc="Quick Stop Active confirmed within this"
+    )
+    sdo_timeout_s: float = num(0.0, 10.0, lo_open=True, default=0.5, doc="SDO response timeout")
+    bootup_timeout_s: float = num(
+        0.0, 60.0, lo_open=True, default=2.0, doc="every BOOT_UP after NMT reset within this"
+    )
+    enable_timeout_s: float = num(
+        0.0, 60.0, lo_open=True, default=2.0, doc="a drive reaches Operation Enabled within this"
     )
 
 
@@ -700,6 +783,7 @@ class Config:
     compensation: CompensationSection = section(CompensationSection)
     cycle: CycleSection = section(CycleSection)
     bus: BusSection = section(BusSection)
+    cia402: Cia402Section = section(Cia402Section)
     ethercat: EthercatSection = section(EthercatSection)
     audit: AuditSection = section(AuditSection)
     faults: FaultSection = section(FaultSection)

@@ -97,7 +97,13 @@ def main(argv: list[str] | None = None) -> int:
                 if args.heartbeat_consumer_s is None
                 else {"heartbeat_consumer_s": args.heartbeat_consumer_s}
             )
-            node = SimNode(cfg, scenario, bus, **extra)
+            if cfg.bus.profile == "cia402":
+                from sim_bus.cia402 import Cia402SimNode
+
+                # its own process: run_standalone serves SDO and NMT from the start, no pump
+                node = Cia402SimNode(cfg, scenario, bus, pump=False, **extra)
+            else:
+                node = SimNode(cfg, scenario, bus, **extra)
         except ContactError as exc:
             print(f"sim_bus: {args.scenario}: {exc}", file=sys.stderr)
             return EXIT_USAGE

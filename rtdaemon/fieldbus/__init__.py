@@ -51,4 +51,16 @@ def open_fieldbus(
             torque_nm=torque_nm,
             plausibility=plausibility,
         )
+    if profile == "cia402":
+        from rtdaemon.fieldbus.cia402 import Cia402Fieldbus
+
+        return Cia402Fieldbus(
+            cfg,
+            bus,
+            log_frame=log_frame,
+            motor_position_rad=motor_position_rad,
+            motor_velocity_rad_s=motor_velocity_rad_s,
+            torque_nm=torque_nm,
+            plausibility=plausibility,
+        )
     raise ValueError(f"bus.profile {profile!r} has no fieldbus")  # the config refuses it first

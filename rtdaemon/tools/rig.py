@@ -189,6 +189,10 @@ class Rig:
             raise ValueError("give one of scenario, hold_q/tamper, responder")
         if responder is not None:
             return responder(self.cfg, bus_sim)
+        if scenario is not None and self.cfg.bus.profile == "cia402":
+            from sim_bus.cia402 import Cia402SimNode
+
+            return Cia402SimNode(self.cfg, scenario, bus_sim, codec=self.codec)
         if scenario is not None:
             from sim_bus.node import SimNode
 

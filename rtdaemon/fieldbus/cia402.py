@@ -1,0 +1,976 @@
+"""The ``cia402`` profile: CANopen CiA 402 servo drives and a torque DAQ, through ``canopen``.
+
+Drives on node ids 1..n (one per joint), the strain-gauge DAQ on ``cia402.daq_node_id``, the
+daemon the NMT master and SYNC producer, heartbeating as node ``cia402.daemon_node_id``.
+
+**Start-up** (:meth:`Cia402Fieldbus.start`, with ``canopen``'s SDO client and NMT master on a
+``can.Notifier`` that runs only during start-up):
+
+1. NMT *reset communication* to all nodes; every node's BOOT_UP (0x700 + id, one byte 0) is
+   awaited (``cia402.bootup_timeout_s``);
+2. identity 0x1018 sub 1–3 (vendor id, product code, revision) read by SDO and checked against
+   the config (``cia402.drive_identity`` / ``daq_identity``);
+3. written by SDO: communication cycle period 0x1006 (µs, the cycle's period), SYNC counter
+   overflow 0x1019, producer heartbeat time 0x1017, consumer heartbeat time 0x1016 sub 1 (the
+   daemon's node and ``cia402.drive_consumer_ms``), quick stop option code 0x605A (drives), and
+   the PDO mapping (:data:`DRIVE_TPDOS`, :data:`DAQ_TPDOS`, :data:`DRIVE_RPDOS`: synchronous
+   TPDOs, an asynchronous RPDO for the controlword so a quick stop acts on receipt) through
+   ``canopen``'s ``PdoMap.save``; the DAQ's torque resolution 0x2002 read back;
+4. the PDO codecs compiled from ``canopen``'s maps (:mod:`drivers.cia402_codec`);
+5. NMT *start* to every node, then each drive walked through the CiA 402 state machine to
+   Operation Enabled by controlword RPDOs, the statusword read back by SDO after each step.
+
+Any SDO abort ends the start-up with its code and CiA 301 name (:func:`drivers.cia402.
+sdo_abort_name`) in the :class:`StartReport`; the daemon then runs STOPPED and says why.
+
+**Per cycle** no ``canopen`` object is touched: :meth:`begin_cycle` sends SYNC (0 bytes, or 1
+byte with the counter 1..0x1019's overflow value when it is set); :meth:`read` drains the
+receive queue and routes each frame by COB-ID through a dict built at start-up:
+
+* synchronous TPDOs: decoded by the compiled struct codecs into the θ→q estimator's buffers
+  (position, velocity in increments → motor rad; the DAQ's torques in its resolution → Nm);
+  a PDO of the wrong length is rejected (``wrong_length``); a second PDO of one COB-ID after
+  one SYNC is a second producer (CANopen has no counter or CRC in a PDO: one producer per
+  COB-ID is all there is) and a fault; a PDO stamped before this cycle's SYNC is late, not
+  fresh;
+* EMCY (0x80 + node): ``DRIVE_FAULT`` with the error code, its CiA 301/402 name
+  (:func:`drivers.cia402.emcy_error_name`), the error register; an error reset (code 0) only
+  noted;
+* heartbeats (0x700 + node, 1 byte CiA 301): the NMT state per node for the judge's consumer
+  time; a BOOT_UP or any state other than OPERATIONAL is the judge's ``heartbeat_alarm``;
+* a SYNC, NMT command, RPDO or the daemon's heartbeat from another node: ``foreign_master``;
+  SDO traffic (a stock tool reading objects) is counted, not judged.
+
+**STOP**: :meth:`write_stop` sends the controlword *quick stop* (0x0002) by RPDO to every drive
+in the cycle it is called (the mask is the daemon's; on CANopen every drive stops); the
+drives' statusword must show Quick Stop Active (or, for 0x605A options 1–4, Switch On Disabled
+after it) within ``cia402.quick_stop_confirm_s``, else ``DRIVE_FAULT`` "quick stop not
+confirmed" names the drives.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+import time
+from collections import Counter
+from collections.abc import Callable
+from typing import Any
+
+import can
+import numpy as np
+
+from drivers import DaqStatus, DriveStatus, make_message
+from drivers.cia402 import (
+    STATE_MASKS,
+    Command,
+    DriveState,
+    NmtCommand,
+    Od,
+    QuickStopOption,
+    drive_state,
+    emcy_error_name,
+    next_command,
+    sdo_abort_name,
+)
+from drivers.cia402_codec import PdoCodec, PdoLayoutError, compile_pdo
+from drivers.tables import NmtState
+from rtdaemon.config import Config
+from rtdaemon.core.plausibility import PlausibilityBounds, Quantity
+from rtdaemon.fieldbus.bus_errors import ErrorFrame, decode_error_frame
+from rtdaemon.fieldbus.collect import Rejection
+from rtdaemon.fieldbus.interface import ReadEvidence, ReadWindow, StartReport
+
+__all__ = [
+    "DAQ_TPDOS",
+    "DRIVE_RPDOS",
+    "DRIVE_TPDOS",
+    "Cia402Book",
+    "Cia402Fieldbus",
+    "Cia402Rejection",
+    "quick_stop_confirmed",
+]
+
+#: the drives' TPDOs (synchronous, every SYNC): the encoder's position and velocity in one,
+#: the statusword and torque actual value in the other
+DRIVE_TPDOS: tuple[tuple[tuple[int, int], ...], ...] = (
+    ((Od.POSITION_ACTUAL_VALUE, 0), (Od.VELOCITY_ACTUAL_VALUE, 0)),
+    ((Od.STATUSWORD, 0), (Od.TORQUE_ACTUAL_VALUE, 0)),
+)
+#: the drives' RPDO: the controlword alone (asynchronous: acted on when received)
+DRIVE_RPDOS: tuple[tuple[tuple[int, int], ...], ...] = (((Od.CONTROLWORD, 0),),)
+#: the DAQ's TPDOs: joint torques 1–4, then 5–7 and the DAQ status (dcra7; n joints: ceil
+#: (n / 4) PDOs, the status in the last)
+DAQ_TORQUE_OBJECT = int(Od.MANUFACTURER_JOINT_TORQUE)
+DAQ_STATUS_OBJECT = 0x2001
+DAQ_RESOLUTION_OBJECT = 0x2002
+#: RPDO transmission type: asynchronous (manufacturer/event), acted on receipt
+RPDO_ASYNC = 255
+#: TPDO transmission type: synchronous, every SYNC
+TPDO_SYNC_EVERY = 1
+
+
+def daq_tpdos(n_joints: int) -> tuple[tuple[tuple[int, int], ...], ...]:
+    """The DAQ's TPDO mapping for ``n_joints`` (four INTEGER16 torques per PDO)."""
+    rows: list[list[tuple[int, int]]] = []
+    for j in range(n_joints):
+        if j % 4 == 0:
+            rows.append([])
+        rows[-1].append((DAQ_TORQUE_OBJECT, j + 1))
+    if len(rows[-1]) == 4:
+        rows.append([])
+    rows[-1].append((DAQ_STATUS_OBJECT, 0))
+    return tuple(tuple(r) for r in rows)
+
+
+DAQ_TPDOS = daq_tpdos(7)
+
+_OPERATIONAL = int(NmtState.OPERATIONAL)
+_QS_ACTIVE = int(DriveState.QUICK_STOP_ACTIVE)
+
+#: CiA 402 state -> the DriveStatus code the judge reads (warning folded in below)
+_DRIVE_STATUS: dict[DriveState, DriveStatus] = {
+    DriveState.NOT_READY_TO_SWITCH_ON: DriveStatus.NOT_READY_TO_SWITCH_ON,
+    DriveState.SWITCH_ON_DISABLED: DriveStatus.SWITCH_ON_DISABLED,
+    DriveState.READY_TO_SWITCH_ON: DriveStatus.READY_TO_SWITCH_ON,
+    DriveState.SWITCHED_ON: DriveStatus.SWITCHED_ON,
+    DriveState.OPERATION_ENABLED: DriveStatus.OPERATION_ENABLED,
+    DriveState.QUICK_STOP_ACTIVE: DriveStatus.QUICK_STOP_ACTIVE,
+    DriveState.FAULT_REACTION_ACTIVE: DriveStatus.FAULT_REACTION_ACTIVE,
+    DriveState.FAULT: DriveStatus.FAULT,
+    DriveState.UNKNOWN: DriveStatus.FAULT,
+}
+
+
+def _status_table() -> list[int]:
+    """statusword (its low 7 bits and the warning bit) -> DriveStatus, as one 256-entry list:
+    one index per frame on the hot path instead of the mask search."""
+    out = []
+    for low in range(256):
+        state = drive_state(low & 0x7F)
+        code = _DRIVE_STATUS[state]
+        if code is DriveStatus.OPERATION_ENABLED and low & 0x80:
+            code = DriveStatus.OPERATION_ENABLED_WARNING
+        out.append(int(code))
+    return out
+
+
+_STATUS_OF_LOW_BYTE = _status_table()
+_ = STATE_MASKS  # the table above is Table 30 (drivers.cia402.STATE_MASKS), expanded
+
+
+class Cia402Rejection:
+    """Rejection reasons only CANopen has (beside :class:`~rtdaemon.fieldbus.collect.Rejection`)."""
+
+    #: a second PDO of one COB-ID after one SYNC: two producers (or a babbling node)
+    SECOND_PRODUCER = "second_producer"
+    #: a PDO received before this cycle's SYNC went out (the previous cycle's, read late)
+    LATE_PDO = "late_pdo"
+
+
+def quick_stop_confirmed(statusword: int, option: int) -> bool:
+    """Whether a drive's statusword confirms a quick stop under 0x605A ``option``: Quick Stop
+    Active; for options that leave it (0–4: coast, or ramp then Switch On Disabled) Switch On
+    Disabled too."""
+    state = drive_state(statusword)
+    if state is DriveState.QUICK_STOP_ACTIVE:
+        return True
+    return option <= int(QuickStopOption.SLOW_DOWN_ON_VOLTAGE_LIMIT) and (
+        state is DriveState.SWITCH_ON_DISABLED
+    )
+
+
+class Cia402Book:
+    """The cycle's inputs and evidence on CANopen (a :class:`~rtdaemon.fieldbus.interface.
+    SourceBook`). Sources: the drives' position/velocity TPDOs (0..n-1), the DAQ's TPDOs
+    (n..n+d-1, so ``daq_status[k]`` is source n+k as the judge reads it), then the drives'
+    status TPDOs."""
+
+    def __init__(
+        self,
+        n_joints: int,
+        n_daq_pdos: int,
+        *,
+        motor_position_rad: np.ndarray,
+        motor_velocity_rad_s: np.ndarray,
+        torque_nm: np.ndarray,
+        plausibility: PlausibilityBounds | None,
+    ) -> None:
+        n = n_joints
+        self.n = n
+        self.n_sources = 2 * n + n_daq_pdos
+        self.source_names = (
+            [f"tpdo_position_j{j + 1}" for j in range(n)]
+            + [f"tpdo_torque_daq_{k + 1}" for k in range(n_daq_pdos)]
+            + [f"tpdo_status_j{j + 1}" for j in range(n)]
+        )
+        self.motor_position_rad = motor_position_rad
+        self.motor_velocity_rad_s = motor_velocity_rad_s
+        self.torque_nm = torque_nm
+        self.drive_status = np.full(n, int(DriveStatus.SWITCH_ON_DISABLED), dtype=np.int16)
+        self.daq_status = np.zeros(n_daq_pdos, dtype=np.int16)
+        self.payload_announced: Any = None
+        self._got: list[bool] = [False] * self.n_sources
+        self._none_got = [False] * self.n_sources
+        self._t_rx: list[float] = [math.nan] * self.n_sources
+        self.n_got = 0
+        self.ever_got = np.zeros(self.n_sources, dtype=bool)
+        self.all_ever_got = False
+        self.status_alarm = False
+        self.rejected: Counter[str] = Counter()
+        self.rejected_this_cycle = 0
+        self.last_rejection: tuple[str, int] | None = None
+        self.accepted = 0
+        self.heartbeat_state: dict[int, int] = {}
+        self.heartbeat_t_rx_s: dict[int, float] = {}
+        self.heartbeat_news = False
+        self.heartbeat_alarm: tuple[int, int] | None = None
+        self.bus_error: ErrorFrame | None = None
+        self.error_frames = 0
+        self.error_classes: Counter[str] = Counter()
+        self.own_echoes = 0
+        self.implausible: tuple[int, str, float] | None = None
+        self.plausibility = plausibility
+        self.profile_fault: tuple[str, dict[str, Any]] | None = None
+        #: the newest statusword per drive (raw, for the quick-stop confirmation)
+        self.statusword = [0] * n
+        inf = math.inf
+        if plausibility is None:
+            self._jump_sq = [inf] * n
+            self._vtol_sq = [inf] * n
+            self._inv_period = 0.0
+            self._trange: tuple[float, ...] = (inf,) * n
+        else:
+            self._jump_sq = [b * b for b in plausibility.jump_motor_rad]
+            self._vtol_sq = [b * b for b in plausibility.velocity_motor_rad_s]
+            self._inv_period = 1.0 / plausibility.period_s
+            self._trange = tuple(plausibility.torque_nm)
+        self._nan_list = [math.nan] * n
+        self._prev_pos = list(self._nan_list)
+
+    @property
+    def complete(self) -> bool:
+        return self.n_got == self.n_sources
+
+    @property
+    def got(self) -> np.ndarray:
+        return np.array(self._got, dtype=bool)
+
+    @property
+    def t_rx_s(self) -> np.ndarray:
+        return np.array(self._t_rx, dtype=float)
+
+    def begin_cycle(self) -> None:
+        self._got[:] = self._none_got
+        self.n_got = 0
+        self.rejected_this_cycle = 0
+        self.status_alarm = False
+        self.bus_error = None
+        self.implausible = None
+        self.heartbeat_alarm = None
+        self.profile_fault = None
+
+    def end_cycle(self) -> None:
+        if self.n_got != self.n_sources:
+            for j in range(self.n):
+                if not self._got[j]:
+                    self._prev_pos[j] = math.nan
+
+    def forget_previous(self) -> None:
+        self._prev_pos[:] = self._nan_list
+
+    # --------------------------------------------------------------- evidence
+
+    def reject(self, reason: str, can_id: int) -> None:
+        self.rejected[reason] += 1
+        self.rejected_this_cycle += 1
+        self.last_rejection = (reason, can_id)
+
+    def fault(self, code_name: str, detail: dict[str, Any]) -> None:
+        """The first profile fault of the cycle is kept (the judge reads one)."""
+        if self.profile_fault is None:
+            self.profile_fault = (code_name, detail)
+
+    def accept_error_frame(self, can_id: int, data: bytes | bytearray) -> None:
+        ef = decode_error_frame(can_id, data)
+        self.error_frames += 1
+        self.error_classes.update(ef.classes)
+        if ef.trip is not None and self.bus_error is None:
+            self.bus_error = ef
+        self.reject(Rejection.ERROR_FRAME, can_id)
+
+    def fresh(self, source: int, t_rx_s: float) -> None:
+        self._t_rx[source] = t_rx_s
+        self._got[source] = True
+        if not self.all_ever_got and not self.ever_got[source]:
+            self.ever_got[source] = True
+            self.all_ever_got = bool(self.ever_got.all())
+        self.n_got += 1
+        self.accepted += 1
+
+    def position(self, j: int, pos: float, vel: float, can_id: int) -> bool:
+        """A drive's position/velocity, checked for plausibility (as the native collector)."""
+        step = pos - self._prev_pos[j]
+        off = vel - step * self._inv_period
+        if step * step > self._jump_sq[j] or off * off > self._vtol_sq[j]:
+            if self.implausible is None:
+                if step * step > self._jump_sq[j]:
+                    self.implausible = (j, Quantity.POSITION_JUMP, step)
+                else:
+                    self.implausible = (j, Quantity.VELOCITY, off)
+            self.reject(Rejection.IMPLAUSIBLE, can_id)
+            return False
+        self._prev_pos[j] = pos
+        self.motor_position_rad[j] = pos
+        self.motor_velocity_rad_s[j] = vel
+        return True
+
+    def torque_implausible(self, first: int, values: list[float], can_id: int) -> bool:
+        for i, v in enumerate(values):
+            r = self._trange[first + i]
+            if v > r or v < -r:
+                if self.implausible is None:
+                    self.implausible = (first + i, Quantity.TORQUE, v)
+                self.reject(Rejection.IMPLAUSIBLE, can_id)
+                return True
+        return False
+
+
+class _StartError(Exception):
+    """A start-up step failed: ``why`` and the fields for the start event."""
+
+    def __init__(self, why: str, **fields: Any) -> None:
+        super().__init__(why)
+        self.why = why
+        self.fields = fields
+
+
+def _error_text(exc: BaseException) -> str:
+    return f"{type(exc).__name__}: {exc}"[:300]
+
+
+# route kinds (ints: one dict lookup and an int compare per frame)
+_R_POS, _R_STATUS, _R_DAQ, _R_EMCY, _R_HB, _R_MASTER, _R_SDO = range(7)
+
+
+class Cia402Fieldbus:
+    """The cia402 profile (module docstring) on one python-can bus; never raises per cycle."""
+
+    profile = "cia402"
+
+    def __init__(
+        self,
+        cfg: Config,
+        bus: can.BusABC,
+        *,
+        log_frame: Callable[[can.Message], None] | None = None,
+        motor_position_rad: np.ndarray,
+        motor_velocity_rad_s: np.ndarray,
+        torque_nm: np.ndarray,
+        plausibility: PlausibilityBounds | None,
+    ) -> None:
+        import canopen  # configuration only; the cycle never touches it
+
+        from rtdaemon.fieldbus.native import bus_interface, local_frames_policy
+
+        self.cfg = cfg
+        self.c = c = cfg.cia402
+        self.bus = bus
+        self.n = n = cfg.n_joints
+        self.period_s = cfg.cycle.period_s
+        self._log_frame = log_frame
+        self._recv = bus.recv
+        self._send = bus.send
+        kind = bus_interface(bus)
+        self.channel: Any = (
+            getattr(bus, "channel_id", None)
+            if kind == "virtual"
+            else getattr(bus, "channel", None)
+            if kind == "socketcan"
+            else None
+        )
+        if not isinstance(self.channel, (str, int)):
+            self.channel = None
+        self._drop_local, _ = local_frames_policy(bus)
+        self.drive_ids = tuple(range(1, n + 1))
+        self.daq_id = c.daq_node_id
+        self.node_ids: tuple[int, ...] = (*self.drive_ids, self.daq_id)
+        self.daemon_node_id = c.daemon_node_id
+        self._daq_pdos = daq_tpdos(n)
+        self.book = Cia402Book(
+            n,
+            len(self._daq_pdos),
+            motor_position_rad=motor_position_rad,
+            motor_velocity_rad_s=motor_velocity_rad_s,
+            torque_nm=torque_nm,
+            plausibility=plausibility,
+        )
+        self.network = canopen.Network(bus)
+        self.drives = [
+            self.network.add_node(node_id, str(cfg.resolve(c.eds_drive)))
+            for node_id in self.drive_ids
+        ]
+        self.daq = self.network.add_node(self.daq_id, str(cfg.resolve(c.eds_daq)))
+        self.last_send_error: tuple[int, str] | None = None
+        self.last_wait_s = 0.0
+        self.t_last_fresh = math.nan
+        self.frame_budget = 4 * (self.book.n_sources + len(self.node_ids)) + 16
+        rev = 2.0 * math.pi / c.position_increments_per_rev
+        self._rad_per_inc = rev
+        self._daq_nm_per_lsb = 0.01  # read from 0x2002 at start-up
+        self._sync_overflow = c.sync_counter_overflow
+        self._sync_counter = 0
+        self._sync_t = 0.0  # time.time() the cycle's SYNC was handed to the bus
+        self._sync_msg = make_message(0x080, b"", fd=False)
+        self._hb_id = 0x700 + self.daemon_node_id
+        self._route: dict[int, tuple[int, int, Any]] = {}
+        self._rpdo_ids: list[int] = []
+        self._cw_codecs: list[PdoCodec] = []
+        self._codecs: dict[str, PdoCodec] = {}
+        #: the cycle of the first quick stop sent (None: none yet)
+        self._stop_cycle: int | None = None
+        self._stop_confirmed = False
+        self._confirm_cycles = max(1, math.ceil(c.quick_stop_confirm_s / self.period_s - 1e-9))
+        self.qs_option = c.quick_stop_option_code
+        self._cycle = 0
+        self.send_failures = 0
+        self.receive_errors = 0
+        self.sdo_frames = 0
+        self.emcy_received = 0
+        self.started = False
+        self.start_report: StartReport | None = None
+
+    # ------------------------------------------------------------------ start-up
+
+    def self_test(self) -> tuple[bool, str]:
+        from rtdaemon.fieldbus.bus_errors import error_frame_self_test
+        from rtdaemon.fieldbus.native import bus_interface
+
+        return error_frame_self_test(self.bus, bus_interface(self.bus))
+
+    def start(self) -> StartReport:
+        """Bring every node to operation (module docstring); never raises."""
+        import canopen
+
+        notifier = can.Notifier(self.bus, self.network.listeners, timeout=0.01)
+        self.network.notifier = notifier
+        try:
+            fields = self._start_up()
+            report = StartReport(True, "", fields)
+        except _StartError as exc:
+            report = StartReport(False, exc.why, exc.fields)
+        except canopen.SdoAbortedError as exc:  # a step not wrapped below
+            report = StartReport(
+                False,
+                f"SDO abort 0x{exc.code:08X}: {sdo_abort_name(exc.code)}",
+                {"sdo_abort_code": f"0x{exc.code:08X}", "sdo_abort": sdo_abort_name(exc.code)},
+            )
+        except Exception as exc:  # noqa: BLE001 - a start that failed is a report, not a crash
+            report = StartReport(False, _error_text(exc), {"error": _error_text(exc)})
+        finally:
+            notifier.stop(timeout=1.0)
+            self.network.notifier = None
+        self.start_report = report
+        self.started = report.ok
+        if not report.ok:
+            report.fields.setdefault("why", report.why)
+            report.fields.setdefault("profile", self.profile)
+        return report
+
+    def _sdo(self, node_id: int, what: str, fn: Callable[[], Any]) -> Any:
+        """One SDO transfer; an abort or no answer ends the start-up, named."""
+        import canopen
+
+        try:
+            return fn()
+        except canopen.SdoAbortedError as exc:
+            name = sdo_abort_name(exc.code)
+            raise _StartError(
+                f"node {node_id}: SDO abort 0x{exc.code:08X} ({name}) on {what}",
+                node=node_id,
+                object=what,
+                sdo_abort_code=f"0x{exc.code:08X}",
+                sdo_abort=name,
+            ) from exc
+        except canopen.SdoCommunicationError as exc:
+            raise _StartError(
+                f"node {node_id}: no SDO answer on {what} ({exc})", node=node_id, object=what
+            ) from exc
+
+    def _upload(self, node_id: int, index: int, sub: int) -> bytes:
+        sdo = self.network[node_id].sdo
+        what = f"0x{index:04X}:{sub:02X}"
+        return bytes(self._sdo(node_id, what, lambda: sdo.upload(index, sub)))
+
+    def _download(self, node_id: int, index: int, sub: int, data: bytes) -> None:
+        sdo = self.network[node_id].sdo
+        what = f"0x{index:04X}:{sub:02X}"
+        self._sdo(node_id, what, lambda: sdo.download(index, sub, data))
+
+    def _start_up(self) -> dict[str, Any]:
+        c = self.c
+        node_ids = self.node_ids
+        for remote in (*self.drives, self.daq):
+            remote.sdo.RESPONSE_TIMEOUT = c.sdo_timeout_s
+        # 1. reset communication, every BOOT_UP awaited
+        booted: set[int] = set()
+
+        def on_bootup(can_id: int, data: bytearray, timestamp: float) -> None:
+            if len(data) == 1 and data[0] == 0:
+                booted.add(can_id - 0x700)
+
+        for node_id in node_ids:
+            self.network.subscribe(0x700 + node_id, on_bootup)
+        try:
+            self._put(0x000, bytes([NmtCommand.RESET_COMMUNICATION, 0]))
+            deadline = time.monotonic() + c.bootup_timeout_s
+            while time.monotonic() < deadline and len(booted) < len(node_ids):
+                time.sleep(0.001)
+        finally:
+            for node_id in node_ids:
+                self.network.unsubscribe(0x700 + node_id, on_bootup)
+        missing = sorted(set(node_ids) - booted)
+        if missing:
+            raise _StartError(
+                f"no BOOT_UP from node(s) {missing} within {c.bootup_timeout_s:g} s after NMT "
+                "reset communication",
+                nodes_missing=missing,
+            )
+        # 2. identity
+        identity: dict[str, Any] = {}
+        for node_id in node_ids:
+            want = c.daq_identity if node_id == self.daq_id else c.drive_identity
+            vals = [
+                struct.unpack_from("<I", self._upload(node_id, 0x1018, sub))[0] for sub in (1, 2, 3)
+            ]
+            identity[str(node_id)] = [f"0x{v:08X}" for v in vals]
+            fields = ("vendor_id", "product_code", "revision")
+            for name, v, w in zip(fields, vals, want, strict=False):
+                if v != w:
+                    raise _StartError(
+                        f"node {node_id}: identity 0x1018 {name} 0x{v:08X}, the config says "
+                        f"0x{w:08X}",
+                        node=node_id,
+                        object="0x1018",
+                        identity_field=name,
+                        device=f"0x{v:08X}",
+                        expected=f"0x{w:08X}",
+                    )
+        # 3. communication parameters
+        period_us = int(round(self.period_s * 1e6))
+        consumer = (self.daemon_node_id << 16) | c.drive_consumer_ms
+        for node_id in node_ids:
+            self._download(node_id, 0x1006, 0, struct.pack("<I", period_us))
+            self._download(node_id, 0x1019, 0, struct.pack("<B", c.sync_counter_overflow))
+            self._download(node_id, 0x1017, 0, struct.pack("<H", c.heartbeat_ms))
+            self._download(node_id, 0x1016, 1, struct.pack("<I", consumer))
+            if node_id != self.daq_id:
+                self._download(node_id, 0x605A, 0, struct.pack("<h", self.qs_option))
+        # the DAQ's torque resolution
+        raw = self._upload(self.daq_id, DAQ_RESOLUTION_OBJECT, 0)
+        self._daq_nm_per_lsb = struct.unpack_from("<H", raw)[0] * 1e-3
+        # PDO mapping through canopen (it writes 0x1400.., 0x1600.., 0x1800.., 0x1A00.. by SDO)
+        mapping: dict[str, list[str]] = {}
+        for node_id in node_ids:
+            node = self.network[node_id]
+            daq = node_id == self.daq_id
+            for k, objs in enumerate(self._daq_pdos if daq else DRIVE_TPDOS):
+                cob = 0x180 + 0x100 * k + node_id
+                self._map(node_id, node.tpdo[k + 1], objs, TPDO_SYNC_EVERY, cob)
+            if not daq:
+                for k, objs in enumerate(DRIVE_RPDOS):
+                    cob = 0x200 + 0x100 * k + node_id
+                    self._map(node_id, node.rpdo[k + 1], objs, RPDO_ASYNC, cob)
+        # 4. compiled codecs and the route
+        self._build_route(mapping)
+        # 5. NMT start, then the state machines
+        self._put(0x000, bytes([NmtCommand.START_REMOTE_NODE, 0]))
+        states = {}
+        for j, node_id in enumerate(self.drive_ids):
+            states[str(node_id)] = self._enable(j, node_id).name
+        return {
+            "profile": self.profile,
+            "nodes": list(self.node_ids),
+            "identity": identity,
+            "pdo_mapping": mapping,
+            "communication_cycle_us": period_us,
+            "sync_counter_overflow": c.sync_counter_overflow,
+            "heartbeat_ms": c.heartbeat_ms,
+            "drive_consumer_ms": c.drive_consumer_ms,
+            "quick_stop_option_code": QuickStopOption(self.qs_option).name,
+            "daq_torque_lsb_nm": self._daq_nm_per_lsb,
+            "drive_states": states,
+        }
+
+    def _map(
+        self, node_id: int, pdo: Any, objs: tuple[tuple[int, int], ...], trans: int, cob: int
+    ) -> None:
+        what = f"{pdo.name if pdo.cob_id else 'PDO'} mapping"
+
+        def write() -> None:
+            pdo.clear()
+            for index, sub in objs:
+                pdo.add_variable(index, sub)
+            pdo.cob_id = cob
+            pdo.trans_type = trans
+            pdo.enabled = True
+            pdo.save()
+
+        try:
+            self._sdo(node_id, what, write)
+        except KeyError as exc:
+            raise _StartError(
+                f"node {node_id}: its EDS has no object {exc} to map", node=node_id
+            ) from exc
+
+    def _build_route(self, mapping: dict[str, list[str]]) -> None:
+        route: dict[int, tuple[int, int, Any]] = {}
+        try:
+            for j, node in enumerate(self.drives):
+                pos = compile_pdo(node.tpdo[1])
+                st = compile_pdo(node.tpdo[2])
+                route[pos.cob_id] = (_R_POS, j, pos)
+                route[st.cob_id] = (_R_STATUS, j, st)
+                cw = compile_pdo(node.rpdo[1])
+                self._cw_codecs.append(cw)
+                self._rpdo_ids.append(cw.cob_id)
+                for codec in (pos, st, cw):
+                    mapping[f"0x{codec.cob_id:03X}"] = list(codec.names)
+            first = 0
+            for k in range(len(self._daq_pdos)):
+                codec = compile_pdo(self.daq.tpdo[k + 1])
+                route[codec.cob_id] = (_R_DAQ, k, (codec, first))
+                first += sum(1 for idx, _ in codec.objects if idx == DAQ_TORQUE_OBJECT)
+                mapping[f"0x{codec.cob_id:03X}"] = list(codec.names)
+        except PdoLayoutError as exc:
+            raise _StartError(f"PDO mapping not decodable: {exc}") from exc
+        for node_id in self.node_ids:
+            route[0x080 + node_id] = (_R_EMCY, node_id, None)
+            route[0x700 + node_id] = (_R_HB, node_id, None)
+        for cob in (0x000, 0x080, self._hb_id, *self._rpdo_ids):
+            route[cob] = (_R_MASTER, 0, None)
+        for node_id in range(1, 128):
+            route.setdefault(0x580 + node_id, (_R_SDO, node_id, None))
+            route.setdefault(0x600 + node_id, (_R_SDO, node_id, None))
+        self._route = route
+
+    def _controlword(self, j: int, word: int) -> bool:
+        codec = self._cw_codecs[j]
+        return self._put(codec.cob_id, codec.encode(word))
+
+    def _enable(self, j: int, node_id: int) -> DriveState:
+        """Walk drive ``j`` to Operation Enabled by controlword RPDOs (statusword by SDO)."""
+        deadline = time.monotonic() + self.c.enable_timeout_s
+        state = DriveState.UNKNOWN
+        while True:
+            word = struct.unpack_from("<H", self._upload(node_id, 0x6041, 0))[0]
+            state = drive_state(word)
+            self.book.statusword[j] = word
+            self.book.drive_status[j] = _STATUS_OF_LOW_BYTE[word & 0xFF]
+            if state is DriveState.OPERATION_ENABLED:
+                return state
+            cmd = next_command(state)
+            if cmd is None or time.monotonic() > deadline:
+                raise _StartError(
+                    f"drive {node_id} not brought to OPERATION_ENABLED: it stays "
+                    f"{state.name} (statusword 0x{word:04X})",
+                    node=node_id,
+                    drive_state=state.name,
+                    statusword=f"0x{word:04X}",
+                )
+            if cmd is Command.FAULT_RESET:
+                self._controlword(j, 0)  # the reset acts on bit 7's rising edge
+            self._controlword(j, int(cmd))
+            time.sleep(0.001)
+
+    # ------------------------------------------------------------------ per cycle
+
+    def _put(self, can_id: int, data: bytes) -> bool:
+        msg = make_message(can_id, data, fd=False)
+        msg.is_rx = False
+        try:
+            self._send(msg)
+        except Exception as exc:  # noqa: BLE001 - a refused frame is evidence, not a crash
+            self.send_failures += 1
+            self.last_send_error = (can_id, _error_text(exc))
+            return False
+        msg.timestamp = time.time()
+        msg.channel = self.channel
+        if self._log_frame is not None:
+            self._log_frame(msg)
+        return True
+
+    def begin_cycle(self, cycle: int) -> bool:
+        """SYNC: 0 bytes, or the counter 1..overflow when 0x1019 is set (CiA 301)."""
+        self._cycle = cycle
+        if self._sync_overflow:
+            self._sync_counter = self._sync_counter % self._sync_overflow + 1
+            data = bytes((self._sync_counter,))
+        else:
+            data = b""
+        self._sync_t = time.time()
+        return self._put(0x080, data)
+
+    def read(self, ev: ReadEvidence, window: ReadWindow) -> None:
+        book = self.book
+        book.begin_cycle()
+        recv = self._recv
+        now = window.now  # type: ignore[attr-defined]
+        log = self._log_frame
+        lockstep = window.lockstep
+        deadline = window.deadline_s
+        read_until = window.read_until_s
+        budget = self.frame_budget
+        route = self._route
+        got = book._got
+        rad = self._rad_per_inc
+        n_read = 0
+        t_last = math.nan
+        idle_since: float | None = None
+        wait = 0.0
+        while True:
+            try:
+                msg = recv(0)
+            except Exception as exc:  # noqa: BLE001 - anything from the bus is evidence
+                self.receive_errors += 1
+                ev.receive_errors.append(_error_text(exc))
+                if len(ev.receive_errors) >= 10:
+                    break
+                continue
+            if msg is None:
+                if lockstep or book.n_got == book.n_sources:
+                    break
+                t_now = now()
+                if t_now >= deadline:
+                    break
+                if idle_since is None:
+                    idle_since = t_now
+                continue
+            t_rx = now()
+            if idle_since is not None:
+                wait += t_rx - idle_since
+                idle_since = None
+            n_read += 1
+            if log is not None:
+                log(msg)
+            can_id = msg.arbitration_id
+            if msg.is_error_frame:
+                book.accept_error_frame(can_id, msg.data)
+            elif not msg.is_rx and self._drop_local:
+                if can_id == 0x080 or can_id == self._hb_id or can_id in self._rpdo_ids:
+                    book.own_echoes += 1
+                else:
+                    book.reject(Rejection.OWN_FRAME, can_id)
+            else:
+                r = route.get(can_id)
+                if r is None:
+                    book.reject(Rejection.UNKNOWN_ID, can_id)
+                else:
+                    kind, idx, codec = r
+                    data = msg.data
+                    if kind == _R_POS:
+                        vals = codec.decode(data)
+                        if vals is None:
+                            book.reject(Rejection.WRONG_LENGTH, can_id)
+                        elif got[idx]:
+                            self._second_producer(can_id, idx)
+                        elif msg.timestamp < self._sync_t:
+                            book.reject(Cia402Rejection.LATE_PDO, can_id)
+                        elif book.position(idx, vals[0] * rad, vals[1] * rad, can_id):
+                            book.fresh(idx, t_rx)
+                            t_last = time.perf_counter()
+                    elif kind == _R_STATUS:
+                        vals = codec.decode(data)
+                        src = book.n + len(book.daq_status) + idx
+                        if vals is None:
+                            book.reject(Rejection.WRONG_LENGTH, can_id)
+                        elif got[src]:
+                            self._second_producer(can_id, src)
+                        elif msg.timestamp < self._sync_t:
+                            book.reject(Cia402Rejection.LATE_PDO, can_id)
+                        else:
+                            word = vals[0]
+                            book.statusword[idx] = word
+                            code = _STATUS_OF_LOW_BYTE[word & 0xFF]
+                            book.drive_status[idx] = code
+                            if code:
+                                book.status_alarm = True
+                            book.fresh(src, t_rx)
+                            t_last = time.perf_counter()
+                    elif kind == _R_DAQ:
+                        self._daq(idx, codec, msg, t_rx)
+                        if got[book.n + idx]:
+                            t_last = time.perf_counter()
+                    elif kind == _R_EMCY:
+                        self._emcy(idx, data, can_id)
+                    elif kind == _R_HB:
+                        self._heartbeat(idx, data, can_id, t_rx)
+                    elif kind == _R_MASTER:
+                        book.reject(Rejection.FOREIGN_MASTER, can_id)
+                    else:
+                        self.sdo_frames += 1
+            if n_read >= budget:
+                ev.frames_over_budget = n_read
+                break
+            if not lockstep and t_rx >= read_until:
+                break
+        if idle_since is not None:
+            wait += now() - idle_since
+        self.last_wait_s = wait
+        book.end_cycle()
+        self.t_last_fresh = t_last
+        if self._stop_cycle is not None and not self._stop_confirmed:
+            self._judge_quick_stop()
+
+    def _second_producer(self, can_id: int, source: int) -> None:
+        book = self.book
+        book.reject(Cia402Rejection.SECOND_PRODUCER, can_id)
+        book.fault(
+            "BAD_FRAMES",
+            {
+                "reason": Cia402Rejection.SECOND_PRODUCER,
+                "cob_id": f"0x{can_id:03X}",
+                "source": book.source_names[source],
+                "why": "two PDOs of one COB-ID after one SYNC: CANopen allows one producer "
+                "per COB-ID and a PDO has no counter or CRC to tell them apart",
+            },
+        )
+
+    def _daq(
+        self, k: int, codec_first: tuple[PdoCodec, int], msg: can.Message, t_rx: float
+    ) -> None:
+        book = self.book
+        codec, first = codec_first
+        can_id = msg.arbitration_id
+        src = book.n + k
+        vals = codec.decode(msg.data)
+        if vals is None:
+            book.reject(Rejection.WRONG_LENGTH, can_id)
+            return
+        if book._got[src]:
+            self._second_producer(can_id, src)
+            return
+        if msg.timestamp < self._sync_t:
+            book.reject(Cia402Rejection.LATE_PDO, can_id)
+            return
+        lsb = self._daq_nm_per_lsb
+        objs = codec.objects
+        torques = [
+            v * lsb for v, (idx, _) in zip(vals, objs, strict=True) if idx == DAQ_TORQUE_OBJECT
+        ]
+        if book.torque_implausible(first, torques, can_id):
+            return
+        book.torque_nm[first : first + len(torques)] = torques
+        if objs[-1][0] == DAQ_STATUS_OBJECT:
+            status = vals[-1]
+            for i in range(len(book.daq_status)):
+                book.daq_status[i] = status
+            if status != DaqStatus.OK:
+                book.status_alarm = True
+        book.fresh(src, t_rx)
+
+    def _emcy(self, node: int, data: bytes | bytearray, can_id: int) -> None:
+        book = self.book
+        if len(data) != 8:
+            book.reject(Rejection.WRONG_LENGTH, can_id)
+            return
+        self.emcy_received += 1
+        code, register = struct.unpack_from("<HB", data)
+        if code == 0:
+            return  # error reset / no error: the statusword says the rest
+        book.fault(
+            "DRIVE_FAULT",
+            {
+                "node": node,
+                "emcy_code": f"0x{code:04X}",
+                "emcy_name": emcy_error_name(code),
+                "error_register": f"0x{register:02X}",
+                "vendor_data": bytes(data[3:8]).hex(),
+            },
+        )
+
+    def _heartbeat(self, node: int, data: bytes | bytearray, can_id: int, t_rx: float) -> None:
+        book = self.book
+        if len(data) != 1:
+            book.reject(Rejection.WRONG_LENGTH, can_id)
+            return
+        state = data[0] & 0x7F  # bit 7 is the node-guarding toggle, never set in a heartbeat
+        book.heartbeat_state[node] = state
+        book.heartbeat_t_rx_s[node] = t_rx
+        book.heartbeat_news = True
+        if state != _OPERATIONAL and book.heartbeat_alarm is None:
+            book.heartbeat_alarm = (node, state)
+
+    def _judge_quick_stop(self) -> None:
+        """Every drive's statusword confirms the quick stop within the bound (cycles since the
+        first quick stop was sent, counted from the cycle after it: its TPDOs answer the next
+        SYNC)."""
+        book = self.book
+        opt = self.qs_option
+        late = [j + 1 for j in range(self.n) if not quick_stop_confirmed(book.statusword[j], opt)]
+        if not late:
+            self._stop_confirmed = True
+            return
+        assert self._stop_cycle is not None
+        cycles = self._cycle - self._stop_cycle
+        if cycles > self._confirm_cycles:
+            waited = cycles * self.period_s
+            book.fault(
+                "DRIVE_FAULT",
+                {
+                    "why": "quick stop not confirmed",
+                    "drives": late,
+                    "statuswords": [f"0x{book.statusword[j - 1]:04X}" for j in late],
+                    "waited_s": round(waited, 6),
+                    "bound_s": self.c.quick_stop_confirm_s,
+                },
+            )
+
+    def write_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
+        """Quick stop (controlword 0x0002) to every drive by RPDO; the confirmation is
+        judged from the statuswords (module docstring)."""
+        ok = True
+        word = int(Command.QUICK_STOP)
+        for j in range(self.n):
+            ok = self._controlword(j, word) and ok
+        if self._stop_cycle is None:
+            self._stop_cycle = self._cycle
+        return ok
+
+    def write_heartbeat(self, nmt_state: int) -> bool:
+        return self._put(self._hb_id, bytes((nmt_state & 0x7F,)))
+
+    def is_stop(self, ident: int) -> bool:
+        return ident in self._rpdo_ids
+
+    def drives_quick_stopped(self) -> bool:
+        book = self.book
+        opt = self.qs_option
+        return all(quick_stop_confirmed(w, opt) for w in book.statusword)
+
+    def describe(self) -> dict[str, Any]:
+        rep = self.start_report
+        return {
+            "profile": self.profile,
+            "nodes": list(self.node_ids),
+            "daemon_node_id": self.daemon_node_id,
+            "eds_drive": self.c.eds_drive,
+            "eds_daq": self.c.eds_daq,
+            "sync_counter_overflow": self._sync_overflow,
+            "start": None if rep is None else {"ok": rep.ok, "why": rep.why},
+        }
+
+    def counters(self) -> dict[str, int]:
+        return {
+            "send_failures": self.send_failures,
+            "receive_errors": self.receive_errors,
+            "sdo_frames": self.sdo_frames,
+            "emcy_received": self.emcy_received,
+        }
+
+    def shutdown(self) -> str | None:
+        try:
+            self.bus.shutdown()
+        except Exception as exc:  # noqa: BLE001
+            return _error_text(exc)
+        return None
