@@ -806,7 +806,7 @@ class Cia402Fieldbus:
                     elif kind == _R_HB:
                         self._heartbeat(idx, data, can_id, t_rx)
                     elif kind == _R_MASTER:
-                        book.reject(Rejection.FOREIGN_MASTER, can_id)
+                        self._foreign_master(can_id)
                     else:
                         self.sdo_frames += 1
             if n_read >= budget:
@@ -821,6 +821,21 @@ class Cia402Fieldbus:
         self.t_last_fresh = t_last
         if self._stop_cycle is not None and not self._stop_confirmed:
             self._judge_quick_stop()
+
+    def _foreign_master(self, can_id: int) -> None:
+        """A SYNC, NMT command, RPDO or the daemon's heartbeat from another node: judged as
+        such before what follows from it (the drives answer a foreign SYNC with a second set of
+        TPDOs, which would otherwise be named first as second producers)."""
+        book = self.book
+        book.reject(Rejection.FOREIGN_MASTER, can_id)
+        book.fault(
+            "FOREIGN_MASTER",
+            {
+                "cob_id": f"0x{can_id:03X}",
+                "why": "another node sends a frame only the daemon may send (SYNC, NMT, "
+                "an RPDO to a drive, the daemon's heartbeat)",
+            },
+        )
 
     def _second_producer(self, can_id: int, source: int) -> None:
         book = self.book
