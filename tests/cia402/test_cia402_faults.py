@@ -7,7 +7,7 @@ import struct
 from typing import Any
 
 import pytest
-from conftest import scenario  # noqa: I001  (tests/cia402/conftest.py, on sys.path by pytest)
+from cia402rig import scenario  # noqa: I001  (tests/cia402, on sys.path by conftest.py)
 
 from drivers import StopReason
 from drivers.cia402 import Command
