@@ -31,8 +31,9 @@ receive queue and routes each frame by COB-ID through a dict built at start-up:
   (position, velocity in increments → motor rad; the DAQ's torques in its resolution → Nm);
   a PDO of the wrong length is rejected (``wrong_length``); a second PDO of one COB-ID after
   one SYNC is a second producer (CANopen has no counter or CRC in a PDO: one producer per
-  COB-ID is all there is) and a fault; a PDO stamped before this cycle's SYNC is late, not
-  fresh;
+  COB-ID is all there is) and a fault, unless it is a backlog caught up (the previous
+  cycle's PDO read late: the newer supersedes, :meth:`Cia402Fieldbus._backlog` says how it
+  is told without a counter);
 * EMCY (0x80 + node): ``DRIVE_FAULT`` with the error code, its CiA 301/402 name
   (:func:`drivers.cia402.emcy_error_name`), the error register; an error reset (code 0) only
   noted;
@@ -164,8 +165,6 @@ class Cia402Rejection:
 
     #: a second PDO of one COB-ID after one SYNC: two producers (or a babbling node)
     SECOND_PRODUCER = "second_producer"
-    #: a PDO received before this cycle's SYNC went out (the previous cycle's, read late)
-    LATE_PDO = "late_pdo"
 
 
 def quick_stop_confirmed(statusword: int, option: int) -> bool:
@@ -212,6 +211,11 @@ class Cia402Book:
         self.payload_announced: Any = None
         self._got: list[bool] = [False] * self.n_sources
         self._none_got = [False] * self.n_sources
+        #: per source: superseded in this read, and in the previous one (Cia402Fieldbus._backlog)
+        self._superseded: list[bool] = [False] * self.n_sources
+        self._doubled_before: list[bool] = [False] * self.n_sources
+        #: PDOs that replaced their source's earlier one in the same read (a backlog)
+        self.superseded = 0
         self._t_rx: list[float] = [math.nan] * self.n_sources
         self.n_got = 0
         self.ever_got = np.zeros(self.n_sources, dtype=bool)
@@ -262,6 +266,7 @@ class Cia402Book:
 
     def begin_cycle(self) -> None:
         self._got[:] = self._none_got
+        self._superseded[:] = self._none_got
         self.n_got = 0
         self.rejected_this_cycle = 0
         self.status_alarm = False
@@ -270,7 +275,17 @@ class Cia402Book:
         self.heartbeat_alarm = None
         self.profile_fault = None
 
+    def supersede(self, source: int) -> None:
+        """The source's PDO already taken in this read was the previous cycle's (a backlog):
+        the one now read replaces it (counted in :attr:`superseded`)."""
+        self._got[source] = False
+        self.n_got -= 1
+        self.accepted -= 1
+        self.superseded += 1
+        self._superseded[source] = True
+
     def end_cycle(self) -> None:
+        self._doubled_before[:] = self._superseded
         if self.n_got != self.n_sources:
             for j in range(self.n):
                 if not self._got[j]:
@@ -392,6 +407,8 @@ class Cia402Fieldbus:
         if not isinstance(self.channel, (str, int)):
             self.channel = None
         self._drop_local, _ = local_frames_policy(bus)
+        #: received frames carry this host's clock (the SYNC's time compares): _backlog
+        self._stamps_trusted = kind in ("virtual", "socketcan")
         self.drive_ids = tuple(range(1, n + 1))
         self.daq_id = c.daq_node_id
         self.node_ids: tuple[int, ...] = (*self.drive_ids, self.daq_id)
@@ -420,10 +437,11 @@ class Cia402Fieldbus:
         self._daq_nm_per_lsb = 0.01  # read from 0x2002 at start-up
         self._sync_overflow = c.sync_counter_overflow
         self._sync_counter = 0
-        self._sync_t = 0.0  # time.time() the cycle's SYNC was handed to the bus
         self._sync_msg = make_message(0x080, b"", fd=False)
         self._hb_id = 0x700 + self.daemon_node_id
         self._route: dict[int, tuple[int, int, Any]] = {}
+        self._sync_t = 0.0  # time.time() just before the cycle's SYNC was handed to the bus
+        self._stamp = [0.0] * self.book.n_sources  # msg.timestamp of each source's PDO
         self._rpdo_ids: list[int] = []
         self._cw_codecs: list[PdoCodec] = []
         self._codecs: dict[str, PdoCodec] = {}
@@ -772,22 +790,19 @@ class Cia402Fieldbus:
                         vals = codec.decode(data)
                         if vals is None:
                             book.reject(Rejection.WRONG_LENGTH, can_id)
-                        elif got[idx]:
+                        elif got[idx] and not self._backlog(idx):
                             self._second_producer(can_id, idx)
-                        elif msg.timestamp < self._sync_t:
-                            book.reject(Cia402Rejection.LATE_PDO, can_id)
                         elif book.position(idx, vals[0] * rad, vals[1] * rad, can_id):
                             book.fresh(idx, t_rx)
+                            self._stamp[idx] = msg.timestamp
                             t_last = time.perf_counter()
                     elif kind == _R_STATUS:
                         vals = codec.decode(data)
                         src = book.n + len(book.daq_status) + idx
                         if vals is None:
                             book.reject(Rejection.WRONG_LENGTH, can_id)
-                        elif got[src]:
+                        elif got[src] and not self._backlog(src):
                             self._second_producer(can_id, src)
-                        elif msg.timestamp < self._sync_t:
-                            book.reject(Cia402Rejection.LATE_PDO, can_id)
                         else:
                             word = vals[0]
                             book.statusword[idx] = word
@@ -796,6 +811,7 @@ class Cia402Fieldbus:
                             if code:
                                 book.status_alarm = True
                             book.fresh(src, t_rx)
+                            self._stamp[src] = msg.timestamp
                             t_last = time.perf_counter()
                     elif kind == _R_DAQ:
                         self._daq(idx, codec, msg, t_rx)
@@ -821,6 +837,28 @@ class Cia402Fieldbus:
         self.t_last_fresh = t_last
         if self._stop_cycle is not None and not self._stop_confirmed:
             self._judge_quick_stop()
+
+    def _backlog(self, source: int) -> bool:
+        """Whether a second PDO of ``source`` in this read is a backlog caught up (True: the
+        first is superseded) rather than a second producer (False).
+
+        CANopen gives a PDO no counter, so the order is told by time where the bus stamps
+        frames on this host's clock (``virtual``, ``socketcan``: the first PDO stamped before
+        this cycle's SYNC went out was the previous cycle's, read late; one stamped after it
+        cannot be, and the second is a second producer at once). ``udp_multicast`` carries
+        the sender's stamp, which says nothing here: there a double is a backlog once, and a
+        second producer when the source doubled in the previous read too (a second producer
+        answers every SYNC)."""
+        book = self.book
+        if book._superseded[source]:
+            return False
+        if self._stamps_trusted:
+            late = self._stamp[source] < self._sync_t
+        else:
+            late = not book._doubled_before[source]
+        if late:
+            book.supersede(source)
+        return late
 
     def _foreign_master(self, can_id: int) -> None:
         """A SYNC, NMT command, RPDO or the daemon's heartbeat from another node: judged as
@@ -862,11 +900,8 @@ class Cia402Fieldbus:
         if vals is None:
             book.reject(Rejection.WRONG_LENGTH, can_id)
             return
-        if book._got[src]:
+        if book._got[src] and not self._backlog(src):
             self._second_producer(can_id, src)
-            return
-        if msg.timestamp < self._sync_t:
-            book.reject(Cia402Rejection.LATE_PDO, can_id)
             return
         lsb = self._daq_nm_per_lsb
         objs = codec.objects
@@ -883,6 +918,7 @@ class Cia402Fieldbus:
             if status != DaqStatus.OK:
                 book.status_alarm = True
         book.fresh(src, t_rx)
+        self._stamp[src] = msg.timestamp
 
     def _emcy(self, node: int, data: bytes | bytearray, can_id: int) -> None:
         book = self.book

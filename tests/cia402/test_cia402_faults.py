@@ -197,3 +197,21 @@ def test_the_drives_brake_on_their_own_when_the_daemon_goes_silent(pair, cfg):
         p.sim.plant.t_s - (40 - 30) * cfg.cycle.period_s, abs=2 * cfg.cycle.period_s
     )
     assert EMCY_HEARTBEAT_ERROR == 0x8130
+
+
+def test_a_backlog_pdo_is_superseded_not_a_second_producer(pair):
+    """A PDO queued before this cycle's SYNC (the previous cycle's, read late) and this
+    cycle's: the newer replaces it; one stamped after the SYNC would be a second producer."""
+    import can
+
+    p = pair()
+    assert p.fb.start().ok
+    p.run(3)
+    late = can.Message(arbitration_id=0x182, data=bytes(8), is_extended_id=False)
+    p.bus_tool.send(late)  # stamped now, before the next SYNC
+    p.run(1)
+    book = p.fb.book
+    assert p.faults == [] and book.superseded == 1 and book.complete
+    assert book.motor_position_rad[1] != 0.0  # the drive's own value, not the late zeros
+    p.run(1, before_read=lambda q: q.bus_tool.send(late))  # after this SYNC: two producers
+    assert p.faults and p.faults[0][1][1]["reason"] == "second_producer"

@@ -33,10 +33,12 @@ from twoproc import (
     group_hex,
     kill_group,
     netns_reason,
+    sim_cost_per_sync_s,
     write_config,
 )
 
 from rtdaemon.audit import read_events, read_trace
+from rtdaemon.config import FAULT_PROFILES
 from rtdaemon.tools.report import build_report
 
 #: `rtdaemon run --duration-s`: longer than the scenario's 1.5 s of plant time plus the
@@ -68,13 +70,18 @@ def _rtdaemon_cmd() -> str:
 _kill_group = kill_group
 
 
-def run_pair(tmp: Path, *, interface: str, channel: str, netns: bool) -> dict:
+def run_pair(
+    tmp: Path, *, interface: str, channel: str, netns: bool, base: Path | None = None
+) -> dict:
     audit = tmp / "audit"
     sim_out = tmp / "sim"
     logs = tmp / "logs"
     for d in (audit, sim_out, logs):
         d.mkdir(parents=True)
-    cfg = write_config(tmp / "dcra7.yaml", interface=interface, channel=channel, audit_dir=audit)
+    extra = {} if base is None else {"base": base, "drive_consumer_s": SIM_HEARTBEAT_CONSUMER_S}
+    cfg = write_config(
+        tmp / "dcra7.yaml", interface=interface, channel=channel, audit_dir=audit, **extra
+    )
     env = dict(os.environ)
     env.update(
         PY=sys.executable,
@@ -288,11 +295,30 @@ def _socketcan_reason() -> str | None:
     return None
 
 
+@pytest.mark.vcan
 def test_two_process_vcan0(tmp_path):
     """socketcan on vcan0, where the kernel has it (no namespace needed: vcan is local)."""
     why = _socketcan_reason()
     if why:
         pytest.skip(why)
+    # The pair runs in real time: a simulator slower than real time answers ever later, by
+    # (cost / period - 1) per second of plant time. Past the noisy_host stale-data bound
+    # before the contact, the daemon rightly trips STALE_DATA first, which says nothing about
+    # the bus. Under qemu's emulated CPU the drives cost ~20x real time (README, "SocketCAN on
+    # a real kernel"). Measured here, not assumed.
+    probe_cfg = write_config(
+        tmp_path / "probe.yaml", interface="virtual", channel="probe", audit_dir=tmp_path
+    )
+    cost_s = sim_cost_per_sync_s(probe_cfg)
+    stale_s = FAULT_PROFILES["noisy_host"]["stale_s"][0]
+    lag_at_contact_s = SCENARIO_ONSET_S * max(0.0, cost_s / RIG_PERIOD_S - 1.0)
+    if lag_at_contact_s > stale_s:
+        pytest.skip(
+            f"the simulated drives take {cost_s * 1e3:.1f} ms of CPU per "
+            f"{RIG_PERIOD_S * 1e3:.0f} ms SYNC here (median of 30): {lag_at_contact_s:.1f} s "
+            f"behind real time at the contact, past the {stale_s} s stale-data bound, so the "
+            "realtime pair cannot run on this machine (an emulated CPU?)"
+        )
     created = False
     if not Path("/sys/class/net/vcan0").exists():
         p = subprocess.run(
@@ -341,3 +367,29 @@ def test_two_process_udp_multicast_netns(tmp_path):
     assert netns_txt.exists(), r["out"] + _logs(r["logs"])
     assert "links: lo " in netns_txt.read_text()
     check_run(r)
+
+
+@pytest.mark.netns
+def test_two_process_cia402_udp_multicast_netns(tmp_path):
+    """The cia402 profile across two processes: the daemon configures the simulator's canopen
+    nodes by SDO over the socket (NMT, identity, PDO mapping, the state machine), then the
+    same impact, the quick stop reaching the drives (udp_multicast inside `unshare -n`)."""
+    why = _netns_reason()
+    if why:
+        pytest.skip(why)
+    base = Path(__file__).resolve().parents[2] / "config" / "dcra7-cia402.yaml"
+    r = run_pair(tmp_path / "a0", interface="udp_multicast", channel=GROUP, netns=True, base=base)
+    why = host_timing_trip(r)
+    if why:
+        print(f"\n[two-process cia402] first run stopped on {why} before the contact: run again")
+        r = run_pair(
+            tmp_path / "a1", interface="udp_multicast", channel=GROUP, netns=True, base=base
+        )
+    check_run(r)
+    runs = sorted(p for p in r["audit"].iterdir() if p.is_dir())
+    events, _ = read_events(runs[0])
+    start = next(e for e in events if e["event"] == "start")
+    fb = start.get("fieldbus", start)
+    assert "OPERATION_ENABLED" in json.dumps(fb), start
+    summary = json.loads((r["sim_out"] / "sim_summary.json").read_text())
+    assert summary["cia402"]["quick_stops"] >= 7, summary["cia402"]

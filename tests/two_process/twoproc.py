@@ -44,14 +44,29 @@ RIG_PERIOD_S = 0.002
 
 
 def write_config(
-    path: Path, *, interface: str, channel: str, audit_dir: Path, profile: str | None = "noisy_host"
+    path: Path,
+    *,
+    interface: str,
+    channel: str,
+    audit_dir: Path,
+    profile: str | None = "noisy_host",
+    base: Path = CONFIG,
+    drive_consumer_s: float = 0.5,
 ) -> Path:
-    """A copy of config/dcra7.yaml for the two-process runs (the loader is strict: only keys
-    it knows)."""
-    data = yaml.safe_load(CONFIG.read_text())
+    """A copy of config/dcra7.yaml (or ``base``, e.g. dcra7-cia402.yaml) for the two-process
+    runs (the loader is strict: only keys it knows)."""
+    data = yaml.safe_load(base.read_text())
     # relative to the config file: make absolute, the copy lives elsewhere
-    data["robot"]["urdf"] = str((CONFIG.parent / data["robot"]["urdf"]).resolve())
-    data["bus"]["dbc"] = str((CONFIG.parent / data["bus"]["dbc"]).resolve())
+    data["robot"]["urdf"] = str((base.parent / data["robot"]["urdf"]).resolve())
+    data["bus"]["dbc"] = str((base.parent / data["bus"]["dbc"]).resolve())
+    if "cia402" in data:
+        c = data["cia402"]
+        for key in ("eds_drive", "eds_daq"):
+            c[key] = str((base.parent / c[key]).resolve())
+        # the drives' consumer time for the daemon's heartbeat is what the daemon writes to
+        # 0x1016 at start-up: the test's (SIM_HEARTBEAT_CONSUMER_S's reason), not the shipped
+        # 30 ms
+        c["drive_consumer_ms"] = int(round(drive_consumer_s * 1e3))
     data["bus"]["interface"] = interface
     # udp_multicast: the channel is the multicast group; `fd` only says whether CAN FD frames
     # may be sent and received (no bitrates exist there: drivers.open_bus passes none).
@@ -82,6 +97,44 @@ def write_config(
     data["cycle"]["period_s"] = RIG_PERIOD_S
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
+
+
+def sim_cost_per_sync_s(cfg_path: Path, scenario: Path = SCENARIO, syncs: int = 30) -> float:
+    """The median CPU time the simulated drives of ``scenario`` (its as-built plant, the rig's
+    sub-step) take to answer one SYNC on this machine, on a private ``virtual`` channel.
+
+    The realtime pair needs it well under the rig's period: an emulated CPU (qemu TCG runs the
+    simulator ~20x slower) makes the drives answer ever later, and the daemon rightly trips on
+    stale data before the contact."""
+    import statistics
+    import time
+
+    from drivers import make_message, next_counter, open_bus
+    from rtdaemon.config import frame_codec, load_config
+    from sim_bus.node import SimNode
+    from sim_bus.scenario import load_scenario
+
+    cfg = load_config(cfg_path)
+    channel = f"twoproc-probe-{os.getpid()}"
+    master, drives = (open_bus("virtual", channel, fd=cfg.bus.fd) for _ in range(2))
+    try:
+        codec = frame_codec(cfg)
+        node = SimNode(cfg, load_scenario(scenario, cfg), drives)
+        spent = []
+        alive = 0
+        for k in range(syncs + 5):  # the first answers allocate the node's buffers
+            sync = codec.encode_sync(k, alive)
+            master.send(make_message(codec.sync_id, sync, fd=cfg.bus.fd))
+            alive = next_counter(alive)
+            t0 = time.perf_counter()
+            node.service()
+            spent.append(time.perf_counter() - t0)
+            while master.recv(timeout=0) is not None:
+                pass
+        return statistics.median(spent[5:])
+    finally:
+        master.shutdown()
+        drives.shutdown()
 
 
 def kill_group(proc: subprocess.Popen) -> None:
