@@ -63,4 +63,16 @@ def open_fieldbus(
             torque_nm=torque_nm,
             plausibility=plausibility,
         )
+    if profile == "ethercat":
+        # pysoem opens bus.channel itself (a raw socket): the CAN bus ``bus`` is not used
+        from rtdaemon.fieldbus.ethercat import EthercatFieldbus
+
+        return EthercatFieldbus(
+            cfg,
+            log_frame=log_frame,
+            motor_position_rad=motor_position_rad,
+            motor_velocity_rad_s=motor_velocity_rad_s,
+            torque_nm=torque_nm,
+            plausibility=plausibility,
+        )
     raise ValueError(f"bus.profile {profile!r} has no fieldbus")  # the config refuses it first

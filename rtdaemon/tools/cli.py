@@ -529,9 +529,11 @@ def cmd_demo(args: argparse.Namespace) -> int:
 def _say_setup(command: str, cfg: Any, what: str) -> None:
     """The header of `demo` and `simulate`: what ran against what (config, bus, clock,
     observers, thresholds), so a table is never read without its settings."""
+    wire = f"'virtual' ({'CAN FD' if cfg.bus.fd else 'classical CAN'})"
+    if cfg.bus.profile != "native":
+        wire = f"bus.profile {cfg.bus.profile}, channel {cfg.bus.channel}"
     print(
-        f"rtdaemon {command}: simulated {cfg.robot.name} and the daemon in one process on "
-        f"'virtual' ({'CAN FD' if cfg.bus.fd else 'classical CAN'}), lockstep, "
+        f"rtdaemon {command}: simulated {cfg.robot.name} and the daemon on {wire}, lockstep, "
         f"{cfg.cycle.period_s * 1e3:g} ms cycle, "
         f"{cfg.observer.primary} (shadow {cfg.observer.shadow}), thresholds "
         f"{', '.join(f'{t:g}' for t in cfg.detection.thresholds_nm)} Nm; config "

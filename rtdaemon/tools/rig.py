@@ -189,6 +189,11 @@ class Rig:
             raise ValueError("give one of scenario, hold_q/tamper, responder")
         if responder is not None:
             return responder(self.cfg, bus_sim)
+        if scenario is not None and self.cfg.bus.profile == "ethercat":
+            # the simulated EtherCAT line, answering on ethercat.sim_channel (a child process)
+            from sim_bus.ecat.network import LineProcess
+
+            return LineProcess(self.cfg, scenario)
         if scenario is not None and self.cfg.bus.profile == "cia402":
             from sim_bus.cia402 import Cia402SimNode
 
@@ -235,6 +240,9 @@ class Rig:
             if self._loop is not None:
                 self._loop.close()
         finally:
+            node_close = getattr(getattr(self, "node", None), "close", None)
+            if node_close is not None:
+                node_close()  # drives with a process of their own (the EtherCAT line)
             if self.trail is not None:
                 self.trail.close()
             buses = [self.bus] if self.bus is not self.bus_daemon else []

@@ -47,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from drivers import DaqStatus
 from drivers.cia402 import (
     STATUSWORD_OF_STATE,
     Command,
@@ -77,7 +78,7 @@ DEVICE_TYPE_SERVO = 0x00020192
 #: the DAQ's objects: 0x6000:1..n joint torque (mN m, INTEGER32), 0x6010:0 status
 DAQ_TORQUE = 0x6000
 DAQ_STATUS = 0x6010
-DAQ_OK, DAQ_OVERRANGE = 0, 1
+DAQ_OK, DAQ_OVERRANGE = int(DaqStatus.OK), int(DaqStatus.OVERRANGE)
 EMCY_FAULT_CODE = 0x7305  # incremental sensor 1 fault
 #: SM watchdog of the process data (the ESC's default 100 ms): no process data this long in OP
 #: and the subdevices drop to SAFE-OP with AL status code 0x001B
@@ -290,8 +291,18 @@ class Robot:
 class Line:
     """The subdevices in line order and the robot behind them (see the module docstring)."""
 
-    def __init__(self, cfg: Any, scenario: Any, faults: Faults | None = None) -> None:
+    def __init__(
+        self,
+        cfg: Any,
+        scenario: Any,
+        faults: Faults | None = None,
+        *,
+        watchdog_s: float | None = WATCHDOG_S,
+    ) -> None:
         self.robot = Robot(cfg, scenario)
+        #: the SM watchdog's time (None: off, for lockstep runs, where a host pause of the
+        #: daemon is not the line's business)
+        self.watchdog_s = watchdog_s
         n = self.robot.n
         self.faults = faults or Faults()
         cpr = int(cfg.sim.encoder_counts_per_rev)
@@ -314,6 +325,7 @@ class Line:
         self.cycles = 0  #: process-data frames answered
         self.frames = 0
         self.bad_frames = 0
+        self.socket_errors = 0
         self.t_last_pd = 0.0
         self._latch()
 
@@ -408,6 +420,9 @@ class Line:
         self.t_last_pd = time.monotonic()
         robot = self.robot
         node = robot.node
+        # the plant runs from the frame after the one that enabled the last drive: the first
+        # sample after enabling is the arm at rest at t = 0 (as the CAN arm's first SYNC)
+        was_running = robot.running
         in_op = [esc.al_state == AlState.OP for esc in self.escs]
         quick_stop = False
         for d, op in zip(self.drives, in_op, strict=False):
@@ -424,9 +439,9 @@ class Line:
             robot.running = True
         if any(d.state == DriveState.FAULT for d in self.drives) and not robot.braking():
             node._lose_daemon("drive_fault")
-        self._latch()
+        self._latch(step=was_running)
 
-    def _latch(self) -> None:
+    def _latch(self, step: bool = False) -> None:
         """Sample the arm, publish it in every subdevice's inputs, advance one period."""
         robot = self.robot
         r = robot.sample()
@@ -452,13 +467,26 @@ class Line:
             )
         od.set(DAQ_STATUS, 0, DAQ_OVERRANGE if robot.overrange(gauge) else DAQ_OK)
         self.daq.od_to_inputs()
-        if robot.running:
+        if step:
             robot.node.step(r.theta_rad, r.thetad_rad_s)
+
+    def totals(self) -> dict[str, Any]:
+        """What the line did (the simulator's summary, ``ethercat``)."""
+        return {
+            "frames": self.frames,
+            "cycles": self.cycles,
+            "bad_frames": self.bad_frames,
+            "socket_errors": self.socket_errors,
+            "quick_stops": [d.quick_stops for d in self.drives],
+            "drive_states": [d.state.name for d in self.drives],
+            "al_states": [e.al_state.name for e in self.escs],
+            "emcy_sent": [e.emcy_sent for e in self.escs],
+        }
 
     def watchdog(self, now: float) -> None:
         """No process data for :data:`WATCHDOG_S` in OP: every subdevice in OP drops to SAFE-OP
         (AL status code 0x001B), the drives stop."""
-        if self.cycles and now - self.t_last_pd > WATCHDOG_S:
+        if self.watchdog_s is not None and self.cycles and now - self.t_last_pd > self.watchdog_s:
             hit = False
             for esc in self.escs:
                 if esc.al_state == AlState.OP:
@@ -472,8 +500,18 @@ ETH_P_ALL = 0x0003
 PACKET_OUTGOING = 4
 
 
-def serve(line: Line, ifname: str, stop: threading.Event | None = None) -> dict[str, Any]:
-    """Answer EtherCAT frames on ``ifname`` (raw AF_PACKET) until ``stop`` or SIGTERM/SIGINT."""
+def serve(
+    line: Line,
+    ifname: str,
+    stop: threading.Event | None = None,
+    ready: threading.Event | None = None,
+    *,
+    control: Any = None,
+    on_ready: Any = None,
+) -> dict[str, Any]:
+    """Answer EtherCAT frames on ``ifname`` (raw AF_PACKET) until ``stop`` or SIGTERM/SIGINT
+    (in the main thread); ``ready`` is set (``on_ready()`` called) once the socket is bound;
+    ``control()`` is called between frames (a parent's requests)."""
     stop = stop or threading.Event()
     previous = {}
     if threading.current_thread() is threading.main_thread():
@@ -482,12 +520,18 @@ def serve(line: Line, ifname: str, stop: threading.Event | None = None) -> dict[
     sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, socket.htons(ETHERTYPE))
     sock.bind((ifname, 0))
     sock.setblocking(False)
+    if ready is not None:
+        ready.set()
+    if on_ready is not None:
+        on_ready()
     buf = bytearray(2048)
     errors = 0
     try:
         while not stop.is_set():
-            ready, _, _ = select.select([sock], [], [], 0.05)
-            if not ready:
+            readable, _, _ = select.select([sock], [], [], 0.05)
+            if control is not None:
+                control()
+            if not readable:
                 line.watchdog(time.monotonic())
                 continue
             try:
@@ -517,12 +561,103 @@ def serve(line: Line, ifname: str, stop: threading.Event | None = None) -> dict[
         sock.close()
         for sig, h in previous.items():
             signal.signal(sig, h)
-    return {
-        "frames": line.frames,
-        "cycles": line.cycles,
-        "bad_frames": line.bad_frames,
-        "socket_errors": errors,
-    }
+    line.socket_errors += errors
+    return line.totals()
+
+
+class LineProcess:
+    """The line served by a child process (forked from this one), for in-process runs of the
+    daemon (``rtdaemon demo``/``simulate`` on an ethercat config, inside a namespace with the
+    veth pair): what :class:`rtdaemon.tools.rig.Rig` calls its drives. A process, not a
+    thread: pysoem keeps the GIL in some blocking calls (``read_state``, ``state_check``), and
+    a line that must wait for the master's GIL could not answer it. The ground truth comes
+    back over a pipe when asked (:meth:`truth_summary`, :meth:`truth_arrays`)."""
+
+    def __init__(self, cfg: Any, scenario: Any, faults: Faults | None = None) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork")
+        self._conn, child = ctx.Pipe()
+        self._proc = ctx.Process(
+            target=_line_child,
+            args=(cfg, scenario, faults, child),
+            name="sim-ethercat",
+            daemon=True,
+        )
+        self._proc.start()
+        child.close()
+        if not self._conn.poll(30.0):
+            self.close()
+            raise OSError(f"{cfg.ethercat.sim_channel}: the simulated line did not start")
+        status = self._conn.recv()
+        if status != "ready":
+            self.close()
+            raise OSError(f"{cfg.ethercat.sim_channel}: {status}")
+
+    def service(self) -> bool:
+        """Nothing to do in the caller's process: the line answers frames as they come."""
+        return False
+
+    def _ask(self) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        self._conn.send("truth")
+        summary, arrays = self._conn.recv()
+        return summary, arrays
+
+    def truth_summary(self) -> dict[str, Any]:
+        return self._ask()[0]
+
+    def truth_arrays(self) -> dict[str, np.ndarray]:
+        return self._ask()[1]
+
+    def close(self) -> None:
+        if self._proc.is_alive():
+            try:
+                self._conn.send("stop")
+            except OSError:
+                pass
+            self._proc.join(10.0)
+            if self._proc.is_alive():
+                self._proc.terminate()
+                self._proc.join(5.0)
+        self._conn.close()
+
+
+def _line_child(cfg: Any, scenario: Any, faults: Faults | None, conn: Any) -> None:
+    try:
+        # lockstep runs assert no timing: a pause of the daemon's process is not a fault
+        lockstep = cfg.cycle.clock == "lockstep"
+        line = Line(cfg, scenario, faults, watchdog_s=None if lockstep else WATCHDOG_S)
+    except Exception as exc:  # noqa: BLE001 - said to the parent
+        conn.send(f"{type(exc).__name__}: {exc}")
+        return
+    stop = threading.Event()
+
+    def control() -> None:
+        if not conn.poll():
+            return
+        try:
+            what = conn.recv()
+        except EOFError:
+            stop.set()
+            return
+        if what == "truth":
+            node = line.robot.node
+            summary = node.truth_summary()
+            summary["ethercat"] = line.totals()
+            conn.send((summary, node.truth_arrays()))
+        else:
+            stop.set()
+
+    try:
+        serve(
+            line,
+            cfg.ethercat.sim_channel,
+            stop,
+            control=control,
+            on_ready=lambda: conn.send("ready"),
+        )
+    except OSError as exc:
+        conn.send(f"{type(exc).__name__}: {exc}")
 
 
 def main(cfg: Any, scenario: Any, args: Any) -> int:
@@ -549,12 +684,9 @@ def main(cfg: Any, scenario: Any, args: Any) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(out / "sim_truth.npz", **node.truth_arrays())
+        arrays: dict[str, Any] = node.truth_arrays()
+        np.savez_compressed(out / "sim_truth.npz", **arrays)
         summary = node.truth_summary()
-        summary["ethercat"] = totals | {
-            "quick_stops": [d.quick_stops for d in line.drives],
-            "drive_states": [d.state.name for d in line.drives],
-            "al_states": [e.al_state.name for e in line.escs],
-        }
+        summary["ethercat"] = totals
         (out / "sim_summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     return 0
