@@ -291,6 +291,83 @@ class DetectionSection:
 
 
 @dataclass(frozen=True, kw_only=True)
+class LinkRegions:
+    """The ISO/TS 15066 body regions one link's surface may meet (rtdaemon.core.body_regions)."""
+
+    link: int = num(1, 64, doc="link number, 1-based (the body joint <link> moves)")
+    regions: tuple[str, ...] = opt(doc="body region names of rtdaemon.core.body_regions")
+
+
+@dataclass(frozen=True, kw_only=True)
+class KindRulesSection:
+    """Thresholds of the contact kind's rules (rtdaemon.core.contact_kind)."""
+
+    persist_ratio: float = num(
+        0.0, 1.0, lo_open=True, default=0.5, doc="force at the end / peak above this persists"
+    )
+    rest_speed_rad_s: float = num(
+        0.0, 10.0, lo_open=True, default=0.05, doc="arm at rest: every |qd| below this"
+    )
+    push_rise_max_n_s: float = num(
+        0.0, 1e7, lo_open=True, default=1000.0, doc="a push rises no faster than this"
+    )
+    push_point_speed_min_m_s: float = num(
+        -10.0, 10.0, default=-0.02, doc="a push: the point not driven into the force faster"
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class IdentificationSection:
+    """Isolation over a window after the trip, the contact estimate and its kind
+    (rtdaemon.core.isolation)."""
+
+    window_s: float = num(
+        0.0, 0.5, default=0.010, doc="link, point, force decided this long after the trip"
+    )
+    kind_window_s: float = num(0.0, 2.0, default=0.060, doc="kind decided no earlier than this")
+    kind_window_max_s: float = num(
+        0.0, 5.0, default=0.300, doc="kind decided at the latest (the arm not yet at rest)"
+    )
+    kind: KindRulesSection = section(KindRulesSection)
+    body_regions: tuple[LinkRegions, ...] = opt(
+        (), doc="per link: the ISO/TS 15066 body regions it may meet"
+    )
+
+
+ReleaseKind = Literal["none", "back_off", "float"]
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReleaseSection:
+    """What follows the stop, by the contact's kind (decided after the stop: the release)."""
+
+    impact: ReleaseKind = opt("none", doc="none, back_off or float")
+    clamp: ReleaseKind = opt("back_off", doc="none, back_off or float")
+    push: ReleaseKind = opt("none", doc="none, back_off or float")
+
+
+@dataclass(frozen=True, kw_only=True)
+class ReactionSection:
+    """The reaction the STOP asks of the drives (drivers.tables.StopReaction), by contact kind."""
+
+    category: int = num(0, 2, default=1, doc="IEC 60204-1 stop category the STOP asks at the trip")
+    release: ReleaseSection = section(ReleaseSection)
+    back_off_m: float = num(
+        0.0, 0.5, lo_open=True, default=0.05, doc="back_off: no point of the arm moves farther"
+    )
+    release_time_s: float = num(
+        0.0, 5.0, lo_open=True, default=0.2, doc="back_off: the move's duration"
+    )
+    release_limit_s: float = num(
+        0.0,
+        10.0,
+        lo_open=True,
+        default=0.5,
+        doc="the clamp force must be under the quasi-static limit this long after the stop",
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
 class FrictionSection:
     """Link-side friction, subtracted from the model's torque (rtdaemon/core/friction.py)."""
 
@@ -751,6 +828,8 @@ class Config:
     audit: AuditSection = section(AuditSection)
     faults: FaultSection = section(FaultSection)
     sim: SimSection = section(SimSection)
+    identification: IdentificationSection = section(IdentificationSection)
+    reaction: ReactionSection = section(ReactionSection)
     # Not YAML keys: filled in by the loader.
     source_path: str = field(default="<memory>", metadata={"internal": True})
     sha256: str = field(default="", metadata={"internal": True})
@@ -1223,6 +1302,29 @@ def _check_robot_payload(cfg: Config) -> None:
         raise ConfigError(f, "robot.payload" if p is not None else "robot.payload_kg", why)
 
 
+def _check_body_regions(cfg: Config) -> None:
+    """identification.body_regions: links of this robot, once each, known region names."""
+    from rtdaemon.core.body_regions import BODY_REGIONS  # a table without imports of its own
+
+    seen: set[int] = set()
+    for i, item in enumerate(cfg.identification.body_regions):
+        key = f"identification.body_regions[{i}]"
+        if item.link > cfg.n_joints:
+            raise ConfigError(
+                cfg.source_path, f"{key}.link", f"must be in 1..{cfg.n_joints}, got {item.link}"
+            )
+        if item.link in seen:
+            raise ConfigError(cfg.source_path, f"{key}.link", f"link {item.link} given twice")
+        seen.add(item.link)
+        for j, name in enumerate(item.regions):
+            if name not in BODY_REGIONS:
+                raise ConfigError(
+                    cfg.source_path,
+                    f"{key}.regions[{j}]",
+                    f"unknown body region {name!r} (known: {', '.join(BODY_REGIONS)})",
+                )
+
+
 def _cross_check(cfg: Config) -> None:
     """Checks that need more than one key."""
     f = cfg.source_path
@@ -1231,6 +1333,7 @@ def _cross_check(cfg: Config) -> None:
             f, "robot.gravity_m_s2", f"needs 3 values, got {len(cfg.robot.gravity_m_s2)}"
         )
     _check_robot_payload(cfg)
+    _check_body_regions(cfg)
     names = [j.name for j in cfg.joints]
     for i, j in enumerate(cfg.joints):
         key = f"joints[{i}]"

@@ -74,6 +74,7 @@ __all__ = [
     "ObstacleSpec",
     "ProfileSpec",
     "ContactSpec",
+    "contact_kind_of",
     "profile_value_nm",
 ]
 
@@ -145,6 +146,15 @@ class ObstacleSpec:
 
 
 ContactSpec = ProfileSpec | ObstacleSpec
+
+
+def contact_kind_of(spec: ContactSpec) -> str:
+    """The kind of contact a spec makes, for the ground truth: a rigidly supported obstacle
+    traps what it holds (``clamp``: the arm presses on and the force stays), a mounted body
+    recoils (``impact``), a prescribed joint torque is a person pushing or guiding (``push``)."""
+    if isinstance(spec, ProfileSpec):
+        return "push"
+    return "clamp" if spec.body_mass_kg is None else "impact"
 
 
 def profile_value_nm(spec: ProfileSpec, t_s: float) -> float:
@@ -320,6 +330,22 @@ class ContactModel:
             self._obstacles.append((i, _Obstacle(spec, fid, self.period_s, key)))
         self.data = self.model.createData()
         m = len(self.specs)
+        #: per contact: the joint (1-based) whose body carries it (profiles: their joint), and
+        #: the kind of contact it makes (:func:`contact_kind_of`)
+        self.link = tuple(
+            spec.joint
+            if isinstance(spec, ProfileSpec)
+            else int(self.model.frames[self.model.getFrameId(spec.link)].parentJoint)
+            for spec in self.specs
+        )
+        self.kind = tuple(contact_kind_of(spec) for spec in self.specs)
+        #: ground truth per contact at the cycle's end: the point (world; profiles NaN) and
+        #: the force on the robot (world; profiles NaN)
+        self.point_m = np.full((m, 3), np.nan)
+        self.force_vec_n = np.zeros((m, 3))
+        for i, spec in enumerate(self.specs):
+            if isinstance(spec, ProfileSpec):
+                self.force_vec_n[i] = np.nan
         self.tau_ext_nm = np.zeros(self.n)
         self.active = np.zeros(m, dtype=bool)
         self.force_n = np.zeros(m)
@@ -371,6 +397,9 @@ class ContactModel:
                         ob.v[axis] = ob.phi[1, 0] * y + ob.phi[1, 1] * v
             # begin_cycle found every contact out of reach for the whole cycle: all zero.
             if not self._truth_zero:
+                for i, _ in self._obstacles:
+                    self.point_m[i] = np.nan
+                    self.force_vec_n[i] = 0.0
                 self.tau_ext_nm[:] = 0.0
                 self.active[:] = False
                 self.force_n[:] = 0.0
@@ -384,6 +413,10 @@ class ContactModel:
         finally:
             self._integrate = True
             self._stage = 0
+        for i, ob in self._obstacles:
+            # the last evaluation (this one) left the frame's placement in data.oMf
+            self.point_m[i] = self.data.oMf[ob.frame_id].translation
+            self.force_vec_n[i] = ob.force
 
     def __call__(self, t_s: float, q: np.ndarray, qd: np.ndarray) -> np.ndarray:
         """tau_ext at one RK stage (the plant's callback)."""

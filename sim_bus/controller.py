@@ -31,6 +31,19 @@ categories, as far as a plant without mechanical brakes can show them):
   brakes at whatever torque the saturation allows (what closing a brake at speed would do).
 
 The brake latches: :meth:`reset` (a new run) is the only way back to following references.
+
+:meth:`PidGravityController.release` is what follows a stop once the arm holds, when the STOP
+asked for it (``drivers.tables.StopRelease``; a clamp's release, so the trapped body is freed):
+
+* ``back_off``: the held reference moves by a given link-side offset ``delta_q`` (the node
+  computes it, see :mod:`sim_bus.node`) along a cosine profile over ``duration_s``, then holds
+  there;
+* ``float``: gravity-compensated, torque-free: ``tau_m = g(theta) - kd_f thetad`` with
+  ``kd_f`` = :data:`FLOAT_DAMPING_FRACTION` of the position loop's damping (a little damping so
+  the freed arm does not swing; none of the position loop's stiffness), so the body's force
+  pushes the arm away and nothing pushes back but the arm's inertia and that damping.
+
+A release, like the brake, is taken once (the first wins) and latches.
 """
 
 from __future__ import annotations
@@ -44,7 +57,13 @@ from rtdaemon.config import Config
 from rtdaemon.core.dynamics import model_from_config
 from rtdaemon.core.payload import Payload
 
-__all__ = ["BRAKE_DECEL_RAD_S2", "INTEGRAL_BAND_RAD", "ControlMode", "PidGravityController"]
+__all__ = [
+    "BRAKE_DECEL_RAD_S2",
+    "FLOAT_DAMPING_FRACTION",
+    "INTEGRAL_BAND_RAD",
+    "ControlMode",
+    "PidGravityController",
+]
 
 #: Default controlled-stop deceleration of every joint, link side.
 BRAKE_DECEL_RAD_S2 = 10.0
@@ -54,11 +73,16 @@ BRAKE_DECEL_RAD_S2 = 10.0
 #: would wind up and overshoot.
 INTEGRAL_BAND_RAD = 0.01
 
+#: Floating (a release): the motor-side damping kept, as a fraction of the position loop's kd.
+FLOAT_DAMPING_FRACTION = 0.1
+
 
 class ControlMode(enum.Enum):
     FOLLOW = "follow"  #: tracking the caller's reference
     BRAKING = "braking"  #: category 1/2 ramp to standstill
     HOLDING = "holding"  #: stopped, holding the stop position
+    RELEASING = "releasing"  #: after a stop: backing off to an offset position, then holding
+    FLOATING = "floating"  #: after a stop: gravity-compensated, torque-free
 
 
 class PidGravityController:
@@ -103,6 +127,14 @@ class PidGravityController:
         self._brake_elapsed_s = 0.0
         self._q_ref = np.zeros(n)
         self._qd_ref = np.zeros(n)
+        self._release_pending: tuple[str, np.ndarray, float] | None = None
+        self._release_taken = False
+        self._release_q0 = np.zeros(n)
+        self._release_dq = np.zeros(n)
+        self._release_duration_s = 0.0
+        self._release_elapsed_s = 0.0
+        #: plant-time bookkeeping for the truth: when the release began (None: not yet)
+        self.release_started = False
 
     @classmethod
     def from_config(
@@ -125,6 +157,9 @@ class PidGravityController:
         self._integral[:] = 0.0
         self.mode = ControlMode.FOLLOW
         self._pending_category = None
+        self._release_pending = None
+        self._release_taken = False
+        self.release_started = False
 
     def brake(self, category: int = 1) -> None:
         """Stop: category 1 or 2 is a controlled ramp to standstill, 0 an immediate hold.
@@ -136,6 +171,22 @@ class PidGravityController:
             raise ValueError(f"stop category must be 0, 1 or 2, got {category!r}")
         if self.mode is ControlMode.FOLLOW and self._pending_category is None:
             self._pending_category = category
+
+    def release(
+        self, mode: str, delta_q_rad: np.ndarray | None = None, duration_s: float = 0.2
+    ) -> None:
+        """After a stop: ``back_off`` by ``delta_q_rad`` over ``duration_s``, or ``float``.
+
+        Taken once the arm holds (a stop still braking finishes first); the first request wins.
+        """
+        if mode not in ("back_off", "float"):
+            raise ValueError(f"release must be back_off or float, got {mode!r}")
+        if mode == "back_off" and (delta_q_rad is None or not duration_s > 0):
+            raise ValueError("back_off needs delta_q_rad and a duration > 0")
+        if self._release_taken or self._release_pending is not None:
+            return
+        dq = np.zeros(self.n) if delta_q_rad is None else np.asarray(delta_q_rad, float).copy()
+        self._release_pending = (mode, dq, float(duration_s))
 
     @property
     def reference(self) -> tuple[np.ndarray, np.ndarray]:
@@ -160,9 +211,15 @@ class PidGravityController:
         if self._pending_category is not None:
             self._start_brake(self._pending_category, theta_rad, thetad_rad_s)
             self._pending_category = None
+        if self._release_pending is not None and self.mode is ControlMode.HOLDING:
+            self._start_release()
+        if self.mode is ControlMode.FLOATING:
+            return self._float(theta_rad, thetad_rad_s)
         if self.mode is ControlMode.FOLLOW:
             np.copyto(q_ref, q_d_rad)
             np.copyto(qd_ref, qd_d_rad_s)
+        elif self.mode is ControlMode.RELEASING:
+            self._release_reference(dt_s)
         else:
             self._brake_reference(dt_s)
 
@@ -193,6 +250,46 @@ class PidGravityController:
         self._brake_v0[:] = 0.0 if category == 0 else thetad_rad_s
         self._brake_elapsed_s = 0.0
         self.mode = ControlMode.HOLDING if category == 0 else ControlMode.BRAKING
+
+    def _start_release(self) -> None:
+        assert self._release_pending is not None
+        mode, dq, duration = self._release_pending
+        self._release_pending = None
+        self._release_taken = True
+        self.release_started = True
+        self._integral[:] = 0.0  # the hold's integrator would fight the new position
+        if mode == "float":
+            self.mode = ControlMode.FLOATING
+            return
+        np.copyto(self._release_q0, self._q_ref)
+        np.copyto(self._release_dq, dq)
+        self._release_duration_s = duration
+        self._release_elapsed_s = 0.0
+        self.mode = ControlMode.RELEASING
+
+    def _release_reference(self, dt_s: float) -> None:
+        # Cosine profile: zero velocity at both ends, peak pi/2 x the mean.
+        self._release_elapsed_s += dt_s
+        s = min(self._release_elapsed_s / self._release_duration_s, 1.0)
+        shape = 0.5 * (1.0 - np.cos(np.pi * s))
+        rate = 0.0 if s >= 1.0 else 0.5 * np.pi * np.sin(np.pi * s) / self._release_duration_s
+        np.multiply(self._release_dq, shape, out=self._q_ref)
+        self._q_ref += self._release_q0
+        np.multiply(self._release_dq, rate, out=self._qd_ref)
+        if s >= 1.0:
+            self.mode = ControlMode.HOLDING  # hold the backed-off position
+            self._brake_v0[:] = 0.0
+            np.copyto(self._brake_q0, self._q_ref)
+            self._brake_elapsed_s = 0.0
+
+    def _float(self, theta_rad: np.ndarray, thetad_rad_s: np.ndarray) -> np.ndarray:
+        g = pin.computeGeneralizedGravity(self.model, self.data, theta_rad)
+        np.copyto(self._q_ref, theta_rad)
+        self._qd_ref[:] = 0.0
+        raw = g - FLOAT_DAMPING_FRACTION * self.kd * thetad_rad_s
+        np.clip(raw, -self.peak_torque_nm, self.peak_torque_nm, out=self._tau_m)
+        self.saturated[:] = raw != self._tau_m
+        return self._tau_m
 
     def _brake_reference(self, dt_s: float) -> None:
         self._brake_elapsed_s += dt_s

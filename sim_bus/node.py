@@ -105,6 +105,7 @@ from drivers import (
     make_message,
     next_counter,
 )
+from drivers.tables import StopRelease, decode_reaction
 from rtdaemon.config import Config, check_frame_set, frame_codec
 from sim_bus.contact import ContactModel
 from sim_bus.controller import ControlMode, PidGravityController
@@ -277,6 +278,13 @@ class SimNode:
         self.daemon_heartbeats = 0  #: valid daemon heartbeats received
 
         self.cycle = 0  #: SYNCs answered
+        self.stop_category: int | None = None  #: the category the drives stop in
+        self.release_asked_s: float | None = None  #: plant time a STOP asked for a release
+        self.release_mode: str | None = None  #: "back_off" or "float"
+        self.release_started_s: float | None = None  #: plant time the drives began it
+        self.release_delta_q_rad: np.ndarray | None = None  #: back_off's joint offset
+        self._last_gauge = np.zeros(self.n)  # the last sampled gauge and motor angle (link side)
+        self._last_theta = np.zeros(self.n)
         self.last_sync_cycle: int | None = None
         self.stops_received = 0
         self.stop_received_s: float | None = None  #: plant time of the first valid STOP
@@ -302,6 +310,8 @@ class SimNode:
         self._force = np.zeros((cap, m))
         self._active = np.zeros((cap, m), dtype=bool)
         self._penetration = np.zeros((cap, m))
+        self._force_vec = np.zeros((cap, m, 3))
+        self._point = np.zeros((cap, m, 3))
         self._brake = np.zeros(cap, dtype=bool)
         self._tcp_speed = np.zeros(cap)
         self._q = np.zeros((cap, n))
@@ -392,7 +402,7 @@ class SimNode:
             self._sync_seen_wall = time.monotonic()
             self.on_sync()
         elif dec.kind is FrameKind.STOP:
-            self.on_stop()
+            self.on_stop(dec.values)
         elif dec.kind is FrameKind.HEARTBEAT:
             self.on_daemon_heartbeat()
         elif dec.kind is FrameKind.SPEED_REQUEST:
@@ -447,15 +457,66 @@ class SimNode:
             self.brake_applied_s = self.plant.t_s  # the next update, at this plant time
             self.brake_reason = reason
 
-    def on_stop(self) -> None:
-        """A valid STOP: brake from the next controller update (see module docstring)."""
+    def on_stop(self, values: tuple = ()) -> None:
+        """A valid STOP: brake from the next controller update (see module docstring), in the
+        category its reaction byte asks (not said: :data:`STOP_CATEGORY`); a release it asks
+        is begun once, when the arm holds (:meth:`_release`)."""
         self.stops_received += 1
         if self.stop_received_s is None:
             self.stop_received_s = self.plant.t_s
-        if self.scenario.obey_stop and self.brake_applied_s is None:
-            self.controller.brake(STOP_CATEGORY)
+        category, release = decode_reaction(int(values[3])) if len(values) > 3 else (None, None)
+        if not self.scenario.obey_stop:
+            return
+        if self.brake_applied_s is None:
+            self.stop_category = STOP_CATEGORY if category is None else category
+            self.controller.brake(self.stop_category)
             self.brake_applied_s = self.plant.t_s  # the next update, at this plant time
             self.brake_reason = "stop"
+        if release in (StopRelease.BACK_OFF, StopRelease.FLOAT) and self.release_asked_s is None:
+            self._release(release)
+
+    def _release(self, release: StopRelease) -> None:
+        """The robot controller's release after a clamp (:meth:`PidGravityController.release`).
+
+        Back off: along the external torque the drives measure, ``tau_ext = g(q) - tau_gauge``
+        at rest (the joint-space image ``J^T F`` of the contact force: moving the joints along
+        it, the force does positive work, so the trapped body's compression falls), scaled so
+        that no joint origin nor the flange moves farther than ``reaction.back_off_m``, over
+        ``reaction.release_time_s``. Float: gravity-compensated and torque-free.
+        """
+        self.release_asked_s = self.plant.t_s
+        self.release_mode = "float" if release is StopRelease.FLOAT else "back_off"
+        if release is StopRelease.FLOAT:
+            self.controller.release("float")
+            return
+        gauge = self._last_gauge
+        q_est = self._last_theta - gauge / self._K
+        g = pin.computeGeneralizedGravity(self._tcp_model, self._tcp_data, q_est)
+        tau_ext = g - gauge
+        norm = float(np.linalg.norm(tau_ext))
+        if norm < 1e-9:
+            return  # nothing measured to back off from: keep holding
+        direction = tau_ext / norm
+        pin.computeJointJacobians(self._tcp_model, self._tcp_data, q_est)
+        pin.updateFramePlacements(self._tcp_model, self._tcp_data)
+        reach = 0.0
+        for j in range(1, self._tcp_model.njoints):
+            jac = pin.getJointJacobian(
+                self._tcp_model, self._tcp_data, j, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+            )
+            reach = max(reach, float(np.linalg.norm(jac[:3] @ direction)))
+        jac = pin.getFrameJacobian(
+            self._tcp_model,
+            self._tcp_data,
+            self._tcp_frame,
+            pin.ReferenceFrame.LOCAL_WORLD_ALIGNED,
+        )
+        reach = max(reach, float(np.linalg.norm(jac[:3] @ direction)))
+        if reach < 1e-9:
+            return
+        dq = direction * (self.cfg.reaction.back_off_m / reach)
+        self.release_delta_q_rad = dq
+        self.controller.release("back_off", dq, self.cfg.reaction.release_time_s)
 
     def on_sync(self) -> None:
         """Sample, transmit this cycle's frames, control, advance the plant one period."""
@@ -468,6 +529,8 @@ class SimNode:
         np.subtract(plant.theta, plant.q, out=tau)
         np.multiply(tau, self._K, out=tau)
         reading = self.sensors.sample(plant.t_s, plant.theta, tau)
+        np.copyto(self._last_gauge, reading.joint_torque_nm)
+        np.copyto(self._last_theta, reading.theta_rad)
 
         braking = self.controller.mode is not ControlMode.FOLLOW or self.brake_applied_s is not None
         status = int(DriveStatus.QUICK_STOP_ACTIVE if braking else DriveStatus.OPERATION_ENABLED)
@@ -572,7 +635,7 @@ class SimNode:
         fn = contacts.begin_cycle(t, plant.q, plant.qd)
         plant.advance(tau_m, self.period_s, fn)
         contacts.end_cycle(plant.t_s, plant.q, plant.qd, stepped=fn is not None)
-        self._record()
+        self._record(t)
         self.cycle += 1
 
     def run_cycles(self, cycles: int) -> None:
@@ -585,7 +648,7 @@ class SimNode:
             r = self.sensors.sample(plant.t_s, plant.theta, tau)
             self.step(r.theta_rad, r.thetad_rad_s)
 
-    def _record(self) -> None:
+    def _record(self, t_begin: float) -> None:
         k = self.cycle
         if k >= self._cap:
             self._grow()
@@ -595,6 +658,10 @@ class SimNode:
         self._force[k] = c.force_n
         self._active[k] = c.active
         self._penetration[k] = c.penetration_m
+        self._force_vec[k] = c.force_vec_n
+        self._point[k] = c.point_m
+        if self.release_started_s is None and self.controller.release_started:
+            self.release_started_s = t_begin
         self._brake[k] = self.controller.mode is not ControlMode.FOLLOW
         self._q[k] = plant.q
         self._link_friction[k] = plant.link_friction_nm()
@@ -617,6 +684,8 @@ class SimNode:
             "_force",
             "_active",
             "_penetration",
+            "_force_vec",
+            "_point",
             "_brake",
             "_tcp_speed",
             "_q",
@@ -694,7 +763,11 @@ class SimNode:
         ``brake`` (the drives braking or holding), ``tcp_speed_m_s``, ``q_rad``,
         ``link_friction_nm`` (the true link-side friction, cycles x n: not part of
         ``tau_ext_nm``, which is the contacts' only), ``payload_mass_kg`` (the true payload),
-        ``frames_lost`` (per-cycle frames not sent that cycle) and ``contact_names``.
+        ``frames_lost`` (per-cycle frames not sent that cycle), ``contact_names``; per contact
+        the true point (``contact_point_m``, cycles x contacts x 3, world; NaN out of reach or
+        for a profile), the force on the robot (``contact_force_vec_n``, world), the joint whose
+        body carries it (``contact_link``) and the kind it makes (``contact_kind``,
+        :func:`sim_bus.contact.contact_kind_of`).
         """
         k = self.cycle
         return {
@@ -703,6 +776,10 @@ class SimNode:
             "contact_force_n": self._force[:k].copy(),
             "contact_active": self._active[:k].copy(),
             "contact_penetration_m": self._penetration[:k].copy(),
+            "contact_force_vec_n": self._force_vec[:k].copy(),
+            "contact_point_m": self._point[:k].copy(),
+            "contact_link": np.array(self.contacts.link, dtype=int),
+            "contact_kind": np.array(self.contacts.kind, dtype=str),
             "brake": self._brake[:k].copy(),
             "tcp_speed_m_s": self._tcp_speed[:k].copy(),
             "q_rad": self._q[:k].copy(),
@@ -751,6 +828,10 @@ class SimNode:
             "speed_requests": self.speed_requests,
             "speed_scale_end": self.speed_scale,
             "true_plant": self.scenario.plant is not None,
+            "stop_category": self.stop_category,
+            "release_mode": self.release_mode,
+            "release_asked_s": self.release_asked_s,
+            "release_started_s": self.release_started_s,
             "episodes": [],
         }
         force = self._force[:k].max(axis=1) if self._force.shape[1] else np.zeros(k)
@@ -766,6 +847,8 @@ class SimNode:
                     np.count_nonzero(seg > CONTACT_FORCE_THRESHOLD_N) * self.period_s * 1e3
                 ),
                 "tcp_speed_at_onset_m_s": float(self._tcp_speed[a - 1 if a else 0]),
+                "link": int(self.contacts.link[which]),
+                "contact_kind": self.contacts.kind[which],
             }
             tau = np.abs(self._tau_ext[a:b]).max(axis=0)
             over = np.nonzero(tau > self._isolation * self._thresholds)[0]

@@ -72,6 +72,7 @@ from rtdaemon.cycle.faults import (
     FaultCode,
     FaultMonitor,
 )
+from rtdaemon.cycle.identify import TripFollowUp
 from rtdaemon.cycle.sd_notify import Notifier
 from rtdaemon.cycle.supervisor import ARM_ON_TIME_CYCLES, State, Supervisor, Trip
 from rtdaemon.fieldbus import open_fieldbus
@@ -284,6 +285,11 @@ class CycleLoop:
             latched_why=latched_why,
             latched_reason=latched_reason,
             latched_record_kept=latched_record_kept,
+        )
+        #: after a collision trip: the identified / contact_kind events and the STOP's
+        #: reaction (the fieldbus carries it when it can: ``set_stop_reaction``)
+        self.follow_up = TripFollowUp.from_config(
+            cfg, pipe, self._event, getattr(self.fieldbus, "set_stop_reaction", None)
         )
         #: the STOP whose first successful send was logged (``stop_sent``)
         self._stop_said: tuple[int, int, int] | None = None
@@ -535,6 +541,10 @@ class CycleLoop:
         )
         if level or self._in_contact:
             self._contact_episode(cycle, level)
+        est = self.estimator
+        self.follow_up.after_decide(
+            cycle, self._times.t_cycle, ran, sup, est.q_rad, est.qd_rad_s, self.primary.residual
+        )
         self._times.t_done = time.perf_counter()
         return verdict.code
 

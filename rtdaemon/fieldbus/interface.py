@@ -221,6 +221,10 @@ class Fieldbus(Protocol):
 
     # Optional: ``send_speed_request(scale, joint_mask) -> bool`` to the robot controller,
     # where the profile has a path to it (native); the loop looks it up with getattr.
+    # Optional: ``set_stop_reaction(reaction: int) -> None``, the reaction byte every following
+    # STOP carries (drivers.tables.encode_reaction: stop category, release after a clamp), where
+    # the profile can carry it (native: STOP byte 5); the loop looks it up with getattr. A
+    # profile without it sends its STOP as before and the drives apply their own stop.
 
     def is_stop(self, ident: int) -> bool:
         """Whether a refused send's identifier was the STOP's."""

@@ -154,6 +154,7 @@ class NativeFieldbus:
             self.channel = None
         self._sync_counter = 0
         self._stop_counter = 0
+        self._stop_reaction = 0  # set_stop_reaction: 0 = not said (the drives' own stop)
         self._hb_counter = 0
         self._speed_counter = 0
         self._cycle = 0  # SYNCs sent: the speed request's rate limit counts cycles
@@ -340,11 +341,20 @@ class NativeFieldbus:
         self._speed_sent_cycle = self._cycle
         return ok
 
+    def set_stop_reaction(self, reaction: int) -> None:
+        """The reaction byte every following STOP carries (drivers.tables.encode_reaction);
+        a frame set whose STOP has no reaction byte sends none (the drives' own stop)."""
+        self._stop_reaction = int(reaction) if self.codec.stop_has_reaction else 0
+
     def write_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
         ok = self._put(
             self.codec.stop_id,
             self.codec.encode_stop(
-                reason_code, joint_mask, trip_cycle & 0xFFFF, self._stop_counter
+                reason_code,
+                joint_mask,
+                trip_cycle & 0xFFFF,
+                self._stop_counter,
+                reaction=self._stop_reaction,
             ),
         )
         self._stop_counter = next_counter(self._stop_counter)

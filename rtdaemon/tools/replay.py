@@ -304,7 +304,7 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
         if key[0] == "invalid":
             entry.update(valid=False, status=d.status.name)
         else:
-            reason, mask, field = key
+            reason, mask, field = key[:3]  # a 4th value: the reaction byte (drivers.tables)
             trip = next((j for j in range(k, -1, -1) if bus.sync_fields[j] == field), None)
             entry.update(
                 valid=True,
@@ -314,6 +314,7 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
                 reason_code=reason,
                 joint_mask=mask,
                 joints=_joints(mask),
+                reaction=key[3] if len(key) > 3 else None,
             )
         out.append(entry)
     return out
@@ -496,10 +497,13 @@ def _renumbered(
     if replayed is None or d.status is not FrameStatus.OK:
         return bytes(recorded.data).hex()
     mine = codec.decode(replayed[1].arbitration_id, replayed[1].data)
-    reason, mask, field = (int(v) for v in d.values)
+    reason, mask, field = (int(v) for v in d.values[:3])
+    reaction = int(d.values[3]) if len(d.values) > 3 else 0  # the recorded reaction, kept
     if mine.status is not FrameStatus.OK or int(mine.values[2]) == field:
         return bytes(recorded.data).hex()
-    return bytes(codec.encode_stop(reason, mask, int(mine.values[2]), d.alive_counter)).hex()
+    return bytes(
+        codec.encode_stop(reason, mask, int(mine.values[2]), d.alive_counter, reaction=reaction)
+    ).hex()
 
 
 def _run_dir_facts(path: Path) -> dict[str, Any]:

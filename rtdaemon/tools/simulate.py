@@ -123,6 +123,7 @@ def simulate(
         k = min(max(entry["detected_cycle"] - 1, 0), len(arrays["t_s"]) - 1)
         forces = arrays["contact_force_n"].reshape(len(arrays["t_s"]), -1)
         entry["force_at_detection_n"] = float(forces[k].max()) if forces.shape[1] else 0.0
+    entry.update(identification_entry(cfg, loop, truth, arrays))
     entry["run_dir"] = str(trail.run_dir)
     entry["_truth"] = truth
     entry["_arrays"] = arrays
@@ -201,6 +202,76 @@ def _entry(
             entry["stop_sent_s"] = first * period
             entry["stop_cycle_lag"] = first - trip.cycle
     return entry
+
+
+def identification_entry(
+    cfg: Config, loop: CycleLoop, truth: dict, arrays: dict[str, np.ndarray]
+) -> dict[str, Any]:
+    """The daemon's ``identification`` (its ``identified`` and ``contact_kind`` events) and the
+    simulator's ``truth`` at the same ``at_s`` (link, point, force vector, kind), the peak
+    contact force before and after the release, and when the force fell under the body
+    region's quasi-static limit after the stop."""
+    out: dict[str, Any] = {"identification": None, "truth": None, "reaction": None}
+    ident = loop.follow_up.identified
+    kind = loop.follow_up.kind
+    if ident is None:
+        return out
+    period = cfg.cycle.period_s
+    at_s = float(ident["at_s"])
+    out["identification"] = {
+        "link": ident["link"],
+        "link_eq31": ident["link_eq31"],
+        "point_m": ident["point_m"],
+        "force_n": ident["force_n"],
+        "kind": None if kind is None else kind["contact_kind"],
+        "at_s": at_s,
+        "confidence": ident["confidence"],
+        "ambiguity_m": ident["ambiguity_m"],
+        "force_identifiable": ident["force_identifiable"],
+        "kind_rule": None if kind is None else kind["rule"],
+        "body_region": None if kind is None else kind["body_region"],
+    }
+    t = arrays["t_s"]
+    forces = arrays["contact_force_n"].reshape(len(t), -1)
+    if not len(t) or not forces.shape[1]:
+        return out
+    # the daemon's cycle c sampled truth index c - 1 (the plant state at c T)
+    k = min(max(int(round(at_s / period)) - 1, 0), len(t) - 1)
+    which = int(np.argmax(forces[k])) if forces[k].max() > 0 else int(np.argmax(forces.max(axis=0)))
+    out["truth"] = {
+        "link": int(arrays["contact_link"][which]),
+        "point_m": [round(float(x), 4) for x in arrays["contact_point_m"][k, which]],
+        "force_n": [round(float(x), 2) for x in arrays["contact_force_vec_n"][k, which]],
+        "kind": str(arrays["contact_kind"][which]),
+        "at_s": float(t[k]),
+        "contact": str(arrays["contact_names"][which]),
+    }
+    total = forces.max(axis=1)
+    stop_s = truth.get("stop_received_s")
+    rel_s = truth.get("release_started_s")
+    limit = None
+    if kind is not None and kind.get("body_region"):
+        limit = kind["body_region"]["quasi_static_limit_n"]
+    reaction: dict[str, Any] = {
+        "stop_category": truth.get("stop_category"),
+        "release": truth.get("release_mode"),
+        "release_started_s": rel_s,
+        "peak_force_n": float(total.max()),
+        "peak_force_before_release_n": float(total[t < rel_s].max()) if rel_s else None,
+        "peak_force_after_release_n": float(total[t >= rel_s].max()) if rel_s else None,
+        "force_at_end_n": float(total[-1]),
+        "quasi_static_limit_n": limit,
+        "below_limit_after_stop_s": None,
+    }
+    if stop_s is not None and limit is not None:
+        over = np.flatnonzero((t >= stop_s) & (total > limit))
+        after = t >= stop_s
+        if not over.size:
+            reaction["below_limit_after_stop_s"] = 0.0
+        elif over[-1] + 1 < len(t) and after.any():
+            reaction["below_limit_after_stop_s"] = float(t[over[-1] + 1] - stop_s)
+    out["reaction"] = reaction
+    return out
 
 
 def check_expectations(entry: dict[str, Any], scenario: Scenario) -> dict[str, Any]:

@@ -105,6 +105,8 @@ def _six_joint_arm(tmp_path: Path) -> Path:
 
     data = cut(data)
     data["joints"] = data["joints"][:6]
+    ident = data["identification"]  # the body regions of links 1..6 only
+    ident["body_regions"] = [r for r in ident["body_regions"] if r["link"] <= 6]
     data["robot"]["name"] = "arm6"
     data["robot"]["urdf"] = "arm6.urdf"
     data["bus"]["dbc"] = "arm6.dbc"

@@ -33,10 +33,12 @@ from twoproc import (
     group_hex,
     kill_group,
     netns_reason,
+    sim_cost_per_sync_s,
     write_config,
 )
 
 from rtdaemon.audit import read_events, read_trace
+from rtdaemon.config import FAULT_PROFILES
 from rtdaemon.tools.report import build_report
 
 #: `rtdaemon run --duration-s`: longer than the scenario's 1.5 s of plant time plus the
@@ -293,11 +295,30 @@ def _socketcan_reason() -> str | None:
     return None
 
 
+@pytest.mark.vcan
 def test_two_process_vcan0(tmp_path):
     """socketcan on vcan0, where the kernel has it (no namespace needed: vcan is local)."""
     why = _socketcan_reason()
     if why:
         pytest.skip(why)
+    # The pair runs in real time: a simulator slower than real time answers ever later, by
+    # (cost / period - 1) per second of plant time. Past the noisy_host stale-data bound
+    # before the contact, the daemon rightly trips STALE_DATA first, which says nothing about
+    # the bus. Under qemu's emulated CPU the drives cost ~20x real time (README, "SocketCAN on
+    # a real kernel"). Measured here, not assumed.
+    probe_cfg = write_config(
+        tmp_path / "probe.yaml", interface="virtual", channel="probe", audit_dir=tmp_path
+    )
+    cost_s = sim_cost_per_sync_s(probe_cfg)
+    stale_s = FAULT_PROFILES["noisy_host"]["stale_s"][0]
+    lag_at_contact_s = SCENARIO_ONSET_S * max(0.0, cost_s / RIG_PERIOD_S - 1.0)
+    if lag_at_contact_s > stale_s:
+        pytest.skip(
+            f"the simulated drives take {cost_s * 1e3:.1f} ms of CPU per "
+            f"{RIG_PERIOD_S * 1e3:.0f} ms SYNC here (median of 30): {lag_at_contact_s:.1f} s "
+            f"behind real time at the contact, past the {stale_s} s stale-data bound, so the "
+            "realtime pair cannot run on this machine (an emulated CPU?)"
+        )
     created = False
     if not Path("/sys/class/net/vcan0").exists():
         p = subprocess.run(

@@ -99,6 +99,44 @@ def write_config(
     return path
 
 
+def sim_cost_per_sync_s(cfg_path: Path, scenario: Path = SCENARIO, syncs: int = 30) -> float:
+    """The median CPU time the simulated drives of ``scenario`` (its as-built plant, the rig's
+    sub-step) take to answer one SYNC on this machine, on a private ``virtual`` channel.
+
+    The realtime pair needs it well under the rig's period: an emulated CPU (qemu TCG runs the
+    simulator ~20x slower) makes the drives answer ever later, and the daemon rightly trips on
+    stale data before the contact."""
+    import statistics
+    import time
+
+    from drivers import make_message, next_counter, open_bus
+    from rtdaemon.config import frame_codec, load_config
+    from sim_bus.node import SimNode
+    from sim_bus.scenario import load_scenario
+
+    cfg = load_config(cfg_path)
+    channel = f"twoproc-probe-{os.getpid()}"
+    master, drives = (open_bus("virtual", channel, fd=cfg.bus.fd) for _ in range(2))
+    try:
+        codec = frame_codec(cfg)
+        node = SimNode(cfg, load_scenario(scenario, cfg), drives)
+        spent = []
+        alive = 0
+        for k in range(syncs + 5):  # the first answers allocate the node's buffers
+            sync = codec.encode_sync(k, alive)
+            master.send(make_message(codec.sync_id, sync, fd=cfg.bus.fd))
+            alive = next_counter(alive)
+            t0 = time.perf_counter()
+            node.service()
+            spent.append(time.perf_counter() - t0)
+            while master.recv(timeout=0) is not None:
+                pass
+        return statistics.median(spent[5:])
+    finally:
+        master.shutdown()
+        drives.shutdown()
+
+
 def kill_group(proc: subprocess.Popen) -> None:
     """SIGKILL the process group this test started (and only it)."""
     if proc.poll() is None:

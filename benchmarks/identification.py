@@ -1,0 +1,266 @@
+"""Identification benchmark: where, how hard, which kind, and what the reaction does.
+
+``python benchmarks/identification.py [--quick] [--workers N] [--json F] [--out DIR]``
+
+A fixed set of contacts, each one run through the daemon's loop against the simulated
+**as-built** arm (``config/plants/dcra7_as_built.yaml``: not the daemon's model) with the
+shipped config and the drives obeying its STOP: every link 1..7, three postures
+(:data:`POSTURES_DEG`), contact-point speeds :data:`SPEEDS_M_S` (the links near the base only at
+what their joints can give), a soft mounted body (an impact: the shipped impacts' forearm) and
+a rigid support (a clamp: the arm stops and holds against it). The contact geometry is
+``benchmarks/detection_tradeoff.py``'s (a point 6 cm off the link's axis, moved by one joint,
+into a plane across its path). Every fixed-support run is made twice: with the shipped reaction
+(a clamp is released: back off) and with ``reaction.release.clamp: none``.
+
+Printed: link correct % (the ``identified`` event's link against the true contact link), eq. 31
+on its own at the trip cycle, 5 ms and 10 ms after it (per-joint peak |r| since the trip) against
+the link eq. 31's own rule gives on the true τ_ext (``truth_link``) and against the true link;
+the point error median and p90 (m), all and on links 4-7; the force magnitude error median (%),
+the direction error median (deg); kind correct %; and for the clamps the peak force, the force
+0.5 s after the stop and the time the force took to fall under the region's quasi-static limit,
+with and without the release. Every figure of the README's identification section comes from
+this command.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import detection_tradeoff as dt  # noqa: E402  (the contact geometry, shared)
+
+from rtdaemon.audit import read_trace  # noqa: E402
+from rtdaemon.config import SHIPPED_CONFIG_DIR, load_config, replace  # noqa: E402
+from rtdaemon.tools.simulate import simulate  # noqa: E402
+from sim_bus.scenario import scenario_from_mapping  # noqa: E402
+
+#: three postures: detection_tradeoff's (elbow and wrist bent), a stretched one, a folded one
+POSTURES_DEG = (
+    (0.0, 30.0, 0.0, 70.0, 0.0, 40.0, 0.0),
+    (20.0, 50.0, 30.0, 40.0, 30.0, 60.0, 20.0),
+    (-30.0, 15.0, -20.0, 100.0, -40.0, 30.0, 45.0),
+)
+SPEEDS_M_S = (0.2, 0.5, 1.0, 1.5)
+QUICK = [(4, 0.5), (7, 1.0), (3, 0.2), (6, 0.5)]
+#: eq. 31 re-read this long after the trip (s)
+EQ31_AFTER_S = (0.0, 0.005, 0.010)
+#: the clamp force is judged this long after the stop (s)
+CLAMP_JUDGE_S = 0.5
+
+
+def _mappings(cfg: Any, quick: bool) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+    out = []
+    postures = POSTURES_DEG[:1] if quick else POSTURES_DEG
+    for p_i, posture in enumerate(postures):
+        dt.CONTACT_POSTURE_DEG = posture  # contact_geometry reads it per call
+        pairs = QUICK if quick else [(lk, v) for lk in range(1, 8) for v in SPEEDS_M_S]
+        reachable: dict[int, list[float]] = {}
+        slow: dict[int, float] = {}
+        for link, v in pairs:
+            try:
+                dt.contact_geometry(cfg, link, v)
+                reachable.setdefault(link, []).append(v)
+            except ValueError as exc:
+                most = float(str(exc).split("at most ")[1].split(" ")[0])
+                slow[link] = math.floor(dt.SLOW_LINK_FRACTION * most * 100) / 100
+        for link, v in slow.items():
+            if link not in reachable and v > 0.01:
+                reachable[link] = [v]
+        for link in sorted(reachable):
+            for v in reachable[link]:
+                for support in ("soft", "fixed"):
+                    try:
+                        m = dt.contact_mapping(cfg, link, v, support, "as_built")
+                    except ValueError:
+                        continue
+                    m["obey_stop"] = True
+                    m["duration_s"] = round(m["duration_s"] + 0.6, 3)  # the release and after
+                    m["name"] += f"_p{p_i}"
+                    info = {"link": link, "speed_m_s": v, "support": support, "posture": p_i}
+                    releases = ("back_off", "none") if support == "fixed" else ("back_off",)
+                    for rel in releases:
+                        mm = dict(m, name=f"{m['name']}_{rel}")
+                        out.append((mm, dict(info, release=rel)))
+    return out
+
+
+def _eq31(trace: np.ndarray, trip_cycle: int, after_s: float, period_s: float, frac: float) -> int:
+    rows = trace[
+        (trace["cycle"] >= trip_cycle) & (trace["cycle"] <= trip_cycle + round(after_s / period_s))
+    ]
+    if not len(rows):
+        return 0
+    peak = np.abs(rows["residual_nm"]).max(axis=0)
+    thr = rows["collision_threshold_nm"][0]
+    active = np.flatnonzero(peak > frac * thr)
+    return int(active[-1]) + 1 if active.size else 0
+
+
+def run_one(job: tuple[dict[str, Any], dict[str, Any], str]) -> dict[str, Any]:
+    mapping, info, out_dir = job
+    cfg = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
+    if info["release"] == "none":
+        cfg = replace(
+            cfg,
+            reaction=_with_release(cfg.reaction, "none"),
+        )
+    sc = scenario_from_mapping(mapping, cfg)
+    e = simulate(cfg, sc, audit_parent=out_dir, report=False)
+    res: dict[str, Any] = dict(info, name=mapping["name"])
+    res["detected"] = e["detected_cycle"] is not None
+    res["truth_link_eq31"] = e["truth_link"]
+    res["identification"] = e.get("identification")
+    res["truth"] = e.get("truth")
+    res["reaction"] = e.get("reaction")
+    if res["detected"]:
+        trace, _ = read_trace(e["run_dir"])
+        period = cfg.cycle.period_s
+        res["eq31"] = {
+            f"{a * 1e3:g}ms": _eq31(
+                trace, e["detected_cycle"], a, period, cfg.detection.isolation_fraction
+            )
+            for a in EQ31_AFTER_S
+        }
+        arrays = e["_arrays"]
+        t = arrays["t_s"]
+        f = arrays["contact_force_n"].reshape(len(t), -1).max(axis=1)
+        stop_s = e["_truth"].get("stop_received_s")
+        if stop_s is not None:
+            k = np.flatnonzero(t >= stop_s + CLAMP_JUDGE_S)
+            res["force_after_stop_n"] = float(f[k[0]]) if k.size else None
+    return res
+
+
+def _with_release(reaction: Any, clamp: str) -> Any:
+    import dataclasses
+
+    return dataclasses.replace(reaction, release=dataclasses.replace(reaction.release, clamp=clamp))
+
+
+def _pct(xs: list[float], p: float) -> float | None:
+    return float(np.percentile(xs, p)) if xs else None
+
+
+def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
+    main = [
+        r for r in results if r["release"] == "back_off" and r["detected"] and r["identification"]
+    ]
+    n = len(main)
+    ok_link = [r for r in main if r["identification"]["link"] == r["truth"]["link"]]
+    kind_ok = [r for r in main if r["identification"]["kind"] == r["truth"]["kind"]]
+    pe, pe47, me, de = [], [], [], []
+    for r in main:
+        ident, truth = r["identification"], r["truth"]
+        p, pt = np.array(ident["point_m"]), np.array(truth["point_m"])
+        f, ft = np.array(ident["force_n"]), np.array(truth["force_n"])
+        if np.all(np.isfinite(p)) and np.all(np.isfinite(pt)):
+            err = float(np.linalg.norm(p - pt))
+            pe.append(err)
+            if truth["link"] >= 4:
+                pe47.append(err)
+        nf, nt = float(np.linalg.norm(f)), float(np.linalg.norm(ft))
+        if nt > 1.0 and np.isfinite(nf):
+            me.append(abs(nf - nt) / nt * 100.0)
+            de.append(float(np.degrees(np.arccos(np.clip(f @ ft / max(nf * nt, 1e-12), -1, 1)))))
+    eq31 = {}
+    for key in ("0ms", "5ms", "10ms"):
+        impacts = [r for r in main if r["support"] == "soft" and "eq31" in r]
+        eq31[key] = {
+            "vs_truth_link_eq31_pct": 100.0
+            * sum(r["eq31"][key] == r["truth_link_eq31"] for r in impacts)
+            / max(len(impacts), 1),
+            "vs_true_link_pct": 100.0
+            * sum(r["eq31"][key] == r["truth"]["link"] for r in impacts)
+            / max(len(impacts), 1),
+            "impacts": len(impacts),
+        }
+    clamps: dict[str, Any] = {}
+    for rel in ("back_off", "none"):
+        cs = [
+            r for r in results if r["support"] == "fixed" and r["release"] == rel and r["detected"]
+        ]
+        peaks = [r["reaction"]["peak_force_n"] for r in cs if r["reaction"]]
+        after = [r["force_after_stop_n"] for r in cs if r.get("force_after_stop_n") is not None]
+        below = [
+            r["reaction"]["below_limit_after_stop_s"]
+            for r in cs
+            if r["reaction"] and r["reaction"]["quasi_static_limit_n"] is not None
+        ]
+        clamps[rel] = {
+            "runs": len(cs),
+            "peak_force_median_n": _pct(peaks, 50),
+            "peak_force_max_n": max(peaks) if peaks else None,
+            "force_0_5s_after_stop_median_n": _pct(after, 50),
+            "force_0_5s_after_stop_max_n": max(after) if after else None,
+            "under_limit_within_0_5s": sum(b is not None and b <= CLAMP_JUDGE_S for b in below),
+            "judged": len(below),
+        }
+    per_link = {
+        lk: 100.0
+        * sum(r["identification"]["link"] == lk for r in main if r["truth"]["link"] == lk)
+        / max(1, sum(r["truth"]["link"] == lk for r in main))
+        for lk in range(1, 8)
+    }
+    return {
+        "contacts": n,
+        "not_detected": [r["name"] for r in results if not r["detected"]],
+        "link_correct_pct": 100.0 * len(ok_link) / max(n, 1),
+        "link_correct_pct_by_link": per_link,
+        "eq31_alone": eq31,
+        "point_error_m": {"median": _pct(pe, 50), "p90": _pct(pe, 90), "n": len(pe)},
+        "point_error_links_4_7_m": {
+            "median": _pct(pe47, 50),
+            "p90": _pct(pe47, 90),
+            "n": len(pe47),
+        },
+        "force_magnitude_error_median_pct": _pct(me, 50),
+        "force_direction_error_median_deg": _pct(de, 50),
+        "kind_correct_pct": 100.0 * len(kind_ok) / max(n, 1),
+        "kind_wrong": [
+            (r["name"], r["identification"]["kind"], r["truth"]["kind"])
+            for r in main
+            if r["identification"]["kind"] != r["truth"]["kind"]
+        ],
+        "clamps": clamps,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="four links at one posture")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--json", help="write every run's result and the summary here")
+    ap.add_argument("--out", help="audit directories (default: a temporary one)")
+    args = ap.parse_args(argv)
+    cfg = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
+    jobs = _mappings(cfg, args.quick)
+    out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="ident_"))
+    print(f"{len(jobs)} runs (audit under {out})", file=sys.stderr)
+    work = [(m, info, str(out / m["name"])) for m, info in jobs]
+    if args.workers > 1:
+        with ProcessPoolExecutor(args.workers) as pool:
+            results = list(pool.map(run_one, work))
+    else:
+        results = []
+        for i, w in enumerate(work):
+            results.append(run_one(w))
+            print(f"  {i + 1}/{len(work)} {w[0]['name']}", file=sys.stderr)
+    summary = summarize(results)
+    print(json.dumps(summary, indent=1, default=float))
+    if args.json:
+        Path(args.json).write_text(json.dumps({"summary": summary, "runs": results}, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,238 @@
+"""Identification over a window after the trip: which link, where, how hard, which kind.
+
+The STOP goes out in the cycle a residual crosses its level (the supervisor's job, unchanged).
+At that instant the joints after the first one to cross have often not risen yet (the contact's
+torque reaches them through the arm's dynamics and the observers' ~10 ms response), so eq. 31
+read at the trip names too early a link. :class:`ContactIdentifier` keeps a short history of
+the cycle's residual, q and q̇ (copied into preallocated rows: nothing allocated per cycle) and
+decides after the trip, while the contact persists:
+
+1. at ``window_s`` after the trip (:meth:`ContactIdentifier.identify`): eq. 31 on the per-joint
+   peak |r| over the window (a joint that rose late still counts; one that has decayed too),
+   and the single-contact estimate (:mod:`rtdaemon.core.contact_wrench`) at the window's sample
+   with the strongest weighted residual: link, point, force, line of action, confidence;
+2. when the arm has come to rest, at least ``kind_window_s`` after the trip and at most
+   ``kind_window_max_s`` (:meth:`ContactIdentifier.classify`): the force profile at the
+   identified point over the history and the observation, and the kind
+   (:mod:`rtdaemon.core.contact_kind`); the body regions the link may meet and their limits
+   (:mod:`rtdaemon.core.body_regions`) against the estimated peak.
+
+Both return plain dicts for the ``identified`` / ``contact_kind`` events. Nothing here talks to a
+bus: the loop feeds it (:meth:`ContactIdentifier.record`) and asks it (:meth:`step`).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from rtdaemon.core.body_regions import assess
+from rtdaemon.core.contact_kind import KindRules, KindVerdict, classify, features
+from rtdaemon.core.contact_wrench import ContactEstimate, ContactEstimator
+
+__all__ = ["ContactIdentifier", "Identification", "STAGE_IDENTIFY", "STAGE_CLASSIFY"]
+
+#: :meth:`ContactIdentifier.step` results.
+STAGE_NONE = 0
+STAGE_IDENTIFY = 1
+STAGE_CLASSIFY = 2
+
+#: History kept before the trip, s (the force's rise).
+HISTORY_S = 0.1
+
+
+@dataclass
+class Identification:
+    """What the window decided (filled by :meth:`ContactIdentifier.identify`)."""
+
+    trip_index: int
+    sample_index: int
+    t_s: float
+    link_eq31: int
+    joints_active: tuple[int, ...]
+    estimate: ContactEstimate
+    point_local: np.ndarray
+
+
+class ContactIdentifier:
+    """History, window and decisions for one trip at a time (module docstring).
+
+    ``thresholds_nm``: the detector's collision levels in force (the array itself: the loop
+    overwrites it in place each cycle); ``regions_by_link``: link (1-based) -> the ISO/TS 15066
+    regions it may meet.
+    """
+
+    def __init__(
+        self,
+        estimator: ContactEstimator,
+        thresholds_nm: np.ndarray,
+        *,
+        period_s: float,
+        window_s: float,
+        kind_window_s: float,
+        kind_window_max_s: float,
+        isolation_fraction: float,
+        rules: KindRules,
+        regions_by_link: dict[int, tuple[str, ...]],
+    ) -> None:
+        self.estimator = estimator
+        self.thresholds_nm = thresholds_nm
+        self.n = n = estimator.n
+        self.period_s = float(period_s)
+        self.window_cycles = max(0, int(round(window_s / period_s)))
+        self.kind_cycles = max(self.window_cycles, int(round(kind_window_s / period_s)))
+        self.kind_max_cycles = max(self.kind_cycles, int(round(kind_window_max_s / period_s)))
+        self.history_cycles = int(round(HISTORY_S / period_s))
+        self.capacity = cap = self.history_cycles + self.kind_max_cycles + 2
+        self.isolation_fraction = float(isolation_fraction)
+        self.rules = rules
+        self.regions_by_link = dict(regions_by_link)
+        self._t = np.zeros(cap)
+        self._r = np.zeros((cap, n))
+        self._q = np.zeros((cap, n))
+        self._qd = np.zeros((cap, n))
+        self._thr = np.zeros((cap, n))
+        self._count = 0  # samples recorded since the last reset (the ring's write position)
+        self._trip: int | None = None
+        self.identification: Identification | None = None
+        self.verdict: KindVerdict | None = None
+        self._classified = False
+
+    # ------------------------------------------------------------------ per cycle
+
+    def record(self, t_s: float, q: np.ndarray, qd: np.ndarray, residual: np.ndarray) -> None:
+        """One computed cycle's state (allocation-free: copies into the ring)."""
+        row = self._count % self.capacity
+        self._t[row] = t_s
+        np.copyto(self._q[row], q)
+        np.copyto(self._qd[row], qd)
+        np.copyto(self._r[row], residual)
+        np.copyto(self._thr[row], self.thresholds_nm)
+        self._count += 1
+
+    def trip(self) -> None:
+        """The trip happened at the last recorded sample: the window starts."""
+        if self._trip is None and self._count:
+            self._trip = self._count - 1
+
+    @property
+    def tripped(self) -> bool:
+        return self._trip is not None
+
+    def step(self) -> int:
+        """After :meth:`record`: which decision is due now (STAGE_*), each once per trip."""
+        if self._trip is None:
+            return STAGE_NONE
+        after = self._count - 1 - self._trip
+        if self.identification is None:
+            return STAGE_IDENTIFY if after >= self.window_cycles else STAGE_NONE
+        if self._classified:
+            return STAGE_NONE
+        if after >= self.kind_max_cycles:
+            return STAGE_CLASSIFY
+        if after >= self.kind_cycles:
+            row = (self._count - 1) % self.capacity
+            if float(np.abs(self._qd[row]).max()) <= self.rules.rest_speed_rad_s:
+                return STAGE_CLASSIFY
+        return STAGE_NONE
+
+    # ------------------------------------------------------------------ decisions
+
+    def _rows(self, first: int, last: int) -> np.ndarray:
+        """Ring rows of absolute sample indices first..last (clipped to what the ring holds)."""
+        first = max(first, self._count - self.capacity, 0)
+        return np.arange(first, last + 1) % self.capacity
+
+    def identify(self) -> dict[str, Any]:
+        """Decision 1 (window end): eq. 31 over the window and the contact estimate."""
+        assert self._trip is not None
+        rows = self._rows(self._trip, self._count - 1)
+        r = self._r[rows]
+        thr = self._thr[rows]
+        peak = np.abs(r).max(axis=0)
+        thr_trip = self._thr[self._trip % self.capacity]
+        active = tuple(
+            int(i) + 1 for i in np.flatnonzero(peak > self.isolation_fraction * thr_trip)
+        )
+        link_eq31 = max(active) if active else 0
+        strength = np.sum((r / thr) ** 2, axis=1)
+        pick = int(rows[int(np.argmax(strength))])
+        q = self._q[pick]
+        est = self.estimator.estimate(q, self._r[pick])
+        point_local = (
+            self.estimator.local_point(q, est.link, np.array(est.point_m))
+            if math.isfinite(est.magnitude_n)
+            else np.zeros(3)
+        )
+        self.identification = Identification(
+            trip_index=self._trip,
+            sample_index=pick,
+            t_s=float(self._t[pick]),
+            link_eq31=link_eq31,
+            joints_active=active,
+            estimate=est,
+            point_local=point_local,
+        )
+        out: dict[str, Any] = {
+            "window_s": round(self.window_cycles * self.period_s, 6),
+            "at_s": float(self._t[pick]),
+            "link_eq31": link_eq31,
+            "joints_active": list(active),
+            "peak_residual_nm": [round(float(x), 4) for x in peak],
+        }
+        out.update(est.as_fields())
+        return out
+
+    def classify(self) -> dict[str, Any]:
+        """Decision 2 (arm at rest, or the observation's end): kind, features, body regions."""
+        assert self._trip is not None and self.identification is not None
+        self._classified = True
+        ident = self.identification
+        est = ident.estimate
+        rows = self._rows(self._trip - self.history_cycles, self._count - 1)
+        trip_pos = int(np.flatnonzero(rows == self._trip % self.capacity)[0])
+        t = self._t[rows]
+        if math.isfinite(est.magnitude_n):
+            mags = np.array(
+                [
+                    float(
+                        np.linalg.norm(
+                            self.estimator.force_at(
+                                self._q[i], est.link, ident.point_local, self._r[i]
+                            )
+                        )
+                    )
+                    for i in rows
+                ]
+            )
+            direction = np.array(est.force_n) / max(est.magnitude_n, 1e-12)
+            trip_row = self._trip % self.capacity
+            v = self.estimator.point_velocity(
+                self._q[trip_row], self._qd[trip_row], est.link, ident.point_local
+            )
+            along = float(v @ direction)
+        else:
+            w = 1.0 / self._thr[rows]
+            mags = np.sqrt(np.sum((self._r[rows] * w) ** 2, axis=1))
+            along = math.nan
+        feat = features(t, mags, trip_pos, self._qd[rows[-1]], along)
+        verdict = classify(feat, self.rules)
+        self.verdict = verdict
+        out: dict[str, Any] = {"link": est.link}
+        out.update(verdict.as_fields())
+        out["contact_kind"] = out.pop("kind")  # an event's own name is its kind
+        regions = self.regions_by_link.get(est.link, ())
+        a = assess(regions, verdict.kind, feat.peak_force_n)
+        out["body_region"] = None if a is None else a.as_fields()
+        out["regions_may_meet"] = list(regions)
+        return out
+
+    def reset(self) -> None:
+        """Forget the trip (a rearm): the history goes on."""
+        self._trip = None
+        self.identification = None
+        self.verdict = None
+        self._classified = False

@@ -1,0 +1,231 @@
+"""The identification's parts on their own: body-region limits, the kind's rules, the contact
+estimate on the daemon's model, the config's checks and the simulated drives' release."""
+
+import dataclasses
+import math
+
+import numpy as np
+import pinocchio as pin
+import pytest
+import yaml
+
+from rtdaemon.config import SHIPPED_CONFIG_DIR, ConfigError, config_from_mapping, load_config
+from rtdaemon.core.body_regions import BODY_REGIONS, assess, limits_for
+from rtdaemon.core.contact_kind import KindFeatures, KindRules, classify, features
+from rtdaemon.core.contact_wrench import ContactEstimator
+from rtdaemon.core.dynamics import model_from_config
+from sim_bus.controller import ControlMode, PidGravityController
+
+CFG = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
+
+
+# ---------------------------------------------------------------- body regions
+
+
+def test_iso_ts_15066_limits_and_the_most_restrictive_region():
+    assert BODY_REGIONS["hand_finger"].quasi_static_n == 140.0
+    assert BODY_REGIONS["hand_finger"].transient_n == 280.0
+    # no transient allowance for the face: its transient limit is the quasi-static one
+    assert BODY_REGIONS["face"].transient_n == BODY_REGIONS["face"].quasi_static_n == 65.0
+    assert limits_for(["chest", "hand_finger", "lower_arm_wrist"], "clamp").quasi_static_n == 140
+    assert limits_for(["lower_arm_wrist", "upper_arm_elbow"], "impact").name == "upper_arm_elbow"
+    assert limits_for([], "clamp") is None
+
+
+def test_assessment_uses_the_limit_of_the_kind():
+    a = assess(["hand_finger"], "impact", 200.0)
+    assert a is not None and a.limit_n == 280.0 and not a.exceeded
+    b = assess(["hand_finger"], "clamp", 200.0)
+    assert b is not None and b.limit_n == 140.0 and b.exceeded
+    assert b.as_fields()["ratio"] == pytest.approx(200 / 140, rel=1e-3)
+
+
+# ---------------------------------------------------------------- the kind
+
+
+def _profile(kind: str):
+    t = np.arange(0.0, 0.25, 0.001)
+    trip = 100
+    if kind == "impact":  # a fast peak that decays within 40 ms
+        f = np.where(t < 0.1, 0.0, 150.0 * np.exp(-((t - 0.1) / 0.02)))
+        f[:trip] = np.linspace(0, 150, trip) * (np.arange(trip) > 95)
+    elif kind == "clamp":  # fast rise, stays
+        f = np.clip((t - 0.095) * 30000.0, 0.0, 250.0)
+    else:  # a push: 300 N/s, stays
+        f = np.clip(t * 300.0, 0.0, 60.0)
+    return t, f, trip
+
+
+@pytest.mark.parametrize(
+    "kind, along",
+    [("impact", -0.2), ("clamp", -0.2), ("push", 0.0)],
+)
+def test_each_kind_from_its_profile(kind, along):
+    t, f, trip = _profile(kind)
+    feat = features(t, f, trip, np.zeros(7), along)
+    verdict = classify(feat, KindRules())
+    assert verdict.kind == kind, verdict.rule
+    assert verdict.as_fields()["features"]["peak_force_n"] == pytest.approx(f.max(), rel=1e-6)
+
+
+def test_a_persisting_force_with_the_arm_still_moving_reads_as_a_clamp():
+    feat = KindFeatures(100.0, 90.0, 0.9, 50.0, 0.2, 0.5, 0.0)
+    assert classify(feat, KindRules()).kind == "clamp"
+
+
+# ---------------------------------------------------------------- the contact estimate
+
+
+@pytest.fixture(scope="module")
+def estimator():
+    model = model_from_config(CFG)
+    return ContactEstimator.from_model(
+        CFG.urdf_path, model, np.asarray(CFG.detection.thresholds_nm, dtype=float)
+    )
+
+
+def _normal_force(estimator, link, frac, q):
+    surf = estimator.surfaces[link]
+    i = int(len(surf.fine_points) * frac)
+    estimator._kinematics(q)
+    pts, jp = estimator.point_jacobians(q, link, surf.fine_points[i : i + 1])
+    normal = np.asarray(estimator.data.oMi[link].rotation) @ surf.fine_normals[i]
+    return pts[0], jp[0] @ (-80.0 * normal)
+
+
+Q_GENERAL = np.array([0.3, 0.5, 0.2, 1.2, 0.3, 0.4, 0.1])
+
+
+def test_a_force_through_the_wrist_centre_is_said_to_look_like_link_4(estimator):
+    # every wrist axis passes through the wrist centre: a radial force on the wrist housing
+    # (link 6) loads none of joints 5..7, exactly as a contact at the forearm's end would
+    point, tau = _normal_force(estimator, 6, 0.2, Q_GENERAL)
+    est = estimator.estimate(Q_GENERAL, tau)
+    assert est.link == 4
+    assert "joints 5..7 see no torque from link 4" in est.note
+    assert np.linalg.norm(np.array(est.point_m) - point) < 0.05
+
+
+@pytest.mark.parametrize("link, frac", [(4, 0.2), (4, 0.7), (7, 0.5), (7, 0.7)])
+def test_a_normal_force_on_a_general_posture_is_recovered(estimator, link, frac):
+    # noise-free: tau = J_p^T F of a point on the link's surface and a force along its inward
+    # normal, at a posture without aligned axes
+    q = Q_GENERAL
+    surf = estimator.surfaces[link]
+    i = int(len(surf.fine_points) * frac)
+    estimator._kinematics(q)
+    pts, jp = estimator.point_jacobians(q, link, surf.fine_points[i : i + 1])
+    normal = np.asarray(estimator.data.oMi[link].rotation) @ surf.fine_normals[i]
+    force = -80.0 * normal
+    est = estimator.estimate(q, jp[0] @ force)
+    assert est.link == link
+    assert np.linalg.norm(np.array(est.point_m) - pts[0]) < 0.03
+    assert abs(est.magnitude_n - 80.0) / 80.0 < 0.15
+    assert est.magnitude_range_n[0] <= est.magnitude_n <= est.magnitude_range_n[1]
+
+
+def test_a_contact_before_the_third_joint_is_said_not_identifiable(estimator):
+    q = np.array([0.3, 0.5, 0.2, 1.2, 0.3, 0.4, 0.1])
+    surf = estimator.surfaces[2]
+    estimator._kinematics(q)
+    _, jp = estimator.point_jacobians(q, 2, surf.fine_points[:1])
+    normal = np.asarray(estimator.data.oMi[2].rotation) @ surf.fine_normals[0]
+    est = estimator.estimate(q, jp[0] @ (-60.0 * normal), links=[2])
+    assert not est.force_identifiable
+    assert "not identifiable" in est.note
+
+
+# ---------------------------------------------------------------- the config
+
+
+def _mapping():
+    return yaml.safe_load((SHIPPED_CONFIG_DIR / "dcra7.yaml").read_text())
+
+
+@pytest.mark.parametrize(
+    "edit, key",
+    [
+        (
+            lambda d: d["identification"]["body_regions"].append({"link": 9, "regions": ["face"]}),
+            "identification.body_regions[7].link",
+        ),
+        (
+            lambda d: d["identification"]["body_regions"][0].update(regions=["elbow"]),
+            "identification.body_regions[0].regions[0]",
+        ),
+        (
+            lambda d: d["identification"]["body_regions"].append({"link": 1, "regions": ["face"]}),
+            "identification.body_regions[7].link",
+        ),
+        (lambda d: d["reaction"]["release"].update(clamp="drop"), "reaction.release.clamp"),
+        (lambda d: d["reaction"].update(category=3), "reaction.category"),
+    ],
+)
+def test_bad_identification_or_reaction_names_the_key(edit, key):
+    data = _mapping()
+    edit(data)
+    with pytest.raises(ConfigError) as err:
+        config_from_mapping(data, source_path=str(SHIPPED_CONFIG_DIR / "dcra7.yaml"))
+    assert err.value.key == key
+
+
+def test_the_safe_default_releases_a_clamp_and_holds_after_an_impact():
+    data = _mapping()
+    del data["reaction"], data["identification"]
+    cfg = config_from_mapping(data, source_path=str(SHIPPED_CONFIG_DIR / "dcra7.yaml"))
+    assert cfg.reaction.release.clamp == "back_off"
+    assert cfg.reaction.release.impact == "none"
+    assert cfg.reaction.category == 1
+    assert cfg.identification.body_regions == ()
+
+
+# ---------------------------------------------------------------- the drives' release
+
+
+def _held(ctrl: PidGravityController, q: np.ndarray, cycles: int = 5) -> None:
+    for _ in range(cycles):
+        ctrl.update(q, np.zeros(7), q, np.zeros(7), 0.001)
+
+
+def test_back_off_moves_the_held_reference_by_the_offset_then_holds():
+    ctrl = PidGravityController.from_config(CFG)
+    q = np.array([0.0, 0.5, 0.0, 1.3, 0.0, 0.0, 0.0])
+    _held(ctrl, q)
+    ctrl.brake(1)
+    _held(ctrl, q)
+    assert ctrl.mode is ControlMode.HOLDING
+    dq = np.array([0.0, -0.02, 0.0, -0.05, 0.0, 0.0, 0.0])
+    ctrl.release("back_off", dq, 0.1)
+    ctrl.release("float")  # the first request wins
+    _held(ctrl, q, 1)
+    assert ctrl.mode is ControlMode.RELEASING
+    _held(ctrl, q, 120)
+    assert ctrl.mode is ControlMode.HOLDING
+    q_ref, _ = ctrl.reference
+    g = pin.computeGeneralizedGravity(ctrl.model, ctrl.data, q_ref)
+    assert np.allclose(q_ref, q - g / ctrl.K + dq, atol=1e-9) or np.allclose(
+        q_ref - (q - g / ctrl.K), dq, atol=1e-3
+    )
+
+
+def test_float_is_gravity_only_with_a_little_damping():
+    ctrl = PidGravityController.from_config(CFG)
+    q = np.array([0.0, 0.5, 0.0, 1.3, 0.0, 0.0, 0.0])
+    _held(ctrl, q)
+    ctrl.brake(0)
+    ctrl.release("float")
+    _held(ctrl, q, 2)
+    assert ctrl.mode is ControlMode.FLOATING
+    tau = ctrl.update(q, np.zeros(7), q + 0.1, np.zeros(7), 0.001).copy()
+    g = pin.computeGeneralizedGravity(ctrl.model, ctrl.data, q + 0.1)
+    assert np.allclose(tau, np.clip(g, -ctrl.peak_torque_nm, ctrl.peak_torque_nm))
+    assert not math.isnan(float(tau.sum()))
+
+
+def test_a_release_is_refused_without_what_it_needs():
+    ctrl = PidGravityController.from_config(CFG)
+    with pytest.raises(ValueError):
+        ctrl.release("back_off")
+    with pytest.raises(ValueError):
+        ctrl.release("sideways")
+    assert dataclasses.is_dataclass(CFG.reaction)
