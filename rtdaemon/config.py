@@ -534,6 +534,11 @@ class AuditSection:
         0.01, 10.0, default=0.2, doc="the trace writer flushes at least this often"
     )
     raw_bus_log: bool = opt(True, doc="record every frame to a BLF file")
+    writer: Literal["thread", "process"] = opt(
+        "thread",
+        doc="the audit writer: a thread of the daemon, or a process of its own "
+        "(rtdaemon.audit.proctrail: shared-memory rings, no second thread at the loop's GIL)",
+    )
     # Segments and retention (rtdaemon.audit.segments): at 1 kHz a run writes ~1 MB/s.
     segment_max_bytes: int = num(
         1 << 16,

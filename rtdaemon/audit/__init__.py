@@ -1,9 +1,10 @@
 """The audit trail: structured events, per-cycle trace, raw bus log, flight recorder.
 
 Nothing here blocks the loop: the loop's calls append to deques or copy one row; one writer
-thread owns every file. See :mod:`rtdaemon.audit.trail` for the directory layout and the
-SIGKILL loss bound (``audit.trace_flush_s``), :mod:`rtdaemon.audit.segments` for segments,
-the index and retention.
+thread owns every file (or one writer process, :mod:`rtdaemon.audit.proctrail`). See
+:mod:`rtdaemon.audit.trail` for the directory layout and the SIGKILL loss bound
+(``audit.trace_flush_s``), :mod:`rtdaemon.audit.segments` for segments, the index and
+retention.
 
 ``read_trace``, ``read_stream`` and ``read_frames`` here read a whole run, every segment
 (:mod:`rtdaemon.audit.reader`; :func:`open_run` reads a cycle range); the functions of the same
@@ -17,6 +18,7 @@ from .framelog import (
     records_to_messages,
     recover_blf,
 )
+from .proctrail import ProcessAuditTrail  # also makes audit.writer: process available
 from .reader import RunReader, open_run
 from .reader import read_run_frames as read_frames
 from .reader import read_run_stream as read_stream
@@ -34,6 +36,7 @@ from .trail import AuditError, AuditTrail
 __all__ = [
     "AuditError",
     "AuditTrail",
+    "ProcessAuditTrail",
     "RecordStream",
     "RunReader",
     "blf_status",

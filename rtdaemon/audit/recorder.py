@@ -86,11 +86,21 @@ class FlightRecorder:
         return written
 
     def _write_one(
-        self, reason: str, cycle: int, t_mono: float, records: Any, frames: list[can.Message]
+        self,
+        reason: str,
+        cycle: int,
+        t_mono: float,
+        records: Any,
+        frames: list[can.Message] | np.ndarray,
     ) -> dict[str, Any]:
         safe = re.sub(r"[^A-Za-z0-9_.-]+", "_", str(reason))[:64] or "unknown"
         path = self.run_dir / f"flight_{int(cycle)}_{safe}.npz"
-        fr = messages_to_records(frames, self.frame_dtype)
+        # frame records already (the writer process takes them from the shared frame ring)
+        fr = (
+            frames
+            if isinstance(frames, np.ndarray)
+            else messages_to_records(frames, self.frame_dtype)
+        )
         meta = {
             "reason": str(reason),
             "cycle": int(cycle),

@@ -175,7 +175,7 @@ class AuditTrail:
         self.lossless = lossless
         self.raw_bus_log = raw_bus_log
         self._tick_s = min(self.trace_flush_s / 2.0, 0.05)
-        self._events = EventLog(run_dir, clock)
+        self._events = self._make_events(run_dir, clock)
         try:
             self._framelog = (
                 FrameLog(run_dir, frame_data_bytes, blf=False, blf_at_close=True)
@@ -222,6 +222,10 @@ class AuditTrail:
 
     # ------------------------------------------------------------------ construction
 
+    def _make_events(self, run_dir: Path, clock: Callable[[], float] | None) -> EventLog:
+        # a hook: the writer process's trail counts which lines came from the loop's process
+        return EventLog(run_dir, clock)
+
     @classmethod
     def create(
         cls, parent_dir: str | Path, run_name: str | None = None, **options: Any
@@ -255,13 +259,18 @@ class AuditTrail:
         lossless: bool | None = None,
         clock: Callable[[], float] | None = None,
         extra_fields: Iterable[tuple[Any, ...]] = (),
+        writer: str | None = None,
     ) -> AuditTrail:
         """A trail set up from the config, with its trace already open.
 
         ``extra_fields``: trace columns beyond the common ones (the loop passes its
-        ``TRACE_EXTRA_FIELDS``; the audit package does not import the cycle).
+        ``TRACE_EXTRA_FIELDS``; the audit package does not import the cycle). ``writer``:
+        ``thread`` or ``process`` (default: ``audit.writer``); ``process`` gives a
+        :class:`~rtdaemon.audit.proctrail.ProcessAuditTrail`, the same public API.
         """
-        trail = cls.create(
+        kind = writer or cfg.audit.writer
+        make: Callable[..., Any] = cls.create if kind == "thread" else WRITERS[kind]
+        trail: AuditTrail = make(
             parent_dir if parent_dir is not None else cfg.audit.directory,
             run_name or cfg.robot.name,
             trace_flush_s=cfg.audit.trace_flush_s,
@@ -880,6 +889,12 @@ class AuditTrail:
             info["t_dump_mono_s"] = info.pop("t_mono_s")  # when dump() was called, not written
             self._events.put("flight_dump", cycle, info)
             self._events_between()
+
+
+#: ``audit.writer`` -> the factory of its trail (``create``'s signature); ``process`` is added by
+#: :mod:`.proctrail` when the package is imported (a registry: trail.py must not import it,
+#: proctrail builds on trail)
+WRITERS: dict[str, Callable[..., Any]] = {"thread": AuditTrail.create}
 
 
 def _loss_brief(stats: Mapping[str, Any]) -> dict[str, int]:

@@ -12,6 +12,7 @@ import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -140,6 +141,7 @@ def cycle_us(
     raw_bus_log: bool = True,
     audit: bool = True,
     transport: str = "inprocess",
+    audit_writer: Literal["thread", "process"] | None = None,
 ) -> dict:
     """One full daemon cycle in lockstep against drives holding the arm still, on ``transport``:
     ``inprocess`` (:mod:`drivers.inprocess`, the default: what is measured is the daemon) or
@@ -154,6 +156,9 @@ def cycle_us(
     * ``wall``: wall time, which here also holds the audit writer thread's turns at the GIL,
       because lockstep runs cycles back to back. At a real 1 kHz rate the writer runs in the
       idle part of each period; its cost per cycle is ``wall - cpu``.
+
+    ``audit_writer``: ``thread`` or ``process`` (:mod:`rtdaemon.audit.proctrail`, the writer
+    off the loop's GIL); None: the config's ``audit.writer``.
     """
     import dataclasses
     import tempfile
@@ -166,6 +171,8 @@ def cycle_us(
         cfg = replace(cfg, observer=dataclasses.replace(cfg.observer, shadow=None))
     if not raw_bus_log:
         cfg = replace(cfg, audit=dataclasses.replace(cfg.audit, raw_bus_log=False))
+    if audit_writer is not None:
+        cfg = replace(cfg, audit=dataclasses.replace(cfg.audit, writer=audit_writer))
     thread_ns = time.thread_time_ns
     settle_cpu = [0]
 
@@ -225,6 +232,7 @@ def cycle_us(
         "fd": cfg.bus.fd,
         "n_joints": cfg.n_joints,
         "transport": transport,
+        "audit_writer": cfg.audit.writer,
     }
 
 
@@ -235,6 +243,7 @@ def realtime_run(
     audit_dir: str | Path | None = None,
     raw_bus_log: bool = True,
     progress: Callable[[int, int], None] | None = None,
+    audit_writer: Literal["thread", "process"] | None = None,
 ) -> dict:
     """The daemon on the realtime clock at ``period_s`` for ``duration_s``, on ``virtual``.
 
@@ -252,6 +261,7 @@ def realtime_run(
     trace kept (fewer than the cycles when its ring overwrote rows the writer had not saved);
     ``decided_after_next_start`` the rows whose decision came after the next cycle's start.
     ``progress(cycle, cycles)`` is called every 512 cycles (a terminal's progress line).
+    ``audit_writer``: ``thread`` or ``process``; None: the config's ``audit.writer``.
     """
     import dataclasses
     import tempfile
@@ -263,7 +273,11 @@ def realtime_run(
     cfg = replace(
         cfg,
         cycle=dataclasses.replace(cfg.cycle, period_s=period_s, clock="realtime"),
-        audit=dataclasses.replace(cfg.audit, raw_bus_log=raw_bus_log),
+        audit=dataclasses.replace(
+            cfg.audit,
+            raw_bus_log=raw_bus_log,
+            writer=audit_writer if audit_writer is not None else cfg.audit.writer,
+        ),
     )
     keep = audit_dir is not None
     tmp = None if keep else tempfile.TemporaryDirectory()
@@ -321,6 +335,7 @@ def realtime_run(
         }
         | {"max": float(work_us.max())},
         "raw_bus_log": raw_bus_log,
+        "audit_writer": cfg.audit.writer,
         "state_at_end": loop.state.name,
         "trips": [
             {"cycle": t.cycle, "reason": t.reason.name, "fault": t.fault.name} for t in loop.trips

@@ -69,6 +69,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             raw_bus_log=not args.no_frame_log,
             audit=not args.no_audit,
             transport=args.transport,
+            audit_writer=args.audit_writer,
         )
         print(
             f"one full cycle, {cfg.n_joints} joints, {'CAN FD' if cfg.bus.fd else 'classical'}"
@@ -77,7 +78,9 @@ def cmd_bench(args: argparse.Namespace) -> int:
             + (
                 "no audit trail"
                 if args.no_audit
-                else "trace" + ("" if args.no_frame_log else " + frame log")
+                else "trace"
+                + ("" if args.no_frame_log else " + frame log")
+                + f", audit writer {r['audit_writer']}"
             )
             + f"; {args.calls} cycles"
         )
@@ -107,11 +110,13 @@ def cmd_bench(args: argparse.Namespace) -> int:
             args.audit_dir,
             raw_bus_log=not args.no_frame_log,
             progress=tick,
+            audit_writer=args.audit_writer,
         )
         bar.done()
         print(
             f"realtime run: {r['cycles_run']} cycles at {1 / r['period_s']:g} Hz over "
-            f"{r['wall_s']:.1f} s ({r['trace_rows']} trace rows kept); skipped "
+            f"{r['wall_s']:.1f} s ({r['trace_rows']} trace rows kept, audit writer "
+            f"{r['audit_writer']}); skipped "
             f"{r['cycles_skipped']}, deadline misses {r['deadline_misses']} (late wake-ups, "
             f"overruns {r['overruns']}, skipped periods), decided after the next cycle's "
             f"start {r['decided_after_next_start']}; state {r['state_at_end']}; granted "
@@ -639,6 +644,13 @@ def build_parser() -> argparse.ArgumentParser:
         default="inprocess",
         help="cycle: the in-process bus (default: no copy per frame; measures the daemon) or "
         "python-can's virtual (deep-copies every frame)",
+    )
+    bench.add_argument(
+        "--audit-writer",
+        choices=("thread", "process"),
+        default=None,
+        help="cycle, realtime: the audit writer a thread of the daemon or a process of its "
+        "own (default: the config's audit.writer)",
     )
     bench.add_argument(
         "--no-audit",
