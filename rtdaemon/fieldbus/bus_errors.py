@@ -17,10 +17,14 @@ the bad-frame rate of :class:`rtdaemon.cycle.faults.FaultMonitor`: one is noise,
 The start-up self-test (:func:`error_frame_self_test`) refuses to arm on ``socketcan`` unless
 error frames are actually requested on the socket, and says plainly that the simulation
 interfaces (``virtual``, ``udp_multicast``) have none.
+
+A frame can also be lost without any error frame: when the daemon's socket receive buffer is
+full, the kernel drops what arrives and counts it (:class:`ReceiveDrops`).
 """
 
 from __future__ import annotations
 
+import socket
 import struct
 from enum import IntFlag
 from typing import Any
@@ -30,6 +34,7 @@ __all__ = [
     "CAN_ERR_CRTL",
     "TRIP_CLASSES",
     "ErrorFrame",
+    "ReceiveDrops",
     "decode_error_frame",
     "error_frame_self_test",
 ]
@@ -155,3 +160,54 @@ def error_frame_self_test(bus: Any, interface: str) -> tuple[bool, str]:
             f"error frames (0x{needed:X}) not requested"
         )
     return True, f"enabled (CAN_RAW_ERR_FILTER 0x{mask:X})"
+
+
+# asm-generic/socket.h: SO_MEMINFO 55; linux/sock_diag.h: SK_MEMINFO_DROPS is the 9th of the
+# u32 values it returns (SK_MEMINFO_VARS 9 since Linux 4.6)
+_SO_MEMINFO = 55
+_SK_MEMINFO_DROPS = 8
+_SK_MEMINFO_SIZE = 9 * 4
+
+
+class ReceiveDrops:
+    """Frames the kernel dropped because this socket's receive buffer was full (``socketcan``).
+
+    The kernel counts them per socket (``sk_drops``): the count ``SO_RXQ_OVFL`` attaches to
+    each received frame. python-can's receive keeps exactly one ancillary message (the
+    timestamp; a second one is cut off), so the same counter is read with ``getsockopt``
+    ``SO_MEMINFO`` instead. Any other bus class has no such counter: :attr:`readable` False,
+    :meth:`new_drops` always 0.
+    """
+
+    __slots__ = ("_getsockopt", "_last", "readable", "total")
+
+    def __init__(self, bus: Any, interface: str) -> None:
+        sock = getattr(bus, "socket", None) if interface == "socketcan" else None
+        self._getsockopt = getattr(sock, "getsockopt", None)
+        first = self._read()
+        #: whether the counter can be read on this bus
+        self.readable = first is not None
+        self._last = first or 0
+        #: drops seen since this object was made
+        self.total = 0
+
+    def _read(self) -> int | None:
+        if self._getsockopt is None:
+            return None
+        try:
+            raw = self._getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, _SK_MEMINFO_SIZE)
+        except OSError:
+            return None
+        if len(raw) < _SK_MEMINFO_SIZE:
+            return None
+        return int(struct.unpack_from("=I", raw, 4 * _SK_MEMINFO_DROPS)[0])
+
+    def new_drops(self) -> int:
+        """Frames dropped since the last call (the kernel's u32 counter may wrap)."""
+        now = self._read()
+        if now is None:
+            return 0
+        lost = (now - self._last) & 0xFFFFFFFF
+        self._last = now
+        self.total += lost
+        return lost

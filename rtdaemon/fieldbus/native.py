@@ -31,7 +31,7 @@ import numpy as np
 from drivers import DriveStatus, FrameCodec, SpeedRequestLevel, make_message, next_counter
 from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
 from rtdaemon.core.plausibility import PlausibilityBounds
-from rtdaemon.fieldbus.bus_errors import error_frame_self_test
+from rtdaemon.fieldbus.bus_errors import ReceiveDrops, error_frame_self_test
 from rtdaemon.fieldbus.collect import FrameCollector
 from rtdaemon.fieldbus.interface import (
     MAX_BUS_EXCEPTIONS_PER_CYCLE,
@@ -135,6 +135,15 @@ class NativeFieldbus:
         self.node_ids: tuple[int, ...] = tuple(range(1, n + 1)) + (codec.daq_node_id,)
         self.frame_budget = frame_budget_per_cycle(self.book.n_sources)
         self._drop_local, self.local_policy = local_frames_policy(bus)
+        # SocketCAN: frames the kernel dropped on a full receive buffer are lost frames, said
+        # as a receive error (BUS_ERROR), never absorbed. The counter is read only after a
+        # cycle that read more than its own frames: a buffer overflows only behind a backlog
+        # of hundreds of frames (~200 kB of buffer), which the next read drains up to the
+        # frame budget; a normal cycle costs no system call for it.
+        self._kernel_drops = ReceiveDrops(bus, bus_interface(bus))
+        self._drops_check_above = self.book.n_sources + 2
+        #: frames the kernel dropped on this socket (its receive buffer full), in total
+        self.frames_dropped = 0
         self.last_wait_s = 0.0
         self.t_last_fresh = float("nan")
         self._recv = bus.recv
@@ -268,6 +277,14 @@ class NativeFieldbus:
                 break
         if idle_since is not None:
             wait += now() - idle_since
+        if n_read > self._drops_check_above and self._kernel_drops.readable:
+            lost = self._kernel_drops.new_drops()
+            if lost:
+                self.frames_dropped += lost
+                ev.receive_errors.append(
+                    f"receive buffer overflow: the kernel dropped {lost} frame(s) "
+                    f"({self.frames_dropped} in all): frames lost"
+                )
         self.last_wait_s = wait
         collector.end_cycle()
         self.t_last_fresh = t_last
@@ -385,4 +402,5 @@ class NativeFieldbus:
             "send_failures": self.send_failures,
             "receive_errors": self.receive_errors,
             "speed_requests_held": self.speed_requests_held,
+            "frames_dropped_by_kernel": self.frames_dropped,
         }

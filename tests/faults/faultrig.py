@@ -63,7 +63,10 @@ class FakeErrFilterSocket:
         self.mask = mask
 
     def getsockopt(self, level: int, option: int, size: int) -> bytes:
-        assert (level, option) == (101, 2)
+        if (level, option) != (101, 2):
+            # what a kernel without the option says (the daemon also asks SO_MEMINFO for the
+            # receive drops; this fake has none to report)
+            raise OSError(92, "Protocol not available")
         return self.mask.to_bytes(4, "little")
 
 

@@ -304,8 +304,8 @@ def test_two_process_vcan0(tmp_path):
     # The pair runs in real time: a simulator slower than real time answers ever later, by
     # (cost / period - 1) per second of plant time. Past the noisy_host stale-data bound
     # before the contact, the daemon rightly trips STALE_DATA first, which says nothing about
-    # the bus. Under qemu's emulated CPU the drives cost ~20x real time (README, "SocketCAN on
-    # a real kernel"). Measured here, not assumed.
+    # the bus. Under qemu's emulated CPU the drives cost ~20x real time
+    # (README, "SocketCAN on a real kernel"). Measured here, not assumed.
     probe_cfg = write_config(
         tmp_path / "probe.yaml", interface="virtual", channel="probe", audit_dir=tmp_path
     )
