@@ -83,6 +83,8 @@ from rtdaemon.fieldbus.collect import Rejection
 from rtdaemon.fieldbus.interface import ReadEvidence, ReadWindow, StartReport
 
 __all__ = [
+    "own_frame_ids",
+    "stop_frame_ids",
     "DAQ_TPDOS",
     "DRIVE_RPDOS",
     "DRIVE_TPDOS",
@@ -158,6 +160,21 @@ def _status_table() -> list[int]:
 
 _STATUS_OF_LOW_BYTE = _status_table()
 _ = STATE_MASKS  # the table above is Table 30 (drivers.cia402.STATE_MASKS), expanded
+
+
+def own_frame_ids(cfg: Config) -> frozenset[int]:
+    """The COB-IDs only the daemon sends on a cia402 bus: NMT, SYNC, its heartbeat and the
+    drives' RPDOs (what a replay of its log takes as the daemon's own frames)."""
+    c = cfg.cia402
+    rpdos = {
+        0x200 + 0x100 * k + j for k in range(len(DRIVE_RPDOS)) for j in range(1, cfg.n_joints + 1)
+    }
+    return frozenset({0x000, 0x080, 0x700 + c.daemon_node_id, *rpdos})
+
+
+def stop_frame_ids(cfg: Config) -> frozenset[int]:
+    """The COB-IDs the STOP goes out on (the drives' controlword RPDOs)."""
+    return frozenset(0x200 + j for j in range(1, cfg.n_joints + 1))
 
 
 class Cia402Rejection:
@@ -457,6 +474,18 @@ class Cia402Fieldbus:
         self.emcy_received = 0
         self.started = False
         self.start_report: StartReport | None = None
+        #: a recorded log played back (rtdaemon.tools.replay): the live run configured the
+        #: devices; the log starts at its first SYNC
+        self.replay = bool(getattr(bus, "replay", False))
+        self.mapping: dict[str, list[str]] = {}
+        try:
+            self._lay_out()
+            self._build_route(self.mapping)
+        except _StartError as exc:
+            # an EDS that cannot carry the mapping: said by start(), which fails the same way
+            self._layout_error: str | None = exc.why
+        else:
+            self._layout_error = None
 
     # ------------------------------------------------------------------ start-up
 
@@ -470,6 +499,21 @@ class Cia402Fieldbus:
         """Bring every node to operation (module docstring); never raises."""
         import canopen
 
+        if self._layout_error is not None:
+            return self._report(StartReport(False, self._layout_error, {}))
+        if self.replay:
+            self.started = True
+            return self._report(
+                StartReport(
+                    True,
+                    "",
+                    {
+                        "profile": self.profile,
+                        "replay": "the recorded run configured the devices; not again",
+                        "pdo_mapping": self.mapping,
+                    },
+                )
+            )
         notifier = can.Notifier(self.bus, self.network.listeners, timeout=0.01)
         self.network.notifier = notifier
         try:
@@ -488,6 +532,9 @@ class Cia402Fieldbus:
         finally:
             notifier.stop(timeout=1.0)
             self.network.notifier = None
+        return self._report(report)
+
+    def _report(self, report: StartReport) -> StartReport:
         self.start_report = report
         self.started = report.ok
         if not report.ok:
@@ -588,17 +635,10 @@ class Cia402Fieldbus:
         raw = self._upload(self.daq_id, DAQ_RESOLUTION_OBJECT, 0)
         self._daq_nm_per_lsb = struct.unpack_from("<H", raw)[0] * 1e-3
         # PDO mapping through canopen (it writes 0x1400.., 0x1600.., 0x1800.., 0x1A00.. by SDO)
+        self._lay_out()
+        for node_id, pdo, _, _, _ in self._pdo_plan():
+            self._sdo(node_id, f"{pdo.name} mapping", pdo.save)
         mapping: dict[str, list[str]] = {}
-        for node_id in node_ids:
-            node = self.network[node_id]
-            daq = node_id == self.daq_id
-            for k, objs in enumerate(self._daq_pdos if daq else DRIVE_TPDOS):
-                cob = 0x180 + 0x100 * k + node_id
-                self._map(node_id, node.tpdo[k + 1], objs, TPDO_SYNC_EVERY, cob)
-            if not daq:
-                for k, objs in enumerate(DRIVE_RPDOS):
-                    cob = 0x200 + 0x100 * k + node_id
-                    self._map(node_id, node.rpdo[k + 1], objs, RPDO_ASYNC, cob)
         # 4. compiled codecs and the route
         self._build_route(mapping)
         # 5. NMT start, then the state machines
@@ -620,29 +660,43 @@ class Cia402Fieldbus:
             "drive_states": states,
         }
 
-    def _map(
-        self, node_id: int, pdo: Any, objs: tuple[tuple[int, int], ...], trans: int, cob: int
-    ) -> None:
-        what = f"{pdo.name if pdo.cob_id else 'PDO'} mapping"
+    def _pdo_plan(self) -> list[tuple[int, Any, tuple[tuple[int, int], ...], int, int]]:
+        """Every PDO the profile maps: (node id, canopen PdoMap, objects, transmission type,
+        COB-ID)."""
+        plan = []
+        for node_id in self.node_ids:
+            node = self.network[node_id]
+            daq = node_id == self.daq_id
+            for k, objs in enumerate(self._daq_pdos if daq else DRIVE_TPDOS):
+                cob = 0x180 + 0x100 * k + node_id
+                plan.append((node_id, node.tpdo[k + 1], objs, TPDO_SYNC_EVERY, cob))
+            if not daq:
+                for k, objs in enumerate(DRIVE_RPDOS):
+                    cob = 0x200 + 0x100 * k + node_id
+                    plan.append((node_id, node.rpdo[k + 1], objs, RPDO_ASYNC, cob))
+        return plan
 
-        def write() -> None:
+    def _lay_out(self) -> None:
+        """The mapping into canopen's PdoMaps, without a bus (the EDS says the objects'
+        types): the codecs and the route exist from construction, so a STOP goes out even when
+        the start-up fails, and a replay decodes without one."""
+        for node_id, pdo, objs, trans, cob in self._pdo_plan():
             pdo.clear()
-            for index, sub in objs:
-                pdo.add_variable(index, sub)
+            try:
+                for index, sub in objs:
+                    pdo.add_variable(index, sub)
+            except KeyError as exc:
+                raise _StartError(
+                    f"node {node_id}: its EDS has no object {exc} to map", node=node_id
+                ) from exc
             pdo.cob_id = cob
             pdo.trans_type = trans
             pdo.enabled = True
-            pdo.save()
-
-        try:
-            self._sdo(node_id, what, write)
-        except KeyError as exc:
-            raise _StartError(
-                f"node {node_id}: its EDS has no object {exc} to map", node=node_id
-            ) from exc
 
     def _build_route(self, mapping: dict[str, list[str]]) -> None:
         route: dict[int, tuple[int, int, Any]] = {}
+        self._cw_codecs = []
+        self._rpdo_ids = []
         try:
             for j, node in enumerate(self.drives):
                 pos = compile_pdo(node.tpdo[1])

@@ -151,6 +151,10 @@ class LogReplayBus(can.BusABC):
         is the recorded cycle its last SYNC released (-1 before its first SYNC).
     """
 
+    #: a profile that configures devices at start-up (cia402) skips that on a replay: the
+    #: recorded run did it, and its log starts at the first SYNC
+    replay = True
+
     def __init__(
         self,
         messages: Iterable[can.Message],
@@ -159,12 +163,20 @@ class LogReplayBus(can.BusABC):
         direction: Direction = "auto",
         channel: str = "replay",
         can_filters: can.typechecking.CanFilters | None = None,
+        own_ids: frozenset[int] | None = None,
+        stop_ids: frozenset[int] | None = None,
         **kwargs: object,
     ) -> None:
         self.codec = codec or default_codec()
         msgs = list(messages)
         c = self.codec
         self.daemon_ids = frozenset({c.sync_id, c.stop_id, c.heartbeat_ids[c.daemon_node_id]})
+        #: the STOP's identifiers (the native frame set's STOP; the profile's, see for_profile)
+        self.stop_ids: frozenset[int] = frozenset({c.stop_id})
+        if own_ids is not None:
+            self.daemon_ids = own_ids
+        if stop_ids is not None:
+            self.stop_ids = stop_ids
         if direction == "auto":
             direction = (
                 "flags" if any(not m.is_rx and not m.is_error_frame for m in msgs) else "ids"
@@ -179,6 +191,7 @@ class LogReplayBus(can.BusABC):
         for m in msgs:
             if self.is_daemon_frame(m):
                 if m.arbitration_id == c.sync_id:
+                    # a CiA 301 SYNC (0 or 1 byte) decodes as no cycle field: None
                     d = c.decode(m.arbitration_id, m.data)
                     self.sync_fields.append(
                         int(d.values[0]) if d.status is FrameStatus.OK else None
@@ -290,6 +303,8 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
     """
     codec = bus.codec
     out: list[dict[str, Any]] = []
+    if bus.stop_ids != {codec.stop_id}:
+        return _profile_stops(bus)
     for k, msg in bus.recorded_of_kind(codec.stop_id):
         d = codec.decode(msg.arbitration_id, msg.data)
         if d.status is not FrameStatus.OK:
@@ -318,6 +333,60 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
             )
         out.append(entry)
     return out
+
+
+def _profile_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
+    """A profile whose STOP carries no reason, mask or cycle (cia402: the quick-stop
+    controlword to every drive): one entry per run of consecutive cycles with STOP frames, the
+    trip cycle the first of them (the STOP goes out in the cycle the trip is decided in)."""
+    out: list[dict[str, Any]] = []
+    cycles = sorted(
+        {k for k, tx in enumerate(bus.tx_cycles) for m in tx if m.arbitration_id in bus.stop_ids}
+    )
+    for k in cycles:
+        if out and out[-1]["last_log_cycle"] == k - 1:
+            out[-1]["last_log_cycle"] = k
+            out[-1]["count"] += 1
+            continue
+        out.append(
+            {
+                "_key": k,
+                "first_log_cycle": k,
+                "last_log_cycle": k,
+                "count": 1,
+                "valid": True,
+                "trip_cycle": k,
+                "reason": None,
+                "joint_mask": None,
+            }
+        )
+    return out
+
+
+def _differ(recorded: Any, replayed: Any) -> bool:
+    """Recorded against replayed; a recorded None field (a STOP that carries no reason or
+    mask, cia402) is not compared."""
+    if isinstance(recorded, dict) and isinstance(replayed, dict):
+        return any(v is not None and replayed.get(k) != v for k, v in recorded.items())
+    return bool(recorded != replayed)
+
+
+def _first_stop_frame(bus: LogReplayBus, recorded: bool) -> tuple[int, can.Message] | None:
+    """The first STOP frame the recorded (or the replaying) daemon sent, by the STOP ids."""
+    if recorded:
+        frames = [(k, m) for k, tx in enumerate(bus.tx_cycles) for m in tx]
+    else:
+        frames = bus.sent
+    return next(((k, m) for k, m in frames if m.arbitration_id in bus.stop_ids), None)
+
+
+def for_profile(cfg: Config) -> dict[str, Any]:
+    """LogReplayBus arguments for ``cfg``'s profile: the daemon's own ids and the STOP's."""
+    if cfg.bus.profile == "cia402":
+        from rtdaemon.fieldbus.cia402 import own_frame_ids, stop_frame_ids
+
+        return {"own_ids": own_frame_ids(cfg), "stop_ids": stop_frame_ids(cfg)}
+    return {}
 
 
 def run_replay(
@@ -349,7 +418,7 @@ def run_replay(
     bus = (
         log
         if isinstance(log, LogReplayBus)
-        else LogReplayBus(log, codec=frame_codec(cfg), direction=direction)
+        else LogReplayBus(log, codec=frame_codec(cfg), direction=direction, **for_profile(cfg))
     )
     codec = bus.codec
     clock = LockstepClock(cfg.cycle.period_s)
@@ -397,8 +466,8 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
         for t in loop.trips
     ]
     hit = next((t for t in loop.trips if t.reason is StopReason.COLLISION), None)
-    stops = bus.sent_of_kind(bus.codec.stop_id)
-    stop_cycle = stops[0][0] if stops else None
+    first_sent = _first_stop_frame(bus, recorded=False)
+    stop_cycle = first_sent[0] if first_sent is not None else None
     detected_cycle = hit.cycle if hit is not None else None
     scenario = {
         "name": name,
@@ -423,6 +492,8 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
     orig = original_stops(bus)
     first_orig = next((s for s in orig if s.get("valid")), None)
     first_trip = loop.trips[0] if loop.trips else None
+    # a STOP without reason or mask (cia402) is compared by its cycle alone
+    bare = first_orig is not None and first_orig["reason"] is None
     agreement: dict[str, Any] = {
         "original_first_stop": (
             None
@@ -445,12 +516,17 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
     }
     # the STOP frames themselves: the first one's recorded cycle and bytes (reason, mask,
     # cycle field, alive counter, CRC), recorded against replayed
-    rec_stop = next(iter(bus.recorded_of_kind(bus.codec.stop_id)), None)
-    rep_stop = next(iter(bus.sent_of_kind(bus.codec.stop_id)), None)
+    rec_stop = _first_stop_frame(bus, recorded=True)
+    rep_stop = _first_stop_frame(bus, recorded=False)
     agreement["original_first_stop_frame"] = (
         None
         if rec_stop is None
-        else {"log_cycle": rec_stop[0], "data": _renumbered(bus, rec_stop[1], rep_stop)}
+        else {
+            "log_cycle": rec_stop[0],
+            "data": bytes(rec_stop[1].data).hex()
+            if bare
+            else _renumbered(bus, rec_stop[1], rep_stop),
+        }
     )
     agreement["replay_first_stop_frame"] = (
         None
@@ -463,7 +539,7 @@ def _result(name: str, loop: CycleLoop, bus: LogReplayBus, period_s: float) -> d
             ("first trip (cycle, reason, joint mask)", "first_stop"),
             ("first STOP frame (cycle, bytes)", "first_stop_frame"),
         )
-        if agreement["original_" + key] != agreement["replay_" + key]
+        if _differ(agreement["original_" + key], agreement["replay_" + key])
     ]
     agreement["same"] = not agreement["differences"]
     c = loop.collector
@@ -554,7 +630,9 @@ def replay_log(
     :raises LogReadError: unreadable log, or no SYNC of this frame set in it.
     """
     path = Path(log_path)
-    bus = LogReplayBus(read_log(path), codec=frame_codec(cfg), direction=direction)
+    bus = LogReplayBus(
+        read_log(path), codec=frame_codec(cfg), direction=direction, **for_profile(cfg)
+    )
     # the file the frames came from (read_log's order of preference)
     source = (
         next((path / n for n in _RUN_DIR_LOGS if (path / n).exists()), path)
