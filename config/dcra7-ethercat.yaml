@@ -105,6 +105,9 @@ bus:
   # line answers on (python -m sim_bus); the tests create both inside `unshare -n`.
   profile: ethercat
   channel: ecat0
+  # the raw bus log records each cycle's process images as CAN FD frames (64-byte records;
+  # rtdaemon.fieldbus.ethercat.images_from_log reads them back)
+  fd: true
 
 ethercat:
   sim_channel: ecat1

@@ -81,6 +81,7 @@ __all__ = [
     "EthercatFieldbus",
     "drive_status_table",
     "image_dtypes",
+    "images_from_log",
 ]
 
 #: CAN FD pseudo identifiers (29-bit, outside every frame set) of the image records
@@ -137,6 +138,30 @@ def image_dtypes(n: int) -> tuple[np.dtype, np.dtype]:
     )
     inp = np.dtype([("drive", drive, (n,)), ("daq_status", "<u2"), ("daq_torque", "<i4", (n,))])
     return out, inp
+
+
+def images_from_log(messages: Any, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """The process images a run's raw bus log holds (frames of :data:`AUDIT_OUTPUT_ID` and
+    :data:`AUDIT_INPUT_ID`, 64-byte chunks in order): ``(outputs, inputs)`` as arrays of
+    :func:`image_dtypes`, one row per exchange. For reading a run, not for the cycle."""
+    out_dt, in_dt = image_dtypes(n)
+    rows: dict[int, list[bytes]] = {AUDIT_OUTPUT_ID: [], AUDIT_INPUT_ID: []}
+    sizes = {AUDIT_OUTPUT_ID: out_dt.itemsize, AUDIT_INPUT_ID: in_dt.itemsize}
+    partial: dict[int, bytes] = {AUDIT_OUTPUT_ID: b"", AUDIT_INPUT_ID: b""}
+    for msg in messages:
+        ident = msg.arbitration_id
+        if ident not in rows:
+            continue
+        size = sizes[ident]
+        have = partial[ident]
+        have += bytes(msg.data)[: min(64, size - len(have))]
+        if len(have) == size:
+            rows[ident].append(have)
+            have = b""
+        partial[ident] = have
+    outs = np.frombuffer(b"".join(rows[AUDIT_OUTPUT_ID]), dtype=out_dt)
+    ins = np.frombuffer(b"".join(rows[AUDIT_INPUT_ID]), dtype=in_dt)
+    return outs, ins
 
 
 class EthercatRejection:

@@ -582,6 +582,24 @@ def _renumbered(
     ).hex()
 
 
+def _run_start(path: Path) -> dict[str, Any]:
+    from rtdaemon.audit import read_events
+
+    if not (path / "events.jsonl").exists():
+        return {}
+    events, _ = read_events(path)
+    return next((e for e in events if e.get("event") == "start"), {})
+
+
+def _run_profile(path: Path) -> str | None:
+    """The run's ``bus.profile`` from its start event (None: not said)."""
+    return (_run_start(path).get("bus") or {}).get("profile")
+
+
+def _run_fieldbus(path: Path) -> dict[str, Any]:
+    return dict(_run_start(path).get("fieldbus") or {})
+
+
 def _run_dir_facts(path: Path) -> dict[str, Any]:
     """What the run's own events say that the replay should honour or warn about."""
     from rtdaemon.audit import read_events
@@ -641,6 +659,18 @@ def replay_log(
     )
     if bus.n_cycles == 0:
         bus.shutdown()
+        run_dir = path if path.is_dir() else path.parent
+        profile = _run_profile(run_dir)
+        if profile not in (None, "native"):
+            # the run's own start event says what its log holds; the cycles of a profile
+            # without this frame set's SYNC cannot be delimited (README, "Replay")
+            raise LogReadError(
+                path,
+                f"a run of bus.profile {profile!r}: its log holds that profile's records "
+                f"(the start event's fieldbus facts: {_run_fieldbus(run_dir)}), no SYNC of "
+                "this frame set; replay reproduces runs of the native frame set only. "
+                "The run's trace, events and report are whole (rtdaemon report)",
+            )
         raise LogReadError(path, "no SYNC frame of this frame set: nothing to replay")
     # a log file inside a run directory (frames.blf, a copy cut short) is that run's log
     run_dir = path if path.is_dir() else path.parent

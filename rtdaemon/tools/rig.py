@@ -28,6 +28,7 @@ shuts every bus down, once.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import os
 from collections.abc import Callable, Iterable
@@ -189,11 +190,22 @@ class Rig:
             raise ValueError("give one of scenario, hold_q/tamper, responder")
         if responder is not None:
             return responder(self.cfg, bus_sim)
-        if scenario is not None and self.cfg.bus.profile == "ethercat":
-            # the simulated EtherCAT line, answering on ethercat.sim_channel (a child process)
+        if responder is None and tamper is None and self.cfg.bus.profile == "ethercat":
+            # the simulated EtherCAT line, answering on ethercat.sim_channel (a child process);
+            # without a scenario it holds the holding pose (no plant integration per frame)
             from sim_bus.ecat.network import LineProcess
 
-            return LineProcess(self.cfg, scenario)
+            if scenario is not None:
+                return LineProcess(self.cfg, scenario)
+            from rtdaemon.tools.simulate import scenario_path
+            from sim_bus.scenario import load_scenario
+
+            base = load_scenario(scenario_path("free_motion"), self.cfg)
+            q = np.degrees(holding_pose(self.cfg) if hold_q is None else hold_q)
+            held = dataclasses.replace(
+                base, initial_q_deg=tuple(float(v) for v in q), trajectory=(), contacts=()
+            )
+            return LineProcess(self.cfg, held, hold=True)
         if scenario is not None and self.cfg.bus.profile == "cia402":
             from sim_bus.cia402 import Cia402SimNode
 

@@ -298,8 +298,13 @@ class Line:
         faults: Faults | None = None,
         *,
         watchdog_s: float | None = WATCHDOG_S,
+        hold: bool = False,
     ) -> None:
         self.robot = Robot(cfg, scenario)
+        #: hold: the arm stands still at the scenario's start pose, sampled once (no plant
+        #: integration per frame: what a benchmark of the master's own timing needs)
+        self.hold = hold
+        self._sampled = False
         #: the SM watchdog's time (None: off, for lockstep runs, where a host pause of the
         #: daemon is not the line's business)
         self.watchdog_s = watchdog_s
@@ -443,6 +448,12 @@ class Line:
 
     def _latch(self, step: bool = False) -> None:
         """Sample the arm, publish it in every subdevice's inputs, advance one period."""
+        if self.hold and self._sampled:
+            for d in self.drives:
+                d.esc.od.set(0x6041, 0, d.statusword)
+                d.esc.od_to_inputs()
+            return
+        self._sampled = True
         robot = self.robot
         r = robot.sample()
         pos = r.motor_position_rad * robot.counts_per_rad
@@ -467,7 +478,7 @@ class Line:
             )
         od.set(DAQ_STATUS, 0, DAQ_OVERRANGE if robot.overrange(gauge) else DAQ_OK)
         self.daq.od_to_inputs()
-        if step:
+        if step and not self.hold:
             robot.node.step(r.theta_rad, r.thetad_rad_s)
 
     def totals(self) -> dict[str, Any]:
@@ -573,14 +584,16 @@ class LineProcess:
     a line that must wait for the master's GIL could not answer it. The ground truth comes
     back over a pipe when asked (:meth:`truth_summary`, :meth:`truth_arrays`)."""
 
-    def __init__(self, cfg: Any, scenario: Any, faults: Faults | None = None) -> None:
+    def __init__(
+        self, cfg: Any, scenario: Any, faults: Faults | None = None, *, hold: bool = False
+    ) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork")
         self._conn, child = ctx.Pipe()
         self._proc = ctx.Process(
             target=_line_child,
-            args=(cfg, scenario, faults, child),
+            args=(cfg, scenario, faults, child, hold),
             name="sim-ethercat",
             daemon=True,
         )
@@ -622,11 +635,13 @@ class LineProcess:
         self._conn.close()
 
 
-def _line_child(cfg: Any, scenario: Any, faults: Faults | None, conn: Any) -> None:
+def _line_child(
+    cfg: Any, scenario: Any, faults: Faults | None, conn: Any, hold: bool = False
+) -> None:
     try:
         # lockstep runs assert no timing: a pause of the daemon's process is not a fault
         lockstep = cfg.cycle.clock == "lockstep"
-        line = Line(cfg, scenario, faults, watchdog_s=None if lockstep else WATCHDOG_S)
+        line = Line(cfg, scenario, faults, watchdog_s=None if lockstep else WATCHDOG_S, hold=hold)
     except Exception as exc:  # noqa: BLE001 - said to the parent
         conn.send(f"{type(exc).__name__}: {exc}")
         return

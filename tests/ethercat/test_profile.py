@@ -7,9 +7,14 @@ the drives do not confirm. Behaviour is asserted, never timing."""
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
+import can
 import pytest
 
+from rtdaemon.config import load_config
+from rtdaemon.fieldbus.ethercat import AUDIT_OUTPUT_ID, images_from_log
+from rtdaemon.tools.replay import LogReadError, replay_log
 from tests.ethercat.fault_rows import ROWS
 from tests.ethercat.netns import CONFIG, run_in_netns
 
@@ -51,6 +56,25 @@ def test_demo_every_contact_detected_stop_in_the_crossing_cycle(demo, name, link
     assert e["stop_cycle_lag"] == 0
     assert e["link"] == link == e["truth_link"]
     assert e["faults"] == []
+
+
+def test_the_raw_bus_log_holds_every_cycles_images(demo):
+    run = Path(demo[1]["impact_fast"]["run_dir"])
+    msgs = list(can.BLFReader(str(run / "frames.blf")))
+    assert msgs and all(m.arbitration_id >> 16 == AUDIT_OUTPUT_ID >> 16 for m in msgs)
+    outs, ins = images_from_log(msgs, 7)
+    assert len(outs) == len(ins) > 800  # one pair per exchange (the trip is at ~874)
+    # the STOP: quick stop (0x0002) in every controlword from one exchange on, and every
+    # drive's statusword Quick Stop Active (0x0217) by the end
+    stopped = outs["controlword"] == 0x0002
+    assert stopped.any() and (stopped.all(axis=1) == stopped.any(axis=1)).all()
+    assert (ins["drive"]["statusword"][-1] == 0x0217).all()
+
+
+def test_replay_says_what_it_cannot_do_on_an_ethercat_run(demo):
+    run = Path(demo[1]["impact_fast"]["run_dir"])
+    with pytest.raises(LogReadError, match="bus.profile 'ethercat'"):
+        replay_log(run, load_config(CONFIG))
 
 
 @pytest.fixture(scope="module")
