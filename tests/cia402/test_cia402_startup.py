@@ -104,3 +104,19 @@ def test_sync_counter_when_0x1019_is_set(pair, cfg):
     p.run(1)
     assert p.sim.invalid_frames["sync_length"] == 1
     assert p.sim.emcy_sent == len(p.sim.node_ids)  # EMCY 0x8240 from every node, once
+
+
+def test_stop_goes_out_even_when_the_start_up_failed(pair, cfg):
+    """The codecs exist from construction: a daemon whose start-up failed still sends its
+    quick stop every cycle (it runs STOPPED)."""
+    p = pair()
+    p.fb.c = dataclasses.replace(cfg.cia402, drive_identity=(1, 2, 3))
+    assert not p.fb.start().ok
+    seen = []
+    p.bus_tool.recv(0)
+    assert p.fb.write_stop(1, 0x7F, 0)
+    while (m := p.bus_tool.recv(0.05)) is not None:
+        seen.append((m.arbitration_id, bytes(m.data)))
+    assert [s for s in seen if 0x200 < s[0] < 0x208] == [
+        (0x200 + j, b"\x02\x00") for j in range(1, 8)
+    ]
