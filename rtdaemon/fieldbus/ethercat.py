@@ -19,12 +19,12 @@ Start-up (:meth:`EthercatFieldbus.start`, every failure a :class:`StartReport` t
 4. SAFE-OP, OP (process data exchanged meanwhile, as SOEM needs), then each drive through the
    CiA 402 state machine to Operation Enabled (:func:`drivers.cia402.next_command`).
 
-Per cycle, one process-data exchange: :meth:`~EthercatFieldbus.begin_cycle` sends the output
-image (``send_processdata``, one LRW frame) and waits for it back (``receive_processdata``,
-``ethercat.receive_timeout_us``; in lockstep a long timeout, lockstep asserts no timing);
-:meth:`~EthercatFieldbus.read` copies each subdevice's inputs into one preallocated image and
-decodes it in one NumPy structured-dtype view (:func:`image_dtypes`; the field views are built
-once). Integrity, every cycle:
+Per cycle, one process-data exchange, in :meth:`~EthercatFieldbus.read`: the output image out
+(``send_processdata``, one LRW frame) and back (``receive_processdata``,
+``ethercat.receive_timeout_us``; in lockstep a long timeout, lockstep asserts no timing; the
+time is :attr:`last_wait_s`, waiting, not work); then each subdevice's inputs are copied into
+one preallocated image, decoded in one NumPy structured-dtype view (:func:`image_dtypes`; the
+field views are built once). Integrity, every cycle:
 
 * the working counter: a frame back with another WKC than expected is a ``BUS_ERROR``
   profile fault with ``expected`` and ``actual``, and the AL states are read at once: a
@@ -604,21 +604,10 @@ class EthercatFieldbus:
             raw[a:b] = s.input
 
     def begin_cycle(self, cycle: int) -> bool:
-        """The cycle's one process-data exchange (outputs out, inputs back)."""
+        """Nothing goes out here: the cycle's one exchange is :meth:`read`'s (its time is
+        waiting for the frame, not work)."""
         self._cycle = cycle
-        book = self.book
-        book.profile_fault = None
-        if not self.started:
-            return True  # no line to talk to (start failed): the judge has the start failure
-        try:
-            self._exchange()
-        except Exception as exc:  # noqa: BLE001 - the transport's failure is evidence
-            self.send_failures += 1
-            self.last_send_error = (AUDIT_OUTPUT_ID, f"{type(exc).__name__}: {exc}"[:300])
-            self.wkc = -1
-            return False
-        if self._log_frame is not None:
-            self._log_image(AUDIT_OUTPUT_ID, self._out_raw)
+        self.book.profile_fault = None
         return True
 
     def _log_image(self, ident: int, raw: bytearray) -> None:
@@ -640,12 +629,25 @@ class EthercatFieldbus:
             log(msg)
 
     def read(self, ev: ReadEvidence, window: ReadWindow) -> None:
+        """The cycle's process-data exchange (the outputs decided last cycle out, the inputs
+        back), then the inputs into the book."""
         book = self.book
         book.begin_cycle()
         self.last_wait_s = 0.0
         if not self.started:
             book.end_cycle()
             return
+        t0 = time.perf_counter()
+        try:
+            self._exchange()
+        except Exception as exc:  # noqa: BLE001 - the transport's failure is evidence
+            self.receive_errors += 1
+            self.wkc = -1
+            ev.receive_errors.append(f"{type(exc).__name__}: {exc}"[:300])
+        # the exchange is one frame out and back: its time is the wait for the line
+        self.last_wait_s = time.perf_counter() - t0
+        if self._log_frame is not None:
+            self._log_image(AUDIT_OUTPUT_ID, self._out_raw)
         wkc = self.wkc
         if wkc < 0:
             # not back within the timeout: a lost frame; every source is missing this cycle

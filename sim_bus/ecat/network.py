@@ -267,7 +267,9 @@ class Robot:
         self.node = SimNode(cfg, scenario, None, heartbeat_consumer_s=None)
         self.n = self.node.n
         self.counts_per_rad = cfg.sim.encoder_counts_per_rev / (2.0 * math.pi)
-        self.rated_nm = 100.0
+        #: each drive's rated torque (0x6076) is its joint's peak torque (the config's): the
+        #: torque actual value 0x6077 is per mille of it
+        self.rated_nm = np.asarray(self.node.controller.peak_torque_nm, dtype=float).copy()
         self.running = False  #: plant time runs (every drive was enabled)
         self._abs = np.zeros(self.n)
         self._clip = np.zeros(self.n, dtype=bool)
@@ -318,7 +320,7 @@ class Line:
                 VENDOR_ID, DRIVE_PRODUCT, REVISION, 0x1000 + j + 1, f"DCRA7 drive J{j + 1}"
             )
             esc = make_subdevice(
-                ident, drive_od(ident, cpr, int(self.robot.rated_nm * 1000)), False
+                ident, drive_od(ident, cpr, int(self.robot.rated_nm[j] * 1000)), False
             )
             self.escs.append(esc)
             d = Drive(esc)
@@ -466,7 +468,7 @@ class Line:
             od.set(0x6064, 0, int(max(-(2**31), min(2**31 - 1, round(float(pos[j]))))))
             od.set(0x606C, 0, int(max(-(2**31), min(2**31 - 1, round(float(vel[j]))))))
             t = float(tau_m[j])
-            od.set(0x6077, 0, int(max(-32768, min(32767, round(1000.0 * t / robot.rated_nm)))))
+            od.set(0x6077, 0, int(max(-32768, min(32767, round(1000.0 * t / robot.rated_nm[j])))))
             d.esc.od_to_inputs()
         gauge = r.joint_torque_nm
         od = self.daq.od
