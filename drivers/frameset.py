@@ -383,7 +383,7 @@ def _compile_message(message: cantools.database.can.Message) -> MessageLayout:
         )
     names = tuple(v.name for v in values)
     expected = _EXPECTED_VALUES.get(kind)
-    if kind is FrameKind.STOP and names == expected + _STOP_REACTION:
+    if kind is FrameKind.STOP and expected is not None and names == expected + _STOP_REACTION:
         expected = names  # the optional reaction byte (a frame set from before it has none)
     if expected is None:  # torque frames
         expected = tuple(f"torque_j{j + 1}_nm" for j in _torque_joints(message))

@@ -303,7 +303,7 @@ class KindRulesSection:
     """Thresholds of the contact kind's rules (rtdaemon.core.contact_kind)."""
 
     persist_ratio: float = num(
-        0.0, 1.0, lo_open=True, default=0.5, doc="force at the end / peak above this persists"
+        0.0, 1.0, lo_open=True, default=0.2, doc="force at the end / peak above this persists"
     )
     rest_speed_rad_s: float = num(
         0.0, 10.0, lo_open=True, default=0.05, doc="arm at rest: every |qd| below this"

@@ -6,8 +6,11 @@ squeezing a residual that rises with the arm's motion into the constraint and st
 stop the arm no longer moves, so the question is put to the force itself:
 
 * **persistence**: the force at the end of the observation over its peak. A body that was hit
-  recoils and the force decays within tens of ms (ISO/TS 15066's transient contact); a trapped
-  body stays compressed while the arm holds (``persist_ratio`` high).
+  recoils and leaves the contact: the force decays within tens of ms to a few % of its peak
+  (ISO/TS 15066's transient contact; 5-9 % in ``benchmarks/identification.py``'s impacts); a
+  trapped body stays compressed while the arm holds. A rigid support hit at speed shows both:
+  an impact peak, then the clamp the arm holds (measured 22-47 % of that peak, and 70-90 % at
+  0.2 m/s), so the default ``persist_ratio`` is 0.2, between the two.
 * **arm at rest**: persistence only means something once the arm stands
   (``arm_speed_end_rad_s`` under ``rest_speed_rad_s``), else the force may just not have had
   time to fall.
@@ -46,7 +49,7 @@ KIND_NAMES = ("impact", "clamp", "push")
 class KindRules:
     """Thresholds of :func:`classify` (``identification.kind`` in the config)."""
 
-    persist_ratio: float = 0.5
+    persist_ratio: float = 0.2
     rest_speed_rad_s: float = 0.05
     push_rise_max_n_s: float = 1000.0
     push_point_speed_min_m_s: float = -0.02

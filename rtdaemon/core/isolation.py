@@ -150,6 +150,7 @@ class ContactIdentifier:
         """Decision 1 (window end): eq. 31 over the window and the contact estimate."""
         assert self._trip is not None
         rows = self._rows(self._trip, self._count - 1)
+        absolute = self._count - len(rows) + np.arange(len(rows))  # sample numbers of rows
         r = self._r[rows]
         thr = self._thr[rows]
         peak = np.abs(r).max(axis=0)
@@ -159,7 +160,8 @@ class ContactIdentifier:
         )
         link_eq31 = max(active) if active else 0
         strength = np.sum((r / thr) ** 2, axis=1)
-        pick = int(rows[int(np.argmax(strength))])
+        best = int(np.argmax(strength))
+        pick = int(rows[best])
         q = self._q[pick]
         est = self.estimator.estimate(q, self._r[pick])
         point_local = (
@@ -179,6 +181,8 @@ class ContactIdentifier:
         out: dict[str, Any] = {
             "window_s": round(self.window_cycles * self.period_s, 6),
             "at_s": float(self._t[pick]),
+            #: how many cycles before the deciding one the estimate's sample was taken
+            "samples_ago": int(self._count - 1 - absolute[best]),
             "link_eq31": link_eq31,
             "joints_active": list(active),
             "peak_residual_nm": [round(float(x), 4) for x in peak],

@@ -138,6 +138,7 @@ class TripFollowUp:
         if stage == STAGE_IDENTIFY:
             fields = ident.identify()
             fields["trip_cycle"] = self._trip_cycle
+            fields["sample_cycle"] = cycle - fields.pop("samples_ago")
             est = ident.identification
             assert est is not None
             regions = ident.regions_by_link.get(est.estimate.link, ())

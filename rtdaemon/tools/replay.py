@@ -310,16 +310,22 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
         if d.status is not FrameStatus.OK:
             key: tuple = ("invalid", d.status.name)
         else:
-            key = tuple(int(v) for v in d.values)
+            # (reason, mask, cycle field); a 4th value, the reaction byte (drivers.tables),
+            # changes within one trip (the release asked once the kind is known): listed
+            key = tuple(int(v) for v in d.values[:3])
+        reaction = int(d.values[3]) if d.status is FrameStatus.OK and len(d.values) > 3 else None
         if out and out[-1]["_key"] == key:
             out[-1]["count"] += 1
             out[-1]["last_log_cycle"] = k
+            seen = out[-1].get("reactions")
+            if reaction is not None and seen is not None and (not seen or seen[-1] != reaction):
+                seen.append(reaction)
             continue
         entry: dict[str, Any] = {"_key": key, "first_log_cycle": k, "last_log_cycle": k, "count": 1}
         if key[0] == "invalid":
             entry.update(valid=False, status=d.status.name)
         else:
-            reason, mask, field = key[:3]  # a 4th value: the reaction byte (drivers.tables)
+            reason, mask, field = key
             trip = next((j for j in range(k, -1, -1) if bus.sync_fields[j] == field), None)
             entry.update(
                 valid=True,
@@ -329,7 +335,7 @@ def original_stops(bus: LogReplayBus) -> list[dict[str, Any]]:
                 reason_code=reason,
                 joint_mask=mask,
                 joints=_joints(mask),
-                reaction=key[3] if len(key) > 3 else None,
+                reactions=[] if reaction is None else [reaction],
             )
         out.append(entry)
     return out

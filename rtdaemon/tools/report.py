@@ -42,6 +42,8 @@ from rtdaemon.audit import blf_status, read_events, recover_blf
 from rtdaemon.audit.framelog import BLF_FILE, FRAMES_NAME, RECOVERED_BLF_FILE
 from rtdaemon.audit.reader import open_run
 from rtdaemon.identity import file_sha256
+from rtdaemon.tools.report_identification import draw as draw_identification
+from rtdaemon.tools.report_identification import lines as identification_lines
 
 __all__ = [
     "Report",
@@ -229,6 +231,8 @@ class Report:
     plot_marks: dict[str, list[PlotMark]] = field(default_factory=dict, repr=False)
     #: the run's start on the daemon's clock (the time base's zero), and what it came from
     t0_s: float | None = None
+    #: trip cycle -> the arm picture of its identification (rtdaemon.tools.report_identification)
+    identification_svgs: dict[int, str] = field(default_factory=dict)
 
     def markdown(self) -> str:
         return _render(self)
@@ -1672,6 +1676,7 @@ def _render(rep: Report) -> str:
             lines += _trip_section(rep, tr)
     else:
         lines += ["No trip: the daemon never stopped the arm for a collision or a fault.", ""]
+    lines += identification_lines(rep.events, rep.identification_svgs)
     lines += ["## Latency per stage (µs)", ""]
     if rep.latencies:
         lines += ["| stage | n | p50 | p99 | p99.9 | max |", "|---|---:|---:|---:|---:|---:|"]
@@ -1859,6 +1864,10 @@ def write_report(run_dir: str | Path) -> str:
                     rep.plots.append(name)
             except Exception as exc:  # noqa: BLE001
                 rep.notes.append(f"{name} not drawn: {exc!r}")
+        try:
+            rep.identification_svgs = draw_identification(rep.events, rep.trace, run_dir)
+        except Exception as exc:  # noqa: BLE001 - a picture must never cost the report
+            rep.notes.append(f"the identification's arm picture not drawn: {exc!r}")
         if rep.n_frames and rep.blf_missing and not (run_dir / RECOVERED_BLF_FILE).exists():
             try:
                 recover_blf(run_dir)

@@ -116,6 +116,12 @@ def simulate(
                 episode=i,
                 **{k: v for k, v in ep.items() if k != "peak_tau_ext_nm"},
             )
+        ident = identification_entry(cfg, loop, truth, arrays)
+        if ident["truth"] is not None:
+            # the simulator's truth at the estimate's instant, for the report's picture
+            t = dict(ident["truth"])
+            t["contact_kind"] = t.pop("kind")
+            trail.event("contact_truth", cycle=int(round(t["at_s"] / cfg.cycle.period_s)) + 1, **t)
     entry = _entry(scenario, cfg, loop, truth, trail.run_dir)
     entry["force_at_detection_n"] = None
     if entry["detected_cycle"] is not None and len(arrays["t_s"]):
@@ -123,7 +129,7 @@ def simulate(
         k = min(max(entry["detected_cycle"] - 1, 0), len(arrays["t_s"]) - 1)
         forces = arrays["contact_force_n"].reshape(len(arrays["t_s"]), -1)
         entry["force_at_detection_n"] = float(forces[k].max()) if forces.shape[1] else 0.0
-    entry.update(identification_entry(cfg, loop, truth, arrays))
+    entry.update(ident)
     entry["run_dir"] = str(trail.run_dir)
     entry["_truth"] = truth
     entry["_arrays"] = arrays

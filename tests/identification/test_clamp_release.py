@@ -75,3 +75,21 @@ def test_the_estimate_at_the_window(runs):
     cos = f @ ft / (np.linalg.norm(f) * np.linalg.norm(ft))
     assert np.degrees(np.arccos(min(cos, 1.0))) < 20.0
     assert np.linalg.norm(np.array(ident["point_m"]) - np.array(truth["point_m"])) < 0.15
+
+
+def test_the_report_shows_the_estimate_and_marks_the_exceedance(runs):
+    from pathlib import Path
+
+    from rtdaemon.tools.report import write_report
+
+    run_dir = Path(runs["back_off"]["run_dir"])
+    text = write_report(run_dir)
+    section = text.split("## Identification", 1)[1].split("## Latency", 1)[0]
+    assert "**EXCEEDED**" in section and "hand_finger" in section
+    assert "release back_off" in section
+    svgs = list(run_dir.glob("identified_*.svg"))
+    assert len(svgs) == 1 and svgs[0].name in section
+    import xml.etree.ElementTree as ET
+
+    root = ET.parse(svgs[0]).getroot()
+    assert root.tag.endswith("svg") and "N</" in svgs[0].read_text()

@@ -122,7 +122,7 @@ def test_a_replay_that_decides_otherwise_exits_5(tripped, tmp_path, capsys):
     for m in msgs:
         if m.arbitration_id == CODEC.stop_id:
             d = CODEC.decode(m.arbitration_id, m.data)
-            _, mask, field = (int(v) for v in d.values)
+            _, mask, field = (int(v) for v in d.values[:3])  # [3]: the reaction byte
             m.data = bytearray(
                 CODEC.encode_stop(int(StopReason.E2E_FAULT), mask, field, d.alive_counter)
             )

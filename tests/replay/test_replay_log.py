@@ -135,8 +135,10 @@ def _renumber(msgs, offset):
         if m.arbitration_id == CODEC.sync_id:
             data = CODEC.encode_sync((d.values[0] + offset) & 0xFFFF, d.alive_counter)
         elif m.arbitration_id == CODEC.stop_id:
-            reason, mask, cycle = d.values
-            data = CODEC.encode_stop(reason, mask, (cycle + offset) & 0xFFFF, d.alive_counter)
+            reason, mask, cycle, *reaction = d.values  # the reaction byte kept as it was
+            data = CODEC.encode_stop(
+                reason, mask, (cycle + offset) & 0xFFFF, d.alive_counter, reaction=sum(reaction)
+            )
         else:
             out.append(m)
             continue
