@@ -57,7 +57,11 @@ from rtdaemon.jsonsafe import json_default
 
 from .events import EventLog
 from .framelog import frame_dtype
-from .procwriter import (
+from .records import RecordStream, _descr_to_json, ring_capacity, trace_dtype
+from .segments import RetentionPolicy
+from .shmring import (
+    COMMITTED,
+    COPIED,
     CTL_BOOSTED,
     CTL_DUMPS_FAILED,
     CTL_DUMPS_SENT,
@@ -65,15 +69,9 @@ from .procwriter import (
     CTL_EVENTS_LOST,
     CTL_EVENTS_SENT,
     CTL_EVENTS_WRITTEN,
-    MAX_MESSAGE_BYTES,
-)
-from .records import RecordStream, _descr_to_json, ring_capacity, trace_dtype
-from .segments import RetentionPolicy
-from .shmring import (
-    COMMITTED,
-    COPIED,
     DROPPED,
     FILE_ROWS,
+    MAX_MESSAGE_BYTES,
     WRITTEN,
     FrameRing,
     ProducerStream,

@@ -36,21 +36,19 @@ import numpy as np
 
 from .events import EventLog
 from .records import RecordFile, _dtype_from_json
-from .shmring import COMMITTED, ConsumerStream, SharedRing
+from .shmring import (
+    COMMITTED,
+    CTL_BOOSTED,
+    CTL_DUMPS_FAILED,
+    CTL_DUMPS_WRITTEN,
+    CTL_EVENTS_LOST,
+    CTL_EVENTS_SHED,
+    CTL_EVENTS_WRITTEN,
+    MAX_MESSAGE_BYTES,
+    ConsumerStream,
+    SharedRing,
+)
 from .trail import URGENT_EVENTS, AuditError, AuditTrail, _os_reason
-
-#: counter slots of the control block (a SharedRing of no records, header only)
-CTL_EVENTS_LOST = 0  # loop side: events the socket refused (full), lost
-CTL_EVENTS_SENT = 1  # loop side: events handed to the socket
-CTL_EVENTS_WRITTEN = 2  # writer: the loop's events in events.jsonl
-CTL_EVENTS_SHED = 3  # writer: the loop's events shed unwritten (disk refused too long)
-CTL_DUMPS_WRITTEN = 4  # writer
-CTL_DUMPS_FAILED = 5  # writer
-CTL_DUMPS_SENT = 6  # loop side
-CTL_BOOSTED = 7  # loop side sets it with the boost, the writer clears it with the unboost
-
-#: Largest control message (a pickled event or request): the socket's datagram limit.
-MAX_MESSAGE_BYTES = 1 << 20
 
 
 class _CountingEventLog(EventLog):

@@ -48,6 +48,19 @@ COPIED = 2  # records copied out for the write in progress (consumer)
 FILE_ROWS = 3  # records in the file(s), every segment (consumer)
 DROPPED = 4  # records overwritten before the consumer got them (consumer)
 
+#: counter slots of the control block (a SharedRing of no records: its header only)
+CTL_EVENTS_LOST = 0  # loop side: events the socket refused (full), lost
+CTL_EVENTS_SENT = 1  # loop side: events handed to the socket
+CTL_EVENTS_WRITTEN = 2  # writer: the loop's events in events.jsonl
+CTL_EVENTS_SHED = 3  # writer: the loop's events shed unwritten (disk refused too long)
+CTL_DUMPS_WRITTEN = 4  # writer
+CTL_DUMPS_FAILED = 5  # writer
+CTL_DUMPS_SENT = 6  # loop side
+CTL_BOOSTED = 7  # loop side sets it with the boost, the writer clears it with the unboost
+
+#: Largest control message (a pickled event or request): the socket's datagram limit.
+MAX_MESSAGE_BYTES = 1 << 20
+
 
 class SharedRing:
     """A memfd of a counter header and ``capacity`` records of ``dtype``, mapped here."""
@@ -230,6 +243,8 @@ class ConsumerStream(RecordStream):
 
 
 _FRAME_FORMATS: dict[int, struct.Struct] = {}
+#: FrameRing.append reads the writer's progress every _CHECK_MASK + 1 frames
+_CHECK_MASK = 63
 
 
 def frame_struct(data_bytes: int) -> struct.Struct:
@@ -265,6 +280,8 @@ class FrameRing:
         self._isz = ring.dtype.itemsize
         if frame_struct(self._width).size != self._isz:
             raise ValueError("frame dtype and struct disagree")
+        if self.capacity < 4 * (_CHECK_MASK + 1):
+            raise ValueError("a frame ring holds at least 256 frames")
         self._kick = self.capacity // 2
         self._n = 0
         self.lossless = lossless
@@ -281,7 +298,7 @@ class FrameRing:
     def append(self, msg: can.Message) -> None:
         """Loop side: one frame into the ring (a few attribute reads and one pack_into)."""
         n = self._n
-        if n - self._c[WRITTEN] >= self._kick:
+        if not n & _CHECK_MASK:  # the writer's progress, every 64 frames (see _backlog)
             self._backlog(n)
         ch = msg.channel
         c = self._chans.get(ch)
@@ -311,10 +328,14 @@ class FrameRing:
         self._c[COMMITTED] = n + 1
 
     def _backlog(self, n: int) -> None:
+        # Every 64th frame: half a ring behind wakes the writer; lossless, the next 64 slots
+        # must be free before they are written (the ring is >= 256 slots).
+        if n - self._c[WRITTEN] < self._kick:
+            return
         if self._wake_fn is not None:
             self._wake_fn()
         if self.lossless:
-            while n - self._c[WRITTEN] >= self.capacity and self._writer_alive():
+            while n + _CHECK_MASK + 1 - self._c[WRITTEN] > self.capacity and self._writer_alive():
                 time.sleep(0.0002)
 
     @property
