@@ -46,6 +46,7 @@ from .shmring import (
     CTL_EVENTS_WRITTEN,
     MAX_MESSAGE_BYTES,
     ConsumerStream,
+    Mailbox,
     SharedRing,
 )
 from .trail import URGENT_EVENTS, AuditError, AuditTrail, _os_reason
@@ -95,6 +96,7 @@ class ChildTrail(AuditTrail):
     ) -> None:
         self._ctl_ring = ctl
         self._ctl = ctl.counters
+        self._facts = Mailbox(ctl)
         self._frames_shared = frames
         self._frame_src: ConsumerStream | None = None
         self.reader_tid: int | None = None
@@ -138,8 +140,23 @@ class ChildTrail(AuditTrail):
                         pass
 
     def _publish(self) -> None:
+        """After every tick: what the loop's process cannot count itself, for its stats()
+        (which must never wait for this process)."""
         self._ctl[CTL_DUMPS_WRITTEN] = self.flight.dumps_written
         self._ctl[CTL_DUMPS_FAILED] = self.flight.dumps_failed
+        self._facts.put(
+            {
+                "events_written": self._events.written,
+                "events_shed": self._events.lost,
+                "writer_errors": self._errors,
+                "last_writer_error": self._last_error[:2000],
+                "degraded_onsets": self._degraded_onsets,
+                "degraded_now": sorted(self._failing),
+                "segments_closed": len(self._segments),
+                "segments_deleted": len(self._deleted),
+                "bytes_deleted": self._deleted_bytes,
+            }
+        )
 
     def _tick(self) -> None:
         super()._tick()

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import pickle
 import struct
 import time
 from collections.abc import Callable
@@ -48,7 +49,9 @@ COPIED = 2  # records copied out for the write in progress (consumer)
 FILE_ROWS = 3  # records in the file(s), every segment (consumer)
 DROPPED = 4  # records overwritten before the consumer got them (consumer)
 
-#: counter slots of the control block (a SharedRing of no records: its header only)
+#: Bytes of the control block's record area: the writer's facts (a Mailbox) for stats()
+CTL_BYTES = 64 << 10
+#: counter slots of the control block (a SharedRing of CTL_BYTES u1 records)
 CTL_EVENTS_LOST = 0  # loop side: events the socket refused (full), lost
 CTL_EVENTS_SENT = 1  # loop side: events handed to the socket
 CTL_EVENTS_WRITTEN = 2  # writer: the loop's events in events.jsonl
@@ -93,6 +96,41 @@ class SharedRing:
         if self.fd >= 0:
             os.close(self.fd)
             self.fd = -1
+
+
+class Mailbox:
+    """The latest of a small picklable value, in a ring's record area: one writer, any reader,
+    a seqlock (the counter is odd while the value is being written), so a reader never waits
+    and never takes a half-written value (it gets the previous one, or None)."""
+
+    def __init__(self, ring: SharedRing) -> None:
+        if ring.capacity * ring.dtype.itemsize < 1024:
+            raise ValueError("a mailbox needs at least 1 KiB")
+        self._hdr = ring.buffer[:16].cast("Q")  # sequence, length
+        self._data = ring.buffer[16 : ring.capacity * ring.dtype.itemsize]
+
+    def put(self, value: Any) -> bool:
+        blob = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+        if len(blob) > len(self._data):
+            return False
+        seq = self._hdr[0]
+        self._hdr[0] = seq + 1
+        self._data[: len(blob)] = blob
+        self._hdr[1] = len(blob)
+        self._hdr[0] = seq + 2
+        return True
+
+    def get(self) -> Any:
+        for _ in range(8):
+            seq = self._hdr[0]
+            if seq == 0:
+                return None
+            if seq & 1:
+                continue
+            blob = bytes(self._data[: self._hdr[1]])
+            if self._hdr[0] == seq:
+                return pickle.loads(blob)
+        return None
 
 
 class _RemoteFile:
