@@ -128,6 +128,12 @@ cia402:
   drive_consumer_ms: 30                 # 0x1016: the drives brake 30 ms after our last heartbeat
   quick_stop_option_code: 6             # quick stop ramp, then stay in Quick Stop Active
   quick_stop_confirm_s: 0.005           # Quick Stop Active within 5 ms, or it is a fault
+  # CANopen Safety (EN 50325-5), which the shipped EDS files offer: the STOP also as the stop
+  # SRDO (a frame and its inverse, refreshed with every heartbeat; the drives' SCT 30 ms) and the
+  # joint torques as SRDO pairs instead of TPDOs (SRVT 2 ms)
+  srdo: true
+  srdo_stop_sct_ms: 30
+  srdo_srvt_ms: 2
 
 audit:
   directory: runs

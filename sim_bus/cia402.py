@@ -61,7 +61,7 @@ from drivers.cia402 import (
     QuickStopOption,
     decode_command,
 )
-from drivers.cia402_codec import PdoCodec, compile_pdo
+from drivers.cia402_codec import PdoCodec, compile_layout, compile_pdo
 from rtdaemon.config import Config
 from sim_bus.controller import ControlMode
 from sim_bus.node import DAEMON_HEARTBEAT_CONSUMER_S, STOP_CATEGORY, SimNode
@@ -125,7 +125,17 @@ class Cia402SimNode(SimNode):
         self._hb_next: dict[int, int] = {}
         self.state: list[DriveState] = [DriveState.SWITCH_ON_DISABLED] * n
         self._rpdo_of: dict[int, tuple[int, PdoCodec]] = {}
-        self._tpdos: dict[int, list[tuple[PdoCodec, int, list[tuple[int, int]]]]] = {}
+        self._tpdos: dict[int, list[tuple[PdoCodec, int, list, int | None]]] = {}
+        #: CANopen Safety: the stop SRDO's COB-IDs once configured, its watch and counts
+        self._srdo_rx: tuple[int, int] | None = None
+        self._srdo_normal: tuple[bytes, int, float] | None = None
+        self._srdo_seen_cycle: int | None = None
+        self._srdo_seen_wall: float | None = None
+        self._srdo_sct_cycles = 0
+        self._srdo_sct_s = 0.0
+        self._srdo_srvt_s = 0.0
+        self.srdo_valid = 0
+        self.srdo_stops = 0
         self._qs_option = [int(QuickStopOption.SLOW_DOWN_ON_QUICK_STOP_RAMP)] * n
         self._sync_overflow = 0
         self._sync_expect = 1
@@ -182,6 +192,8 @@ class Cia402SimNode(SimNode):
                 self.invalid_frames["wrong_length"] += 1
             elif self._nmt(self.drive_ids[j]) == _OPERATIONAL:
                 self._controlword(j, int(vals[0]))
+        elif self._srdo_rx is not None and can_id in self._srdo_rx:
+            self._on_stop_srdo(msg)
         elif can_id == 0x000:
             self._nmt_command(msg)
         elif 0x600 < can_id < 0x680:
@@ -259,13 +271,14 @@ class Cia402SimNode(SimNode):
         """NMT start: the PDO mapping and parameters now in the dictionary are what runs."""
         node = self.local[node_id]
         node.tpdo.read(from_od=False)  # through the node's own SDO server: its data store
-        rows = []
+        rows: list[tuple[PdoCodec, int, list, int | None]] = []
         for pdo in node.tpdo.map.values():
             if not pdo.enabled:
                 continue
             codec = compile_pdo(pdo)
             every = pdo.trans_type if pdo.trans_type and pdo.trans_type <= 240 else 1
-            rows.append((codec, every, list(codec.objects)))
+            rows.append((codec, every, list(codec.objects), None))
+        rows += self._srdo_from_od(node_id)
         self._tpdos[node_id] = rows
         self._hb_ms[node_id] = int(node.sdo[0x1017].raw)
         if node_id in self.drive_ids:
@@ -279,6 +292,83 @@ class Cia402SimNode(SimNode):
             self._rated_mnm = float(node.sdo[0x6076].raw) or self._rated_mnm
         else:
             self._lsb_nm = float(node.sdo[0x2002].raw) * 1e-3
+
+    def _srdo_from_od(self, node_id: int) -> list[tuple[PdoCodec, int, list, int | None]]:
+        """CANopen Safety (EN 50325-5), when 0x13FE holds 0xA5: a consumer SRDO (0x1301 sub 1
+        = 2, the drives: the daemon's stop command) is watched in :meth:`_on_stop_srdo`; a
+        producer SRDO (= 1, the DAQ) becomes a row of SYNC-sent frames whose inverse follows
+        (the normal objects are the odd mapping entries)."""
+        node = self.local[node_id]
+        od = node.object_dictionary
+        if 0x13FE not in od or int(node.sdo[0x13FE].raw) != 0xA5:
+            return []
+        rows: list[tuple[PdoCodec, int, list, int | None]] = []
+        for k in range(64):
+            idx = 0x1301 + k
+            if idx not in od:
+                break
+            direction = int(node.sdo[idx][1].raw)
+            cob1, cob2 = int(node.sdo[idx][5].raw), int(node.sdo[idx][6].raw)
+            if direction == 2:
+                sct_ms = int(node.sdo[idx][2].raw)
+                self._srdo_rx = (cob1, cob2)
+                self._srdo_sct_cycles = max(1, math.ceil(sct_ms * 1e-3 / self.period_s - 1e-9))
+                self._srdo_sct_s = sct_ms * 1e-3
+                self._srdo_srvt_s = int(node.sdo[idx][3].raw) * 1e-3
+            elif direction == 1:
+                mapping = node.sdo[0x1381 + k]
+                entries = []
+                offset = 0
+                for sub in range(1, int(mapping[0].raw) + 1, 2):
+                    v = int(mapping[sub].raw)
+                    index, subindex, bits = v >> 16, (v >> 8) & 0xFF, v & 0xFF
+                    obj = od[index]
+                    var = obj if subindex == 0 and not hasattr(obj, "subindices") else obj[subindex]
+                    entries.append((index, subindex, offset, bits, var.data_type))
+                    offset += bits
+                codec = compile_layout(cob1, entries)
+                rows.append((codec, 1, list(codec.objects), cob2))
+        return rows
+
+    def _on_stop_srdo(self, msg: can.Message) -> None:
+        """The daemon's stop SRDO: the normal frame is kept; the inverted one must be its
+        bitwise inverse within SRVT, else the drives go to their safe state (brake); a valid
+        pair refreshes the SCT watch, and a stop command quick-stops every drive."""
+        cob1, _ = self._srdo_rx or (None, None)
+        now = time.monotonic()
+        if msg.arbitration_id == cob1:
+            self._srdo_normal = (bytes(msg.data), self.cycle, now)
+            return
+        normal = self._srdo_normal
+        self._srdo_normal = None
+        if (
+            normal is None
+            or bytes(b ^ 0xFF for b in msg.data) != normal[0]
+            or len(normal[0]) != 2
+            or (self.cycle != normal[1] and now - normal[2] > self._srdo_srvt_s)
+        ):
+            self.invalid_frames["srdo_invalid"] += 1
+            self._srdo_safe_state("srdo_invalid")
+            return
+        self.srdo_valid += 1
+        self._srdo_seen_cycle = self.cycle
+        self._srdo_seen_wall = now
+        (command,) = struct.unpack("<H", normal[0])
+        if command == 1:
+            self.srdo_stops += 1
+            for j, node_id in enumerate(self.drive_ids):
+                if self._nmt(node_id) == _OPERATIONAL:
+                    self._controlword(j, int(Command.QUICK_STOP))
+
+    def _srdo_safe_state(self, reason: str) -> None:
+        """The safety function's reaction: every drive quick-stops, the arm brakes."""
+        for j in range(self.n):
+            if self.state[j] is DriveState.OPERATION_ENABLED:
+                self.state[j] = DriveState.QUICK_STOP_ACTIVE
+        if self.brake_applied_s is None:
+            self.controller.brake(STOP_CATEGORY)
+            self.brake_applied_s = self.plant.t_s
+            self.brake_reason = reason
 
     # ------------------------------------------------------------------ CiA 402
 
@@ -377,6 +467,12 @@ class Cia402SimNode(SimNode):
         """Sample, send the TPDOs of every OPERATIONAL node, heartbeats, then advance."""
         if self.brake_applied_s is None and self._heartbeat_expired():
             self._lose_daemon("daemon_heartbeat_lost")
+        if (
+            self._srdo_seen_cycle is not None
+            and self.brake_applied_s is None
+            and self.cycle - self._srdo_seen_cycle >= self._srdo_sct_cycles
+        ):
+            self._srdo_safe_state("srdo_sct_expired")
         plant = self.plant
         tau = self._tau_gauge
         np.subtract(plant.theta, plant.q, out=tau)
@@ -402,7 +498,7 @@ class Cia402SimNode(SimNode):
                     continue
                 drive = node_id != self.daq_id
                 j = node_id - 1
-                for p, (codec, every, objs) in enumerate(self._tpdos.get(node_id, ())):
+                for p, (codec, every, objs, inverted) in enumerate(self._tpdos.get(node_id, ())):
                     if k % every:
                         continue
                     if drive and p == 0 and lose[j] or (not drive and lose[self.n + p]):
@@ -426,7 +522,10 @@ class Cia402SimNode(SimNode):
                             vals.append(daq_status)
                         else:
                             vals.append(0)
-                    self._send_frame(codec.cob_id, codec.encode(*vals))
+                    data = codec.encode(*vals)
+                    self._send_frame(codec.cob_id, data)
+                    if inverted is not None:  # an SRDO: its inverse right after it
+                        self._send_frame(inverted, bytes(b ^ 0xFF for b in data))
             self._heartbeats()
         self.step(reading.theta_rad, reading.thetad_rad_s)
 
@@ -453,6 +552,8 @@ class Cia402SimNode(SimNode):
             "quick_stops": self.quick_stops,
             "emcy_sent": self.emcy_sent,
             "sync_errors": self.sync_errors,
+            "srdo_valid": self.srdo_valid,
+            "srdo_stops": self.srdo_stops,
         }
         return out
 

@@ -140,9 +140,10 @@ CANDIDATE_RATES_HZ = (1000, 500, 400, 250, 200, 100)
 def cia402_frames(cfg: Config, period_s: float, heartbeat_period_s: float) -> list[FrameLoad]:
     """One cycle of the cia402 profile (rtdaemon.fieldbus.cia402), classical CAN: SYNC (0 or 1
     byte), per drive the position TPDO (8 bytes) and the status TPDO (4), the DAQ's TPDOs
-    (8 bytes per four joints, the last with the status byte), the quick-stop RPDO to every
-    drive (2 bytes: counted every cycle, as the STOP is while STOPPED), the daemon's heartbeat
-    and every node's (1 byte each, amortized over their periods)."""
+    (8 bytes per four joints, the last with the status byte; with ``cia402.srdo`` SRDO pairs,
+    twice the frames), the quick-stop RPDO to every drive (2 bytes: counted every cycle, as the
+    STOP is while STOPPED; with SRDOs the stop SRDO pair too), the daemon's heartbeat and every
+    node's (1 byte each, amortized over their periods)."""
     from rtdaemon.fieldbus.cia402 import DRIVE_TPDOS, daq_tpdos
 
     c = cfg.cia402
@@ -154,8 +155,13 @@ def cia402_frames(cfg: Config, period_s: float, heartbeat_period_s: float) -> li
         frames.append(FrameLoad(length, False, float(n), f"TPDO{k + 1} drives (sensor)"))
     for k, objs in enumerate(daq_tpdos(n)):
         length = sum(sizes[int(i)] for i, _ in objs)
-        frames.append(FrameLoad(length, False, 1.0, f"TPDO{k + 1} DAQ (sensor)"))
+        if c.srdo:  # CANopen Safety: the frame and its inverse
+            frames.append(FrameLoad(length, False, 2.0, f"SRDO{k + 1} DAQ pair (sensor)"))
+        else:
+            frames.append(FrameLoad(length, False, 1.0, f"TPDO{k + 1} DAQ (sensor)"))
     frames.append(FrameLoad(2, False, float(n), "RPDO1 quick stop"))
+    if c.srdo:  # the stop SRDO pair: every cycle while STOPPED (its refresh is rarer)
+        frames.append(FrameLoad(2, False, 2.0, "SRDO stop pair"))
     frames.append(FrameLoad(1, False, period_s / heartbeat_period_s, "HEARTBEAT daemon"))
     frames.append(FrameLoad(1, False, (n + 1) * period_s / (c.heartbeat_ms * 1e-3), "HEARTBEAT"))
     return frames
@@ -172,7 +178,11 @@ def cia402_bus_budget(cfg: Config, heartbeat_period_s: float = 0.010) -> BusBudg
         rows = [(f.dlc_bytes, f.is_fd, f.per_cycle) for f in frames]
         total = cycle_bus_time_s(rows, bitrate, None)
         sensor = cycle_bus_time_s(
-            [r for f, r in zip(frames, rows, strict=True) if f.name.startswith(("SYNC", "TPDO"))],
+            [
+                r
+                for f, r in zip(frames, rows, strict=True)
+                if f.name.startswith(("SYNC", "TPDO")) or "(sensor)" in f.name
+            ],
             bitrate,
             None,
         )

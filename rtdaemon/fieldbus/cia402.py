@@ -74,7 +74,7 @@ from drivers.cia402 import (
     next_command,
     sdo_abort_name,
 )
-from drivers.cia402_codec import PdoCodec, PdoLayoutError, compile_pdo
+from drivers.cia402_codec import PdoCodec, PdoLayoutError, compile_layout, compile_pdo
 from drivers.tables import NmtState
 from rtdaemon.config import Config
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity
@@ -166,10 +166,11 @@ def own_frame_ids(cfg: Config) -> frozenset[int]:
     """The COB-IDs only the daemon sends on a cia402 bus: NMT, SYNC, its heartbeat and the
     drives' RPDOs (what a replay of its log takes as the daemon's own frames)."""
     c = cfg.cia402
+    srdo = set(SRDO_STOP_COB_IDS) if c.srdo else set()
     rpdos = {
         0x200 + 0x100 * k + j for k in range(len(DRIVE_RPDOS)) for j in range(1, cfg.n_joints + 1)
     }
-    return frozenset({0x000, 0x080, 0x700 + c.daemon_node_id, *rpdos})
+    return frozenset({0x000, 0x080, 0x700 + c.daemon_node_id, *rpdos, *srdo})
 
 
 def stop_frame_ids(cfg: Config) -> frozenset[int]:
@@ -182,6 +183,8 @@ class Cia402Rejection:
 
     #: a second PDO of one COB-ID after one SYNC: two producers (or a babbling node)
     SECOND_PRODUCER = "second_producer"
+    #: an SRDO pair whose inverted frame is missing, late (SRVT) or not the inverse
+    SRDO_INVALID = "srdo_invalid"
 
 
 def quick_stop_confirmed(statusword: int, option: int) -> bool:
@@ -382,7 +385,29 @@ def _error_text(exc: BaseException) -> str:
 
 
 # route kinds (ints: one dict lookup and an int compare per frame)
-_R_POS, _R_STATUS, _R_DAQ, _R_EMCY, _R_HB, _R_MASTER, _R_SDO = range(7)
+_R_POS, _R_STATUS, _R_DAQ, _R_EMCY, _R_HB, _R_MASTER, _R_SDO, _R_SRDO_N, _R_SRDO_I = range(9)
+
+#: CANopen Safety (EN 50325-5): the daemon's stop SRDO (normal, inverted COB-ID; SRDO 64 of the
+#: predefined set 0x101..0x180, every drive consumes it) and the object it carries
+SRDO_STOP_COB_IDS = (0x17F, 0x180)
+SRDO_STOP_OBJECT = 0x2100
+#: its command values (UNSIGNED16): run (the refresh, every heartbeat) and stop
+SRDO_RUN, SRDO_STOP = 0x0000, 0x0001
+#: 0x13FE "configuration valid" (EN 50325-5: 0xA5 makes the SRDO configuration live)
+SRDO_CONFIG_VALID = 0xA5
+#: 0x1301 sub 1, information direction
+SRDO_TX, SRDO_RX = 1, 2
+
+
+def srdo_ids(node_id: int, k: int) -> tuple[int, int]:
+    """(normal, inverted) COB-ID of a node's SRDO ``k`` (0-based): the predefined set gives node
+    n the pair 0x101 + 2 (n - 1), +1; a node's further SRDOs take the next pairs."""
+    base = 0x101 + 2 * (node_id - 1) + 2 * k
+    return base, base + 1
+
+
+def _inverse(data: bytes | bytearray) -> bytes:
+    return bytes(b ^ 0xFF for b in data)
 
 
 class Cia402Fieldbus:
@@ -474,6 +499,13 @@ class Cia402Fieldbus:
         self.emcy_received = 0
         self.started = False
         self.start_report: StartReport | None = None
+        #: CANopen Safety: the STOP and the torques as SRDOs (cia402.srdo)
+        self.srdo = c.srdo
+        self._stop_srdo = compile_layout(SRDO_STOP_COB_IDS[0], [(SRDO_STOP_OBJECT, 0, 0, 16, 0x06)])
+        self._srdo_normal: list[bytes | None] = [None] * len(self._daq_pdos)
+        self._no_normal: list[bytes | None] = [None] * len(self._daq_pdos)
+        self._srdo_t: list[float] = [0.0] * len(self._daq_pdos)
+        self._srvt_s = c.srdo_srvt_ms * 1e-3
         #: a recorded log played back (rtdaemon.tools.replay): the live run configured the
         #: devices; the log starts at its first SYNC
         self.replay = bool(getattr(bus, "replay", False))
@@ -641,6 +673,8 @@ class Cia402Fieldbus:
         mapping: dict[str, list[str]] = {}
         # 4. compiled codecs and the route
         self._build_route(mapping)
+        if self.srdo:
+            self._configure_srdo()
         # 5. NMT start, then the state machines
         self._put(0x000, bytes([NmtCommand.START_REMOTE_NODE, 0]))
         states = {}
@@ -659,6 +693,44 @@ class Cia402Fieldbus:
             "daq_torque_lsb_nm": self._daq_nm_per_lsb,
             "drive_states": states,
         }
+
+    def _configure_srdo(self) -> None:
+        """EN 50325-5 by SDO: every drive consumes the daemon's stop SRDO (SCT, SRVT, the two
+        COB-IDs, the mapping), the DAQ produces its torques as SRDOs; 0x13FE = 0xA5 on each."""
+        c = self.c
+        pack = struct.pack
+        for node_id in self.drive_ids:
+            normal, inverted = SRDO_STOP_COB_IDS
+            self._download(node_id, 0x1301, 1, pack("<B", SRDO_RX))
+            self._download(node_id, 0x1301, 2, pack("<H", c.srdo_stop_sct_ms))
+            self._download(node_id, 0x1301, 3, pack("<B", c.srdo_srvt_ms))
+            self._download(node_id, 0x1301, 5, pack("<I", normal))
+            self._download(node_id, 0x1301, 6, pack("<I", inverted))
+            entry = (SRDO_STOP_OBJECT << 16) | 16
+            self._download(node_id, 0x1381, 0, pack("<B", 0))
+            self._download(node_id, 0x1381, 1, pack("<I", entry))
+            self._download(node_id, 0x1381, 2, pack("<I", entry))
+            self._download(node_id, 0x1381, 0, pack("<B", 2))
+            self._download(node_id, 0x13FE, 0, pack("<B", SRDO_CONFIG_VALID))
+        sct_ms = max(1, int(round(self.period_s * 1e3)))
+        for k, objs in enumerate(self._daq_pdos):
+            normal, inverted = srdo_ids(self.daq_id, k)
+            idx = 0x1301 + k
+            self._download(self.daq_id, idx, 1, pack("<B", SRDO_TX))
+            self._download(self.daq_id, idx, 2, pack("<H", sct_ms))
+            self._download(self.daq_id, idx, 3, pack("<B", c.srdo_srvt_ms))
+            self._download(self.daq_id, idx, 5, pack("<I", normal))
+            self._download(self.daq_id, idx, 6, pack("<I", inverted))
+            sizes = {DAQ_TORQUE_OBJECT: 16, DAQ_STATUS_OBJECT: 8}
+            self._download(self.daq_id, 0x1381 + k, 0, pack("<B", 0))
+            sub = 1
+            for index, subindex in objs:
+                entry = (index << 16) | (subindex << 8) | sizes[index]
+                for _ in range(2):  # normal, then inverted: the same object
+                    self._download(self.daq_id, 0x1381 + k, sub, pack("<I", entry))
+                    sub += 1
+            self._download(self.daq_id, 0x1381 + k, 0, pack("<B", sub - 1))
+        self._download(self.daq_id, 0x13FE, 0, pack("<B", SRDO_CONFIG_VALID))
 
     def _pdo_plan(self) -> list[tuple[int, Any, tuple[tuple[int, int], ...], int, int]]:
         """Every PDO the profile maps: (node id, canopen PdoMap, objects, transmission type,
@@ -691,7 +763,8 @@ class Cia402Fieldbus:
                 ) from exc
             pdo.cob_id = cob
             pdo.trans_type = trans
-            pdo.enabled = True
+            # with SRDOs the DAQ's torques go as SRDO pairs: its TPDOs are switched off
+            pdo.enabled = not (self.srdo and node_id == self.daq_id)
 
     def _build_route(self, mapping: dict[str, list[str]]) -> None:
         route: dict[int, tuple[int, int, Any]] = {}
@@ -711,15 +784,23 @@ class Cia402Fieldbus:
             first = 0
             for k in range(len(self._daq_pdos)):
                 codec = compile_pdo(self.daq.tpdo[k + 1])
-                route[codec.cob_id] = (_R_DAQ, k, (codec, first))
+                if self.srdo:
+                    # the same objects as SRDO k: the normal frame, then its inverse
+                    normal, inverted = srdo_ids(self.daq_id, k)
+                    route[normal] = (_R_SRDO_N, k, None)
+                    route[inverted] = (_R_SRDO_I, k, (codec, first))
+                    mapping[f"0x{normal:03X}/0x{inverted:03X} SRDO"] = list(codec.names)
+                else:
+                    route[codec.cob_id] = (_R_DAQ, k, (codec, first))
+                    mapping[f"0x{codec.cob_id:03X}"] = list(codec.names)
                 first += sum(1 for idx, _ in codec.objects if idx == DAQ_TORQUE_OBJECT)
-                mapping[f"0x{codec.cob_id:03X}"] = list(codec.names)
         except PdoLayoutError as exc:
             raise _StartError(f"PDO mapping not decodable: {exc}") from exc
         for node_id in self.node_ids:
             route[0x080 + node_id] = (_R_EMCY, node_id, None)
             route[0x700 + node_id] = (_R_HB, node_id, None)
-        for cob in (0x000, 0x080, self._hb_id, *self._rpdo_ids):
+        srdo_own = SRDO_STOP_COB_IDS if self.srdo else ()
+        for cob in (0x000, 0x080, self._hb_id, *self._rpdo_ids, *srdo_own):
             route[cob] = (_R_MASTER, 0, None)
         for node_id in range(1, 128):
             route.setdefault(0x580 + node_id, (_R_SDO, node_id, None))
@@ -786,6 +867,8 @@ class Cia402Fieldbus:
     def read(self, ev: ReadEvidence, window: ReadWindow) -> None:
         book = self.book
         book.begin_cycle()
+        if self.srdo:
+            self._srdo_normal[:] = self._no_normal
         recv = self._recv
         now = window.now  # type: ignore[attr-defined]
         log = self._log_frame
@@ -870,6 +953,12 @@ class Cia402Fieldbus:
                     elif kind == _R_DAQ:
                         self._daq(idx, codec, msg, t_rx)
                         if got[book.n + idx]:
+                            t_last = time.perf_counter()
+                    elif kind == _R_SRDO_N:
+                        self._srdo_normal[idx] = bytes(data)
+                        self._srdo_t[idx] = t_rx
+                    elif kind == _R_SRDO_I:
+                        if self._srdo_pair(idx, codec, msg, t_rx) and got[book.n + idx]:
                             t_last = time.perf_counter()
                     elif kind == _R_EMCY:
                         self._emcy(idx, data, can_id)
@@ -974,6 +1063,45 @@ class Cia402Fieldbus:
         book.fresh(src, t_rx)
         self._stamp[src] = msg.timestamp
 
+    def _srdo_pair(
+        self, k: int, codec_first: tuple[PdoCodec, int], msg: can.Message, t_rx: float
+    ) -> bool:
+        """The inverted frame of the DAQ's SRDO ``k``: with its normal frame of this read, the
+        same length, every bit inverted, within SRVT; then the normal data are the torques.
+        Anything else is a corrupt safety frame pair: rejected and a fault (BAD_FRAMES)."""
+        book = self.book
+        normal = self._srdo_normal[k]
+        can_id = msg.arbitration_id
+        why = None
+        if normal is None:
+            why = "inverted frame without its normal frame"
+        elif _inverse(msg.data) != normal:
+            why = "the inverted frame is not the bitwise inverse of the normal one"
+        elif t_rx - self._srdo_t[k] > self._srvt_s:
+            why = f"the inverted frame came {t_rx - self._srdo_t[k]:.4f} s after (SRVT)"
+        if why is not None:
+            book.reject(Cia402Rejection.SRDO_INVALID, can_id)
+            book.fault(
+                "BAD_FRAMES",
+                {
+                    "reason": Cia402Rejection.SRDO_INVALID,
+                    "cob_id": f"0x{can_id:03X}",
+                    "source": book.source_names[book.n + k],
+                    "why": why,
+                },
+            )
+            return False
+        self._srdo_normal[k] = None
+        assert normal is not None
+        fake = can.Message(arbitration_id=can_id, data=normal, timestamp=msg.timestamp)
+        self._daq(k, codec_first, fake, t_rx)
+        return True
+
+    def _send_stop_srdo(self, command: int) -> bool:
+        data = self._stop_srdo.encode(command)
+        normal, inverted = SRDO_STOP_COB_IDS
+        return self._put(normal, data) and self._put(inverted, _inverse(data))
+
     def _emcy(self, node: int, data: bytes | bytearray, can_id: int) -> None:
         book = self.book
         if len(data) != 8:
@@ -1038,15 +1166,22 @@ class Cia402Fieldbus:
         word = int(Command.QUICK_STOP)
         for j in range(self.n):
             ok = self._controlword(j, word) and ok
+        if self.srdo:
+            ok = self._send_stop_srdo(SRDO_STOP) and ok
         if self._stop_cycle is None:
             self._stop_cycle = self._cycle
         return ok
 
     def write_heartbeat(self, nmt_state: int) -> bool:
-        return self._put(self._hb_id, bytes((nmt_state & 0x7F,)))
+        ok = self._put(self._hb_id, bytes((nmt_state & 0x7F,)))
+        if self.srdo and self._stop_cycle is None:
+            # the stop SRDO's refresh (the drives' SCT): "run" until the first STOP; from then
+            # on write_stop sends "stop" every cycle
+            ok = self._send_stop_srdo(SRDO_RUN) and ok
+        return ok
 
     def is_stop(self, ident: int) -> bool:
-        return ident in self._rpdo_ids
+        return ident in self._rpdo_ids or (self.srdo and ident in SRDO_STOP_COB_IDS)
 
     def drives_quick_stopped(self) -> bool:
         book = self.book

@@ -14,8 +14,12 @@ def _on_can0(cfg, period_s):
     return replace(cfg, bus=bus, cycle=dataclasses.replace(cfg.cycle, period_s=period_s))
 
 
+def _srdo(cfg, on):
+    return replace(cfg, cia402=dataclasses.replace(cfg.cia402, srdo=on))
+
+
 def test_the_cia402_cycle_is_budgeted_frame_by_frame(cfg):
-    b = bus_budget(cfg)
+    b = bus_budget(_srdo(cfg, False))
     names = [f.name for f in b.frames]
     assert names[0] == "SYNC" and b.frames[0].dlc_bytes == 0
     by = {f.name: f for f in b.frames}
@@ -36,3 +40,11 @@ def test_which_rates_fit_classical_can_at_1_mbit(cfg):
     assert on_can0.applies and not on_can0.fits  # `rtdaemon run` refuses it on a real bus
     slow = bus_budget(_on_can0(cfg, 0.0025))  # 400 Hz: over the load bound
     assert not slow.fits and slow.load > MAX_BUS_LOAD
+
+
+def test_srdo_pairs_are_budgeted_too(cfg):
+    plain, safe = bus_budget(_srdo(cfg, False)), bus_budget(_srdo(cfg, True))
+    names = {f.name for f in safe.frames}
+    assert {"SRDO1 DAQ pair (sensor)", "SRDO2 DAQ pair (sensor)", "SRDO stop pair"} <= names
+    assert safe.total_s > plain.total_s and safe.sensor_s > plain.sensor_s
+    assert safe.rates_fit_hz == (250, 200, 100)  # the inverted frames still fit 250 Hz
