@@ -64,11 +64,13 @@ def open_fieldbus(
             plausibility=plausibility,
         )
     if profile == "ethercat":
-        # pysoem opens bus.channel itself (a raw socket): the CAN bus ``bus`` is not used
+        # pysoem opens bus.channel itself (a raw socket): the CAN bus ``bus`` is not used,
+        # only closed with the profile
         from rtdaemon.fieldbus.ethercat import EthercatFieldbus
 
         return EthercatFieldbus(
             cfg,
+            bus=bus,
             log_frame=log_frame,
             motor_position_rad=motor_position_rad,
             motor_velocity_rad_s=motor_velocity_rad_s,

@@ -294,8 +294,11 @@ class EthercatFieldbus:
         torque_nm: np.ndarray | None = None,
         plausibility: PlausibilityBounds | None = None,
         master_factory: Callable[[], Any] | None = None,
+        bus: Any = None,
     ) -> None:
         n = cfg.n_joints
+        #: the CAN bus the caller opened for the loop (not used on EtherCAT; closed with us)
+        self.bus = bus
         self.n = n
         self.cfg = cfg
         self.c = cfg.ethercat
@@ -855,6 +858,11 @@ class EthercatFieldbus:
     def shutdown(self) -> str | None:
         """Every subdevice back to INIT, the socket closed; an error said, not raised."""
         m = self.master
+        if self.bus is not None:
+            try:
+                self.bus.shutdown()
+            except Exception as exc:  # noqa: BLE001
+                return f"{type(exc).__name__}: {exc}"[:300]
         if m is None:
             return None
         try:
