@@ -440,43 +440,6 @@ class BusSection:
 
 
 @dataclass(frozen=True, kw_only=True)
-class EthercatSection:
-    """The ``ethercat`` profile (rtdaemon.fieldbus.ethercat): the daemon as EtherCAT master
-    (pysoem) on ``bus.channel``, n CiA 402 drives then a strain-gauge DAQ in line order."""
-
-    sim_channel: str = opt(
-        "ecat1", doc="the simulator's end of the veth pair (python -m sim_bus); never the robot's"
-    )
-    drive_identity: tuple[int, ...] = num(
-        0,
-        2**32 - 1,
-        default=(0xE7C, 0x00402007, 0x00010000),
-        doc="SII/0x1018 vendor id, product code, revision every drive must report",
-    )
-    daq_identity: tuple[int, ...] = num(
-        0,
-        2**32 - 1,
-        default=(0xE7C, 0x0000DA07, 0x00010000),
-        doc="SII/0x1018 vendor id, product code, revision the DAQ must report",
-    )
-    position_increments_per_rev: int = num(
-        2, 2**31 - 1, default=524288, doc="0x6064/0x606C increments per motor revolution"
-    )
-    quick_stop_option_code: int = num(
-        5, 8, default=6, doc="0x605A written to every drive (5-8: the drive stays in Quick Stop)"
-    )
-    quick_stop_confirm_cycles: int = num(
-        1, 10_000, default=5, doc="every drive reports Quick Stop Active within this many cycles"
-    )
-    receive_timeout_us: int = num(
-        10, 1_000_000, default=2000, doc="receive_processdata timeout (a frame not back: lost)"
-    )
-    start_timeout_s: float = num(
-        0.0, 60.0, lo_open=True, default=5.0, doc="every state and Operation Enabled within this"
-    )
-
-
-@dataclass(frozen=True, kw_only=True)
 class Cia402Section:
     """The ``cia402`` profile (rtdaemon.fieldbus.cia402): CANopen drives on node ids 1..n and a
     torque DAQ, configured at start-up by SDO from this section and the EDS files."""
