@@ -57,25 +57,26 @@ from rtdaemon.jsonsafe import json_default
 
 from .events import EventLog
 from .framelog import frame_dtype
-from .procwriter import (
-    CTL_BOOSTED,
-    CTL_DUMPS_FAILED,
-    CTL_DUMPS_SENT,
-    CTL_DUMPS_WRITTEN,
-    CTL_EVENTS_LOST,
-    CTL_EVENTS_SENT,
-    CTL_EVENTS_WRITTEN,
-    MAX_MESSAGE_BYTES,
-)
 from .records import RecordStream, _descr_to_json, ring_capacity, trace_dtype
 from .segments import RetentionPolicy
 from .shmring import (
     COMMITTED,
     COPIED,
+    CTL_BOOSTED,
+    CTL_BYTES,
+    CTL_DUMPS_FAILED,
+    CTL_DUMPS_SENT,
+    CTL_DUMPS_WRITTEN,
+    CTL_EVENTS_LOST,
+    CTL_EVENTS_SENT,
+    CTL_EVENTS_SHED,
+    CTL_EVENTS_WRITTEN,
     DROPPED,
     FILE_ROWS,
+    MAX_MESSAGE_BYTES,
     WRITTEN,
     FrameRing,
+    Mailbox,
     ProducerStream,
     SharedRing,
 )
@@ -157,8 +158,9 @@ class ProcessAuditTrail:
         self._boost_prio = 0
         #: times the writer was raised for a trip's events
         self.boosts = 0
-        self._ctl_ring = SharedRing(np.dtype("u1"), 0)
+        self._ctl_ring = SharedRing(np.dtype("u1"), CTL_BYTES)
         self._ctl = self._ctl_ring.counters
+        self._facts = Mailbox(self._ctl_ring)
         fr = SharedRing(
             frame_dtype(frame_data_bytes),
             self._flight_cycles * int(frames_per_cycle) + FRAME_HEADROOM,
@@ -519,20 +521,13 @@ class ProcessAuditTrail:
     # ------------------------------------------------------------------ status and shutdown
 
     def stats(self) -> dict[str, Any]:
-        """The audit's counters, as :meth:`AuditTrail.stats`: the writer's own while it runs,
-        after close the final ones, and if the writer died the exact counts this process can
-        make from the shared counters (everything past the writer's last write is lost)."""
+        """The audit's counters, as :meth:`AuditTrail.stats`, without waiting for the writer
+        (the loop calls this): rows and frames from the rings' headers, events and dumps from
+        the shared counters, the writer's errors, degraded targets and segments from the facts
+        it publishes after every tick. After close the final ones (the writer's own, rendered
+        after its last write). If the writer died: everything past its last write is lost."""
         if self._final is not None:
             return dict(self._final)
-        if not self._dead and not self._closed:
-            try:
-                ok, value = self._request("stats", timeout_s=5.0)
-                if ok:
-                    if self._writer_sched:
-                        value["writer_sched"] = dict(self._writer_sched)
-                    return dict(value)
-            except (OSError, TimeoutError, AuditError):
-                pass
         return self._local_stats()
 
     def _local_stats(self) -> dict[str, Any]:
@@ -570,11 +565,34 @@ class ProcessAuditTrail:
             "writer": "process",
             "writer_pid": self._proc.pid,
             "writer_lost": self._dead or None,
+            "writer_errors": 0,
+            "last_writer_error": self._dead,
+            "degraded_onsets": 1 if self._dead else 0,
             "degraded_now": ["writer"] if self._dead else [],
+            "segments_closed": 0,
+            "segments_deleted": 0,
+            "bytes_deleted": 0,
         }
+        facts = self._facts.get() if not self._dead else None
+        if facts is not None:
+            # alive: what is not yet on disk is in flight, not lost
+            out["events_written"] = facts["events_written"] + out["events_written"] - written_remote
+            out["events_lost"] = int(c[CTL_EVENTS_LOST]) + facts["events_shed"]
+            out["events_unwritten"] = max(
+                0, int(c[CTL_EVENTS_SENT]) - written_remote - int(c[CTL_EVENTS_SHED])
+            )
+            out.update({k: v for k, v in facts.items() if not k.startswith("events_")})
         if self._writer_sched:
             out["writer_sched"] = dict(self._writer_sched)
-        out["complete"] = not self._dead and not _loss_brief(out)
+        lost_any = any(s["lost_rows"] for s in streams.values()) or out["frames_lost"]
+        out["complete"] = not (
+            self._dead
+            or lost_any
+            or out["events_lost"]
+            or out["events_unwritten"]
+            or out["flight_dumps_unwritten"]
+            or out["flight_dumps_failed"]
+        )
         return out
 
     def close(self, timeout_s: float = 10.0) -> None:

@@ -36,21 +36,20 @@ import numpy as np
 
 from .events import EventLog
 from .records import RecordFile, _dtype_from_json
-from .shmring import COMMITTED, ConsumerStream, SharedRing
+from .shmring import (
+    COMMITTED,
+    CTL_BOOSTED,
+    CTL_DUMPS_FAILED,
+    CTL_DUMPS_WRITTEN,
+    CTL_EVENTS_LOST,
+    CTL_EVENTS_SHED,
+    CTL_EVENTS_WRITTEN,
+    MAX_MESSAGE_BYTES,
+    ConsumerStream,
+    Mailbox,
+    SharedRing,
+)
 from .trail import URGENT_EVENTS, AuditError, AuditTrail, _os_reason
-
-#: counter slots of the control block (a SharedRing of no records, header only)
-CTL_EVENTS_LOST = 0  # loop side: events the socket refused (full), lost
-CTL_EVENTS_SENT = 1  # loop side: events handed to the socket
-CTL_EVENTS_WRITTEN = 2  # writer: the loop's events in events.jsonl
-CTL_EVENTS_SHED = 3  # writer: the loop's events shed unwritten (disk refused too long)
-CTL_DUMPS_WRITTEN = 4  # writer
-CTL_DUMPS_FAILED = 5  # writer
-CTL_DUMPS_SENT = 6  # loop side
-CTL_BOOSTED = 7  # loop side sets it with the boost, the writer clears it with the unboost
-
-#: Largest control message (a pickled event or request): the socket's datagram limit.
-MAX_MESSAGE_BYTES = 1 << 20
 
 
 class _CountingEventLog(EventLog):
@@ -97,6 +96,7 @@ class ChildTrail(AuditTrail):
     ) -> None:
         self._ctl_ring = ctl
         self._ctl = ctl.counters
+        self._facts = Mailbox(ctl)
         self._frames_shared = frames
         self._frame_src: ConsumerStream | None = None
         self.reader_tid: int | None = None
@@ -140,8 +140,23 @@ class ChildTrail(AuditTrail):
                         pass
 
     def _publish(self) -> None:
+        """After every tick: what the loop's process cannot count itself, for its stats()
+        (which must never wait for this process)."""
         self._ctl[CTL_DUMPS_WRITTEN] = self.flight.dumps_written
         self._ctl[CTL_DUMPS_FAILED] = self.flight.dumps_failed
+        self._facts.put(
+            {
+                "events_written": self._events.written,
+                "events_shed": self._events.lost,
+                "writer_errors": self._errors,
+                "last_writer_error": self._last_error[:2000],
+                "degraded_onsets": self._degraded_onsets,
+                "degraded_now": sorted(self._failing),
+                "segments_closed": len(self._segments),
+                "segments_deleted": len(self._deleted),
+                "bytes_deleted": self._deleted_bytes,
+            }
+        )
 
     def _tick(self) -> None:
         super()._tick()

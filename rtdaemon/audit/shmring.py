@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import pickle
 import struct
 import time
 from collections.abc import Callable
@@ -47,6 +48,21 @@ WRITTEN = 1  # records consumed: written or counted dropped (consumer)
 COPIED = 2  # records copied out for the write in progress (consumer)
 FILE_ROWS = 3  # records in the file(s), every segment (consumer)
 DROPPED = 4  # records overwritten before the consumer got them (consumer)
+
+#: Bytes of the control block's record area: the writer's facts (a Mailbox) for stats()
+CTL_BYTES = 64 << 10
+#: counter slots of the control block (a SharedRing of CTL_BYTES u1 records)
+CTL_EVENTS_LOST = 0  # loop side: events the socket refused (full), lost
+CTL_EVENTS_SENT = 1  # loop side: events handed to the socket
+CTL_EVENTS_WRITTEN = 2  # writer: the loop's events in events.jsonl
+CTL_EVENTS_SHED = 3  # writer: the loop's events shed unwritten (disk refused too long)
+CTL_DUMPS_WRITTEN = 4  # writer
+CTL_DUMPS_FAILED = 5  # writer
+CTL_DUMPS_SENT = 6  # loop side
+CTL_BOOSTED = 7  # loop side sets it with the boost, the writer clears it with the unboost
+
+#: Largest control message (a pickled event or request): the socket's datagram limit.
+MAX_MESSAGE_BYTES = 1 << 20
 
 
 class SharedRing:
@@ -80,6 +96,41 @@ class SharedRing:
         if self.fd >= 0:
             os.close(self.fd)
             self.fd = -1
+
+
+class Mailbox:
+    """The latest of a small picklable value, in a ring's record area: one writer, any reader,
+    a seqlock (the counter is odd while the value is being written), so a reader never waits
+    and never takes a half-written value (it gets the previous one, or None)."""
+
+    def __init__(self, ring: SharedRing) -> None:
+        if ring.capacity * ring.dtype.itemsize < 1024:
+            raise ValueError("a mailbox needs at least 1 KiB")
+        self._hdr = ring.buffer[:16].cast("Q")  # sequence, length
+        self._data = ring.buffer[16 : ring.capacity * ring.dtype.itemsize]
+
+    def put(self, value: Any) -> bool:
+        blob = pickle.dumps(value, protocol=pickle.HIGHEST_PROTOCOL)
+        if len(blob) > len(self._data):
+            return False
+        seq = self._hdr[0]
+        self._hdr[0] = seq + 1
+        self._data[: len(blob)] = blob
+        self._hdr[1] = len(blob)
+        self._hdr[0] = seq + 2
+        return True
+
+    def get(self) -> Any:
+        for _ in range(8):
+            seq = self._hdr[0]
+            if seq == 0:
+                return None
+            if seq & 1:
+                continue
+            blob = bytes(self._data[: self._hdr[1]])
+            if self._hdr[0] == seq:
+                return pickle.loads(blob)
+        return None
 
 
 class _RemoteFile:
@@ -230,6 +281,8 @@ class ConsumerStream(RecordStream):
 
 
 _FRAME_FORMATS: dict[int, struct.Struct] = {}
+#: FrameRing.append reads the writer's progress every _CHECK_MASK + 1 frames
+_CHECK_MASK = 63
 
 
 def frame_struct(data_bytes: int) -> struct.Struct:
@@ -265,6 +318,8 @@ class FrameRing:
         self._isz = ring.dtype.itemsize
         if frame_struct(self._width).size != self._isz:
             raise ValueError("frame dtype and struct disagree")
+        if self.capacity < 4 * (_CHECK_MASK + 1):
+            raise ValueError("a frame ring holds at least 256 frames")
         self._kick = self.capacity // 2
         self._n = 0
         self.lossless = lossless
@@ -281,7 +336,7 @@ class FrameRing:
     def append(self, msg: can.Message) -> None:
         """Loop side: one frame into the ring (a few attribute reads and one pack_into)."""
         n = self._n
-        if n - self._c[WRITTEN] >= self._kick:
+        if not n & _CHECK_MASK:  # the writer's progress, every 64 frames (see _backlog)
             self._backlog(n)
         ch = msg.channel
         c = self._chans.get(ch)
@@ -311,10 +366,14 @@ class FrameRing:
         self._c[COMMITTED] = n + 1
 
     def _backlog(self, n: int) -> None:
+        # Every 64th frame: half a ring behind wakes the writer; lossless, the next 64 slots
+        # must be free before they are written (the ring is >= 256 slots).
+        if n - self._c[WRITTEN] < self._kick:
+            return
         if self._wake_fn is not None:
             self._wake_fn()
         if self.lossless:
-            while n - self._c[WRITTEN] >= self.capacity and self._writer_alive():
+            while n + _CHECK_MASK + 1 - self._c[WRITTEN] > self.capacity and self._writer_alive():
                 time.sleep(0.0002)
 
     @property

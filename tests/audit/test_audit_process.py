@@ -198,8 +198,13 @@ def test_a_full_socket_loses_events_counted_never_blocks(tmp_path):
         for k in range(20_000):
             trail.event("contact", cycle=k, pad="x" * 200)
         dt = time.monotonic() - t0
+        t0 = time.monotonic()
+        live = trail.stats()  # the loop may ask: it must not wait for a stopped writer
+        dt_stats = time.monotonic() - t0
     finally:
         os.kill(trail.writer_pid, signal.SIGCONT)
+    assert dt_stats < 0.5 and not live["complete"]
+    assert live["events_lost"] + live["events_unwritten"] + live["events_written"] >= 20_000
     trail.close()
     assert dt < 5.0  # 20 000 sends into a stopped reader: none waited
     events = [e for e in read_events(trail.run_dir)[0] if e["event"] == "contact"]
