@@ -458,6 +458,14 @@ class ContactEstimator:
         f, *_ = np.linalg.lstsq(a, self.weights * np.asarray(residual, dtype=float), rcond=None)
         return np.asarray(f)
 
+    def force_map(self, q: np.ndarray, link: int, point_local: np.ndarray) -> np.ndarray:
+        """The 3 x n matrix taking a residual to the force at a fixed point of ``link`` (the
+        weighted least squares of :meth:`force_at`), at posture ``q``."""
+        self._kinematics(np.asarray(q, dtype=float))
+        _, jp = self.point_jacobians(q, link, np.asarray(point_local, dtype=float)[None, :])
+        a = jp[0] * self.weights[:, None]
+        return np.asarray(np.linalg.pinv(a) * self.weights[None, :])
+
     def local_point(self, q: np.ndarray, link: int, point_world: np.ndarray) -> np.ndarray:
         """A world point in link ``link``'s joint frame at posture ``q``."""
         pin.forwardKinematics(self.model, self.data, np.asarray(q, dtype=float))

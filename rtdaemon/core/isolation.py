@@ -42,6 +42,8 @@ STAGE_CLASSIFY = 2
 
 #: History kept before the trip, s (the force's rise).
 HISTORY_S = 0.1
+#: The kind's force profile: one Jacobian per this many samples.
+PROFILE_BLOCK = 5
 
 
 @dataclass
@@ -200,18 +202,14 @@ class ContactIdentifier:
         trip_pos = int(np.flatnonzero(rows == self._trip % self.capacity)[0])
         t = self._t[rows]
         if math.isfinite(est.magnitude_n):
-            mags = np.array(
-                [
-                    float(
-                        np.linalg.norm(
-                            self.estimator.force_at(
-                                self._q[i], est.link, ident.point_local, self._r[i]
-                            )
-                        )
-                    )
-                    for i in rows
-                ]
-            )
+            # The force at the identified point along the whole profile; the posture's
+            # Jacobian refreshed every PROFILE_BLOCK samples (the arm moves millimetres in a
+            # few ms), which keeps this decision to a few ms of the cycle it falls in.
+            mags = np.empty(len(rows))
+            for start in range(0, len(rows), PROFILE_BLOCK):
+                block = rows[start : start + PROFILE_BLOCK]
+                fmap = self.estimator.force_map(self._q[block[0]], est.link, ident.point_local)
+                mags[start : start + len(block)] = np.linalg.norm(self._r[block] @ fmap.T, axis=1)
             direction = np.array(est.force_n) / max(est.magnitude_n, 1e-12)
             trip_row = self._trip % self.capacity
             v = self.estimator.point_velocity(

@@ -24,6 +24,7 @@ on the bus since the crossing cycle.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
 from typing import Any
 
@@ -136,7 +137,10 @@ class TripFollowUp:
             return
         stage = ident.step()
         if stage == STAGE_IDENTIFY:
+            t0 = time.perf_counter()
             fields = ident.identify()
+            # what the decision cost this cycle (once per trip; the STOP is already out)
+            fields["compute_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
             fields["trip_cycle"] = self._trip_cycle
             fields["sample_cycle"] = cycle - fields.pop("samples_ago")
             est = ident.identification
@@ -148,7 +152,9 @@ class TripFollowUp:
             self.identified = fields
             self._emit("identified", cycle, **fields)
         elif stage == STAGE_CLASSIFY:
+            t0 = time.perf_counter()
             fields = ident.classify()
+            fields["compute_ms"] = round((time.perf_counter() - t0) * 1e3, 2)
             kind = fields["contact_kind"]
             release_name = getattr(self.cfg.reaction.release, kind)
             reaction = encode_reaction(self.cfg.reaction.category, RELEASE_CODES[release_name])
