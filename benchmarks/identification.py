@@ -9,8 +9,10 @@ shipped config and the drives obeying its STOP: every link 1..7, three postures
 what their joints can give), a soft mounted body (an impact: the shipped impacts' forearm) and
 a rigid support (a clamp: the arm stops and holds against it). The contact geometry is
 ``benchmarks/detection_tradeoff.py``'s (a point 6 cm off the link's axis, moved by one joint,
-into a plane across its path). Every fixed-support run is made twice: with the shipped reaction
-(a clamp is released: back off) and with ``reaction.release.clamp: none``.
+into a plane across its path). The fixed-support runs of the first posture are made twice: with
+the shipped reaction (a clamp is released: back off) and with ``reaction.release.clamp: none``.
+Each result is appended to ``--results`` (JSON lines) as it finishes; ``--summarize F`` prints
+the summary of such a file without running anything.
 
 Printed: link correct % (the ``identified`` event's link against the true contact link), eq. 31
 on its own at the trip cycle, 5 ms and 10 ms after it (per-joint peak |r| since the trip) against
@@ -87,7 +89,10 @@ def _mappings(cfg: Any, quick: bool) -> list[tuple[dict[str, Any], dict[str, Any
                     m["duration_s"] = round(m["duration_s"] + 0.6, 3)  # the release and after
                     m["name"] += f"_p{p_i}"
                     info = {"link": link, "speed_m_s": v, "support": support, "posture": p_i}
-                    releases = ("back_off", "none") if support == "fixed" else ("back_off",)
+                    # without a release: the clamps of the first posture (the comparison)
+                    releases = (
+                        ("back_off", "none") if support == "fixed" and p_i == 0 else ("back_off",)
+                    )
                     for rel in releases:
                         mm = dict(m, name=f"{m['name']}_{rel}")
                         out.append((mm, dict(info, release=rel)))
@@ -241,20 +246,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", help="write every run's result and the summary here")
     ap.add_argument("--out", help="audit directories (default: a temporary one)")
+    ap.add_argument("--results", help="append each run's result here (JSON lines)")
+    ap.add_argument("--summarize", help="only summarize a --results file")
     args = ap.parse_args(argv)
+    if args.summarize:
+        done = [json.loads(x) for x in Path(args.summarize).read_text().splitlines() if x]
+        print(json.dumps(summarize(done), indent=1, default=float))
+        return 0
     cfg = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
     jobs = _mappings(cfg, args.quick)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="ident_"))
     print(f"{len(jobs)} runs (audit under {out})", file=sys.stderr)
     work = [(m, info, str(out / m["name"])) for m, info in jobs]
+    results = []
+
+    def keep(res: dict[str, Any]) -> None:
+        results.append(res)
+        print(f"  {len(results)}/{len(work)} {res['name']}", file=sys.stderr)
+        if args.results:
+            with open(args.results, "a") as fh:
+                fh.write(json.dumps(res, default=float) + "\n")
+
     if args.workers > 1:
         with ProcessPoolExecutor(args.workers) as pool:
-            results = list(pool.map(run_one, work))
+            for res in pool.map(run_one, work):
+                keep(res)
     else:
-        results = []
-        for i, w in enumerate(work):
-            results.append(run_one(w))
-            print(f"  {i + 1}/{len(work)} {w[0]['name']}", file=sys.stderr)
+        for w in work:
+            keep(run_one(w))
     summary = summarize(results)
     print(json.dumps(summary, indent=1, default=float))
     if args.json:
