@@ -295,9 +295,22 @@ def _socketcan_reason() -> str | None:
     return None
 
 
-@pytest.mark.vcan
-def test_two_process_vcan0(tmp_path):
-    """socketcan on vcan0, where the kernel has it (no namespace needed: vcan is local)."""
+_sim_cost: list[float] = []
+
+
+def _sim_cost_s(tmp_path: Path) -> float:
+    """sim_cost_per_sync_s of the rig's config, measured once per session (~15 s in a guest)."""
+    if not _sim_cost:
+        cfg = write_config(
+            tmp_path / "probe.yaml", interface="virtual", channel="probe", audit_dir=tmp_path
+        )
+        _sim_cost.append(sim_cost_per_sync_s(cfg))
+    return _sim_cost[0]
+
+
+def _vcan0_pair(tmp_path: Path, base: Path | None = None) -> dict:
+    """One pair on socketcan vcan0 (no namespace needed: vcan is local); skips where the
+    kernel has no SocketCAN or the simulator cannot keep real time."""
     why = _socketcan_reason()
     if why:
         pytest.skip(why)
@@ -306,10 +319,7 @@ def test_two_process_vcan0(tmp_path):
     # before the contact, the daemon rightly trips STALE_DATA first, which says nothing about
     # the bus. Under qemu's emulated CPU the drives cost ~20x real time
     # (README, "SocketCAN on a real kernel"). Measured here, not assumed.
-    probe_cfg = write_config(
-        tmp_path / "probe.yaml", interface="virtual", channel="probe", audit_dir=tmp_path
-    )
-    cost_s = sim_cost_per_sync_s(probe_cfg)
+    cost_s = _sim_cost_s(tmp_path)
     stale_s = FAULT_PROFILES["noisy_host"]["stale_s"][0]
     lag_at_contact_s = SCENARIO_ONSET_S * max(0.0, cost_s / RIG_PERIOD_S - 1.0)
     if lag_at_contact_s > stale_s:
@@ -339,11 +349,31 @@ def test_two_process_vcan0(tmp_path):
             capture_output=True,
             timeout=10,
         )  # mtu 72: CAN FD frames
-        r = run_pair(tmp_path, interface="socketcan", channel="vcan0", netns=False)
-        check_run(r)
+        return run_pair(tmp_path, interface="socketcan", channel="vcan0", netns=False, base=base)
     finally:
         if created:
             subprocess.run(["ip", "link", "del", "dev", "vcan0"], capture_output=True, timeout=10)
+
+
+@pytest.mark.vcan
+def test_two_process_vcan0(tmp_path):
+    """The native profile on socketcan vcan0, where the kernel has it."""
+    check_run(_vcan0_pair(tmp_path))
+
+
+@pytest.mark.vcan
+def test_two_process_cia402_vcan0(tmp_path):
+    """The cia402 profile on socketcan vcan0: SDO configuration, then the impact's quick stop
+    reaching the drives, as test_two_process_cia402_udp_multicast_netns on udp_multicast."""
+    base = Path(__file__).resolve().parents[2] / "config" / "dcra7-cia402.yaml"
+    r = _vcan0_pair(tmp_path, base=base)
+    check_run(r)
+    runs = sorted(p for p in r["audit"].iterdir() if p.is_dir())
+    events, _ = read_events(runs[0])
+    start = next(e for e in events if e["event"] == "start")
+    assert "OPERATION_ENABLED" in json.dumps(start.get("fieldbus", start)), start
+    summary = json.loads((r["sim_out"] / "sim_summary.json").read_text())
+    assert summary["cia402"]["quick_stops"] >= 7, summary["cia402"]
 
 
 _netns_reason = netns_reason

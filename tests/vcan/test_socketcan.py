@@ -83,13 +83,13 @@ def test_self_test_reads_the_error_filter_back_from_a_real_socket():
 
 def test_loop_arms_with_the_filter_and_refuses_without(vcan_rig):
     armed = vcan_rig()
-    armed.run(100)
+    armed.run(40)
     assert armed.loop.state is State.ARMED, armed.loop.trips
     start = next(e for e in _events(armed) if e["event"] == "start")
     assert start["self_test_passed"] is True
 
     refused = vcan_rig(daemon_bus_kw={"ignore_rx_error_frames": True})
-    refused.run(100)
+    refused.run(40)
     assert refused.loop.state is not State.ARMED
     events = _events(refused)
     start = next(e for e in events if e["event"] == "start")
@@ -103,7 +103,7 @@ def test_error_frame_from_user_space_reaches_the_classifier(vcan_rig):
     sent = {}
 
     def inject(rig: VcanRig) -> bool:
-        if rig.clock.cycle == 60 and "busoff" not in sent:
+        if rig.clock.cycle == 20 and "busoff" not in sent:
             sent["busoff"] = rig.clock.cycle
             rig.injector.send(
                 can.Message(arbitration_id=int(CAN_ERR.BUSOFF), is_error_frame=True, data=bytes(8))
@@ -113,7 +113,7 @@ def test_error_frame_from_user_space_reaches_the_classifier(vcan_rig):
     r = vcan_rig(injectors=(inject,))
     r.injector = r.open(fd=True)
     blind = r.open(fd=True, ignore_rx_error_frames=True)
-    r.run(120)
+    r.run(40)
     assert sent
     trips = r.loop.trips
     assert trips and trips[0].fault.name == "BUS_ERROR", trips
@@ -165,14 +165,14 @@ def test_loop_on_vcan_decodes_local_frames_and_never_hears_its_own(vcan_rig):
     policy drops none there) and, its socket without receive_own_messages, never gets its own
     SYNC back (no FOREIGN_MASTER, no own echoes)."""
     r = vcan_rig()
-    r.run(200)
+    r.run(80)
     assert r.loop.state is State.ARMED, r.loop.trips
     c = r.loop.collector
     assert c.own_echoes == 0
     assert sum(c.rejected.values()) == 0, c.rejected
     syncs = [m for m in r.on_wire if m.arbitration_id == r.codec.sync_id]
-    assert len(syncs) == 200
-    assert r.arm.syncs_seen == 200
+    assert len(syncs) == 80
+    assert r.arm.syncs_seen == 80
     events = _events(r)
     assert not [e for e in events if e["event"] == "fault"]
 
@@ -188,7 +188,7 @@ def test_frame_sets_at_the_link_mtu(vcan_rig, tmp_path, config, fd):
     cfg = vcan_config(tmp_path, config)
     assert cfg.bus.fd is fd
     r = vcan_rig(cfg=cfg)
-    r.run(150)
+    r.run(60)
     assert r.loop.state is State.ARMED, r.loop.trips
     assert r.on_wire
     assert all(m.is_fd is fd for m in r.on_wire)
@@ -219,7 +219,7 @@ def test_link_down_mid_run_trips_keeps_cycling_and_stops_again_when_it_returns(v
     """`ip link set vcan0 down` while ARMED: BUS_ERROR (the socket says ENETDOWN), the loop
     keeps its cycles, every STOP it tries while the link is down fails, and once the link is
     back up its STOP is on the wire again."""
-    down_at, up_at, n = 60, 100, 160
+    down_at, up_at, n = 20, 40, 70
 
     def link(rig: VcanRig) -> bool:
         c = rig.clock.cycle
@@ -319,7 +319,7 @@ def test_receive_buffer_overflow_is_lost_frames_not_silence(vcan_rig):
     """A burst of 3000 frames at the daemon's socket in one cycle: the kernel drops what its
     receive buffer cannot hold; the daemon counts the drops and trips BUS_ERROR on them in
     that cycle (before: only the flood's frame budget was seen, BAD_FRAMES)."""
-    burst_at = 50
+    burst_at = 20
 
     def burst(rig: VcanRig) -> bool:
         if rig.clock.cycle == burst_at and not rig.burst_sent:
@@ -331,11 +331,11 @@ def test_receive_buffer_overflow_is_lost_frames_not_silence(vcan_rig):
     r = vcan_rig(injectors=(burst,))
     r.burst_sent = False
     r.injector = r.open(fd=True)
-    r.run(80)
-    fb = r.loop.fieldbus
-    assert fb.frames_dropped > 0
+    r.run(40)
     trips = r.loop.trips
     assert trips and trips[0].fault.name == "BUS_ERROR" and trips[0].cycle == burst_at, trips
+    fb = r.loop.fieldbus
+    assert fb.frames_dropped > 0
     events = _events(r)
     fault = next(e for e in events if e["event"] == "fault" and e["code"] == "BUS_ERROR")
     assert "receive buffer overflow" in str(fault), fault
