@@ -42,6 +42,8 @@ def _realtime(cfg: Any, writer: str, args: argparse.Namespace) -> dict[str, Any]
         "cycles_run": r["cycles_run"],
         "trace_rows": r["trace_rows"],
         "rows_kept": r["trace_rows"] / max(1, r["cycles_run"]),
+        "trace_rows_lost": r["trace_rows_lost"],
+        "frames_lost": r["frames_lost"],
         "deadline_misses": r["deadline_misses"],
         "miss_ratio": r["deadline_misses"] / max(1, r["cycles_run"]),
         "cycles_skipped": r["cycles_skipped"],

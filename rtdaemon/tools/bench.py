@@ -303,6 +303,8 @@ def realtime_run(
     # the counters are the run's own (its shutdown event, what `rtdaemon status` and the
     # report show): one definition of each, never recomputed here
     shutdown = next(e for e in events if e["event"] == "shutdown")
+    audit_counts = shutdown.get("audit") or {}
+    trace_counts = (audit_counts.get("streams") or {}).get("trace") or {}
     late = trace["lateness_s"] * 1e6
     work = (trace["t_compute_done_s"] - trace["t_sync_s"]) * 1e6
     cpu = trace["cpu_us"].astype(float)
@@ -336,6 +338,9 @@ def realtime_run(
         | {"max": float(work_us.max())},
         "raw_bus_log": raw_bus_log,
         "audit_writer": cfg.audit.writer,
+        # the writer's own exact counts (shutdown event): committed but not on disk
+        "trace_rows_lost": int(trace_counts.get("lost_rows", 0) or 0),
+        "frames_lost": int(audit_counts.get("frames_lost", 0) or 0),
         "state_at_end": loop.state.name,
         "trips": [
             {"cycle": t.cycle, "reason": t.reason.name, "fault": t.fault.name} for t in loop.trips
