@@ -109,10 +109,12 @@ if [ ! -f "$kdir/vmlinuz" ] || [ ! -f "$kdir/modules/lib/modules/$kver/modules.d
     src=$scratch/root/lib/modules/$kver
     [ -d "$src" ] || src=$scratch/root/usr/lib/modules/$kver
     # the package ships no modules.dep (its postinst makes it): make it in the scratch tree
-    depmod -b "$scratch/root" "$kver" || cannot "depmod of linux-image-$kver failed"
+    bounded "depmod (the package)" 120 depmod -b "$scratch/root" "$kver" \
+        || cannot "depmod of linux-image-$kver failed"
     # the module files of the closure, in load order (builtin ones print no path)
     order=$(for m in $MODULES; do
-        modprobe -d "$scratch/root" -S "$kver" --show-depends "$m" | awk '$1 == "insmod" {print $2}'
+        timeout 60 modprobe -d "$scratch/root" -S "$kver" --show-depends "$m" \
+            | awk '$1 == "insmod" {print $2}'
     done | awk '!seen[$0]++')
     [ -n "$order" ] || cannot "no module closure for $MODULES in linux-image-$kver"
     rm -rf "$kdir.new" && mkdir -p "$kdir.new/modules/lib/modules/$kver"
@@ -132,7 +134,8 @@ if [ ! -f "$kdir/vmlinuz" ] || [ ! -f "$kdir/modules/lib/modules/$kver/modules.d
     for f in modules.builtin modules.builtin.modinfo; do  # depmod wants them
         [ -f "$src/$f" ] && cp "$src/$f" "$kdir.new/modules/lib/modules/$kver/"
     done
-    depmod -b "$kdir.new/modules" "$kver" || cannot "depmod failed"
+    bounded "depmod (the guest's modules)" 120 depmod -b "$kdir.new/modules" "$kver" \
+        || cannot "depmod failed"
     cp "$scratch"/root/boot/vmlinuz-"$kver" "$kdir.new/vmlinuz"
     rm -rf "$kdir" && mv "$kdir.new" "$kdir"
     rm -rf "$scratch"; trap - EXIT
@@ -149,8 +152,9 @@ if [ ! -f "$initrd" ]; then
     cp -a "$kdir/modules/lib" "$ir/lib"
     cp "$kdir/modules.order" "$ir/modules.order"
     cp "$HERE/init.sh" "$ir/init" && chmod 755 "$ir/init"
-    ( cd "$ir" && find . | /bin/busybox cpio -o -H newc 2>/dev/null | gzip -1 ) > "$initrd.tmp" \
-        && mv "$initrd.tmp" "$initrd" || cannot "building the initramfs failed"
+    bounded "build the initramfs" 120 bash -c \
+        'cd "$1" && find . | /bin/busybox cpio -o -H newc 2>/dev/null | gzip -1' _ "$ir" \
+        > "$initrd.tmp" && mv "$initrd.tmp" "$initrd" || cannot "building the initramfs failed"
     rm -rf "$ir"
 fi
 
