@@ -231,9 +231,8 @@ class Cia402Book:
         self.payload_announced: Any = None
         self._got: list[bool] = [False] * self.n_sources
         self._none_got = [False] * self.n_sources
-        #: per source: superseded in this read, and in the previous one (Cia402Fieldbus._backlog)
+        #: per source: superseded in this read (Cia402Fieldbus._backlog)
         self._superseded: list[bool] = [False] * self.n_sources
-        self._doubled_before: list[bool] = [False] * self.n_sources
         #: PDOs that replaced their source's earlier one in the same read (a backlog)
         self.superseded = 0
         self._t_rx: list[float] = [math.nan] * self.n_sources
@@ -305,7 +304,6 @@ class Cia402Book:
         self._superseded[source] = True
 
     def end_cycle(self) -> None:
-        self._doubled_before[:] = self._superseded
         if self.n_got != self.n_sources:
             for j in range(self.n):
                 if not self._got[j]:
@@ -503,7 +501,6 @@ class Cia402Fieldbus:
         self.srdo = c.srdo
         self._stop_srdo = compile_layout(SRDO_STOP_COB_IDS[0], [(SRDO_STOP_OBJECT, 0, 0, 16, 0x06)])
         self._srdo_normal: list[bytes | None] = [None] * len(self._daq_pdos)
-        self._no_normal: list[bytes | None] = [None] * len(self._daq_pdos)
         self._srdo_t: list[float] = [0.0] * len(self._daq_pdos)
         self._srvt_s = c.srdo_srvt_ms * 1e-3
         #: a recorded log played back (rtdaemon.tools.replay): the live run configured the
@@ -867,8 +864,6 @@ class Cia402Fieldbus:
     def read(self, ev: ReadEvidence, window: ReadWindow) -> None:
         book = self.book
         book.begin_cycle()
-        if self.srdo:
-            self._srdo_normal[:] = self._no_normal
         recv = self._recv
         now = window.now  # type: ignore[attr-defined]
         log = self._log_frame
@@ -988,20 +983,16 @@ class Cia402Fieldbus:
         CANopen gives a PDO no counter, so the order is told by time where the bus stamps
         frames on this host's clock (``virtual``, ``socketcan``: the first PDO stamped before
         this cycle's SYNC went out was the previous cycle's, read late; one stamped after it
-        cannot be, and the second is a second producer at once). ``udp_multicast`` carries
-        the sender's stamp, which says nothing here: there a double is a backlog once, and a
-        second producer when the source doubled in the previous read too (a second producer
-        answers every SYNC)."""
+        cannot be, and the second is a second producer at once). ``udp_multicast`` (the
+        simulation's cross-process transport) carries the sender's stamp, which says nothing
+        here: there the newer PDO always supersedes, and a second producer is not detected
+        (README, "CiA 402 over CANopen")."""
         book = self.book
-        if book._superseded[source]:
-            return False
         if self._stamps_trusted:
-            late = self._stamp[source] < self._sync_t
-        else:
-            late = not book._doubled_before[source]
-        if late:
-            book.supersede(source)
-        return late
+            if book._superseded[source] or not self._stamp[source] < self._sync_t:
+                return False
+        book.supersede(source)
+        return True
 
     def _foreign_master(self, can_id: int) -> None:
         """A SYNC, NMT command, RPDO or the daemon's heartbeat from another node: judged as
@@ -1066,8 +1057,9 @@ class Cia402Fieldbus:
     def _srdo_pair(
         self, k: int, codec_first: tuple[PdoCodec, int], msg: can.Message, t_rx: float
     ) -> bool:
-        """The inverted frame of the DAQ's SRDO ``k``: with its normal frame of this read, the
-        same length, every bit inverted, within SRVT; then the normal data are the torques.
+        """The inverted frame of the DAQ's SRDO ``k``: with its normal frame (read in this read
+        or, split by the cycle's deadline, the one before), the same length, every bit
+        inverted, within SRVT of it; then the normal data are the torques.
         Anything else is a corrupt safety frame pair: rejected and a fault (BAD_FRAMES)."""
         book = self.book
         normal = self._srdo_normal[k]
