@@ -21,7 +21,7 @@ from rtdaemon.config import Config
 from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.fieldbus.interface import Fieldbus
 
-__all__ = ["open_fieldbus"]
+__all__ = ["open_fieldbus", "own_frame_ids"]
 
 
 def open_fieldbus(
@@ -78,3 +78,15 @@ def open_fieldbus(
             plausibility=plausibility,
         )
     raise ValueError(f"bus.profile {profile!r} has no fieldbus")  # the config refuses it first
+
+
+def own_frame_ids(cfg: Config) -> tuple[frozenset[int], frozenset[int]] | None:
+    """For a profile on CAN other than the native frame set: the identifiers only the daemon
+    sends and those its STOP goes out on, so a replay of its bus log tells the daemon's frames
+    from the devices' without knowing the profile; None for the native frame set (its codec
+    says them)."""
+    if cfg.bus.profile == "cia402":
+        from rtdaemon.fieldbus import cia402
+
+        return cia402.own_frame_ids(cfg), cia402.stop_frame_ids(cfg)
+    return None

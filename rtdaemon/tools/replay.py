@@ -387,12 +387,12 @@ def _first_stop_frame(bus: LogReplayBus, recorded: bool) -> tuple[int, can.Messa
 
 
 def for_profile(cfg: Config) -> dict[str, Any]:
-    """LogReplayBus arguments for ``cfg``'s profile: the daemon's own ids and the STOP's."""
-    if cfg.bus.profile == "cia402":
-        from rtdaemon.fieldbus.cia402 import own_frame_ids, stop_frame_ids
+    """LogReplayBus arguments for ``cfg``'s fieldbus: the daemon's own ids and the STOP's
+    (:func:`rtdaemon.fieldbus.own_frame_ids`; the native frame set's from its codec)."""
+    from rtdaemon.fieldbus import own_frame_ids
 
-        return {"own_ids": own_frame_ids(cfg), "stop_ids": stop_frame_ids(cfg)}
-    return {}
+    ids = own_frame_ids(cfg)
+    return {} if ids is None else {"own_ids": ids[0], "stop_ids": ids[1]}
 
 
 def run_replay(
@@ -667,7 +667,7 @@ def replay_log(
         bus.shutdown()
         run_dir = path if path.is_dir() else path.parent
         profile = _run_profile(run_dir)
-        if profile not in (None, "native"):
+        if profile not in (None, "native", "cia402"):
             # the run's own start event says what its log holds; the cycles of a profile
             # without this frame set's SYNC cannot be delimited (README, "Replay")
             raise LogReadError(
