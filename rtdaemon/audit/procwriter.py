@@ -267,6 +267,7 @@ def serve(sock: socket.socket) -> int:
             # EOF: the loop's process is gone (SIGKILL, a crash) without closing the trail
             events.put("audit_parent_lost", None, {"stats": trail.stats()})
             trail.close()
+            trail._thread.join()  # nobody is waiting: finish every file (the last BLF too)
             return 0
         msg, fds = got
         kind = msg[0]
@@ -292,7 +293,10 @@ def serve(sock: socket.socket) -> int:
         elif kind == "stats":
             _reply(sock, msg[1], True, trail.stats())
         elif kind == "close":
+            # the whole close, however long the last BLF takes: exiting earlier would cut the
+            # writer thread off mid-file (the loop's process bounds its own wait)
             trail.close(timeout_s=float(msg[2]))
+            trail._thread.join()
             try:
                 _reply(sock, msg[1], True, trail.stats())
             except OSError:

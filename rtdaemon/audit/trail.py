@@ -26,7 +26,8 @@ writes everything pending with plain ``write()`` calls, yielding the GIL between
 Events go first, and again between every stream, every frame batch and before every flight
 dump: a SIGKILL right after a trip finds the trip's events on disk even when the dump (the
 slowest write) is not. :meth:`AuditTrail.set_writer_priority` puts the writer at SCHED_FIFO
-just below the loop.
+just below the loop. ``audit.writer: process`` runs this same writer in a process of its own
+instead (:mod:`.proctrail`, :mod:`.procwriter`): no second thread at the loop's GIL.
 
 A disk that refuses writes (ENOSPC, EIO, EROFS) never stops the loop nor the writer: each
 target (a stream, ``frames``, ``events``, ``flight_dump``) says so once per failure onset with
