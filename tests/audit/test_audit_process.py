@@ -397,3 +397,57 @@ def test_audit_writer_is_chosen_in_the_config(tmp_path):
     thread = AuditTrail.from_config(cfg, parent_dir=tmp_path / "runs", writer="thread")
     thread.close()
     assert type(thread) is AuditTrail
+
+
+def test_the_writer_process_is_raised_for_a_trip_and_drops_back(tmp_path):
+    trail = ProcessAuditTrail.create(tmp_path, "prio")
+    try:
+        got = trail.set_writer_priority(30)
+        assert got["writer_pid"] == trail.writer_pid
+        tids = [trail._writer_tid, trail._reader_tid]
+        assert got["writer_sched_fifo"] == 20, got  # root on this box: granted
+        assert all(os.sched_getscheduler(t) == os.SCHED_OTHER for t in tids)
+        trail.event("fault", 7, code="TEST")
+        assert trail.boosts == 1
+        assert os.sched_getscheduler(0) != os.SCHED_FIFO  # the caller's thread untouched
+        # back to normal once the event is on disk
+        assert _wait(
+            lambda: (
+                "fault" in _kinds(trail.run_dir)
+                and all(os.sched_getscheduler(t) == os.SCHED_OTHER for t in tids)
+            ),
+            5.0,
+        )
+        trail.event("collision", 8)
+        assert trail.boosts == 2
+    finally:
+        trail.close()
+    assert trail.stats()["writer_sched"]["writer_sched_fifo"] == 20
+
+
+def test_segments_roll_over_in_the_writer_process(tmp_path):
+    from rtdaemon.audit import open_run
+
+    trail = ProcessAuditTrail.create(
+        tmp_path, "seg", trace_flush_s=0.05, segment_max_bytes=1 << 16, lossless=True
+    )
+    tr = trail.open_trace(JOINTS, [1.0] * 7, 1e-3)
+    n = 6000
+    for k in range(n):
+        tr.next_record().cycle[0] = k
+        tr.commit()
+        trail.frame(_msg(k))
+        if k % 500 == 499:
+            time.sleep(0.06)  # let the writer tick and roll over mid-run
+    trail.event("shutdown", cycles=n)
+    trail.close()
+    run = trail.run_dir
+    segs = sorted((run / "segments").iterdir())
+    assert len(segs) >= 2 and all((s / "frames.blf").exists() for s in segs)
+    kinds = _kinds(run)
+    assert kinds.count("audit_segment") == len(segs)
+    reader = open_run(run)
+    assert np.array_equal(reader.trace()[0]["cycle"], np.arange(n))
+    assert len(reader.frames()) == n
+    audit = [e for e in read_events(run)[0] if e["event"] == "shutdown"][0]["audit"]
+    assert audit["complete"] and audit["segments_closed"] == len(segs)
