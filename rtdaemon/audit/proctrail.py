@@ -209,6 +209,12 @@ class ProcessAuditTrail:
             ok, value = self._request(
                 "init", init, fds=(self._ctl_ring.fd, fr.fd), timeout_s=start_timeout_s
             )
+        except (OSError, TimeoutError, EOFError) as exc:
+            self._kill()
+            raise AuditError(
+                f"audit directory {run_dir}: the writer process did not start "
+                f"(exit {self._proc.returncode}): {exc}"
+            ) from exc
         except BaseException:
             self._kill()
             raise

@@ -315,6 +315,12 @@ def main(argv: list[str] | None = None) -> int:
     # a file-size limit (RLIMIT_FSIZE) must be a refused write (EFBIG: audit_degraded), not
     # the writer's death
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+    # started from a loop already at SCHED_FIFO, this process would inherit it and compete
+    # with the loop for the CPU: it runs at normal priority, raised only for a trip's events
+    try:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass
     sock = socket.socket(fileno=int(args[0]))
     try:
         return serve(sock)

@@ -451,3 +451,29 @@ def test_segments_roll_over_in_the_writer_process(tmp_path):
     assert len(reader.frames()) == n
     audit = [e for e in read_events(run)[0] if e["event"] == "shutdown"][0]["audit"]
     assert audit["complete"] and audit["segments_closed"] == len(segs)
+
+
+def test_a_writer_that_cannot_start_is_an_audit_error(tmp_path, monkeypatch):
+    from rtdaemon.audit import AuditError
+
+    monkeypatch.setattr(sys, "executable", "/bin/false")
+    with pytest.raises(AuditError) as info:
+        ProcessAuditTrail.create(tmp_path, "nostart", start_timeout_s=10.0)
+    assert "the writer process did not start" in str(info.value)
+
+
+def test_the_writer_process_does_not_inherit_the_loops_sched_fifo(tmp_path):
+    before = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+    except PermissionError:
+        pytest.skip("SCHED_FIFO not permitted here")
+    try:
+        trail = ProcessAuditTrail.create(tmp_path, "fifo")
+    finally:
+        os.sched_setscheduler(0, before[0], before[1])
+    try:
+        assert os.sched_getscheduler(trail.writer_pid) == os.SCHED_OTHER
+        assert os.sched_getscheduler(trail._writer_tid) == os.SCHED_OTHER
+    finally:
+        trail.close()
