@@ -10,7 +10,12 @@ process: the node counts them, reports each onset on stderr and keeps answering 
 (:mod:`sim_bus.node`); the totals are in ``sim_summary.json`` (``bus_errors``) and in one
 closing stderr line.
 
-Exit codes: 0 done; 2 bad config, scenario or bus (one line on stderr naming file and key).
+``python -m sim_bus --config C --hold [--torque-step JOINT:T_S:NM] [--out DIR]``: drives that
+hold a pose and answer every SYNC, no plant (:mod:`sim_bus.hold`), for machines too slow for the
+simulated robot in real time; writes ``DIR/hold.json`` (the STOPs it received).
+
+Exit codes: 0 done; 2 bad config, scenario, option or bus (one line on stderr naming file and
+key, or argparse's usage error).
 """
 
 from __future__ import annotations
@@ -23,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from drivers import BusConfigError, open_bus
-from rtdaemon.config import ConfigError, load_config
+from rtdaemon.config import Config, ConfigError, load_config
 from rtdaemon.core.dynamics import DynamicsError
 from sim_bus.contact import ContactError
 from sim_bus.node import SimNode
@@ -36,7 +41,24 @@ EXIT_USAGE = 2
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_bus", description=__doc__.splitlines()[0])
     parser.add_argument("--config", required=True, help="robot config YAML (its bus section)")
-    parser.add_argument("--scenario", required=True, help="scenario YAML")
+    parser.add_argument("--scenario", default=None, help="scenario YAML (required without --hold)")
+    parser.add_argument(
+        "--hold",
+        action="store_true",
+        help="no plant: drives holding --hold-q-rad that answer every SYNC (sim_bus.hold)",
+    )
+    parser.add_argument(
+        "--hold-q-rad",
+        default=None,
+        help="--hold only: the pose held, one comma-separated angle per joint (default: zeros)",
+    )
+    parser.add_argument(
+        "--torque-step",
+        default=None,
+        metavar="JOINT:T_S:NM",
+        help="--hold only: the DAQ reports NM more on JOINT (1-based) from T_S seconds of the "
+        "daemon's cycles after the first SYNC on (the contact)",
+    )
     parser.add_argument(
         "--out",
         default=None,
@@ -62,8 +84,20 @@ def main(argv: list[str] | None = None) -> int:
         help="ethercat profile only: inject KIND@CYCLE[:SUBDEVICE] (sim_bus.ecat.network)",
     )
     args = parser.parse_args(argv)
+    if args.hold and args.scenario is not None:
+        parser.error("--hold takes no --scenario (the drives hold a pose, no plant runs)")
+    if not args.hold and args.scenario is None:
+        parser.error("--scenario is required (or --hold)")
+    if not args.hold and (args.torque_step is not None or args.hold_q_rad is not None):
+        parser.error("--torque-step and --hold-q-rad need --hold")
+    if args.hold and (args.fault or args.heartbeat_consumer_s is not None):
+        parser.error("--hold takes no --fault or --heartbeat-consumer-s (no simulated drives)")
+    if args.duration_s is not None and not (np.isfinite(args.duration_s) and args.duration_s > 0):
+        parser.error(f"--duration-s {args.duration_s}: must be a finite time > 0")
     try:
         cfg = load_config(args.config)
+        if args.hold:
+            return _hold(parser, cfg, args)
         scenario = load_scenario(args.scenario, cfg)
         if cfg.bus.profile == "ethercat":
             # a simulated EtherCAT line on the simulator's end of the veth pair, not a CAN bus
@@ -125,6 +159,60 @@ def main(argv: list[str] | None = None) -> int:
         out.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(out / "sim_truth.npz", **node.truth_arrays())
         (out / "sim_summary.json").write_text(json.dumps(node.truth_summary(), indent=2) + "\n")
+    return EXIT_OK
+
+
+def _hold(parser: argparse.ArgumentParser, cfg: Config, args: argparse.Namespace) -> int:
+    """``--hold``: the options checked against the config (argparse's usage error, exit 2),
+    then :func:`sim_bus.hold.run_hold` on the config's bus."""
+    from sim_bus.hold import parse_torque_step, run_hold
+
+    if cfg.bus.profile != "native":
+        parser.error(
+            f"--hold: {args.config}: bus.profile {cfg.bus.profile!r}: the holding drives "
+            "speak the native profile only"
+        )
+    step = None
+    if args.torque_step is not None:
+        try:
+            step = parse_torque_step(args.torque_step, cfg.n_joints)
+        except ValueError as exc:
+            parser.error(f"--torque-step {exc}")
+    q0 = None
+    if args.hold_q_rad is not None:
+        try:
+            q0 = np.array([float(v) for v in args.hold_q_rad.split(",")])
+        except ValueError:
+            parser.error(f"--hold-q-rad {args.hold_q_rad!r}: not comma-separated numbers")
+        if q0.shape != (cfg.n_joints,) or not np.isfinite(q0).all():
+            parser.error(f"--hold-q-rad {args.hold_q_rad!r}: {cfg.n_joints} finite angles expected")
+    b = cfg.bus
+    try:
+        bus = open_bus(
+            b.interface,
+            b.channel,
+            fd=b.fd,
+            bitrate=b.bitrate,
+            data_bitrate=b.data_bitrate,
+            receive_own_messages=b.receive_own_messages,
+        )
+    except BusConfigError as exc:
+        print(f"sim_bus: {args.config}: bus: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        run_hold(
+            cfg,
+            bus,
+            step=step,
+            q0_rad=q0,
+            duration_s=args.duration_s,
+            out=None if args.out is None else Path(args.out),
+        )
+    finally:
+        try:
+            bus.shutdown()
+        except Exception as exc:  # noqa: BLE001  (the run is over; its record is written)
+            print(f"sim_bus: bus shutdown failed: {type(exc).__name__}: {exc}", file=sys.stderr)
     return EXIT_OK
 
 

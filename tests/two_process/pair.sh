@@ -14,6 +14,8 @@
 #                                  audit dir) for this long; rc in daemon2.rc
 #   SIM_DURATION_S                 the simulator's --duration-s (plant time)
 #   SIM_END_GRACE_S                how long the simulator may outlive the daemon (default 5)
+#   SIM_HOLD_ARGS                  run the holding drives instead of the simulated robot:
+#                                  `python -m sim_bus --hold $SIM_HOLD_ARGS` (SCENARIO unused)
 #
 # Exit codes of this script: 0 both processes ran (their own codes are in the .rc files);
 # 90-93 the namespace is not what it must be (nothing was started); 94 the simulator never
@@ -52,9 +54,14 @@ if [ -n "${SIM_RT_PRIORITY:-}" ] && chrt -f "$SIM_RT_PRIORITY" true 2>/dev/null;
     rt=(chrt -f "$SIM_RT_PRIORITY")
 fi
 echo "sim priority: ${rt[*]:-normal}" > "$LOG_DIR/sim_priority.txt"
+if [ -n "${SIM_HOLD_ARGS:-}" ]; then
+    # shellcheck disable=SC2086  (the options, split on purpose)
+    sim_args=(--hold $SIM_HOLD_ARGS)
+else
+    sim_args=(--scenario "$SCENARIO" --heartbeat-consumer-s "${SIM_HEARTBEAT_CONSUMER_S:-0.03}")
+fi
 timeout --kill-after=3 "$PROC_TIMEOUT_S" \
-    "${rt[@]}" "$PY" -m sim_bus --config "$SIM_CFG" --scenario "$SCENARIO" --out "$SIM_OUT" \
-    --heartbeat-consumer-s "${SIM_HEARTBEAT_CONSUMER_S:-0.03}" \
+    "${rt[@]}" "$PY" -m sim_bus --config "$SIM_CFG" "${sim_args[@]}" --out "$SIM_OUT" \
     ${SIM_DURATION_S:+--duration-s "$SIM_DURATION_S"} \
     >"$LOG_DIR/sim.out" 2>"$LOG_DIR/sim.err" &
 sim=$!
