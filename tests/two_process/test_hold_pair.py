@@ -43,9 +43,8 @@ from twoproc import (
 
 from rtdaemon.audit import read_events, read_trace
 
-#: The cycle period of the held pair. Measured in the guest (README, "SocketCAN on a real
-#: kernel"): at this period the daemon's cycle fits the emulated CPU; the variable is there to
-#: measure others (RTDAEMON_HOLD_PERIOD_S=0.005 ...).
+#: The cycle period of the held pair, one the guest's emulated CPU holds (measured: README,
+#: "SocketCAN on a real kernel"); RTDAEMON_HOLD_PERIOD_S runs it at another to measure that.
 HOLD_PERIOD_S = float(os.environ.get("RTDAEMON_HOLD_PERIOD_S", "0.01"))
 #: the contact: J4 (1-based) reports this much more torque than the model explains (its
 #: threshold is 16.6 Nm), from
