@@ -197,10 +197,11 @@ class Rig:
 
             if scenario is not None:
                 return LineProcess(self.cfg, scenario)
-            from rtdaemon.tools.simulate import scenario_path
+            from rtdaemon.config import SHIPPED_CONFIG_DIR
             from sim_bus.scenario import load_scenario
 
-            base = load_scenario(scenario_path("free_motion"), self.cfg)
+            # the shipped scenario by path (rtdaemon.tools.simulate imports this module)
+            base = load_scenario(SHIPPED_CONFIG_DIR / "scenarios" / "free_motion.yaml", self.cfg)
             q = np.degrees(holding_pose(self.cfg) if hold_q is None else hold_q)
             held = dataclasses.replace(
                 base, initial_q_deg=tuple(float(v) for v in q), trajectory=(), contacts=()
