@@ -210,12 +210,18 @@ def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
             "under_limit_within_0_5s": sum(b is not None and b <= CLAMP_JUDGE_S for b in below),
             "judged": len(below),
         }
-    per_link = {
-        lk: 100.0
-        * sum(r["identification"]["link"] == lk for r in main if r["truth"]["link"] == lk)
-        / max(1, sum(r["truth"]["link"] == lk for r in main))
-        for lk in range(1, 8)
-    }
+    per_link: dict[int, Any] = {}
+    for lk in range(1, 8):
+        on = [r for r in main if r["truth"]["link"] == lk]
+        per_link[lk] = (
+            None
+            if not on
+            else {
+                "runs": len(on),
+                "correct_pct": 100.0 * sum(r["identification"]["link"] == lk for r in on) / len(on),
+                "named": sorted({r["identification"]["link"] for r in on}),
+            }
+        )
     return {
         "contacts": n,
         "not_detected": [r["name"] for r in results if not r["detected"]],
