@@ -604,7 +604,7 @@ INTEGRITY_BOUNDS: tuple[str, ...] = (
     "bad_frame_max_in_window",
 )
 
-FaultProfileName = Literal["standard", "noisy_host"]
+FaultProfileName = Literal["standard", "noisy_host", "emulated"]
 
 #: The one place timing bounds are chosen: ``faults.profile`` names a row, the loader copies
 #: its values into the frozen :class:`FaultSection`. Each value is ``(value, reason)``.
@@ -685,6 +685,42 @@ FAULT_PROFILES: dict[str, dict[str, tuple[float, str]]] = {
             "pause too: ten periods, above the 380 ms pause",
         ),
     },
+    # A CPU under emulation (qemu TCG, tests/guest/run.sh): the SocketCAN tests there assert
+    # behaviour, never timing. Measured in the guest at host load 8-10 (the held pair at a
+    # 20 ms period, tests/two_process/test_hold_pair.py): the daemon's work per cycle 26 ms to
+    # 1.2 s, the drives' first answers 1.2 s after the first SYNC, 2-8 of 8 frames per cycle.
+    "emulated": {
+        "lateness_max_s": (
+            0.5,
+            "wake-ups in the guest came up to 20 ms late; it is the cycle's "
+            "work that is slow, which the deadline misses count",
+        ),
+        "deadline_misses_max": (
+            100_000,
+            "every cycle overruns under emulation (work up to 1.2 s per "
+            "cycle): the misses are the emulator's, not a hung loop; the "
+            "drives' heartbeat watch still brakes a hung daemon",
+        ),
+        "missing_frame_cycles": (
+            1000,
+            "the emulated drives answer late, their frames land in later "
+            "cycles (2-8 of 8 per cycle measured)",
+        ),
+        "stale_s": (
+            5.0,
+            "a daemon cycle took 1.2 s in the guest: frames from before it "
+            "are that old when it ends",
+        ),
+        "startup_frame_timeout_s": (
+            30.0,
+            "the drives' first answers came 1.2 s after the first SYNC, "
+            "their Python start-up alone takes 30-65 s under emulation",
+        ),
+        "heartbeat_consumer_s": (
+            10.0,
+            "heartbeats are as late as the frames: twice the stale bound",
+        ),
+    },
 }
 
 
@@ -720,7 +756,8 @@ class FaultSection:
 
     profile: FaultProfileName = opt(
         "standard",
-        doc="named timing profile: standard (a robot) or noisy_host (test rigs on a shared VM)",
+        doc="named timing profile: standard (a robot), noisy_host (test rigs on a shared VM) "
+        "or emulated (an emulated CPU: the qemu guest)",
     )
     missing_frame_cycles: int = num(
         1,

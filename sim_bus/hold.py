@@ -23,7 +23,7 @@ from typing import Any
 import can
 import numpy as np
 
-from drivers import FrameKind, FrameStatus, StopReason
+from drivers import FrameKind, FrameStatus, StopReason, make_message, next_counter
 from rtdaemon.config import Config
 from sim_bus.responder import HoldingArm, torque_offset
 
@@ -31,6 +31,8 @@ __all__ = ["HoldRecord", "RecordingHoldingArm", "TorqueStep", "parse_torque_step
 
 #: the SYNC and STOP frames carry the cycle modulo this (drivers.codec)
 CYCLE_MODULO = 1 << 16
+#: each node's heartbeat period, as the simulated drives' (HEARTBEAT_EVERY_CYCLES at 1 ms)
+HEARTBEAT_PERIOD_S = 0.1
 #: STOPs kept in full in the record (the daemon sends one every cycle while stopped); all of
 #: them are counted
 STOPS_KEPT = 64
@@ -121,6 +123,27 @@ class RecordingHoldingArm(HoldingArm):
             None if step is None else int(round(step.t_s / cfg.cycle.period_s))
         )
         self.record = HoldRecord()
+        # heartbeats by the daemon's cycle time, all nodes at once: HoldingArm's one node per
+        # cycle number assumes 1 ms cycles and every number, and a slow daemon's clock skips
+        # numbers (a skipped slot would silence that node for 100 more cycles)
+        self._hb_every_cycles = max(1, int(round(HEARTBEAT_PERIOD_S / cfg.cycle.period_s)))
+        self._hb_block: int | None = None
+
+    def _heartbeat(self, cycle: int) -> None:
+        block = cycle // self._hb_every_cycles
+        if not self.heartbeats or block == self._hb_block:
+            return
+        self._hb_block = block
+        c = self.codec
+        for slot, node in enumerate(self._hb_nodes):
+            self.bus.send(
+                make_message(
+                    c.heartbeat_ids[node],
+                    c.encode_heartbeat(node, self.nmt_state, self._hb_counter[slot]),
+                    fd=self.fd,
+                )
+            )
+            self._hb_counter[slot] = next_counter(self._hb_counter[slot])
 
     def handle(self, msg: can.Message) -> None:
         d = self.codec.decode(msg.arbitration_id, msg.data)

@@ -196,7 +196,7 @@ def test_fault_bounds_are_split_into_timing_and_integrity():
     }
 
 
-@pytest.mark.parametrize("profile", ["standard", "noisy_host"])
+@pytest.mark.parametrize("profile", ["standard", "noisy_host", "emulated"])
 def test_every_profile_value_has_a_reason_and_fits_its_field(profile):
     import dataclasses
 

@@ -7,7 +7,8 @@ SocketCAN path across two processes needs does not depend on that plant: two soc
 processes, the kernel's loopback rules, SYNC, the drives' frames, a trip and the STOP on the
 wire, heard by the drives. Here the drives hold a pose (:mod:`sim_bus.hold`) and a torque step
 on one joint stands in for the contact. Behaviour is asserted, never timing: the cycle period
-is one the guest holds (HOLD_PERIOD_S), the timing bounds are the noisy_host profile.
+is a long one (HOLD_PERIOD_S), the timing bounds are the noisy_host profile on this host and
+the emulated one on vcan0 (the qemu guest's emulated CPU).
 
 * ``vcan0`` (python-can ``socketcan``), marked ``vcan``: runs in the guest
   (tests/guest/run.sh) or on a host with vcan, skips elsewhere with the reason;
@@ -43,31 +44,35 @@ from twoproc import (
 
 from rtdaemon.audit import read_events, read_trace
 
-#: The cycle period of the held pair, one the guest's emulated CPU holds (measured: README,
-#: "SocketCAN on a real kernel"); RTDAEMON_HOLD_PERIOD_S runs it at another to measure that.
-HOLD_PERIOD_S = float(os.environ.get("RTDAEMON_HOLD_PERIOD_S", "0.01"))
+#: The cycle period of the held pair. No period is held in the guest (its daemon cycles took
+#: 26 ms to 1.2 s at a 20 ms period: README, "SocketCAN on a real kernel"): the clock skips
+#: what a cycle overran, and 50 ms keeps the skips few; RTDAEMON_HOLD_PERIOD_S runs another.
+HOLD_PERIOD_S = float(os.environ.get("RTDAEMON_HOLD_PERIOD_S", "0.05"))
 #: the contact: J4 (1-based) reports this much more torque than the model explains (its
 #: threshold is 16.6 Nm), from
 #: STEP_T_S of the daemon's cycles after the first SYNC (the daemon arms within a few cycles)
 STEP_JOINT = 4
 STEP_NM = -30.0
-STEP_T_S = 1.5
+STEP_T_S = 4.0
 #: the held pose (tests/vcan/vcanrig.py's Q_HOLD: no joint at a limit or singular)
 HOLD_Q_RAD = (0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0)
-#: the daemon's run on its realtime clock: the step, then cycles latched after it
-DAEMON_DURATION_S = 3.0
+#: the daemon's run (`--duration-s`: cycles run x period; a slow daemon's clock skips cycles, so
+#: it lasts longer in wall time): past the step, then cycles latched after it
+DAEMON_DURATION_S = 8.0
 #: Python start-up (33 s to import the daemon's modules in the guest), the run, the shutdowns
 SIM_READY_TIMEOUT_S = 180
 PROC_TIMEOUT_S = 300
 PAIR_TIMEOUT_S = 420.0
 
 
-def hold_pair(tmp: Path, *, interface: str, channel: str, netns: bool) -> dict:
+def hold_pair(tmp: Path, *, interface: str, channel: str, netns: bool, profile: str) -> dict:
     """One pair.sh run with the holding drives; returns what check_hold reads."""
     audit, sim_out, logs = tmp / "audit", tmp / "sim", tmp / "logs"
     for d in (audit, sim_out, logs):
         d.mkdir(parents=True)
-    cfg = write_config(tmp / "dcra7.yaml", interface=interface, channel=channel, audit_dir=audit)
+    cfg = write_config(
+        tmp / "dcra7.yaml", interface=interface, channel=channel, audit_dir=audit, profile=profile
+    )
     data = yaml.safe_load(cfg.read_text())
     data["cycle"]["period_s"] = HOLD_PERIOD_S
     # the discrete observers need gain * period <= 0.5 (the loader checks it): at the held
@@ -156,7 +161,12 @@ def check_hold(r: dict, label: str) -> None:
     events, bad = read_events(runs[0])
     assert bad == 0
     kinds = [e["event"] for e in events]
-    assert "arm" in kinds and "collision" in kinds and "stop_sent" in kinds, (kinds, detail)
+    first_faults = [e for e in events if e["event"] == "fault"][:5]
+    assert "arm" in kinds and "collision" in kinds and "stop_sent" in kinds, (
+        kinds[:20],
+        first_faults,
+        detail,
+    )
     arm = kinds.index("arm")
     coll_i = kinds.index("collision")
     assert arm < coll_i < kinds.index("stop_sent"), kinds
@@ -214,7 +224,10 @@ def test_held_pair_vcan0(tmp_path):
         pytest.skip(why)
     if not Path("/sys/class/net/vcan0").exists():
         pytest.skip("no vcan0 (ip link add dev vcan0 type vcan && ip link set vcan0 mtu 72 up)")
-    check_hold(hold_pair(tmp_path, interface="socketcan", channel="vcan0", netns=False), "vcan0")
+    # the emulated profile: in the guest the daemon's cycles took 26 ms to 1.2 s (its reasons,
+    # rtdaemon/config.py); the assertions are behaviour only, as on any host with vcan
+    r = hold_pair(tmp_path, interface="socketcan", channel="vcan0", netns=False, profile="emulated")
+    check_hold(r, "vcan0")
 
 
 @pytest.mark.netns
@@ -223,5 +236,7 @@ def test_held_pair_udp_multicast_netns(tmp_path):
     why = netns_reason()
     if why:
         pytest.skip(why)
-    r = hold_pair(tmp_path, interface="udp_multicast", channel=GROUP, netns=True)
+    r = hold_pair(
+        tmp_path, interface="udp_multicast", channel=GROUP, netns=True, profile="noisy_host"
+    )
     check_hold(r, "udp_multicast")
