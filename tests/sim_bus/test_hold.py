@@ -129,3 +129,24 @@ def test_the_held_pose_is_the_one_asked(buses):
     q = np.array([0.0, 0.5, 0.0, 1.0, 0.0, 0.3, 0.0])
     arm = RecordingHoldingArm(CFG, drives, q)
     np.testing.assert_array_equal(arm.q0_rad, q)
+
+
+def test_heartbeats_keep_coming_when_the_daemons_clock_skips_cycle_numbers(buses):
+    """A slow daemon's clock skips cycle numbers: every node still sends a heartbeat every
+    100 ms of the daemon's cycles (HoldingArm's one node per cycle number would skip nodes)."""
+    from dataclasses import replace
+
+    daemon, drives = buses
+    cfg = replace(CFG, cycle=replace(CFG.cycle, period_s=0.02))
+    arm = RecordingHoldingArm(cfg, drives)
+    heard: dict[int, list[int]] = {}
+    for k in range(0, 140, 7):  # every 7th number: 140 ms of cycles per 7 SYNCs seen
+        daemon.send(make_message(CODEC.sync_id, CODEC.encode_sync(k, k % 15), fd=True))
+        arm.handle(drives.recv(timeout=1))
+        while (m := daemon.recv(timeout=0)) is not None:
+            d = CODEC.decode(m.arbitration_id, m.data)
+            if d.kind is FrameKind.HEARTBEAT:
+                heard.setdefault(m.arbitration_id, []).append(k)
+    assert len(heard) == CFG.n_joints + 1  # every drive and the DAQ
+    for cycles in heard.values():
+        assert np.diff(cycles).max() * 0.02 <= 0.1 + 7 * 0.02, cycles
