@@ -218,7 +218,9 @@ def check_hold(r: dict, label: str) -> None:
 
 @pytest.mark.vcan
 def test_held_pair_vcan0(tmp_path):
-    """Native profile on socketcan vcan0: two real sockets in two processes."""
+    """Native profile on socketcan vcan0: two real sockets in two processes. It fails in the
+    qemu guest at this host's load: the daemon's own cycle there (work p50 91-160 ms) never
+    gets the 20 on-time cycles arming needs (README, "SocketCAN on a real kernel")."""
     why = _socketcan_reason()
     if why:
         pytest.skip(why)
