@@ -143,7 +143,8 @@ class ThirdNode:
                 if dec.status is not FrameStatus.OK:
                     continue
                 if dec.kind is FrameKind.STOP:
-                    reason, mask, cycle = (int(v) for v in dec.values)
+                    # reason, mask, cycle field (and, on a frame set with it, the reaction)
+                    reason, mask, cycle = (int(v) for v in dec.values[:3])
                     try:
                         name = StopReason(reason).name
                     except ValueError:
