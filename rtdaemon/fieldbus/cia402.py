@@ -80,6 +80,7 @@ from rtdaemon.config import Config
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity
 from rtdaemon.fieldbus.bus_errors import ErrorFrame, decode_error_frame
 from rtdaemon.fieldbus.collect import Rejection
+from rtdaemon.fieldbus.drain import DrainResult, drain, error_text
 from rtdaemon.fieldbus.interface import ReadEvidence, ReadWindow, StartReport
 
 __all__ = [
@@ -378,10 +379,6 @@ class _StartError(Exception):
         self.fields = fields
 
 
-def _error_text(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"[:300]
-
-
 # route kinds (ints: one dict lookup and an int compare per frame)
 _R_POS, _R_STATUS, _R_DAQ, _R_EMCY, _R_HB, _R_MASTER, _R_SDO, _R_SRDO_N, _R_SRDO_I = range(9)
 
@@ -470,6 +467,7 @@ class Cia402Fieldbus:
         self.daq = self.network.add_node(self.daq_id, str(cfg.resolve(c.eds_daq)))
         self.last_send_error: tuple[int, str] | None = None
         self.last_wait_s = 0.0
+        self._drained = DrainResult()
         self.t_last_fresh = math.nan
         self.frame_budget = 4 * (self.book.n_sources + len(self.node_ids)) + 16
         rev = 2.0 * math.pi / c.position_increments_per_rev
@@ -557,7 +555,7 @@ class Cia402Fieldbus:
                 {"sdo_abort_code": f"0x{exc.code:08X}", "sdo_abort": sdo_abort_name(exc.code)},
             )
         except Exception as exc:  # noqa: BLE001 - a start that failed is a report, not a crash
-            report = StartReport(False, _error_text(exc), {"error": _error_text(exc)})
+            report = StartReport(False, error_text(exc), {"error": error_text(exc)})
         finally:
             notifier.stop(timeout=1.0)
             self.network.notifier = None
@@ -842,7 +840,7 @@ class Cia402Fieldbus:
             self._send(msg)
         except Exception as exc:  # noqa: BLE001 - a refused frame is evidence, not a crash
             self.send_failures += 1
-            self.last_send_error = (can_id, _error_text(exc))
+            self.last_send_error = (can_id, error_text(exc))
             return False
         msg.timestamp = time.time()
         msg.channel = self.channel
@@ -862,119 +860,96 @@ class Cia402Fieldbus:
         return self._put(0x080, data)
 
     def read(self, ev: ReadEvidence, window: ReadWindow) -> None:
+        """The cycle's frames, routed by COB-ID (:func:`rtdaemon.fieldbus.drain.drain` bounds
+        the read as on the native profile), then the quick stop's confirmation judged."""
         book = self.book
         book.begin_cycle()
-        recv = self._recv
-        now = window.now  # type: ignore[attr-defined]
-        log = self._log_frame
-        lockstep = window.lockstep
-        deadline = window.deadline_s
-        read_until = window.read_until_s
-        budget = self.frame_budget
-        route = self._route
-        got = book._got
-        rad = self._rad_per_inc
-        n_read = 0
-        t_last = math.nan
-        idle_since: float | None = None
-        wait = 0.0
-        while True:
-            try:
-                msg = recv(0)
-            except Exception as exc:  # noqa: BLE001 - anything from the bus is evidence
-                self.receive_errors += 1
-                ev.receive_errors.append(_error_text(exc))
-                if len(ev.receive_errors) >= 10:
-                    break
-                continue
-            if msg is None:
-                if lockstep or book.n_got == book.n_sources:
-                    break
-                t_now = now()
-                if t_now >= deadline:
-                    break
-                if idle_since is None:
-                    idle_since = t_now
-                continue
-            t_rx = now()
-            if idle_since is not None:
-                wait += t_rx - idle_since
-                idle_since = None
-            n_read += 1
-            if log is not None:
-                log(msg)
-            can_id = msg.arbitration_id
-            if msg.is_error_frame:
-                book.accept_error_frame(can_id, msg.data)
-            elif not msg.is_rx and self._drop_local:
-                if can_id == 0x080 or can_id == self._hb_id or can_id in self._rpdo_ids:
-                    book.own_echoes += 1
-                else:
-                    book.reject(Rejection.OWN_FRAME, can_id)
-            else:
-                r = route.get(can_id)
-                if r is None:
-                    book.reject(Rejection.UNKNOWN_ID, can_id)
-                else:
-                    kind, idx, codec = r
-                    data = msg.data
-                    if kind == _R_POS:
-                        vals = codec.decode(data)
-                        if vals is None:
-                            book.reject(Rejection.WRONG_LENGTH, can_id)
-                        elif got[idx] and not self._backlog(idx):
-                            self._second_producer(can_id, idx)
-                        elif book.position(idx, vals[0] * rad, vals[1] * rad, can_id):
-                            book.fresh(idx, t_rx)
-                            self._stamp[idx] = msg.timestamp
-                            t_last = time.perf_counter()
-                    elif kind == _R_STATUS:
-                        vals = codec.decode(data)
-                        src = book.n + len(book.daq_status) + idx
-                        if vals is None:
-                            book.reject(Rejection.WRONG_LENGTH, can_id)
-                        elif got[src] and not self._backlog(src):
-                            self._second_producer(can_id, src)
-                        else:
-                            word = vals[0]
-                            book.statusword[idx] = word
-                            code = _STATUS_OF_LOW_BYTE[word & 0xFF]
-                            book.drive_status[idx] = code
-                            if code:
-                                book.status_alarm = True
-                            book.fresh(src, t_rx)
-                            self._stamp[src] = msg.timestamp
-                            t_last = time.perf_counter()
-                    elif kind == _R_DAQ:
-                        self._daq(idx, codec, msg, t_rx)
-                        if got[book.n + idx]:
-                            t_last = time.perf_counter()
-                    elif kind == _R_SRDO_N:
-                        self._srdo_normal[idx] = bytes(data)
-                        self._srdo_t[idx] = t_rx
-                    elif kind == _R_SRDO_I:
-                        if self._srdo_pair(idx, codec, msg, t_rx) and got[book.n + idx]:
-                            t_last = time.perf_counter()
-                    elif kind == _R_EMCY:
-                        self._emcy(idx, data, can_id)
-                    elif kind == _R_HB:
-                        self._heartbeat(idx, data, can_id, t_rx)
-                    elif kind == _R_MASTER:
-                        self._foreign_master(can_id)
-                    else:
-                        self.sdo_frames += 1
-            if n_read >= budget:
-                ev.frames_over_budget = n_read
-                break
-            if not lockstep and t_rx >= read_until:
-                break
-        if idle_since is not None:
-            wait += now() - idle_since
-        self.last_wait_s = wait
+        r = drain(
+            self._recv,
+            ev,
+            window,
+            self.frame_budget,
+            book,
+            self._accept,
+            self._log_frame,
+            self._drained,
+        )
+        self.receive_errors += r.receive_errors
+        self.last_wait_s = r.wait_s
         book.end_cycle()
-        self.t_last_fresh = t_last
+        self.t_last_fresh = r.t_last_fresh
         if self._stop_cycle is not None and not self._stop_confirmed:
             self._judge_quick_stop()
+
+    def _accept(self, msg: can.Message, t_rx: float) -> bool:
+        """One frame by its COB-ID; True when it brought fresh values for a source."""
+        book = self.book
+        can_id = msg.arbitration_id
+        if msg.is_error_frame:
+            book.accept_error_frame(can_id, msg.data)
+            return False
+        if not msg.is_rx and self._drop_local:
+            if can_id == 0x080 or can_id == self._hb_id or can_id in self._rpdo_ids:
+                book.own_echoes += 1
+            else:
+                book.reject(Rejection.OWN_FRAME, can_id)
+            return False
+        r = self._route.get(can_id)
+        if r is None:
+            book.reject(Rejection.UNKNOWN_ID, can_id)
+            return False
+        kind, idx, codec = r
+        data = msg.data
+        got = book._got
+        if kind == _R_POS:
+            vals = codec.decode(data)
+            if vals is None:
+                book.reject(Rejection.WRONG_LENGTH, can_id)
+            elif got[idx] and not self._backlog(idx):
+                self._second_producer(can_id, idx)
+            else:
+                rad = self._rad_per_inc
+                if book.position(idx, vals[0] * rad, vals[1] * rad, can_id):
+                    book.fresh(idx, t_rx)
+                    self._stamp[idx] = msg.timestamp
+                    return True
+            return False
+        if kind == _R_STATUS:
+            vals = codec.decode(data)
+            src = book.n + len(book.daq_status) + idx
+            if vals is None:
+                book.reject(Rejection.WRONG_LENGTH, can_id)
+            elif got[src] and not self._backlog(src):
+                self._second_producer(can_id, src)
+            else:
+                word = vals[0]
+                book.statusword[idx] = word
+                code = _STATUS_OF_LOW_BYTE[word & 0xFF]
+                book.drive_status[idx] = code
+                if code:
+                    book.status_alarm = True
+                book.fresh(src, t_rx)
+                self._stamp[src] = msg.timestamp
+                return True
+            return False
+        if kind == _R_DAQ:
+            self._daq(idx, codec, msg, t_rx)
+            return bool(got[book.n + idx])
+        if kind == _R_SRDO_N:
+            self._srdo_normal[idx] = bytes(data)
+            self._srdo_t[idx] = t_rx
+            return False
+        if kind == _R_SRDO_I:
+            return bool(self._srdo_pair(idx, codec, msg, t_rx) and got[book.n + idx])
+        if kind == _R_EMCY:
+            self._emcy(idx, data, can_id)
+        elif kind == _R_HB:
+            self._heartbeat(idx, data, can_id, t_rx)
+        elif kind == _R_MASTER:
+            self._foreign_master(can_id)
+        else:
+            self.sdo_frames += 1
+        return False
 
     def _backlog(self, source: int) -> bool:
         """Whether a second PDO of ``source`` in this read is a backlog caught up (True: the
@@ -1204,5 +1179,5 @@ class Cia402Fieldbus:
         try:
             self.bus.shutdown()
         except Exception as exc:  # noqa: BLE001
-            return _error_text(exc)
+            return error_text(exc)
         return None

@@ -33,8 +33,8 @@ from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
 from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.fieldbus.bus_errors import ReceiveDrops, error_frame_self_test
 from rtdaemon.fieldbus.collect import FrameCollector
+from rtdaemon.fieldbus.drain import DrainResult, drain, error_text
 from rtdaemon.fieldbus.interface import (
-    MAX_BUS_EXCEPTIONS_PER_CYCLE,
     ReadEvidence,
     ReadWindow,
     StartReport,
@@ -92,10 +92,6 @@ def local_frames_policy(bus: can.BusABC) -> tuple[bool, str]:
     return True, "frames created on this host (is_rx False) are dropped, never decoded"
 
 
-def _error_text(exc: BaseException) -> str:
-    return f"{type(exc).__name__}: {exc}"[:300]
-
-
 class NativeFieldbus:
     """SYNC, STOP and heartbeat out, frames in, on one python-can bus; never raises.
 
@@ -146,6 +142,7 @@ class NativeFieldbus:
         self.frames_dropped = 0
         self.last_wait_s = 0.0
         self.t_last_fresh = float("nan")
+        self._drained = DrainResult()
         self._recv = bus.recv
         self._send = bus.send
         # the channel received frames carry, so a log has one channel: virtual stamps its
@@ -196,88 +193,24 @@ class NativeFieldbus:
 
     # ------------------------------------------------------------------ receive
 
-    def _recv_one(self) -> tuple[can.Message | None, str | None]:
-        try:
-            return self._recv(0), None
-        except Exception as exc:  # noqa: BLE001 - anything from the bus is evidence, not a crash
-            self.receive_errors += 1
-            return None, _error_text(exc)
-
     def read(self, ev: ReadEvidence, window: ReadWindow) -> None:
-        """Drain the receive queue into the collector until the cycle's frames are in, the
-        window's deadline passes, or its frame budget is spent; bus exceptions become
-        evidence.
-
-        Two time bounds: waiting for frames still to come ends at ``window.deadline_s``;
-        reading frames already queued ends at ``window.read_until_s`` at the latest (a flood
-        costs at most the period; the frame budget usually ends it sooner). Frames already
-        queued are all read, even once the cycle's set is complete: after a hiccup the daemon
-        catches up in one cycle (the collector lets a source's next frame supersede its
-        previous one) instead of staying a cycle behind for good."""
+        """The cycle's frames into the collector (:func:`rtdaemon.fieldbus.drain.drain`: until
+        every source answered, the window's deadline passed or the frame budget is spent; bus
+        exceptions become evidence), then the kernel's drop count after a backlog."""
         collector = self.collector
         collector.begin_cycle()
-        recv_one = self._recv_one
-        now = window.now
-        log = self._log_frame
-        lockstep = window.lockstep
-        drop_local = self._drop_local
-        deadline = window.deadline_s
-        read_until = window.read_until_s
-        budget = self.frame_budget
-        n_read = 0
-        t_last = np.nan
-        # time spent polling an empty queue for frames still to come (realtime only): waiting,
-        # not work, so the trace's work figures leave it out
-        idle_since = None
-        wait = 0.0
-        while True:
-            msg, error = recv_one()
-            if msg is None:
-                if error is not None:
-                    ev.receive_errors.append(error)
-                    if len(ev.receive_errors) >= MAX_BUS_EXCEPTIONS_PER_CYCLE:
-                        break
-                    continue
-                if lockstep or collector.complete:
-                    break
-                t_now = now()
-                if t_now >= deadline:
-                    break
-                if idle_since is None:
-                    idle_since = t_now
-                continue
-            t_rx = now()
-            if idle_since is not None:
-                wait += t_rx - idle_since
-                idle_since = None
-            n_read += 1
-            if log is not None:
-                log(msg)
-            if msg.is_error_frame or not msg.is_rx:
-                # one test on the hot path for the rare cases
-                if msg.is_error_frame:
-                    collector.accept_error_frame(msg.arbitration_id, msg.data)
-                    fresh = False
-                elif drop_local:
-                    collector.accept_own_frame(msg.arbitration_id)
-                    fresh = False
-                else:
-                    fresh = collector.accept(msg.arbitration_id, msg.data, t_rx)
-            else:
-                fresh = collector.accept(msg.arbitration_id, msg.data, t_rx)
-            if fresh:
-                t_last = time.perf_counter()
-            if n_read >= budget:
-                # a flood: what the bus cannot carry in a period is not read in this one
-                ev.frames_over_budget = n_read
-                break
-            if not lockstep and t_rx >= read_until:
-                # a whole period spent reading: a timing matter (this cycle overruns, and the
-                # next one counts the miss), not an integrity one; only the count is a flood
-                break
-        if idle_since is not None:
-            wait += now() - idle_since
-        if n_read > self._drops_check_above and self._kernel_drops.readable:
+        r = drain(
+            self._recv,
+            ev,
+            window,
+            self.frame_budget,
+            collector,
+            self._accept,
+            self._log_frame,
+            self._drained,
+        )
+        self.receive_errors += r.receive_errors
+        if r.frames_read > self._drops_check_above and self._kernel_drops.readable:
             lost = self._kernel_drops.new_drops()
             if lost:
                 self.frames_dropped += lost
@@ -285,9 +218,22 @@ class NativeFieldbus:
                     f"receive buffer overflow: the kernel dropped {lost} frame(s) "
                     f"({self.frames_dropped} in all): frames lost"
                 )
-        self.last_wait_s = wait
+        self.last_wait_s = r.wait_s
         collector.end_cycle()
-        self.t_last_fresh = t_last
+        self.t_last_fresh = r.t_last_fresh
+
+    def _accept(self, msg: can.Message, t_rx: float) -> bool:
+        """One frame into the collector; True when it brought fresh values for a source."""
+        collector = self.collector
+        if msg.is_error_frame or not msg.is_rx:
+            # one test on the hot path for the rare cases
+            if msg.is_error_frame:
+                collector.accept_error_frame(msg.arbitration_id, msg.data)
+                return False
+            if self._drop_local:
+                collector.accept_own_frame(msg.arbitration_id)
+                return False
+        return collector.accept(msg.arbitration_id, msg.data, t_rx)
 
     def drives_quick_stopped(self) -> bool:
         c = self.collector
@@ -302,7 +248,7 @@ class NativeFieldbus:
             self._send(msg)
         except Exception as exc:  # noqa: BLE001 - a refused frame is evidence, not a crash
             self.send_failures += 1
-            self.last_send_error = (can_id, _error_text(exc))
+            self.last_send_error = (can_id, error_text(exc))
             return False
         msg.timestamp = time.time()  # handed to the bus now; the peers' copies are already out
         msg.channel = self.channel
@@ -349,7 +295,7 @@ class NativeFieldbus:
             )
         except Exception as exc:  # noqa: BLE001 - a frame set without it, a NaN: evidence
             self.send_failures += 1
-            self.last_send_error = (self.codec.speed_request_id or -1, _error_text(exc))
+            self.last_send_error = (self.codec.speed_request_id or -1, error_text(exc))
             return False
         can_id = self.codec.speed_request_id
         assert can_id is not None  # a frame set without SPEED_REQUEST cannot encode one (above)
@@ -394,7 +340,7 @@ class NativeFieldbus:
         try:
             self.bus.shutdown()
         except Exception as exc:  # noqa: BLE001
-            return _error_text(exc)
+            return error_text(exc)
         return None
 
     def counters(self) -> dict[str, int]:

@@ -1,0 +1,117 @@
+"""One cycle's read of a CAN receive queue, for every profile on python-can (native, cia402).
+
+:func:`drain` is the loop both CAN profiles' :meth:`~rtdaemon.fieldbus.interface.Fieldbus.read`
+run; what a frame *means* is the profile's ``accept(msg, t_rx_s) -> fresh``. The bounds are the
+same for every profile:
+
+* waiting for frames still to come ends at ``window.deadline_s`` (or at once in lockstep, or as
+  soon as every source answered);
+* frames already queued are all read, even once the cycle's set is complete (after a hiccup the
+  daemon catches up in one cycle instead of staying a cycle behind), until ``window.read_until_s``
+  (a whole period of reading: a timing matter, the cycle overruns) or ``budget`` frames (a flood:
+  the rest is left unread and ``ev.frames_over_budget`` says how many were read);
+* a receive that raises is evidence (``ev.receive_errors``), at most
+  :data:`~rtdaemon.fieldbus.interface.MAX_BUS_EXCEPTIONS_PER_CYCLE` of them per cycle.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+from rtdaemon.fieldbus.interface import (
+    MAX_BUS_EXCEPTIONS_PER_CYCLE,
+    ReadEvidence,
+    ReadWindow,
+    SourceBook,
+)
+
+__all__ = ["DrainResult", "drain", "error_text"]
+
+
+def error_text(exc: BaseException) -> str:
+    """An exception as evidence: ``Type: message``, at most 300 characters."""
+    return f"{type(exc).__name__}: {exc}"[:300]
+
+
+class DrainResult:
+    """What one :func:`drain` saw besides the frames (reused: one per fieldbus)."""
+
+    __slots__ = ("t_last_fresh", "wait_s", "receive_errors", "frames_read")
+
+    def __init__(self) -> None:
+        #: perf_counter time of the last fresh frame (NaN: none)
+        self.t_last_fresh = float("nan")
+        #: time spent polling an empty queue for frames still to come: waiting, not work
+        self.wait_s = 0.0
+        #: receives that raised
+        self.receive_errors = 0
+        #: frames read (each handed to ``accept``)
+        self.frames_read = 0
+
+
+def drain(
+    recv: Callable[[float], Any],
+    ev: ReadEvidence,
+    window: ReadWindow,
+    budget: int,
+    book: SourceBook,
+    accept: Callable[[Any, float], bool],
+    log: Callable[[Any], None] | None,
+    out: DrainResult,
+) -> DrainResult:
+    """Read the queue behind ``recv`` into ``accept`` within the cycle's bounds (see the
+    module docstring); every frame read is handed to ``log`` first (the audit's raw log)."""
+    now = window.now
+    lockstep = window.lockstep
+    deadline = window.deadline_s
+    read_until = window.read_until_s
+    errors = ev.receive_errors
+    n_read = 0
+    n_errors = 0
+    t_last = float("nan")
+    idle_since: float | None = None
+    wait = 0.0
+    while True:
+        try:
+            msg = recv(0)
+        except Exception as exc:  # noqa: BLE001 - anything from the bus is evidence, not a crash
+            n_errors += 1
+            errors.append(error_text(exc))
+            if len(errors) >= MAX_BUS_EXCEPTIONS_PER_CYCLE:
+                break
+            continue
+        if msg is None:
+            if lockstep or book.n_got == book.n_sources:
+                break
+            t_now = now()
+            if t_now >= deadline:
+                break
+            if idle_since is None:
+                idle_since = t_now
+            continue
+        t_rx = now()
+        if idle_since is not None:
+            wait += t_rx - idle_since
+            idle_since = None
+        n_read += 1
+        if log is not None:
+            log(msg)
+        if accept(msg, t_rx):
+            t_last = time.perf_counter()
+        if n_read >= budget:
+            # a flood: what the bus cannot carry in a period is not read in this one
+            ev.frames_over_budget = n_read
+            break
+        if not lockstep and t_rx >= read_until:
+            # a whole period spent reading: a timing matter (this cycle overruns, and the
+            # next one counts the miss), not an integrity one; only the count is a flood
+            break
+    if idle_since is not None:
+        wait += now() - idle_since
+    out.t_last_fresh = t_last
+    out.wait_s = wait
+    out.receive_errors = n_errors
+    out.frames_read = n_read
+    return out
