@@ -156,6 +156,13 @@ def _six_joints_j6_locked(tmp_path, dcra7, position=0.5) -> Path:
         for v in body.values():
             if isinstance(v, list) and len(v) == 7:
                 del v[5]
+    # the body regions are per driven link: j6's goes, j7's link is the sixth now
+    regions = dcra7.get("identification", {}).get("body_regions", [])
+    kept = [dict(r) for r in regions if r["link"] != 6]
+    for r in kept:
+        r["link"] = r["link"] - 1 if r["link"] > 6 else r["link"]
+    if regions:
+        dcra7["identification"]["body_regions"] = kept
     dcra7["bus"]["dbc"] = "arm.dbc"
     path = tmp_path / "arm.yaml"
     cfg = config_from_mapping(dcra7, source_path=str(path))
