@@ -423,7 +423,7 @@ class Cia402Fieldbus:
     ) -> None:
         import canopen  # configuration only; the cycle never touches it
 
-        from rtdaemon.fieldbus.native import bus_interface, local_frames_policy
+        from rtdaemon.fieldbus.native import bus_interface, local_frames_policy, log_channel
 
         self.cfg = cfg
         self.c = c = cfg.cia402
@@ -434,15 +434,7 @@ class Cia402Fieldbus:
         self._recv = bus.recv
         self._send = bus.send
         kind = bus_interface(bus)
-        self.channel: Any = (
-            getattr(bus, "channel_id", None)
-            if kind == "virtual"
-            else getattr(bus, "channel", None)
-            if kind == "socketcan"
-            else None
-        )
-        if not isinstance(self.channel, (str, int)):
-            self.channel = None
+        self.channel = log_channel(bus)
         self._drop_local, _ = local_frames_policy(bus)
         #: received frames carry this host's clock (the SYNC's time compares): _backlog
         self._stamps_trusted = kind in ("virtual", "socketcan")

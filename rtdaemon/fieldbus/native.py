@@ -40,7 +40,13 @@ from rtdaemon.fieldbus.interface import (
     StartReport,
 )
 
-__all__ = ["NativeFieldbus", "bus_interface", "frame_budget_per_cycle", "local_frames_policy"]
+__all__ = [
+    "NativeFieldbus",
+    "bus_interface",
+    "frame_budget_per_cycle",
+    "local_frames_policy",
+    "log_channel",
+]
 
 _QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
 
@@ -65,6 +71,22 @@ def bus_interface(bus: can.BusABC) -> str:
     """The live interface ``bus`` is (by its class), or its class name (a replay, a test double)."""
     name = type(bus).__name__
     return _BUS_CLASS_INTERFACE.get(name, name)
+
+
+def log_channel(bus: can.BusABC) -> str | int | None:
+    """The channel received frames carry on ``bus``, for stamping the daemon's own sent frames
+    so a bus log has one channel: ``virtual`` and ``inprocess`` stamp their channel id,
+    ``socketcan`` the interface name; ``udp_multicast`` passes on the sender's (our peers send
+    none), so None."""
+    kind = bus_interface(bus)
+    channel = (
+        getattr(bus, "channel_id", None)
+        if kind in ("virtual", "inprocess")
+        else getattr(bus, "channel", None)
+        if kind == "socketcan"
+        else None
+    )
+    return channel if isinstance(channel, (str, int)) else None
 
 
 def local_frames_policy(bus: can.BusABC) -> tuple[bool, str]:
@@ -145,19 +167,7 @@ class NativeFieldbus:
         self._drained = DrainResult()
         self._recv = bus.recv
         self._send = bus.send
-        # the channel received frames carry, so a log has one channel: virtual stamps its
-        # channel id, socketcan the interface name; udp_multicast passes on the sender's (our
-        # peers send none)
-        kind = bus_interface(bus)
-        self.channel: Any = (
-            getattr(bus, "channel_id", None)
-            if kind == "virtual"
-            else getattr(bus, "channel", None)
-            if kind == "socketcan"
-            else None
-        )
-        if not isinstance(self.channel, (str, int)):
-            self.channel = None
+        self.channel = log_channel(bus)
         self._sync_counter = 0
         self._stop_counter = 0
         self._stop_reaction = 0  # set_stop_reaction: 0 = not said (the drives' own stop)

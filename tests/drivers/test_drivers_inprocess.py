@@ -135,7 +135,7 @@ def test_filters_and_a_blocking_receive_from_another_thread():
 def test_a_lockstep_daemon_decides_the_same_on_both_transports(tmp_path):
     from pathlib import Path
 
-    from rtdaemon.audit import read_trace
+    from rtdaemon.audit import read_frames, read_trace
     from rtdaemon.config import load_config
     from rtdaemon.tools.rig import Rig
     from sim_bus.responder import torque_offset
@@ -154,6 +154,9 @@ def test_a_lockstep_daemon_decides_the_same_on_both_transports(tmp_path):
             trips = [(t.cycle, t.reason, t.joint_mask) for t in r.loop.trips]
         trace, _ = read_trace(r.trail.run_dir)
         out[transport] = (trips, trace["residual_nm"].copy(), trace["state"].copy())
+        # the daemon's own frames carry the channel received ones do: one channel in the log
+        frames = read_frames(r.trail.run_dir)
+        assert len(set(frames["channel"].tolist())) == 1, transport
     assert out["virtual"][0] and out["inprocess"][0] == out["virtual"][0]
     np.testing.assert_array_equal(out["inprocess"][1], out["virtual"][1])
     np.testing.assert_array_equal(out["inprocess"][2], out["virtual"][2])
