@@ -129,6 +129,8 @@ class Cia402SimNode(SimNode):
         #: CANopen Safety: the stop SRDO's COB-IDs once configured, its watch and counts
         self._srdo_rx: tuple[int, int] | None = None
         self._srdo_normal: tuple[bytes, int, float] | None = None
+        #: plant time of the first invalid stop SRDO pair (None: none), for the truth summary
+        self.srdo_invalid_first_s: float | None = None
         self._srdo_seen_cycle: int | None = None
         self._srdo_seen_wall: float | None = None
         self._srdo_sct_cycles = 0
@@ -348,6 +350,8 @@ class Cia402SimNode(SimNode):
             or (self.cycle != normal[1] and now - normal[2] > self._srdo_srvt_s)
         ):
             self.invalid_frames["srdo_invalid"] += 1
+            if self.srdo_invalid_first_s is None:
+                self.srdo_invalid_first_s = self.plant.t_s
             self._srdo_safe_state("srdo_invalid")
             return
         self.srdo_valid += 1
@@ -554,6 +558,7 @@ class Cia402SimNode(SimNode):
             "sync_errors": self.sync_errors,
             "srdo_valid": self.srdo_valid,
             "srdo_stops": self.srdo_stops,
+            "srdo_invalid_first_s": self.srdo_invalid_first_s,
         }
         return out
 
