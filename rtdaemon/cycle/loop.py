@@ -295,6 +295,12 @@ class CycleLoop:
         self._stop_said: tuple[int, int, int] | None = None
         self._trips_dumped = 0
         self._hb_every = max(1, int(round(HEARTBEAT_PERIOD_S / period)))
+        #: the first cycle whose write sends the heartbeat: due by count, not ``cycle % every``,
+        #: because the realtime clock's cycle index jumps over skipped periods, and a jump over
+        #: the multiple would silence the heartbeat (and the stop SRDO's refresh with it) for a
+        #: whole extra period; a few such jumps in a row let the drives' consumer time or SCT
+        #: expire and brake the arm on a host pause the daemon rode through
+        self._hb_due_cycle = 0
         self._deadline_fraction = cfg.cycle.collect_deadline_fraction
         self._lockstep = lockstep
         self._wd_interval = self.notifier.watchdog_interval_s
@@ -565,7 +571,8 @@ class CycleLoop:
             self._trips_dumped = len(sup.trips)
             if self.trail is not None:
                 self.trail.dump(sup.trips[-1].reason.name.lower(), cycle)
-        if cycle % self._hb_every == 0:
+        if cycle >= self._hb_due_cycle:
+            self._hb_due_cycle = cycle + self._hb_every
             state = NmtState.OPERATIONAL if sup.state is _ARMED else NmtState.PRE_OPERATIONAL
             if not fb.write_heartbeat(int(state)):
                 self._send_failed(None)

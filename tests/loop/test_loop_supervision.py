@@ -229,3 +229,44 @@ def test_a_boot_up_is_not_hidden_by_a_later_heartbeat_in_the_same_collection(rig
     assert r.loop.state is State.STOPPED
     assert r.loop.trip.fault.name == "DRIVE_FAULT"
     assert r.loop.trip.fields["nmt_state"] == "BOOT_UP" and r.loop.trip.fields["node"] == 3
+
+
+def test_the_heartbeat_survives_skipped_periods_that_jump_over_its_cycle(tmp_path):
+    """The realtime clock's cycle index jumps over the periods a host pause skipped. A jump
+    over every heartbeat multiple (``cycle % every == 0``) once silenced the heartbeat, and the
+    stop SRDO refreshed with it, until the drives' SCT expired and braked the arm (two-process
+    cia402 run under load): the heartbeat is due by count, at most ``every`` indices apart."""
+
+    class JumpOverHeartbeat(LockstepClock):
+        every = 0  # set from the loop below
+
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.skipped_cycles = 0
+
+        def wait_next_cycle(self):
+            lateness = super().wait_next_cycle()
+            if self.every and self.cycle % self.every == 0:
+                self.cycle += 1  # a host pause: the heartbeat's period skipped
+                self.skipped_cycles += 1
+                self._t = self.cycle * self.period_s
+            return lateness
+
+    cfg = load_config(CONFIG)
+    with Rig(cfg, hold_q=Q_HOLD, clock=JumpOverHeartbeat, audit_parent=tmp_path) as r:
+        every = r.loop._hb_every
+        assert every > 1
+        sent: list[int] = []
+        fb = r.loop.fieldbus
+        orig = fb.write_heartbeat
+
+        def record(state: int) -> bool:
+            sent.append(r.loop.clock.cycle)
+            return orig(state)
+
+        fb.write_heartbeat = record
+        r.loop.clock.every = every
+        r.run(20 * every)
+        assert len(sent) >= 10, sent
+        gaps = np.diff(sent)
+        assert gaps.max() <= every + 1, sent  # +1: the skipped period itself

@@ -28,6 +28,7 @@ from twoproc import (
     EXIT_LATCHED,
     GROUP,
     PAIR_SH,
+    RIG_PERIOD_CIA402_S,
     RIG_PERIOD_S,
     SCENARIO,
     group_hex,
@@ -78,7 +79,15 @@ def run_pair(
     logs = tmp / "logs"
     for d in (audit, sim_out, logs):
         d.mkdir(parents=True)
-    extra = {} if base is None else {"base": base, "drive_consumer_s": SIM_HEARTBEAT_CONSUMER_S}
+    extra = (
+        {}
+        if base is None
+        else {
+            "base": base,
+            "drive_consumer_s": SIM_HEARTBEAT_CONSUMER_S,
+            "period_s": RIG_PERIOD_CIA402_S if "cia402" in base.name else RIG_PERIOD_S,
+        }
+    )
     cfg = write_config(
         tmp / "dcra7.yaml", interface=interface, channel=channel, audit_dir=audit, **extra
     )
@@ -205,15 +214,15 @@ def check_run(r: dict) -> None:
     assert summary.get("brake_reason", "stop") == "stop", summary
 
     # The simulator ran its whole scenario: one SYNC answered per plant period.
-    assert summary["cycles"] == round(1.5 / RIG_PERIOD_S), summary
+    trace, meta = read_trace(run_dir)
+    period = meta["period_s"]
+    assert summary["cycles"] == round(1.5 / period), summary
 
     # Detection delay in plant time (host pauses stretch wall time, not plant time). The
     # daemon sent its first STOP in the collision cycle k right after deciding; the simulator
     # reads it after SYNC k, i.e. at the plant time that SYNC advanced to
     # (``stop_received_s``); the frames the daemon decided on were sampled at SYNC k, one
     # period earlier. The onset is the end state of the step the contact began in.
-    trace, meta = read_trace(run_dir)
-    period = meta["period_s"]
     cycles = trace["cycle"].astype(int)
     stop_at_drive_ms = (summary["stop_received_s"] - onset) * 1e3
     delay_ms = stop_at_drive_ms - period * 1e3
@@ -242,7 +251,7 @@ def check_run(r: dict) -> None:
     assert rep.trace_meta.get("clock") == "realtime"
     lat = {s.key: s for s in rep.latencies}
     # most of the scenario's cycles had all their frames (the first 1000 of 1500 at 1 ms)
-    assert lat["sync_to_last_frame"].n > 0.66 * round(1.5 / RIG_PERIOD_S)
+    assert lat["sync_to_last_frame"].n > 0.66 * round(1.5 / period)
     assert lat["compute_to_stop"].n >= 1
 
     shutdown = next((e for e in events if e["event"] == "shutdown"), {})
@@ -273,18 +282,76 @@ def check_run(r: dict) -> None:
 HOST_TIMING_FAULTS = ("DEADLINE_MISS", "FRAME_MISSING", "STALE_DATA")
 
 
-def host_timing_trip(r: dict) -> str | None:
-    """The timing fault the daemon tripped on before any collision, else None."""
+#: how many cycles before a COLLISION the trace is searched for cycles that received no frame
+GAP_LOOKBACK_CYCLES = 20
+#: the drives' own safety reactions (sim_bus brake reasons): a timer of theirs expired
+DRIVE_TIMER_BRAKES = ("srdo_sct_expired", "srdo_invalid", "daemon_heartbeat_lost")
+#: runs of the pair a test makes at most: the first, and two more only for host trips
+PAIR_ATTEMPTS = 3
+
+
+def host_trip_before_contact(r: dict) -> str | None:
+    """Why the run stopped before the contact for a reason the host, not the daemon or the
+    simulator's logic, explains; None when it did not (it then must pass ``check_run``).
+
+    * a timing fault of the noisy_host profile (a host pause);
+    * the drives braking on one of their own timers (SRDO SCT or SRVT, heartbeat consumer)
+      before the contact: the daemon says DRIVE_FAULT, the safety function did its job;
+    * a COLLISION before the simulator's contact onset after cycles that received no frame:
+      the simulator fell behind real time and its late answers folded several periods of
+      motion into one observer step. The daemon's TPDO samples carry no SYNC index, so it
+      cannot tell a late sample from a fresh one (said in the README's Two processes); a
+      false COLLISION without such a gap is not excused.
+
+    Integrity faults (CRC, counters, lengths, a second sender) are never excused."""
     runs = sorted(p for p in r["audit"].iterdir() if p.is_dir()) if r["audit"].exists() else []
     if len(runs) != 1:
         return None
     events, _ = read_events(runs[0])
+    summary_path = r["sim_out"] / "sim_summary.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.exists() else {}
+    onset = summary.get("contact_onset_s")
+    brake = summary.get("brake_applied_s")
+    before_contact = brake is not None and (onset is None or brake < onset)
     for e in events:
         if e["event"] == "collision":
+            if not before_contact or summary.get("brake_reason") != "stop":
+                return None
+            trace, _ = read_trace(runs[0])
+            cycles = trace["cycle"].astype(int)
+            idx = int(cycles.searchsorted(e["cycle"]))
+            window = trace["frames_ok"][max(0, idx - GAP_LOOKBACK_CYCLES) : idx]
+            empty = int((window == 0).sum())
+            if empty:
+                return (
+                    f"COLLISION at cycle {e['cycle']} before the contact, after {empty} of "
+                    f"the {len(window)} cycles before it received no frame"
+                )
             return None
         if e["event"] == "fault" and not e.get("while_stopped"):
-            return e.get("code") if e.get("code") in HOST_TIMING_FAULTS else None
+            code = e.get("code")
+            if code in HOST_TIMING_FAULTS:
+                return code
+            if (
+                code == "DRIVE_FAULT"
+                and before_contact
+                and summary.get("brake_reason") in DRIVE_TIMER_BRAKES
+            ):
+                return f"DRIVE_FAULT: the drives braked on their own ({summary['brake_reason']})"
+            return None
     return None
+
+
+def run_pair_until_clean(run, tmp_path: Path) -> dict:
+    """``run(dir)`` up to PAIR_ATTEMPTS times while each stops on a host trip before the
+    contact (:func:`host_trip_before_contact`); the last run is returned for ``check_run``."""
+    for attempt in range(PAIR_ATTEMPTS):
+        r = run(tmp_path / f"a{attempt}")
+        why = host_trip_before_contact(r)
+        if why is None or attempt == PAIR_ATTEMPTS - 1:
+            return r
+        print(f"\n[two-process] run {attempt + 1} stopped on {why}: run again")
+    raise AssertionError("unreachable")
 
 
 # --------------------------------------------------------------------------- the variants
@@ -392,14 +459,12 @@ def test_two_process_udp_multicast_netns(tmp_path):
     why = _netns_reason()
     if why:
         pytest.skip(why)
-    r = run_pair(tmp_path / "a0", interface="udp_multicast", channel=GROUP, netns=True)
-    why = host_timing_trip(r)
-    if why:
-        # Bounded, and only for a timing trip before the contact: on this shared VM a host
-        # pause can stop the daemon first, which is its correct reaction, not a missed
-        # detection. Integrity faults and a missed or late collision fail at once.
-        print(f"\n[two-process] first run stopped on {why} before the contact: run again")
-        r = run_pair(tmp_path / "a1", interface="udp_multicast", channel=GROUP, netns=True)
+    # Bounded, and only for a host trip before the contact: on this shared VM a host pause
+    # can stop the daemon first, which is its correct reaction, not a missed detection.
+    # Integrity faults and a missed or late collision fail at once.
+    r = run_pair_until_clean(
+        lambda d: run_pair(d, interface="udp_multicast", channel=GROUP, netns=True), tmp_path
+    )
     netns_txt = r["logs"] / "netns.txt"
     assert netns_txt.exists(), r["out"] + _logs(r["logs"])
     assert "links: lo " in netns_txt.read_text()
@@ -415,13 +480,10 @@ def test_two_process_cia402_udp_multicast_netns(tmp_path):
     if why:
         pytest.skip(why)
     base = Path(__file__).resolve().parents[2] / "config" / "dcra7-cia402.yaml"
-    r = run_pair(tmp_path / "a0", interface="udp_multicast", channel=GROUP, netns=True, base=base)
-    why = host_timing_trip(r)
-    if why:
-        print(f"\n[two-process cia402] first run stopped on {why} before the contact: run again")
-        r = run_pair(
-            tmp_path / "a1", interface="udp_multicast", channel=GROUP, netns=True, base=base
-        )
+    r = run_pair_until_clean(
+        lambda d: run_pair(d, interface="udp_multicast", channel=GROUP, netns=True, base=base),
+        tmp_path,
+    )
     check_run(r)
     runs = sorted(p for p in r["audit"].iterdir() if p.is_dir())
     events, _ = read_events(runs[0])

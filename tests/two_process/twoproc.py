@@ -41,6 +41,15 @@ def group_hex(group: str) -> str:
 
 #: the rigs' cycle period (see write_config for why it is not the shipped 1 ms)
 RIG_PERIOD_S = 0.002
+#: the cia402 rig's: its simulator answers every SYNC with 8 nodes' TPDOs and SRDO pairs,
+#: encoded one frame at a time (16 TPDOs and 2 SRDO pairs a cycle against the native
+#: profile's 8 frames), and at 2 ms it fell behind real time under load: its late answers
+#: folded several periods of motion into one observer step and raised a COLLISION before
+#: the contact (CI, 2026-12-20).
+#: 2.5 ms is the longest period the shipped observer bandwidth allows (omega_o * T <= 0.5).
+RIG_PERIOD_CIA402_S = 0.0025
+#: the SRVT the rig writes (u8 ms in 0x1301/0x1381 sub 3); see write_config
+SRDO_SRVT_RIG_MS = 50
 
 
 def write_config(
@@ -52,6 +61,7 @@ def write_config(
     profile: str | None = "noisy_host",
     base: Path = CONFIG,
     drive_consumer_s: float = 0.5,
+    period_s: float = RIG_PERIOD_S,
 ) -> Path:
     """A copy of config/dcra7.yaml (or ``base``, e.g. dcra7-cia402.yaml) for the two-process
     runs (the loader is strict: only keys it knows)."""
@@ -67,6 +77,17 @@ def write_config(
         # 0x1016 at start-up: the test's (SIM_HEARTBEAT_CONSUMER_S's reason), not the shipped
         # 30 ms
         c["drive_consumer_ms"] = int(round(drive_consumer_s * 1e3))
+        # The same reason for CANopen Safety's two timers, which the daemon also writes at
+        # start-up: the drives' SCT (the stop SRDO's refresh, shipped 30 ms) and the SRVT
+        # between a frame and its inverse (shipped 2 ms, judged by the drives for the stop
+        # SRDO and by the daemon for the DAQ's torque SRDOs). Under load a host pause split a
+        # pair by 3-20 ms, or delayed the refresh past 30 ms, and the drives braked (or the
+        # daemon tripped E2E_FAULT) before the contact: the safety function doing its job,
+        # not the cross-process behaviour this rig tests. The shipped values are tested in
+        # lockstep (tests/cia402).
+        if c.get("srdo"):
+            c["srdo_stop_sct_ms"] = int(round(drive_consumer_s * 1e3))
+            c["srdo_srvt_ms"] = SRDO_SRVT_RIG_MS
     data["bus"]["interface"] = interface
     # udp_multicast: the channel is the multicast group; `fd` only says whether CAN FD frames
     # may be sent and received (no bitrates exist there: drivers.open_bus passes none).
@@ -94,7 +115,7 @@ def write_config(
     # rig therefore runs at RIG_PERIOD_S: what it tests is two processes on a real socket, not
     # the rate (the daemon's 1 kHz is measured by `rtdaemon bench realtime`, and asserted in
     # lockstep).
-    data["cycle"]["period_s"] = RIG_PERIOD_S
+    data["cycle"]["period_s"] = period_s
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
 
