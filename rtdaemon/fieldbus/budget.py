@@ -22,7 +22,15 @@ from dataclasses import dataclass
 from drivers import FrameLoad, cycle_bus_time_s, cycle_frames
 from rtdaemon.config import Config, frame_codec
 
-__all__ = ["MAX_BUS_LOAD", "ASSUMED_BITRATE", "BusBudget", "bus_budget", "cia402_bus_budget"]
+__all__ = [
+    "MAX_BUS_LOAD",
+    "ASSUMED_BITRATE",
+    "BusBudget",
+    "EthercatBudget",
+    "bus_budget",
+    "cia402_bus_budget",
+    "ethercat_bus_budget",
+]
 
 #: the share of a period the whole cycle's traffic may use
 MAX_BUS_LOAD = 0.75
@@ -93,9 +101,12 @@ class BusBudget:
         return "\n".join(lines)
 
 
-def bus_budget(cfg: Config, heartbeat_period_s: float = 0.010) -> BusBudget:
+def bus_budget(cfg: Config, heartbeat_period_s: float = 0.010) -> BusBudget | EthercatBudget:
+    """The budget of the config's profile: CAN frames (native, cia402) or EtherCAT frames."""
     if cfg.bus.profile == "cia402":
         return cia402_bus_budget(cfg, heartbeat_period_s)
+    if cfg.bus.profile == "ethercat":
+        return ethercat_bus_budget(cfg)
     b = cfg.bus
     period = cfg.cycle.period_s
     frames = cycle_frames(
@@ -209,4 +220,148 @@ def cia402_bus_budget(cfg: Config, heartbeat_period_s: float = 0.010) -> BusBudg
         applies,
         b.interface,
         tuple(fit),
+    )
+
+
+# --------------------------------------------------------------------------- EtherCAT
+
+#: EtherCAT runs on 100BASE-TX: 10 ns a bit on the wire
+ETHERCAT_BIT_S = 1e-8
+#: bytes of an Ethernet frame around its EtherCAT datagrams: preamble and SFD 8, header 14,
+#: FCS 4, inter-frame gap 12 (the gap counts: it is line time no other frame can use)
+ETHERNET_OVERHEAD_BYTES = 8 + 14 + 4 + 12
+#: the EtherCAT frame header (length, type) before the first datagram
+ECAT_HEADER_BYTES = 2
+#: a datagram's header (10) and working counter (2) around its data
+DATAGRAM_OVERHEAD_BYTES = 12
+#: the smallest Ethernet payload (a shorter frame is padded to it)
+ETHERNET_MIN_PAYLOAD_BYTES = 46
+#: the most datagram data one frame carries (1500-byte payload less the headers)
+ETHERNET_MAX_DATA_BYTES = 1500 - ECAT_HEADER_BYTES - DATAGRAM_OVERHEAD_BYTES
+#: assumed: a subdevice's processing and forwarding delay, out and back, per frame. ESCs
+#: forward on the fly (well under a microsecond a port pair); 1 us is a conservative round
+#: figure, since the config cannot know the line's cables and PHYs (SOEM's distributed-clock
+#: set-up measures the real propagation delay on a line)
+ASSUMED_FORWARD_DELAY_S = 1e-6
+#: assumed: the mailbox size (SyncManager 0/1 length) of every subdevice, 128 bytes, the
+#: common default (the simulated line's too); the real one is read from each SII at start-up
+ASSUMED_MAILBOX_BYTES = 128
+
+
+def ethercat_frame_s(data_bytes: int) -> float:
+    """Line time of one frame with one datagram of ``data_bytes``."""
+    payload = max(
+        ECAT_HEADER_BYTES + DATAGRAM_OVERHEAD_BYTES + data_bytes, ETHERNET_MIN_PAYLOAD_BYTES
+    )
+    return (ETHERNET_OVERHEAD_BYTES + payload) * 8 * ETHERCAT_BIT_S
+
+
+@dataclass(frozen=True)
+class EthercatFrame:
+    name: str
+    data_bytes: int
+    round_trip_s: float
+
+
+@dataclass(frozen=True)
+class EthercatBudget:
+    """One ethercat cycle on the line (rtdaemon.fieldbus.ethercat): every frame the master
+    sends and waits for, in order, each a round trip through all subdevices."""
+
+    period_s: float
+    subdevices: int
+    image_out_bytes: int
+    image_in_bytes: int
+    frames: tuple[EthercatFrame, ...]
+    total_s: float
+    sensor_s: float
+    deadline_s: float
+    rates_fit_hz: tuple[int, ...]
+    #: the line's figures hold on any NIC (100BASE-TX is the standard's only rate), so the
+    #: check always applies; on a veth they are what the real line would need
+    applies: bool = True
+
+    @property
+    def load(self) -> float:
+        return self.total_s / self.period_s
+
+    @property
+    def fits(self) -> bool:
+        return self.total_s <= MAX_BUS_LOAD * self.period_s and self.sensor_s <= self.deadline_s
+
+    def describe(self) -> str:
+        lines = [
+            f"EtherCAT line: {self.subdevices} subdevices at 100 Mbit/s; process image "
+            f"{self.image_out_bytes} bytes out, {self.image_in_bytes} bytes in (one LRW)",
+        ]
+        for f in self.frames:
+            lines.append(f"  {f.name}: {f.data_bytes} data bytes, {f.round_trip_s * 1e6:.1f} us")
+        lines += [
+            f"worst-case line time of one cycle: {self.total_s * 1e6:.1f} us of "
+            f"{self.period_s * 1e6:.0f} us ({100 * self.load:.1f} %, limit "
+            f"{100 * MAX_BUS_LOAD:.0f} %)",
+            f"process data round trip: {self.sensor_s * 1e6:.1f} us, collection deadline "
+            f"{self.deadline_s * 1e6:.0f} us",
+            f"assumed: {ASSUMED_FORWARD_DELAY_S * 1e6:g} us forwarding per subdevice, "
+            f"{ASSUMED_MAILBOX_BYTES}-byte mailboxes (the line's own are read at start-up)",
+        ]
+        fit = ", ".join(f"{r:g} Hz" for r in self.rates_fit_hz) or "none of them"
+        tried = ", ".join(f"{r:g}" for r in ETHERCAT_CANDIDATE_RATES_HZ)
+        lines.append(f"cycle rates that fit the line (of {tried} Hz): {fit}")
+        lines.append(
+            "fits" if self.fits else "DOES NOT FIT: lengthen the period or shrink the image"
+        )
+        return "\n".join(lines)
+
+
+#: the cycle rates :func:`ethercat_bus_budget` tries (the paper's arm runs 4 kHz)
+ETHERCAT_CANDIDATE_RATES_HZ = (8000, 4000, 2000, 1000, 500)
+
+
+def ethercat_bus_budget(cfg: Config) -> EthercatBudget:
+    """The line time of one ethercat cycle: the process data exchange (one LRW of the whole
+    image, split into frames of at most a full Ethernet payload), then the mailbox poll of
+    one subdevice a cycle, round robin (an FPRD of its SyncManager 1 status, and in the
+    worst case an FPRD of the full mailbox: an emergency waiting). The frames go one after
+    the other: the master waits for each."""
+    from rtdaemon.fieldbus.ethercat import image_dtypes
+
+    n = cfg.n_joints
+    subdevices = n + 1  # n drives and the DAQ
+    out_dt, in_dt = image_dtypes(n)
+    image = out_dt.itemsize + in_dt.itemsize
+    line_delay = subdevices * ASSUMED_FORWARD_DELAY_S
+    frames: list[EthercatFrame] = []
+    left, part = image, 1
+    while left > 0:
+        chunk = min(left, ETHERNET_MAX_DATA_BYTES)
+        name = "LRW process data" + (f" (frame {part})" if image > ETHERNET_MAX_DATA_BYTES else "")
+        frames.append(EthercatFrame(name, chunk, ethercat_frame_s(chunk) + line_delay))
+        left -= chunk
+        part += 1
+    sensor = sum(f.round_trip_s for f in frames)
+    frames.append(EthercatFrame("FPRD mailbox status", 1, ethercat_frame_s(1) + line_delay))
+    frames.append(
+        EthercatFrame(
+            "FPRD mailbox (worst case)",
+            ASSUMED_MAILBOX_BYTES,
+            ethercat_frame_s(ASSUMED_MAILBOX_BYTES) + line_delay,
+        )
+    )
+    total = sum(f.round_trip_s for f in frames)
+    frac = cfg.cycle.collect_deadline_fraction
+    fit = tuple(
+        r for r in ETHERCAT_CANDIDATE_RATES_HZ if total <= MAX_BUS_LOAD / r and sensor <= frac / r
+    )
+    period = cfg.cycle.period_s
+    return EthercatBudget(
+        period,
+        subdevices,
+        out_dt.itemsize,
+        in_dt.itemsize,
+        tuple(frames),
+        total,
+        sensor,
+        frac * period,
+        fit,
     )
