@@ -236,6 +236,17 @@ class FaultMonitor:
         judged every cycle, so the daemon stays STOPPED saying why."""
         self.start_failure = failure
 
+    def _forget_skipped_slots(self, cycle: int, skipped: int) -> None:
+        """The rejection window is indexed by period: the periods the clock skipped saw no
+        frames, so their slots must read 0, not the count of the cycle one window earlier
+        (which would keep old rejections in the rate past their window). Only after a skip."""
+        w = self._bad_window
+        size = len(w)
+        for k in range(1, min(skipped, size) + 1):
+            slot = (cycle - k) % size
+            self._bad_in_window -= int(w[slot])
+            w[slot] = 0
+
     def check(self, ev: CycleEvidence) -> Verdict:
         """Judge one cycle: the first fault found, with its detail."""
         v = self.verdict
@@ -264,6 +275,8 @@ class FaultMonitor:
             self.overruns += ev.overrun
             self.skipped_cycles += ev.skipped
             self.last_seen[FaultCode.DEADLINE_MISS] = cycle
+            if ev.skipped and self._bad_in_window:
+                self._forget_skipped_slots(cycle, ev.skipped)
             v.late = True
         else:
             self.late_consecutive = 0

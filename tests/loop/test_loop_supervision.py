@@ -270,3 +270,42 @@ def test_the_heartbeat_survives_skipped_periods_that_jump_over_its_cycle(tmp_pat
         assert len(sent) >= 10, sent
         gaps = np.diff(sent)
         assert gaps.max() <= every + 1, sent  # +1: the skipped period itself
+
+
+def test_rejections_older_than_the_window_do_not_count_after_skipped_periods(tmp_path):
+    """The rejection rate is a ring of one slot per period. 10 rejected frames (the most the
+    window allows) at cycles 100..190; the clock then skips periods 1096..1199, whose slots
+    still held them: they were counted for one window more, and one rejection at 1250 made 11
+    (BAD_FRAMES). The skipped periods saw no frames: their slots are 0."""
+    from rtdaemon.config import FaultSection, replace
+
+    codec = default_codec()
+    bad_cycles = set(range(100, 200, 10)) | {1250}
+
+    def corrupt(cycle: int, can_id: int, data: bytes) -> list[tuple[int, bytes]]:
+        if can_id == codec.encoder_ids[2] and cycle in bad_cycles:
+            return [(can_id, bytes([data[0] ^ 0xFF]) + data[1:])]  # CRC no longer matches
+        return [(can_id, data)]
+
+    class SkipOnce(LockstepClock):
+        def __init__(self, *a, **kw):
+            super().__init__(*a, **kw)
+            self.skipped_cycles = 0
+
+        def wait_next_cycle(self):
+            lateness = super().wait_next_cycle()
+            if self.cycle == 1096:
+                self.cycle, self.skipped_cycles = 1200, 104
+                self._t = self.cycle * self.period_s
+            return lateness
+
+    cfg = load_config(CONFIG)
+    # the noisy_host profile rides through a 104-period skip (the standard one trips on it)
+    cfg = replace(cfg, faults=FaultSection.from_profile("noisy_host"))
+    with Rig(cfg, hold_q=Q_HOLD, tamper=corrupt, clock=SkipOnce, audit_parent=tmp_path) as r:
+        r.run(1300 - 104)
+        assert r.loop.faults.skipped_cycles == 104
+        # every corrupted frame was rejected (the fault bookkeeping saw all 11)...
+        assert sum(r.loop.collector.rejected.values()) == 11, r.loop.collector.rejected
+        # ...and only the one at 1250 is inside the window: no BAD_FRAMES
+        assert r.loop.state is State.ARMED, r.loop.supervisor.trips
