@@ -40,8 +40,26 @@ ASSUMED_BITRATE = 1_000_000
 _SENSOR_PREFIXES = ("SYNC", "ENCODER", "TORQUE")
 
 
+class _CycleTime:
+    """What a budget of either bus judges: the cycle's traffic (``total_s``) against
+    :data:`MAX_BUS_LOAD` of the period, the sensor part (``sensor_s``) against the deadline."""
+
+    period_s: float
+    total_s: float
+    sensor_s: float
+    deadline_s: float
+
+    @property
+    def load(self) -> float:
+        return self.total_s / self.period_s
+
+    @property
+    def fits(self) -> bool:
+        return self.total_s <= MAX_BUS_LOAD * self.period_s and self.sensor_s <= self.deadline_s
+
+
 @dataclass(frozen=True)
-class BusBudget:
+class BusBudget(_CycleTime):
     period_s: float
     bitrate: int | None
     data_bitrate: int | None
@@ -55,14 +73,6 @@ class BusBudget:
     #: cycle rates (Hz) whose traffic fits this bitrate, from :data:`CANDIDATE_RATES_HZ`
     #: (None: not computed)
     rates_fit_hz: tuple[int, ...] | None = None
-
-    @property
-    def load(self) -> float:
-        return self.total_s / self.period_s
-
-    @property
-    def fits(self) -> bool:
-        return self.total_s <= MAX_BUS_LOAD * self.period_s and self.sensor_s <= self.deadline_s
 
     def describe(self) -> str:
         nominal = (
@@ -264,7 +274,7 @@ class EthercatFrame:
 
 
 @dataclass(frozen=True)
-class EthercatBudget:
+class EthercatBudget(_CycleTime):
     """One ethercat cycle on the line (rtdaemon.fieldbus.ethercat): every frame the master
     sends and waits for, in order, each a round trip through all subdevices."""
 
@@ -280,14 +290,6 @@ class EthercatBudget:
     #: the line's figures hold on any NIC (100BASE-TX is the standard's only rate), so the
     #: check always applies; on a veth they are what the real line would need
     applies: bool = True
-
-    @property
-    def load(self) -> float:
-        return self.total_s / self.period_s
-
-    @property
-    def fits(self) -> bool:
-        return self.total_s <= MAX_BUS_LOAD * self.period_s and self.sensor_s <= self.deadline_s
 
     def describe(self) -> str:
         lines = [
