@@ -20,7 +20,14 @@ from rtdaemon.config import Config, load_config
 from rtdaemon.core.dynamics import RigidBodyModel
 from rtdaemon.core.observers import OBSERVER_KINDS, make_observer
 
-__all__ = ["machine_info", "time_calls", "percentiles_us", "observer_step_us", "Percentiles"]
+__all__ = [
+    "machine_info",
+    "time_calls",
+    "percentiles_us",
+    "observer_step_us",
+    "held_drives",
+    "Percentiles",
+]
 
 Percentiles = dict[str, float]
 
@@ -133,6 +140,32 @@ def observer_table(config_paths: dict[str, Path], n_calls: int = 20_000) -> dict
     return table
 
 
+def held_drives(cfg: Config) -> dict:
+    """The :class:`~rtdaemon.tools.rig.Rig` arguments of drives holding the arm still on
+    ``cfg``'s profile: native, a ``HoldingArm`` (the rig's default, no plant); cia402 and
+    ethercat, the profile's simulated drives (``Cia402SimNode``, which has no plant-less mode;
+    the EtherCAT line in its child process) on the shipped free-motion scenario without
+    trajectory or contacts, at the holding pose: the plant integrates, the controller holds the
+    arm. Not the line's own hold mode: it samples the arm once, before the controller's first
+    step, so its drives report zero motor torque (0x6077) against the gauges' gravity load
+    and the daemon trips COLLISION once it arms.
+    The drives' work is the other end of the bus; the benchmarks take it out."""
+    if cfg.bus.profile == "native":
+        return {}
+    import dataclasses
+
+    from rtdaemon.config import SHIPPED_CONFIG_DIR
+    from rtdaemon.tools.rig import holding_pose
+    from sim_bus.scenario import load_scenario
+
+    base = load_scenario(SHIPPED_CONFIG_DIR / "scenarios" / "free_motion.yaml", cfg)
+    q = np.degrees(holding_pose(cfg))
+    held = dataclasses.replace(
+        base, initial_q_deg=tuple(float(v) for v in q), trajectory=(), contacts=()
+    )
+    return {"scenario": held}
+
+
 def cycle_us(
     cfg: Config,
     n_cycles: int = 20_000,
@@ -159,6 +192,13 @@ def cycle_us(
 
     ``audit_writer``: ``thread`` or ``process`` (:mod:`rtdaemon.audit.proctrail`, the writer
     off the loop's GIL); None: the config's ``audit.writer``.
+
+    The drives are :func:`held_drives` for ``cfg``'s profile. Also per cycle: ``wait``, the
+    wall time the cycle waited for its frames (the profile's ``last_wait_s``: on ethercat the
+    one process-data exchange, out through the kernel and the veth pair to the simulated line
+    and back; it is in ``wall``, not in ``cpu``); and on ethercat ``exchange_cpu``, the loop
+    thread's CPU inside that exchange (SOEM's send and receive, the kernel's part of it too:
+    ``CLOCK_THREAD_CPUTIME_ID`` counts system time), which is in ``cpu``.
     """
     import dataclasses
     import tempfile
@@ -189,6 +229,9 @@ def cycle_us(
 
     wall = np.empty(n_cycles)
     cpu = np.empty(n_cycles)
+    wait = np.empty(n_cycles)
+    exchange_cpu = np.zeros(n_cycles)
+    exchange_ns = [0]
     with (
         tempfile.TemporaryDirectory() as tmp,
         Rig(
@@ -199,9 +242,24 @@ def cycle_us(
             run_name="bench",
             lossless=False,
             transport=transport,  # type: ignore[arg-type]  # the CLI's choices
+            **held_drives(cfg),
         ) as rig,
     ):
         loop = rig.loop
+        timed_exchange = cfg.bus.profile == "ethercat"
+        if timed_exchange:
+            # the profile's one exchange per cycle, timed on the loop thread (an instance
+            # attribute shadows the method for this rig only)
+            exchange = loop.fieldbus._exchange  # type: ignore[attr-defined]
+
+            def timed() -> int:
+                c0 = thread_ns()
+                try:
+                    return exchange()
+                finally:
+                    exchange_ns[0] += thread_ns() - c0
+
+            loop.fieldbus._exchange = timed  # type: ignore[attr-defined]
         rig.start()
         for _ in range(500):
             loop.run_cycle()
@@ -212,20 +270,28 @@ def cycle_us(
         try:
             for i in range(n_cycles):
                 settle_cpu[0] = 0
+                exchange_ns[0] = 0
                 t0, c0 = clk(), thread_ns()
                 loop.run_cycle()
                 c1, t1 = thread_ns(), clk()
                 cpu[i] = c1 - c0 - settle_cpu[0]
                 wall[i] = t1 - t0 - loop.last_settle_s * 1e9
+                wait[i] = loop.last_wait_s * 1e9
+                exchange_cpu[i] = exchange_ns[0]
         finally:
             if was:
                 gc.enable()
         state = loop.state.name
+        trips = [{"cycle": t.cycle, "reason": t.reason.name} for t in loop.trips]
 
     return {
         "cpu": percentiles_us(cpu),
         "wall": percentiles_us(wall),
+        "wait": percentiles_us(wait),
+        "exchange_cpu": percentiles_us(exchange_cpu) if timed_exchange else None,
+        "profile": cfg.bus.profile,
         "state_at_end": state,
+        "trips": trips,
         "shadow": shadow,
         "raw_bus_log": raw_bus_log and audit,
         "audit": audit,
@@ -247,11 +313,12 @@ def realtime_run(
 ) -> dict:
     """The daemon on the realtime clock at ``period_s`` for ``duration_s``, on ``virtual``.
 
-    The drives are a :class:`~sim_bus.responder.HoldingArm` answering inside the cycle (an
-    in-process peer of the clock), so what is measured is the daemon's timing: wake-up
-    lateness, cycles whose work overran the period, cycles skipped after a pause, and the CPU
-    work per cycle, all from the trace. SCHED_FIFO, mlockall and the frozen collector are asked
-    for as in production; the report says what was granted.
+    The drives are :func:`held_drives` for the profile (native: a
+    :class:`~sim_bus.responder.HoldingArm`) answering inside the cycle (an in-process peer of
+    the clock; ethercat: the simulated line in a child process), so what is measured is the
+    daemon's timing: wake-up lateness, cycles whose work overran the period, cycles skipped
+    after a pause, and the CPU work per cycle, all from the trace. SCHED_FIFO, mlockall and
+    the frozen collector are asked for as in production; the report says what was granted.
 
     ``cycles_run``, ``cycles_skipped``, ``deadline_misses`` and ``overruns`` are the run's own
     counters, read from its ``shutdown`` event (the same numbers ``rtdaemon status`` shows): a
@@ -282,7 +349,9 @@ def realtime_run(
     keep = audit_dir is not None
     tmp = None if keep else tempfile.TemporaryDirectory()
     parent = audit_dir if tmp is None else tmp.name
-    with Rig(cfg, audit_parent=parent, run_name="bench-rt", lossless=False) as rig:
+    with Rig(
+        cfg, audit_parent=parent, run_name="bench-rt", lossless=False, **held_drives(cfg)
+    ) as rig:
         loop, clock, trail = rig.loop, rig.clock, rig.trail
         assert trail is not None  # the rig keeps an audit trail unless told audit=False
         rig.start()
@@ -338,6 +407,7 @@ def realtime_run(
         | {"max": float(work_us.max())},
         "raw_bus_log": raw_bus_log,
         "audit_writer": cfg.audit.writer,
+        "profile": cfg.bus.profile,
         # the writer's own exact counts (shutdown event): committed but not on disk
         "trace_rows_lost": int(trace_counts.get("lost_rows", 0) or 0),
         "frames_lost": int(audit_counts.get("frames_lost", 0) or 0),

@@ -60,6 +60,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
         f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy "
         f"{m['numpy']}, pinocchio {m['pinocchio']}"
     )
+    if args.profiles is not None:
+        return _bench_profiles(args, m)
     if args.what == "cycle":
         cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"))
         r = cycle_us(
@@ -155,6 +157,61 @@ def cmd_bench(args: argparse.Namespace) -> int:
             )
     if args.json:
         write_json(args.json, {"machine": m, "observer_step_us": table})
+    return EXIT_OK
+
+
+def _bench_profiles(args: argparse.Namespace, machine: dict[str, Any]) -> int:
+    """bench cycle / realtime --profiles: every profile side by side (bench_profiles.py)."""
+    from rtdaemon.tools import bench_profiles as bp
+
+    try:
+        profiles = bp.parse_profiles(args.profiles)
+    except ValueError as exc:
+        print(f"rtdaemon: bench --profiles: {exc}", file=sys.stderr)
+        return EXIT_BAD_INPUT
+    # each profile runs on its shipped config with the full audit: these would say otherwise
+    refused = [
+        flag
+        for flag, on in (
+            ("--config", args.config is not None),
+            ("--no-audit", args.no_audit),
+            ("--no-shadow", args.no_shadow),
+            ("--audit-writer", args.audit_writer is not None),
+            ("--audit-dir", args.audit_dir is not None),
+            ("--no-frame-log", args.no_frame_log and args.what == "cycle"),
+        )
+        if on
+    ]
+    if args.what not in ("cycle", "realtime") or refused:
+        why = ", ".join(refused) if refused else f"bench {args.what}"
+        print(
+            f"rtdaemon: bench --profiles: not with {why} (cycle and realtime only, each profile "
+            "on its shipped config, the full audit; realtime takes --no-frame-log)",
+            file=sys.stderr,
+        )
+        return EXIT_BAD_INPUT
+    if args.rounds < 1 or args.calls < 1:
+        print("rtdaemon: bench --profiles: --rounds and --calls must be >= 1", file=sys.stderr)
+        return EXIT_BAD_INPUT
+
+    def tick(k: int, profile: str) -> None:
+        print(f"round {k + 1}/{args.rounds}: {profile}", file=sys.stderr, flush=True)
+
+    result = bp.side_by_side(
+        args.what,
+        profiles,
+        args.rounds,
+        calls=args.calls,
+        transport=args.transport,
+        period_s=args.period_s,
+        duration_s=args.duration_s,
+        no_frame_log=args.no_frame_log,
+        progress=tick,
+    )
+    fmt = bp.format_cycle_table if args.what == "cycle" else bp.format_realtime_table
+    print(fmt(result))
+    if args.json:
+        write_json(args.json, {"machine": machine, "profiles": result})
     return EXIT_OK
 
 
@@ -656,6 +713,19 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-audit",
         action="store_true",
         help="cycle: without the audit trail at all (shows what it costs)",
+    )
+    bench.add_argument(
+        "--profiles",
+        nargs="?",
+        const=",".join(("native", "cia402", "ethercat")),
+        default=None,
+        metavar="P,P,...",
+        help="cycle, realtime: native, cia402, ethercat side by side in one run, each on its "
+        "shipped config, alternated over --rounds (alone: all three; one that cannot run "
+        "here says why; ethercat in unshare -n with a veth pair, as root)",
+    )
+    bench.add_argument(
+        "--rounds", type=int, default=3, help="with --profiles: rounds, alternated (default 3)"
     )
     bench.add_argument(
         "--json",
