@@ -81,6 +81,36 @@ detection:
   # 1 / 1.5 = 0.67 of the level), so free motion does not slow the arm.
   contact_fraction: 0.8
 
+identification:
+  # After a collision trip (rtdaemon/core/isolation.py): link, point and force decided 10 ms
+  # later (the outer joints' residuals rise after the first one crosses), the kind once the
+  # arm rests (60 ms at the earliest, 300 ms at the latest).
+  window_s: 0.010
+  kind_window_s: 0.060
+  kind_window_max_s: 0.300
+  # The ISO/TS 15066 body regions each link may meet (rtdaemon/core/body_regions.py): an
+  # example for a table-top cell where the operator stands beside the arm; the cell's own risk
+  # assessment decides these. The most restrictive region of a link sets its limits.
+  body_regions:
+    - {link: 1, regions: [pelvis, abdomen, thigh_knee]}
+    - {link: 2, regions: [pelvis, abdomen, chest]}
+    - {link: 3, regions: [upper_arm_elbow, lower_arm_wrist, hand_finger, chest]}
+    - {link: 4, regions: [upper_arm_elbow, lower_arm_wrist, hand_finger, chest]}
+    - {link: 5, regions: [lower_arm_wrist, hand_finger]}
+    - {link: 6, regions: [lower_arm_wrist, hand_finger]}
+    - {link: 7, regions: [lower_arm_wrist, hand_finger]}
+
+reaction:
+  # The STOP asks IEC 60204-1 category 1 at the trip (drivers.tables.encode_reaction); once the
+  # kind is known, a clamp is released: back off 5 cm (no point of the arm farther) over
+  # 0.2 s, along the external torque the drives measure. A clamp's force must be under the
+  # region's quasi-static limit within 0.5 s of the stop (checked by tests/identification).
+  category: 1
+  release: {impact: none, clamp: back_off, push: none}
+  back_off_m: 0.05
+  release_time_s: 0.2
+  release_limit_s: 0.5
+
 compensation:
   # Link-side friction (after the strain gauge, so the gauge does not see it), subtracted
   # from the model's torque: tau_f = (Fc + Fs exp(-(qd/vs)^2)) tanh(qd/eps) + Fv qd

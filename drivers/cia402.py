@@ -9,7 +9,11 @@ controlword, the state machine and the error code names exist once:
 * :class:`Controlword` commands (:class:`Command`, the masked bit patterns of CiA 402 Table 4)
   and :func:`next_command`, the command that moves a drive one transition toward Operation
   Enabled;
-* :class:`QuickStopOption` (object 0x605A);
+* :class:`QuickStopOption` (object 0x605A) and :class:`HaltOption` (0x605D);
+* the stop reaction a CiA 402 drive can take without an SDO at trip time
+  (:data:`STOP_CATEGORY_CONTROLWORD`, :func:`controlword_stop_category`: IEC 60204-1 stop
+  categories onto controlword commands) and the clamp release CiA 402 does not define, in the
+  manufacturer object :data:`CLAMP_RELEASE_OBJECT` (:class:`ClampRelease`);
 * the object indices the daemon reads and writes (:class:`Od`);
 * :data:`EMCY_ERROR_CODES` (CiA 301 Table 21 classes and the CiA 402 codes a servo drive sends)
   and :func:`emcy_error_name`;
@@ -24,20 +28,26 @@ from __future__ import annotations
 from enum import IntEnum
 
 __all__ = [
+    "CLAMP_RELEASE_OBJECT",
+    "ClampRelease",
     "Command",
     "Controlword",
     "DriveState",
     "EMCY_ERROR_CODES",
+    "HaltOption",
     "NmtCommand",
     "Od",
     "QuickStopOption",
     "SDO_ABORT_CODES",
     "STATE_MASKS",
+    "STOP_CATEGORY_CONTROLWORD",
     "Statusword",
+    "controlword_stop_category",
     "drive_state",
     "emcy_error_name",
     "next_command",
     "sdo_abort_name",
+    "stop_confirmed",
 ]
 
 
@@ -60,6 +70,9 @@ class Od(IntEnum):
     CONTROLWORD = 0x6040
     STATUSWORD = 0x6041
     QUICK_STOP_OPTION_CODE = 0x605A
+    HALT_OPTION_CODE = 0x605D
+    #: manufacturer area: the clamp release after a stop (UNSIGNED8, :class:`ClampRelease`)
+    MANUFACTURER_CLAMP_RELEASE = 0x2101
     MODES_OF_OPERATION = 0x6060
     MODES_OF_OPERATION_DISPLAY = 0x6061
     POSITION_ACTUAL_VALUE = 0x6064  # inc, INTEGER32
@@ -213,6 +226,83 @@ QUICK_STOP_STAYS = frozenset(
         QuickStopOption.SLOW_DOWN_ON_VOLTAGE_LIMIT_STAY,
     }
 )
+
+
+class HaltOption(IntEnum):
+    """Halt option code 0x605D (CiA 402-2): what the drive does on controlword bit 8 (halt);
+    it stays in Operation Enabled, powered, either way."""
+
+    SLOW_DOWN_ON_SLOW_DOWN_RAMP = 1
+    SLOW_DOWN_ON_QUICK_STOP_RAMP = 2
+    SLOW_DOWN_ON_CURRENT_LIMIT = 3
+    SLOW_DOWN_ON_VOLTAGE_LIMIT = 4
+
+
+#: IEC 60204-1 stop category -> the controlword a CiA 402 drive takes it from, in the cycle of
+#: the STOP (no SDO: 0x605A and 0x605D are parameters, not PDO-mappable in CiA 402-2):
+#:
+#: * 0, uncontrolled stop by immediate removal of power: *disable voltage* (transitions 7, 9,
+#:   10, 12 to Switch On Disabled: the power stage off at once, the motor brake closes where
+#:   the drive has one). Exact.
+#: * 1, controlled stop, then power removed: *quick stop*, with 0x605A (written at start-up)
+#:   1 or 2 (ramp, then Switch On Disabled). Exact for those options; with a "stay" option
+#:   (5-8: ramp, then stay powered in Quick Stop Active, the shipped 6, which a release needs)
+#:   the ramp is category 1's and the end is category 2's: approximate.
+#: * 2, controlled stop, power kept: *halt* (bit 8) on Enable Operation, with 0x605D (written
+#:   at start-up) 2, ramp on the quick stop deceleration; the drive stays in Operation
+#:   Enabled, powered. Exact; CiA 402 gives halt no statusword acknowledgement but bit 10 once
+#:   stopped.
+STOP_CATEGORY_CONTROLWORD: dict[int, int] = {
+    0: int(Command.DISABLE_VOLTAGE),
+    1: int(Command.QUICK_STOP),
+    2: int(Command.ENABLE_OPERATION) | int(Controlword.HALT),
+}
+
+
+def controlword_stop_category(controlword: int) -> int | None:
+    """The IEC 60204-1 stop category a controlword asks (:data:`STOP_CATEGORY_CONTROLWORD`
+    read back), None for one that asks no stop."""
+    cmd = decode_command(controlword)
+    if cmd is Command.DISABLE_VOLTAGE:
+        return 0
+    if cmd is Command.QUICK_STOP:
+        return 1
+    if cmd is Command.ENABLE_OPERATION and controlword & Controlword.HALT:
+        return 2
+    return None
+
+
+def stop_confirmed(statusword: int, option: int, category: int | None = None) -> bool:
+    """Whether a drive's statusword confirms the STOP of stop ``category`` (None: not said, the
+    quick stop) under 0x605A ``option``: Quick Stop Active; for options that leave it (0–4:
+    coast, or ramp then Switch On Disabled) Switch On Disabled too. Category 0 (disable
+    voltage): Switch On Disabled. Category 2 (halt): Operation Enabled, the drive still
+    powered and not faulted (CiA 402 has no other acknowledgement of a halt), or Quick Stop
+    Active (a safety stop, the stop SRDO, took over)."""
+    state = drive_state(statusword)
+    if category == 0:
+        return state is DriveState.SWITCH_ON_DISABLED
+    if category == 2:
+        return state in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE)
+    if state is DriveState.QUICK_STOP_ACTIVE:
+        return True
+    return option <= int(QuickStopOption.SLOW_DOWN_ON_VOLTAGE_LIMIT) and (
+        state is DriveState.SWITCH_ON_DISABLED
+    )
+
+
+#: the manufacturer-specific object (0x2000-0x5FFF) that carries the release after a stop,
+#: which CiA 402 does not define: mapped into an RPDO / RxPDO beside the controlword's
+CLAMP_RELEASE_OBJECT = 0x2101
+
+
+class ClampRelease(IntEnum):
+    """Values of :data:`CLAMP_RELEASE_OBJECT` (UNSIGNED8; ``drivers.tables.StopRelease``'s):
+    what a drive stopped and still powered does next, after a clamp."""
+
+    HOLD = 0  # hold where stopped (the object's default: a drive never asked holds)
+    BACK_OFF = 1  # retract along the external torque measured, the configured distance
+    FLOAT = 2  # gravity-compensated, torque-free
 
 
 class NmtCommand(IntEnum):

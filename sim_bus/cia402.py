@@ -23,6 +23,13 @@ from ``cia402.eds_drive`` / ``eds_daq`` gives:
   Switch On Disabled → Ready To Switch On → Switched On → Operation Enabled; quick stop →
   Quick Stop Active, the arm braking per 0x605A (options 5–8 stay there; 1–4 go on to Switch
   On Disabled once the arm holds; 0, coast, is braked too: the plant has no free-wheel model);
+* **the stop reaction** the daemon's STOP carries (``drivers.cia402.STOP_CATEGORY_CONTROLWORD``):
+  the controlword's command is the IEC 60204-1 category the arm stops in (disable voltage 0,
+  quick stop 1, halt 2: the drive stays in Operation Enabled), and the release RPDO2
+  (manufacturer object 0x2101, one COB-ID every drive consumes) asks the release after a clamp
+  (back off, float), begun when the arm holds, by a drive still powered (Quick Stop Active, or
+  halted in Operation Enabled: not one in Switch On Disabled). Both go to
+  :meth:`SimNode.stop_reaction` / :meth:`SimNode.ask_release`, the native drives' own;
 * **synchronous TPDOs on SYNC** (transmission type 1..240 every that many SYNCs), each
   encoded by the struct codec compiled from the node's own PDO map. A SYNC of the wrong length
   for 0x1019 (0 bytes, or 1 with the counter) is ignored and counted, as CiA 301 says (EMCY
@@ -56,12 +63,14 @@ from drivers import DaqStatus, make_message
 from drivers.cia402 import (
     STATUSWORD_OF_STATE,
     Command,
+    Controlword,
     DriveState,
     NmtCommand,
     QuickStopOption,
     decode_command,
 )
 from drivers.cia402_codec import PdoCodec, compile_layout, compile_pdo
+from drivers.tables import StopRelease
 from rtdaemon.config import Config
 from sim_bus.controller import ControlMode
 from sim_bus.node import DAEMON_HEARTBEAT_CONSUMER_S, STOP_CATEGORY, SimNode
@@ -125,6 +134,11 @@ class Cia402SimNode(SimNode):
         self._hb_next: dict[int, int] = {}
         self.state: list[DriveState] = [DriveState.SWITCH_ON_DISABLED] * n
         self._rpdo_of: dict[int, tuple[int, PdoCodec]] = {}
+        #: the release RPDO2's COB-ID -> the drives consuming it (one COB-ID, every drive)
+        self._release_of: dict[int, list[tuple[int, PdoCodec]]] = {}
+        #: each drive's clamp release object (0x2101) as last received, and halted (category 2)
+        self.release_code = [0] * n
+        self._halted = [False] * n
         self._tpdos: dict[int, list[tuple[PdoCodec, int, list, int | None]]] = {}
         #: CANopen Safety: the stop SRDO's COB-IDs once configured, its watch and counts
         self._srdo_rx: tuple[int, int] | None = None
@@ -194,6 +208,14 @@ class Cia402SimNode(SimNode):
                 self.invalid_frames["wrong_length"] += 1
             elif self._nmt(self.drive_ids[j]) == _OPERATIONAL:
                 self._controlword(j, int(vals[0]))
+        elif can_id in self._release_of:
+            for j, codec in self._release_of[can_id]:
+                vals = codec.decode(msg.data)
+                if vals is None:
+                    self.invalid_frames["wrong_length"] += 1
+                    return
+                if self._nmt(self.drive_ids[j]) == _OPERATIONAL:
+                    self._on_release(j, int(vals[0]))
         elif self._srdo_rx is not None and can_id in self._srdo_rx:
             self._on_stop_srdo(msg)
         elif can_id == 0x000:
@@ -290,6 +312,11 @@ class Cia402SimNode(SimNode):
                 codec = compile_pdo(node.rpdo[1])
                 self._rpdo_of = {k: v for k, v in self._rpdo_of.items() if v[0] != j}
                 self._rpdo_of[codec.cob_id] = (j, codec)
+            for cob in list(self._release_of):
+                self._release_of[cob] = [r for r in self._release_of[cob] if r[0] != j]
+            if 2 in node.rpdo.map and node.rpdo[2].enabled and node.rpdo[2].map:
+                codec = compile_pdo(node.rpdo[2])
+                self._release_of.setdefault(codec.cob_id, []).append((j, codec))
             self._qs_option[j] = int(node.sdo[0x605A].raw)
             self._rated_mnm = float(node.sdo[0x6076].raw) or self._rated_mnm
         else:
@@ -390,15 +417,22 @@ class Cia402SimNode(SimNode):
         if cmd is Command.QUICK_STOP:
             if s is S.OPERATION_ENABLED:
                 self.state[j] = S.QUICK_STOP_ACTIVE
-                self._quick_stop(j)
+                self._quick_stop(j, 1)
             elif s in (S.READY_TO_SWITCH_ON, S.SWITCHED_ON):
                 self.state[j] = S.SWITCH_ON_DISABLED
             return
         if cmd is Command.DISABLE_VOLTAGE:
             self.state[j] = S.SWITCH_ON_DISABLED
+            if s is S.OPERATION_ENABLED:
+                self._quick_stop(j, 0)  # power off while running: a category 0 stop
             return
         if s is S.QUICK_STOP_ACTIVE:
             return  # only disable voltage leaves it (and the stay options keep it)
+        if cmd is Command.ENABLE_OPERATION and word & Controlword.HALT and s is S.OPERATION_ENABLED:
+            if not self._halted[j]:
+                self._halted[j] = True
+                self._quick_stop(j, 2)  # halt: ramp to standstill, stay powered (category 2)
+            return
         if cmd is Command.SHUTDOWN and s in (
             S.SWITCH_ON_DISABLED,
             S.SWITCHED_ON,
@@ -410,9 +444,26 @@ class Cia402SimNode(SimNode):
         elif cmd is Command.ENABLE_OPERATION and s in (S.SWITCHED_ON, S.READY_TO_SWITCH_ON):
             self.state[j] = S.OPERATION_ENABLED if s is S.SWITCHED_ON else s
 
-    def _quick_stop(self, j: int) -> None:
+    def _quick_stop(self, j: int, category: int) -> None:
+        """Drive ``j`` stops in ``category``: the arm brakes (the first drive's category wins)
+        unless the scenario ignores STOP, with the release its 0x2101 already asks."""
         self.quick_stops += 1
-        self.on_stop()  # the arm brakes (category 1) unless the scenario ignores STOP
+        code = self.release_code[j]
+        self.stop_reaction(category, StopRelease(code) if code in (1, 2) else None)
+
+    def _powered_stop(self, j: int) -> bool:
+        """Drive ``j`` stopped with its power stage on (what a release needs)."""
+        s = self.state[j]
+        return s is DriveState.QUICK_STOP_ACTIVE or (
+            s is DriveState.OPERATION_ENABLED and self._halted[j]
+        )
+
+    def _on_release(self, j: int, code: int) -> None:
+        """The release RPDO2 into drive ``j``'s 0x2101; asked of the arm when the drive is
+        stopped and powered (a drive in Switch On Disabled has no torque to release with)."""
+        self.release_code[j] = code
+        if code in (1, 2) and self._powered_stop(j):
+            self.ask_release(StopRelease(code))
 
     def inject_fault(self, node_id: int, code: int, register: int = 0x01) -> None:
         """A drive fault: EMCY ``code`` from ``node_id``, its drive in FAULT, the arm braking."""
@@ -477,11 +528,7 @@ class Cia402SimNode(SimNode):
             and self.cycle - self._srdo_seen_cycle >= self._srdo_sct_cycles
         ):
             self._srdo_safe_state("srdo_sct_expired")
-        plant = self.plant
-        tau = self._tau_gauge
-        np.subtract(plant.theta, plant.q, out=tau)
-        np.multiply(tau, self._K, out=tau)
-        reading = self.sensors.sample(plant.t_s, plant.theta, tau)
+        reading = self.sample_sensors()
         if self.bus is not None:
             lose = self._loss_draw
             if self._loss_p > 0.0:
@@ -554,6 +601,7 @@ class Cia402SimNode(SimNode):
             "drive_states": [s.name for s in self.state],
             "nmt_states": {str(n): self._nmt(n) for n in self.node_ids},
             "quick_stops": self.quick_stops,
+            "release_codes": list(self.release_code),
             "emcy_sent": self.emcy_sent,
             "sync_errors": self.sync_errors,
             "srdo_valid": self.srdo_valid,

@@ -461,10 +461,17 @@ class SimNode:
         """A valid STOP: brake from the next controller update (see module docstring), in the
         category its reaction byte asks (not said: :data:`STOP_CATEGORY`); a release it asks
         is begun once, when the arm holds (:meth:`_release`)."""
+        category, release = decode_reaction(int(values[3])) if len(values) > 3 else (None, None)
+        self.stop_reaction(category, release)
+
+    def stop_reaction(self, category: int | None, release: StopRelease | None = None) -> None:
+        """A valid STOP, however it came (this frame set's reaction byte, a CiA 402
+        controlword and release object): counted; brake in ``category`` (None:
+        :data:`STOP_CATEGORY`) unless already braking, and begin ``release`` once
+        (:meth:`ask_release`)."""
         self.stops_received += 1
         if self.stop_received_s is None:
             self.stop_received_s = self.plant.t_s
-        category, release = decode_reaction(int(values[3])) if len(values) > 3 else (None, None)
         if not self.scenario.obey_stop:
             return
         if self.brake_applied_s is None:
@@ -472,6 +479,13 @@ class SimNode:
             self.controller.brake(self.stop_category)
             self.brake_applied_s = self.plant.t_s  # the next update, at this plant time
             self.brake_reason = "stop"
+        self.ask_release(release)
+
+    def ask_release(self, release: StopRelease | None) -> None:
+        """A release asked after a stop (back off, float): taken once, the first wins; the
+        controller begins it when the arm holds. Hold (or None) asks nothing."""
+        if not self.scenario.obey_stop or self.brake_applied_s is None:
+            return
         if release in (StopRelease.BACK_OFF, StopRelease.FLOAT) and self.release_asked_s is None:
             self._release(release)
 
@@ -518,19 +532,27 @@ class SimNode:
         self.release_delta_q_rad = dq
         self.controller.release("back_off", dq, self.cfg.reaction.release_time_s)
 
-    def on_sync(self) -> None:
-        """Sample, transmit this cycle's frames, control, advance the plant one period."""
-        if self.brake_applied_s is None and self._heartbeat_expired():
-            # Checked before this SYNC's frames and controller update: its frames already say
-            # QUICK_STOP_ACTIVE and its update brakes, as for a STOP read before this SYNC.
-            self._lose_daemon("daemon_heartbeat_lost")
-        plant, codec, bus, fd = self.plant, self.codec, self.bus, self.fd
+    def sample_sensors(self) -> Any:
+        """The sensors at the current plant time (motor encoders, strain gauges), kept as the
+        last reading a release computes its back-off from (:meth:`_release`); every profile's
+        drives sample through this."""
+        plant = self.plant
         tau = self._tau_gauge
         np.subtract(plant.theta, plant.q, out=tau)
         np.multiply(tau, self._K, out=tau)
         reading = self.sensors.sample(plant.t_s, plant.theta, tau)
         np.copyto(self._last_gauge, reading.joint_torque_nm)
         np.copyto(self._last_theta, reading.theta_rad)
+        return reading
+
+    def on_sync(self) -> None:
+        """Sample, transmit this cycle's frames, control, advance the plant one period."""
+        if self.brake_applied_s is None and self._heartbeat_expired():
+            # Checked before this SYNC's frames and controller update: its frames already say
+            # QUICK_STOP_ACTIVE and its update brakes, as for a STOP read before this SYNC.
+            self._lose_daemon("daemon_heartbeat_lost")
+        codec, bus, fd = self.codec, self.bus, self.fd
+        reading = self.sample_sensors()
 
         braking = self.controller.mode is not ControlMode.FOLLOW or self.brake_applied_s is not None
         status = int(DriveStatus.QUICK_STOP_ACTIVE if braking else DriveStatus.OPERATION_ENABLED)

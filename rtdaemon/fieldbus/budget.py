@@ -163,7 +163,8 @@ def cia402_frames(cfg: Config, period_s: float, heartbeat_period_s: float) -> li
     byte), per drive the position TPDO (8 bytes) and the status TPDO (4), the DAQ's TPDOs
     (8 bytes per four joints, the last with the status byte; with ``cia402.srdo`` SRDO pairs,
     twice the frames), the quick-stop RPDO to every drive (2 bytes: counted every cycle, as the
-    STOP is while STOPPED; with SRDOs the stop SRDO pair too), the daemon's heartbeat and every
+    STOP is while STOPPED; with SRDOs the stop SRDO pair too) and the release RPDO2 all drives
+    consume (1 byte), the daemon's heartbeat and every
     node's (1 byte each, amortized over their periods)."""
     from rtdaemon.fieldbus.cia402 import DRIVE_TPDOS, daq_tpdos
 
@@ -181,6 +182,8 @@ def cia402_frames(cfg: Config, period_s: float, heartbeat_period_s: float) -> li
         else:
             frames.append(FrameLoad(length, False, 1.0, f"TPDO{k + 1} DAQ (sensor)"))
     frames.append(FrameLoad(2, False, float(n), "RPDO1 quick stop"))
+    # the release RPDO2 (0x2101, one COB-ID every drive consumes): in every STOP that asks one
+    frames.append(FrameLoad(1, False, 1.0, "RPDO2 release"))
     if c.srdo:  # the stop SRDO pair: every cycle while STOPPED (its refresh is rarer)
         frames.append(FrameLoad(2, False, 2.0, "SRDO stop pair"))
     frames.append(FrameLoad(1, False, period_s / heartbeat_period_s, "HEARTBEAT daemon"))

@@ -47,6 +47,17 @@ in the cycle it is called (the mask is the daemon's; on CANopen every drive stop
 drives' statusword must show Quick Stop Active (or, for 0x605A options 1–4, Switch On Disabled
 after it) within ``cia402.quick_stop_confirm_s``, else ``DRIVE_FAULT`` "quick stop not
 confirmed" names the drives.
+
+**The stop reaction** (:meth:`set_stop_reaction`, ``drivers.tables.encode_reaction``), in the
+frames of the STOP itself, no SDO at trip time: the stop category is the controlword's command
+(:data:`drivers.cia402.STOP_CATEGORY_CONTROLWORD`: 0 disable voltage, 1 quick stop, 2 halt on
+Enable Operation; confirmed by Switch On Disabled, Quick Stop Active, Operation Enabled or Quick
+Stop Active); the release after a clamp (back off, float), which CiA 402 does not define, is
+the manufacturer object 0x2101 "clamp release" (:data:`drivers.cia402.CLAMP_RELEASE_OBJECT`),
+mapped into every drive's RPDO2 (:data:`DRIVE_RELEASE_RPDO`) on one COB-ID all drives consume
+(:func:`release_cob_id`: 0x300 + the daemon's node id, a slot no device has), sent just before
+the controlwords in every STOP that asks a release. A reaction 0 (not said), or one that asks
+category 1 and no release, sends the STOP of before byte for byte.
 """
 
 from __future__ import annotations
@@ -64,8 +75,10 @@ import numpy as np
 from drivers import DaqStatus, DriveStatus, make_message
 from drivers.cia402 import (
     STATE_MASKS,
+    STOP_CATEGORY_CONTROLWORD,
     Command,
     DriveState,
+    HaltOption,
     NmtCommand,
     Od,
     QuickStopOption,
@@ -73,9 +86,10 @@ from drivers.cia402 import (
     emcy_error_name,
     next_command,
     sdo_abort_name,
+    stop_confirmed,
 )
 from drivers.cia402_codec import PdoCodec, PdoLayoutError, compile_layout, compile_pdo
-from drivers.tables import NmtState
+from drivers.tables import NmtState, StopRelease, decode_reaction
 from rtdaemon.config import Config
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity
 from rtdaemon.fieldbus.bus_errors import ErrorFrame, decode_error_frame
@@ -87,7 +101,10 @@ __all__ = [
     "own_frame_ids",
     "stop_frame_ids",
     "DAQ_TPDOS",
+    "DRIVE_RELEASE_RPDO",
     "DRIVE_RPDOS",
+    "HALT_OPTION",
+    "release_cob_id",
     "DRIVE_TPDOS",
     "Cia402Book",
     "Cia402Fieldbus",
@@ -103,6 +120,12 @@ DRIVE_TPDOS: tuple[tuple[tuple[int, int], ...], ...] = (
 )
 #: the drives' RPDO: the controlword alone (asynchronous: acted on when received)
 DRIVE_RPDOS: tuple[tuple[tuple[int, int], ...], ...] = (((Od.CONTROLWORD, 0),),)
+#: the drives' RPDO2: the clamp release (manufacturer object 0x2101), asynchronous, on one
+#: COB-ID every drive consumes (:func:`release_cob_id`): one frame per STOP, not n
+DRIVE_RELEASE_RPDO: tuple[tuple[int, int], ...] = ((Od.MANUFACTURER_CLAMP_RELEASE, 0),)
+#: 0x605D written at start-up: a halt (category 2) ramps on the quick stop deceleration, as a
+#: quick stop does, and stays powered in Operation Enabled
+HALT_OPTION = HaltOption.SLOW_DOWN_ON_QUICK_STOP_RAMP
 #: the DAQ's TPDOs: joint torques 1–4, then 5–7 and the DAQ status (dcra7; n joints: ceil
 #: (n / 4) PDOs, the status in the last)
 DAQ_TORQUE_OBJECT = int(Od.MANUFACTURER_JOINT_TORQUE)
@@ -163,6 +186,13 @@ _STATUS_OF_LOW_BYTE = _status_table()
 _ = STATE_MASKS  # the table above is Table 30 (drivers.cia402.STATE_MASKS), expanded
 
 
+def release_cob_id(daemon_node_id: int) -> int:
+    """The COB-ID of the drives' release RPDO2: 0x300 + the daemon's node id (RPDO2 of a node
+    no device has, in CiA 301's predefined set), one producer (the daemon), every drive a
+    consumer."""
+    return 0x300 + daemon_node_id
+
+
 def own_frame_ids(cfg: Config) -> frozenset[int]:
     """The COB-IDs only the daemon sends on a cia402 bus: NMT, SYNC, its heartbeat and the
     drives' RPDOs (what a replay of its log takes as the daemon's own frames)."""
@@ -171,12 +201,14 @@ def own_frame_ids(cfg: Config) -> frozenset[int]:
     rpdos = {
         0x200 + 0x100 * k + j for k in range(len(DRIVE_RPDOS)) for j in range(1, cfg.n_joints + 1)
     }
-    return frozenset({0x000, 0x080, 0x700 + c.daemon_node_id, *rpdos, *srdo})
+    release = release_cob_id(c.daemon_node_id)
+    return frozenset({0x000, 0x080, 0x700 + c.daemon_node_id, *rpdos, release, *srdo})
 
 
 def stop_frame_ids(cfg: Config) -> frozenset[int]:
-    """The COB-IDs the STOP goes out on (the drives' controlword RPDOs)."""
-    return frozenset(0x200 + j for j in range(1, cfg.n_joints + 1))
+    """The COB-IDs the STOP goes out on (the drives' controlword RPDOs, the release RPDO)."""
+    ids = {0x200 + j for j in range(1, cfg.n_joints + 1)}
+    return frozenset({*ids, release_cob_id(cfg.cia402.daemon_node_id)})
 
 
 class Cia402Rejection:
@@ -188,16 +220,9 @@ class Cia402Rejection:
     SRDO_INVALID = "srdo_invalid"
 
 
-def quick_stop_confirmed(statusword: int, option: int) -> bool:
-    """Whether a drive's statusword confirms a quick stop under 0x605A ``option``: Quick Stop
-    Active; for options that leave it (0–4: coast, or ramp then Switch On Disabled) Switch On
-    Disabled too."""
-    state = drive_state(statusword)
-    if state is DriveState.QUICK_STOP_ACTIVE:
-        return True
-    return option <= int(QuickStopOption.SLOW_DOWN_ON_VOLTAGE_LIMIT) and (
-        state is DriveState.SWITCH_ON_DISABLED
-    )
+def quick_stop_confirmed(statusword: int, option: int, category: int | None = None) -> bool:
+    """:func:`drivers.cia402.stop_confirmed` (kept here by its old name)."""
+    return stop_confirmed(statusword, option, category)
 
 
 class Cia402Book:
@@ -474,6 +499,14 @@ class Cia402Fieldbus:
         self._stamp = [0.0] * self.book.n_sources  # msg.timestamp of each source's PDO
         self._rpdo_ids: list[int] = []
         self._cw_codecs: list[PdoCodec] = []
+        #: the release RPDO2 (every drive consumes one COB-ID) and what the STOP now carries:
+        #: the controlword of the category asked, the release frame (None: none asked)
+        self._release_cob = release_cob_id(self.daemon_node_id)
+        self._release_codec: PdoCodec | None = None
+        self._stop_word = int(Command.QUICK_STOP)
+        self._stop_category: int | None = None
+        self._release_data: bytes | None = None
+        self.stop_reaction = 0
         self._codecs: dict[str, PdoCodec] = {}
         #: the cycle of the first quick stop sent (None: none yet)
         self._stop_cycle: int | None = None
@@ -650,6 +683,7 @@ class Cia402Fieldbus:
             self._download(node_id, 0x1016, 1, struct.pack("<I", consumer))
             if node_id != self.daq_id:
                 self._download(node_id, 0x605A, 0, struct.pack("<h", self.qs_option))
+                self._download(node_id, 0x605D, 0, struct.pack("<h", int(HALT_OPTION)))
         # the DAQ's torque resolution
         raw = self._upload(self.daq_id, DAQ_RESOLUTION_OBJECT, 0)
         self._daq_nm_per_lsb = struct.unpack_from("<H", raw)[0] * 1e-3
@@ -733,6 +767,8 @@ class Cia402Fieldbus:
                 for k, objs in enumerate(DRIVE_RPDOS):
                     cob = 0x200 + 0x100 * k + node_id
                     plan.append((node_id, node.rpdo[k + 1], objs, RPDO_ASYNC, cob))
+                release = node.rpdo[len(DRIVE_RPDOS) + 1]
+                plan.append((node_id, release, DRIVE_RELEASE_RPDO, RPDO_ASYNC, self._release_cob))
         return plan
 
     def _lay_out(self) -> None:
@@ -768,6 +804,11 @@ class Cia402Fieldbus:
                 self._rpdo_ids.append(cw.cob_id)
                 for codec in (pos, st, cw):
                     mapping[f"0x{codec.cob_id:03X}"] = list(codec.names)
+                # the release RPDO2: one COB-ID, the same layout on every drive
+                self._release_codec = compile_pdo(node.rpdo[len(DRIVE_RPDOS) + 1])
+            if self._release_codec is not None:
+                rel = self._release_codec
+                mapping[f"0x{rel.cob_id:03X} (every drive)"] = list(rel.names)
             first = 0
             for k in range(len(self._daq_pdos)):
                 codec = compile_pdo(self.daq.tpdo[k + 1])
@@ -787,7 +828,7 @@ class Cia402Fieldbus:
             route[0x080 + node_id] = (_R_EMCY, node_id, None)
             route[0x700 + node_id] = (_R_HB, node_id, None)
         srdo_own = SRDO_STOP_COB_IDS if self.srdo else ()
-        for cob in (0x000, 0x080, self._hb_id, *self._rpdo_ids, *srdo_own):
+        for cob in (0x000, 0x080, self._hb_id, *self._rpdo_ids, self._release_cob, *srdo_own):
             route[cob] = (_R_MASTER, 0, None)
         for node_id in range(1, 128):
             route.setdefault(0x580 + node_id, (_R_SDO, node_id, None))
@@ -881,7 +922,12 @@ class Cia402Fieldbus:
             book.accept_error_frame(can_id, msg.data)
             return False
         if not msg.is_rx and self._drop_local:
-            if can_id == 0x080 or can_id == self._hb_id or can_id in self._rpdo_ids:
+            if (
+                can_id == 0x080
+                or can_id == self._hb_id
+                or can_id in self._rpdo_ids
+                or can_id == self._release_cob
+            ):
                 book.own_echoes += 1
             else:
                 book.reject(Rejection.OWN_FRAME, can_id)
@@ -1098,8 +1144,10 @@ class Cia402Fieldbus:
         first quick stop was sent, counted from the cycle after it: its TPDOs answer the next
         SYNC)."""
         book = self.book
-        opt = self.qs_option
-        late = [j + 1 for j in range(self.n) if not quick_stop_confirmed(book.statusword[j], opt)]
+        opt, cat = self.qs_option, self._stop_category
+        late = [
+            j + 1 for j in range(self.n) if not quick_stop_confirmed(book.statusword[j], opt, cat)
+        ]
         if not late:
             self._stop_confirmed = True
             return
@@ -1118,11 +1166,28 @@ class Cia402Fieldbus:
                 },
             )
 
+    def set_stop_reaction(self, reaction: int) -> None:
+        """The reaction every following STOP carries (``drivers.tables.encode_reaction``): the
+        category as the controlword's command, a release in the release RPDO2 (module
+        docstring). 0, not said: the quick stop of before, nothing more."""
+        category, release = decode_reaction(int(reaction))
+        self.stop_reaction = int(reaction)
+        self._stop_category = category
+        self._stop_word = STOP_CATEGORY_CONTROLWORD[1 if category is None else category]
+        codec = self._release_codec
+        if release is StopRelease.NONE or codec is None:
+            self._release_data = None
+        else:
+            self._release_data = codec.encode(int(release))
+
     def write_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
-        """Quick stop (controlword 0x0002) to every drive by RPDO; the confirmation is
-        judged from the statuswords (module docstring)."""
+        """The STOP to every drive by RPDO: the release RPDO2 first when one is asked, then the
+        controlword of the category asked (quick stop, 0x0002, when none is); the confirmation
+        is judged from the statuswords (module docstring)."""
         ok = True
-        word = int(Command.QUICK_STOP)
+        word = self._stop_word
+        if self._release_data is not None:
+            ok = self._put(self._release_cob, self._release_data)
         for j in range(self.n):
             ok = self._controlword(j, word) and ok
         if self.srdo:
@@ -1140,12 +1205,16 @@ class Cia402Fieldbus:
         return ok
 
     def is_stop(self, ident: int) -> bool:
-        return ident in self._rpdo_ids or (self.srdo and ident in SRDO_STOP_COB_IDS)
+        return (
+            ident in self._rpdo_ids
+            or ident == self._release_cob
+            or (self.srdo and ident in SRDO_STOP_COB_IDS)
+        )
 
     def drives_quick_stopped(self) -> bool:
         book = self.book
-        opt = self.qs_option
-        return all(quick_stop_confirmed(w, opt) for w in book.statusword)
+        opt, cat = self.qs_option, self._stop_category
+        return all(quick_stop_confirmed(w, opt, cat) for w in book.statusword)
 
     def describe(self) -> dict[str, Any]:
         rep = self.start_report

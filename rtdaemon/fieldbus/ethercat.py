@@ -10,9 +10,10 @@ Start-up (:meth:`EthercatFieldbus.start`, every failure a :class:`StartReport` t
    product code and revision of ``ethercat.drive_identity`` / ``daq_identity``;
 2. PRE-OP; the identity again over CoE (0x1018:1-3), the PDO mapping written over CoE (SDO
    downloads, the mapping objects emptied, filled, then assigned): each drive RxPDO 0x1600 =
-   controlword 0x6040, TxPDO 0x1A00 = statusword 0x6041, position 0x6064, velocity 0x606C,
-   torque actual 0x6077; the DAQ TxPDO 0x1A00 = status 0x6010 and the joint torques
-   0x6000:1..n (mN m); the quick stop option code 0x605A on every drive;
+   controlword 0x6040 and RxPDO 0x1601 = clamp release 0x2101 (manufacturer object, 8 bits),
+   TxPDO 0x1A00 = statusword 0x6041, position 0x6064, velocity 0x606C, torque actual 0x6077;
+   the DAQ TxPDO 0x1A00 = status 0x6010 and the joint torques 0x6000:1..n (mN m); the quick
+   stop option code 0x605A and the halt option code 0x605D on every drive;
 3. ``config_map`` (SOEM reads the mapping back over CoE, complete access): the image sizes and
    the expected working counter (3 per drive: outputs written and inputs read; 1 for the
    DAQ) are checked against what this mapping makes;
@@ -40,6 +41,12 @@ controlword of the output image in the cycle that decides it; the next exchange 
 period later at most, as a CAN STOP reaches the drives before the next SYNC). Every drive must
 report Quick Stop Active within ``ethercat.quick_stop_confirm_cycles`` cycles, else a
 ``DRIVE_FAULT`` "quick stop not confirmed" naming the drives and their statuswords.
+The reaction (:meth:`~EthercatFieldbus.set_stop_reaction`) rides in the same image: the stop
+category as the controlword's command (``drivers.cia402.STOP_CATEGORY_CONTROLWORD``: disable
+voltage, quick stop, halt; confirmed as on CANopen,
+:func:`drivers.cia402.stop_confirmed`), the release in each drive's 0x2101 byte. A reaction 0
+(not said) writes the quick stop of before and a release byte 0 (hold: what a drive never
+asked does).
 :meth:`~EthercatFieldbus.write_heartbeat` sends nothing: on EtherCAT the process data itself is
 the master's life sign (the subdevices' SM watchdog drops them to SAFE-OP when it stops).
 
@@ -61,14 +68,19 @@ import numpy as np
 
 from drivers import DriveStatus
 from drivers.cia402 import (
+    CLAMP_RELEASE_OBJECT,
     STATE_MASKS,
+    STOP_CATEGORY_CONTROLWORD,
     Command,
     DriveState,
+    HaltOption,
     QuickStopOption,
     drive_state,
     emcy_error_name,
     next_command,
+    stop_confirmed,
 )
+from drivers.tables import decode_reaction
 from rtdaemon.config import Config
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity
 from rtdaemon.fieldbus.collect import Rejection
@@ -99,6 +111,10 @@ DAQ_STATUS = 0x6010
 DAQ_TORQUE_SCALE_NM = 1e-3
 #: the drive objects the profile maps (CiA 402)
 DRIVE_RXPDO = (0x60400010,)
+#: the second RxPDO: the clamp release (manufacturer object 0x2101, UNSIGNED8)
+DRIVE_RELEASE_RXPDO = ((CLAMP_RELEASE_OBJECT << 16) | 0x08,)
+#: 0x605D written at start-up: a halt (category 2) ramps as a quick stop does, stays powered
+HALT_OPTION = HaltOption.SLOW_DOWN_ON_QUICK_STOP_RAMP
 DRIVE_TXPDO = (0x60410010, 0x60640020, 0x606C0020, 0x60770010)
 
 _DRIVE_STATUS = {
@@ -131,8 +147,9 @@ _ = STATE_MASKS  # drive_status_table expands Table 30 (drivers.cia402.STATE_MAS
 
 def image_dtypes(n: int) -> tuple[np.dtype, np.dtype]:
     """The process image as NumPy structured dtypes (outputs, inputs), packed little-endian in
-    line order: n drives, then the DAQ (inputs only)."""
-    out = np.dtype([("controlword", "<u2", (n,))])
+    line order: n drives (outputs: controlword, then the release byte), then the DAQ (inputs
+    only)."""
+    out = np.dtype([("drive", np.dtype([("controlword", "<u2"), ("release", "u1")]), (n,))])
     drive = np.dtype(
         [("statusword", "<u2"), ("position", "<i4"), ("velocity", "<i4"), ("torque", "<i2")]
     )
@@ -336,7 +353,15 @@ class EthercatFieldbus:
         self._in_raw = bytearray(in_dt.itemsize)
         self._out = np.frombuffer(self._out_raw, dtype=out_dt)
         self._in = np.frombuffer(self._in_raw, dtype=in_dt)
-        self._controlword = self._out["controlword"][0]
+        self._controlword = self._out["drive"][0]["controlword"]
+        self._release = self._out["drive"][0]["release"]
+        #: per drive output bytes (controlword, release)
+        self._out_per_drive = out_dt["drive"].base.itemsize
+        #: what the STOP writes: the controlword of the category asked, the release byte
+        self._stop_word = int(Command.QUICK_STOP)
+        self._stop_category: int | None = None
+        self._stop_release = 0
+        self.stop_reaction = 0
         drive = self._in["drive"][0]
         self._statusword = drive["statusword"]
         self._position = drive["position"]
@@ -454,17 +479,18 @@ class EthercatFieldbus:
                     subdevice=k + 1,
                 )
         for j in range(n):
-            self._map(j, 0x1C12, 0x1600, DRIVE_RXPDO)
-            self._map(j, 0x1C13, 0x1A00, DRIVE_TXPDO)
+            self._map(j, 0x1C12, ((0x1600, DRIVE_RXPDO), (0x1601, DRIVE_RELEASE_RXPDO)))
+            self._map(j, 0x1C13, ((0x1A00, DRIVE_TXPDO),))
             self._sdo_write(j, 0x605A, 0, int(self.qs_option).to_bytes(2, "little", signed=True))
+            self._sdo_write(j, 0x605D, 0, int(HALT_OPTION).to_bytes(2, "little", signed=True))
         daq = (DAQ_STATUS << 16 | 0x10,) + tuple(
             (DAQ_TORQUE << 16) | ((k + 1) << 8) | 0x20 for k in range(n)
         )
-        self._map(n, 0x1C13, 0x1A00, daq)
+        self._map(n, 0x1C13, ((0x1A00, daq),))
         size = m.config_map()
         self.expected_wkc = int(m.expected_wkc)
         out_dt, in_dt = image_dtypes(n)
-        want_sizes = [(2, 12)] * n + [(0, in_dt.itemsize - 12 * n)]
+        want_sizes = [(self._out_per_drive, 12)] * n + [(0, in_dt.itemsize - 12 * n)]
         sizes = [(len(s.output), len(s.input)) for s in self.slaves]
         if sizes != want_sizes or self.expected_wkc != 3 * n + 1:
             raise _StartError(
@@ -578,15 +604,18 @@ class EthercatFieldbus:
                 subindex=sub,
             ) from None
 
-    def _map(self, k: int, assign: int, pdo: int, entries: tuple[int, ...]) -> None:
-        """One PDO mapped over CoE: assignment and mapping emptied, entries, counts back."""
+    def _map(self, k: int, assign: int, pdos: tuple[tuple[int, tuple[int, ...]], ...]) -> None:
+        """PDOs mapped over CoE and assigned in order: assignment and mappings emptied,
+        entries, counts back."""
         self._sdo_write(k, assign, 0, b"\x00")
-        self._sdo_write(k, pdo, 0, b"\x00")
-        for i, e in enumerate(entries):
-            self._sdo_write(k, pdo, i + 1, _pack_u(e, 4))
-        self._sdo_write(k, pdo, 0, bytes([len(entries)]))
-        self._sdo_write(k, assign, 1, _pack_u(pdo, 2))
-        self._sdo_write(k, assign, 0, b"\x01")
+        for pdo, entries in pdos:
+            self._sdo_write(k, pdo, 0, b"\x00")
+            for i, e in enumerate(entries):
+                self._sdo_write(k, pdo, i + 1, _pack_u(e, 4))
+            self._sdo_write(k, pdo, 0, bytes([len(entries)]))
+        for i, (pdo, _) in enumerate(pdos):
+            self._sdo_write(k, assign, i + 1, _pack_u(pdo, 2))
+        self._sdo_write(k, assign, 0, bytes([len(pdos)]))
 
     # ------------------------------------------------------------------ the exchange
 
@@ -594,8 +623,9 @@ class EthercatFieldbus:
         m = self.master
         if self._out_dirty:
             self._out_bytes = bytes(self._out_raw)
+            w = self._out_per_drive
             for j, s in enumerate(self.slaves[: self.n]):
-                s.output = self._out_bytes[2 * j : 2 * j + 2]
+                s.output = self._out_bytes[w * j : w * j + w]
             self._out_dirty = False
         m.send_processdata()
         self.wkc = int(m.receive_processdata(self._timeout_us))
@@ -787,11 +817,8 @@ class EthercatFieldbus:
 
     def _judge_quick_stop(self) -> None:
         stat = self._statusword
-        late = [
-            j + 1
-            for j in range(self.n)
-            if drive_state(int(stat[j])) is not DriveState.QUICK_STOP_ACTIVE
-        ]
+        opt, cat = self.qs_option, self._stop_category
+        late = [j + 1 for j in range(self.n) if not stop_confirmed(int(stat[j]), opt, cat)]
         if not late:
             self._stop_confirmed = True
             return
@@ -811,13 +838,30 @@ class EthercatFieldbus:
 
     # ------------------------------------------------------------------ send
 
+    def set_stop_reaction(self, reaction: int) -> None:
+        """The reaction every following STOP carries (``drivers.tables.encode_reaction``): the
+        category as the controlword's command, the release in the 0x2101 byte (module
+        docstring). 0, not said: quick stop, release byte 0."""
+        category, release = decode_reaction(int(reaction))
+        self.stop_reaction = int(reaction)
+        self._stop_category = category
+        self._stop_word = STOP_CATEGORY_CONTROLWORD[1 if category is None else category]
+        self._stop_release = int(release)
+        if self._stop_cycle is not None:
+            self._put_stop()
+
+    def _put_stop(self) -> None:
+        self._controlword[:] = self._stop_word
+        self._release[:] = self._stop_release
+        self._out_dirty = True
+
     def write_stop(self, reason_code: int, joint_mask: int, trip_cycle: int) -> bool:
-        """Quick stop in every drive's controlword (the whole line stops: a collision anywhere
-        stops the arm); the next exchange carries it."""
+        """The STOP in every drive's outputs (the whole line stops: a collision anywhere
+        stops the arm): the controlword of the category asked (quick stop when none is) and
+        the release byte; the next exchange carries it."""
         if self._stop_cycle is None:
             self._stop_cycle = self._cycle
-            self._controlword[:] = int(Command.QUICK_STOP)
-            self._out_dirty = True
+            self._put_stop()
         return self.started
 
     def write_heartbeat(self, nmt_state: int) -> bool:
@@ -828,9 +872,8 @@ class EthercatFieldbus:
         return ident == AUDIT_OUTPUT_ID
 
     def drives_quick_stopped(self) -> bool:
-        return self.started and all(
-            drive_state(int(w)) is DriveState.QUICK_STOP_ACTIVE for w in self._statusword
-        )
+        opt, cat = self.qs_option, self._stop_category
+        return self.started and all(stop_confirmed(int(w), opt, cat) for w in self._statusword)
 
     def describe(self) -> dict[str, Any]:
         rep = self.start_report

@@ -15,7 +15,12 @@ ETG.1000.4:
 
 A process-data frame (a logical datagram that reached the subdevices in OP) is one cycle of the
 robot (:class:`Robot`): the drives take their controlword (CiA 402 state machine, quick stop
-option 0x605A), the arm behind them (:class:`sim_bus.node.SimNode` without a bus: the same
+option 0x605A; the stop category it asks, ``drivers.cia402.STOP_CATEGORY_CONTROLWORD``:
+disable voltage 0, quick stop 1, halt 2) and their clamp release byte (manufacturer object
+0x2101, RxPDO 0x1601: back off or float, begun by the arm once it holds, asked by a drive
+stopped and still powered), both performed by :meth:`sim_bus.node.SimNode.stop_reaction` /
+:meth:`~sim_bus.node.SimNode.ask_release`, the CAN drives' own; the arm behind them
+(:class:`sim_bus.node.SimNode` without a bus: the same
 flexible-joint plant, controller, contacts, sensors and ground truth as on CAN) is sampled and
 advanced one period, and every subdevice's inputs are latched for the next frame (a subdevice
 answers a frame with the inputs it latched before it, as an ESC does; the daemon sees cycle
@@ -49,12 +54,16 @@ import numpy as np
 
 from drivers import DaqStatus
 from drivers.cia402 import (
+    CLAMP_RELEASE_OBJECT,
     STATUSWORD_OF_STATE,
     Command,
+    Controlword,
     DriveState,
+    HaltOption,
     QuickStopOption,
     decode_command,
 )
+from drivers.tables import StopRelease
 from sim_bus.ecat.datagram import ETH_HEADER_SIZE, ETHERTYPE, HEADER, WKC, Cmd, DatagramError, walk
 from sim_bus.ecat.esc import (
     AL_SM_WATCHDOG,
@@ -135,6 +144,8 @@ def drive_od(ident: Identity, counts_per_rev: int, rated_torque_mnm: int) -> Obj
     od.add(0x1008, 0, "s", ident.name.encode("ascii"))
     od.add_array(0x1018, "I", [ident.vendor_id, ident.product_code, ident.revision, ident.serial])
     od.add_array(0x1600, "I", [0x60400010], writable=True, capacity=8)
+    # the clamp release's RxPDO: not in the default assignment (0x1C12), the daemon assigns it
+    od.add_array(0x1601, "I", [(CLAMP_RELEASE_OBJECT << 16) | 0x08], writable=True, capacity=8)
     od.add_array(
         0x1A00, "I", [0x60410010, 0x60640020, 0x606C0020, 0x60770010], writable=True, capacity=8
     )
@@ -145,6 +156,8 @@ def drive_od(ident: Identity, counts_per_rev: int, rated_torque_mnm: int) -> Obj
     od.add(0x6040, 0, "H", 0, writable=True)
     od.add(0x6041, 0, "H", STATUSWORD_OF_STATE[DriveState.SWITCH_ON_DISABLED])
     od.add(0x605A, 0, "h", int(QuickStopOption.SLOW_DOWN_ON_QUICK_STOP_RAMP_STAY), writable=True)
+    od.add(0x605D, 0, "h", int(HaltOption.SLOW_DOWN_ON_SLOW_DOWN_RAMP), writable=True)
+    od.add(CLAMP_RELEASE_OBJECT, 0, "B", 0, writable=True)  # 0 hold, 1 back off, 2 float
     od.add(0x6060, 0, "b", 8, writable=True)  # cyclic synchronous position
     od.add(0x6061, 0, "b", 8)
     od.add(0x6064, 0, "i", 0)
@@ -206,26 +219,45 @@ class Drive:
         self.state = DriveState.SWITCH_ON_DISABLED
         self.ignore_quick_stop = False
         self.quick_stops = 0
+        #: stopped by disable voltage while running (category 0), halted (category 2)
+        self.disabled_running = False
+        self.halted = False
 
-    def command(self, robot_braking: bool) -> bool:
-        """Apply the controlword; True when a quick stop was commanded this cycle."""
+    def command(self, robot_braking: bool) -> int | None:
+        """Apply the controlword; the stop category it commands this cycle (None: none)."""
         od = self.esc.od
-        cmd = decode_command(int(od.get(0x6040, 0)))
-        s, qs = self.state, False
+        word = int(od.get(0x6040, 0))
+        cmd = decode_command(word)
+        s, qs = self.state, None
         if s == DriveState.FAULT:
             if cmd == Command.FAULT_RESET:
                 s = DriveState.SWITCH_ON_DISABLED
                 od.set(0x603F, 0, 0)
                 od.set(0x1001, 0, 0)
         elif cmd == Command.DISABLE_VOLTAGE:
-            s = DriveState.SWITCH_ON_DISABLED
+            if self.ignore_quick_stop and s == DriveState.OPERATION_ENABLED:
+                pass
+            else:
+                if s == DriveState.OPERATION_ENABLED:
+                    self.disabled_running = True  # power off while running: category 0
+                if self.disabled_running:
+                    qs = 0
+                s = DriveState.SWITCH_ON_DISABLED
         elif cmd == Command.QUICK_STOP:
             if s in (DriveState.OPERATION_ENABLED, DriveState.QUICK_STOP_ACTIVE):
-                qs = True
+                qs = 1
                 if not self.ignore_quick_stop:
                     s = DriveState.QUICK_STOP_ACTIVE
             elif s in (DriveState.READY_TO_SWITCH_ON, DriveState.SWITCHED_ON):
                 s = DriveState.SWITCH_ON_DISABLED
+        elif (
+            cmd == Command.ENABLE_OPERATION
+            and word & Controlword.HALT
+            and s == DriveState.OPERATION_ENABLED
+        ):
+            qs = 2  # halt: ramp to standstill, stay powered in Operation Enabled
+            if not self.ignore_quick_stop:
+                self.halted = True
         elif cmd == Command.SHUTDOWN and s in (
             DriveState.SWITCH_ON_DISABLED,
             DriveState.SWITCHED_ON,
@@ -238,12 +270,28 @@ class Drive:
             s = DriveState.SWITCHED_ON  # disable operation
         elif cmd == Command.ENABLE_OPERATION and s == DriveState.SWITCHED_ON:
             s = DriveState.OPERATION_ENABLED
-        if robot_braking and s == DriveState.OPERATION_ENABLED and not self.ignore_quick_stop:
+        if (
+            robot_braking
+            and s == DriveState.OPERATION_ENABLED
+            and not self.ignore_quick_stop
+            and not self.halted
+        ):
             s = DriveState.QUICK_STOP_ACTIVE  # the drive's own stop reaction (watchdog)
         self.state = s
-        if qs:
+        if qs is not None:
             self.quick_stops += 1
+            if self.ignore_quick_stop:
+                return None
         return qs
+
+    def release_asked(self) -> StopRelease | None:
+        """The release its 0x2101 asks, when the drive is stopped and still powered (Quick Stop
+        Active, or halted in Operation Enabled); None otherwise (or for hold)."""
+        powered = self.state == DriveState.QUICK_STOP_ACTIVE or (
+            self.halted and self.state == DriveState.OPERATION_ENABLED
+        )
+        code = int(self.esc.od.get(CLAMP_RELEASE_OBJECT, 0))
+        return StopRelease(code) if powered and code in (1, 2) else None
 
     def fault(self, code: int) -> None:
         """A drive fault: EMCY, then the Fault state (its brake closes)."""
@@ -275,11 +323,7 @@ class Robot:
         self._clip = np.zeros(self.n, dtype=bool)
 
     def sample(self) -> Any:
-        node, plant = self.node, self.node.plant
-        tau = node._tau_gauge
-        np.subtract(plant.theta, plant.q, out=tau)
-        np.multiply(tau, node._K, out=tau)
-        return node.sensors.sample(plant.t_s, plant.theta, tau)
+        return self.node.sample_sensors()
 
     def braking(self) -> bool:
         return self.node.brake_applied_s is not None
@@ -432,6 +476,8 @@ class Line:
         was_running = robot.running
         in_op = [esc.al_state == AlState.OP for esc in self.escs]
         quick_stop = False
+        category: int | None = None
+        release: StopRelease | None = None
         for d, op in zip(self.drives, in_op, strict=False):
             if op and d.esc.outputs_fresh:
                 d.esc.outputs_to_od()
@@ -439,9 +485,16 @@ class Line:
             if not op and d.state == DriveState.OPERATION_ENABLED:
                 d.state = DriveState.QUICK_STOP_ACTIVE  # outputs invalid: the drive stops
                 quick_stop = True
-            quick_stop |= d.command(robot.braking())
+            cat = d.command(robot.braking())
+            if cat is not None:
+                quick_stop = True
+                category = cat if category is None else category
+            asked = d.release_asked()
+            release = asked if release is None else release
         if quick_stop:
-            node.on_stop()
+            node.stop_reaction(category, release)  # the first stop's category wins
+        elif release is not None:
+            node.ask_release(release)
         if not robot.running and all(d.state == DriveState.OPERATION_ENABLED for d in self.drives):
             robot.running = True
         if any(d.state == DriveState.FAULT for d in self.drives) and not robot.braking():

@@ -66,7 +66,7 @@ def test_the_raw_bus_log_holds_every_cycles_images(demo):
     assert len(outs) == len(ins) > 800  # one pair per exchange (the trip is at ~874)
     # the STOP: quick stop (0x0002) in every controlword from one exchange on, and every
     # drive's statusword Quick Stop Active (0x0217) by the end
-    stopped = outs["controlword"] == 0x0002
+    stopped = outs["drive"]["controlword"] == 0x0002
     assert stopped.any() and (stopped.all(axis=1) == stopped.any(axis=1)).all()
     assert (ins["drive"]["statusword"][-1] == 0x0217).all()
 

@@ -73,5 +73,6 @@ def test_statusword_table_and_image_layout() -> None:
     assert t[0x17] == DriveStatus.QUICK_STOP_ACTIVE
     assert t[0x18] == DriveStatus.FAULT and t[0x40] == DriveStatus.SWITCH_ON_DISABLED
     out, inp = image_dtypes(7)
-    # what config_map builds from the CoE mapping: 7 x 2 bytes out; 7 x 12 + 2 + 7 x 4 in
-    assert (out.itemsize, inp.itemsize) == (14, 114)
+    # what config_map builds from the CoE mapping: 7 x (2 + 1) bytes out (controlword, clamp
+    # release 0x2101); 7 x 12 + 2 + 7 x 4 in
+    assert (out.itemsize, inp.itemsize) == (21, 114)
