@@ -172,8 +172,8 @@ def run_in_netns(what: What, profile: str, options: dict[str, Any]) -> dict:
 #: EtherCAT's EtherType (the frames on the veth pair)
 ETHERTYPE_ECAT = 0x88A4
 #: the probe's frame: Ethernet header, EtherCAT header, one LRW datagram (10-byte header, the
-#: dcra7 line's 14-byte output and 114-byte input images, 2-byte WKC)
-PROBE_FRAME_BYTES = 14 + 2 + 10 + 14 + 114 + 2
+#: dcra7 line's 135 bytes of process data as `rtdaemon check-config` gives them, 2-byte WKC)
+PROBE_FRAME_BYTES = 14 + 2 + 10 + 135 + 2
 #: a packet socket's pkttype for a frame this host sent (linux/if_packet.h PACKET_OUTGOING)
 _PACKET_OUTGOING = 4
 
@@ -304,6 +304,8 @@ def _realtime_medians(rounds: list[dict]) -> dict:
         "lateness_max_us": med(lambda r: r["lateness_us"]["max"]),
         "cpu_p50_us": med(lambda r: r["cpu_us"]["p50"]),
         "cpu_p99_us": med(lambda r: r["cpu_us"]["p99"]),
+        "work_p50_us": med(lambda r: r["work_us"]["p50"]),
+        "work_p99_us": med(lambda r: r["work_us"]["p99"]),
         "trace_rows": med(lambda r: r["trace_rows"]),
         "trace_rows_pct": med(lambda r: 100.0 * r["trace_rows"] / max(1, r["cycles_run"])),
         "trace_rows_lost": med(lambda r: r["trace_rows_lost"]),
@@ -451,7 +453,7 @@ def format_realtime_table(result: dict) -> str:
         f"{'off' if o['no_frame_log'] else 'on'}; medians of the rounds",
         _load_line(result),
         f"{'profile':9} {'run':>7} {'due':>7} {'skipped':>7} {'misses':>7} {'miss %':>6} "
-        f"{'late p50':>8} {'late p99':>8} {'late max':>9} {'cpu p50':>7} {'rows %':>6} "
+        f"{'late p50':>8} {'late p99':>8} {'late max':>9} {'work p50':>8} {'rows %':>6} "
         f"{'rows lost':>9}",
     ]
     for name, row in result["profiles"].items():
@@ -464,7 +466,7 @@ def format_realtime_table(result: dict) -> str:
             f"{_f(m['cycles_skipped'], 7, 0)} {_f(m['deadline_misses'], 7, 0)} "
             f"{_f(m['deadline_miss_pct'], 6)} {_f(m['lateness_p50_us'], 8)} "
             f"{_f(m['lateness_p99_us'], 8)} {_f(m['lateness_max_us'], 9)} "
-            f"{_f(m['cpu_p50_us'], 7)} {_f(m['trace_rows_pct'], 6)} "
+            f"{_f(m['work_p50_us'], 8)} {_f(m['trace_rows_pct'], 6)} "
             f"{_f(m['trace_rows_lost'], 9, 0)}"
         )
         trips = [t["reason"] for r in row["rounds"] for t in r["trips"][:1]]
@@ -474,8 +476,9 @@ def format_realtime_table(result: dict) -> str:
             lines.append(f"{'':9} round {e['round']} failed: {e['error']}")
     lines.append(
         "run: cycles run; due: periods in the duration; misses: late wake-ups, overruns and "
-        "skipped periods (the daemon's own count); late: wake-up lateness, µs; cpu: the "
-        "cycle's own work, µs; rows %: trace rows written of the cycles run"
+        "skipped periods (the daemon's own count); late: wake-up lateness, µs; work: the "
+        "cycle's own work, wall, its waits for frames left out, µs (the trace's work_us); "
+        "rows %: trace rows written of the cycles run"
     )
     return "\n".join(lines)
 
