@@ -32,8 +32,9 @@ __all__ = [
 Percentiles = dict[str, float]
 
 
-def machine_info() -> dict[str, str | int]:
-    """What the figures were measured on."""
+def machine_info() -> dict[str, str | int | list[float]]:
+    """What the figures were measured on, and how loaded it was when asked (the load average
+    over 1, 5 and 15 minutes: on a shared machine the figures mean little without it)."""
     cpu = platform.processor() or platform.machine()
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
@@ -51,6 +52,7 @@ def machine_info() -> dict[str, str | int]:
         "numpy": np.__version__,
         "pinocchio": pinocchio.__version__,
         "system": f"{platform.system()} {platform.release()}",
+        "load_avg_1_5_15": [round(v, 2) for v in os.getloadavg()],
     }
 
 

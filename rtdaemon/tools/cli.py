@@ -58,7 +58,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     m = machine_info()
     print(
         f"machine: {m['cpu']}, {m['cores']} cores, Python {m['python']}, numpy "
-        f"{m['numpy']}, pinocchio {m['pinocchio']}"
+        f"{m['numpy']}, pinocchio {m['pinocchio']}, load average (1, 5, 15 min) "
+        + " ".join(f"{v:.2f}" for v in m["load_avg_1_5_15"])  # type: ignore[union-attr]
     )
     if args.profiles is not None:
         return _bench_profiles(args, m)

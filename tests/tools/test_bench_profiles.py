@@ -66,9 +66,12 @@ def test_cycle_json_alternates_the_rounds_and_says_why_a_profile_did_not_run(
     argv = ["bench", "cycle", "--profiles", "native,cia402,ethercat", "--calls", "40"]
     assert main([*argv, "--rounds", "2", "--json", str(path)]) == 0
     out = capsys.readouterr().out
+    assert "machine: " in out and "load average (1, 5, 15 min) " in out.splitlines()[0]
     assert "ethercat  not measured: needs root (test)" in out
     assert "cia402    not measured: no round gave figures: OSError: the drives" in out
-    data = json.loads(path.read_text())["profiles"]
+    whole = json.loads(path.read_text())
+    assert len(whole["machine"]["load_avg_1_5_15"]) == 3
+    data = whole["profiles"]
     assert data["what"] == "cycle" and data["rounds"] == 2
     assert data["order"] == ["native", "cia402", "native", "cia402"]  # A B A B
     assert len(data["load_before"]) == len(data["load_after"]) == 3
