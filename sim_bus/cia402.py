@@ -449,7 +449,8 @@ class Cia402SimNode(SimNode):
         unless the scenario ignores STOP, with the release its 0x2101 already asks."""
         self.quick_stops += 1
         code = self.release_code[j]
-        self.stop_reaction(category, StopRelease(code) if code in (1, 2) else None)
+        asked = code in (1, 2) and self._powered_stop(j)  # category 0 leaves no power
+        self.stop_reaction(category, StopRelease(code) if asked else None)
 
     def _powered_stop(self, j: int) -> bool:
         """Drive ``j`` stopped with its power stage on (what a release needs)."""

@@ -223,7 +223,8 @@ class Fieldbus(Protocol):
     # where the profile has a path to it (native); the loop looks it up with getattr.
     # Optional: ``set_stop_reaction(reaction: int) -> None``, the reaction byte every following
     # STOP carries (drivers.tables.encode_reaction: stop category, release after a clamp), where
-    # the profile can carry it (native: STOP byte 5); the loop looks it up with getattr. A
+    # the profile can carry it (native: STOP byte 5; cia402 and ethercat: the controlword's
+    # command and the manufacturer object 0x2101); the loop looks it up with getattr. A
     # profile without it sends its STOP as before and the drives apply their own stop.
 
     def is_stop(self, ident: int) -> bool:
