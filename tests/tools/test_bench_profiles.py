@@ -132,3 +132,11 @@ def test_the_ethercat_round_runs_in_its_own_namespace():
     assert r["profile"] == "ethercat" and r["state_at_end"] == "ARMED" and r["trips"] == []
     assert r["exchange_cpu"]["n"] == 30 and r["wait"]["n"] == 30
     assert r["veth_round_trip"]["n"] > 0
+
+
+def test_ethercat_without_root_says_it_needs_root(monkeypatch):
+    monkeypatch.setattr(bp, "_in_own_netns", lambda cfg: False)
+    monkeypatch.setattr(bp.os, "geteuid", lambda: 1000)
+    monkeypatch.setattr(bp.shutil, "which", lambda name: f"/usr/bin/{name}")
+    assert "needs root" in (bp.unavailable_reason("ethercat") or "")
+    assert bp.unavailable_reason("native") is None
