@@ -60,17 +60,163 @@ EQ31_AFTER_S = (0.0, 0.005, 0.010)
 CLAMP_JUDGE_S = 0.5
 
 
-def _mappings(cfg: Any, quick: bool) -> list[tuple[dict[str, Any], dict[str, Any]]]:
+#: a contact point's outward surface normal within acos(ALIGN_MIN) of its velocity: the
+#: obstacle's plane is tangent to the link there and the force along the normal, as a body
+#: met by a link's surface pushes (the estimator's assumption, and the simulator's law)
+ALIGN_MIN = 0.7
+#: a candidate point is exposed (a body can reach it) when no other link's surface lies within
+#: this distance of it at the posture: not a face covered by the next drive housing
+EXPOSED_M = 0.03
+
+
+class _Geometry:
+    """Contact points on the URDF's ``<collision>`` surfaces (rtdaemon.core.contact_wrench's
+    sampling), built once per process: the model, its Data and each link's surface."""
+
+    def __init__(self, cfg: Any) -> None:
+        from rtdaemon.core.contact_wrench import link_surfaces
+        from rtdaemon.core.dynamics import model_from_config
+
+        self.model = model_from_config(cfg)
+        self.data = self.model.createData()
+        self.surfaces = link_surfaces(cfg.urdf_path, self.model)
+        self.vmax = cfg.joint_array("max_velocity_rad_s")
+
+    def _at(self, q: np.ndarray, k: int, pts: np.ndarray, nrm: np.ndarray) -> tuple[Any, ...]:
+        import pinocchio as pin
+
+        pin.computeJointJacobians(self.model, self.data, q)
+        pin.updateFramePlacements(self.model, self.data)
+        m = self.data.oMi[k]
+        rot, org = np.asarray(m.rotation), np.asarray(m.translation)
+        jac = pin.getJointJacobian(self.model, self.data, k, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+        r = pts @ rot.T  # from the joint origin, world axes
+        # v_p per joint column: jv + jw x r  -> (P, n, 3)
+        vel = jac[:3].T[None] + np.cross(jac[3:].T[None, :, :], r[:, None, :])
+        return r + org, nrm @ rot.T, vel
+
+    def contact(
+        self, cfg: Any, link: int, speed_m_s: float
+    ) -> tuple[int, list[float], list[float], np.ndarray, float, float]:
+        """Which joint moves (1-based), the point and its outward normal on link ``link``'s
+        collision surface (its frame), and the joint's start (rad), cruise velocity (rad/s) and
+        acceleration: the point whose normal is best aligned with its velocity (at least
+        ALIGN_MIN), moved by the link's own joint if it can give the speed, else by the joint
+        with the longest lever; among the aligned points of that joint, the one nearest the
+        middle of the link's surface (a mid-link contact, not a rim)."""
+        q = np.radians(np.array(dt.CONTACT_POSTURE_DEG[: cfg.n_joints], dtype=float))
+        surf = self.surfaces[link]
+        pts, nrm = surf.fine_points, surf.fine_normals
+        p_w, n_w, vel = self._at(q, link, pts, nrm)
+        exposed = np.ones(len(pts), dtype=bool)
+        for other, s_o in self.surfaces.items():
+            if other == link:
+                continue
+            o_w, _, _ = self._at(q, other, s_o.points, s_o.normals)
+            for start in range(0, len(p_w), 512):
+                d = np.linalg.norm(p_w[start : start + 512, None, :] - o_w[None], axis=2)
+                exposed[start : start + 512] &= d.min(axis=1) > EXPOSED_M
+        centre = pts.mean(axis=0)
+        best = None
+        reach = 0.0
+        for j in range(link):
+            v = vel[:, j, :]
+            lever = np.linalg.norm(v, axis=1)
+            cos = np.einsum("pi,pi->p", v, n_w) / np.maximum(lever, 1e-12)
+            ok = (np.abs(cos) >= ALIGN_MIN) & (lever >= 1e-3) & exposed
+            if not ok.any():
+                continue
+            w_need = speed_m_s / np.maximum(lever, 1e-12)
+            reach = max(reach, float((dt.VELOCITY_USE * self.vmax[j] * lever[ok]).max()))
+            feasible = ok & (w_need <= dt.VELOCITY_USE * self.vmax[j])
+            pool = feasible if feasible.any() else ok
+            idx = np.flatnonzero(pool)
+            i = int(idx[np.argmin(np.linalg.norm(pts[idx] - centre, axis=1))])
+            score = (bool(feasible.any()), j == link - 1, float(lever[i]))
+            if best is None or score > best[0]:
+                best = (score, j, i, float(np.sign(cos[i])), float(w_need[i]))
+        if best is None or not best[0][0]:
+            raise ValueError(
+                f"link {link}: no joint gives a point {speed_m_s} m/s (at most "
+                f"{reach:.3f} m/s within {dt.VELOCITY_USE:.0%} of a joint's velocity limit)"
+            )
+        _, j, i, sign, w = best
+        return (
+            j + 1,
+            [float(x) for x in pts[i]],
+            [float(x) for x in nrm[i]],
+            q,
+            sign * w,
+            float(np.radians(300.0)),
+        )
+
+    def mapping(self, cfg: Any, link: int, speed_m_s: float, support: str) -> dict[str, Any]:
+        """One contact run: the joint approaches, cruises, and the point meets a plane tangent
+        to the link's surface there (normal: the surface's, facing the link)."""
+        joint, point, normal_local, q0, w_signed, acc = self.contact(cfg, link, speed_m_s)
+        k = joint - 1
+        w = abs(w_signed)
+        move = 1.0 if w_signed >= 0 else -1.0  # the sense that drives the point into its normal
+        lo, hi = cfg.joints[k].position_min_rad, cfg.joints[k].position_max_rad
+        t_acc = w / acc
+        travel = 0.5 * w * t_acc + w * dt.CRUISE_BEFORE_CONTACT_S
+        if not lo + 0.05 < q0[k] + move * (travel + 0.3) < hi - 0.05:
+            raise ValueError(f"link {link}, joint {joint}: no room for the approach")
+        # start back by the travel, so the point meets the plane at the posture it was chosen at
+        q_start = q0.copy()
+        q_start[k] -= move * travel
+        if not lo + 0.05 < q_start[k] < hi - 0.05:
+            raise ValueError(f"link {link}, joint {joint}: no room for the approach")
+        p_w, n_w, _ = self._at(q0, link, np.array([point]), np.array([normal_local]))
+        start_s = 0.2
+        t_contact = start_s + t_acc + dt.CRUISE_BEFORE_CONTACT_S
+        obstacle = {
+            "kind": "obstacle",
+            "name": f"{support}_link{link}",
+            "link": f"link{link}",
+            "point_m": [round(x, 6) for x in point],
+            "shape": "plane",
+            "position_m": [round(float(x), 6) for x in p_w[0]],
+            "normal": [round(float(x), 6) for x in -n_w[0]],
+            **(dt.SOFT if support == "soft" else dt.FIXED),
+        }
+        return {
+            "name": f"contact_l{link}_{speed_m_s:g}_{support}",
+            "description": f"link {link} at {speed_m_s} m/s into a {support} obstacle",
+            "duration_s": round(t_contact + dt.CONTACT_RUN_AFTER_S, 3),
+            "initial_q_deg": [round(float(x), 6) for x in np.degrees(q_start)],
+            "trajectory": [
+                {
+                    "joint": joint,
+                    "to_deg": round(float(np.degrees(q_start[k] + move * (travel + 0.3))), 4),
+                    "velocity_deg_s": round(float(np.degrees(w)), 4),
+                    "acceleration_deg_s2": round(float(np.degrees(acc)), 3),
+                    "start_s": start_s,
+                }
+            ],
+            "contacts": [obstacle],
+            "obey_stop": False,
+            "expect": {"detect": True, "link": None, "max_delay_ms": dt.DETECTION_WINDOW_MS},
+            "plant": {"base": "as_built"},
+        }
+
+
+def _mappings(
+    cfg: Any, quick: bool, postures_used: tuple[int, ...] | None = None
+) -> list[tuple[dict[str, Any], dict[str, Any]]]:
     out = []
+    geo = _Geometry(cfg)
     postures = POSTURES_DEG[:1] if quick else POSTURES_DEG
     for p_i, posture in enumerate(postures):
-        dt.CONTACT_POSTURE_DEG = posture  # contact_geometry reads it per call
+        if postures_used is not None and p_i not in postures_used:
+            continue
+        dt.CONTACT_POSTURE_DEG = posture  # the posture the contacts are chosen at
         pairs = QUICK if quick else [(lk, v) for lk in range(1, 8) for v in SPEEDS_M_S]
         reachable: dict[int, list[float]] = {}
         slow: dict[int, float] = {}
         for link, v in pairs:
             try:
-                dt.contact_geometry(cfg, link, v)
+                geo.contact(cfg, link, v)
                 reachable.setdefault(link, []).append(v)
             except ValueError as exc:
                 most = float(str(exc).split("at most ")[1].split(" ")[0])
@@ -82,7 +228,7 @@ def _mappings(cfg: Any, quick: bool) -> list[tuple[dict[str, Any], dict[str, Any
             for v in reachable[link]:
                 for support in ("soft", "fixed"):
                     try:
-                        m = dt.contact_mapping(cfg, link, v, support, "as_built")
+                        m = geo.mapping(cfg, link, v, support)
                     except ValueError:
                         continue
                     m["obey_stop"] = True

@@ -11,7 +11,14 @@
      paper's peak torques: with the arm horizontal and 7 kg at the flange, the j2 gravity torque
      is 9.81 * (0.15 + 1.40 + 2.40 + 1.26 + 1.10 + 0.58 + 7 * 1.20) = 149 Nm (peak 150 Nm), and
      with the forearm horizontal j4 carries 9.81 * (0.75 + 0.60 + 0.55 + 0.30 + 7 * 0.65)
-     = 66 Nm (peak 80 Nm). The payload itself is a config key (robot.payload_kg), not here. -->
+     = 66 Nm (peak 80 Nm). The payload itself is a config key (robot.payload_kg), not here.
+
+     Collision shapes (what a body can touch; rtdaemon/core/contact_wrench.py identifies the
+     contact point on them, sim_bus/generated.py and benchmarks/identification.py place
+     contacts on them): cylinders of r 0.05-0.06 m, a cobot's tubes and drive housings, each
+     drive housing across the joint it drives where that joint's axis crosses the link (J2,
+     J4, J6: along y), every link's shapes stopping short of its neighbours' so no surface
+     point lies inside another link. -->
 <robot name="dcra7">
   <link name="base"/>
   <joint name="j1" type="revolute">
@@ -28,6 +35,16 @@
       <mass value="4.0"/>
       <inertia ixx="0.0169" ixy="0" ixz="0" iyy="0.0169" iyz="0" izz="0.0072"/>
     </inertial>
+    <!-- link1 tube: the shoulder column below the J2 drive -->
+    <collision>
+      <origin xyz="0 0 0.07" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.14"/></geometry>
+    </collision>
+    <!-- the J2 drive housing across the column, along J2 (y) -->
+    <collision>
+      <origin xyz="0 0 0.20" rpy="1.5707963 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.16"/></geometry>
+    </collision>
   </link>
   <joint name="j2" type="revolute">
     <parent link="link1"/>
@@ -43,6 +60,11 @@
       <mass value="3.0"/>
       <inertia ixx="0.0044" ixy="0" ixz="0" iyy="0.0044" iyz="0" izz="0.0038"/>
     </inertial>
+    <!-- the J3 drive housing above J2, clear of the J2 drive (r 0.06 about y) -->
+    <collision>
+      <origin xyz="0 0 0.10" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.05" length="0.08"/></geometry>
+    </collision>
   </link>
   <joint name="j3" type="revolute">
     <parent link="link2"/>
@@ -58,6 +80,16 @@
       <mass value="4.0"/>
       <inertia ixx="0.1033" ixy="0" ixz="0" iyy="0.1033" iyz="0" izz="0.005"/>
     </inertial>
+    <!-- upper arm tube from above the J3 drive to below the J4 drive -->
+    <collision>
+      <origin xyz="0 0 0.315" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.33"/></geometry>
+    </collision>
+    <!-- the J4 drive housing at the elbow, along J4 (y) -->
+    <collision>
+      <origin xyz="0 0 0.55" rpy="1.5707963 0 0"/>
+      <geometry><cylinder radius="0.06" length="0.16"/></geometry>
+    </collision>
   </link>
   <joint name="j4" type="revolute">
     <parent link="link3"/>
@@ -73,6 +105,11 @@
       <mass value="3.0"/>
       <inertia ixx="0.064" ixy="0" ixz="0" iyy="0.064" iyz="0" izz="0.003"/>
     </inertial>
+    <!-- forearm tube from clear of the J4 drive to the J5 drive, short of the wrist -->
+    <collision>
+      <origin xyz="0 0 0.25" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.05" length="0.38"/></geometry>
+    </collision>
   </link>
   <joint name="j5" type="revolute">
     <parent link="link4"/>
@@ -88,6 +125,11 @@
       <mass value="1.2"/>
       <inertia ixx="0.0015" ixy="0" ixz="0" iyy="0.0015" iyz="0" izz="0.001"/>
     </inertial>
+    <!-- the J6 drive housing at the wrist centre, along J6 (y) -->
+    <collision>
+      <origin xyz="0 0 0" rpy="1.5707963 0 0"/>
+      <geometry><cylinder radius="0.05" length="0.12"/></geometry>
+    </collision>
   </link>
   <joint name="j6" type="revolute">
     <parent link="link5"/>
@@ -103,6 +145,11 @@
       <mass value="1.0"/>
       <inertia ixx="0.0012" ixy="0" ixz="0" iyy="0.0012" iyz="0" izz="0.0008"/>
     </inertial>
+    <!-- the J7 drive housing above the wrist centre, clear of the J6 drive -->
+    <collision>
+      <origin xyz="0 0 0.08" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.045" length="0.04"/></geometry>
+    </collision>
   </link>
   <joint name="j7" type="revolute">
     <parent link="link6"/>
@@ -118,6 +165,11 @@
       <mass value="0.5"/>
       <inertia ixx="0.001" ixy="0" ixz="0" iyy="0.001" iyz="0" izz="0.001"/>
     </inertial>
+    <!-- tool flange and adapter up to the flange face -->
+    <collision>
+      <origin xyz="0 0 0.13" rpy="0 0 0"/>
+      <geometry><cylinder radius="0.04" length="0.04"/></geometry>
+    </collision>
   </link>
   <link name="flange"/>
   <joint name="flange_fixed" type="fixed">

@@ -7,19 +7,25 @@ that best explains it is the weighted least-squares solution
 
     F(p) = argmin ‖W (J_p(q)ᵀ F − r)‖²,       W = diag(1 / threshold_j)
 
-(each joint weighed by its own noise scale, the collision level). The contact point is the
-candidate on the links' collision surfaces with the smallest weighted misfit whose force
-presses into the surface (``F · n_out < 0``: a contact pushes, it does not pull), and the force's
-line of action is the line through that point along F. This is the point where the line of
+(each joint weighed by its own noise scale, the collision level). A candidate is accepted when
+its force presses into the surface (``F · n_out < 0``: a contact pushes, it does not pull), its
+misfit is within the residual's own error of the best one, and it leaves no joint's residual
+above :data:`JOINT_LEFT_MAX` of its level unexplained. **The link** is the earliest one with an
+accepted point: a later link's points can reproduce an earlier link's torques (a force through
+the axes of the joints between loads none of them), with a longer lever and so a smaller
+force; the earliest link that explains them is eq. 31's reading, made on the fit. **The point**
+is the accepted one of that link with the smallest cost including the priors (below), and the
+force's line of action is the line through it along F. This is the point where the line of
 action of the identified force meets the link's geometry: a point off the line would need a
 moment the joints did not see.
 
 **Candidates.** The URDF's ``<collision>`` shapes of every link (cylinders, capsules, boxes,
 spheres, meshes: Pinocchio's geometry loader) sampled on their surface every
-:data:`SURFACE_STEP_M` with outward normals; a link without collision geometry gets the
-solid cylinder its inertia implies (radius ``sqrt(2 I_axis / m)`` about the segment from its
-joint to the next joint, the same rule :mod:`sim_bus.generated` uses), and the estimate says
-so (``geometry: "inertia cylinder"``).
+:data:`SURFACE_STEP_M` with outward normals (a mesh: its triangles, each with its face normal
+turned away from the mesh's centroid, which is right for the convex hulls links are); a link
+without collision geometry gets the solid cylinder its inertia implies (radius
+``sqrt(2 I_axis / m)`` about the segment from its joint to the next joint, the same rule
+:mod:`sim_bus.generated` uses), and the estimate says so (``geometry: "inertia cylinder"``).
 
 **What the joints cannot tell.** A force has 3 unknowns: a contact on link k with k < 3 joints
 before it (or at a posture where J_p's rank is under 3) leaves F under-determined; the
@@ -27,8 +33,10 @@ estimate says ``force_identifiable: false`` and gives the minimum-norm force. Po
 is as good as the best one within the noise (``ambiguity_m``: how far apart they lie) cannot
 be told apart; the confidence falls with that spread and with the share of the residual the
 fit leaves unexplained. A contact force through the axes of the joints after its link looks
-like a contact on an earlier link (eq. 31's ambiguity): the fit over every link's surface
-resolves it only when the geometry does.
+like a contact on an earlier link (eq. 31's ambiguity) and is named that link: a force normal
+to a roll link's coaxial surface (dcra7's upper arm about J3, flange about J7) passes through
+its own joint's axis, and one along the tool axis through the wrist centre; the note lists
+the other links that explain the torques as well.
 
 Built once (:class:`ContactEstimator`: the model's Data, the surfaces); :meth:`estimate` runs
 once per identification, not per cycle, and allocates freely.
@@ -65,14 +73,15 @@ AMBIGUITY_SCALE_M = 0.05
 #: Misfit per joint (weighted: 1 = the joint's collision level, squared) the residual's own
 #: error may leave: a fit within it of the best one is as good.
 NOISE_COST = 0.01
+#: An accepted point leaves no joint's residual unexplained above this share of its level
+#: (the daemon's isolation fraction: above it, a joint saw the contact).
+JOINT_LEFT_MAX = 0.5
 #: Scale of the force prior (N): a force of this size costs as much as a joint's full collision
 #: level left unexplained.
 FORCE_SCALE_N = 1000.0
 #: Scale of the friction-cone prior (N): a tangential force of this size costs as much as a
 #: joint's full collision level left unexplained.
 TANGENT_SCALE_N = 100.0
-#: An earlier link's best fit within this share of the signal of a later one's wins.
-TIE_SHARE = 0.005
 #: Coarse candidates are every this many-th fine surface point; the chosen one is refined on
 #: the fine surface within REFINE_RADIUS_M.
 COARSE_STRIDE = 4
@@ -200,7 +209,7 @@ def _box(half: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.vstack(pts), np.vstack(nrm)
 
 
-def _shape_surface(shape: Any, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+def _shape_surface(shape: Any) -> tuple[np.ndarray, np.ndarray] | None:
     kind = type(shape).__name__
     if kind == "Cylinder":
         return _cylinder(float(shape.radius), float(shape.halfLength), caps=True)
@@ -216,14 +225,46 @@ def _shape_surface(shape: Any, scale: np.ndarray) -> tuple[np.ndarray, np.ndarra
     if kind == "Box":
         return _box(np.asarray(shape.halfSide, dtype=float))
     if hasattr(shape, "vertices") and callable(shape.vertices):
-        v = np.asarray(shape.vertices(), dtype=float) * scale
-        if not len(v):
-            return None
-        # Mesh vertices, normals away from the mesh's centroid (convex-ish links).
+        return _mesh(shape)
+    return None
+
+
+def _mesh(shape: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """A mesh's triangles sampled every SURFACE_STEP_M, each with its face normal turned away
+    from the mesh's centroid (links are convex-ish hulls). Pinocchio's loader has already
+    applied the URDF's ``scale`` to the vertices (they are not scaled again here)."""
+    v = np.asarray(shape.vertices(), dtype=float)
+    n_tris = int(getattr(shape, "num_tris", 0))
+    if not len(v):
+        return None
+    if not n_tris:  # a point cloud: the vertices, normals away from the centroid
         d = v - v.mean(axis=0)
         norm = np.linalg.norm(d, axis=1, keepdims=True)
         return v, np.divide(d, norm, out=np.zeros_like(d), where=norm > 1e-9)
-    return None
+    centroid = v.mean(axis=0)
+    pts: list[np.ndarray] = []
+    nrm: list[np.ndarray] = []
+    for t in range(n_tris):
+        tri = shape.tri_indices(t)
+        a, b, c = v[tri[0]], v[tri[1]], v[tri[2]]
+        n = np.cross(b - a, c - a)
+        area2 = float(np.linalg.norm(n))
+        if area2 < 1e-12:
+            continue
+        n = n / area2
+        if n @ ((a + b + c) / 3.0 - centroid) < 0.0:
+            n = -n
+        m = max(
+            1, int(math.ceil(max(np.linalg.norm(b - a), np.linalg.norm(c - a)) / SURFACE_STEP_M))
+        )
+        # barycentric grid: (i, j) with i + j <= m, the vertices and edges included
+        ij = np.array([(i, j) for i in range(m + 1) for j in range(m + 1 - i)], dtype=float) / m
+        p = a + ij[:, :1] * (b - a) + ij[:, 1:] * (c - a)
+        pts.append(p)
+        nrm.append(np.tile(n, (len(p), 1)))
+    if not pts:
+        return None
+    return np.vstack(pts), np.vstack(nrm)
 
 
 def _inertia_cylinder(model: pin.Model, k: int) -> tuple[np.ndarray, np.ndarray]:
@@ -293,7 +334,7 @@ def link_surfaces(urdf_path: str | Path, model: pin.Model) -> dict[int, LinkSurf
                 if obj.parentJoint == 0 or not model.existJointName(name):
                     continue
                 k = model.getJointId(name)
-                got = _shape_surface(obj.geometry, np.asarray(obj.meshScale, dtype=float))
+                got = _shape_surface(obj.geometry)
                 if got is None:
                     continue
                 rot = np.asarray(obj.placement.rotation)
@@ -369,7 +410,7 @@ class ContactEstimator:
         b = w * r
         signal = float(b @ b)
         cand = list(links) if links is not None else list(range(1, self.n + 1))
-        per_link: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = {}
+        per_link: dict[int, tuple[np.ndarray, ...]] = {}
         for k in cand:
             surf = self.surfaces.get(k)
             if surf is None:
@@ -377,37 +418,49 @@ class ContactEstimator:
             per_link[k] = self._fit(q, k, surf.points, surf.normals, b)
         if not per_link:
             return self._nothing(r, cand)
-        cost_min = min(float(v[2].min()) for v in per_link.values())
-        if not math.isfinite(cost_min):
+        data_min = min(float(v[5].min()) for v in per_link.values())
+        if not math.isfinite(data_min):
             return self._nothing(r, cand)
-        tol = cost_min + AMBIGUITY_SHARE * signal + NOISE_COST * self.n
-        # The best fit; an earlier link within TIE_SHARE of it wins (the simpler explanation of
-        # the same torques: eq. 31's reading of a force through the later joints' axes).
-        best: tuple[float, int, int] | None = None
-        for k, (_, _, cost, _, _) in per_link.items():
-            i = int(np.argmin(cost))
-            c = float(cost[i])
-            if best is None or c < best[0] - TIE_SHARE * signal:
-                best = (c, k, i)
-        assert best is not None and math.isfinite(best[0])
-        _, k, i = best
+        # What the torques alone accept: a fit within the residual's own error of the best one.
+        tol = data_min + AMBIGUITY_SHARE * signal + NOISE_COST * self.n
+        # The link: the earliest one with a point the torques accept. A later link can always
+        # reproduce an earlier one's torques (its points have every earlier joint's lever, and
+        # a force through the axes of the joints between loads none of them), and the force
+        # prior prefers the longer lever it offers; the earliest link that explains the torques
+        # is eq. 31's reading (the last joint that saw the contact), made on the fit. Within
+        # the link, the priors choose among the accepted points.
+        # A point is accepted when its torques' misfit is within tol of the best one and it
+        # leaves no joint's residual unexplained above JOINT_LEFT_MAX of that joint's level
+        # (eq. 31's rule: a joint above it saw the contact, the fit must account for it).
+        for v in per_link.values():
+            v[5][v[6] > JOINT_LEFT_MAX] = np.inf
+        joint_rule = any(float(v[5].min()) <= tol for v in per_link.values())
+        if not joint_rule:
+            for v in per_link.values():  # none leaves every joint explained: the torques alone
+                v[5][:] = v[7]
+        k = min(kk for kk, v in per_link.items() if float(v[5].min()) <= tol)
+        pts, f, cost, normals, ata, data = per_link[k][:6]
+        i = int(np.argmin(np.where(data <= tol, cost, np.inf)))
         # Refine on the chosen link around the chosen point, on the fine surface.
         surf = self.surfaces[k]
-        pts, f, cost, normals, ata = per_link[k]
         near = np.linalg.norm(surf.fine_points - surf.points[i], axis=1) <= REFINE_RADIUS_M
         if near.any():
-            fp, ff, fc, fn, fa = self._fit(q, k, surf.fine_points[near], surf.fine_normals[near], b)
-            j = int(np.argmin(fc))
-            if math.isfinite(float(fc[j])):
-                pts, f, cost, normals, ata, i = fp, ff, fc, fn, fa, j
-        cost_best = float(cost[i])
+            fp, ff, fc, fn, fa, fd, fj, _ = self._fit(
+                q, k, surf.fine_points[near], surf.fine_normals[near], b
+            )
+            if joint_rule:
+                fd[fj > JOINT_LEFT_MAX] = np.inf
+            j = int(np.argmin(np.where(fd <= tol, fc, np.inf)))
+            if math.isfinite(float(fc[j])) and fd[j] <= tol:
+                pts, f, cost, normals, ata, data, i = fp, ff, fc, fn, fa, fd, j
+        cost_best = float(data[i])
         force = f[i]
         point = pts[i]
         spread = 0.0
         mag = float(np.linalg.norm(force))
         lo, hi = mag, mag
-        for p2, f2, c2, _, _ in per_link.values():
-            near_best = c2 <= tol
+        for p2, f2, _, _, _, d2, _, _ in per_link.values():
+            near_best = d2 <= tol
             if near_best.any():
                 spread = max(spread, float(np.linalg.norm(p2[near_best] - point, axis=1).max()))
                 m2 = np.linalg.norm(f2[near_best], axis=1)
@@ -423,6 +476,12 @@ class ContactEstimator:
                 "(a force has 3 unknowns); minimum-norm force given"
                 if k < 3
                 else "force not identifiable at this posture (the point's Jacobian has rank < 3)"
+            )
+        also = [kk for kk, v in sorted(per_link.items()) if kk != k and float(v[5].min()) <= tol]
+        if also:
+            notes.append(
+                f"link(s) {', '.join(map(str, also))} explain the torques as well; link {k} is "
+                "the earliest that does"
             )
         if spread > 3 * SURFACE_STEP_M:
             notes.append(f"points up to {spread:.3f} m apart explain the torques as well")
@@ -484,9 +543,11 @@ class ContactEstimator:
 
     def _fit(
         self, q: np.ndarray, k: int, points: np.ndarray, normals_local: np.ndarray, b: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """World points, forces, weighted misfits (inf: the force would pull), world normals
-        and normal matrices of every candidate on link k (after _kinematics)."""
+    ) -> tuple[np.ndarray, ...]:
+        """World points, forces, weighted costs with the priors (inf: the force would pull),
+        world normals, normal matrices, the torques' own misfit (no priors; inf: pulls), the
+        largest joint's unexplained part (weighted) and a copy of the misfit, of every
+        candidate on link k (after _kinematics)."""
         w = self.weights
         pts, jp = self.point_jacobians(q, k, points)  # jp: (P, n, 3), the rows of J_p^T
         a = jp * w[None, :, None]  # W J_p^T
@@ -511,7 +572,18 @@ class ContactEstimator:
         fit = np.einsum("pni,pi->pn", a, f)
         cost = np.sum((fit - b[None, :]) ** 2, axis=1) + np.einsum("pi,pij,pj->p", f, prior, f)
         pushes = np.einsum("pi,pi->p", f, normals) < 0.0
-        return pts, f, np.where(pushes, cost, np.inf), normals, ata
+        left = np.abs(fit - b[None, :])
+        data = np.where(pushes, np.sum(left**2, axis=1), np.inf)
+        return (
+            pts,
+            f,
+            np.where(pushes, cost, np.inf),
+            normals,
+            ata,
+            data,
+            left.max(axis=1),
+            data.copy(),
+        )
 
     def _nothing(self, r: np.ndarray, cand: list[int]) -> ContactEstimate:
         return ContactEstimate(

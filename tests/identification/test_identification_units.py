@@ -12,7 +12,7 @@ import yaml
 from rtdaemon.config import SHIPPED_CONFIG_DIR, ConfigError, config_from_mapping, load_config
 from rtdaemon.core.body_regions import BODY_REGIONS, assess, limits_for
 from rtdaemon.core.contact_kind import KindFeatures, KindRules, classify, features
-from rtdaemon.core.contact_wrench import ContactEstimator
+from rtdaemon.core.contact_wrench import SURFACE_STEP_M, ContactEstimator, link_surfaces
 from rtdaemon.core.dynamics import model_from_config
 from sim_bus.controller import ControlMode, PidGravityController
 
@@ -84,44 +84,122 @@ def estimator():
     )
 
 
-def _normal_force(estimator, link, frac, q):
+def _normal_force(estimator, link, point_local, normal_local, q, force_n=80.0):
+    """tau = J_p^T F for the link's surface point nearest ``point_local`` (its joint frame)
+    whose outward normal is nearest ``normal_local``, F = force_n along the inward normal."""
     surf = estimator.surfaces[link]
-    i = int(len(surf.fine_points) * frac)
+    score = np.linalg.norm(surf.fine_points - point_local, axis=1) - 0.01 * (
+        surf.fine_normals @ np.asarray(normal_local, dtype=float)
+    )
+    i = int(np.argmin(score))
     estimator._kinematics(q)
     pts, jp = estimator.point_jacobians(q, link, surf.fine_points[i : i + 1])
     normal = np.asarray(estimator.data.oMi[link].rotation) @ surf.fine_normals[i]
-    return pts[0], jp[0] @ (-80.0 * normal)
+    return pts[0], jp[0] @ (-force_n * normal)
 
 
 Q_GENERAL = np.array([0.3, 0.5, 0.2, 1.2, 0.3, 0.4, 0.1])
 
 
-def test_a_force_through_the_wrist_centre_is_said_to_look_like_link_4(estimator):
-    # every wrist axis passes through the wrist centre: a radial force on the wrist housing
-    # (link 6) loads none of joints 5..7, exactly as a contact at the forearm's end would
-    point, tau = _normal_force(estimator, 6, 0.2, Q_GENERAL)
+def test_the_shipped_urdf_gives_every_link_its_collision_shapes(estimator):
+    assert {k: s.source for k, s in estimator.surfaces.items()} == {
+        k: "collision geometry" for k in range(1, 8)
+    }
+    # the forearm tube (config/dcra7.urdf: r 0.05 m about link 4's axis, z 0.06..0.44)
+    side = estimator.surfaces[4].fine_points
+    radial = np.linalg.norm(side[:, :2], axis=1)
+    assert radial.max() == pytest.approx(0.05, abs=1e-9)
+    assert side[:, 2].min() == pytest.approx(0.06) and side[:, 2].max() == pytest.approx(0.44)
+
+
+def test_a_force_along_the_tool_axis_is_said_to_look_like_link_4(estimator):
+    # every wrist axis passes through the wrist centre: a force on the flange face along the
+    # tool axis loads none of joints 5..7, exactly as a contact at the forearm's end would
+    point, tau = _normal_force(estimator, 7, [0.0, 0.0, 0.15], [0.0, 0.0, 1.0], Q_GENERAL)
+    assert np.abs(tau[4:]).max() < 1e-9
     est = estimator.estimate(Q_GENERAL, tau)
     assert est.link == 4
     assert "joints 5..7 see no torque from link 4" in est.note
+
+
+def test_a_radial_force_on_a_roll_link_is_named_the_link_before(estimator):
+    # link 7's flange is a cylinder about J7's axis: a force normal to its side passes through
+    # that axis and J7 sees nothing; link 6 (the J7 drive next to it) explains the same torques,
+    # and the earliest link that does is named, with the point a few cm away
+    point, tau = _normal_force(estimator, 7, [0.04, 0.0, 0.13], [1.0, 0.0, 0.0], Q_GENERAL)
+    assert abs(tau[6]) < 1e-9
+    est = estimator.estimate(Q_GENERAL, tau)
+    assert est.link == 6
     assert np.linalg.norm(np.array(est.point_m) - point) < 0.05
 
 
-@pytest.mark.parametrize("link, frac", [(4, 0.2), (4, 0.7), (7, 0.5), (7, 0.7)])
-def test_a_normal_force_on_a_general_posture_is_recovered(estimator, link, frac):
-    # noise-free: tau = J_p^T F of a point on the link's surface and a force along its inward
-    # normal, at a posture without aligned axes
-    q = Q_GENERAL
-    surf = estimator.surfaces[link]
-    i = int(len(surf.fine_points) * frac)
-    estimator._kinematics(q)
-    pts, jp = estimator.point_jacobians(q, link, surf.fine_points[i : i + 1])
-    normal = np.asarray(estimator.data.oMi[link].rotation) @ surf.fine_normals[i]
-    force = -80.0 * normal
-    est = estimator.estimate(q, jp[0] @ force)
+def test_a_contact_near_the_base_is_not_named_a_later_link(estimator):
+    # a later link's points reproduce link 2's two torques too, with a longer lever and so a
+    # smaller force; the force prior alone named link 3 (before the earliest-link rule)
+    point, tau = _normal_force(
+        estimator, 2, [0.05, 0.0, 0.1], [1.0, 0.0, 0.0], Q_GENERAL, force_n=300.0
+    )
+    est = estimator.estimate(Q_GENERAL, tau)
+    assert est.link == 2
+    assert not est.force_identifiable
+    assert "explain the torques as well" in est.note
+
+
+@pytest.mark.parametrize(
+    "link, point, normal",
+    [
+        (4, [0.05, 0.0, 0.3], [1.0, 0.0, 0.0]),
+        (4, [0.0, -0.05, 0.2], [0.0, -1.0, 0.0]),
+        (5, [0.05, 0.03, 0.0], [1.0, 0.0, 0.0]),
+        (6, [0.045, 0.0, 0.08], [1.0, 0.0, 0.0]),
+    ],
+)
+def test_a_normal_force_on_a_general_posture_is_recovered(estimator, link, point, normal):
+    # noise-free: tau = J_p^T F of a point on the link's collision surface and a force along
+    # its inward normal, at a posture without aligned axes
+    p, tau = _normal_force(estimator, link, point, normal, Q_GENERAL)
+    est = estimator.estimate(Q_GENERAL, tau)
     assert est.link == link
-    assert np.linalg.norm(np.array(est.point_m) - pts[0]) < 0.03
+    # the issue's 3 cm, plus one candidate spacing (the surface is sampled every 1 cm)
+    assert np.linalg.norm(np.array(est.point_m) - p) < 0.03 + SURFACE_STEP_M
     assert abs(est.magnitude_n - 80.0) / 80.0 < 0.15
     assert est.magnitude_range_n[0] <= est.magnitude_n <= est.magnitude_range_n[1]
+
+
+def test_every_primitive_and_a_mesh_become_candidate_surfaces(tmp_path):
+    # a box and a sphere on link 1, a scaled mesh (a tetrahedron, OBJ) on link 2: points on
+    # each shape's surface with outward normals; the mesh's triangles sampled, its scale
+    # applied once (Pinocchio's loader applies it: not again here)
+    (tmp_path / "tet.obj").write_text(
+        "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+    )
+    text = (SHIPPED_CONFIG_DIR / "planar2.urdf").read_text()
+    text = text.replace(
+        '<link name="link1">\n',
+        '<link name="link1">\n<collision><origin xyz="0.2 0 0" rpy="0 0 0"/>'
+        '<geometry><box size="0.4 0.06 0.04"/></geometry></collision>'
+        '<collision><origin xyz="0.4 0 0" rpy="0 0 0"/>'
+        '<geometry><sphere radius="0.05"/></geometry></collision>\n',
+    ).replace(
+        '<link name="link2">\n',
+        '<link name="link2">\n<collision><origin xyz="0.4 0 0" rpy="0 0 0"/>'
+        '<geometry><mesh filename="tet.obj" scale="2 2 2"/></geometry></collision>\n',
+    )
+    urdf = tmp_path / "shapes.urdf"
+    urdf.write_text(text)
+    model = pin.buildModelFromUrdf(str(urdf))
+    surfaces = link_surfaces(urdf, model)
+    assert surfaces[1].source == surfaces[2].source == "collision geometry"
+    p1, n1 = surfaces[1].fine_points, surfaces[1].fine_normals
+    in_box = np.all(np.abs(p1 - [0.2, 0, 0]) <= [0.2 + 1e-9, 0.03 + 1e-9, 0.02 + 1e-9], axis=1)
+    on_sphere = np.abs(np.linalg.norm(p1 - [0.4, 0, 0], axis=1) - 0.05) < 1e-9
+    assert np.all(in_box | on_sphere) and in_box.any() and on_sphere.any()
+    p2, n2 = surfaces[2].fine_points - [0.4, 0, 0], surfaces[2].fine_normals
+    assert p2.max() == pytest.approx(0.2) and p2.min() == pytest.approx(0.0)
+    assert len(p2) > 100  # the faces, not the 4 vertices
+    slanted = np.abs(p2.sum(axis=1) - 0.2) < 1e-9  # the face x + y + z = 0.2
+    assert np.allclose(n2[slanted], np.full(3, 3**-0.5))
+    assert np.allclose(np.linalg.norm(n1, axis=1), 1.0)
 
 
 def test_a_contact_before_the_third_joint_is_said_not_identifiable(estimator):

@@ -1,10 +1,11 @@
 """sim_bus.generated: the scenarios generated for a robot fit it.
 
-On dcra7 (7 joints, no collision geometry: axis and equivalent-radius points) and planar2 (2
-joints), in-process: the free motion stays inside every limit and the drives' effort; each
-contact's obstacle sits on the link it names, is hit by the plant (the simulated arm alone,
-no daemon) before the scenario ends, and loads the joints so that the true link eq. 31 names
-is the one expected; the YAML a user gets loads back to the same scenario.
+On dcra7 (7 joints, its URDF's collision cylinders; without them, axis and equivalent-radius
+points) and planar2 (2 joints), in-process: the free motion stays inside every limit and the
+drives' effort; each contact's obstacle sits on the link it names, is hit by the plant (the
+simulated arm alone, no daemon) before the scenario ends, and loads the joints so that the
+true link eq. 31 names is the one expected; the YAML a user gets loads back to the same
+scenario.
 """
 
 from __future__ import annotations
@@ -191,11 +192,21 @@ def test_a_posture_gravity_cannot_hold_is_refused(robot):
         generated.generate(weak)
 
 
-def test_a_roll_link_without_geometry_is_touched_on_its_equivalent_radius():
+def test_a_roll_link_without_geometry_is_touched_on_its_equivalent_radius(tmp_path):
     # dcra7's link1 turns about its own segment (j1 -> j2 along z): no axis point has a lever
-    # about j1, so the point is on the solid cylinder of the link's mass and axial inertia
-    cfg, gens = _generated("dcra7")
-    g = _by_name(gens)["contact_link1"]
+    # about j1, so without collision shapes (the shipped URDF's removed) the point is on the
+    # solid cylinder of the link's mass and axial inertia
+    import re
+    import shutil
+
+    text = (SHIPPED_CONFIG_DIR / "dcra7.urdf").read_text()
+    (tmp_path / "dcra7.urdf").write_text(
+        re.sub(r"<collision>.*?</collision>", "", text, flags=re.S)
+    )
+    for name in ("dcra7.yaml", "dcra7.dbc"):
+        shutil.copy(SHIPPED_CONFIG_DIR / name, tmp_path / name)
+    cfg = load_config(tmp_path / "dcra7.yaml")
+    g = _by_name(generated.generate(cfg))["contact_link1"]
     assert g.plan["point_source"].startswith("surface at its equivalent radius")
     model = model_from_config(cfg)
     inertia = model.inertias[1]
