@@ -298,6 +298,11 @@ def _realtime_medians(rounds: list[dict]) -> dict:
         "deadline_miss_pct": med(
             lambda r: 100.0 * r["deadline_misses"] / max(1, r["cycles_run"] + r["cycles_skipped"])
         ),
+        # the cycles that ran but woke late or overran, of the cycles run: the misses that
+        # are not a skipped period (a host pause skips periods; the goal is outside them)
+        "run_cycle_miss_pct": med(
+            lambda r: 100.0 * (r["deadline_misses"] - r["cycles_skipped"]) / max(1, r["cycles_run"])
+        ),
         "overruns": med(lambda r: r["overruns"]),
         "lateness_p50_us": med(lambda r: r["lateness_us"]["p50"]),
         "lateness_p99_us": med(lambda r: r["lateness_us"]["p99"]),
@@ -453,6 +458,7 @@ def format_realtime_table(result: dict) -> str:
         f"{'off' if o['no_frame_log'] else 'on'}; medians of the rounds",
         _load_line(result),
         f"{'profile':9} {'run':>7} {'due':>7} {'skipped':>7} {'misses':>7} {'miss %':>6} "
+        f"{'run miss %':>10} "
         f"{'late p50':>8} {'late p99':>8} {'late max':>9} {'work p50':>8} {'rows %':>6} "
         f"{'rows lost':>9}",
     ]
@@ -464,7 +470,8 @@ def format_realtime_table(result: dict) -> str:
         lines.append(
             f"{name:9} {_f(m['cycles_run'], 7, 0)} {_f(m['cycles_due'], 7, 0)} "
             f"{_f(m['cycles_skipped'], 7, 0)} {_f(m['deadline_misses'], 7, 0)} "
-            f"{_f(m['deadline_miss_pct'], 6)} {_f(m['lateness_p50_us'], 8)} "
+            f"{_f(m['deadline_miss_pct'], 6)} {_f(m['run_cycle_miss_pct'], 10)} "
+            f"{_f(m['lateness_p50_us'], 8)} "
             f"{_f(m['lateness_p99_us'], 8)} {_f(m['lateness_max_us'], 9)} "
             f"{_f(m['work_p50_us'], 8)} {_f(m['trace_rows_pct'], 6)} "
             f"{_f(m['trace_rows_lost'], 9, 0)}"
@@ -476,7 +483,9 @@ def format_realtime_table(result: dict) -> str:
             lines.append(f"{'':9} round {e['round']} failed: {e['error']}")
     lines.append(
         "run: cycles run; due: periods in the duration; misses: late wake-ups, overruns and "
-        "skipped periods (the daemon's own count); late: wake-up lateness, µs; work: the "
+        "skipped periods (the daemon's own count), miss % of the periods due; run miss %: the "
+        "cycles run that woke late or overran, of the cycles run (misses outside skipped "
+        "periods); late: wake-up lateness, µs; work: the "
         "cycle's own work, wall, its waits for frames left out, µs (the trace's work_us); "
         "rows %: trace rows written of the cycles run"
     )

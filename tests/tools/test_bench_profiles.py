@@ -112,6 +112,9 @@ def test_realtime_json_has_the_runs_counters_per_profile(tmp_path):
     assert m["deadline_miss_pct"] == pytest.approx(
         100 * r["deadline_misses"] / (r["cycles_run"] + r["cycles_skipped"])
     )
+    assert m["run_cycle_miss_pct"] == pytest.approx(
+        100 * (r["deadline_misses"] - r["cycles_skipped"]) / r["cycles_run"]
+    )
     assert m["trace_rows_pct"] == pytest.approx(100 * r["trace_rows"] / r["cycles_run"])
 
 
