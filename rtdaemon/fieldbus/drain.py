@@ -12,6 +12,12 @@ same for every profile:
   the rest is left unread and ``ev.frames_over_budget`` says how many were read);
 * a receive that raises is evidence (``ev.receive_errors``), at most
   :data:`~rtdaemon.fieldbus.interface.MAX_BUS_EXCEPTIONS_PER_CYCLE` of them per cycle.
+
+A profile that checks its frames in batches (the native one's
+:class:`~rtdaemon.fieldbus.batch.BatchCollector`) gives ``flush``: ``accept`` then only gathers,
+and ``flush() -> fresh`` checks what was gathered. It is called whenever the queue is empty,
+before "every source answered" is asked (so it is asked of checked frames, as without a
+batch), and once at the end.
 """
 
 from __future__ import annotations
@@ -60,9 +66,11 @@ def drain(
     accept: Callable[[Any, float], bool],
     log: Callable[[Any], None] | None,
     out: DrainResult,
+    flush: Callable[[], bool] | None = None,
 ) -> DrainResult:
     """Read the queue behind ``recv`` into ``accept`` within the cycle's bounds (see the
-    module docstring); every frame read is handed to ``log`` first (the audit's raw log)."""
+    module docstring); every frame read is handed to ``log`` first (the audit's raw log).
+    ``flush``: the batch check of what ``accept`` gathered (see the module docstring)."""
     now = window.now
     lockstep = window.lockstep
     deadline = window.deadline_s
@@ -83,6 +91,8 @@ def drain(
                 break
             continue
         if msg is None:
+            if flush is not None and flush():
+                t_last = time.perf_counter()
             if lockstep or book.n_got == book.n_sources:
                 break
             t_now = now()
@@ -108,6 +118,8 @@ def drain(
             # a whole period spent reading: a timing matter (this cycle overruns, and the
             # next one counts the miss), not an integrity one; only the count is a flood
             break
+    if flush is not None and flush():
+        t_last = time.perf_counter()
     if idle_since is not None:
         wait += now() - idle_since
     out.t_last_fresh = t_last

@@ -30,7 +30,9 @@ import numpy as np
 
 from drivers import DriveStatus, FrameCodec, SpeedRequestLevel, make_message, next_counter
 from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
+from drivers.errors import FrameSetError
 from rtdaemon.core.plausibility import PlausibilityBounds
+from rtdaemon.fieldbus.batch import BatchCollector
 from rtdaemon.fieldbus.bus_errors import ReceiveDrops, error_frame_self_test
 from rtdaemon.fieldbus.collect import FrameCollector
 from rtdaemon.fieldbus.drain import DrainResult, drain, error_text
@@ -119,7 +121,11 @@ class NativeFieldbus:
 
     ``motor_position_rad``, ``motor_velocity_rad_s``, ``torque_nm``: where the collector
     decodes the values (views of the θ→q estimator's input buffer), else its own arrays;
-    ``plausibility``: the bounds the collector judges values by (None: not judged)."""
+    ``plausibility``: the bounds the collector judges values by (None: not judged);
+    ``batch``: the cycle's source frames are checked together
+    (:class:`~rtdaemon.fieldbus.batch.BatchCollector`, the default), else one by one by the
+    reference :class:`~rtdaemon.fieldbus.collect.FrameCollector` (also kept for a frame set
+    the batch cannot view: :attr:`batch_refused` says why)."""
 
     profile = "native"
 
@@ -134,21 +140,33 @@ class NativeFieldbus:
         motor_velocity_rad_s: np.ndarray | None = None,
         torque_nm: np.ndarray | None = None,
         plausibility: PlausibilityBounds | None = None,
+        batch: bool = True,
     ) -> None:
         self.bus = bus
         self.codec = codec
         self.fd = fd
         self._log_frame = log_frame
         n = codec.n_joints
-        self.book = self.collector = FrameCollector(
-            codec,
-            n,
-            fd=fd,
-            motor_position_rad=motor_position_rad,
-            motor_velocity_rad_s=motor_velocity_rad_s,
-            torque_nm=torque_nm,
-            plausibility=plausibility,
-        )
+        values = {
+            "fd": fd,
+            "motor_position_rad": motor_position_rad,
+            "motor_velocity_rad_s": motor_velocity_rad_s,
+            "torque_nm": torque_nm,
+            "plausibility": plausibility,
+        }
+        #: why the per-frame path runs although the batch was asked for (None: it was not)
+        self.batch_refused: str | None = None
+        collector: FrameCollector | None = None
+        if batch:
+            try:
+                collector = BatchCollector(codec, n, **values)
+            except FrameSetError as exc:
+                self.batch_refused = str(exc)
+        if collector is None:
+            collector = FrameCollector(codec, n, **values)
+        self.book = self.collector = collector
+        self._batch = isinstance(collector, BatchCollector)
+        self._flush = collector.flush if isinstance(collector, BatchCollector) else None
         #: the CANopen nodes whose heartbeats are consumed: the drives and the DAQ
         self.node_ids: tuple[int, ...] = tuple(range(1, n + 1)) + (codec.daq_node_id,)
         self.frame_budget = frame_budget_per_cycle(self.book.n_sources)
@@ -199,7 +217,13 @@ class NativeFieldbus:
         return error_frame_self_test(self.bus, bus_interface(self.bus))
 
     def describe(self) -> dict[str, Any]:
-        return {"profile": self.profile, "local_frames": self.local_policy}
+        if self._batch:
+            check = "batch"
+        elif self.batch_refused:
+            check = f"per frame (no batch: {self.batch_refused})"
+        else:
+            check = "per frame"
+        return {"profile": self.profile, "local_frames": self.local_policy, "frame_check": check}
 
     # ------------------------------------------------------------------ receive
 
@@ -215,9 +239,10 @@ class NativeFieldbus:
             window,
             self.frame_budget,
             collector,
-            self._accept,
+            self._gather if self._batch else self._accept,
             self._log_frame,
             self._drained,
+            self._flush,
         )
         self.receive_errors += r.receive_errors
         if r.frames_read > self._drops_check_above and self._kernel_drops.readable:
@@ -244,6 +269,21 @@ class NativeFieldbus:
                 collector.accept_own_frame(msg.arbitration_id)
                 return False
         return collector.accept(msg.arbitration_id, msg.data, t_rx)
+
+    def _gather(self, msg: can.Message, t_rx: float) -> bool:
+        """:meth:`_accept` for the batch: a source frame is gathered, checked at the flush;
+        True when a flush it caused brought fresh values."""
+        collector = self.collector
+        if msg.is_error_frame or not msg.is_rx:
+            if msg.is_error_frame:
+                fresh = collector.flush()
+                collector.accept_error_frame(msg.arbitration_id, msg.data)
+                return fresh
+            if self._drop_local:
+                fresh = collector.flush()
+                collector.accept_own_frame(msg.arbitration_id)
+                return fresh
+        return collector.gather(msg.arbitration_id, msg.data, t_rx)
 
     def drives_quick_stopped(self) -> bool:
         c = self.collector

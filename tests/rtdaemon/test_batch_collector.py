@@ -1,0 +1,324 @@
+"""The batch path (rtdaemon.fieldbus.batch.BatchCollector) gives the reference's results.
+
+Random cycles, valid and corrupted (dropped, repeated, duplicated, superseding, counter jumps,
+counter 15, bit flips, wrong lengths, payloads that are not bytes, implausible values, foreign
+frames, heartbeats, payloads, error and own frames, shuffled, flushed at random points), are
+fed frame by frame to the reference FrameCollector and gathered by the BatchCollector; after
+every cycle everything a decision or the audit reads must be equal: values, every rejection
+with its reason and the order the counter met them, counters, freshness, and the E2E
+receivers' state. For the shipped frame set (classical and FD) and generated ones of 1..16
+joints.
+"""
+
+from __future__ import annotations
+
+import math
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from drivers import FrameCodec
+from drivers.codec import default_codec
+from drivers.e2e import e2e_p01_crc
+from drivers.frameset import compile_dbc_bytes
+from drivers.frameset_gen import generate_dbc
+from rtdaemon.core.plausibility import PlausibilityBounds
+from rtdaemon.fieldbus.batch import BatchCollector
+from rtdaemon.fieldbus.collect import FrameCollector
+
+PERIOD_S = 0.001
+CYCLES = 150
+
+
+class _Joint:
+    torque_sensor_range_nm = 300.0
+    gear_ratio = 100.0
+    max_velocity_rad_s = 2.0
+    position_min_rad = -2.9
+    position_max_rad = 2.9
+
+
+def _generated(n: int) -> FrameCodec:
+    text = generate_dbc(f"arm{n}", [_Joint()] * n)
+    return FrameCodec(compile_dbc_bytes(text.encode("ascii"), Path("<generated>")))
+
+
+def _bounds(n: int, torque_range_nm: float) -> PlausibilityBounds:
+    return PlausibilityBounds(
+        torque_nm=(torque_range_nm,) * n,
+        jump_motor_rad=(0.05,) * n,
+        velocity_motor_rad_s=(0.2,) * n,
+        gear_ratio=(100.0,) * n,
+        stiffness_nm_rad=(1e4,) * n,
+        period_s=PERIOD_S,
+    )
+
+
+def _with_counter_15(can_id: int, data: bytes) -> bytes:
+    """A frame whose alive counter is 15 and whose CRC is right (the codec's BAD_COUNTER)."""
+    b = bytearray(data)
+    b[-2] |= 0x0F
+    b[-1] = e2e_p01_crc(can_id, bytes(b[:-1]))
+    return bytes(b)
+
+
+class _Arm:
+    """Senders of the sources: motor positions that move, torques, counters per id."""
+
+    def __init__(self, codec: FrameCodec, fd: bool, rng: random.Random) -> None:
+        self.codec, self.fd, self.rng = codec, fd, rng
+        n = codec.n_joints
+        self.pos = [rng.uniform(-1, 1) for _ in range(n)]
+        self.vel = [0.0] * n
+        self.counter = 0
+        self.previous: list[tuple[int, bytes]] = []
+
+    def frames(self) -> list[tuple[int, bytes]]:
+        c, rng = self.codec, self.rng
+        n = c.n_joints
+        out = []
+        for j in range(n):
+            self.vel[j] = max(-9.0, min(9.0, self.vel[j] + rng.uniform(-1, 1)))
+            self.pos[j] += self.vel[j] * PERIOD_S
+            out.append(
+                (
+                    c.encoder_ids[j],
+                    c.encode_encoder(
+                        j, self.pos[j], self.vel[j], rng.choice((0, 0, 0, 1)), self.counter
+                    ),
+                )
+            )
+        torques = [rng.uniform(-250, 250) for _ in range(n)]
+        out += list(c.encode_torques(torques, rng.choice((0, 0, 1)), self.counter, fd=self.fd))
+        self.counter = (self.counter + 1) % 15
+        return out
+
+
+def _corrupt(
+    rng: random.Random, codec: FrameCodec, can_id: int, data: bytes, arm: _Arm
+) -> list[tuple[int, object]]:
+    """One source frame as it reaches the daemon: mostly as sent, else one fault."""
+    r = rng.random()
+    if r < 0.80:
+        return [(can_id, bytearray(data))]
+    kind = rng.randrange(11)
+    if kind == 0:
+        return []  # lost
+    if kind == 1:
+        return [(can_id, bytearray(data)), (can_id, bytearray(data))]  # duplicated
+    if kind == 2:
+        b = bytearray(data)
+        b[rng.randrange(len(b))] ^= 1 << rng.randrange(8)
+        return [(can_id, b)]
+    if kind == 3:
+        return [(can_id, bytearray(data[:-1]))]  # too short
+    if kind == 4:
+        return [(can_id, bytearray(data) + b"\x00")]  # too long
+    if kind == 5:
+        return [(can_id, bytearray(_with_counter_15(can_id, data)))]
+    if kind == 6:
+        return [(can_id, list(data))]  # not bytes
+    if kind == 7:
+        return [(can_id, memoryview(bytes(data)))]  # a buffer, not a bytearray
+    if kind == 8:  # last cycle's frame of this id again (a repeated counter)
+        old = [d for i, d in arm.previous if i == can_id]
+        return [(can_id, bytearray(old[0]))] if old else [(can_id, bytearray(data))]
+    if kind == 9 and can_id in codec.encoder_ids:  # a value no joint produces
+        j = codec.encoder_ids.index(can_id)
+        d = codec.decode(can_id, data)
+        pos, vel = d.values
+        bad = (pos + rng.choice((-1, 1)) * 0.5, vel) if rng.random() < 0.5 else (pos, vel + 5.0)
+        frame = codec.encode_encoder(j, *bad, d.status_nibble, d.alive_counter, allow_clipping=True)
+        return [(can_id, bytearray(frame))]
+    if kind == 10:  # the frame before it again, then this one: a backlog caught up
+        old = [d for i, d in arm.previous if i == can_id]
+        return [(can_id, bytearray(old[0])), (can_id, bytearray(data))] if old else []
+    return [(can_id, bytearray(data))]
+
+
+def _others(rng: random.Random, codec: FrameCodec, fd: bool) -> list[tuple]:
+    """Frames besides the sources: heartbeats, PAYLOAD, a foreign master, unknown ids,
+    error frames, own frames."""
+    out: list[tuple] = []
+    for _ in range(rng.choice((0, 0, 0, 1, 2))):
+        kind = rng.randrange(9)
+        c = rng.randrange(15)
+        if kind == 0:
+            node = rng.choice(list(codec.heartbeat_ids))
+            out.append(
+                (
+                    "frame",
+                    codec.heartbeat_ids[node],
+                    codec.encode_heartbeat(node, rng.choice((5, 5, 127, 0)), c),
+                )
+            )
+        elif kind == 1 and codec.payload_id is not None:
+            msg = codec.encode_payload(rng.uniform(0, 5), (0.01, 0.0, 0.05), c)
+            out.append(("frame", msg.arbitration_id, bytes(msg.data)))
+        elif kind == 2:
+            out.append(("frame", codec.sync_id, codec.encode_sync(rng.randrange(65536), c)))
+        elif kind == 3:
+            out.append(("frame", 0x555, bytes(8)))
+        elif kind == 4:  # the other frame set's torque frame
+            other = codec.torque_ids[0] if fd else codec.torque_fd_id
+            out.append(("frame", other, bytes(codec.layout_of(other).length)))  # type: ignore[union-attr]
+        elif kind == 5:
+            out.append(("error", 0x20000004, bytes(8)))
+        elif kind == 6:
+            out.append(("own", rng.choice((codec.sync_id, codec.encoder_ids[0]))))
+        elif kind == 7:
+            out.append(("frame", codec.stop_id, codec.encode_stop(1, 1, 0, c)))
+        else:
+            node = codec.daemon_node_id
+            out.append(("frame", codec.heartbeat_ids[node], codec.encode_heartbeat(node, 5, c)))
+    return out
+
+
+def _cycle_events(rng: random.Random, codec: FrameCodec, fd: bool, arm: _Arm) -> list[tuple]:
+    sent = arm.frames()
+    events: list[tuple] = []
+    for can_id, data in sent:
+        events += [("frame", i, d) for i, d in _corrupt(rng, codec, can_id, data, arm)]
+    events += _others(rng, codec, fd)
+    if rng.random() < 0.3:
+        rng.shuffle(events)
+    arm.previous = sent
+    return events
+
+
+def _feed(collector: FrameCollector, events: list[tuple], rng: random.Random | None) -> None:
+    collector.begin_cycle()
+    for k, ev in enumerate(events):
+        t = 100.0 + k * 1e-5
+        if ev[0] == "error":
+            collector.accept_error_frame(ev[1], ev[2])
+        elif ev[0] == "own":
+            collector.accept_own_frame(ev[1])
+        elif rng is None:
+            collector.accept(ev[1], ev[2], t)
+        else:
+            assert isinstance(collector, BatchCollector)
+            if rng.random() < 0.1:
+                collector.accept(ev[1], ev[2], t)  # one at a time, on the batch's state
+            else:
+                collector.gather(ev[1], ev[2], t)
+            if rng.random() < 0.15:
+                collector.flush()  # the drain flushes whenever the queue is empty
+    collector.end_cycle()
+
+
+def _same_float_lists(a, b) -> bool:
+    return all((x == y) or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b, strict=True))
+
+
+def _assert_same(ref: FrameCollector, bat: BatchCollector, where: str) -> None:
+    for name in ("motor_position_rad", "motor_velocity_rad_s", "torque_nm"):
+        assert np.array_equal(getattr(ref, name), getattr(bat, name), equal_nan=True), (where, name)
+    for name in ("drive_status", "daq_status", "rejected_per_source", "ever_got"):
+        assert np.array_equal(getattr(ref, name), getattr(bat, name)), (where, name)
+    assert list(ref.rejected.items()) == list(bat.rejected.items()), where  # order too
+    for name in (
+        "rejected_this_cycle",
+        "accepted",
+        "superseded",
+        "last_rejection",
+        "n_got",
+        "all_ever_got",
+        "status_alarm",
+        "implausible",
+        "heartbeat_state",
+        "heartbeat_alarm",
+        "payload_announced",
+        "payload_frames",
+        "own_echoes",
+        "error_frames",
+        "bus_error",
+        "complete",
+    ):
+        assert getattr(ref, name) == getattr(bat, name), (where, name)
+    assert list(ref.got) == list(bat.got), where
+    assert _same_float_lists(ref._t_rx, bat._t_rx), where
+    assert _same_float_lists(ref._prev_pos, [bat.previous_position(j) for j in range(ref.n)]), where
+    for s in range(ref.n_sources):
+        r, b = ref._receivers[s], bat.receiver(s)
+        for f in (
+            "wait_for_first_data",
+            "last_valid_counter",
+            "max_delta_counter",
+            "no_new_or_repeated_data_counter",
+        ):
+            assert getattr(r, f) == getattr(b, f), (where, s, f)
+
+
+def _run(codec: FrameCodec, fd: bool, seed: int) -> dict[str, int]:
+    rng = random.Random(seed)
+    n = codec.n_joints
+    bounds = _bounds(n, 280.0) if rng.random() < 0.8 else None
+    ref = FrameCollector(codec, n, fd=fd, plausibility=bounds)
+    bat = BatchCollector(codec, n, fd=fd, plausibility=bounds)
+    arm = _Arm(codec, fd, rng)
+    feed_rng = random.Random(seed + 1)
+    for cycle in range(CYCLES):
+        events = _cycle_events(rng, codec, fd, arm)
+        if rng.random() < 0.02:
+            ref.forget_previous()
+            bat.forget_previous()
+        _feed(ref, events, None)
+        _feed(bat, events, feed_rng)
+        _assert_same(ref, bat, f"seed {seed} cycle {cycle}")
+    return dict(ref.rejected)
+
+
+@pytest.mark.parametrize("fd", [True, False], ids=["fd", "classical"])
+@pytest.mark.parametrize("seed", range(12))
+def test_batch_equals_reference_dcra7(fd: bool, seed: int) -> None:
+    _run(default_codec(), fd, seed)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 9, 16])
+@pytest.mark.parametrize("fd", [True, False], ids=["fd", "classical"])
+def test_batch_equals_reference_generated(n: int, fd: bool) -> None:
+    for seed in range(3):
+        _run(_generated(n), fd, 1000 * n + seed)
+
+
+def test_the_random_cycles_reach_every_rejection() -> None:
+    """The comparison above is only as good as the cases it meets: every reason occurs."""
+    seen: dict[str, int] = {}
+    for seed in range(6):
+        for fd in (True, False):
+            for reason, count in _run(default_codec(), fd, 500 + seed).items():
+                seen[reason] = seen.get(reason, 0) + count
+    assert set(seen) >= {
+        "unknown_id",
+        "wrong_length",
+        "bad_crc",
+        "bad_counter",
+        "not_bytes",
+        "counter_repeated",
+        "counter_jump",
+        "duplicate_in_cycle",
+        "foreign_master_frame",
+        "error_frame",
+        "own_frame",
+        "implausible",
+    }, seen
+
+
+def test_a_clean_cycle_is_booked_without_the_reference() -> None:
+    """A clean cycle never reaches the per-frame decoder (the batch does all of it)."""
+    codec = default_codec()
+    bat = BatchCollector(codec, codec.n_joints, fd=True)
+    calls = []
+    bat._decode = lambda *a: calls.append(a)  # type: ignore[method-assign]
+    arm = _Arm(codec, True, random.Random(3))
+    for _ in range(5):
+        bat.begin_cycle()
+        for can_id, data in arm.frames():
+            bat.gather(can_id, bytearray(data), 1.0)
+        bat.end_cycle()
+        assert bat.complete
+    assert calls == []
+    assert bat.accepted == 5 * bat.n_sources
