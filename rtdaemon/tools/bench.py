@@ -12,7 +12,7 @@ import platform
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -200,7 +200,10 @@ def cycle_us(
     one process-data exchange, out through the kernel and the veth pair to the simulated line
     and back; it is in ``wall``, not in ``cpu``); and on ethercat ``exchange_cpu``, the loop
     thread's CPU inside that exchange (SOEM's send and receive, the kernel's part of it too:
-    ``CLOCK_THREAD_CPUTIME_ID`` counts system time), which is in ``cpu``.
+    ``CLOCK_THREAD_CPUTIME_ID`` counts system time), which is in ``cpu``; and
+    ``mailbox_wall`` / ``mailbox_cpu``, the profile's mailbox poll in the same cycle (one
+    subdevice's mailbox status read, a second frame to the line and back: in ``wall`` and
+    ``cpu``, not in ``wait``).
     """
     import dataclasses
     import tempfile
@@ -233,7 +236,9 @@ def cycle_us(
     cpu = np.empty(n_cycles)
     wait = np.empty(n_cycles)
     exchange_cpu = np.zeros(n_cycles)
-    exchange_ns = [0]
+    mailbox_cpu = np.zeros(n_cycles)
+    mailbox_wall = np.zeros(n_cycles)
+    exchange_ns = [0, 0, 0]  # this cycle's exchange CPU, mailbox CPU, mailbox wall
     with (
         tempfile.TemporaryDirectory() as tmp,
         Rig(
@@ -250,9 +255,10 @@ def cycle_us(
         loop = rig.loop
         timed_exchange = cfg.bus.profile == "ethercat"
         if timed_exchange:
-            # the profile's one exchange per cycle, timed on the loop thread (an instance
-            # attribute shadows the method for this rig only)
-            exchange = loop.fieldbus._exchange  # type: ignore[attr-defined]
+            # the profile's exchange and mailbox poll, timed on the loop thread (instance
+            # attributes shadow the methods for this rig only)
+            fb: Any = loop.fieldbus
+            exchange, poll = fb._exchange, fb._poll_mailbox
 
             def timed() -> int:
                 c0 = thread_ns()
@@ -261,7 +267,15 @@ def cycle_us(
                 finally:
                     exchange_ns[0] += thread_ns() - c0
 
-            loop.fieldbus._exchange = timed  # type: ignore[attr-defined]
+            def timed_poll(*args: Any) -> None:
+                c0, t0 = thread_ns(), time.perf_counter_ns()
+                try:
+                    poll(*args)
+                finally:
+                    exchange_ns[1] += thread_ns() - c0
+                    exchange_ns[2] += time.perf_counter_ns() - t0
+
+            fb._exchange, fb._poll_mailbox = timed, timed_poll
         rig.start()
         for _ in range(500):
             loop.run_cycle()
@@ -272,14 +286,14 @@ def cycle_us(
         try:
             for i in range(n_cycles):
                 settle_cpu[0] = 0
-                exchange_ns[0] = 0
+                exchange_ns[0] = exchange_ns[1] = exchange_ns[2] = 0
                 t0, c0 = clk(), thread_ns()
                 loop.run_cycle()
                 c1, t1 = thread_ns(), clk()
                 cpu[i] = c1 - c0 - settle_cpu[0]
                 wall[i] = t1 - t0 - loop.last_settle_s * 1e9
                 wait[i] = loop.last_wait_s * 1e9
-                exchange_cpu[i] = exchange_ns[0]
+                exchange_cpu[i], mailbox_cpu[i], mailbox_wall[i] = exchange_ns
         finally:
             if was:
                 gc.enable()
@@ -291,6 +305,8 @@ def cycle_us(
         "wall": percentiles_us(wall),
         "wait": percentiles_us(wait),
         "exchange_cpu": percentiles_us(exchange_cpu) if timed_exchange else None,
+        "mailbox_cpu": percentiles_us(mailbox_cpu) if timed_exchange else None,
+        "mailbox_wall": percentiles_us(mailbox_wall) if timed_exchange else None,
         "profile": cfg.bus.profile,
         "state_at_end": state,
         "trips": trips,

@@ -277,6 +277,9 @@ def _cycle_medians(rounds: list[dict]) -> dict:
         "wait_p99_us": pick("wait.p99"),
         "exchange_cpu_p50_us": pick("exchange_cpu.median"),
         "exchange_cpu_p99_us": pick("exchange_cpu.p99"),
+        "mailbox_wall_p50_us": pick("mailbox_wall.median"),
+        "mailbox_wall_p99_us": pick("mailbox_wall.p99"),
+        "mailbox_cpu_p50_us": pick("mailbox_cpu.median"),
         "veth_round_trip_p50_us": pick("veth_round_trip.median"),
         "veth_round_trip_p99_us": pick("veth_round_trip.p99"),
         "observer_p50_us": _median([r["observer"]["median"] for r in rounds]),
@@ -421,7 +424,7 @@ def format_cycle_table(result: dict) -> str:
         _load_line(result),
         f"{'profile':9} {'cpu p50':>8} {'cpu p99':>8} {'wall p50':>8} {'wall p99':>8} "
         f"{'obs p50':>8} {'ratio':>6} {'wait p50':>8} {'wait p99':>8} {'xchg cpu':>8} "
-        f"{'veth rt':>8}  state at end",
+        f"{'mbox wall':>9} {'mbox cpu':>8} {'veth rt':>8}  state at end",
     ]
     for name, row in result["profiles"].items():
         m = row["median"]
@@ -433,7 +436,8 @@ def format_cycle_table(result: dict) -> str:
             f"{_f(m['wall_p50_us'], 8)} {_f(m['wall_p99_us'], 8)} "
             f"{_f(m['observer_p50_us'], 8, 2)} {_f(m['ratio_p50'], 6)} "
             f"{_f(m['wait_p50_us'], 8)} {_f(m['wait_p99_us'], 8)} "
-            f"{_f(m['exchange_cpu_p50_us'], 8)} {_f(m['veth_round_trip_p50_us'], 8)}  "
+            f"{_f(m['exchange_cpu_p50_us'], 8)} {_f(m['mailbox_wall_p50_us'], 9)} "
+            f"{_f(m['mailbox_cpu_p50_us'], 8)} {_f(m['veth_round_trip_p50_us'], 8)}  "
             + " ".join(_state(r["cycle"]) for r in row["rounds"])
         )
         for e in row["errors"]:
@@ -442,7 +446,9 @@ def format_cycle_table(result: dict) -> str:
         "cpu: loop thread CPU per cycle (drives' answer excluded); wall: the cycle's wall time "
         "(drives' answer excluded, waits included); wait: wall time waiting for the cycle's "
         "frames (ethercat: the process-data exchange over the veth pair, kernel and simulated "
-        "line's answer); xchg cpu: loop thread CPU inside that exchange (part of cpu); veth "
+        "line's answer); xchg cpu: loop thread CPU inside that exchange (part of cpu); mbox "
+        "wall, mbox cpu: ethercat's mailbox poll in the same cycle, a second frame to the line "
+        "and back (part of wall and cpu, not of wait); veth "
         "rt: the kernel's round trip alone, one thread sending and receiving on both ends of "
         "the pair; state at end: per round"
     )

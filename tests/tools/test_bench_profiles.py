@@ -95,6 +95,7 @@ def test_cycle_json_alternates_the_rounds_and_says_why_a_profile_did_not_run(
         float(np.median([x["cycle"]["cpu"]["median"] for x in native["rounds"]]))
     )
     assert m["exchange_cpu_p50_us"] is None and m["veth_round_trip_p50_us"] is None
+    assert m["mailbox_wall_p50_us"] is None
 
 
 def test_realtime_json_has_the_runs_counters_per_profile(tmp_path):
@@ -134,6 +135,7 @@ def test_the_ethercat_round_runs_in_its_own_namespace():
     )
     assert r["profile"] == "ethercat" and r["state_at_end"] == "ARMED" and r["trips"] == []
     assert r["exchange_cpu"]["n"] == 30 and r["wait"]["n"] == 30
+    assert r["mailbox_wall"]["n"] == r["mailbox_cpu"]["n"] == 30
     assert r["veth_round_trip"]["n"] > 0
 
 
