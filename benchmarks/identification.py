@@ -395,6 +395,10 @@ def summarize(results: list[dict[str, Any]]) -> dict[str, Any]:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="four links at one posture")
+    ap.add_argument(
+        "--postures",
+        help="only these of POSTURES_DEG, e.g. 1,2 (a held-out part: the others tuned on)",
+    )
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--json", help="write every run's result and the summary here")
     ap.add_argument("--out", help="audit directories (default: a temporary one)")
@@ -406,7 +410,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps(summarize(done), indent=1, default=float))
         return 0
     cfg = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
-    jobs = _mappings(cfg, args.quick)
+    used = tuple(int(x) for x in args.postures.split(",")) if args.postures else None
+    jobs = _mappings(cfg, args.quick, used)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="ident_"))
     print(f"{len(jobs)} runs (audit under {out})", file=sys.stderr)
     work = [(m, info, str(out / m["name"])) for m, info in jobs]

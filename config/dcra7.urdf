@@ -15,7 +15,7 @@
 
      Collision shapes (what a body can touch; rtdaemon/core/contact_wrench.py identifies the
      contact point on them, sim_bus/generated.py and benchmarks/identification.py place
-     contacts on them): cylinders of r 0.05-0.06 m, a cobot's tubes and drive housings, each
+     contacts on them): cylinders of r 0.04-0.06 m, a cobot's tubes and drive housings, each
      drive housing across the joint it drives where that joint's axis crosses the link (J2,
      J4, J6: along y), every link's shapes stopping short of its neighbours' so no surface
      point lies inside another link. -->
@@ -105,10 +105,11 @@
       <mass value="3.0"/>
       <inertia ixx="0.064" ixy="0" ixz="0" iyy="0.064" iyz="0" izz="0.003"/>
     </inertial>
-    <!-- forearm tube from clear of the J4 drive to the J5 drive, short of the wrist -->
+    <!-- forearm tube from clear of the J4 drive to the J5 drive, short of the wrist (r 0.045 m:
+         the shipped clamp scenarios' contact points lie on it) -->
     <collision>
       <origin xyz="0 0 0.25" rpy="0 0 0"/>
-      <geometry><cylinder radius="0.05" length="0.38"/></geometry>
+      <geometry><cylinder radius="0.045" length="0.38"/></geometry>
     </collision>
   </link>
   <joint name="j5" type="revolute">

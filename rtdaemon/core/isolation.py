@@ -10,7 +10,9 @@ decides after the trip, while the contact persists:
 1. at ``window_s`` after the trip (:meth:`ContactIdentifier.identify`): eq. 31 on the per-joint
    peak |r| over the window (a joint that rose late still counts; one that has decayed too),
    and the single-contact estimate (:mod:`rtdaemon.core.contact_wrench`) at the window's sample
-   with the strongest weighted residual: link, point, force, line of action, confidence;
+   with the strongest weighted residual, on that residual advanced by the observer's lag
+   (:func:`residual_lag_s`; without it a rising clamp force was read 40-50 % low): link,
+   point, force, line of action, confidence;
 2. when the arm has come to rest, at least ``kind_window_s`` after the trip and at most
    ``kind_window_max_s`` (:meth:`ContactIdentifier.classify`): the force profile at the
    identified point over the history and the observation, and the kind
@@ -33,7 +35,13 @@ from rtdaemon.core.body_regions import assess
 from rtdaemon.core.contact_kind import KindRules, KindVerdict, classify, features
 from rtdaemon.core.contact_wrench import ContactEstimate, ContactEstimator
 
-__all__ = ["ContactIdentifier", "Identification", "STAGE_IDENTIFY", "STAGE_CLASSIFY"]
+__all__ = [
+    "ContactIdentifier",
+    "Identification",
+    "STAGE_IDENTIFY",
+    "STAGE_CLASSIFY",
+    "residual_lag_s",
+]
 
 #: :meth:`ContactIdentifier.step` results.
 STAGE_NONE = 0
@@ -44,6 +52,26 @@ STAGE_CLASSIFY = 2
 HISTORY_S = 0.1
 #: The kind's force profile: one Jacobian per this many samples.
 PROFILE_BLOCK = 5
+#: The residual's slope at the estimate's sample: least squares over this many samples ending
+#: there (5 ms: long enough that the slope's noise is a fraction of a joint's level).
+LEAD_FIT_SAMPLES = 5
+
+
+def residual_lag_s(
+    kind: str,
+    omega_o_rad_s: np.ndarray | tuple[float, ...],
+    gm_gain_1_s: np.ndarray | tuple[float, ...],
+    n: int,
+) -> np.ndarray:
+    """Per joint, how far the observer's residual trails a ramp of τ_ext (s): its poles all at
+    ``-w`` (eq. 29), ``order / w``; GM's ``1 / K``. MESO's ``z2 / τ_ext = w² / (s + w)²`` trails
+    by ``2 / w``, 10 ms at the shipped 200 rad/s: a clamp force rising at 10 kN/s reads 100 N
+    low."""
+    order = {"GM": 1, "MESO": 2, "RESO": 2, "ESO": 3}[kind]
+    gain = np.broadcast_to(
+        np.asarray(gm_gain_1_s if kind == "GM" else omega_o_rad_s, dtype=float), (n,)
+    )
+    return order / gain
 
 
 @dataclass
@@ -79,8 +107,12 @@ class ContactIdentifier:
         isolation_fraction: float,
         rules: KindRules,
         regions_by_link: dict[int, tuple[str, ...]],
+        residual_lag_s: np.ndarray | None = None,
     ) -> None:
         self.estimator = estimator
+        self.residual_lag_s = (
+            np.zeros(estimator.n) if residual_lag_s is None else np.asarray(residual_lag_s, float)
+        )
         self.thresholds_nm = thresholds_nm
         self.n = n = estimator.n
         self.period_s = float(period_s)
@@ -165,7 +197,22 @@ class ContactIdentifier:
         best = int(np.argmax(strength))
         pick = int(rows[best])
         q = self._q[pick]
-        est = self.estimator.estimate(q, self._r[pick])
+        # The residual trails τ_ext by the observer's lag (residual_lag_s): a first-order lead,
+        # r + lag * dr/dt, is what the residual will read one lag later for a force changing at
+        # the same rate, i.e. τ_ext at the sample (exact for a ramp: MESO's error
+        # s² / (s + w)² has no ramp term). The slope is fitted over LEAD_FIT_SAMPLES up to the
+        # sample (all recorded: the sample is in the window, the window is over).
+        at = int(absolute[best])
+        fit = self._rows(at - LEAD_FIT_SAMPLES + 1, at)  # the history before the trip too
+        if len(fit) >= 2:
+            tt = self._t[fit] - self._t[pick]
+            rr = self._r[fit]
+            tc = tt - tt.mean()
+            slope = (tc @ (rr - rr.mean(axis=0))) / float(tc @ tc)
+        else:
+            slope = np.zeros(self.n)
+        tau_ext = self._r[pick] + self.residual_lag_s * slope
+        est = self.estimator.estimate(q, tau_ext)
         point_local = (
             self.estimator.local_point(q, est.link, np.array(est.point_m))
             if math.isfinite(est.magnitude_n)
@@ -188,6 +235,9 @@ class ContactIdentifier:
             "link_eq31": link_eq31,
             "joints_active": list(active),
             "peak_residual_nm": [round(float(x), 4) for x in peak],
+            #: the external torque the estimate explains: the sample's residual plus its lead
+            "tau_ext_nm": [round(float(x), 4) for x in tau_ext],
+            "residual_lag_s": [round(float(x), 6) for x in self.residual_lag_s],
         }
         out.update(est.as_fields())
         return out

@@ -35,7 +35,12 @@ from rtdaemon.config import Config
 from rtdaemon.core.body_regions import assess
 from rtdaemon.core.contact_kind import KindRules
 from rtdaemon.core.contact_wrench import ContactEstimator
-from rtdaemon.core.isolation import STAGE_CLASSIFY, STAGE_IDENTIFY, ContactIdentifier
+from rtdaemon.core.isolation import (
+    STAGE_CLASSIFY,
+    STAGE_IDENTIFY,
+    ContactIdentifier,
+    residual_lag_s,
+)
 
 __all__ = ["TripFollowUp", "RELEASE_CODES"]
 
@@ -98,6 +103,12 @@ class TripFollowUp:
             isolation_fraction=cfg.detection.isolation_fraction,
             rules=rules,
             regions_by_link={r.link: tuple(r.regions) for r in ident.body_regions},
+            residual_lag_s=residual_lag_s(
+                cfg.observer.primary,
+                cfg.observer.omega_o_rad_s,
+                cfg.observer.gm_gain_1_s,
+                cfg.n_joints,
+            ),
         )
         return cls(cfg, identifier, emit, set_reaction)
 

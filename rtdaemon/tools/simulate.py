@@ -233,6 +233,7 @@ def identification_entry(
         "at_s": at_s,
         "confidence": ident["confidence"],
         "ambiguity_m": ident["ambiguity_m"],
+        "force_magnitude_range_n": ident["force_magnitude_range_n"],
         "force_identifiable": ident["force_identifiable"],
         "kind_rule": None if kind is None else kind["rule"],
         "body_region": None if kind is None else kind["body_region"],

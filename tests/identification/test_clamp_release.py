@@ -66,12 +66,18 @@ def test_the_estimate_at_the_window(runs):
     e = runs["back_off"]
     ident, truth = e["identification"], e["truth"]
     assert ident["at_s"] == pytest.approx(truth["at_s"], abs=1e-9)
-    # where this posture lets the joints tell: the force within 20 % of the truth's, its
-    # direction within 20 degrees, the point on the forearm within 15 cm (said: ambiguity)
+    # only J2 and J4 (parallel axes) see a vertical force on the forearm: a family of points
+    # along it and forces explain their two torques, and the estimate picks the one whose force
+    # is normal to the forearm's tube (config/dcra7.urdf), 13 degrees from the table's normal
+    # at this posture: the force's size is what the joints cannot narrow, said by the range
+    # (the truth inside it); its direction within 20 degrees, the point on the forearm within
+    # 15 cm (said: ambiguity)
     import numpy as np
 
     f, ft = np.array(ident["force_n"]), np.array(truth["force_n"])
-    assert abs(np.linalg.norm(f) - np.linalg.norm(ft)) / np.linalg.norm(ft) < 0.2
+    lo, hi = ident["force_magnitude_range_n"]
+    assert lo <= np.linalg.norm(ft) <= hi
+    assert hi - lo < 3.0 * np.linalg.norm(ft)
     cos = f @ ft / (np.linalg.norm(f) * np.linalg.norm(ft))
     assert np.degrees(np.arccos(min(cos, 1.0))) < 20.0
     assert np.linalg.norm(np.array(ident["point_m"]) - np.array(truth["point_m"])) < 0.15

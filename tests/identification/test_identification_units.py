@@ -105,10 +105,10 @@ def test_the_shipped_urdf_gives_every_link_its_collision_shapes(estimator):
     assert {k: s.source for k, s in estimator.surfaces.items()} == {
         k: "collision geometry" for k in range(1, 8)
     }
-    # the forearm tube (config/dcra7.urdf: r 0.05 m about link 4's axis, z 0.06..0.44)
+    # the forearm tube (config/dcra7.urdf: r 0.045 m about link 4's axis, z 0.06..0.44)
     side = estimator.surfaces[4].fine_points
     radial = np.linalg.norm(side[:, :2], axis=1)
-    assert radial.max() == pytest.approx(0.05, abs=1e-9)
+    assert radial.max() == pytest.approx(0.045, abs=1e-9)
     assert side[:, 2].min() == pytest.approx(0.06) and side[:, 2].max() == pytest.approx(0.44)
 
 
@@ -148,8 +148,8 @@ def test_a_contact_near_the_base_is_not_named_a_later_link(estimator):
 @pytest.mark.parametrize(
     "link, point, normal",
     [
-        (4, [0.05, 0.0, 0.3], [1.0, 0.0, 0.0]),
-        (4, [0.0, -0.05, 0.2], [0.0, -1.0, 0.0]),
+        (4, [0.045, 0.0, 0.3], [1.0, 0.0, 0.0]),
+        (4, [0.0, -0.045, 0.2], [0.0, -1.0, 0.0]),
         (5, [0.05, 0.03, 0.0], [1.0, 0.0, 0.0]),
         (6, [0.045, 0.0, 0.08], [1.0, 0.0, 0.0]),
     ],
@@ -200,6 +200,55 @@ def test_every_primitive_and_a_mesh_become_candidate_surfaces(tmp_path):
     slanted = np.abs(p2.sum(axis=1) - 0.2) < 1e-9  # the face x + y + z = 0.2
     assert np.allclose(n2[slanted], np.full(3, 3**-0.5))
     assert np.allclose(np.linalg.norm(n1, axis=1), 1.0)
+
+
+def _ramp_identification(estimator, lag_s):
+    """A clamp force rising 20 kN/s on link 4 for 30 ms, seen through a residual that trails
+    it by MESO's 2 / w (10 ms at 200 rad/s, the shipped bandwidth), identified 10 ms after the
+    trip; the true force at the estimate's sample and the estimate."""
+    from rtdaemon.core.isolation import ContactIdentifier, residual_lag_s
+
+    thr = np.asarray(CFG.detection.thresholds_nm, dtype=float)
+    lag = residual_lag_s("MESO", (200.0,), (45.0,), 7)
+    assert np.allclose(lag, 0.01)
+    ident = ContactIdentifier(
+        estimator,
+        thr,
+        period_s=0.001,
+        window_s=0.01,
+        kind_window_s=0.06,
+        kind_window_max_s=0.3,
+        isolation_fraction=0.5,
+        rules=KindRules(),
+        regions_by_link={},
+        residual_lag_s=lag if lag_s else None,
+    )
+    p, unit = _normal_force(estimator, 4, [0.045, 0.0, 0.3], [1.0, 0.0, 0.0], Q_GENERAL, 1.0)
+    rate_n_s, onset_s = 20000.0, 0.05
+
+    def force(t):
+        return max(0.0, t - onset_s) * rate_n_s
+
+    for c in range(90):
+        t = c * 0.001
+        ident.record(t, Q_GENERAL, np.zeros(7), unit * force(t - 0.01))
+        if c == 70:
+            ident.trip()
+        if ident.tripped and ident.step() == 1:
+            fields = ident.identify()
+            # what the estimator makes of the true torque at the sample (its own point choice
+            # along the forearm's one-parameter family, 8 % low here, is not the lag's)
+            true = estimator.estimate(Q_GENERAL, unit * force(fields["at_s"]))
+            return true.magnitude_n, fields["force_magnitude_n"]
+    raise AssertionError("no identification")
+
+
+def test_the_estimate_leads_the_residual_by_the_observers_lag(estimator):
+    truth, with_lead = _ramp_identification(estimator, lag_s=True)
+    assert abs(with_lead - truth) / truth < 0.01
+    # without the lead: the force of 10 ms before, 200 N low of 600 N
+    truth, raw = _ramp_identification(estimator, lag_s=False)
+    assert raw < 0.75 * truth
 
 
 def test_a_contact_before_the_third_joint_is_said_not_identifiable(estimator):
