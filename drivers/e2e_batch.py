@@ -93,7 +93,7 @@ def _apply(state: tuple, inp: int) -> tuple[tuple, int]:
 @lru_cache(maxsize=1)
 def _table() -> tuple[np.ndarray, np.ndarray, tuple[tuple, ...]]:
     """(next state index * N_INPUTS, result code, states): flat, indexed by
-    ``state * N_INPUTS + input``; state 0 is a new receiver. Built once per process (~7 000
+    ``state * N_INPUTS + input``; state 0 is a new receiver. Built once per process (3 256
     reachable states, a fraction of a second)."""
     first = tuple(getattr(E2EP01Receiver(), name) for name in _STATE_FIELDS)
     index = {first: 0}

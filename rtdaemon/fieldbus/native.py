@@ -43,6 +43,7 @@ from rtdaemon.fieldbus.interface import (
 )
 
 __all__ = [
+    "BATCH_MIN_SOURCES",
     "NativeFieldbus",
     "bus_interface",
     "frame_budget_per_cycle",
@@ -51,6 +52,13 @@ __all__ = [
 ]
 
 _QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
+
+#: From this many sources (encoders + torque frames) up the batch check is the default. Below
+#: it, the batch's ~30 numpy calls per cycle cost what the frames' CPython does: measured with
+#: ``python benchmarks/cycle_decode.py --calls 3000 --rounds 2 [--joints N]`` at load ~8, p50
+#: per cycle reference / batch: 8 sources (dcra7 FD) 42 / 44 µs, 10 (dcra7 classical) 59 / 60,
+#: 11 (10 joints FD) 70 / 59, 13 (12 joints) 73 / 52, 17 (16 joints) 100 / 65.
+BATCH_MIN_SOURCES = 11
 
 
 def frame_budget_per_cycle(n_sources: int) -> int:
@@ -122,10 +130,11 @@ class NativeFieldbus:
     ``motor_position_rad``, ``motor_velocity_rad_s``, ``torque_nm``: where the collector
     decodes the values (views of the θ→q estimator's input buffer), else its own arrays;
     ``plausibility``: the bounds the collector judges values by (None: not judged);
-    ``batch``: the cycle's source frames are checked together
-    (:class:`~rtdaemon.fieldbus.batch.BatchCollector`, the default), else one by one by the
-    reference :class:`~rtdaemon.fieldbus.collect.FrameCollector` (also kept for a frame set
-    the batch cannot view: :attr:`batch_refused` says why)."""
+    ``batch``: True: the cycle's source frames are checked together
+    (:class:`~rtdaemon.fieldbus.batch.BatchCollector`); False: one by one by the reference
+    :class:`~rtdaemon.fieldbus.collect.FrameCollector` (also kept for a frame set the batch
+    cannot view: :attr:`batch_refused` says why); None (the default): the batch from
+    :data:`BATCH_MIN_SOURCES` sources up, where it is the faster one."""
 
     profile = "native"
 
@@ -140,7 +149,7 @@ class NativeFieldbus:
         motor_velocity_rad_s: np.ndarray | None = None,
         torque_nm: np.ndarray | None = None,
         plausibility: PlausibilityBounds | None = None,
-        batch: bool = True,
+        batch: bool | None = None,
     ) -> None:
         self.bus = bus
         self.codec = codec
@@ -157,6 +166,9 @@ class NativeFieldbus:
         #: why the per-frame path runs although the batch was asked for (None: it was not)
         self.batch_refused: str | None = None
         collector: FrameCollector | None = None
+        n_sources = n + (1 if fd else len(codec.torque_ids))
+        if batch is None:
+            batch = n_sources >= BATCH_MIN_SOURCES
         if batch:
             try:
                 collector = BatchCollector(codec, n, **values)

@@ -322,3 +322,91 @@ def test_a_clean_cycle_is_booked_without_the_reference() -> None:
         assert bat.complete
     assert calls == []
     assert bat.accepted == 5 * bat.n_sources
+
+
+# ---------------------------------------------------------------- through the drain
+
+
+def _fieldbus(codec: FrameCodec, channel: str, batch: bool | None):
+    from drivers.bus import open_bus
+    from rtdaemon.fieldbus.native import NativeFieldbus
+
+    return NativeFieldbus(open_bus("inprocess", channel, fd=True), codec, fd=True, batch=batch)
+
+
+def test_the_batch_is_the_default_from_BATCH_MIN_SOURCES_sources():
+    from rtdaemon.fieldbus.native import BATCH_MIN_SOURCES
+
+    small = _fieldbus(default_codec(), "batch-default-7", None)
+    big = _fieldbus(_generated(16), "batch-default-16", None)
+    forced = _fieldbus(default_codec(), "batch-forced-7", True)
+    try:
+        assert small.collector.n_sources < BATCH_MIN_SOURCES <= big.collector.n_sources
+        assert type(small.collector) is FrameCollector
+        assert small.describe()["frame_check"] == "per frame"
+        assert isinstance(big.collector, BatchCollector)
+        assert isinstance(forced.collector, BatchCollector)
+        assert forced.describe()["frame_check"] == "batch"
+    finally:
+        for fb in (small, big, forced):
+            fb.shutdown()
+
+
+@pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "deadline"])
+def test_read_through_the_drain_gives_the_reference_book(lockstep):
+    """NativeFieldbus.read with the batch (flushed by the drain at each empty queue) books
+    what the per-frame read books, and a complete cycle ends the wait at once."""
+    import time
+
+    from drivers.bus import open_bus
+    from rtdaemon.cycle.faults import CycleEvidence
+    from rtdaemon.fieldbus.interface import ReadWindow
+
+    codec = default_codec()
+    rng = random.Random(7)
+    ref = _fieldbus(codec, "drain-ref", False)
+    bat = _fieldbus(codec, "drain-bat", True)
+    senders = [open_bus("inprocess", ch, fd=True) for ch in ("drain-ref", "drain-bat")]
+    arm = _Arm(codec, True, rng)
+    try:
+        for cycle in range(60):
+            events = [e for e in _cycle_events(rng, codec, True, arm) if e[0] == "frame"]
+            sent = [
+                (can_id, bytes(data))
+                for _, can_id, data in events
+                if isinstance(data, (bytes, bytearray, memoryview))
+            ]
+            for bus in senders:
+                for can_id, data in sent:
+                    bus.send(codec_message(can_id, data))
+            for fb in (ref, bat):
+                window = ReadWindow(time.monotonic)
+                window.lockstep = lockstep
+                window.deadline_s = time.monotonic() + 0.02
+                window.read_until_s = window.deadline_s + 0.02
+                t0 = time.monotonic()
+                fb.read(CycleEvidence(), window)
+                if not lockstep and fb.collector.complete:
+                    assert time.monotonic() - t0 < 0.015  # did not wait for the deadline
+            c_ref, c_bat = ref.collector, bat.collector
+            assert isinstance(c_bat, BatchCollector)
+            for name in ("motor_position_rad", "motor_velocity_rad_s", "torque_nm"):
+                assert np.array_equal(getattr(c_ref, name), getattr(c_bat, name)), (cycle, name)
+            assert list(c_ref.rejected.items()) == list(c_bat.rejected.items()), cycle
+            assert (c_ref.n_got, c_ref.accepted, c_ref.last_rejection) == (
+                c_bat.n_got,
+                c_bat.accepted,
+                c_bat.last_rejection,
+            ), cycle
+            assert math.isnan(bat.t_last_fresh) == math.isnan(ref.t_last_fresh), cycle
+    finally:
+        for x in (ref, bat):
+            x.shutdown()
+        for b in senders:
+            b.shutdown()
+
+
+def codec_message(can_id: int, data: bytes):
+    from drivers.bus import make_message
+
+    return make_message(can_id, data, fd=True)
