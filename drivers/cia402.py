@@ -28,7 +28,10 @@ from __future__ import annotations
 from enum import IntEnum
 
 __all__ = [
+    "BACK_OFF_DISTANCE_OBJECT",
     "CLAMP_RELEASE_OBJECT",
+    "RELEASE_TIME_OBJECT",
+    "release_parameters",
     "ClampRelease",
     "Command",
     "Controlword",
@@ -73,6 +76,9 @@ class Od(IntEnum):
     HALT_OPTION_CODE = 0x605D
     #: manufacturer area: the clamp release after a stop (UNSIGNED8, :class:`ClampRelease`)
     MANUFACTURER_CLAMP_RELEASE = 0x2101
+    #: manufacturer area: the back-off's distance (UNSIGNED16, mm) and duration (UNSIGNED16, ms)
+    MANUFACTURER_BACK_OFF_DISTANCE = 0x2102
+    MANUFACTURER_RELEASE_TIME = 0x2103
     MODES_OF_OPERATION = 0x6060
     MODES_OF_OPERATION_DISPLAY = 0x6061
     POSITION_ACTUAL_VALUE = 0x6064  # inc, INTEGER32
@@ -294,6 +300,16 @@ def stop_confirmed(statusword: int, option: int, category: int | None = None) ->
 #: the manufacturer-specific object (0x2000-0x5FFF) that carries the release after a stop,
 #: which CiA 402 does not define: mapped into an RPDO / RxPDO beside the controlword's
 CLAMP_RELEASE_OBJECT = 0x2101
+#: the back-off's parameters, manufacturer-specific too, written at start-up (not at the trip):
+#: the farthest any point of the arm moves (UNSIGNED16, mm) and over how long (UNSIGNED16, ms)
+BACK_OFF_DISTANCE_OBJECT = 0x2102
+RELEASE_TIME_OBJECT = 0x2103
+
+
+def release_parameters(back_off_m: float, release_time_s: float) -> tuple[int, int]:
+    """(0x2102 in mm, 0x2103 in ms) for a back-off of ``back_off_m`` over ``release_time_s``
+    (rounded, at least 1: the objects are UNSIGNED16)."""
+    return max(1, round(back_off_m * 1e3)), max(1, round(release_time_s * 1e3))
 
 
 class ClampRelease(IntEnum):

@@ -28,7 +28,8 @@ from ``cia402.eds_drive`` / ``eds_daq`` gives:
   quick stop 1, halt 2: the drive stays in Operation Enabled), and the release RPDO2
   (manufacturer object 0x2101, one COB-ID every drive consumes) asks the release after a clamp
   (back off, float), begun when the arm holds, by a drive still powered (Quick Stop Active, or
-  halted in Operation Enabled: not one in Switch On Disabled). Both go to
+  halted in Operation Enabled: not one in Switch On Disabled), over the distance and time the
+  daemon wrote to 0x2102 / 0x2103 at start-up. Both go to
   :meth:`SimNode.stop_reaction` / :meth:`SimNode.ask_release`, the native drives' own;
 * **synchronous TPDOs on SYNC** (transmission type 1..240 every that many SYNCs), each
   encoded by the struct codec compiled from the node's own PDO map. A SYNC of the wrong length
@@ -61,6 +62,8 @@ import numpy as np
 
 from drivers import DaqStatus, make_message
 from drivers.cia402 import (
+    BACK_OFF_DISTANCE_OBJECT,
+    RELEASE_TIME_OBJECT,
     STATUSWORD_OF_STATE,
     Command,
     Controlword,
@@ -318,6 +321,9 @@ class Cia402SimNode(SimNode):
                 codec = compile_pdo(node.rpdo[2])
                 self._release_of.setdefault(codec.cob_id, []).append((j, codec))
             self._qs_option[j] = int(node.sdo[0x605A].raw)
+            # the back-off's parameters as the daemon wrote them (the arm's, one for all)
+            self.back_off_m = int(node.sdo[BACK_OFF_DISTANCE_OBJECT].raw) * 1e-3
+            self.release_time_s = int(node.sdo[RELEASE_TIME_OBJECT].raw) * 1e-3
             self._rated_mnm = float(node.sdo[0x6076].raw) or self._rated_mnm
         else:
             self._lsb_nm = float(node.sdo[0x2002].raw) * 1e-3

@@ -283,6 +283,10 @@ class SimNode:
         self.release_mode: str | None = None  #: "back_off" or "float"
         self.release_started_s: float | None = None  #: plant time the drives began it
         self.release_delta_q_rad: np.ndarray | None = None  #: back_off's joint offset
+        #: the back-off's distance and duration: the config's, unless the drives were told
+        #: others (CiA 402: manufacturer objects 0x2102 / 0x2103, written at start-up)
+        self.back_off_m = float(cfg.reaction.back_off_m)
+        self.release_time_s = float(cfg.reaction.release_time_s)
         self._last_gauge = np.zeros(self.n)  # the last sampled gauge and motor angle (link side)
         self._last_theta = np.zeros(self.n)
         self.last_sync_cycle: int | None = None
@@ -495,8 +499,9 @@ class SimNode:
         Back off: along the external torque the drives measure, ``tau_ext = g(q) - tau_gauge``
         at rest (the joint-space image ``J^T F`` of the contact force: moving the joints along
         it, the force does positive work, so the trapped body's compression falls), scaled so
-        that no joint origin nor the flange moves farther than ``reaction.back_off_m``, over
-        ``reaction.release_time_s``. Float: gravity-compensated and torque-free.
+        that no joint origin nor the flange moves farther than :attr:`back_off_m`
+        (``reaction.back_off_m``), over :attr:`release_time_s` (``reaction.release_time_s``).
+        Float: gravity-compensated and torque-free.
         """
         self.release_asked_s = self.plant.t_s
         self.release_mode = "float" if release is StopRelease.FLOAT else "back_off"
@@ -528,9 +533,9 @@ class SimNode:
         reach = max(reach, float(np.linalg.norm(jac[:3] @ direction)))
         if reach < 1e-9:
             return
-        dq = direction * (self.cfg.reaction.back_off_m / reach)
+        dq = direction * (self.back_off_m / reach)
         self.release_delta_q_rad = dq
-        self.controller.release("back_off", dq, self.cfg.reaction.release_time_s)
+        self.controller.release("back_off", dq, self.release_time_s)
 
     def sample_sensors(self) -> Any:
         """The sensors at the current plant time (motor encoders, strain gauges), kept as the

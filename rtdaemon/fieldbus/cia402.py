@@ -12,9 +12,12 @@ daemon the NMT master and SYNC producer, heartbeating as node ``cia402.daemon_no
    the config (``cia402.drive_identity`` / ``daq_identity``);
 3. written by SDO: communication cycle period 0x1006 (µs, the cycle's period), SYNC counter
    overflow 0x1019, producer heartbeat time 0x1017, consumer heartbeat time 0x1016 sub 1 (the
-   daemon's node and ``cia402.drive_consumer_ms``), quick stop option code 0x605A (drives), and
-   the PDO mapping (:data:`DRIVE_TPDOS`, :data:`DAQ_TPDOS`, :data:`DRIVE_RPDOS`: synchronous
-   TPDOs, an asynchronous RPDO for the controlword so a quick stop acts on receipt) through
+   daemon's node and ``cia402.drive_consumer_ms``), quick stop option code 0x605A and halt
+   option code 0x605D and the back-off's distance and duration 0x2102 / 0x2103 (drives,
+   manufacturer objects, from ``reaction``), and the PDO mapping (:data:`DRIVE_TPDOS`,
+   :data:`DAQ_TPDOS`, :data:`DRIVE_RPDOS`, :data:`DRIVE_RELEASE_RPDO`: synchronous TPDOs,
+   asynchronous RPDOs for the controlword and the clamp release so a STOP acts on receipt),
+   through
    ``canopen``'s ``PdoMap.save``; the DAQ's torque resolution 0x2002 read back;
 4. the PDO codecs compiled from ``canopen``'s maps (:mod:`drivers.cia402_codec`);
 5. NMT *start* to every node, then each drive walked through the CiA 402 state machine to
@@ -74,6 +77,8 @@ import numpy as np
 
 from drivers import DaqStatus, DriveStatus, make_message
 from drivers.cia402 import (
+    BACK_OFF_DISTANCE_OBJECT,
+    RELEASE_TIME_OBJECT,
     STATE_MASKS,
     STOP_CATEGORY_CONTROLWORD,
     Command,
@@ -85,6 +90,7 @@ from drivers.cia402 import (
     drive_state,
     emcy_error_name,
     next_command,
+    release_parameters,
     sdo_abort_name,
     stop_confirmed,
 )
@@ -507,6 +513,10 @@ class Cia402Fieldbus:
         self._stop_category: int | None = None
         self._release_data: bytes | None = None
         self.stop_reaction = 0
+        #: the back-off's parameters the start-up writes to the drives (0x2102 mm, 0x2103 ms)
+        self._release_params = release_parameters(
+            cfg.reaction.back_off_m, cfg.reaction.release_time_s
+        )
         self._codecs: dict[str, PdoCodec] = {}
         #: the cycle of the first quick stop sent (None: none yet)
         self._stop_cycle: int | None = None
@@ -684,6 +694,9 @@ class Cia402Fieldbus:
             if node_id != self.daq_id:
                 self._download(node_id, 0x605A, 0, struct.pack("<h", self.qs_option))
                 self._download(node_id, 0x605D, 0, struct.pack("<h", int(HALT_OPTION)))
+                params = (BACK_OFF_DISTANCE_OBJECT, RELEASE_TIME_OBJECT)
+                for index, value in zip(params, self._release_params, strict=True):
+                    self._download(node_id, index, 0, struct.pack("<H", value))
         # the DAQ's torque resolution
         raw = self._upload(self.daq_id, DAQ_RESOLUTION_OBJECT, 0)
         self._daq_nm_per_lsb = struct.unpack_from("<H", raw)[0] * 1e-3

@@ -13,7 +13,8 @@ Start-up (:meth:`EthercatFieldbus.start`, every failure a :class:`StartReport` t
    controlword 0x6040 and RxPDO 0x1601 = clamp release 0x2101 (manufacturer object, 8 bits),
    TxPDO 0x1A00 = statusword 0x6041, position 0x6064, velocity 0x606C, torque actual 0x6077;
    the DAQ TxPDO 0x1A00 = status 0x6010 and the joint torques 0x6000:1..n (mN m); the quick
-   stop option code 0x605A and the halt option code 0x605D on every drive;
+   stop option code 0x605A, the halt option code 0x605D and the back-off's distance and
+   duration (manufacturer objects 0x2102 mm, 0x2103 ms, from ``reaction``) on every drive;
 3. ``config_map`` (SOEM reads the mapping back over CoE, complete access): the image sizes and
    the expected working counter (3 per drive: outputs written and inputs read; 1 for the
    DAQ) are checked against what this mapping makes;
@@ -68,7 +69,9 @@ import numpy as np
 
 from drivers import DriveStatus
 from drivers.cia402 import (
+    BACK_OFF_DISTANCE_OBJECT,
     CLAMP_RELEASE_OBJECT,
+    RELEASE_TIME_OBJECT,
     STATE_MASKS,
     STOP_CATEGORY_CONTROLWORD,
     Command,
@@ -78,6 +81,7 @@ from drivers.cia402 import (
     drive_state,
     emcy_error_name,
     next_command,
+    release_parameters,
     stop_confirmed,
 )
 from drivers.tables import decode_reaction
@@ -362,6 +366,10 @@ class EthercatFieldbus:
         self._stop_category: int | None = None
         self._stop_release = 0
         self.stop_reaction = 0
+        #: the back-off's parameters the start-up writes to the drives (0x2102 mm, 0x2103 ms)
+        self._release_params = release_parameters(
+            cfg.reaction.back_off_m, cfg.reaction.release_time_s
+        )
         drive = self._in["drive"][0]
         self._statusword = drive["statusword"]
         self._position = drive["position"]
@@ -483,6 +491,9 @@ class EthercatFieldbus:
             self._map(j, 0x1C13, ((0x1A00, DRIVE_TXPDO),))
             self._sdo_write(j, 0x605A, 0, int(self.qs_option).to_bytes(2, "little", signed=True))
             self._sdo_write(j, 0x605D, 0, int(HALT_OPTION).to_bytes(2, "little", signed=True))
+            params = (BACK_OFF_DISTANCE_OBJECT, RELEASE_TIME_OBJECT)
+            for index, value in zip(params, self._release_params, strict=True):
+                self._sdo_write(j, index, 0, _pack_u(value, 2))
         daq = (DAQ_STATUS << 16 | 0x10,) + tuple(
             (DAQ_TORQUE << 16) | ((k + 1) << 8) | 0x20 for k in range(n)
         )

@@ -18,7 +18,8 @@ robot (:class:`Robot`): the drives take their controlword (CiA 402 state machine
 option 0x605A; the stop category it asks, ``drivers.cia402.STOP_CATEGORY_CONTROLWORD``:
 disable voltage 0, quick stop 1, halt 2) and their clamp release byte (manufacturer object
 0x2101, RxPDO 0x1601: back off or float, begun by the arm once it holds, asked by a drive
-stopped and still powered), both performed by :meth:`sim_bus.node.SimNode.stop_reaction` /
+stopped and still powered, over the distance and time in 0x2102 / 0x2103), both performed
+by :meth:`sim_bus.node.SimNode.stop_reaction` /
 :meth:`~sim_bus.node.SimNode.ask_release`, the CAN drives' own; the arm behind them
 (:class:`sim_bus.node.SimNode` without a bus: the same
 flexible-joint plant, controller, contacts, sensors and ground truth as on CAN) is sampled and
@@ -54,7 +55,9 @@ import numpy as np
 
 from drivers import DaqStatus
 from drivers.cia402 import (
+    BACK_OFF_DISTANCE_OBJECT,
     CLAMP_RELEASE_OBJECT,
+    RELEASE_TIME_OBJECT,
     STATUSWORD_OF_STATE,
     Command,
     Controlword,
@@ -158,6 +161,8 @@ def drive_od(ident: Identity, counts_per_rev: int, rated_torque_mnm: int) -> Obj
     od.add(0x605A, 0, "h", int(QuickStopOption.SLOW_DOWN_ON_QUICK_STOP_RAMP_STAY), writable=True)
     od.add(0x605D, 0, "h", int(HaltOption.SLOW_DOWN_ON_SLOW_DOWN_RAMP), writable=True)
     od.add(CLAMP_RELEASE_OBJECT, 0, "B", 0, writable=True)  # 0 hold, 1 back off, 2 float
+    od.add(BACK_OFF_DISTANCE_OBJECT, 0, "H", 50, writable=True)  # mm
+    od.add(RELEASE_TIME_OBJECT, 0, "H", 200, writable=True)  # ms
     od.add(0x6060, 0, "b", 8, writable=True)  # cyclic synchronous position
     od.add(0x6061, 0, "b", 8)
     od.add(0x6064, 0, "i", 0)
@@ -491,6 +496,11 @@ class Line:
                 category = cat if category is None else category
             asked = d.release_asked()
             release = asked if release is None else release
+        if release is not None and node.release_asked_s is None:
+            # the back-off's parameters as the daemon wrote them (the arm's, one for all)
+            od = self.drives[0].esc.od
+            node.back_off_m = int(od.get(BACK_OFF_DISTANCE_OBJECT, 0)) * 1e-3
+            node.release_time_s = int(od.get(RELEASE_TIME_OBJECT, 0)) * 1e-3
         if quick_stop:
             node.stop_reaction(category, release)  # the first stop's category wins
         elif release is not None:

@@ -141,3 +141,23 @@ def test_a_release_asked_later_is_taken_by_the_stopped_drives(pair):
     assert sim.release_code == [int(StopRelease.FLOAT)] * N
     assert sim.release_mode == "float" and sim.controller.mode is ControlMode.FLOATING
     assert sim.truth_summary()["cia402"]["release_codes"] == [2] * N
+
+
+def test_the_back_off_parameters_are_written_at_start_up_and_used_by_the_drives():
+    import dataclasses
+
+    from rtdaemon.config import replace
+
+    cfg = replace(
+        CFG, reaction=dataclasses.replace(CFG.reaction, back_off_m=0.02, release_time_s=0.1)
+    )
+    p = Pair(cfg, "free_motion")
+    try:
+        p.sim.back_off_m = p.sim.release_time_s = 0.5  # not the config's: what the drives hold
+        assert p.fb.start().ok
+        for j in range(1, N + 1):
+            assert p.sim.local[j].sdo[0x2102].raw == 20  # mm
+            assert p.sim.local[j].sdo[0x2103].raw == 100  # ms
+        assert (p.sim.back_off_m, p.sim.release_time_s) == (0.02, 0.1)
+    finally:
+        p.close()

@@ -124,3 +124,18 @@ def test_the_clamp_is_released_under_the_hands_limit_in_time(tmp_path):
     assert (rel[: stopped[0]] == 0).all() and (cw[stopped[0] - 1] == 0x000F).all()
     assert (cw[stopped[0] :] == 0x0002).all() and (rel[released[0] :] == 1).all()
     assert bytes(outs[released[0]]) == b"\x02\x00\x01" * N
+
+
+def test_the_simulated_line_backs_off_by_what_its_drives_were_told():
+    line = _line()
+    node = line.robot.node
+    for d in line.drives:
+        d.state = DriveState.QUICK_STOP_ACTIVE  # stopped, powered (Quick Stop Active, option 6)
+        d.esc.od.set(0x6040, 0, 0x0002)
+        d.esc.od.set(CLAMP_RELEASE_OBJECT, 0, int(StopRelease.BACK_OFF))
+        d.esc.od.set(0x2102, 0, 20)  # mm, as the daemon's start-up writes it
+        d.esc.od.set(0x2103, 0, 100)  # ms
+    node.run_cycles(5)
+    line._cycle()
+    assert node.release_mode == "back_off"
+    assert (node.back_off_m, node.release_time_s) == (0.02, 0.1)
