@@ -23,7 +23,10 @@ Errors are python-can's: a failing call raises :class:`can.CanOperationError` wi
 (an interface that went down is ``ENETDOWN``), so the daemon's evidence does not change.
 
 Linux only (``recvmmsg`` since 2.6.33); :func:`receive_function` falls back to ``bus.recv`` on
-any other bus, and on a socketcan bus whose libc lacks the call.
+any other bus, and on a socketcan bus whose libc lacks the call. The native profile reads with
+it; the cia402 profile does not yet: its start-up (and a re-arm's) reads the same bus through
+canopen's ``can.Notifier``, and frames left in a batch would then come after the ones the
+notifier read.
 """
 
 from __future__ import annotations

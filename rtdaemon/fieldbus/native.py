@@ -31,6 +31,7 @@ import numpy as np
 from drivers import DriveStatus, FrameCodec, SpeedRequestLevel, make_message, next_counter
 from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
 from drivers.errors import FrameSetError
+from drivers.socketcan_batch import receive_function
 from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.fieldbus.batch import BatchCollector
 from rtdaemon.fieldbus.bus_errors import ReceiveDrops, error_frame_self_test
@@ -195,7 +196,9 @@ class NativeFieldbus:
         self.last_wait_s = 0.0
         self.t_last_fresh = float("nan")
         self._drained = DrainResult()
-        self._recv = bus.recv
+        # on SocketCAN, a cycle's frames in one recvmmsg (drivers.socketcan_batch); elsewhere
+        # the bus's own recv
+        self._recv = receive_function(bus)
         self._send = bus.send
         self.channel = log_channel(bus)
         self._sync_counter = 0

@@ -263,6 +263,10 @@ def test_rig_sockets_are_real_socketcan(vcan_rig):
     assert type(r.bus).__name__ == "SocketcanBus"
     (mask,) = struct.unpack("=I", r.daemon_socket.socket.getsockopt(101, 2, 4))
     assert mask == 0x1FFFFFFF
+    # the native profile reads its socket with recvmmsg (tests/vcan/test_socketcan_batch.py)
+    from drivers.socketcan_batch import BatchedRecv
+
+    assert isinstance(r.loop.fieldbus._recv, BatchedRecv)
 
 
 # --------------------------------------------------------------------------- overflow
