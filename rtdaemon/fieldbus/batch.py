@@ -92,11 +92,12 @@ class BatchCollector(FrameCollector):
         # D: what plausibility squares and bounds, in one vector: the position steps (n), the
         # velocity disagreements (n), the torques in joint order (the torque frames carry the
         # joints in order); the torque groups decode straight into their part of it
-        n_torques = sum(
-            len(codec.layout_of(self.source_ids[r]).values)  # type: ignore[union-attr]
-            for g in rows[1:]
-            for r in g
-        )
+        n_torques = 0
+        for g in rows[1:]:
+            for r in g:
+                layout = codec.layout_of(self.source_ids[r])
+                assert layout is not None  # a torque source has its layout
+                n_torques += len(layout.values)
         self._d = np.zeros(2 * n + n_torques)
         self._enc_values = np.zeros((2, n))  # position, velocity (rows of one array)
         outs: list[np.ndarray | None] = [self._enc_values.T]

@@ -157,7 +157,7 @@ class NativeFieldbus:
         self.fd = fd
         self._log_frame = log_frame
         n = codec.n_joints
-        values = {
+        values: dict[str, Any] = {
             "fd": fd,
             "motor_position_rad": motor_position_rad,
             "motor_velocity_rad_s": motor_velocity_rad_s,
@@ -289,6 +289,7 @@ class NativeFieldbus:
         """:meth:`_accept` for the batch: a source frame is gathered, checked at the flush;
         True when a flush it caused brought fresh values."""
         collector = self.collector
+        assert isinstance(collector, BatchCollector)  # _gather is the batch's accept only
         if msg.is_error_frame or not msg.is_rx:
             if msg.is_error_frame:
                 fresh = collector.flush()
