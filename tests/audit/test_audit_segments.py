@@ -337,7 +337,9 @@ def test_rollovers_in_a_paced_run_lose_nothing(tmp_path, synth):
             time.sleep(d)
     t.close()
     stats = t.stats()
-    assert stats["segments_closed"] >= 4
+    # rollovers did happen mid-run (~7 segments' worth of bytes; how many the writer thread
+    # closes depends on how far it falls behind the loop: 2 under a load of 8, 4+ when quiet)
+    assert stats["segments_closed"] >= 2, stats
     assert stats["complete"], stats
     assert open_run(t.run_dir).count("frames") == 12_000
 
