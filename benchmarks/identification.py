@@ -7,9 +7,14 @@ A fixed set of contacts, each one run through the daemon's loop against the simu
 shipped config and the drives obeying its STOP: every link 1..7, three postures
 (:data:`POSTURES_DEG`), contact-point speeds :data:`SPEEDS_M_S` (the links near the base only at
 what their joints can give), a soft mounted body (an impact: the shipped impacts' forearm) and
-a rigid support (a clamp: the arm stops and holds against it). The contact geometry is
-``benchmarks/detection_tradeoff.py``'s (a point 6 cm off the link's axis, moved by one joint,
-into a plane across its path). The fixed-support runs of the first posture are made twice: with
+a rigid support (a clamp: the arm stops and holds against it). The contact points are on the
+URDF's ``<collision>`` shapes (:class:`_Geometry`: the surface point whose outward normal is
+within acos(:data:`ALIGN_MIN`) of its velocity under one joint, not covered by another link,
+nearest the middle of the link's surface; the plane tangent to the link there, so the force
+is along the surface normal and the point is where the estimator looks; the approach and
+the speeds are ``benchmarks/detection_tradeoff.py``'s). ``--postures 1,2`` runs a part of
+the set only (the first posture was the one looked at while changing the estimator: the
+other two are held out). The fixed-support runs of the first posture are made twice: with
 the shipped reaction (a clamp is released: back off) and with ``reaction.release.clamp: none``.
 Each result is appended to ``--results`` (JSON lines) as it finishes; ``--summarize F`` prints
 the summary of such a file without running anything.
