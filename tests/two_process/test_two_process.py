@@ -297,6 +297,8 @@ def host_trip_before_contact(r: dict) -> str | None:
     * a timing fault of the noisy_host profile (a host pause);
     * the drives braking on one of their own timers (SRDO SCT or SRVT, heartbeat consumer)
       before the contact: the daemon says DRIVE_FAULT, the safety function did its job;
+    * a flood (more frames in one cycle than a period carries) before the contact, after
+      cycles that received no frame: the simulator, paused, answering its queued SYNCs;
     * a COLLISION before the simulator's contact onset after cycles that received no frame:
       the simulator fell behind real time and its late answers folded several periods of
       motion into one observer step. The daemon's TPDO samples carry no SYNC index, so it
@@ -313,25 +315,39 @@ def host_trip_before_contact(r: dict) -> str | None:
     onset = summary.get("contact_onset_s")
     brake = summary.get("brake_applied_s")
     before_contact = brake is not None and (onset is None or brake < onset)
+
+    def after_empty_cycles(cycle: int) -> int:
+        """How many of the GAP_LOOKBACK_CYCLES cycles before ``cycle`` received no frame."""
+        trace, _ = read_trace(runs[0])
+        idx = int(trace["cycle"].astype(int).searchsorted(cycle))
+        window = trace["frames_ok"][max(0, idx - GAP_LOOKBACK_CYCLES) : idx]
+        return int((window == 0).sum())
+
     for e in events:
         if e["event"] == "collision":
             if not before_contact or summary.get("brake_reason") != "stop":
                 return None
-            trace, _ = read_trace(runs[0])
-            cycles = trace["cycle"].astype(int)
-            idx = int(cycles.searchsorted(e["cycle"]))
-            window = trace["frames_ok"][max(0, idx - GAP_LOOKBACK_CYCLES) : idx]
-            empty = int((window == 0).sum())
+            empty = after_empty_cycles(e["cycle"])
             if empty:
                 return (
                     f"COLLISION at cycle {e['cycle']} before the contact, after {empty} of "
-                    f"the {len(window)} cycles before it received no frame"
+                    f"the {GAP_LOOKBACK_CYCLES} cycles before it received no frame"
                 )
             return None
         if e["event"] == "fault" and not e.get("while_stopped"):
             code = e.get("code")
             if code in HOST_TIMING_FAULTS:
                 return code
+            if code == "BAD_FRAMES" and e.get("reason") == "flood" and before_contact:
+                # the simulator, paused, answered its queued SYNCs back to back: more frames
+                # in one cycle than a period carries, after cycles that got none
+                empty = after_empty_cycles(e["cycle"])
+                if empty:
+                    return (
+                        f"a flood of {e.get('frames_over_budget')} frames at cycle "
+                        f"{e['cycle']}, after {empty} empty cycles: the simulator caught up"
+                    )
+                return None
             if (
                 code == "DRIVE_FAULT"
                 and before_contact
