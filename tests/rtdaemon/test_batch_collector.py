@@ -383,11 +383,15 @@ def test_read_through_the_drain_gives_the_reference_book(lockstep):
                 window = ReadWindow(time.monotonic)
                 window.lockstep = lockstep
                 window.deadline_s = time.monotonic() + 0.02
-                window.read_until_s = window.deadline_s + 0.02
-                t0 = time.monotonic()
+                # every frame is queued before the read: it must read them all, whatever a
+                # host pause does to the clock (a read cut at read_until by a pause left the
+                # two books a cycle apart under load)
+                window.read_until_s = window.deadline_s + 60.0
                 fb.read(CycleEvidence(), window)
                 if not lockstep and fb.collector.complete:
-                    assert time.monotonic() - t0 < 0.015  # did not wait for the deadline
+                    # a complete cycle ends the wait at once: no time spent polling an empty
+                    # queue for frames still to come (the drain counts it, not the clock)
+                    assert fb._drained.wait_s == 0.0
             c_ref, c_bat = ref.collector, bat.collector
             assert isinstance(c_bat, BatchCollector)
             for name in ("motor_position_rad", "motor_velocity_rad_s", "torque_nm"):
