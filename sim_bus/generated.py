@@ -778,7 +778,7 @@ def _collision_points(cfg: Config, model: pin.Model) -> dict[int, np.ndarray]:
         if obj.parentJoint == 0 or not model.existJointName(name):
             continue
         k = model.getJointId(name)
-        local = _shape_points(obj.geometry, np.asarray(obj.meshScale, dtype=float))
+        local = _shape_points(obj.geometry)
         if local is None or not len(local):
             continue
         pts = local @ np.asarray(obj.placement.rotation).T + np.asarray(obj.placement.translation)
@@ -786,11 +786,14 @@ def _collision_points(cfg: Config, model: pin.Model) -> dict[int, np.ndarray]:
     return {k: np.vstack(v) for k, v in out.items()}
 
 
-def _shape_points(shape: Any, scale: np.ndarray) -> np.ndarray | None:
-    """Surface points of one collision shape in its own frame (None: a kind not handled)."""
+def _shape_points(shape: Any) -> np.ndarray | None:
+    """Surface points of one collision shape in its own frame (None: a kind not handled).
+    A mesh's vertices come scaled: Pinocchio's loader applied the URDF's ``scale`` (the
+    geometry object's ``meshScale`` says what it was; applying it again put the points off
+    the surface)."""
     kind = type(shape).__name__
     if hasattr(shape, "vertices") and callable(shape.vertices):
-        return np.asarray(shape.vertices(), dtype=float) * scale
+        return np.asarray(shape.vertices(), dtype=float)
     if kind == "Box":
         h = np.asarray(shape.halfSide, dtype=float)
         corners = np.array(

@@ -257,3 +257,35 @@ def test_a_posture_the_servo_cannot_hold_still_is_refused():
     )
     with pytest.raises(generated.GenerationError, match="does not hold the posture"):
         generated.generate(bad)
+
+
+def test_a_scaled_mesh_is_scaled_once(tmp_path):
+    """Pinocchio's URDF loader applies a mesh's ``scale`` to its vertices; the generated
+    contacts took ``meshScale`` on top, so a tetrahedron of 0.1 m at scale 2 reached 0.4 m
+    instead of 0.2 m: contact points off the link's surface."""
+    from types import SimpleNamespace
+
+    import pinocchio as pin
+
+    from rtdaemon.config import SHIPPED_CONFIG_DIR
+    from sim_bus.generated import _collision_points
+
+    (tmp_path / "tet.obj").write_text(
+        "v 0 0 0\nv 0.1 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 3 2\nf 1 2 4\nf 1 4 3\nf 2 3 4\n"
+    )
+    text = (
+        (SHIPPED_CONFIG_DIR / "planar2.urdf")
+        .read_text()
+        .replace(
+            '<link name="link2">\n',
+            '<link name="link2">\n<collision><origin xyz="0.4 0 0" rpy="0 0 0"/>'
+            '<geometry><mesh filename="tet.obj" scale="2 2 2"/></geometry></collision>\n',
+        )
+    )
+    urdf = tmp_path / "mesh.urdf"
+    urdf.write_text(text)
+    model = pin.buildModelFromUrdf(str(urdf))
+    points = _collision_points(SimpleNamespace(urdf_path=str(urdf)), model)
+    k = model.getJointId(model.names[2])
+    local = points[k] - [0.4, 0.0, 0.0]
+    assert abs(local.max() - 0.2) < 1e-6 and abs(local.min()) < 1e-6  # float32 vertices
