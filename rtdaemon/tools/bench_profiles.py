@@ -125,10 +125,16 @@ def unavailable_reason(profile: str) -> str | None:
         return f"the EtherCAT master needs pysoem: {exc}"
     if _in_own_netns(load_config(PROFILE_CONFIGS["ethercat"])):
         return None
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare or ip (iproute2) not installed: no namespace for the veth pair"
     if os.geteuid() != 0:
         return "needs root for unshare -n and the veth pair (never a real interface)"
+    return veth_namespace_reason()
+
+
+def veth_namespace_reason() -> str | None:
+    """Why a fresh ``unshare -n`` with a veth pair in it cannot be made here (None: it can);
+    the probe's namespace and pair vanish with the probe. The EtherCAT tests ask it too."""
+    if shutil.which("unshare") is None or shutil.which("ip") is None:
+        return "unshare or ip (iproute2) not installed: no namespace for the veth pair"
     try:
         p = subprocess.run(
             ["unshare", "-n", "ip", "link", "add", "t0", "type", "veth", "peer", "name", "t1"],

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -20,21 +19,10 @@ SCENARIOS = ROOT / "config" / "scenarios"
 
 
 def netns_reason() -> str | None:
-    """Why the namespace cannot be made here (None: it can)."""
-    if shutil.which("unshare") is None or shutil.which("ip") is None:
-        return "unshare or ip (iproute2) not installed"
-    try:
-        p = subprocess.run(
-            ["unshare", "-n", "ip", "link", "add", "t0", "type", "veth", "peer", "name", "t1"],
-            capture_output=True,
-            text=True,
-            timeout=20,
-        )
-    except (OSError, subprocess.TimeoutExpired) as exc:
-        return f"unshare -n failed: {exc}"
-    if p.returncode != 0:
-        return f"unshare -n with a veth pair not permitted here: {p.stderr.strip()}"
-    return None
+    """Why the namespace cannot be made here (None: it can): the bench's own probe."""
+    from rtdaemon.tools.bench_profiles import veth_namespace_reason
+
+    return veth_namespace_reason()
 
 
 def require_netns() -> None:
