@@ -295,6 +295,7 @@ class CycleLoop:
         self._stop_said: tuple[int, int, int] | None = None
         self._trips_dumped = 0
         self._hb_every = max(1, int(round(HEARTBEAT_PERIOD_S / period)))
+        self._wait_spins = bool(getattr(self.fieldbus, "wait_spins", True))
         #: the first cycle whose write sends the heartbeat: due by count, not ``cycle % every``,
         #: because the realtime clock's cycle index jumps over skipped periods, and a jump over
         #: the multiple would silence the heartbeat (and the stop SRDO's refresh with it) for a
@@ -588,9 +589,12 @@ class CycleLoop:
         )
         if self._overrun:
             self.overruns += 1
-        wait = self.last_wait_s  # spinning on an empty queue: CPU burnt, but no work
+        wait = self.last_wait_s  # waiting for inputs still to come: time, but no work
         work = (time.perf_counter() - tm.cpu1) + tm.cpu_before_wait - wait
-        cpu_ns = (_thread_ns() - tm.thr1) + (tm.thr_sync - tm.thr0) - int(wait * 1e9)
+        # a spinning wait burnt this thread's CPU (not work); a blocking one burnt none
+        cpu_ns = (_thread_ns() - tm.thr1) + (tm.thr_sync - tm.thr0)
+        if self._wait_spins:
+            cpu_ns -= int(wait * 1e9)
         self._record(
             clock.cycle,
             tm.t_cycle,

@@ -490,6 +490,7 @@ class Cia402Fieldbus:
         self.daq = self.network.add_node(self.daq_id, str(cfg.resolve(c.eds_daq)))
         self.last_send_error: tuple[int, str] | None = None
         self.last_wait_s = 0.0
+        self.wait_spins = True  # the drain polls an empty queue (interface)
         self._drained = DrainResult()
         self.t_last_fresh = math.nan
         self.frame_budget = 4 * (self.book.n_sources + len(self.node_ids)) + 16

@@ -339,6 +339,8 @@ class EthercatFieldbus:
         self.node_ids: tuple[int, ...] = ()
         self.last_send_error: tuple[int, str] | None = None
         self.last_wait_s = 0.0
+        #: the exchange blocks in receive_processdata: its wait costs no CPU (interface)
+        self.wait_spins = False
         self.t_last_fresh = float("nan")
         self._log_frame = log_frame
         self._master_factory = master_factory

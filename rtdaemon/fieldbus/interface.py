@@ -192,6 +192,10 @@ class Fieldbus(Protocol):
     send_failures: int
     #: wall time the last read spent waiting for inputs still to come, s (not work)
     last_wait_s: float
+    #: whether that wait burns this thread's CPU (True: the CAN drains poll an empty queue;
+    #: False: EtherCAT's exchange blocks in the kernel). The trace's ``cpu_us`` subtracts the
+    #: wait only when it spins; subtracting a blocking wait made it negative on ethercat.
+    wait_spins: bool
     #: perf_counter time of the last fresh input of the last read (NaN: none)
     t_last_fresh: float
 

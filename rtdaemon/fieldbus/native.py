@@ -194,6 +194,7 @@ class NativeFieldbus:
         #: frames the kernel dropped on this socket (its receive buffer full), in total
         self.frames_dropped = 0
         self.last_wait_s = 0.0
+        self.wait_spins = True  # the drain polls an empty queue (interface)
         self.t_last_fresh = float("nan")
         self._drained = DrainResult()
         # on SocketCAN, a cycle's frames in one recvmmsg (drivers.socketcan_batch); elsewhere

@@ -309,3 +309,30 @@ def test_rejections_older_than_the_window_do_not_count_after_skipped_periods(tmp
         assert sum(r.loop.collector.rejected.values()) == 11, r.loop.collector.rejected
         # ...and only the one at 1250 is inside the window: no BAD_FRAMES
         assert r.loop.state is State.ARMED, r.loop.supervisor.trips
+
+
+def test_a_blocking_wait_is_not_subtracted_from_the_cycles_cpu(tmp_path):
+    """The trace's cpu_us is the loop thread's CPU less the wait for inputs when that wait
+    spins (the CAN drains poll). EtherCAT's exchange blocks in the kernel and burns no CPU:
+    subtracting it made cpu_us negative (median -825 us in `bench --profiles`). A fieldbus
+    that waits 5 ms blocking says wait_spins False, and cpu_us stays positive."""
+    import time
+
+    with Rig(load_config(CONFIG), hold_q=Q_HOLD, audit_parent=tmp_path) as r:
+        fb = r.loop.fieldbus
+        read = fb.read
+
+        def blocking_read(ev, window):
+            read(ev, window)
+            time.sleep(0.005)  # a blocking exchange: wall time, no CPU
+            fb.last_wait_s = 0.005
+
+        fb.read = blocking_read
+        fb.wait_spins = False
+        r.loop._wait_spins = False  # read at construction, as the profile sets it
+        r.run(30)
+        r.loop.request_stop("test")
+        r.run(5)
+    trace, _ = read_trace(r.trail.run_dir)
+    assert (trace["cpu_us"][5:30] > 0).all(), trace["cpu_us"][5:30]
+    assert (trace["work_us"][5:30] < 5000).all()  # the wait is not work either
