@@ -517,14 +517,19 @@ class Line:
             for d in self.drives:
                 d.esc.od.set(0x6041, 0, d.statusword)
                 d.esc.od_to_inputs()
+            # the DAQ too: its first sample may be latched before the master mapped its
+            # inputs (start-up exchanges), and the image would keep reading zero torques
+            self.daq.od_to_inputs()
             return
         self._sampled = True
         robot = self.robot
         r = robot.sample()
         pos = r.motor_position_rad * robot.counts_per_rad
         vel = r.motor_velocity_rad_s * robot.counts_per_rad
-        # the motor torque the controller commanded last (its own buffer; zeros before)
-        tau_m = robot.node.controller._tau_m
+        # the motor torque the controller commanded last (its own buffer; zeros before). A
+        # held arm is sampled once, before the controller ever ran: at rest its drives hold
+        # the spring torque K (theta - q), the gravity load, not zero
+        tau_m = robot.node._tau_gauge if self.hold else robot.node.controller._tau_m
         for j, d in enumerate(self.drives):
             od = d.esc.od
             od.set(0x6041, 0, d.statusword)
