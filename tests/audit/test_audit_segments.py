@@ -308,7 +308,17 @@ def test_sigkill_leaves_closed_segments_valid_and_the_open_one_readable(tmp_path
     r = open_run(run_dir)
     trace, _ = r.trace()
     assert len(trace) > 1500 and np.array_equal(trace["cycle"], np.arange(len(trace)))
-    assert r.count("frames") >= 4 * len(trace) - 4
+    # The frames: a gap-free prefix of what was logged (4 a cycle, in order), within the
+    # SIGKILL bound of the trace: each stream keeps all but its last trace_flush_s (0.2 s,
+    # 200 cycles here), and the writer drains them one after the other, so at a kill between
+    # the two writes the frames lag the trace by one drain (2 cycles under CI's load, where
+    # the old bound of one cycle failed)
+    frames = r.frames()
+    n = len(frames)
+    assert n >= 4 * (len(trace) - 200), (n, len(trace))
+    k = np.arange(n) // 4
+    assert np.allclose(frames["t_s"], 1.7e9 + k * 1e-3, rtol=0, atol=1e-6)
+    assert np.array_equal(frames["arbitration_id"], 0x80 + np.arange(n) % 4)
     index = json.loads((run_dir / "index.json").read_text())
     assert index["closed"] is False and len(index["segments"]) >= len(closed)
     # what the report runs on such a directory: every closed segment then has its BLF
