@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -31,11 +29,11 @@ from test_two_process import _socketcan_reason
 from twoproc import (
     EXIT_LATCHED,
     GROUP,
-    PAIR_SH,
     SCENARIO,
     SIM_RT_PRIORITY,
+    exit_codes,
     group_hex,
-    kill_group,
+    launch_pair,
     logs_text,
     netns_reason,
     rtdaemon_cmd,
@@ -113,38 +111,15 @@ def hold_pair(tmp: Path, *, interface: str, channel: str, netns: bool, profile: 
             PARENT_NETNS=os.readlink("/proc/self/ns/net"),
             GROUP_HEX=group_hex(channel),
         )
-    cmd = (["unshare", "-n"] if netns else []) + ["bash", str(PAIR_SH)]
-    t0 = time.monotonic()
-    proc = subprocess.Popen(
-        cmd,
-        env=env,
-        cwd=tmp,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        out, _ = proc.communicate(timeout=PAIR_TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        kill_group(proc)
+    r = launch_pair(env, tmp, netns=netns, timeout_s=PAIR_TIMEOUT_S)
+    if r["timed_out"]:
         pytest.fail(f"the held pair did not end within {PAIR_TIMEOUT_S} s\n" + logs_text(logs))
-    finally:
-        kill_group(proc)
-
-    def rc(name: str) -> int | None:
-        p = logs / f"{name}.rc"
-        return int(p.read_text()) if p.exists() else None
-
     return {
-        "rc": proc.returncode,
-        "out": out,
-        "wall_s": time.monotonic() - t0,
+        **r,
         "logs": logs,
         "audit": audit,
         "sim_out": sim_out,
-        "sim_rc": rc("sim"),
-        "daemon_rc": rc("daemon"),
+        **exit_codes(logs),
     }
 
 

@@ -20,19 +20,19 @@ import os
 import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
 from twoproc import (
     EXIT_LATCHED,
     GROUP,
-    PAIR_SH,
     RIG_PERIOD_CIA402_S,
     RIG_PERIOD_S,
     SCENARIO,
+    exit_codes,
     group_hex,
-    kill_group,
+    launch_pair,
+    logs_text,
     netns_reason,
     sim_cost_per_sync_s,
     write_config,
@@ -66,9 +66,6 @@ def _rtdaemon_cmd() -> str:
     if not exe.exists():
         pytest.skip(f"no rtdaemon console script next to {sys.executable}")
     return str(exe)
-
-
-_kill_group = kill_group
 
 
 def run_pair(
@@ -113,49 +110,20 @@ def run_pair(
             PARENT_NETNS=os.readlink("/proc/self/ns/net"),
             GROUP_HEX=group_hex(channel),
         )
-    cmd = (["unshare", "-n"] if netns else []) + ["bash", str(PAIR_SH)]
-    t0 = time.monotonic()
-    proc = subprocess.Popen(
-        cmd,
-        env=env,
-        cwd=tmp,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        start_new_session=True,
-    )
-    try:
-        out, _ = proc.communicate(timeout=PAIR_TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        _kill_group(proc)
+    r = launch_pair(env, tmp, netns=netns, timeout_s=PAIR_TIMEOUT_S)
+    if r["timed_out"]:
         pytest.fail(f"the two-process run did not end within {PAIR_TIMEOUT_S} s\n" + _logs(logs))
-    finally:
-        _kill_group(proc)
-    wall = time.monotonic() - t0
-
-    def rc(name: str) -> int | None:
-        p = logs / f"{name}.rc"
-        return int(p.read_text()) if p.exists() else None
-
     return {
-        "rc": proc.returncode,
-        "out": out,
-        "wall_s": wall,
+        **r,
+        **exit_codes(logs),
         "logs": logs,
         "audit": audit,
         "sim_out": sim_out,
         "cfg": cfg,
-        "sim_rc": rc("sim"),
-        "daemon_rc": rc("daemon"),
     }
 
 
-def _logs(logs: Path) -> str:
-    parts = []
-    for p in sorted(logs.glob("*")):
-        text = p.read_text(errors="replace")[-3000:]
-        parts.append(f"--- {p.name}\n{text}")
-    return "\n".join(parts)
+_logs = logs_text
 
 
 def check_run(r: dict) -> None:

@@ -218,7 +218,6 @@ def pair_run(
     uses it too). Returns rc, output, paths and the processes' exit codes; never raises on a
     failed run, and kills its process group whatever happens."""
     import sys
-    import time
 
     audit, sim_out, logs = tmp / "audit", tmp / "sim", tmp / "logs"
     for d in (audit, sim_out, logs):
@@ -251,9 +250,29 @@ def pair_run(
         HERE=str(HERE),
     )
     env.update(env_extra or {})
+    launched = launch_pair(env, tmp, netns=True, timeout_s=timeout_s)
+    runs = sorted(p for p in audit.iterdir() if p.is_dir() and p.name != "state")
+    return {
+        **launched,
+        "logs": logs,
+        "audit": audit,
+        "sim_out": sim_out,
+        "cfg": cfg,
+        "run_dirs": runs,
+        **exit_codes(logs, ("sim", "daemon", "third", "daemon2")),
+    }
+
+
+def launch_pair(env: dict[str, str], tmp: Path, *, netns: bool, timeout_s: float) -> dict:
+    """``bash pair.sh`` (inside ``unshare -n`` when ``netns``) with ``env``, from ``tmp``, in a
+    process group of its own that is killed whatever happens: rc, output, whether it ran out
+    of ``timeout_s``, its wall time."""
+    import time
+
+    cmd = (["unshare", "-n"] if netns else []) + ["bash", str(PAIR_SH)]
     t0 = time.monotonic()
     proc = subprocess.Popen(
-        ["unshare", "-n", "bash", str(PAIR_SH)],
+        cmd,
         env=env,
         cwd=tmp,
         stdout=subprocess.PIPE,
@@ -269,30 +288,23 @@ def pair_run(
         out = ""
     finally:
         kill_group(proc)
-
-    def rc(name: str) -> int | None:
-        p = logs / f"{name}.rc"
-        try:
-            return int(p.read_text())
-        except (OSError, ValueError):
-            return None
-
-    runs = sorted(p for p in audit.iterdir() if p.is_dir() and p.name != "state")
     return {
         "rc": proc.returncode,
         "timed_out": timed_out,
         "out": out,
         "wall_s": time.monotonic() - t0,
-        "logs": logs,
-        "audit": audit,
-        "sim_out": sim_out,
-        "cfg": cfg,
-        "run_dirs": runs,
-        "sim_rc": rc("sim"),
-        "daemon_rc": rc("daemon"),
-        "third_rc": rc("third"),
-        "daemon2_rc": rc("daemon2"),
     }
+
+
+def exit_codes(logs: Path, names: tuple[str, ...] = ("sim", "daemon")) -> dict[str, int | None]:
+    """``<name>_rc``: the exit code pair.sh wrote to ``logs/<name>.rc`` (None: none)."""
+    out: dict[str, int | None] = {}
+    for name in names:
+        try:
+            out[f"{name}_rc"] = int((logs / f"{name}.rc").read_text())
+        except (OSError, ValueError):
+            out[f"{name}_rc"] = None
+    return out
 
 
 def logs_text(logs: Path, tail: int = 3000) -> str:
