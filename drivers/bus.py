@@ -38,7 +38,7 @@ import can
 
 from drivers.errors import BusConfigError
 
-__all__ = ["SUPPORTED_INTERFACES", "make_message", "open_bus"]
+__all__ = ["SUPPORTED_INTERFACES", "make_message", "open_bus", "open_configured_bus"]
 
 #: interface name -> (module, class), as in python-can's ``can.interfaces.BACKENDS``.
 _BACKENDS: dict[str, tuple[str, str]] = {
@@ -176,4 +176,18 @@ def make_message(can_id: int, data: bytes, *, fd: bool) -> can.Message:
         is_fd=fd,
         bitrate_switch=fd,
         check=False,
+    )
+
+
+def open_configured_bus(section: Any) -> can.BusABC:
+    """:func:`open_bus` with a config's ``bus`` section (anything with ``interface``,
+    ``channel``, ``fd``, ``bitrate``, ``data_bitrate`` and ``receive_own_messages``): the one
+    way the daemon and the simulator open the bus their config names."""
+    return open_bus(
+        section.interface,
+        section.channel,
+        fd=section.fd,
+        bitrate=section.bitrate,
+        data_bitrate=section.data_bitrate,
+        receive_own_messages=section.receive_own_messages,
     )

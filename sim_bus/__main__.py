@@ -27,7 +27,8 @@ from pathlib import Path
 
 import numpy as np
 
-from drivers import BusConfigError, open_bus
+from drivers import BusConfigError
+from drivers.bus import open_configured_bus
 from rtdaemon.config import Config, ConfigError, load_config
 from rtdaemon.core.dynamics import DynamicsError
 from sim_bus.contact import ContactError
@@ -104,15 +105,7 @@ def main(argv: list[str] | None = None) -> int:
             from sim_bus.ecat.network import main as ethercat_main
 
             return ethercat_main(cfg, scenario, args)
-        b = cfg.bus
-        bus = open_bus(
-            b.interface,
-            b.channel,
-            fd=b.fd,
-            bitrate=b.bitrate,
-            data_bitrate=b.data_bitrate,
-            receive_own_messages=b.receive_own_messages,
-        )
+        bus = open_configured_bus(cfg.bus)
     except ConfigError as exc:
         print(f"sim_bus: {exc}", file=sys.stderr)
         return EXIT_USAGE
@@ -186,16 +179,8 @@ def _hold(parser: argparse.ArgumentParser, cfg: Config, args: argparse.Namespace
             parser.error(f"--hold-q-rad {args.hold_q_rad!r}: not comma-separated numbers")
         if q0.shape != (cfg.n_joints,) or not np.isfinite(q0).all():
             parser.error(f"--hold-q-rad {args.hold_q_rad!r}: {cfg.n_joints} finite angles expected")
-    b = cfg.bus
     try:
-        bus = open_bus(
-            b.interface,
-            b.channel,
-            fd=b.fd,
-            bitrate=b.bitrate,
-            data_bitrate=b.data_bitrate,
-            receive_own_messages=b.receive_own_messages,
-        )
+        bus = open_configured_bus(cfg.bus)
     except BusConfigError as exc:
         print(f"sim_bus: {args.config}: bus: {exc}", file=sys.stderr)
         return EXIT_USAGE

@@ -31,7 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from drivers import StopReason, open_bus
+from drivers import StopReason
+from drivers.bus import open_configured_bus
 from rtdaemon.audit import AuditTrail
 from rtdaemon.config import Config, replace
 from rtdaemon.cycle.clock import RealtimeClock
@@ -263,14 +264,7 @@ def run_daemon(
     latched_reason = StopReason.INTERNAL_ERROR
     if record is not None and record.get("reason") in StopReason.__members__:
         latched_reason = StopReason[record["reason"]]
-    bus = open_bus(
-        cfg.bus.interface,
-        cfg.bus.channel,
-        fd=cfg.bus.fd,
-        bitrate=cfg.bus.bitrate,
-        data_bitrate=cfg.bus.data_bitrate,
-        receive_own_messages=cfg.bus.receive_own_messages,
-    )
+    bus = open_configured_bus(cfg.bus)
     clock = RealtimeClock(cfg.cycle.period_s, cfg.cycle.spin_s, cfg.cycle.rt_priority)
     try:
         trail = AuditTrail.from_config(
