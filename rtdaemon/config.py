@@ -545,10 +545,11 @@ class AuditSection:
         0.01, 10.0, default=0.2, doc="the trace writer flushes at least this often"
     )
     raw_bus_log: bool = opt(True, doc="record every frame to a BLF file")
-    writer: Literal["thread", "process"] = opt(
-        "thread",
+    writer: Literal["auto", "thread", "process"] = opt(
+        "auto",
         doc="the audit writer: a thread of the daemon, or a process of its own "
-        "(rtdaemon.audit.proctrail: shared-memory rings, no second thread at the loop's GIL)",
+        "(rtdaemon.audit.proctrail: shared-memory rings, no second thread at the loop's GIL); "
+        "auto: a process under the realtime clock, a thread in lockstep",
     )
     # Segments and retention (rtdaemon.audit.segments): at 1 kHz a run writes ~1 MB/s.
     segment_max_bytes: int = num(

@@ -269,7 +269,7 @@ class AuditTrail:
         ``thread`` or ``process`` (default: ``audit.writer``); ``process`` gives a
         :class:`~rtdaemon.audit.proctrail.ProcessAuditTrail`, the same public API.
         """
-        kind = writer or cfg.audit.writer
+        kind = resolve_writer(cfg, writer)
         make: Callable[..., Any] = cls.create if kind == "thread" else WRITERS[kind]
         trail: AuditTrail = make(
             parent_dir if parent_dir is not None else cfg.audit.directory,
@@ -890,6 +890,20 @@ class AuditTrail:
             info["t_dump_mono_s"] = info.pop("t_mono_s")  # when dump() was called, not written
             self._events.put("flight_dump", cycle, info)
             self._events_between()
+
+
+def resolve_writer(cfg: Config, writer: str | None = None) -> str:
+    """The audit writer a trail of ``cfg`` gets: ``writer`` if given, else ``audit.writer``,
+    where ``auto`` is a process under the realtime clock and a thread in lockstep.
+
+    Why: under the realtime clock a writer thread shares the loop's GIL and, at 1 kHz on a
+    loaded 2-core host, cost the loop ~30x the deadline misses of a writer process (README,
+    "The writer in its own process"); in lockstep nothing waits on time, and a thread spares
+    every simulation and test the start of a second interpreter."""
+    kind = writer or cfg.audit.writer
+    if kind == "auto":
+        return "process" if cfg.cycle.clock == "realtime" else "thread"
+    return kind
 
 
 #: ``audit.writer`` -> the factory of its trail (``create``'s signature); ``process`` is added by

@@ -16,6 +16,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from rtdaemon.audit.trail import resolve_writer
 from rtdaemon.config import Config, load_config
 from rtdaemon.core.dynamics import RigidBodyModel
 from rtdaemon.core.observers import OBSERVER_KINDS, make_observer
@@ -316,7 +317,7 @@ def cycle_us(
         "fd": cfg.bus.fd,
         "n_joints": cfg.n_joints,
         "transport": transport,
-        "audit_writer": cfg.audit.writer,
+        "audit_writer": resolve_writer(cfg),
     }
 
 
@@ -424,7 +425,7 @@ def realtime_run(
         }
         | {"max": float(work_us.max())},
         "raw_bus_log": raw_bus_log,
-        "audit_writer": cfg.audit.writer,
+        "audit_writer": resolve_writer(cfg),
         "profile": cfg.bus.profile,
         # the writer's own exact counts (shutdown event): committed but not on disk
         "trace_rows_lost": int(trace_counts.get("lost_rows", 0) or 0),

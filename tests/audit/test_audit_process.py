@@ -1,6 +1,7 @@
 """The audit writer in its own process (audit.writer: process): shared rings, parent death,
 writer death, a refusing disk, exact loss counts."""
 
+import dataclasses
 import os
 import resource
 import signal
@@ -18,6 +19,7 @@ from rtdaemon.audit.framelog import frame_dtype, messages_to_records
 from rtdaemon.audit.proctrail import ProcessAuditTrail
 from rtdaemon.audit.records import trace_dtype
 from rtdaemon.audit.shmring import FrameRing, SharedRing
+from rtdaemon.audit.trail import resolve_writer
 
 JOINTS = [f"j{i + 1}" for i in range(7)]
 DT = trace_dtype(len(JOINTS))
@@ -381,12 +383,22 @@ def _config(tmp_path, audit):
 
 def test_audit_writer_is_chosen_in_the_config(tmp_path):
     from rtdaemon.audit import AuditTrail
-    from rtdaemon.config import ConfigError, load_config
+    from rtdaemon.config import ConfigError, load_config, replace
 
     with pytest.raises(ConfigError) as info:
         load_config(_config(tmp_path, {"writer": "fork"}))
     assert info.value.key == "audit.writer"
-    assert load_config(_config(tmp_path, {})).audit.writer == "thread"
+    default = load_config(_config(tmp_path, {}))
+    assert default.audit.writer == "auto"
+    # auto: a process under the realtime clock (no second thread at the loop's GIL), a thread
+    # in lockstep; an explicit choice wins over the clock
+    assert resolve_writer(default) == ("process" if default.cycle.clock == "realtime" else "thread")
+    for clock, kind in (("realtime", "process"), ("lockstep", "thread")):
+        c = replace(default, cycle=dataclasses.replace(default.cycle, clock=clock))
+        assert resolve_writer(c) == kind
+        assert resolve_writer(c, "thread") == "thread"
+        explicit = replace(c, audit=dataclasses.replace(c.audit, writer="thread"))
+        assert resolve_writer(explicit) == "thread"
     cfg = load_config(_config(tmp_path, {"writer": "process"}))
     trail = AuditTrail.from_config(cfg, parent_dir=tmp_path / "runs")
     try:

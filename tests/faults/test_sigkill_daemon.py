@@ -101,13 +101,22 @@ def test_sigkill_daemon_leaves_a_readable_audit_and_a_latched_restart(tmp_path):
         f"\n[sigkill] {len(trace)} trace rows; last row {lost_s * 1e3:.0f} ms before the "
         f"kill (bound trace_flush_s {flush_s:g} s + slack {SLACK_S:g} s)"
     )
-    assert 0 <= lost_s <= flush_s + SLACK_S, lost_s
+    # A row may be stamped after t_kill: the signal takes effect when it is delivered, and the
+    # writer process (audit.writer auto under the realtime clock) drains every row the loop
+    # committed up to then. It cannot be later than the delivery, which the slack bounds.
+    assert -SLACK_S <= lost_s <= flush_s + SLACK_S, lost_s
     assert len(read_frames(run_dir)["t_s"]) > 500  # the SYNCs and STOPs it sent
 
     events = events_of(run_dir)
     kinds = [e["event"] for e in events]
     assert kinds[0] == "start"
-    assert "shutdown" not in kinds and "audit_closed" not in kinds
+    assert "shutdown" not in kinds  # the loop's process never got to say it
+    if "writer_pid" in (start.get("audit_writer") or {}):
+        # the writer process outlived the kill: it saw the socket close, drained the rings
+        # and closed the run, saying the loop was lost (rtdaemon.audit.procwriter)
+        assert kinds[-2:] == ["audit_parent_lost", "audit_closed"], kinds
+    else:
+        assert "audit_closed" not in kinds  # a writer thread dies with its process
     fault = next(e for e in events if e["event"] == "fault")
     assert fault["code"] == "STARTUP_TIMEOUT", fault
     stop = next(e for e in events if e["event"] == "stop_sent")
