@@ -167,16 +167,37 @@ def open_bus(
         ) from error
 
 
-def make_message(can_id: int, data: bytes, *, fd: bool) -> can.Message:
-    """A frame of this frame set ready for ``bus.send``: 11-bit id; on FD, BRS on."""
-    return can.Message(
-        arbitration_id=can_id,
-        data=data,
-        is_extended_id=False,
-        is_fd=fd,
-        bitrate_switch=fd,
-        check=False,
-    )
+_new_message = can.Message.__new__
+_Message = can.Message
+
+
+def make_message(can_id: int, data: bytes | bytearray, *, fd: bool) -> can.Message:
+    """A frame of this frame set ready for ``bus.send``: 11-bit id; on FD, BRS on.
+
+    The message is ``can.Message(arbitration_id=can_id, data=data, is_extended_id=False,
+    is_fd=fd, bitrate_switch=fd)``, field for field (``tests/drivers/test_drivers_bus.py``),
+    built slot by slot: the daemon sends one every cycle (SYNC), and the constructor's keyword
+    handling costs twice the slots' (~2 µs against ~1 µs here)."""
+    if not isinstance(data, (bytes, bytearray)):
+        # None, a list of ints, a wrong type: the constructor's own handling and errors
+        return can.Message(
+            arbitration_id=can_id, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd
+        )
+    m = _new_message(_Message)
+    m.timestamp = 0.0
+    m.arbitration_id = can_id
+    m.is_extended_id = False
+    m.is_remote_frame = False
+    m.is_error_frame = False
+    m.channel = None
+    m.is_fd = fd
+    m.is_rx = True
+    m.bitrate_switch = fd
+    m.error_state_indicator = False
+    # as the constructor: a bytearray is kept itself, anything else copied into one
+    m.data = payload = data if isinstance(data, bytearray) else bytearray(data)
+    m.dlc = len(payload)
+    return m
 
 
 def open_configured_bus(section: Any) -> can.BusABC:

@@ -67,6 +67,10 @@ class Decoded(NamedTuple):
         raise FrameRejectedError(name, self.can_id, self.status)
 
 
+_new_tuple = tuple.__new__
+_STATUS_OK = FrameStatus.OK
+
+
 class _Compiled:
     """Hot-path view of one MessageLayout: plain attributes, bound methods, rejections."""
 
@@ -147,6 +151,7 @@ class FrameCodec:
         #: the STOP carries the reaction byte (drivers.tables.encode_reaction)
         self.stop_has_reaction = len(self._stop.values) == 4
         self.sync_id = self._sync.frame_id
+        self._sync_fast = _IntegerFrame.of(self._sync)
         self.encoder_ids = tuple(m.frame_id for m in self._encoders)
         self.torque_ids = tuple(m.frame_id for m in self._torques)
         self.torque_fd_id = self._torque_fd.frame_id
@@ -176,8 +181,9 @@ class FrameCodec:
             if len(data) != compiled.length:
                 return compiled.wrong_length
             reg = compiled.seed
+            table = TABLE  # a local in the loop: the loop runs once per byte
             for byte in data:  # includes the CRC byte: a valid frame ends on the residue
-                reg = TABLE[reg ^ byte]
+                reg = table[reg ^ byte]
             if reg != RESIDUE_REGISTER:
                 return compiled.bad_crc
             raw = compiled.unpack(data)
@@ -192,8 +198,11 @@ class FrameCodec:
             values = tuple(map(mul, values, compiled.scales))
         if compiled.offsets is not None:
             values = tuple(map(add, values, compiled.offsets))
-        return Decoded(
-            FrameStatus.OK, compiled.kind, can_id, compiled.index, values, trailer >> 4, alive
+        # tuple.__new__ on the fields in order is Decoded(...) without its Python-level
+        # __new__ (~0.3 µs a frame)
+        return _new_tuple(
+            Decoded,
+            (_STATUS_OK, compiled.kind, can_id, compiled.index, values, trailer >> 4, alive),
         )
 
     def layout_of(self, can_id: int) -> MessageLayout | None:
@@ -238,6 +247,11 @@ class FrameCodec:
 
     def encode_sync(self, cycle: int, alive_counter: int) -> bytes:
         """SYNC: ``cycle`` modulo 2^16 (the caller wraps; strict encoding refuses 65536)."""
+        fast = self._sync_fast
+        if fast is not None:
+            data = fast.encode(cycle, alive_counter)
+            if data is not None:
+                return data
         return _encode(self._sync, (cycle,), 0, alive_counter, False)
 
     def encode_encoder(
@@ -366,6 +380,65 @@ class FrameCodec:
         """SPEED_REQUEST checked and decoded; ``values`` = (speed_scale, joint_mask, level,
         cycle)."""
         return self.decode(_require(self._speed_request, "SPEED_REQUEST").frame_id, data)
+
+
+class _IntegerFrame:
+    """:func:`_encode` of a frame with one integer value and no status nibble (SYNC), for the
+    common case only: ``value`` and ``alive_counter`` Python ints within their ranges give
+    :func:`_encode`'s bytes (``tests/drivers/test_drivers_codec.py`` compares them); anything
+    else returns None and the caller takes :func:`_encode`, with its errors. The daemon sends
+    a SYNC every cycle: this is ~1.4 µs against _encode's ~5 µs (its per-field checks, rounding
+    and the bytearray round trip)."""
+
+    __slots__ = (
+        "pack",
+        "seed",
+        "n_slots",
+        "slot",
+        "trailer_slot",
+        "raw_min",
+        "raw_max",
+        "alive_max",
+    )
+
+    def __init__(self, layout: MessageLayout) -> None:
+        (field,) = layout.values
+        self.pack = layout.struct.pack
+        self.seed = layout.crc_seed
+        self.n_slots = layout.trailer_slot + 2
+        self.slot = field.slot
+        self.trailer_slot = layout.trailer_slot
+        self.raw_min = field.raw_min
+        self.raw_max = field.raw_max
+        self.alive_max = layout.alive_max
+
+    @classmethod
+    def of(cls, layout: MessageLayout) -> _IntegerFrame | None:
+        """The fast encoder of ``layout``, or None when it is not such a frame (more values,
+        a scaled value, a status nibble, a CRC slot other than the last byte)."""
+        if len(layout.values) != 1 or layout.status_max != 0:
+            return None
+        field = layout.values[0]
+        if field.scale != 1 or field.offset != 0 or layout.struct.format[-1:] != "B":
+            return None
+        return cls(layout)
+
+    def encode(self, value: int, alive_counter: int) -> bytes | None:
+        if (
+            type(value) is not int
+            or type(alive_counter) is not int
+            or not self.raw_min <= value <= self.raw_max
+            or not 0 <= alive_counter <= self.alive_max
+        ):
+            return None
+        raw = [0] * self.n_slots
+        raw[self.slot] = value
+        raw[self.trailer_slot] = alive_counter  # the status nibble is 0
+        head = self.pack(*raw)[:-1]
+        reg = self.seed
+        for byte in head:
+            reg = TABLE[reg ^ byte]
+        return head + bytes((reg ^ _XOROUT,))
 
 
 def _require(layout: MessageLayout | None, name: str) -> MessageLayout:

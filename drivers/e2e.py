@@ -136,24 +136,41 @@ class E2EP01Receiver:
         return ok_status
 
     def check(self, counter: int) -> E2EP01Status:
-        """This cycle's frame passed the CRC and carries alive counter ``counter`` (0..14)."""
+        """This cycle's frame passed the CRC and carries alive counter ``counter`` (0..14).
+
+        The state machine of ``_begin_cycle``, ``_count_no_new`` and ``_accept`` with their
+        code written in line: the daemon calls this for every source frame, and three Python
+        calls fewer per frame are ~0.3 µs (``tests/drivers/test_drivers_e2e.py`` runs it
+        against the helpers' composition, state field by state field)."""
         if not 0 <= counter <= E2E_P01_MAX_COUNTER:
             raise ValueError(f"alive counter {counter} not in 0..14 (Profile 1)")
-        self._begin_cycle()
+        if self.max_delta_counter < E2E_P01_MAX_COUNTER:  # _begin_cycle
+            self.max_delta_counter += 1
         if self.wait_for_first_data:
             self.wait_for_first_data = False
             self.max_delta_counter = self.max_delta_counter_init
             self.last_valid_counter = counter
             self.status = E2EP01Status.INITIAL
-            return self.status
-        delta = delta_counter(self.last_valid_counter, counter)
+            return E2EP01Status.INITIAL
+        delta = (counter - self.last_valid_counter) % E2E_P01_COUNTER_MODULO
         if delta == 0:
-            self._count_no_new()
+            if self.no_new_or_repeated_data_counter < E2E_P01_MAX_COUNTER:  # _count_no_new
+                self.no_new_or_repeated_data_counter += 1
             status = E2EP01Status.REPEATED
-        elif delta == 1:
-            status = self._accept(counter, E2EP01Status.OK)
-        elif delta <= self.max_delta_counter:
-            status = self._accept(counter, E2EP01Status.OKSOMELOST)
+        elif delta <= self.max_delta_counter:  # delta 1 (OK) is within every limit
+            # _accept
+            self.max_delta_counter = self.max_delta_counter_init
+            self.lost_data = delta - 1
+            self.last_valid_counter = counter
+            if self.no_new_or_repeated_data_counter > self.max_no_new_or_repeated_data:
+                # too long without fresh data: re-synchronise before trusting the stream
+                self.sync_counter = self.sync_counter_init
+            self.no_new_or_repeated_data_counter = 0
+            if self.sync_counter > 0:
+                self.sync_counter -= 1
+                status = E2EP01Status.SYNC
+            else:
+                status = E2EP01Status.OK if delta == 1 else E2EP01Status.OKSOMELOST
         else:
             # A jump too far. As in the standard, the reference counter moves only when a SYNC
             # phase follows (sync_counter_init > 0); otherwise the stream is let back in when

@@ -26,6 +26,8 @@ import numpy as np
 
 __all__ = ["Detector", "Isolation"]
 
+_count = np.count_nonzero
+
 
 @dataclass(frozen=True)
 class Isolation:
@@ -100,12 +102,15 @@ class Detector:
         """2 when any joint is over its collision threshold, 1 when any is over its contact
         level, else 0 (after it, :meth:`joint_mask` names the collision joints and
         :meth:`contact_mask` the contact ones)."""
-        np.abs(residual_nm, out=self._abs)
-        np.greater(self._abs, self.thresholds_nm, out=self._over)
-        np.greater(self._abs, self.contact_nm, out=self._over_contact)
-        if self._over.any():
+        a = self._abs
+        np.abs(residual_nm, out=a)
+        np.greater(a, self.thresholds_nm, out=self._over)
+        np.greater(a, self.contact_nm, out=self._over_contact)
+        # count_nonzero, not ndarray.any(): one C call (~0.5 µs) against any()'s trip through
+        # numpy's Python-level _methods (~2 µs); the same answer on a bool array
+        if _count(self._over):
             return 2
-        return 1 if self._over_contact.any() else 0
+        return 1 if _count(self._over_contact) else 0
 
     def contact_mask(self) -> int:
         """Bit i set for joint i+1 over its contact level (after :meth:`level`)."""

@@ -85,11 +85,21 @@ class StateThresholds:
         self.contact_nm = self.static_nm * self.contact_fraction
         #: the filtered acceleration estimate, rad/s^2
         self.qdd_estimate_rad_s2 = np.zeros(n)
-        self._qd_prev = np.zeros(n)
-        self._dyn = np.zeros(n)  # the state-dependent part in force
-        self._new = np.zeros(n)
-        self._tmp = np.zeros(n)
-        self._above = np.zeros(n, dtype=bool)
+        # The per-cycle update runs on plain floats, joint by joint: IEEE double arithmetic, so
+        # every sum, product, |.| and comparison is what numpy's elementwise call on the same
+        # operands in the same order gives, bit for bit (tests/rtdaemon/test_thresholds.py
+        # holds the numpy formula as the reference), at ~4 µs a cycle against ~11 µs for its
+        # 19 numpy calls on 7 floats. The arrays above are written once at the end.
+        self._joints = range(n)
+        self._static = self.static_nm.tolist()
+        self._kv = self.velocity_gain_nms_rad.tolist()
+        self._ka = self.acceleration_gain_nms2_rad.tolist()
+        self._cap = self.acceleration_term_max_nm.tolist()
+        self._qdd = [0.0] * n
+        self._qd_prev = [0.0] * n
+        self._dyn = [0.0] * n  # the state-dependent part in force
+        self._contact = self.contact_nm.tolist()  # the contact levels in force, as floats
+        self._collision = self.collision_nm.tolist()
         self._started = False
         self._gap_cycles = 0
         self._alpha_by_gap: list[float] = []
@@ -125,40 +135,55 @@ class StateThresholds:
 
     def update(self, qd_rad_s: np.ndarray, residual_nm: np.ndarray) -> None:
         """This cycle's levels from its ``qd`` (and, for the guard, its residual)."""
-        qdd, tmp = self.qdd_estimate_rad_s2, self._tmp
+        qd = qd_rad_s.tolist()
+        qdd, prev = self._qdd, self._qd_prev
         if self._started:
-            alpha, inv_dt = self._coefficients(self._gap_cycles)
-            np.subtract(qd_rad_s, self._qd_prev, out=tmp)
-            np.multiply(tmp, inv_dt, out=tmp)  # raw difference quotient
-            np.subtract(tmp, qdd, out=tmp)
-            np.multiply(tmp, alpha, out=tmp)
-            np.add(qdd, tmp, out=qdd)
+            gap = self._gap_cycles
+            if gap < len(self._alpha_by_gap):
+                alpha, inv_dt = self._alpha_by_gap[gap], self._raw_scale_by_gap[gap]
+            else:
+                alpha, inv_dt = self._coefficients(gap)
+            for j in self._joints:
+                e = qdd[j]
+                # the low-pass of the raw difference quotient: e + ((qd - prev) / dt - e) alpha
+                qdd[j] = e + ((qd[j] - prev[j]) * inv_dt - e) * alpha
+            self.qdd_estimate_rad_s2[:] = qdd
         self._started = True
         self._gap_cycles = 0
-        self._qd_prev[:] = qd_rad_s
+        self._qd_prev = qd
         if self.fixed:
             return
-        new = self._new
-        np.abs(qdd, out=new)
-        np.multiply(new, self.acceleration_gain_nms2_rad, out=new)
-        np.minimum(new, self.acceleration_term_max_nm, out=new)
-        np.abs(qd_rad_s, out=tmp)
-        np.multiply(tmp, self.velocity_gain_nms_rad, out=tmp)
-        np.add(new, tmp, out=new)
-        # the guard: a joint above its contact level keeps the lower of old and new
-        np.abs(residual_nm, out=tmp)
-        np.greater(tmp, self.contact_nm, out=self._above)
-        np.minimum(new, self._dyn, out=tmp)
-        np.copyto(new, tmp, where=self._above)
-        self._dyn[:] = new
-        np.add(self.static_nm, new, out=self.collision_nm)
-        np.multiply(self.collision_nm, self.contact_fraction, out=self.contact_nm)
+        res = residual_nm.tolist()
+        dyn, contact, collision = self._dyn, self._contact, self._collision
+        static, kv, ka, cap = self._static, self._kv, self._ka, self._cap
+        frac = self.contact_fraction
+        for j in self._joints:
+            t = abs(qdd[j]) * ka[j]
+            c = cap[j]
+            if not (t <= c or t != t):  # np.minimum: the smaller, NaN if either is NaN
+                t = c
+            new = t + abs(qd[j]) * kv[j]
+            # the guard: a joint above its contact level keeps the lower of old and new
+            if abs(res[j]) > contact[j]:
+                d = dyn[j]
+                if not (new <= d or new != new):
+                    new = d
+            dyn[j] = new
+            level = static[j] + new
+            collision[j] = level
+            contact[j] = level * frac
+        self.collision_nm[:] = collision
+        self.contact_nm[:] = contact
 
     def reset(self) -> None:
         """Back to the static levels and no acceleration history."""
         self._started = False
         self._gap_cycles = 0
+        n = self.n
+        self._qdd = [0.0] * n
+        self._dyn = [0.0] * n
         self.qdd_estimate_rad_s2[:] = 0.0
-        self._dyn[:] = 0.0
         self.collision_nm[:] = self.static_nm
         np.multiply(self.static_nm, self.contact_fraction, out=self.contact_nm)
+        self._collision = self.collision_nm.tolist()
+        self._contact = self.contact_nm.tolist()

@@ -140,3 +140,40 @@ def test_backend_table_matches_python_can():
             assert name not in can.interfaces.BACKENDS
             continue
         assert _BACKENDS[name] == can.interfaces.BACKENDS[name]
+
+
+_MESSAGE_SLOTS = (
+    "timestamp",
+    "arbitration_id",
+    "is_extended_id",
+    "is_remote_frame",
+    "is_error_frame",
+    "channel",
+    "dlc",
+    "data",
+    "is_fd",
+    "is_rx",
+    "bitrate_switch",
+    "error_state_indicator",
+)
+
+
+@pytest.mark.parametrize("fd", [False, True])
+@pytest.mark.parametrize(
+    "data", [b"", bytes(range(8)), bytearray(b"\x01\x02\x03"), bytes(64), None, [1, 2, 3]]
+)
+def test_make_message_is_the_constructors_message(data, fd):
+    """make_message builds its message slot by slot: every field as python-can's constructor
+    sets it, a bytearray payload kept itself (as the constructor keeps it), bytes copied."""
+    import can
+
+    got = make_message(0x123, data, fd=fd)
+    want = can.Message(
+        arbitration_id=0x123, data=data, is_extended_id=False, is_fd=fd, bitrate_switch=fd
+    )
+    for slot in _MESSAGE_SLOTS:
+        assert getattr(got, slot) == getattr(want, slot), slot
+        assert type(getattr(got, slot)) is type(getattr(want, slot)), slot
+    assert got.equals(want, timestamp_delta=None)
+    if isinstance(data, bytearray):
+        assert got.data is data

@@ -215,3 +215,19 @@ def test_decode_equals_cantools(frame):
     assert decoded.alive_counter == reference["alive_counter"]
     if layout.status_signal:
         assert decoded.status_nibble == reference[layout.status_signal]
+
+
+def test_sync_fast_encoder_is_encode():
+    """encode_sync's fast path (drivers.codec._IntegerFrame) gives _encode's bytes for every
+    counter over the cycle range, and anything outside it goes to _encode with its errors."""
+    from drivers.codec import _encode
+
+    layout = C._sync
+    assert C._sync_fast is not None  # the shipped SYNC is such a frame
+    for cycle in [*range(0, 65536, 97), 65535]:
+        for counter in range(15):
+            assert C.encode_sync(cycle, counter) == _encode(layout, (cycle,), 0, counter, False)
+    assert C.encode_sync(7.0, 3) == _encode(layout, (7,), 0, 3, False)  # a float: _encode
+    for cycle, counter in ((65536, 0), (-1, 0), (0, 15), (0, -1), (float("nan"), 0)):
+        with pytest.raises(FrameValueError):
+            C.encode_sync(cycle, counter)

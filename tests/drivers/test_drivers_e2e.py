@@ -117,3 +117,80 @@ def test_sender_stream_is_always_ok(start, n):
     for _ in range(n):
         counter = next_counter(counter)
         assert rx.check(counter) is S.OK
+
+
+def _reference_check(r: E2EP01Receiver, counter: int) -> E2EP01Status:
+    """E2EP01Receiver.check as it was, composed of the receiver's helpers (_begin_cycle,
+    _count_no_new, _accept): the state machine the in-line check must be."""
+    if not 0 <= counter <= E2E_P01_MAX_COUNTER:
+        raise ValueError(f"alive counter {counter} not in 0..14 (Profile 1)")
+    r._begin_cycle()
+    if r.wait_for_first_data:
+        r.wait_for_first_data = False
+        r.max_delta_counter = r.max_delta_counter_init
+        r.last_valid_counter = counter
+        r.status = E2EP01Status.INITIAL
+        return r.status
+    delta = delta_counter(r.last_valid_counter, counter)
+    if delta == 0:
+        r._count_no_new()
+        status = E2EP01Status.REPEATED
+    elif delta == 1:
+        status = r._accept(counter, E2EP01Status.OK)
+    elif delta <= r.max_delta_counter:
+        status = r._accept(counter, E2EP01Status.OKSOMELOST)
+    else:
+        r.no_new_or_repeated_data_counter = 0
+        r.sync_counter = r.sync_counter_init
+        if r.sync_counter > 0:
+            r.max_delta_counter = r.max_delta_counter_init
+            r.last_valid_counter = counter
+        status = E2EP01Status.WRONGSEQUENCE
+    r.status = status
+    return status
+
+
+_STATE = (
+    "last_valid_counter",
+    "max_delta_counter",
+    "wait_for_first_data",
+    "lost_data",
+    "no_new_or_repeated_data_counter",
+    "sync_counter",
+    "status",
+)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_check_is_the_helpers_state_machine(seed):
+    """The in-line check against the helpers' composition: random streams (mostly the next
+    counter, repeats, small and large jumps, out-of-range counters, cycles with no data and
+    bad CRCs) under random receiver settings; every result and state field equal, each step."""
+    import random
+
+    rng = random.Random(seed)
+    kw = {
+        "max_delta_counter_init": rng.randint(1, 14),
+        "max_no_new_or_repeated_data": rng.randint(0, 14),
+        "sync_counter_init": rng.choice([0, 0, 1, 3]),
+    }
+    fast, ref = E2EP01Receiver(**kw), E2EP01Receiver(**kw)
+    counter = rng.randint(0, 14)
+    for _ in range(20_000):
+        u = rng.random()
+        if u < 0.06:
+            assert fast.no_new_data() == ref.no_new_data()
+        elif u < 0.09:
+            assert fast.wrong_crc() == ref.wrong_crc()
+        else:
+            step = rng.choice([1] * 12 + [0, 2, 3, 5, 9, 14])
+            counter = (counter + step) % 15
+            c = rng.choice([15, -1]) if rng.random() < 0.005 else counter
+            try:
+                want = _reference_check(ref, c)
+            except ValueError:
+                with pytest.raises(ValueError):
+                    fast.check(c)
+            else:
+                assert fast.check(c) is want
+        assert [getattr(fast, f) for f in _STATE] == [getattr(ref, f) for f in _STATE]

@@ -190,3 +190,120 @@ def test_bad_detection_config_names_file_and_key(key, value, message):
         config_from_mapping(data, source_path="robot.yaml")
     assert err.value.file == "robot.yaml" and err.value.key.startswith(f"detection.{key}")
     assert message in err.value.message
+
+
+class _ReferenceThresholds:
+    """StateThresholds.update as it was, one numpy call per elementwise step on arrays: the
+    formula the plain-float update must reproduce bit for bit (same parameters, own state)."""
+
+    def __init__(self, th: StateThresholds) -> None:
+        n = th.n
+        self.th = th  # for the parameters and the coefficients only
+        self.qdd = np.zeros(n)
+        self.qd_prev = np.zeros(n)
+        self.dyn = np.zeros(n)
+        self.new, self.tmp = np.zeros(n), np.zeros(n)
+        self.above = np.zeros(n, dtype=bool)
+        self.collision_nm = th.static_nm.copy()
+        self.contact_nm = th.static_nm * th.contact_fraction
+        self.started, self.gap = False, 0
+
+    def skip(self) -> None:
+        self.gap += 1
+
+    def reset(self) -> None:
+        self.started, self.gap = False, 0
+        self.qdd[:] = 0.0
+        self.dyn[:] = 0.0
+        self.collision_nm[:] = self.th.static_nm
+        np.multiply(self.th.static_nm, self.th.contact_fraction, out=self.contact_nm)
+
+    def update(self, qd_rad_s: np.ndarray, residual_nm: np.ndarray) -> None:
+        th, qdd, tmp = self.th, self.qdd, self.tmp
+        if self.started:
+            alpha, inv_dt = th._coefficients(self.gap)
+            np.subtract(qd_rad_s, self.qd_prev, out=tmp)
+            np.multiply(tmp, inv_dt, out=tmp)
+            np.subtract(tmp, qdd, out=tmp)
+            np.multiply(tmp, alpha, out=tmp)
+            np.add(qdd, tmp, out=qdd)
+        self.started, self.gap = True, 0
+        self.qd_prev[:] = qd_rad_s
+        if th.fixed:
+            return
+        new = self.new
+        np.abs(qdd, out=new)
+        np.multiply(new, th.acceleration_gain_nms2_rad, out=new)
+        np.minimum(new, th.acceleration_term_max_nm, out=new)
+        np.abs(qd_rad_s, out=tmp)
+        np.multiply(tmp, th.velocity_gain_nms_rad, out=tmp)
+        np.add(new, tmp, out=new)
+        np.abs(residual_nm, out=tmp)
+        np.greater(tmp, self.contact_nm, out=self.above)
+        np.minimum(new, self.dyn, out=tmp)
+        np.copyto(new, tmp, where=self.above)
+        self.dyn[:] = new
+        np.add(th.static_nm, new, out=self.collision_nm)
+        np.multiply(self.collision_nm, th.contact_fraction, out=self.contact_nm)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_update_is_the_reference_formula_bit_for_bit(seed):
+    """The plain-float update against the numpy reference: random gains, caps (zero ones
+    too), velocities with NaN, inf and huge values, residuals that hold joints (the guard),
+    gaps and resets; the levels, the estimate and the part in force identical to the last bit
+    (sign of zero and NaN included), every cycle."""
+    rng = np.random.default_rng(seed)
+    n = 7
+    kw = {
+        "n": n,
+        "velocity_gain_nms_rad": rng.uniform(0, 3, n) * (rng.random(n) < 0.6),
+        "acceleration_gain_nms2_rad": rng.uniform(0, 2, n) * (rng.random(n) < 0.6),
+        "acceleration_term_max_nm": rng.uniform(0, 5, n) * (rng.random(n) < 0.8),
+        "acceleration_filter_hz": float(rng.uniform(5, 50)),
+        "contact_fraction": float(rng.uniform(0.3, 1.0)),
+    }
+    static = rng.uniform(1, 20, n)
+    fast = StateThresholds(static, T, **kw)
+    ref = _ReferenceThresholds(fast)
+    assert not fast.fixed
+    for k in range(3000):
+        qd = rng.normal(0, 2.0, n)
+        if k % 97 == 5:
+            qd[rng.integers(n)] = np.nan
+        if k % 89 == 7:
+            qd[rng.integers(n)] = rng.choice([1e300, np.inf, -np.inf])
+        residual = rng.normal(0, 1.0, n) * fast.contact_nm * rng.uniform(0, 2)
+        if k % 61 == 3:
+            residual[rng.integers(n)] = np.nan
+        if k % 50 == 0:
+            fast.skip()
+            ref.skip()
+        if k % 700 == 699:
+            fast.reset()
+            ref.reset()
+        fast.update(qd, residual)
+        with np.errstate(invalid="ignore", over="ignore"):  # inf x 0 gains: NaN, as wanted
+            ref.update(qd, residual)
+        pairs = (
+            (fast.collision_nm, ref.collision_nm),
+            (fast.contact_nm, ref.contact_nm),
+            (fast.qdd_estimate_rad_s2, ref.qdd),
+            (np.array(fast._dyn), ref.dyn),
+        )
+        for i, (a, b) in enumerate(pairs):
+            assert np.array_equal(a, b, equal_nan=True), (k, i)
+            assert np.array_equal(np.signbit(a), np.signbit(b)), (k, i)
+
+
+def test_fixed_levels_keep_the_estimate_of_the_reference():
+    """All gains zero: the levels stay the static ones and the estimate is the reference's."""
+    fast = StateThresholds(STATIC, T)
+    ref = _ReferenceThresholds(fast)
+    rng = np.random.default_rng(9)
+    for _ in range(500):
+        qd = rng.normal(0, 1.0, 2)
+        fast.update(qd, np.zeros(2))
+        ref.update(qd, np.zeros(2))
+        assert np.array_equal(fast.qdd_estimate_rad_s2, ref.qdd)
+        assert np.array_equal(fast.collision_nm, STATIC)
