@@ -84,8 +84,14 @@ class FrictionModel:
         self.torque_nm = np.zeros(n)
         self._inv_vs = 1.0 / self.stribeck_velocity_rad_s
         self._inv_eps = 1.0 / self.smoothing_velocity_rad_s
-        self._a = np.zeros(n)
-        self._b = np.zeros(n)
+        # The four products of qd one torque needs, as rows of one array so one numpy call
+        # makes them all (a call on 7 floats costs ~0.7 µs whatever it computes): qd / vs,
+        # -qd / vs (their product is -(qd / vs)^2 exactly: negation is exact), qd / eps, Fv qd
+        self._scales = np.stack(
+            [self._inv_vs, -self._inv_vs, np.full(n, self._inv_eps), self.viscous_nms_rad]
+        )
+        self._rows = np.zeros((4, n))
+        self._stribeck, self._minus_sq, self._smooth, self._viscous = self._rows
 
     @classmethod
     def from_config(cls, cfg: Config) -> FrictionModel:
@@ -100,19 +106,20 @@ class FrictionModel:
         )
 
     def torque(self, qd_rad_s: np.ndarray) -> np.ndarray:
-        """``tau_f(qd)`` into :attr:`torque_nm` (returned); allocates nothing."""
-        a, b, out = self._a, self._b, self.torque_nm
-        np.multiply(qd_rad_s, self._inv_vs, out=a)
-        np.square(a, out=a)
-        np.negative(a, out=a)
+        """``tau_f(qd)`` into :attr:`torque_nm` (returned); allocates nothing.
+
+        Eight numpy calls (the same operations on the same operands as one call per step,
+        bit for bit: ``tests/rtdaemon/test_friction.py`` keeps that formula as the reference)."""
+        a, out = self._stribeck, self.torque_nm
+        np.multiply(qd_rad_s, self._scales, out=self._rows)
+        np.multiply(a, self._minus_sq, out=a)  # -(qd/vs)^2
         np.exp(a, out=a)
         np.multiply(a, self.stribeck_nm, out=a)
         np.add(a, self.coulomb_nm, out=a)  # Fc + Fs exp(-(qd/vs)^2)
-        np.multiply(qd_rad_s, self._inv_eps, out=b)
+        b = self._smooth
         np.tanh(b, out=b)
         np.multiply(a, b, out=out)
-        np.multiply(qd_rad_s, self.viscous_nms_rad, out=a)
-        np.add(out, a, out=out)
+        np.add(out, self._viscous, out=out)
         return out
 
     def regressor(self, qd_rad_s: np.ndarray) -> np.ndarray:

@@ -104,3 +104,49 @@ def test_bad_friction_config_names_file_and_key(key, value, message):
     assert err.value.file == "robot.yaml"
     assert err.value.key.startswith(f"compensation.friction.{key}")
     assert message in err.value.message
+
+
+def _reference_torque(m: FrictionModel, qd_rad_s: np.ndarray) -> np.ndarray:
+    """FrictionModel.torque as it was, one numpy call per step on its own arrays: the
+    formula the stacked version must reproduce bit for bit."""
+    n = m.n
+    a, b, out = np.zeros(n), np.zeros(n), np.zeros(n)
+    np.multiply(qd_rad_s, 1.0 / m.stribeck_velocity_rad_s, out=a)
+    np.square(a, out=a)
+    np.negative(a, out=a)
+    np.exp(a, out=a)
+    np.multiply(a, m.stribeck_nm, out=a)
+    np.add(a, m.coulomb_nm, out=a)
+    np.multiply(qd_rad_s, 1.0 / m.smoothing_velocity_rad_s, out=b)
+    np.tanh(b, out=b)
+    np.multiply(a, b, out=out)
+    np.multiply(qd_rad_s, m.viscous_nms_rad, out=a)
+    np.add(out, a, out=out)
+    return out
+
+
+@pytest.mark.parametrize("n", [1, 3, 7, 9, 16])
+def test_torque_is_the_reference_formula_bit_for_bit(n):
+    """Random coefficients and velocities (at rest, within the Stribeck and smoothing bands,
+    far out, huge, inf, NaN), every joint count the SIMD loops split differently: the stacked
+    torque equals the one-call-per-step formula to the last bit, sign of zero included."""
+    rng = np.random.default_rng(n)
+    for _ in range(200):
+        m = FrictionModel(
+            n,
+            coulomb_nm=rng.uniform(0, 5, n) * (rng.random(n) < 0.8),
+            stribeck_nm=rng.uniform(0, 3, n) * (rng.random(n) < 0.8),
+            stribeck_velocity_rad_s=rng.uniform(0.01, 0.5, n),
+            viscous_nms_rad=rng.uniform(0, 2, n) * (rng.random(n) < 0.8),
+            smoothing_velocity_rad_s=float(rng.uniform(1e-3, 0.1)),
+        )
+        for scale in (0.0, 1e-3, 0.05, 1.0, 5.0, 1e200):
+            qd = rng.normal(0, 1, n) * scale
+            if rng.random() < 0.2:
+                qd[rng.integers(n)] = rng.choice([np.inf, -np.inf, np.nan, -0.0])
+            with np.errstate(all="ignore"):
+                want = _reference_torque(m, qd)
+                got = m.torque(qd)
+            assert np.array_equal(got, want, equal_nan=True)
+            real = ~np.isnan(want)  # a NaN's sign bit means nothing
+            assert np.array_equal(np.signbit(got[real]), np.signbit(want[real]))
