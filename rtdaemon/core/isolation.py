@@ -20,7 +20,11 @@ decides after the trip, while the contact persists:
    (:mod:`rtdaemon.core.body_regions`) against the estimated peak.
 
 Both return plain dicts for the ``identified`` / ``contact_kind`` events. Nothing here talks to a
-bus: the loop feeds it (:meth:`ContactIdentifier.record`) and asks it (:meth:`step`).
+bus: the loop feeds it (:meth:`ContactIdentifier.record`) and asks it (:meth:`step`). The
+decisions (tens of ms of numpy and Pinocchio) do not run on the loop's cycle thread: the loop
+copies the ring into a :meth:`ContactIdentifier.twin` (:meth:`ContactIdentifier.copy_to`,
+preallocated rows) and a worker decides on the copy while the loop goes on recording into its
+own (:mod:`rtdaemon.cycle.identify`); :meth:`ContactIdentifier.adopt` takes the decisions back.
 """
 
 from __future__ import annotations
@@ -254,7 +258,7 @@ class ContactIdentifier:
         if math.isfinite(est.magnitude_n):
             # The force at the identified point along the whole profile; the posture's
             # Jacobian refreshed every PROFILE_BLOCK samples (the arm moves millimetres in a
-            # few ms), which keeps this decision to a few ms of the cycle it falls in.
+            # few ms), which keeps this decision to a few ms of the worker's time.
             mags = np.empty(len(rows))
             for start in range(0, len(rows), PROFILE_BLOCK):
                 block = rows[start : start + PROFILE_BLOCK]
@@ -288,3 +292,43 @@ class ContactIdentifier:
         self.identification = None
         self.verdict = None
         self._classified = False
+
+    # ------------------------------------------------------------------ off the cycle's thread
+
+    def twin(self) -> ContactIdentifier:
+        """The same settings, the same estimator and a ring of its own, allocated here once:
+        where a worker decides (:meth:`identify`, :meth:`classify`) on what :meth:`copy_to`
+        put in it while this one goes on recording. Only the worker may then use the
+        estimator (its Pinocchio Data is not shared across threads)."""
+        other = object.__new__(type(self))
+        # the settings shared: none is written after __init__ (``thresholds_nm``, the
+        # detector's live array, is read by record() only, which a twin never calls)
+        other.__dict__.update(self.__dict__)
+        for name in _RING:
+            setattr(other, name, np.zeros_like(getattr(self, name)))
+        other.reset()
+        return other
+
+    def copy_to(self, other: ContactIdentifier) -> None:
+        """The ring, its write position, the trip and the decisions so far into ``other`` (a
+        :meth:`twin` no decision is running on): allocation-free. The whole ring: identify
+        reads back to a few samples before the trip, classify to ``HISTORY_S`` before it,
+        which is nearly all of it (``capacity * (1 + 4 n)`` floats, once per decision)."""
+        for name in _RING:
+            np.copyto(getattr(other, name), getattr(self, name))
+        other._count = self._count
+        other._trip = self._trip
+        other.identification = self.identification
+        other.verdict = self.verdict
+        other._classified = self._classified
+
+    def adopt(self, other: ContactIdentifier) -> None:
+        """The decisions ``other`` (the :meth:`twin` a worker decided on) made, once it is
+        done: :meth:`step` moves past them."""
+        self.identification = other.identification
+        self.verdict = other.verdict
+        self._classified = other._classified
+
+
+#: the ring's rows (ContactIdentifier.record writes them; copy_to copies them)
+_RING = ("_t", "_r", "_q", "_qd", "_thr")

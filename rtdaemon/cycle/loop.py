@@ -65,7 +65,7 @@ from rtdaemon.core.joint_state import LinkStateEstimator
 from rtdaemon.core.payload import check_payload
 from rtdaemon.core.pipeline import LEVEL_COLLISION, LEVEL_CONTACT, ResidualPipeline
 from rtdaemon.core.plausibility import PlausibilityBounds
-from rtdaemon.cycle.clock import Clock
+from rtdaemon.cycle.clock import Clock, LockstepClock
 from rtdaemon.cycle.faults import (
     HEARTBEAT_LOSS_NOTE,
     CycleEvidence,
@@ -287,9 +287,15 @@ class CycleLoop:
             latched_record_kept=latched_record_kept,
         )
         #: after a collision trip: the identified / contact_kind events and the STOP's
-        #: reaction (the fieldbus carries it when it can: ``set_stop_reaction``)
+        #: reaction (the fieldbus carries it when it can: ``set_stop_reaction``). Its decisions
+        #: run on a worker thread; in simulated time the loop waits for them in the cycle they
+        #: fall due (the same events in the same cycles, run after run), never on a real clock
         self.follow_up = TripFollowUp.from_config(
-            cfg, pipe, self._event, getattr(self.fieldbus, "set_stop_reaction", None)
+            cfg,
+            pipe,
+            self._event,
+            getattr(self.fieldbus, "set_stop_reaction", None),
+            wait_for_result=isinstance(clock, LockstepClock),
         )
         #: the STOP whose first successful send was logged (``stop_sent``)
         self._stop_said: tuple[int, int, int] | None = None
@@ -350,6 +356,9 @@ class CycleLoop:
         writer = None
         if self.trail is not None and isinstance(prio, int) and not isinstance(prio, bool):
             writer = self.trail.set_writer_priority(prio)
+        # made by this thread after the clock's set-up: a realtime worker is made at
+        # SCHED_FIFO and sets itself back to SCHED_OTHER (rtdaemon.cycle.offload)
+        self.follow_up.start()
         t0 = self.clock.now()
         self._wd_last = time.monotonic()
         if self._has_skip:
@@ -444,6 +453,7 @@ class CycleLoop:
     def close(self) -> None:
         """The shutdown event; the caller closes the bus and the trail."""
         sup = self.supervisor
+        self.follow_up.close()  # the identification worker, joined within a bounded time
         self._event(
             "shutdown",
             cycles=self.cycles_run,

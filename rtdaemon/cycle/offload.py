@@ -1,0 +1,132 @@
+"""One job at a time on a thread of its own, at normal priority, for work too long for a cycle.
+
+The loop's cycle must never stall: a millisecond period leaves no room for tens of ms of
+numpy (the decisions after a collision trip, :mod:`rtdaemon.cycle.identify`). :class:`Offload`
+runs such a job on a daemon thread while the loop goes on cycling. The loop's share is
+allocation-free and tiny: it fills the job's preallocated inputs, :meth:`Offload.submit`
+(two flag operations), and asks :attr:`Offload.done` each cycle (a flag read: no lock, no
+wait); in simulated (lockstep) time it :meth:`Offload.wait`\\ s for the result instead, so a
+run stays deterministic. One job is in flight at most: the caller submits again only after
+:meth:`Offload.collect`.
+
+**Priority.** A thread inherits its creator's scheduling policy on Linux, and the loop thread
+runs at SCHED_FIFO in production (:func:`rtdaemon.cycle.clock.request_realtime`): the worker
+sets itself back to SCHED_OTHER first thing (``sched_setscheduler(0, ...)`` acts on the calling
+thread on Linux), so it never preempts the loop, the audit writer or the drives' simulator.
+Where that is refused or absent it runs as created, and :attr:`Offload.policy` says what it got.
+
+**The GIL.** The worker's Python shares the interpreter lock with the loop. The realtime clock
+sets the switch interval to 100 µs (:data:`rtdaemon.cycle.clock.SWITCH_INTERVAL_S`), so a loop
+that wants the lock while the worker computes gets it within that interval, plus the longest
+single C call the worker is in at that moment (one Pinocchio or small numpy call: microseconds).
+While the loop sleeps to its next cycle the worker has the lock to itself.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from collections.abc import Callable
+
+__all__ = ["Offload", "normal_priority"]
+
+#: how long :meth:`Offload.close` waits for a job still running, s
+CLOSE_TIMEOUT_S = 1.0
+
+
+def normal_priority() -> int | None:
+    """Put the calling thread at SCHED_OTHER (where it inherited a realtime policy); its
+    policy afterwards, None where the OS cannot say."""
+    try:
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (OSError, AttributeError):
+        pass  # refused or not on this OS: it runs as created
+    try:
+        return os.sched_getscheduler(0)
+    except (OSError, AttributeError):
+        return None
+
+
+class Offload:
+    """``run()`` on a worker thread, once per :meth:`submit` (module docstring).
+
+    ``run`` must keep its own inputs and outputs (preallocated by its owner); an exception it
+    lets out is kept in :attr:`error` (the job still ends: :attr:`done`), never raised here.
+    """
+
+    def __init__(self, run: Callable[[], None], name: str) -> None:
+        self._run = run
+        self.name = name
+        self._go = threading.Event()
+        self._done = threading.Event()
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        #: a job was submitted and not yet collected (the loop's side only)
+        self.busy = False
+        #: the exception the last job let out (None: it returned)
+        self.error: BaseException | None = None
+        #: the worker thread's scheduling policy, read inside it (None: not started, or the
+        #: OS cannot say)
+        self.policy: int | None = None
+        self._ready = threading.Event()
+
+    def start(self) -> None:
+        """Start the worker thread (once; :meth:`submit` does it if nobody did)."""
+        if self._thread is not None:
+            return
+        self._stopping = False
+        self._thread = threading.Thread(target=self._main, name=self.name, daemon=True)
+        self._thread.start()
+        self._ready.wait(CLOSE_TIMEOUT_S)  # its policy is set before the first job is seen
+
+    def submit(self) -> None:
+        """The job's inputs are in place: run it. Only while not :attr:`busy`."""
+        assert not self.busy, "one job at a time: collect() the last one first"
+        if self._thread is None:
+            self.start()
+        self.error = None
+        self._done.clear()
+        self.busy = True
+        self._go.set()
+
+    @property
+    def done(self) -> bool:
+        """The submitted job has ended (non-blocking)."""
+        return self.busy and self._done.is_set()
+
+    def wait(self, timeout_s: float | None) -> bool:
+        """Block until the submitted job ends, at most ``timeout_s``; whether it did."""
+        return self.busy and self._done.wait(timeout_s)
+
+    def collect(self) -> None:
+        """The result was read: the next job may be submitted."""
+        self.busy = False
+
+    def close(self, timeout_s: float = CLOSE_TIMEOUT_S) -> bool:
+        """Stop the worker; waits at most ``timeout_s`` for a job still running (a daemon
+        thread: one still computing past that ends with the process). Whether it stopped."""
+        thread = self._thread
+        if thread is None:
+            return True
+        self._stopping = True
+        self._go.set()
+        thread.join(timeout_s)
+        stopped = not thread.is_alive()
+        if stopped:
+            self._thread = None
+        return stopped
+
+    def _main(self) -> None:
+        self.policy = normal_priority()
+        self._ready.set()
+        while True:
+            self._go.wait()
+            self._go.clear()
+            if self._stopping:
+                return
+            try:
+                self._run()
+            except Exception as exc:  # noqa: BLE001 - the owner turns it into an event
+                self.error = exc
+            self._done.set()
