@@ -80,6 +80,7 @@ class _Compiled:
         "seed",
         "unpack",
         "pick",
+        "pair",
         "scales",
         "offsets",
         "trailer_slot",
@@ -104,6 +105,13 @@ class _Compiled:
         # skip the multiply/add where the DBC has identity scaling: ints stay ints (as cantools)
         self.scales = None if all(s == 1 for s in scales) else scales
         self.offsets = None if all(o == 0 for o in offsets) else offsets
+        # two scaled values without offsets (every encoder frame): (slot, scale, slot, scale),
+        # the two products written out instead of itemgetter and map (~0.2 µs a frame)
+        self.pair = (
+            (slots[0], scales[0], slots[1], scales[1])
+            if len(slots) == 2 and self.scales is not None and self.offsets is None
+            else None
+        )
         self.trailer_slot = layout.trailer_slot
         self.kind = layout.kind
         self.index = layout.index
@@ -193,11 +201,16 @@ class FrameCodec:
         alive = trailer & 0x0F
         if alive == 0x0F:
             return compiled.bad_counter
-        values = compiled.pick(raw)
-        if compiled.scales is not None:
-            values = tuple(map(mul, values, compiled.scales))
-        if compiled.offsets is not None:
-            values = tuple(map(add, values, compiled.offsets))
+        pair = compiled.pair
+        if pair is not None:
+            i, scale_i, j, scale_j = pair
+            values: tuple = (raw[i] * scale_i, raw[j] * scale_j)
+        else:
+            values = compiled.pick(raw)
+            if compiled.scales is not None:
+                values = tuple(map(mul, values, compiled.scales))
+            if compiled.offsets is not None:
+                values = tuple(map(add, values, compiled.offsets))
         # tuple.__new__ on the fields in order is Decoded(...) without its Python-level
         # __new__ (~0.3 µs a frame)
         return _new_tuple(

@@ -329,11 +329,13 @@ class FrameCollector:
     def accept(self, can_id: int, data: bytes | bytearray, t_rx_s: float) -> bool:
         """Take one received frame; True when it brought fresh values for a source."""
         d: Decoded = self._decode(can_id, data)
+        # the fields once, as locals: a Decoded field read is a descriptor call (~40 ns)
+        status, _, _, _, values, nibble, alive = d
         source = self._source_of_id.get(can_id)
-        if d.status is not _OK:
-            if source is not None and d.status is FrameStatus.BAD_CRC:
+        if status is not _OK:
+            if source is not None and status is FrameStatus.BAD_CRC:
                 self._receivers[source].wrong_crc()
-            self._reject(_STATUS_REASON[d.status], can_id, source)
+            self._reject(_STATUS_REASON[status], can_id, source)
             return False
         if source is None:
             kind = d.kind
@@ -369,13 +371,13 @@ class FrameCollector:
             # jump) is a babbling node or a second sender: kept out and counted. A second
             # sender cannot hide behind this: the real sender's next frame then repeats a
             # counter and is rejected.
-            if delta_counter(receiver.last_valid_counter, d.alive_counter) != 1:
+            if delta_counter(receiver.last_valid_counter, alive) != 1:
                 self._reject(Rejection.DUPLICATE, can_id, source)
                 return False
             self.superseded += 1
             self.n_got -= 1  # counted again below
             got[source] = False
-        e2e = receiver.check(d.alive_counter)
+        e2e = receiver.check(alive)
         if e2e is not _E2E_OK and e2e not in _FRESH:
             self._reject(
                 Rejection.REPEATED if e2e is E2EP01Status.REPEATED else Rejection.WRONG_SEQUENCE,
@@ -383,8 +385,6 @@ class FrameCollector:
                 source,
             )
             return False
-        values = d.values
-        nibble = d.status_nibble
         if source < self.n:
             pos, vel = values
             # plausibility as float comparisons (see rtdaemon.core.plausibility): a jump beyond

@@ -72,6 +72,7 @@ def drain(
     module docstring); every frame read is handed to ``log`` first (the audit's raw log).
     ``flush``: the batch check of what ``accept`` gathered (see the module docstring)."""
     now = window.now
+    perf = time.perf_counter  # a local: read once per fresh frame
     lockstep = window.lockstep
     deadline = window.deadline_s
     read_until = window.read_until_s
@@ -92,7 +93,7 @@ def drain(
             continue
         if msg is None:
             if flush is not None and flush():
-                t_last = time.perf_counter()
+                t_last = perf()
             if lockstep or book.n_got == book.n_sources:
                 break
             t_now = now()
@@ -109,7 +110,7 @@ def drain(
         if log is not None:
             log(msg)
         if accept(msg, t_rx):
-            t_last = time.perf_counter()
+            t_last = perf()
         if n_read >= budget:
             # a flood: what the bus cannot carry in a period is not read in this one
             ev.frames_over_budget = n_read
@@ -119,7 +120,7 @@ def drain(
             # next one counts the miss), not an integrity one; only the count is a flood
             break
     if flush is not None and flush():
-        t_last = time.perf_counter()
+        t_last = perf()
     if idle_since is not None:
         wait += now() - idle_since
     out.t_last_fresh = t_last

@@ -231,3 +231,21 @@ def test_sync_fast_encoder_is_encode():
     for cycle, counter in ((65536, 0), (-1, 0), (0, 15), (0, -1), (float("nan"), 0)):
         with pytest.raises(FrameValueError):
             C.encode_sync(cycle, counter)
+
+
+@settings(max_examples=500, deadline=None)
+@given(raw_frames())
+def test_decode_values_are_the_scaled_slots_bit_for_bit(frame):
+    """decode's values (the two-value fast path of the encoder frames too) are exactly the
+    reference's: the struct's value slots, each times its scale plus its offset, in order."""
+    layout, data = frame
+    raw = layout.struct.unpack(data)
+    want = tuple(raw[v.slot] for v in layout.values)
+    if any(v.scale != 1 for v in layout.values):
+        want = tuple(x * v.scale for x, v in zip(want, layout.values, strict=True))
+    if any(v.offset != 0 for v in layout.values):
+        want = tuple(x + v.offset for x, v in zip(want, layout.values, strict=True))
+    got = C.decode(layout.frame_id, data)
+    assert got.status is FrameStatus.OK
+    assert got.values == want
+    assert [type(x) for x in got.values] == [type(x) for x in want]
