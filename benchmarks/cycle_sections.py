@@ -101,6 +101,9 @@ def instrument(rig: Rig, s: Sections) -> None:
     book = fb.book
     if hasattr(book, "accept"):
         s.wrap(book, "accept", "collector.accept (sum)", 4)
+        if getattr(fb, "_accept_data", None) is not None:
+            # the drain calls the collector's accept directly for ordinary frames: the timed one
+            fb._accept_data = book.accept
     if hasattr(book, "_decode"):
         s.wrap(book, "_decode", "codec.decode (sum)", 5)
     s.wrap(book, "end_cycle", "collector.end_cycle", 2)

@@ -67,10 +67,14 @@ def drain(
     log: Callable[[Any], None] | None,
     out: DrainResult,
     flush: Callable[[], bool] | None = None,
+    accept_data: Callable[[int, Any, float], bool] | None = None,
 ) -> DrainResult:
     """Read the queue behind ``recv`` into ``accept`` within the cycle's bounds (see the
     module docstring); every frame read is handed to ``log`` first (the audit's raw log).
-    ``flush``: the batch check of what ``accept`` gathered (see the module docstring)."""
+    ``flush``: the batch check of what ``accept`` gathered (see the module docstring).
+    ``accept_data(can_id, data, t_rx_s)``: what ``accept`` does with a received frame that is
+    neither an error frame nor a local one (``is_rx``), called for those instead of it: one
+    Python call fewer per frame (~0.3 µs); error and local frames still go to ``accept``."""
     now = window.now
     perf = time.perf_counter  # a local: read once per fresh frame
     lockstep = window.lockstep
@@ -109,7 +113,10 @@ def drain(
         n_read += 1
         if log is not None:
             log(msg)
-        if accept(msg, t_rx):
+        if accept_data is None or msg.is_error_frame or not msg.is_rx:
+            if accept(msg, t_rx):
+                t_last = perf()
+        elif accept_data(msg.arbitration_id, msg.data, t_rx):
             t_last = perf()
         if n_read >= budget:
             # a flood: what the bus cannot carry in a period is not read in this one

@@ -180,6 +180,11 @@ class NativeFieldbus:
         self.book = self.collector = collector
         self._batch = isinstance(collector, BatchCollector)
         self._flush = collector.flush if isinstance(collector, BatchCollector) else None
+        # what _accept / _gather end in for an ordinary received frame, for the drain to call
+        # directly (rtdaemon.fieldbus.drain: error and local frames still go through them)
+        self._accept_data = (
+            collector.gather if isinstance(collector, BatchCollector) else collector.accept
+        )
         #: the CANopen nodes whose heartbeats are consumed: the drives and the DAQ
         self.node_ids: tuple[int, ...] = tuple(range(1, n + 1)) + (codec.daq_node_id,)
         self.frame_budget = frame_budget_per_cycle(self.book.n_sources)
@@ -259,6 +264,7 @@ class NativeFieldbus:
             self._log_frame,
             self._drained,
             self._flush,
+            self._accept_data,
         )
         self.receive_errors += r.receive_errors
         if r.frames_read > self._drops_check_above and self._kernel_drops.readable:
