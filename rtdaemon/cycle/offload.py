@@ -12,14 +12,20 @@ run stays deterministic. One job is in flight at most: the caller submits again 
 **Priority.** A thread inherits its creator's scheduling policy on Linux, and the loop thread
 runs at SCHED_FIFO in production (:func:`rtdaemon.cycle.clock.request_realtime`): the worker
 sets itself back to SCHED_OTHER first thing (``sched_setscheduler(0, ...)`` acts on the calling
-thread on Linux), so it never preempts the loop, the audit writer or the drives' simulator.
-Where that is refused or absent it runs as created, and :attr:`Offload.policy` says what it got.
+thread on Linux), so it never preempts the loop, the audit writer or the drives' simulator,
+at nice :data:`WORKER_NICE` (the GIL, below). Where that is refused or absent it runs as
+created, and :attr:`Offload.policy` and :attr:`Offload.nice` say what it got.
 
 **The GIL.** The worker's Python shares the interpreter lock with the loop. The realtime clock
 sets the switch interval to 100 µs (:data:`rtdaemon.cycle.clock.SWITCH_INTERVAL_S`), so a loop
-that wants the lock while the worker computes gets it within that interval, plus the longest
-single C call the worker is in at that moment (one Pinocchio or small numpy call: microseconds).
-While the loop sleeps to its next cycle the worker has the lock to itself.
+that wants the lock while the worker computes gets it within that interval plus the single C
+call the worker is in at that moment (a Pinocchio or numpy call), *while the worker is on a
+CPU*. At SCHED_OTHER the kernel may preempt the worker while it holds the lock (other work on
+the host), and the SCHED_FIFO loop then waits until the worker runs again: a priority
+inversion, measured by ``benchmarks/identify_worker_priority.py`` (README, "Identification
+and reaction"). At nice -20 CFS gives the worker some 90 times a nice-0 task's share, so it
+is preempted far less often while it decides (the same benchmark); it stays SCHED_OTHER, below
+every realtime thread. While the loop sleeps to its next cycle the worker has the lock to itself.
 """
 
 from __future__ import annotations
@@ -28,24 +34,36 @@ import os
 import threading
 from collections.abc import Callable
 
-__all__ = ["Offload", "normal_priority"]
+__all__ = ["Offload", "normal_priority", "WORKER_NICE"]
 
 #: how long :meth:`Offload.close` waits for a job still running, s
 CLOSE_TIMEOUT_S = 1.0
+#: the worker's nice value at SCHED_OTHER (module docstring, the GIL)
+WORKER_NICE = -20
 
 
-def normal_priority() -> int | None:
-    """Put the calling thread at SCHED_OTHER (where it inherited a realtime policy); its
-    policy afterwards, None where the OS cannot say."""
+def normal_priority(nice: int = WORKER_NICE) -> tuple[int | None, int | None]:
+    """Put the calling thread at SCHED_OTHER (where it inherited a realtime policy) and at
+    ``nice``; its policy and nice value afterwards, None where the OS cannot say."""
     try:
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):
         pass  # refused or not on this OS: it runs as created
+    tid = threading.get_native_id()
     try:
-        return os.sched_getscheduler(0)
+        os.setpriority(os.PRIO_PROCESS, tid, nice)  # Linux: PRIO_PROCESS of a tid, that thread
     except (OSError, AttributeError):
-        return None
+        pass  # raising the priority needs CAP_SYS_NICE: it keeps what it inherited
+    try:
+        policy: int | None = os.sched_getscheduler(0)
+    except (OSError, AttributeError):
+        policy = None
+    try:
+        got: int | None = os.getpriority(os.PRIO_PROCESS, tid)
+    except (OSError, AttributeError):
+        got = None
+    return policy, got
 
 
 class Offload:
@@ -69,6 +87,8 @@ class Offload:
         #: the worker thread's scheduling policy, read inside it (None: not started, or the
         #: OS cannot say)
         self.policy: int | None = None
+        #: the worker thread's nice value, read inside it (None: not started, or unknown)
+        self.nice: int | None = None
         self._ready = threading.Event()
 
     def start(self) -> None:
@@ -118,7 +138,7 @@ class Offload:
         return stopped
 
     def _main(self) -> None:
-        self.policy = normal_priority()
+        self.policy, self.nice = normal_priority()
         self._ready.set()
         while True:
             self._go.wait()
