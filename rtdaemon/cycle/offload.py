@@ -23,9 +23,10 @@ call the worker is in at that moment (a Pinocchio or numpy call), *while the wor
 CPU*. At SCHED_OTHER the kernel may preempt the worker while it holds the lock (other work on
 the host), and the SCHED_FIFO loop then waits until the worker runs again: a priority
 inversion, measured by ``benchmarks/identify_worker_priority.py`` (README, "Identification
-and reaction"). At nice -20 CFS gives the worker some 90 times a nice-0 task's share, so it
-is preempted far less often while it decides (the same benchmark); it stays SCHED_OTHER, below
-every realtime thread. While the loop sleeps to its next cycle the worker has the lock to itself.
+and reaction"). At nice -20 CFS weighs the worker some 90 times a nice-0 task, which shortens
+its decisions under load and makes such waits less likely, not impossible (the same
+benchmark); it stays SCHED_OTHER, below every realtime thread. While the loop sleeps to its
+next cycle the worker has the lock to itself.
 """
 
 from __future__ import annotations
