@@ -17,7 +17,12 @@ the set only (the first posture was the one looked at while changing the estimat
 other two are held out). The fixed-support runs of the first posture are made twice: with
 the shipped reaction (a clamp is released: back off) and with ``reaction.release.clamp: none``.
 Each result is appended to ``--results`` (JSON lines) as it finishes; ``--summarize F`` prints
-the summary of such a file without running anything.
+the summary of such a file without running anything. With ``--out DIR`` the audit directories
+are kept, each with the simulator's truth along the run (:data:`TRUTH_FILE`), and
+``--reidentify F --out DIR`` runs the identification of the code checked out now on what those
+runs recorded (the daemon's trace: its residual, q, q̇ and levels each cycle; the trip's cycle),
+against the truth at the sample it picks, without simulating again: a change to the estimator
+is measured on the very same contacts (the reaction's figures are the recorded run's).
 
 Printed: link correct % (the ``identified`` event's link against the true contact link), eq. 31
 on its own at the trip cycle, 5 ms and 10 ms after it (per-joint peak |r| since the trip) against
@@ -63,6 +68,8 @@ QUICK = [(4, 0.5), (7, 1.0), (3, 0.2), (6, 0.5)]
 EQ31_AFTER_S = (0.0, 0.005, 0.010)
 #: the clamp force is judged this long after the stop (s)
 CLAMP_JUDGE_S = 0.5
+#: the simulator's truth along a run, kept in its audit directory for --reidentify
+TRUTH_FILE = "truth_arrays.npz"
 
 
 #: a contact point's outward surface normal within acos(ALIGN_MIN) of its velocity: the
@@ -278,6 +285,7 @@ def run_one(job: tuple[dict[str, Any], dict[str, Any], str]) -> dict[str, Any]:
     res["identification"] = e.get("identification")
     res["truth"] = e.get("truth")
     res["reaction"] = e.get("reaction")
+    res["run_dir"] = str(e["run_dir"])
     if res["detected"]:
         trace, _ = read_trace(e["run_dir"])
         period = cfg.cycle.period_s
@@ -288,6 +296,10 @@ def run_one(job: tuple[dict[str, Any], dict[str, Any], str]) -> dict[str, Any]:
             for a in EQ31_AFTER_S
         }
         arrays = e["_arrays"]
+        np.savez_compressed(
+            Path(e["run_dir"]) / TRUTH_FILE,
+            **{k: np.asarray(arrays[k]) for k in _TRUTH_KEYS},
+        )
         t = arrays["t_s"]
         f = arrays["contact_force_n"].reshape(len(t), -1).max(axis=1)
         stop_s = e["_truth"].get("stop_received_s")
@@ -295,6 +307,97 @@ def run_one(job: tuple[dict[str, Any], dict[str, Any], str]) -> dict[str, Any]:
             k = np.flatnonzero(t >= stop_s + CLAMP_JUDGE_S)
             res["force_after_stop_n"] = float(f[k[0]]) if k.size else None
     return res
+
+
+_TRUTH_KEYS = ("t_s", "contact_force_n", "contact_force_vec_n", "contact_point_m", "contact_link")
+
+
+def _truth_at(truth: Any, at_s: float, period_s: float) -> dict[str, Any]:
+    """The simulator's contact at the daemon's sample ``at_s`` (rtdaemon.tools.simulate's rule:
+    cycle c sampled truth index c - 1; the contact pushing hardest then)."""
+    t = truth["t_s"]
+    forces = truth["contact_force_n"].reshape(len(t), -1)
+    k = min(max(int(round(at_s / period_s)) - 1, 0), len(t) - 1)
+    which = int(np.argmax(forces[k])) if forces[k].max() > 0 else int(np.argmax(forces.max(0)))
+    return {
+        "link": int(truth["contact_link"][which]),
+        "point_m": [round(float(x), 4) for x in truth["contact_point_m"][k, which]],
+        "force_n": [round(float(x), 2) for x in truth["contact_force_vec_n"][k, which]],
+        "at_s": float(t[k]),
+    }
+
+
+def reidentify(results: list[dict[str, Any]], cfg: Any) -> list[dict[str, Any]]:
+    """The runs' identification made again by the code checked out now, on their recorded
+    traces (module docstring): each cycle's residual, q, q̇ and collision levels into a
+    ContactIdentifier built as the daemon builds it, the trip at the recorded collision's
+    cycle, the ``identified`` and ``contact_kind`` decisions when they fall due."""
+    from rtdaemon.core.dynamics import model_from_config
+    from rtdaemon.core.isolation import STAGE_CLASSIFY, STAGE_IDENTIFY
+    from rtdaemon.cycle.identify import TripFollowUp
+
+    class _Part:
+        pass
+
+    pipeline = _Part()
+    pipeline.dynamics = _Part()
+    pipeline.dynamics.model = model_from_config(cfg)
+    pipeline.detector = _Part()
+    pipeline.detector.thresholds_nm = np.asarray(cfg.detection.thresholds_nm, dtype=float).copy()
+    follow = TripFollowUp.from_config(cfg, pipeline, lambda *a, **k: None, None)
+    ident = follow.identifier
+    levels = pipeline.detector.thresholds_nm  # the identifier reads the levels from here
+    out = []
+    try:
+        for res in results:
+            if not (res["detected"] and res["identification"] and res.get("run_dir")):
+                out.append(res)
+                continue
+            run = Path(res["run_dir"])
+            trace, _ = read_trace(run)
+            truth = np.load(run / TRUTH_FILE)
+            trip = next(
+                e["cycle"]
+                for e in map(json.loads, (run / "events.jsonl").read_text().splitlines())
+                if e.get("event") == "collision"
+            )
+            ident.reset()
+            ident._count = 0  # a fresh history, this run's only (the ring is overwritten)
+            fields = kind = None
+            for row in trace:
+                np.copyto(levels, row["collision_threshold_nm"])
+                ident.record(
+                    float(row["t_cycle_s"]), row["q_rad"], row["qd_rad_s"], row["residual_nm"]
+                )
+                if int(row["cycle"]) == trip:
+                    ident.trip()
+                stage = ident.step() if ident.tripped else 0
+                if stage == STAGE_IDENTIFY:
+                    fields = ident.identify()
+                elif stage == STAGE_CLASSIFY:
+                    kind = ident.classify()
+                    break
+            if fields is None:
+                out.append(dict(res, identification=None))
+                continue
+            new = dict(res)
+            new["identification"] = dict(
+                res["identification"],
+                link=fields["link"],
+                point_m=fields["point_m"],
+                force_n=fields["force_n"],
+                at_s=fields["at_s"],
+                kind=None if kind is None else kind["contact_kind"],
+            )
+            new["truth"] = dict(
+                res["truth"], **_truth_at(truth, fields["at_s"], cfg.cycle.period_s)
+            )
+            out.append(new)
+    finally:
+        close = getattr(follow, "close", None)
+        if close is not None:
+            close()
+    return out
 
 
 def _with_release(reaction: Any, clamp: str) -> Any:
@@ -409,12 +512,26 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", help="audit directories (default: a temporary one)")
     ap.add_argument("--results", help="append each run's result here (JSON lines)")
     ap.add_argument("--summarize", help="only summarize a --results file")
+    ap.add_argument(
+        "--reidentify",
+        help="a --results file of runs made with --out: identify again on their traces",
+    )
     args = ap.parse_args(argv)
     if args.summarize:
         done = [json.loads(x) for x in Path(args.summarize).read_text().splitlines() if x]
         print(json.dumps(summarize(done), indent=1, default=float))
         return 0
     cfg = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
+    if args.reidentify:
+        done = [json.loads(x) for x in Path(args.reidentify).read_text().splitlines() if x]
+        again = reidentify(done, cfg)
+        summary = summarize(again)
+        print(json.dumps(summary, indent=1, default=float))
+        if args.json:
+            Path(args.json).write_text(
+                json.dumps({"summary": summary, "runs": again}, default=float)
+            )
+        return 0
     used = tuple(int(x) for x in args.postures.split(",")) if args.postures else None
     jobs = _mappings(cfg, args.quick, used)
     out = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="ident_"))

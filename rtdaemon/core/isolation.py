@@ -38,6 +38,7 @@ import numpy as np
 from rtdaemon.core.body_regions import assess
 from rtdaemon.core.contact_kind import KindRules, KindVerdict, classify, features
 from rtdaemon.core.contact_wrench import ContactEstimate, ContactEstimator
+from rtdaemon.core.observer_inverse import external_torque
 
 __all__ = [
     "ContactIdentifier",
@@ -56,9 +57,13 @@ STAGE_CLASSIFY = 2
 HISTORY_S = 0.1
 #: The kind's force profile: one Jacobian per this many samples.
 PROFILE_BLOCK = 5
-#: The residual's slope at the estimate's sample: least squares over this many samples ending
-#: there (5 ms: long enough that the slope's noise is a fraction of a joint's level).
-LEAD_FIT_SAMPLES = 5
+#: τ_ext at the estimate's sample from the residual inverted through the observer
+#: (:mod:`rtdaemon.core.observer_inverse`): a polynomial of the observer's order fitted over
+#: this many samples either side of the sample (clipped to what is recorded: the window is
+#: over, so the samples after it are there unless it is the last). 4 measured best of 3-6 on
+#: the identification benchmark's first posture without the friction cone (the force's median
+#: error 14.5 % against 15.5 % at 3, 14.6 % at 5, 16.7 % at 6).
+LEAD_FIT_HALF_SAMPLES = 4
 
 
 def residual_lag_s(
@@ -112,10 +117,18 @@ class ContactIdentifier:
         rules: KindRules,
         regions_by_link: dict[int, tuple[str, ...]],
         residual_lag_s: np.ndarray | None = None,
+        inverse_coefficients: np.ndarray | None = None,
     ) -> None:
         self.estimator = estimator
         self.residual_lag_s = (
             np.zeros(estimator.n) if residual_lag_s is None else np.asarray(residual_lag_s, float)
+        )
+        # the observer's inversion (observer_inverse.inverse_coefficients); without it a
+        # first-order lead by residual_lag_s (GM's exact inverse)
+        self.inverse_coefficients = (
+            np.vstack([np.ones(estimator.n), self.residual_lag_s])
+            if inverse_coefficients is None
+            else np.asarray(inverse_coefficients, dtype=float)
         )
         self.thresholds_nm = thresholds_nm
         self.n = n = estimator.n
@@ -201,21 +214,20 @@ class ContactIdentifier:
         best = int(np.argmax(strength))
         pick = int(rows[best])
         q = self._q[pick]
-        # The residual trails τ_ext by the observer's lag (residual_lag_s): a first-order lead,
-        # r + lag * dr/dt, is what the residual will read one lag later for a force changing at
-        # the same rate, i.e. τ_ext at the sample (exact for a ramp: MESO's error
-        # s² / (s + w)² has no ramp term). The slope is fitted over LEAD_FIT_SAMPLES up to the
-        # sample (all recorded: the sample is in the window, the window is over).
+        # The residual trails τ_ext by the observer's lag (residual_lag_s): τ_ext at the sample
+        # is the residual inverted through the observer's transfer function (MESO: r + (2 / w)
+        # r' + r'' / w²), its derivatives from a fit around the sample. A one-sided slope
+        # up to the sample (the lead before) over-read an impact at its residual's peak by
+        # 25-35 %: the slope of the rise, without the curvature that bends it.
         at = int(absolute[best])
-        fit = self._rows(at - LEAD_FIT_SAMPLES + 1, at)  # the history before the trip too
-        if len(fit) >= 2:
-            tt = self._t[fit] - self._t[pick]
-            rr = self._r[fit]
-            tc = tt - tt.mean()
-            slope = (tc @ (rr - rr.mean(axis=0))) / float(tc @ tc)
-        else:
-            slope = np.zeros(self.n)
-        tau_ext = self._r[pick] + self.residual_lag_s * slope
+        # the history before the trip too; after the sample, what is recorded (the sample is
+        # mostly the window's last: the residuals still rise 10 ms after the trip, and the fit
+        # is then one-sided, its curvature extrapolated)
+        h = LEAD_FIT_HALF_SAMPLES
+        fit = self._rows(at - h, min(at + h, self._count - 1))
+        tau_ext = external_torque(
+            self._t[fit], self._r[fit], float(self._t[pick]), self.inverse_coefficients
+        )
         est = self.estimator.estimate(q, tau_ext)
         point_local = (
             self.estimator.local_point(q, est.link, np.array(est.point_m))

@@ -63,6 +63,7 @@ from rtdaemon.core.isolation import (
     ContactIdentifier,
     residual_lag_s,
 )
+from rtdaemon.core.observer_inverse import inverse_coefficients
 from rtdaemon.cycle.offload import CLOSE_TIMEOUT_S, Offload
 
 __all__ = ["TripFollowUp", "RELEASE_CODES"]
@@ -163,6 +164,12 @@ class TripFollowUp:
             rules=rules,
             regions_by_link={r.link: tuple(r.regions) for r in ident.body_regions},
             residual_lag_s=residual_lag_s(
+                cfg.observer.primary,
+                cfg.observer.omega_o_rad_s,
+                cfg.observer.gm_gain_1_s,
+                cfg.n_joints,
+            ),
+            inverse_coefficients=inverse_coefficients(
                 cfg.observer.primary,
                 cfg.observer.omega_o_rad_s,
                 cfg.observer.gm_gain_1_s,
