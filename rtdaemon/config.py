@@ -328,6 +328,13 @@ class IdentificationSection:
     kind_window_max_s: float = num(
         0.0, 5.0, default=0.300, doc="kind decided at the latest (the arm not yet at rest)"
     )
+    friction_coefficient: float = num(
+        0.0,
+        2.0,
+        lo_open=True,
+        default=0.3,
+        doc="Coulomb mu: a contact force lies within atan(mu) of the surface's normal",
+    )
     kind: KindRulesSection = section(KindRulesSection)
     body_regions: tuple[LinkRegions, ...] = opt(
         (), doc="per link: the ISO/TS 15066 body regions it may meet"

@@ -10,7 +10,9 @@ that best explains it is the weighted least-squares solution
 (each joint weighed by its own noise scale, the collision level). A candidate is accepted when
 its force presses into the surface (``F · n_out < 0``: a contact pushes, it does not pull), its
 misfit is within the residual's own error of the best one, and it leaves no joint's residual
-above :data:`JOINT_LEFT_MAX` of its level unexplained. **The link** is the earliest one with an
+above :data:`JOINT_LEFT_MAX` of its level unexplained; with a friction coefficient, its force
+lies within atan(μ) of the surface's inward normal (where none does, the half-space alone).
+**The link** is the earliest one with an
 accepted point: a later link's points can reproduce an earlier link's torques (a force through
 the axes of the joints between loads none of them), with a longer lever and so a smaller
 force; the earliest link that explains them is eq. 31's reading, made on the fit. **The point**
@@ -365,20 +367,30 @@ class ContactEstimator:
     """
 
     def __init__(
-        self, model: pin.Model, surfaces: dict[int, LinkSurface], weights: np.ndarray
+        self,
+        model: pin.Model,
+        surfaces: dict[int, LinkSurface],
+        weights: np.ndarray,
+        friction_coefficient: float | None = None,
     ) -> None:
         self.model = model
         self.data = model.createData()
         self.n = model.nv
         self.surfaces = surfaces
         self.weights = np.asarray(weights, dtype=float).copy()
+        #: Coulomb's μ of the friction cone a candidate's force must lie in (None: no cone)
+        self.friction_coefficient = friction_coefficient
 
     @classmethod
     def from_model(
-        cls, urdf_path: str | Path, model: pin.Model, thresholds_nm: np.ndarray
+        cls,
+        urdf_path: str | Path,
+        model: pin.Model,
+        thresholds_nm: np.ndarray,
+        friction_coefficient: float | None = None,
     ) -> ContactEstimator:
         w = 1.0 / np.maximum(np.asarray(thresholds_nm, dtype=float), 1e-9)
-        return cls(model, link_surfaces(urdf_path, model), w)
+        return cls(model, link_surfaces(urdf_path, model), w, friction_coefficient)
 
     def _kinematics(self, q: np.ndarray) -> None:
         pin.computeJointJacobians(self.model, self.data, q)
@@ -438,6 +450,15 @@ class ContactEstimator:
         if not joint_rule:
             for v in per_link.values():  # none leaves every joint explained: the torques alone
                 v[5][:] = v[7]
+        # The friction cone: a contact force lies within atan(μ) of the surface's inward
+        # normal. Only the surface separates points on one line of action (they all give the
+        # same J^T F); where no accepted point's force lies in its cone, the half-space alone.
+        cone = self.friction_coefficient is not None and any(
+            float(v[5][v[8]].min(initial=math.inf)) <= tol for v in per_link.values()
+        )
+        if cone:
+            for v in per_link.values():
+                v[5][~v[8]] = np.inf
         k = min(kk for kk, v in per_link.items() if float(v[5].min()) <= tol)
         pts, f, cost, normals, ata, data = per_link[k][:6]
         i = int(np.argmin(np.where(data <= tol, cost, np.inf)))
@@ -445,11 +466,13 @@ class ContactEstimator:
         surf = self.surfaces[k]
         near = np.linalg.norm(surf.fine_points - surf.points[i], axis=1) <= REFINE_RADIUS_M
         if near.any():
-            fp, ff, fc, fn, fa, fd, fj, _ = self._fit(
+            fp, ff, fc, fn, fa, fd, fj, _, fcone = self._fit(
                 q, k, surf.fine_points[near], surf.fine_normals[near], b
             )
             if joint_rule:
                 fd[fj > JOINT_LEFT_MAX] = np.inf
+            if cone:
+                fd[~fcone] = np.inf
             j = int(np.argmin(np.where(fd <= tol, fc, np.inf)))
             if math.isfinite(float(fc[j])) and fd[j] <= tol:
                 pts, f, cost, normals, ata, data, i = fp, ff, fc, fn, fa, fd, j
@@ -459,7 +482,7 @@ class ContactEstimator:
         spread = 0.0
         mag = float(np.linalg.norm(force))
         lo, hi = mag, mag
-        for p2, f2, _, _, _, d2, _, _ in per_link.values():
+        for p2, f2, _, _, _, d2, _, _, _ in per_link.values():
             near_best = d2 <= tol
             if near_best.any():
                 spread = max(spread, float(np.linalg.norm(p2[near_best] - point, axis=1).max()))
@@ -546,8 +569,9 @@ class ContactEstimator:
     ) -> tuple[np.ndarray, ...]:
         """World points, forces, weighted costs with the priors (inf: the force would pull),
         world normals, normal matrices, the torques' own misfit (no priors; inf: pulls), the
-        largest joint's unexplained part (weighted) and a copy of the misfit, of every
-        candidate on link k (after _kinematics)."""
+        largest joint's unexplained part (weighted), a copy of the misfit and whether the force
+        lies in the friction cone (all true without one), of every candidate on link k (after
+        _kinematics)."""
         w = self.weights
         pts, jp = self.point_jacobians(q, k, points)  # jp: (P, n, 3), the rows of J_p^T
         a = jp * w[None, :, None]  # W J_p^T
@@ -574,6 +598,13 @@ class ContactEstimator:
         pushes = np.einsum("pi,pi->p", f, normals) < 0.0
         left = np.abs(fit - b[None, :])
         data = np.where(pushes, np.sum(left**2, axis=1), np.inf)
+        mu = self.friction_coefficient
+        if mu is None:
+            in_cone = np.ones(len(f), dtype=bool)
+        else:  # -F . n >= |F| cos(atan(mu))
+            in_cone = -np.einsum("pi,pi->p", f, normals) >= np.linalg.norm(f, axis=1) / math.sqrt(
+                1.0 + mu * mu
+            )
         return (
             pts,
             f,
@@ -583,6 +614,7 @@ class ContactEstimator:
             data,
             left.max(axis=1),
             data.copy(),
+            in_cone,
         )
 
     def _nothing(self, r: np.ndarray, cand: list[int]) -> ContactEstimate:

@@ -145,7 +145,10 @@ class TripFollowUp:
         ident = cfg.identification
         model = pipeline.dynamics.model
         estimator = ContactEstimator.from_model(
-            cfg.urdf_path, model, np.asarray(cfg.detection.thresholds_nm, dtype=float)
+            cfg.urdf_path,
+            model,
+            np.asarray(cfg.detection.thresholds_nm, dtype=float),
+            friction_coefficient=ident.friction_coefficient,
         )
         rules = KindRules(
             persist_ratio=ident.kind.persist_ratio,

@@ -166,6 +166,42 @@ def test_a_normal_force_on_a_general_posture_is_recovered(estimator, link, point
     assert est.magnitude_range_n[0] <= est.magnitude_n <= est.magnitude_range_n[1]
 
 
+def test_the_friction_cone_names_the_link_whose_surface_the_force_is_normal_to(estimator):
+    # a normal force on link 6's drive housing whose torques link 5 reproduces as well (the
+    # earliest link that does is named) but only with a force 40+ deg off its surface's normal:
+    # within the cone (mu 0.3, 17 deg) only link 6 explains them
+    point, tau = _normal_force(estimator, 6, [0.021, -0.04, 0.06], [0.468, -0.884, 0.0], Q_GENERAL)
+    cone = ContactEstimator(
+        estimator.model, estimator.surfaces, estimator.weights, friction_coefficient=0.3
+    )
+    est = cone.estimate(Q_GENERAL, tau)
+    assert est.link == 6
+    assert np.linalg.norm(np.array(est.point_m) - point) < 0.03
+    assert abs(est.magnitude_n - 80.0) / 80.0 < 0.05
+    # the half-space alone (no cone) names link 5
+    assert estimator.friction_coefficient is None
+    assert estimator.estimate(Q_GENERAL, tau).link == 5
+
+
+def test_without_a_force_in_any_cone_the_half_space_decides(estimator):
+    # a force 60 deg off link 4's normal (outside any cone of mu <= 1.7): no candidate passes
+    # the cone, and the estimate is the half-space's, not "nothing explains it"
+    surf = estimator.surfaces[4]
+    i = int(np.argmin(np.linalg.norm(surf.fine_points - [0.045, 0.0, 0.3], axis=1)))
+    estimator._kinematics(Q_GENERAL)
+    _, jp = estimator.point_jacobians(Q_GENERAL, 4, surf.fine_points[i : i + 1])
+    rot = np.asarray(estimator.data.oMi[4].rotation)
+    normal, along = rot @ surf.fine_normals[i], rot[:, 2]
+    force = 80.0 * (-0.5 * normal + np.sqrt(3) / 2 * along)
+    tau = jp[0] @ force
+    cone = ContactEstimator(
+        estimator.model, estimator.surfaces, estimator.weights, friction_coefficient=0.3
+    )
+    est, half = cone.estimate(Q_GENERAL, tau), estimator.estimate(Q_GENERAL, tau)
+    assert math.isfinite(est.magnitude_n)
+    assert est.link == half.link and est.point_m == half.point_m
+
+
 def test_every_primitive_and_a_mesh_become_candidate_surfaces(tmp_path):
     # a box and a sphere on link 1, a scaled mesh (a tetrahedron, OBJ) on link 2: points on
     # each shape's surface with outward normals; the mesh's triangles sampled, its scale
@@ -286,6 +322,14 @@ def _mapping():
         ),
         (lambda d: d["reaction"]["release"].update(clamp="drop"), "reaction.release.clamp"),
         (lambda d: d["reaction"].update(category=3), "reaction.category"),
+        (
+            lambda d: d["identification"].update(friction_coefficient=0.0),
+            "identification.friction_coefficient",
+        ),
+        (
+            lambda d: d["identification"].update(friction_coefficient="rubber"),
+            "identification.friction_coefficient",
+        ),
     ],
 )
 def test_bad_identification_or_reaction_names_the_key(edit, key):
@@ -304,6 +348,7 @@ def test_the_safe_default_releases_a_clamp_and_holds_after_an_impact():
     assert cfg.reaction.release.impact == "none"
     assert cfg.reaction.category == 1
     assert cfg.identification.body_regions == ()
+    assert cfg.identification.friction_coefficient == 0.3
 
 
 # ---------------------------------------------------------------- the drives' release
