@@ -12,14 +12,21 @@ its force presses into the surface (``F · n_out < 0``: a contact pushes, it doe
 misfit is within the residual's own error of the best one, and it leaves no joint's residual
 above :data:`JOINT_LEFT_MAX` of its level unexplained; with a friction coefficient, its force
 lies within atan(μ) of the surface's inward normal (where none does, the half-space alone).
-**The link** is the earliest one with an
-accepted point: a later link's points can reproduce an earlier link's torques (a force through
-the axes of the joints between loads none of them), with a longer lever and so a smaller
-force; the earliest link that explains them is eq. 31's reading, made on the fit. **The point**
-is the accepted one of that link with the smallest cost including the priors (below), and the
-force's line of action is the line through it along F. This is the point where the line of
-action of the identified force meets the link's geometry: a point off the line would need a
-moment the joints did not see.
+**The link** is the earliest link with an accepted point, unless it has three joints or more
+before it and another accepted link's best point costs (misfit and priors, below) under
+:data:`LINK_COST_RATIO` of its best: then the least-cost one. Every point on a line of action
+gives the same ``J_pᵀ F``, so a later link's points can reproduce an earlier link's torques (a
+force through the axes of the joints between loads none of them) with a longer lever and a
+smaller force, and a force through the axes after its link is explained by the earlier links
+its line meets. Where the force is determined (three joints before the link) the costs often
+tell them apart: the other link's fits need a force off its surface's normal, or a much larger
+one. With fewer, or a family of points along the earliest link, the force is free there and
+the force prior would prefer the longer lever: the earliest link is named, eq. 31's reading
+made on the fit, with the larger force (the safe side for a limit). **The point** is the
+accepted one of that link with the smallest cost including the priors, and the force's line of
+action is the line through it along F. This is the point where the line of action of the
+identified force meets the link's geometry: a point off the line would need a moment the
+joints did not see.
 
 **Candidates.** The URDF's ``<collision>`` shapes of every link (cylinders, capsules, boxes,
 spheres, meshes: Pinocchio's geometry loader) sampled on their surface every
@@ -35,10 +42,11 @@ estimate says ``force_identifiable: false`` and gives the minimum-norm force. Po
 is as good as the best one within the noise (``ambiguity_m``: how far apart they lie) cannot
 be told apart; the confidence falls with that spread and with the share of the residual the
 fit leaves unexplained. A contact force through the axes of the joints after its link looks
-like a contact on an earlier link (eq. 31's ambiguity) and is named that link: a force normal
-to a roll link's coaxial surface (dcra7's upper arm about J3, flange about J7) passes through
-its own joint's axis, and one along the tool axis through the wrist centre; the note lists
-the other links that explain the torques as well.
+like a contact on an earlier link (eq. 31's ambiguity): a force normal to a roll link's coaxial
+surface (dcra7's upper arm about J3, flange about J7) passes through its own joint's axis, and
+one along the tool axis through the wrist centre. From the third link on the costs mostly name
+the right one; before it (the upper arm's force through J3 looks like link 2's) the earliest
+is named. The note lists the other links that explain the torques as well.
 
 Built once (:class:`ContactEstimator`: the model's Data, the surfaces); :meth:`estimate` runs
 once per identification, not per cycle, and allocates freely.
@@ -88,6 +96,12 @@ TANGENT_SCALE_N = 100.0
 #: the fine surface within REFINE_RADIUS_M.
 COARSE_STRIDE = 4
 REFINE_RADIUS_M = 0.04
+#: From the third link on, a link other than the earliest accepted one is named when its best
+#: cost is under this share of the earliest's (estimate: the link rule). Measured on the
+#: identification benchmark's first posture: 1 (the least cost alone) 73 % of the links right
+#: and 0.67 64 %, both naming link 5 for the issue's clamp (config/scenarios/clamp_hand.yaml,
+#: link 4); 0.5 61 %, the clamp's link 4 kept; 0.4 and 0.33 55 %; the earliest alone 48 %.
+LINK_COST_RATIO = 0.5
 
 
 @dataclass(frozen=True)
@@ -435,12 +449,9 @@ class ContactEstimator:
             return self._nothing(r, cand)
         # What the torques alone accept: a fit within the residual's own error of the best one.
         tol = data_min + AMBIGUITY_SHARE * signal + NOISE_COST * self.n
-        # The link: the earliest one with a point the torques accept. A later link can always
-        # reproduce an earlier one's torques (its points have every earlier joint's lever, and
-        # a force through the axes of the joints between loads none of them), and the force
-        # prior prefers the longer lever it offers; the earliest link that explains the torques
-        # is eq. 31's reading (the last joint that saw the contact), made on the fit. Within
-        # the link, the priors choose among the accepted points.
+        # The link (module docstring): the earliest accepted one, or from the third link on one
+        # that explains the torques at a clearly lower cost. Within the link, the priors choose
+        # among the accepted points.
         # A point is accepted when its torques' misfit is within tol of the best one and it
         # leaves no joint's residual unexplained above JOINT_LEFT_MAX of that joint's level
         # (eq. 31's rule: a joint above it saw the contact, the fit must account for it).
@@ -460,6 +471,27 @@ class ContactEstimator:
             for v in per_link.values():
                 v[5][~v[8]] = np.inf
         k = min(kk for kk, v in per_link.items() if float(v[5].min()) <= tol)
+        rule = "the earliest that does"
+        if k >= 3:
+            # From three joints before it on, the force is determined at every candidate, and
+            # the accepted links compare on their best cost (the misfit and the priors: the
+            # force's size, its part off the normal). The earliest link alone named a force
+            # through a roll joint's axis (J5's housing, the flange) or along the tool axis the
+            # link before (benchmarks/identification.py, README).
+            best = {
+                kk: float(np.where(v[5] <= tol, v[2], np.inf).min())
+                for kk, v in per_link.items()
+                if float(v[5].min()) <= tol
+            }
+            # Another link replaces the earliest only at under LINK_COST_RATIO of its cost:
+            # where the earliest has a family of points along it (the issue's clamp: the
+            # forearm's 134-507 N, best 0.126), the next link's longer lever explains the
+            # torques with a smaller force at a lower cost (link 5: 132 N, 0.069) and the
+            # torques cannot tell the two; the earliest, with the larger force, is the safe side.
+            others = [kk for kk in best if kk != k and best[kk] < LINK_COST_RATIO * best[k]]
+            if others:
+                k = min(others, key=lambda kk: (best[kk], kk))
+                rule = "the one that explains them at the least cost"
         pts, f, cost, normals, ata, data = per_link[k][:6]
         i = int(np.argmin(np.where(data <= tol, cost, np.inf)))
         # Refine on the chosen link around the chosen point, on the fine surface.
@@ -504,7 +536,7 @@ class ContactEstimator:
         if also:
             notes.append(
                 f"link(s) {', '.join(map(str, also))} explain the torques as well; link {k} is "
-                "the earliest that does"
+                + rule
             )
         if spread > 3 * SURFACE_STEP_M:
             notes.append(f"points up to {spread:.3f} m apart explain the torques as well")

@@ -112,25 +112,30 @@ def test_the_shipped_urdf_gives_every_link_its_collision_shapes(estimator):
     assert side[:, 2].min() == pytest.approx(0.06) and side[:, 2].max() == pytest.approx(0.44)
 
 
-def test_a_force_along_the_tool_axis_is_said_to_look_like_link_4(estimator):
+def test_a_force_along_the_tool_axis_is_named_the_flange(estimator):
     # every wrist axis passes through the wrist centre: a force on the flange face along the
-    # tool axis loads none of joints 5..7, exactly as a contact at the forearm's end would
+    # tool axis loads none of joints 5..7, exactly as a contact at the forearm's end would; the
+    # forearm's points explain the torques only with forces off their normals (a higher cost):
+    # the flange is named (the earliest link that explains them was, before: link 4)
     point, tau = _normal_force(estimator, 7, [0.0, 0.0, 0.15], [0.0, 0.0, 1.0], Q_GENERAL)
     assert np.abs(tau[4:]).max() < 1e-9
     est = estimator.estimate(Q_GENERAL, tau)
-    assert est.link == 4
-    assert "joints 5..7 see no torque from link 4" in est.note
+    assert est.link == 7
+    assert np.linalg.norm(np.array(est.point_m) - point) < 0.03 + SURFACE_STEP_M
+    assert "link(s) 4, 5, 6 explain the torques as well" in est.note
 
 
-def test_a_radial_force_on_a_roll_link_is_named_the_link_before(estimator):
+def test_a_radial_force_on_a_roll_link_is_named_its_own_link(estimator):
     # link 7's flange is a cylinder about J7's axis: a force normal to its side passes through
-    # that axis and J7 sees nothing; link 6 (the J7 drive next to it) explains the same torques,
-    # and the earliest link that does is named, with the point a few cm away
+    # that axis and J7 sees nothing; link 6 (the J7 drive next to it) explains the same torques
+    # too, at a higher cost: the flange is named, at the point (the earliest link that explains
+    # them was, before: link 6, a few cm away)
     point, tau = _normal_force(estimator, 7, [0.04, 0.0, 0.13], [1.0, 0.0, 0.0], Q_GENERAL)
     assert abs(tau[6]) < 1e-9
     est = estimator.estimate(Q_GENERAL, tau)
-    assert est.link == 6
-    assert np.linalg.norm(np.array(est.point_m) - point) < 0.05
+    assert est.link == 7
+    assert np.linalg.norm(np.array(est.point_m) - point) < 0.03 + SURFACE_STEP_M
+    assert "link(s) 6 explain the torques as well" in est.note
 
 
 def test_a_contact_near_the_base_is_not_named_a_later_link(estimator):
@@ -167,20 +172,22 @@ def test_a_normal_force_on_a_general_posture_is_recovered(estimator, link, point
 
 
 def test_the_friction_cone_names_the_link_whose_surface_the_force_is_normal_to(estimator):
-    # a normal force on link 6's drive housing whose torques link 5 reproduces as well (the
-    # earliest link that does is named) but only with a force 40+ deg off its surface's normal:
-    # within the cone (mu 0.3, 17 deg) only link 6 explains them
-    point, tau = _normal_force(estimator, 6, [0.021, -0.04, 0.06], [0.468, -0.884, 0.0], Q_GENERAL)
+    # a normal force on the flange's side (the benchmark's first posture) whose torques the J7
+    # drive housing (link 6) explains at a lower cost, but only with a force far off its
+    # surface's normal: within the cone (mu 0.3, 17 deg) only the flange explains them
+    q = np.radians([0.0, 30.0, 0.0, 70.0, 0.0, 40.0, 0.0])
+    point, tau = _normal_force(estimator, 7, [-0.0227, -0.0329, 0.15], [-0.568, -0.823, 0.0], q)
     cone = ContactEstimator(
         estimator.model, estimator.surfaces, estimator.weights, friction_coefficient=0.3
     )
-    est = cone.estimate(Q_GENERAL, tau)
-    assert est.link == 6
+    est = cone.estimate(q, tau)
+    assert est.link == 7
     assert np.linalg.norm(np.array(est.point_m) - point) < 0.03
     assert abs(est.magnitude_n - 80.0) / 80.0 < 0.05
-    # the half-space alone (no cone) names link 5
+    # the half-space alone (no cone) names link 6, with the force 14 % high
     assert estimator.friction_coefficient is None
-    assert estimator.estimate(Q_GENERAL, tau).link == 5
+    half = estimator.estimate(q, tau)
+    assert half.link == 6 and half.magnitude_n > 1.1 * 80.0
 
 
 def test_without_a_force_in_any_cone_the_half_space_decides(estimator):
