@@ -10,9 +10,10 @@ decides after the trip, while the contact persists:
 1. at ``window_s`` after the trip (:meth:`ContactIdentifier.identify`): eq. 31 on the per-joint
    peak |r| over the window (a joint that rose late still counts; one that has decayed too),
    and the single-contact estimate (:mod:`rtdaemon.core.contact_wrench`) at the window's sample
-   with the strongest weighted residual, on that residual advanced by the observer's lag
-   (:func:`residual_lag_s`; without it a rising clamp force was read 40-50 % low): link,
-   point, force, line of action, confidence;
+   with the strongest weighted residual, on that residual inverted through the observer
+   (:mod:`rtdaemon.core.observer_inverse`; the residual trails τ_ext by :func:`residual_lag_s`,
+   and without it a rising clamp force was read 40-50 % low): link, point, force, line of
+   action, confidence;
 2. when the arm has come to rest, at least ``kind_window_s`` after the trip and at most
    ``kind_window_max_s`` (:meth:`ContactIdentifier.classify`): the force profile at the
    identified point over the history and the observation, and the kind
@@ -61,8 +62,8 @@ PROFILE_BLOCK = 5
 #: (:mod:`rtdaemon.core.observer_inverse`): a polynomial of the observer's order fitted over
 #: this many samples either side of the sample (clipped to what is recorded: the window is
 #: over, so the samples after it are there unless it is the last). 4 measured best of 3-6 on
-#: the identification benchmark's first posture without the friction cone (the force's median
-#: error 14.5 % against 15.5 % at 3, 14.6 % at 5, 16.7 % at 6).
+#: the identification benchmark's first posture (``--reidentify``, before the friction cone and
+#: the link rule: the force's median error 14.5 % against 15.5 % at 3, 14.6 % at 5, 16.7 % at 6).
 LEAD_FIT_HALF_SAMPLES = 4
 
 
