@@ -24,10 +24,13 @@ Rules (thresholds in ``identification.kind``, defaults below):
 
 1. persistent and at rest: *push* when the point was not driven into the force and the rise
    was slow, else *clamp*;
-2. not persistent: *impact* (also when the arm had not come to rest by the observation's end
-   and the force had already decayed);
-3. persistent but the arm still moving at the observation's end: *clamp* (the safe reading: a
-   release follows).
+2. not persistent with the arm at rest: *impact*;
+3. the arm still moving at the observation's end (``kind_window_max_s``), the force persisting
+   or not: *clamp* (the safe reading: a release follows). A force that fell while the arm has
+   not come to rest is an arm bouncing on what it hit, not a body's recoil: in
+   ``benchmarks/identification.py`` every such case was a rigid support hit at 1-1.5 m/s (5 of
+   94 contacts, none of the soft bodies), the arm off it at that instant and, in 4 of the 5,
+   back on it within 0.15 s, pressing into the position it braked to.
 
 The decision is stated with every feature and the rule that decided it.
 """
@@ -146,6 +149,14 @@ def classify(feat: KindFeatures, rules: KindRules) -> KindVerdict:
             "clamp",
             f"force persists ({feat.persist_ratio:.2f} of peak) and the arm has not come to "
             f"rest ({feat.arm_speed_end_rad_s:.3f} rad/s): read as a clamp (the safe side)",
+            feat,
+        )
+    if not at_rest:
+        return KindVerdict(
+            "clamp",
+            f"force fell to {feat.persist_ratio:.2f} of its peak but the arm has not come to "
+            f"rest ({feat.arm_speed_end_rad_s:.3f} rad/s): a rebound, the force may come back; "
+            "read as a clamp (the safe side)",
             feat,
         )
     return KindVerdict(

@@ -73,6 +73,18 @@ def test_a_persisting_force_with_the_arm_still_moving_reads_as_a_clamp():
     assert classify(feat, KindRules()).kind == "clamp"
 
 
+def test_a_force_gone_while_the_arm_still_bounces_reads_as_a_clamp():
+    # a rigid support hit at speed: the arm rebounds and is off it when the kind is due (the
+    # force 1 % of its peak) but not at rest; it comes back onto the support, so the safe
+    # reading is a clamp (a release follows), not an impact (nothing follows)
+    bouncing = KindFeatures(900.0, 9.0, 0.01, 30000.0, 0.08, 0.3, -0.8)
+    verdict = classify(bouncing, KindRules())
+    assert verdict.kind == "clamp" and "rebound" in verdict.rule
+    # the same decay with the arm at rest is the body's recoil: an impact
+    recoiled = dataclasses.replace(bouncing, arm_speed_end_rad_s=0.01)
+    assert classify(recoiled, KindRules()).kind == "impact"
+
+
 # ---------------------------------------------------------------- the contact estimate
 
 
