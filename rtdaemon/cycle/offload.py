@@ -1,4 +1,4 @@
-"""One job at a time on a thread of its own, at normal priority, for work too long for a cycle.
+"""One job at a time on a thread of its own, below the loop's priority: work too long for a cycle.
 
 The loop's cycle must never stall: a millisecond period leaves no room for tens of ms of
 numpy (the decisions after a collision trip, :mod:`rtdaemon.cycle.identify`). :class:`Offload`
@@ -9,24 +9,25 @@ wait); in simulated (lockstep) time it :meth:`Offload.wait`\\ s for the result i
 run stays deterministic. One job is in flight at most: the caller submits again only after
 :meth:`Offload.collect`.
 
-**Priority.** A thread inherits its creator's scheduling policy on Linux, and the loop thread
-runs at SCHED_FIFO in production (:func:`rtdaemon.cycle.clock.request_realtime`): the worker
-sets itself back to SCHED_OTHER first thing (``sched_setscheduler(0, ...)`` acts on the calling
-thread on Linux), so it never preempts the loop, the audit writer or the drives' simulator,
-at nice :data:`WORKER_NICE` (the GIL, below). Where that is refused or absent it runs as
-created, and :attr:`Offload.policy` and :attr:`Offload.nice` say what it got.
-
-**The GIL.** The worker's Python shares the interpreter lock with the loop. The realtime clock
-sets the switch interval to 100 µs (:data:`rtdaemon.cycle.clock.SWITCH_INTERVAL_S`), so a loop
-that wants the lock while the worker computes gets it within that interval plus the single C
-call the worker is in at that moment (a Pinocchio or numpy call), *while the worker is on a
-CPU*. At SCHED_OTHER the kernel may preempt the worker while it holds the lock (other work on
-the host), and the SCHED_FIFO loop then waits until the worker runs again: a priority
-inversion, measured by ``benchmarks/identify_worker_priority.py`` (README, "Identification
-and reaction"). At nice -20 CFS weighs the worker some 90 times a nice-0 task, which shortens
-its decisions under load and makes such waits less likely, not impossible (the same
-benchmark); it stays SCHED_OTHER, below every realtime thread. While the loop sleeps to its
-next cycle the worker has the lock to itself.
+**The GIL, and why the worker is SCHED_FIFO below the loop.** The worker's Python shares the
+interpreter lock with the loop. The realtime clock sets the switch interval to 100 µs
+(:data:`rtdaemon.cycle.clock.SWITCH_INTERVAL_S`), so a loop that wants the lock while the
+worker computes gets it within that interval plus the single C call the worker is in (a
+Pinocchio or numpy call) -- *while the worker is on a CPU*. A SCHED_OTHER worker is preempted
+by the host's other work while it holds the lock, and the SCHED_FIFO loop then waits until the
+worker runs again: a priority inversion. ``benchmarks/identify_worker_priority.py`` measured
+it (a 1 ms SCHED_FIFO stand-in for the loop, load 5.4: at worst 0.6-3.3 ms late beside a
+nice-0 worker, 0.7-40 ms beside a nice -20 one, 0.4-0.6 ms beside a SCHED_FIFO 10 one), and
+so did the two-process pair (README, "Where the decisions run"). So a worker made by a
+SCHED_FIFO thread (the loop in production: a thread inherits its creator's policy on Linux)
+sets itself to SCHED_FIFO :func:`worker_fifo_priority` of it: below the loop, and below the
+audit writer's boost while a trip's events are written (``WRITER_PRIORITY_MARGIN``), but above
+every ordinary process, so nothing but realtime threads preempts it while it holds the lock.
+Its job is bounded (one decision, tens of ms, once per trip), so what it takes from ordinary
+processes is bounded too. A worker made by an ordinary thread (lockstep, tests, a daemon
+refused SCHED_FIFO) stays SCHED_OTHER and asks for nice :data:`WORKER_NICE`. Where a request
+is refused it runs as created; :attr:`Offload.policy`, :attr:`Offload.priority` and
+:attr:`Offload.nice` say what it got, read inside it.
 """
 
 from __future__ import annotations
@@ -35,12 +36,53 @@ import os
 import threading
 from collections.abc import Callable
 
-__all__ = ["Offload", "normal_priority", "WORKER_NICE"]
+from rtdaemon.audit.trail import WRITER_PRIORITY_MARGIN
+
+__all__ = ["Offload", "normal_priority", "worker_fifo_priority", "WORKER_NICE", "WORKER_FIFO_MAX"]
 
 #: how long :meth:`Offload.close` waits for a job still running, s
 CLOSE_TIMEOUT_S = 1.0
 #: the worker's nice value at SCHED_OTHER (module docstring, the GIL)
 WORKER_NICE = -20
+
+
+#: the worker's SCHED_FIFO priority at most (module docstring); lower when the loop's is low
+WORKER_FIFO_MAX = 10
+
+
+def worker_fifo_priority(loop_priority: int) -> int | None:
+    """The worker's SCHED_FIFO priority beside a loop at ``loop_priority``: at most
+    :data:`WORKER_FIFO_MAX`, below the audit writer's boost (``loop - WRITER_PRIORITY_MARGIN``);
+    None when no priority >= 1 is below it (the worker then stays SCHED_OTHER)."""
+    prio = min(WORKER_FIFO_MAX, int(loop_priority) - WRITER_PRIORITY_MARGIN - 1)
+    return prio if prio >= 1 else None
+
+
+def below_the_loop() -> tuple[int | None, int | None, int | None]:
+    """Set the calling (worker) thread's priority from what it inherited (module docstring):
+    SCHED_FIFO :func:`worker_fifo_priority` under a SCHED_FIFO creator, else SCHED_OTHER at
+    :data:`WORKER_NICE`. Its policy, SCHED_FIFO priority and nice afterwards (None: the OS
+    cannot say)."""
+    try:
+        inherited = os.sched_getscheduler(0)
+        loop_priority = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        inherited, loop_priority = None, 0
+    prio = worker_fifo_priority(loop_priority) if inherited == os.SCHED_FIFO else None
+    if prio is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+        except (OSError, AttributeError):
+            prio = None  # refused: an ordinary thread, below
+    if prio is None:
+        policy, nice = normal_priority()
+    else:
+        policy, nice = os.SCHED_FIFO, None
+    try:
+        got = os.sched_getparam(0).sched_priority
+    except (OSError, AttributeError):
+        got = None
+    return policy, got, nice
 
 
 def normal_priority(nice: int = WORKER_NICE) -> tuple[int | None, int | None]:
@@ -88,7 +130,10 @@ class Offload:
         #: the worker thread's scheduling policy, read inside it (None: not started, or the
         #: OS cannot say)
         self.policy: int | None = None
-        #: the worker thread's nice value, read inside it (None: not started, or unknown)
+        #: its SCHED_FIFO priority (0 at SCHED_OTHER), read inside it (None: unknown)
+        self.priority: int | None = None
+        #: the worker thread's nice value, read inside it (None: not started, SCHED_FIFO, or
+        #: unknown)
         self.nice: int | None = None
         self._ready = threading.Event()
 
@@ -139,7 +184,7 @@ class Offload:
         return stopped
 
     def _main(self) -> None:
-        self.policy, self.nice = normal_priority()
+        self.policy, self.priority, self.nice = below_the_loop()
         self._ready.set()
         while True:
             self._go.wait()

@@ -16,7 +16,7 @@ from rtdaemon.config import SHIPPED_CONFIG_DIR, load_config
 from rtdaemon.core.isolation import STAGE_CLASSIFY, STAGE_IDENTIFY, ContactIdentifier
 from rtdaemon.core.pipeline import ResidualPipeline
 from rtdaemon.cycle.identify import TripFollowUp
-from rtdaemon.cycle.offload import WORKER_NICE
+from rtdaemon.cycle.offload import WORKER_FIFO_MAX, WORKER_NICE, worker_fifo_priority
 from rtdaemon.tools.simulate import simulate
 
 CFG = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
@@ -285,10 +285,22 @@ def test_a_rearm_while_a_decision_is_in_flight_discards_it(pipe):
 # ---------------------------------------------------------------- the thread
 
 
-def test_the_worker_runs_at_sched_other_nice_when_made_by_a_sched_fifo_thread(pipe):
+@pytest.mark.parametrize(
+    ("creator", "expected"),
+    [
+        # the loop at the shipped rt_priority: SCHED_FIFO 10, below the loop (80) and the
+        # audit writer's boost (70), so it is not preempted while it holds the GIL
+        ((os.SCHED_FIFO, 80), (os.SCHED_FIFO, WORKER_FIFO_MAX, None)),
+        # a loop so low no priority is below the writer's boost: an ordinary thread at nice -20
+        ((os.SCHED_FIFO, 5), (os.SCHED_OTHER, 0, WORKER_NICE)),
+        # made by an ordinary thread (lockstep, a daemon refused SCHED_FIFO)
+        ((os.SCHED_OTHER, 0), (os.SCHED_OTHER, 0, WORKER_NICE)),
+    ],
+)
+def test_the_worker_sets_its_priority_below_the_loop_that_made_it(pipe, creator, expected):
     before = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority
     try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, creator[0], os.sched_param(creator[1]))
     except PermissionError:
         pytest.skip("this host grants no SCHED_FIFO (not root): nothing is inherited")
     seen = []
@@ -297,11 +309,13 @@ def test_the_worker_runs_at_sched_other_nice_when_made_by_a_sched_fifo_thread(pi
 
         def probe():
             seen.append(os.sched_getscheduler(0))
-            seen.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
+            seen.append(os.sched_getparam(0).sched_priority)
+            tid = threading.get_native_id()
+            seen.append(None if seen[0] == os.SCHED_FIFO else os.getpriority(os.PRIO_PROCESS, tid))
             raise RuntimeError("probed")
 
         fu.decider.identify = probe
-        fu.start()  # as the loop's start does, from its (here: this) SCHED_FIFO thread
+        fu.start()  # as the loop's start does, from its (here: this) thread
         sup = _Supervisor()
         for c in range(TRIP + WINDOW + 1):
             if c == TRIP:
@@ -310,10 +324,20 @@ def test_the_worker_runs_at_sched_other_nice_when_made_by_a_sched_fifo_thread(pi
     finally:
         os.sched_setscheduler(0, before[0], os.sched_param(before[1]))
     assert fu.close()
-    # SCHED_OTHER, at the nice that keeps it from being preempted while it holds the GIL
-    assert seen == [os.SCHED_OTHER, WORKER_NICE] and fu.worker.policy == os.SCHED_OTHER
-    assert fu.worker.nice == WORKER_NICE
+    assert tuple(seen) == expected
+    assert (fu.worker.policy, fu.worker.priority, fu.worker.nice) == expected
     assert [e[0] for e in events] == ["identification_failed"]
+
+
+def test_the_worker_fifo_priority_is_below_the_writers_boost():
+    from rtdaemon.audit.trail import WRITER_PRIORITY_MARGIN
+
+    for loop in range(0, 100):
+        prio = worker_fifo_priority(loop)
+        if prio is None:
+            assert loop - WRITER_PRIORITY_MARGIN - 1 < 1
+        else:
+            assert 1 <= prio <= WORKER_FIFO_MAX and prio < loop - WRITER_PRIORITY_MARGIN
 
 
 def test_close_waits_a_bounded_time_and_the_loop_closes_the_worker(pipe, tmp_path):

@@ -324,8 +324,10 @@ def test_a_blocking_wait_is_not_subtracted_from_the_cycles_cpu(tmp_path):
 
         def blocking_read(ev, window):
             read(ev, window)
+            t0 = time.perf_counter()
             time.sleep(0.005)  # a blocking exchange: wall time, no CPU
-            fb.last_wait_s = 0.005
+            # the wait as measured, as a real exchange reports it (a loaded host oversleeps)
+            fb.last_wait_s = time.perf_counter() - t0
 
         fb.read = blocking_read
         fb.wait_spins = False
