@@ -8,7 +8,7 @@ to each 1 ms period and holds the lock for 0.2 ms of work, the switch interval a
 clock's 100 µs) records its wake-up lateness while a worker thread runs
 ``ContactIdentifier.identify`` on a trip (twice the collision level on J2 and J4, the shipped
 config) ``--decisions`` times at SCHED_OTHER nice 0 (``other``), at SCHED_OTHER nice
-``WORKER_NICE`` (``other-nice``: what the daemon's worker sets itself to,
+``WORKER_NICE`` (``other-nice``: the daemon's worker where the loop has no SCHED_FIFO,
 ``rtdaemon.cycle.offload.normal_priority``) and at SCHED_FIFO 10 (``fifo``: below the loop),
 ``--repeats`` times in turn. Printed per run: the host's load, the decision's median wall
 time, the stand-in's lateness while idle (max) and while the worker decides (p50, p99, max,

@@ -285,7 +285,13 @@ class CycleLoop:
             latched_why=latched_why,
             latched_reason=latched_reason,
             latched_record_kept=latched_record_kept,
+            # on a real clock the latch's fsyncs run on a thread of their own, never in the
+            # trip's cycle (rtdaemon.cycle.supervisor); in simulated time in the cycle
+            persist_async=not isinstance(clock, LockstepClock),
         )
+        #: the latch was written by the end of the run (:meth:`close`); False: the running
+        #: fact must stay, so the next start is latched
+        self.latch_settled = True
         #: after a collision trip: the identified / contact_kind events and the STOP's
         #: reaction (the fieldbus carries it when it can: ``set_stop_reaction``). Its decisions
         #: run on a worker thread; in simulated time the loop waits for them in the cycle they
@@ -359,6 +365,7 @@ class CycleLoop:
         # made by this thread after the clock's set-up: a realtime worker is made at
         # SCHED_FIFO and sets itself back to SCHED_OTHER (rtdaemon.cycle.offload)
         self.follow_up.start()
+        self.supervisor.start()  # the latch's writer thread, likewise
         t0 = self.clock.now()
         self._wd_last = time.monotonic()
         if self._has_skip:
@@ -454,6 +461,9 @@ class CycleLoop:
         """The shutdown event; the caller closes the bus and the trail."""
         sup = self.supervisor
         self.follow_up.close()  # the identification worker, joined within a bounded time
+        # a latch still being written is waited for (bounded): a clean end must not clear the
+        # running fact before the trip's latch is on disk
+        self.latch_settled = sup.close(self.clock.cycle)
         self._event(
             "shutdown",
             cycles=self.cycles_run,
@@ -464,6 +474,7 @@ class CycleLoop:
             frames_accepted=self.collector.accepted,
             frames_rejected=dict(self.collector.rejected),
             fault_onsets=dict(sup.fault_onsets),
+            latch_settled=self.latch_settled,
             latched=self.state is _STOPPED
             and sup.trip is not None
             and sup.trip.reason is not StopReason.SHUTDOWN,

@@ -401,7 +401,9 @@ def run_daemon(
             _say(f"closing the bus: {bus_err}")
         for s, h in old.items():
             signal.signal(s, h)
-        if clean and writable:
+        if clean and writable and not loop.latch_settled:
+            _say("the trip's latch could not be written in time: the next start comes up latched")
+        elif clean and writable:
             ok, clear_err = facts.clear_running()
             if not ok:
                 _say(

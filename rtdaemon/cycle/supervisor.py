@@ -23,6 +23,17 @@ only a granted re-arm clears it; a start that finds it (or a *running* fact left
 did not end cleanly, or a state file it cannot read) comes up STOPPED. Re-arm is an explicit
 command, granted only when the judge says the latched trip's cause is gone and the state can be
 persisted.
+
+Persisting the latch is two fsyncs (the file, its directory): milliseconds on a quiet disk,
+tens of ms on a busy one (38 ms measured on the two-process pair). Under a real clock that
+would stall the loop in the trip's cycle, so the write runs on a worker thread
+(:class:`~rtdaemon.cycle.offload.Offload`, ``persist_async``) while the loop goes on sending
+STOP; the fsync releases the GIL. Nothing is lost by not waiting: the *running* fact, written
+and fsync'd at start, already makes any start after a crash or power loss latched, and a clean
+end waits for the write (:meth:`Supervisor.close`, bounded) before the service clears that
+fact. A re-arm asked while it is in flight is refused (not waited for: it is handled between
+two cycles), so a clear never overtakes the set. In lockstep the write is made in
+the trip's cycle, as before.
 """
 
 from __future__ import annotations
@@ -34,6 +45,7 @@ from typing import Any
 
 from drivers import StopReason
 from rtdaemon.cycle.faults import FAULT_STOP_REASON, FaultCode, Verdict
+from rtdaemon.cycle.offload import Offload
 
 __all__ = [
     "State",
@@ -101,9 +113,12 @@ class Supervisor:
         latched_why: str | None = None,
         latched_reason: StopReason = StopReason.INTERNAL_ERROR,
         latched_record_kept: bool = False,
+        persist_async: bool = False,
     ) -> None:
         """``latched_record_kept``: the persisted latch of an earlier trip is still there (a
-        latched start then keeps that record rather than writing its own over it)."""
+        latched start then keeps that record rather than writing its own over it);
+        ``persist_async``: persist the latch on a worker thread (module docstring), for a real
+        clock."""
         self.period_s = period_s
         self.arm_after_on_time = int(arm_after_on_time)
         self.startup_timeout_s = float(startup_timeout_s)
@@ -132,6 +147,14 @@ class Supervisor:
         #: the loop may end: the shutdown's STOPs went out
         self.done = False
         self._latch_pending: dict[str, Any] | None = None
+        #: the latch write on its thread (None: written in the cycle), its arguments, result
+        self._persister = (
+            Offload(self._persist_job, "rtdaemon-latch")
+            if persist_async and facts is not None
+            else None
+        )
+        self._persist_args: dict[str, Any] = {}
+        self._persist_result: tuple[bool, str] = (True, "")
 
     # ------------------------------------------------------------------ start
 
@@ -301,13 +324,80 @@ class Supervisor:
             self._latch_pending = {"reason": reason.name, "fault": fault.name, "cycle": cycle}
 
     def after_write(self, cycle: int) -> None:
-        """The cycle's frames are out: persist a new latch now (fsync'd; the trip's cycle)."""
+        """The cycle's frames are out: persist a new latch (fsync'd), in this cycle or, with
+        ``persist_async``, handed to the latch thread (module docstring); a finished write's
+        failure is said in the cycle it is seen."""
+        persister = self._persister
+        if persister is not None and persister.done:
+            self._collect_persist(cycle)
+        pending = self._latch_pending
+        if pending is None:
+            return
+        if persister is None:
+            self._latch_pending = None
+            ok, why = self.facts.set_latched(**pending)
+            if not ok:
+                self._emit("latch_persist_failed", cycle, error=why)
+        elif not persister.busy:  # else: kept until the write before it has ended
+            self._latch_pending = None
+            self._persist_args = pending
+            persister.submit()
+
+    def start(self) -> None:
+        """Start the latch thread (from the loop's thread, after its clock's set-up: it sets
+        itself below the loop's priority)."""
+        if self._persister is not None:
+            self._persister.start()
+
+    def _persist_job(self) -> None:
+        self._persist_result = self.facts.set_latched(**self._persist_args)
+
+    def _collect_persist(self, cycle: int) -> None:
+        persister = self._persister
+        assert persister is not None
+        persister.collect()
+        if persister.error is not None:
+            ok, why = False, f"{type(persister.error).__name__}: {persister.error}"
+        else:
+            ok, why = self._persist_result
+        if not ok:
+            self._emit("latch_persist_failed", cycle, error=why)
+
+    def settle_persist(self, cycle: int, timeout_s: float = 2.0) -> bool:
+        """Wait (at most ``timeout_s``) for a latch write on its thread, and write one still
+        pending; whether nothing is left unwritten. At the end of the run only."""
+        persister = self._persister
+        if persister is None:
+            return True
+        if persister.busy:
+            if not persister.wait(timeout_s):
+                return False
+            self._collect_persist(cycle)
         pending = self._latch_pending
         if pending is not None:
             self._latch_pending = None
             ok, why = self.facts.set_latched(**pending)
             if not ok:
                 self._emit("latch_persist_failed", cycle, error=why)
+        return True
+
+    def _latch_written(self, cycle: int) -> bool:
+        """No latch write in flight or waiting for the thread (a finished one collected)."""
+        persister = self._persister
+        if persister is None:
+            return True
+        if persister.done:
+            self._collect_persist(cycle)
+        return not persister.busy and self._latch_pending is None
+
+    def close(self, cycle: int, timeout_s: float = 2.0) -> bool:
+        """The end of the run: the latch written (or its failure said) and the thread stopped;
+        whether the latch is settled (False: a write still hangs, and the running fact must
+        stay, so the next start is latched)."""
+        settled = self.settle_persist(cycle, timeout_s)
+        if self._persister is not None:
+            self._persister.close()
+        return settled
 
     # ------------------------------------------------------------------ re-arm
 
@@ -319,6 +409,9 @@ class Supervisor:
             why = f"not stopped (state {self.state.name})"
         if why is None and self.shutdown_requested:
             why = "shutting down"
+        if why is None and self.facts is not None and not self._latch_written(cycle):
+            # not waited for: a re-arm is handled between two cycles of a real clock
+            why = "the trip's latch is still being written; ask again"
         if why is None and self.facts is not None:
             self._latch_pending = None
             ok, err = self.facts.clear_latched()

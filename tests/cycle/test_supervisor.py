@@ -7,6 +7,8 @@ latch and its persistence, re-arm, and the shutdown sequence.
 
 from __future__ import annotations
 
+import threading
+import time
 from typing import Any
 
 import pytest
@@ -270,3 +272,87 @@ def test_shutdown_while_latched_keeps_the_trips_stop_and_the_latch():
     assert r.sup.stop_args[0] == int(StopReason.COLLISION) and facts.latched is not None
     ok, why = r.sup.rearm(99, "test", None)
     assert not ok and why == "shutting down"
+
+
+# ---------------------------------------------------------------- the latch on its own thread
+
+
+class SlowFacts(Facts):
+    """A state directory whose writes block until released (a disk busy for tens of ms)."""
+
+    def __init__(self, fail: bool = False) -> None:
+        super().__init__(fail)
+        self.release = threading.Event()
+        self.writing = threading.Event()
+        self.writer_thread: str | None = None
+
+    def set_latched(self, **trip: Any) -> tuple[bool, str]:
+        self.writer_thread = threading.current_thread().name
+        self.writing.set()
+        assert self.release.wait(10.0)
+        return super().set_latched(**trip)
+
+
+def test_with_persist_async_the_latch_write_never_holds_the_cycle():
+    facts = SlowFacts()
+    r = Run(arm_after=1, facts=facts, persist_async=True)
+    r.sup.start()
+    r.step()
+    r.step(crossed=True)  # the trip: its after_write hands the write over and returns
+    assert r.sup.state is State.STOPPED and facts.writing.wait(5.0)
+    for _ in range(20):  # the loop goes on sending STOP while the disk is busy
+        r.step()
+        assert r.sup.stop_args is not None
+    assert facts.latched is None and facts.writer_thread == "rtdaemon-latch"
+    facts.release.set()
+    assert r.sup.close(r.cycle)  # the end waits for it: the latch is on disk
+    assert facts.latched == {"reason": "COLLISION", "fault": "NONE", "cycle": 1}
+    assert "latch_persist_failed" not in r.kinds()
+
+
+def test_a_rearm_during_the_latch_write_is_refused_so_the_clear_never_overtakes_it():
+    facts = SlowFacts()
+    r = Run(arm_after=1, facts=facts, persist_async=True)
+    r.step()
+    r.step(crossed=True)
+    assert facts.writing.wait(5.0)
+    ok, why = r.sup.rearm(r.cycle, "test", None)  # refused at once, not waited for
+    assert not ok and "still being written" in why and r.sup.state is State.STOPPED
+    assert facts.cleared == 0
+    facts.release.set()
+    for _ in range(200):
+        ok, why = r.sup.rearm(r.cycle, "test", None)
+        if ok:
+            break
+        time.sleep(0.005)
+        r.step()
+    assert ok, why
+    assert facts.latched is None and facts.cleared == 1  # set, then cleared: in that order
+    assert r.sup.close(r.cycle)
+
+
+def test_a_latch_write_that_hangs_leaves_the_end_unsettled():
+    facts = SlowFacts()
+    r = Run(arm_after=1, facts=facts, persist_async=True)
+    r.step()
+    r.step(crossed=True)
+    assert facts.writing.wait(5.0)
+    assert r.sup.settle_persist(r.cycle, timeout_s=0.05) is False
+    assert r.sup.close(r.cycle, timeout_s=0.05) is False  # the running fact must stay
+    facts.release.set()
+
+
+def test_a_failed_asynchronous_latch_write_is_said_in_a_later_cycle():
+    facts = Facts(fail=True)
+    r = Run(arm_after=1, facts=facts, persist_async=True)
+    r.step()
+    r.step(crossed=True)
+    for _ in range(200):
+        if "latch_persist_failed" in r.kinds():
+            break
+        time.sleep(0.005)
+        r.step()
+    (failed,) = [e for e in r.events if e[0] == "latch_persist_failed"]
+    assert failed[2]["error"] == "read-only (test)" and failed[1] > 1
+    assert r.sup.state is State.STOPPED
+    assert r.sup.close(r.cycle)
