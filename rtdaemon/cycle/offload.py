@@ -9,25 +9,26 @@ wait); in simulated (lockstep) time it :meth:`Offload.wait`\\ s for the result i
 run stays deterministic. One job is in flight at most: the caller submits again only after
 :meth:`Offload.collect`.
 
-**The GIL, and why the worker is SCHED_FIFO below the loop.** The worker's Python shares the
-interpreter lock with the loop. The realtime clock sets the switch interval to 100 µs
+**The GIL, and why the worker is SCHED_FIFO just below the loop.** The worker's Python shares
+the interpreter lock with the loop. The realtime clock sets the switch interval to 100 µs
 (:data:`rtdaemon.cycle.clock.SWITCH_INTERVAL_S`), so a loop that wants the lock while the
 worker computes gets it within that interval plus the single C call the worker is in (a
-Pinocchio or numpy call) -- *while the worker is on a CPU*. A SCHED_OTHER worker is preempted
-by the host's other work while it holds the lock, and the SCHED_FIFO loop then waits until the
-worker runs again: a priority inversion. ``benchmarks/identify_worker_priority.py`` measured
-it (a 1 ms SCHED_FIFO stand-in for the loop, load 5.4: at worst 0.6-3.3 ms late beside a
-nice-0 worker, 0.7-40 ms beside a nice -20 one, 0.4-0.6 ms beside a SCHED_FIFO 10 one), and
-so did the two-process pair (README, "Where the decisions run"). So a worker made by a
-SCHED_FIFO thread (the loop in production: a thread inherits its creator's policy on Linux)
-sets itself to SCHED_FIFO :func:`worker_fifo_priority` of it: below the loop, and below the
-audit writer's boost while a trip's events are written (``WRITER_PRIORITY_MARGIN``), but above
-every ordinary process, so nothing but realtime threads preempts it while it holds the lock.
-Its job is bounded (one decision, tens of ms, once per trip), so what it takes from ordinary
-processes is bounded too. A worker made by an ordinary thread (lockstep, tests, a daemon
-refused SCHED_FIFO) stays SCHED_OTHER and asks for nice :data:`WORKER_NICE`. Where a request
-is refused it runs as created; :attr:`Offload.policy`, :attr:`Offload.priority` and
-:attr:`Offload.nice` say what it got, read inside it.
+Pinocchio or numpy call) -- *while the worker is on a CPU*. A worker preempted while it holds
+the lock keeps the SCHED_FIFO loop waiting until it runs again: a priority inversion, the GIL
+being a lock without priority inheritance. Measured: at SCHED_OTHER (``benchmarks/
+identify_worker_priority.py``, a 1 ms SCHED_FIFO stand-in for the loop, load 5.4: at worst
+0.6-3.3 ms late beside a nice-0 worker, 0.7-40 ms beside a nice -20 one), and at SCHED_FIFO 10
+on the two-process pair, whose simulated drives run at SCHED_FIFO 70: one run of three stalled
+the loop 350 ms (``benchmarks/trip_followup_timing.py``). So a worker made by a SCHED_FIFO
+thread (the loop in production: a thread inherits its creator's policy on Linux) sets itself to
+:func:`worker_fifo_priority`, one below the loop: the priority the lock's holder would inherit
+if the GIL had inheritance. Nothing but the loop preempts it then, and the loop, when it does,
+sleeps on the lock and lets the worker run to its next switch. The cost is the other realtime
+work's (the audit writer's boost, a controller below the loop): it waits behind one bounded
+decision (tens of ms, once per trip) on one CPU. A worker made by an ordinary thread
+(lockstep, tests, a daemon refused SCHED_FIFO) stays SCHED_OTHER and asks for nice
+:data:`WORKER_NICE`. Where a request is refused it runs as created; :attr:`Offload.policy`,
+:attr:`Offload.priority` and :attr:`Offload.nice` say what it got, read inside it.
 """
 
 from __future__ import annotations
@@ -36,9 +37,7 @@ import os
 import threading
 from collections.abc import Callable
 
-from rtdaemon.audit.trail import WRITER_PRIORITY_MARGIN
-
-__all__ = ["Offload", "normal_priority", "worker_fifo_priority", "WORKER_NICE", "WORKER_FIFO_MAX"]
+__all__ = ["Offload", "normal_priority", "worker_fifo_priority", "WORKER_NICE"]
 
 #: how long :meth:`Offload.close` waits for a job still running, s
 CLOSE_TIMEOUT_S = 1.0
@@ -46,15 +45,10 @@ CLOSE_TIMEOUT_S = 1.0
 WORKER_NICE = -20
 
 
-#: the worker's SCHED_FIFO priority at most (module docstring); lower when the loop's is low
-WORKER_FIFO_MAX = 10
-
-
 def worker_fifo_priority(loop_priority: int) -> int | None:
-    """The worker's SCHED_FIFO priority beside a loop at ``loop_priority``: at most
-    :data:`WORKER_FIFO_MAX`, below the audit writer's boost (``loop - WRITER_PRIORITY_MARGIN``);
-    None when no priority >= 1 is below it (the worker then stays SCHED_OTHER)."""
-    prio = min(WORKER_FIFO_MAX, int(loop_priority) - WRITER_PRIORITY_MARGIN - 1)
+    """The worker's SCHED_FIFO priority beside a loop at ``loop_priority``: one below it
+    (module docstring); None when the loop is at 1 (the worker then stays SCHED_OTHER)."""
+    prio = int(loop_priority) - 1
     return prio if prio >= 1 else None
 
 

@@ -16,7 +16,7 @@ from rtdaemon.config import SHIPPED_CONFIG_DIR, load_config
 from rtdaemon.core.isolation import STAGE_CLASSIFY, STAGE_IDENTIFY, ContactIdentifier
 from rtdaemon.core.pipeline import ResidualPipeline
 from rtdaemon.cycle.identify import TripFollowUp
-from rtdaemon.cycle.offload import WORKER_FIFO_MAX, WORKER_NICE, worker_fifo_priority
+from rtdaemon.cycle.offload import WORKER_NICE, worker_fifo_priority
 from rtdaemon.tools.simulate import simulate
 
 CFG = load_config(SHIPPED_CONFIG_DIR / "dcra7.yaml")
@@ -288,11 +288,12 @@ def test_a_rearm_while_a_decision_is_in_flight_discards_it(pipe):
 @pytest.mark.parametrize(
     ("creator", "expected"),
     [
-        # the loop at the shipped rt_priority: SCHED_FIFO 10, below the loop (80) and the
-        # audit writer's boost (70), so it is not preempted while it holds the GIL
-        ((os.SCHED_FIFO, 80), (os.SCHED_FIFO, WORKER_FIFO_MAX, None)),
-        # a loop so low no priority is below the writer's boost: an ordinary thread at nice -20
-        ((os.SCHED_FIFO, 5), (os.SCHED_OTHER, 0, WORKER_NICE)),
+        # the loop at the shipped rt_priority: one below it, so nothing but the loop preempts
+        # it while it holds the GIL (not the audit writer's boost, 70, nor other realtime work)
+        ((os.SCHED_FIFO, 80), (os.SCHED_FIFO, 79, None)),
+        ((os.SCHED_FIFO, 5), (os.SCHED_FIFO, 4, None)),
+        # a loop at 1 leaves nothing below it: an ordinary thread at nice -20
+        ((os.SCHED_FIFO, 1), (os.SCHED_OTHER, 0, WORKER_NICE)),
         # made by an ordinary thread (lockstep, a daemon refused SCHED_FIFO)
         ((os.SCHED_OTHER, 0), (os.SCHED_OTHER, 0, WORKER_NICE)),
     ],
@@ -329,15 +330,8 @@ def test_the_worker_sets_its_priority_below_the_loop_that_made_it(pipe, creator,
     assert [e[0] for e in events] == ["identification_failed"]
 
 
-def test_the_worker_fifo_priority_is_below_the_writers_boost():
-    from rtdaemon.audit.trail import WRITER_PRIORITY_MARGIN
-
-    for loop in range(0, 100):
-        prio = worker_fifo_priority(loop)
-        if prio is None:
-            assert loop - WRITER_PRIORITY_MARGIN - 1 < 1
-        else:
-            assert 1 <= prio <= WORKER_FIFO_MAX and prio < loop - WRITER_PRIORITY_MARGIN
+def test_the_worker_fifo_priority_is_one_below_the_loop():
+    assert [worker_fifo_priority(p) for p in (99, 80, 2, 1, 0)] == [98, 79, 1, None, None]
 
 
 def test_close_waits_a_bounded_time_and_the_loop_closes_the_worker(pipe, tmp_path):
