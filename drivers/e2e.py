@@ -122,26 +122,13 @@ class E2EP01Receiver:
         self.status = E2EP01Status.WRONGCRC
         return self.status
 
-    def _accept(self, counter: int, ok_status: E2EP01Status) -> E2EP01Status:
-        self.max_delta_counter = self.max_delta_counter_init
-        self.lost_data = delta_counter(self.last_valid_counter, counter) - 1
-        self.last_valid_counter = counter
-        if self.no_new_or_repeated_data_counter > self.max_no_new_or_repeated_data:
-            # too long without fresh data: re-synchronise before trusting the stream
-            self.sync_counter = self.sync_counter_init
-        self.no_new_or_repeated_data_counter = 0
-        if self.sync_counter > 0:
-            self.sync_counter -= 1
-            return E2EP01Status.SYNC
-        return ok_status
-
     def check(self, counter: int) -> E2EP01Status:
         """This cycle's frame passed the CRC and carries alive counter ``counter`` (0..14).
 
-        The state machine of ``_begin_cycle``, ``_count_no_new`` and ``_accept`` with their
-        code written in line: the daemon calls this for every source frame, and three Python
-        calls fewer per frame are ~0.3 µs (``tests/drivers/test_drivers_e2e.py`` runs it
-        against the helpers' composition, state field by state field)."""
+        The state machine of ``_begin_cycle``, ``_count_no_new`` and the acceptance of a new
+        counter, written in line: the daemon calls this for every source frame, and three
+        Python calls fewer per frame are ~0.3 µs (``tests/drivers/test_drivers_e2e.py`` runs it
+        against the helpers' composition as it was, state field by state field)."""
         if not 0 <= counter <= E2E_P01_MAX_COUNTER:
             raise ValueError(f"alive counter {counter} not in 0..14 (Profile 1)")
         if self.max_delta_counter < E2E_P01_MAX_COUNTER:  # _begin_cycle

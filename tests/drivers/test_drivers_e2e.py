@@ -119,9 +119,24 @@ def test_sender_stream_is_always_ok(start, n):
         assert rx.check(counter) is S.OK
 
 
+def _reference_accept(r: E2EP01Receiver, counter: int, ok_status: E2EP01Status) -> E2EP01Status:
+    """The receiver's acceptance of a new counter as it was (its ``_accept`` helper)."""
+    r.max_delta_counter = r.max_delta_counter_init
+    r.lost_data = delta_counter(r.last_valid_counter, counter) - 1
+    r.last_valid_counter = counter
+    if r.no_new_or_repeated_data_counter > r.max_no_new_or_repeated_data:
+        r.sync_counter = r.sync_counter_init
+    r.no_new_or_repeated_data_counter = 0
+    if r.sync_counter > 0:
+        r.sync_counter -= 1
+        return E2EP01Status.SYNC
+    return ok_status
+
+
 def _reference_check(r: E2EP01Receiver, counter: int) -> E2EP01Status:
     """E2EP01Receiver.check as it was, composed of the receiver's helpers (_begin_cycle,
-    _count_no_new, _accept): the state machine the in-line check must be."""
+    _count_no_new) and its acceptance (_reference_accept): the state machine the in-line check
+    must be."""
     if not 0 <= counter <= E2E_P01_MAX_COUNTER:
         raise ValueError(f"alive counter {counter} not in 0..14 (Profile 1)")
     r._begin_cycle()
@@ -136,9 +151,9 @@ def _reference_check(r: E2EP01Receiver, counter: int) -> E2EP01Status:
         r._count_no_new()
         status = E2EP01Status.REPEATED
     elif delta == 1:
-        status = r._accept(counter, E2EP01Status.OK)
+        status = _reference_accept(r, counter, E2EP01Status.OK)
     elif delta <= r.max_delta_counter:
-        status = r._accept(counter, E2EP01Status.OKSOMELOST)
+        status = _reference_accept(r, counter, E2EP01Status.OKSOMELOST)
     else:
         r.no_new_or_repeated_data_counter = 0
         r.sync_counter = r.sync_counter_init
