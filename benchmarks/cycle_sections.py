@@ -22,6 +22,7 @@ figures: read them with it. Not a test: no pass/fail.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import gc
 import json
 import tempfile
@@ -31,7 +32,7 @@ from typing import Any
 
 import numpy as np
 
-from rtdaemon.config import load_config
+from rtdaemon.config import load_config, replace
 from rtdaemon.cycle.clock import LockstepClock
 from rtdaemon.tools.bench import held_drives, machine_info
 from rtdaemon.tools.bench_profiles import PROFILE_CONFIGS
@@ -127,8 +128,10 @@ def instrument(rig: Rig, s: Sections) -> None:
     s.wrap(loop, "_record", "_record (trace row)", 1)
 
 
-def run(profile: str, n_cycles: int) -> dict:
+def run(profile: str, n_cycles: int, audit_writer: str | None = None) -> dict:
     cfg = load_config(PROFILE_CONFIGS[profile])
+    if audit_writer is not None:
+        cfg = replace(cfg, audit=dataclasses.replace(cfg.audit, writer=audit_writer))
     s = Sections(n_cycles)
     thread_ns = time.thread_time_ns
     cpu = np.zeros(n_cycles)
@@ -191,9 +194,15 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=3000)
     ap.add_argument("--rounds", type=int, default=1, help="runs; the medians of their medians")
     ap.add_argument("--json", default=None, help="also write the figures here")
+    ap.add_argument(
+        "--audit-writer",
+        default=None,
+        choices=("thread", "process"),
+        help="the audit writer (default: the config's, a thread in lockstep)",
+    )
     args = ap.parse_args()
     info = machine_info()
-    results = [run(args.profile, args.calls) for _ in range(args.rounds)]
+    results = [run(args.profile, args.calls, args.audit_writer) for _ in range(args.rounds)]
     first = results[0]
     print(f"machine: {info['cpu']}, load before {info['load_avg_1_5_15']}")
     print(

@@ -1,0 +1,48 @@
+"""Which implementation of a hot-path step runs: the compiled kernel or its Python reference.
+
+The compiled kernels (``setup.py``: one C file each, built by ``pip install``) do a step's work
+in one call; the Python code beside each is the reference they are tested equal to, and what
+runs where a kernel is not built (a checkout used without installing, a platform without a
+compiler). The choice is the config's ``cycle.kernels``:
+
+* ``auto`` (the default): the kernel where it is importable, else the reference;
+* ``compiled``: the kernel, and a clear error at start-up where it is not built;
+* ``python``: the reference (to compare, or to rule the kernels out).
+
+What ran is said at start-up and in every benchmark's output (:func:`describe`).
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+__all__ = ["KERNEL_CHOICES", "KernelError", "load_kernel", "describe"]
+
+KERNEL_CHOICES = ("auto", "compiled", "python")
+
+
+class KernelError(RuntimeError):
+    """``compiled`` was asked for and the kernel is not importable."""
+
+
+def load_kernel(module: str, choice: str = "auto") -> ModuleType | None:
+    """The kernel module ``module`` under ``choice``; None: run the Python reference."""
+    if choice not in KERNEL_CHOICES:
+        raise ValueError(f"kernels must be one of {KERNEL_CHOICES}, got {choice!r}")
+    if choice == "python":
+        return None
+    try:
+        return importlib.import_module(module)
+    except ImportError as exc:
+        if choice == "compiled":
+            raise KernelError(
+                f"the compiled kernel {module} is not built ({exc}); install the package "
+                "with pip (it compiles the kernels), or set cycle.kernels: python"
+            ) from None
+        return None
+
+
+def describe(kernel: ModuleType | None) -> str:
+    """``compiled`` or ``python``: what a step runs, for logs and benchmark headers."""
+    return "python" if kernel is None else "compiled"
