@@ -95,12 +95,18 @@ class SourceGroup:
         self.n_values = len(layout.values)
         slots = _slot_offsets(layout)
         fields = [slots[v.slot] for v in layout.values]
+        #: per value: (numpy dtype, byte offset in the frame), its scale and offset, and
+        #: whether the group adds offsets (a compiled decoder's plan: the same operations)
+        self.fields: list[tuple[str, int]] = fields
+        self.scales = tuple(float(v.scale) for v in layout.values)
+        self.offsets = tuple(float(v.offset) for v in layout.values)
         self.values = np.zeros((len(rows), self.n_values)) if out is None else out
         if self.values.shape != (len(rows), self.n_values):
             raise ValueError(f"out has shape {self.values.shape}, not {(len(rows), self.n_values)}")
         scales = np.array([v.scale for v in layout.values])
         offsets = np.array([v.offset for v in layout.values])
         self._offsets = None if not offsets.any() else offsets
+        self.has_offsets = self._offsets is not None
         view_offset = rows.start * width + width - layout.length
         uniform = all(dt == fields[0][0] for dt, _ in fields) and all(
             off == fields[0][1] + k * np.dtype(fields[0][0]).itemsize
@@ -179,6 +185,8 @@ class SourceBatch:
         self.length = [m.length for m in layouts]
         self.start = [r * width + width - m.length for r, m in enumerate(layouts)]
         self.row_of_id = {m.frame_id: r for r, m in enumerate(layouts)}
+        #: per row: the E2E CRC's seed (its data id's)
+        self.crc_seed = [m.crc_seed for m in layouts]
         #: every row's trailer byte (status nibble << 4 | alive counter), a view
         self.trailer = self.rows[:, width - 2]
         # CRC: column c's byte goes through TABLE (width - c) times before the end

@@ -140,6 +140,11 @@ class E2EP01Batch:
         self._next.take(index, out=self.state, mode="clip")
         return self._codes
 
+    def tables(self) -> tuple[np.ndarray, np.ndarray]:
+        """(next state index * N_INPUTS, result code), indexed by ``state + input``: the
+        transition table a compiled step reads (shared, never written)."""
+        return self._next, self._code
+
     def last_valid_counter(self, i: int) -> int:
         """Id ``i``'s reference counter (the duplicate test of a collector needs it)."""
         return int(self._states[int(self.state[i]) // N_INPUTS][1])

@@ -26,17 +26,30 @@ reason, counters, freshness and the receivers' state). What makes that hold:
 
 The drain (:func:`rtdaemon.fieldbus.drain.drain`) calls :meth:`flush` whenever the queue is
 empty, so "every source answered" is judged on checked frames as before, and at its end.
+
+The compiled kernel (:mod:`rtdaemon.fieldbus._flush_kernel`, ``kernels``: see
+:mod:`rtdaemon.kernels`) does the clean case of both halves in C, on the objects above: its
+``gather`` copies the common frame (a source's, of its length, its row not pending and not yet
+delivered this cycle) and hands every other one to the Python :meth:`gather`; its ``flush``
+checks every pending row (CRC, counter, E2E transition, values, plausibility) and, when all of
+them pass, books them as the numpy path books them. When any does not (or a pending row was
+delivered before this cycle: the duplicate test), it changes nothing and the numpy path runs,
+so every rejection keeps the one implementation above. :attr:`BatchCollector.kernel_path` says
+which ran; ``tests/rtdaemon/test_batch_collector.py`` compares the reference, the batch with the
+kernel and the batch without it.
 """
 
 from __future__ import annotations
 
 import math
+import types
 from typing import Any
 
 import numpy as np
 
 from drivers import FrameCodec, FrameStatus
 from drivers.batch_codec import SourceBatch
+from drivers.crc8 import TABLE
 from drivers.e2e import delta_counter
 from drivers.e2e_batch import (
     CODE_REPEATED,
@@ -50,6 +63,7 @@ from drivers.e2e_batch import (
 from drivers.errors import FrameSetError
 from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.fieldbus.collect import FrameCollector, Rejection
+from rtdaemon.kernels import describe, load_kernel
 
 __all__ = ["BatchCollector"]
 
@@ -62,7 +76,11 @@ _OK = FrameStatus.OK
 class BatchCollector(FrameCollector):
     """:class:`FrameCollector` with the batch path (see the module docstring).
 
+    ``kernels``: ``auto``, ``compiled`` or ``python`` (:func:`rtdaemon.kernels.load_kernel`):
+    whether the clean case runs in the compiled kernel; :attr:`kernel_path` says which runs.
+
     :raises FrameSetError: a frame set the batch cannot view (the caller keeps the reference).
+    :raises rtdaemon.kernels.KernelError: ``compiled`` and the kernel is not built.
     """
 
     def __init__(
@@ -75,6 +93,7 @@ class BatchCollector(FrameCollector):
         motor_velocity_rad_s: np.ndarray | None = None,
         torque_nm: np.ndarray | None = None,
         plausibility: PlausibilityBounds | None = None,
+        kernels: str = "auto",
     ) -> None:
         super().__init__(
             codec,
@@ -167,6 +186,76 @@ class BatchCollector(FrameCollector):
         self._nibble_enc = self._nibble[:n]
         self._nibble_tq = self._nibble[n:]
         self._one_torque_block = n_torques == n
+        # --- the compiled clean case (the module docstring), built once on the objects above
+        module = load_kernel("rtdaemon.fieldbus._flush_kernel", kernels)
+        #: "compiled": the kernel does the clean case; "python": the numpy path does all
+        self.kernel_path = describe(module)
+        self._kernel: Any = None
+        if module is not None:
+            self._kernel = self._build_kernel(module, batch, rows, n)
+            # the drain calls gather per frame: the kernel's own, which hands what it does not
+            # take to the Python one below
+            self.gather = self._kernel.gather  # type: ignore[method-assign]
+
+    def _build_kernel(self, module: Any, batch: SourceBatch, rows: list[range], n: int) -> Any:
+        """The kernel object: views of this collector's buffers, its lists, and the plan (per
+        row: start, length, CRC seed; per value: where its raw integer is, its scale and
+        offset, its place in D, where it is booked)."""
+        fields = []
+        at = 2 * n
+        for g, group_rows in zip(batch.groups, rows, strict=True):
+            k = g.n_values
+            for i, row in enumerate(group_rows):
+                first = batch.start[row]
+                for v, (dtype, offset) in enumerate(g.fields):
+                    dt = np.dtype(dtype)
+                    if g.encoder:
+                        dest, book = (row, -1) if v == 0 else (n + row, -1)
+                    else:
+                        dest, book = at + i * k + v, g.first[i] + v
+                    fields.append(
+                        (
+                            row,
+                            first + offset,
+                            dt.itemsize,
+                            int(dt.kind == "i"),
+                            g.scales[v],
+                            g.offsets[v],
+                            int(g.has_offsets),
+                            dest,
+                            book,
+                        )
+                    )
+            if not g.encoder:
+                at += k * len(group_rows)
+        next_index, codes = self._e2e.tables()
+        return module.FlushKernel(
+            buf=batch.buf,
+            crc_table=bytes(TABLE),
+            e2e_state=self._e2e.state,
+            e2e_next=next_index,
+            e2e_code=codes,
+            motor_position_rad=self.motor_position_rad,
+            motor_velocity_rad_s=self.motor_velocity_rad_s,
+            previous_position=self._prev,
+            torque_nm=self.torque_nm,
+            drive_status=self.drive_status,
+            daq_status=self.daq_status,
+            pending=self._pending,
+            t_pending=self._t_pending,
+            t_rx=self._t_rx,
+            got=self._got,
+            order=self._order,
+            row_of_id=self._row_of_id,
+            rows=tuple(
+                (batch.start[r], batch.length[r], batch.crc_seed[r]) for r in range(self.n_sources)
+            ),
+            fields=fields,
+            bound_sq=[float(b) for b in self._bound_sq],
+            inv_period=float(self._inv_period),
+            n_joints=n,
+            slow_gather=types.MethodType(BatchCollector.gather, self),
+        )
 
     # ------------------------------------------------------------------ per frame
 
@@ -219,6 +308,21 @@ class BatchCollector(FrameCollector):
         order = self._order
         if not order:
             return False
+        if self._kernel is not None and not self._again:
+            booked = self._kernel.flush()  # 2 * rows booked + alarm; -1: nothing done
+            if booked >= 0:
+                n_acc = booked >> 1
+                if booked & 1:
+                    self.status_alarm = True
+                self.n_got += n_acc
+                self.accepted += n_acc
+                if not self.all_ever_got:
+                    ever = self.ever_got
+                    for row in order:
+                        ever[row] = True
+                    self.all_ever_got = bool(ever.all())
+                order.clear()
+                return True
         batch = self.batch
         trailer = batch.trailer
         crc_bad = batch.crc_bad()

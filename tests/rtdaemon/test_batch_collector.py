@@ -252,12 +252,13 @@ def _assert_same(ref: FrameCollector, bat: BatchCollector, where: str) -> None:
             assert getattr(r, f) == getattr(b, f), (where, s, f)
 
 
-def _run(codec: FrameCodec, fd: bool, seed: int) -> dict[str, int]:
+def _run(codec: FrameCodec, fd: bool, seed: int, kernels: str = "compiled") -> dict[str, int]:
     rng = random.Random(seed)
     n = codec.n_joints
     bounds = _bounds(n, 280.0) if rng.random() < 0.8 else None
     ref = FrameCollector(codec, n, fd=fd, plausibility=bounds)
-    bat = BatchCollector(codec, n, fd=fd, plausibility=bounds)
+    bat = BatchCollector(codec, n, fd=fd, plausibility=bounds, kernels=kernels)
+    assert bat.kernel_path == kernels
     arm = _Arm(codec, fd, rng)
     feed_rng = random.Random(seed + 1)
     for cycle in range(CYCLES):
@@ -271,17 +272,22 @@ def _run(codec: FrameCodec, fd: bool, seed: int) -> dict[str, int]:
     return dict(ref.rejected)
 
 
+KERNELS = ["compiled", "python"]
+
+
+@pytest.mark.parametrize("kernels", KERNELS)
 @pytest.mark.parametrize("fd", [True, False], ids=["fd", "classical"])
 @pytest.mark.parametrize("seed", range(12))
-def test_batch_equals_reference_dcra7(fd: bool, seed: int) -> None:
-    _run(default_codec(), fd, seed)
+def test_batch_equals_reference_dcra7(fd: bool, seed: int, kernels: str) -> None:
+    _run(default_codec(), fd, seed, kernels)
 
 
+@pytest.mark.parametrize("kernels", KERNELS)
 @pytest.mark.parametrize("n", [1, 2, 3, 9, 16])
 @pytest.mark.parametrize("fd", [True, False], ids=["fd", "classical"])
-def test_batch_equals_reference_generated(n: int, fd: bool) -> None:
+def test_batch_equals_reference_generated(n: int, fd: bool, kernels: str) -> None:
     for seed in range(3):
-        _run(_generated(n), fd, 1000 * n + seed)
+        _run(_generated(n), fd, 1000 * n + seed, kernels)
 
 
 def test_the_random_cycles_reach_every_rejection() -> None:
