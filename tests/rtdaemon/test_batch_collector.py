@@ -14,10 +14,13 @@ from __future__ import annotations
 
 import math
 import random
+import types
 from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from drivers import FrameCodec
 from drivers.codec import default_codec
@@ -91,6 +94,8 @@ class _Arm:
                 )
             )
         torques = [rng.uniform(-250, 250) for _ in range(n)]
+        if rng.random() < 0.05:  # a torque beyond the bounds' 280 N m (and in the frame's range)
+            torques[rng.randrange(n)] = rng.choice((-1, 1)) * rng.uniform(281, 320)
         out += list(c.encode_torques(torques, rng.choice((0, 0, 1)), self.counter, fd=self.fd))
         self.counter = (self.counter + 1) % 15
         return out
@@ -252,24 +257,63 @@ def _assert_same(ref: FrameCollector, bat: BatchCollector, where: str) -> None:
             assert getattr(r, f) == getattr(b, f), (where, s, f)
 
 
-def _run(codec: FrameCodec, fd: bool, seed: int, kernels: str = "compiled") -> dict[str, int]:
+class _CountingKernel:
+    """The compiled kernel, its flushes counted: booked (the clean case) or declined."""
+
+    def __init__(self, kernel) -> None:
+        self.kernel = kernel
+        self.booked = 0
+        self.declined = 0
+
+    def flush(self) -> int:
+        result = self.kernel.flush()
+        if result >= 0:
+            self.booked += 1
+        else:
+            self.declined += 1
+        return result
+
+
+def _run(
+    codec: FrameCodec,
+    fd: bool,
+    seed: int,
+    kernels: str = "compiled",
+    cycles: int = CYCLES,
+    check_both: bool = False,
+) -> dict[str, int]:
+    """``check_both``: the batch with the kernel and without it, each against the reference
+    (and ``kernels`` ignored)."""
     rng = random.Random(seed)
     n = codec.n_joints
     bounds = _bounds(n, 280.0) if rng.random() < 0.8 else None
     ref = FrameCollector(codec, n, fd=fd, plausibility=bounds)
-    bat = BatchCollector(codec, n, fd=fd, plausibility=bounds, kernels=kernels)
-    assert bat.kernel_path == kernels
+    batches = []
+    for k in ("compiled", "python") if check_both else (kernels,):
+        bat = BatchCollector(codec, n, fd=fd, plausibility=bounds, kernels=k)
+        assert bat.kernel_path == k
+        if bat._kernel is not None:
+            bat._kernel = _CountingKernel(bat._kernel)
+        # the same split into gathers, accepts and flushes for every batch
+        batches.append((bat, random.Random(seed + 1)))
     arm = _Arm(codec, fd, rng)
-    feed_rng = random.Random(seed + 1)
-    for cycle in range(CYCLES):
+    for cycle in range(cycles):
         events = _cycle_events(rng, codec, fd, arm)
-        if rng.random() < 0.02:
+        forget = rng.random() < 0.02
+        if forget:
             ref.forget_previous()
-            bat.forget_previous()
         _feed(ref, events, None)
-        _feed(bat, events, feed_rng)
-        _assert_same(ref, bat, f"seed {seed} cycle {cycle}")
-    return dict(ref.rejected)
+        for bat, feed_rng in batches:
+            if forget:
+                bat.forget_previous()
+            _feed(bat, events, feed_rng)
+            _assert_same(ref, bat, f"seed {seed} cycle {cycle} {bat.kernel_path}")
+    out = dict(ref.rejected)
+    for bat, _ in batches:
+        if bat._kernel is not None:
+            out["kernel booked"] = bat._kernel.booked
+            out["kernel declined"] = bat._kernel.declined
+    return out
 
 
 KERNELS = ["compiled", "python"]
@@ -279,7 +323,20 @@ KERNELS = ["compiled", "python"]
 @pytest.mark.parametrize("fd", [True, False], ids=["fd", "classical"])
 @pytest.mark.parametrize("seed", range(12))
 def test_batch_equals_reference_dcra7(fd: bool, seed: int, kernels: str) -> None:
-    _run(default_codec(), fd, seed, kernels)
+    seen = _run(default_codec(), fd, seed, kernels)
+    if kernels == "compiled":
+        # the comparison covers both halves: cycles the kernel booked, cycles it declined
+        assert seen["kernel booked"] > 0 and seen["kernel declined"] > 0, seen
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(seed=st.integers(0, 2**32 - 1), fd=st.booleans(), joints=st.sampled_from([0, 1, 3, 9]))
+def test_reference_batch_compiled_and_batch_python_agree(seed: int, fd: bool, joints: int) -> None:
+    """Random valid and corrupted cycles (hypothesis draws the seed, the frame set, its
+    joints: 0 is the shipped dcra7): the reference, the batch with the kernel and the batch
+    without it, compared after every cycle."""
+    codec = default_codec() if joints == 0 else _generated(joints)
+    _run(codec, fd, seed, cycles=40, check_both=True)
 
 
 @pytest.mark.parametrize("kernels", KERNELS)
@@ -295,7 +352,7 @@ def test_the_random_cycles_reach_every_rejection() -> None:
     seen: dict[str, int] = {}
     for seed in range(6):
         for fd in (True, False):
-            for reason, count in _run(default_codec(), fd, 500 + seed).items():
+            for reason, count in _run(default_codec(), fd, 500 + seed, "python").items():
                 seen[reason] = seen.get(reason, 0) + count
     assert set(seen) >= {
         "unknown_id",
@@ -313,10 +370,11 @@ def test_the_random_cycles_reach_every_rejection() -> None:
     }, seen
 
 
-def test_a_clean_cycle_is_booked_without_the_reference() -> None:
+@pytest.mark.parametrize("kernels", KERNELS)
+def test_a_clean_cycle_is_booked_without_the_reference(kernels: str) -> None:
     """A clean cycle never reaches the per-frame decoder (the batch does all of it)."""
     codec = default_codec()
-    bat = BatchCollector(codec, codec.n_joints, fd=True)
+    bat = BatchCollector(codec, codec.n_joints, fd=True, kernels=kernels)
     calls = []
     bat._decode = lambda *a: calls.append(a)  # type: ignore[method-assign]
     arm = _Arm(codec, True, random.Random(3))
@@ -420,3 +478,69 @@ def codec_message(can_id: int, data: bytes):
     from drivers.bus import make_message
 
     return make_message(can_id, data, fd=True)
+
+
+def _clean_cycles(bat: BatchCollector, cycles: int) -> None:
+    arm = _Arm(bat.codec, True, random.Random(5))
+    for _ in range(cycles):
+        bat.begin_cycle()
+        for can_id, data in arm.frames():
+            bat.gather(can_id, bytearray(data), 1.0)
+        bat.end_cycle()
+        assert bat.complete
+
+
+def _refuse(*_args):
+    raise AssertionError("the numpy path ran")
+
+
+def _count_python_gathers(monkeypatch) -> list[int]:
+    calls = []
+    python_gather = BatchCollector.gather
+
+    def counted(self, can_id, data, t_rx_s):
+        calls.append(can_id)
+        return python_gather(self, can_id, data, t_rx_s)
+
+    monkeypatch.setattr(BatchCollector, "gather", counted)
+    return calls
+
+
+def test_compiled_runs_the_clean_case_in_c(monkeypatch) -> None:
+    """kernels="compiled": a clean cycle's gathers and flush are the kernel's (the Python
+    gather, the numpy CRC and the E2E table step are never called); "python": they are."""
+    codec = default_codec()
+    python_gathers = _count_python_gathers(monkeypatch)
+    bat = BatchCollector(codec, codec.n_joints, fd=True, kernels="compiled")
+    assert bat.kernel_path == "compiled"
+    assert isinstance(bat.gather, types.BuiltinMethodType)  # the drain calls the C gather
+    bat.batch.crc_bad = _refuse  # type: ignore[method-assign]
+    bat._e2e.step = _refuse  # type: ignore[method-assign]
+    _clean_cycles(bat, 5)
+    assert bat.accepted == 5 * bat.n_sources
+    assert python_gathers == []
+    assert bat.motor_position_rad.any() and bat.torque_nm.any()
+
+    ref = BatchCollector(codec, codec.n_joints, fd=True, kernels="python")
+    assert ref.kernel_path == "python"
+    ref.batch.crc_bad = _refuse  # type: ignore[method-assign]
+    with pytest.raises(AssertionError, match="numpy path"):
+        _clean_cycles(ref, 1)
+
+
+def test_compiled_hands_the_rare_frame_to_python(monkeypatch) -> None:
+    """A frame the kernel's gather does not take (a memoryview, an unknown id) goes through
+    the Python gather, which books it as the reference does."""
+    codec = default_codec()
+    python_gathers = _count_python_gathers(monkeypatch)
+    bat = BatchCollector(codec, codec.n_joints, fd=True, kernels="compiled")
+    bat.begin_cycle()
+    assert bat.gather(0x555, bytes(8), 1.0) is False
+    assert bat.rejected["unknown_id"] == 1
+    arm = _Arm(codec, True, random.Random(9))
+    frames = arm.frames()
+    for can_id, data in frames:
+        bat.gather(can_id, memoryview(data), 1.0)
+    bat.end_cycle()
+    assert bat.complete and bat.accepted == bat.n_sources
+    assert python_gathers[0] == 0x555 and len(python_gathers) == 1 + len(frames)
