@@ -16,7 +16,8 @@ the daemon's cycle must not measure it. :class:`InProcessBus` is a python-can bu
   queue drops the frame and ``send`` raises :class:`can.CanOperationError`, as ``virtual``
   does when a recipient's queue is full;
 * ``recv(0)`` is a ``popleft`` (past the frames a filter drops); ``recv`` with a timeout waits
-  on a condition the senders notify only when a receiver is waiting.
+  on a condition the senders notify only when a receiver is waiting; ``recv_many(k)`` takes up
+  to ``k`` queued frames in one call (the daemon's drain).
 
 ``open_bus("inprocess", channel, fd=...)`` opens one (:mod:`drivers.bus`).
 """
@@ -141,6 +142,22 @@ class InProcessBus(can.BusABC):
                     return msg
             return None
         return super().recv(timeout)
+
+    def recv_many(self, max_frames: int) -> list[can.Message]:
+        """Every queued frame a filter passes, at most ``max_frames``, without waiting: the
+        daemon's drain takes a cycle's frames in one call instead of one ``recv(0)`` each.
+        What it leaves queued (past ``max_frames``) stays for the next call."""
+        if not self._open:
+            raise can.CanOperationError("in-process bus is shut down")
+        queue = self._queue
+        out: list[can.Message] = []
+        take = queue.popleft
+        filtered = self._filters is not None
+        while queue and len(out) < max_frames:
+            msg = take()
+            if not filtered or self._matches_filters(msg):
+                out.append(msg)
+        return out
 
     # ------------------------------------------------------------------ shutdown
 

@@ -42,7 +42,13 @@ from typing import Any
 import can
 import numpy as np
 
-__all__ = ["BatchReceiver", "BatchedRecv", "receive_function", "BATCH_FRAMES"]
+__all__ = [
+    "BatchReceiver",
+    "BatchedRecv",
+    "receive_function",
+    "receive_many_function",
+    "BATCH_FRAMES",
+]
 
 #: frames one ``recvmmsg`` may return: more than a cycle of the largest frame set (16 joints,
 #: classical CAN: 16 encoders, 6 torque frames, heartbeats) and small enough to stay in cache
@@ -260,6 +266,21 @@ class BatchedRecv:
     def __call__(self, timeout: float | None = None) -> can.Message | None:
         if self._next >= self._count and self._fill(timeout) == 0:
             return None
+        return self._message()
+
+    def many(self, max_frames: int) -> list[can.Message]:
+        """Without waiting, up to ``max_frames`` frames: the rest of the current batch, or a
+        new ``recvmmsg`` batch when it is used up (the drain's one call per batch)."""
+        out: list[can.Message] = []
+        while len(out) < max_frames:
+            if self._next >= self._count and self._fill(0) == 0:
+                break
+            out.append(self._message())
+            if self._next >= self._count:
+                break  # one recvmmsg per call: the caller looks at the clock between them
+        return out
+
+    def _message(self) -> can.Message:
         word, n, flags, mtu, t, local, at = self._rows[self._next]
         self._next += 1
         ext = bool(word & _CAN_EFF_FLAG)
@@ -277,6 +298,18 @@ class BatchedRecv:
             dlc=n,
             data=self._raw[at + 8 : at + 8 + n],
         )
+
+
+def receive_many_function(
+    receive: Callable[..., can.Message | None], bus: can.BusABC
+) -> Callable[[int], list[can.Message]] | None:
+    """The batch receive beside ``receive`` (what :func:`receive_function` gave for ``bus``):
+    ``many(max_frames) -> frames`` without waiting, where the transport has one (the
+    ``recvmmsg`` batch, the in-process bus); None: the drain reads one frame per call."""
+    if isinstance(receive, BatchedRecv):
+        return receive.many
+    many = getattr(bus, "recv_many", None)
+    return many if callable(many) else None
 
 
 def receive_function(bus: can.BusABC) -> Callable[..., can.Message | None]:

@@ -402,6 +402,10 @@ class CompensationSection:
     friction: FrictionSection = section(FrictionSection)
 
 
+#: ``cycle.kernels``: which implementation of the hot path's steps runs (rtdaemon.kernels)
+KernelChoice = Literal["auto", "compiled", "python"]
+
+
 @dataclass(frozen=True, kw_only=True)
 class CycleSection:
     """The fixed-rate cycle."""
@@ -418,6 +422,11 @@ class CycleSection:
         doc="realtime clock: sleep until this long before the deadline, then spin",
     )
     rt_priority: int = num(0, 99, default=80, doc="SCHED_FIFO priority asked for (0: don't ask)")
+    kernels: KernelChoice = opt(
+        "auto",
+        doc="the hot path's compiled kernels (rtdaemon.kernels): auto, where built; compiled, "
+        "required (start-up fails where not built); python, the reference code",
+    )
 
 
 #: ``bus.profile``: the fieldbus profiles (rtdaemon.fieldbus.open_fieldbus builds each)

@@ -16,10 +16,13 @@ from __future__ import annotations
 
 import importlib
 from types import ModuleType
+from typing import get_args
+
+from rtdaemon.config import KernelChoice
 
 __all__ = ["KERNEL_CHOICES", "KernelError", "load_kernel", "describe"]
 
-KERNEL_CHOICES = ("auto", "compiled", "python")
+KERNEL_CHOICES: tuple[str, ...] = get_args(KernelChoice)
 
 
 class KernelError(RuntimeError):

@@ -170,6 +170,7 @@ class ProcessAuditTrail:
         )
         #: the loop's frame hook: straight into the shared ring
         self.frame: Callable[[can.Message], None] = self._frame_ring.append
+        self.frames: Callable[[list[can.Message]], None] = self._frame_ring.append_many
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_SEQPACKET)
         try:
             ours.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, _SNDBUF_BYTES)

@@ -365,6 +365,13 @@ class FrameRing:
         self._n = n + 1
         self._c[COMMITTED] = n + 1
 
+    def append_many(self, msgs: list[can.Message]) -> None:
+        """:meth:`append` for each of ``msgs``, in order (the drain's batches: the lookups
+        done once per batch)."""
+        append = self.append
+        for msg in msgs:
+            append(msg)
+
     def _backlog(self, n: int) -> None:
         # Every 64th frame: half a ring behind wakes the writer; lossless, the next 64 slots
         # must be free before they are written (the ring is >= 256 slots).

@@ -381,6 +381,12 @@ class AuditTrail:
         self._flight_ring.append(msg)
         self._frames_in += 1
 
+    def frames(self, msgs: list[can.Message]) -> None:
+        """:meth:`frame` for each of ``msgs``, in order, in one call (the drain's batches)."""
+        self._frame_q.extend(msgs)
+        self._flight_ring.extend(msgs)
+        self._frames_in += len(msgs)
+
     def dump(self, reason: str, cycle: int) -> None:
         """Flight-recorder dump of the last N cycles; the writer writes the file (after the
         events queued so far)."""

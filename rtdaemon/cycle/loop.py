@@ -217,6 +217,7 @@ class CycleLoop:
                 bus,
                 codec=self.codec,
                 log_frame=trail.frame if trail is not None else None,
+                log_frames=trail.frames if trail is not None else None,
                 motor_position_rad=est.motor_position_rad,
                 motor_velocity_rad_s=est.motor_velocity_rad_s,
                 torque_nm=est.torque_nm,

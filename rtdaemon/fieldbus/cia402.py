@@ -95,6 +95,7 @@ from drivers.cia402 import (
     stop_confirmed,
 )
 from drivers.cia402_codec import PdoCodec, PdoLayoutError, compile_layout, compile_pdo
+from drivers.socketcan_batch import receive_many_function
 from drivers.tables import NmtState, StopRelease, decode_reaction
 from rtdaemon.config import Config
 from rtdaemon.core.plausibility import PlausibilityBounds, Quantity
@@ -447,6 +448,7 @@ class Cia402Fieldbus:
         bus: can.BusABC,
         *,
         log_frame: Callable[[can.Message], None] | None = None,
+        log_frames: Callable[[list[can.Message]], None] | None = None,
         motor_position_rad: np.ndarray,
         motor_velocity_rad_s: np.ndarray,
         torque_nm: np.ndarray,
@@ -462,7 +464,10 @@ class Cia402Fieldbus:
         self.n = n = cfg.n_joints
         self.period_s = cfg.cycle.period_s
         self._log_frame = log_frame
+        self._log_frames = log_frames
         self._recv = bus.recv
+        # a cycle's queued frames in one call where the transport can (the in-process bus)
+        self._recv_many = receive_many_function(bus.recv, bus)
         self._send = bus.send
         kind = bus_interface(bus)
         self.channel = log_channel(bus)
@@ -920,6 +925,8 @@ class Cia402Fieldbus:
             self._accept,
             self._log_frame,
             self._drained,
+            recv_many=self._recv_many,
+            log_many=self._log_frames,
         )
         self.receive_errors += r.receive_errors
         self.last_wait_s = r.wait_s

@@ -18,6 +18,14 @@ A profile that checks its frames in batches (the native one's
 and ``flush() -> fresh`` checks what was gathered. It is called whenever the queue is empty,
 before "every source answered" is asked (so it is asked of checked frames, as without a
 batch), and once at the end.
+
+A transport that hands over what is queued in one call (``recv_many(max_frames)``: the
+in-process bus, the ``recvmmsg`` batch; :func:`drivers.socketcan_batch.receive_many_function`)
+is drained batch by batch (:func:`drain` with ``recv_many``): one receive, one clock reading and
+one log call (``log_many``) per batch instead of per frame. Every frame of a batch gets the
+time the batch was read, which is when the daemon saw each of them: they were all queued then.
+The bounds are the same, looked at after each batch, and a batch never holds more than what is
+left of the budget, so the results are the per-frame drain's (``tests/rtdaemon/test_drain.py``).
 """
 
 from __future__ import annotations
@@ -68,15 +76,21 @@ def drain(
     out: DrainResult,
     flush: Callable[[], bool] | None = None,
     accept_data: Callable[[int, Any, float], bool] | None = None,
+    recv_many: Callable[[int], list[Any]] | None = None,
+    log_many: Callable[[list[Any]], None] | None = None,
 ) -> DrainResult:
     """Read the queue behind ``recv`` into ``accept`` within the cycle's bounds (see the
     module docstring); every frame read is handed to ``log`` first (the audit's raw log).
     ``flush``: the batch check of what ``accept`` gathered (see the module docstring).
     ``accept_data(can_id, data, t_rx_s)``: what ``accept`` does with a received frame that is
     neither an error frame nor a local one (``is_rx``), called for those instead of it: one
-    Python call fewer per frame (~0.3 µs); error and local frames still go to ``accept``."""
+    Python call fewer per frame (~0.3 µs); error and local frames still go to ``accept``.
+    ``recv_many`` (with ``log_many``, the log of a batch): the transport's batch receive, used
+    instead of ``recv`` (see the module docstring)."""
+    if recv_many is None:
+        recv_many = _one_at_a_time(recv)
     now = window.now
-    perf = time.perf_counter  # a local: read once per fresh frame
+    perf = time.perf_counter
     lockstep = window.lockstep
     deadline = window.deadline_s
     read_until = window.read_until_s
@@ -88,14 +102,14 @@ def drain(
     wait = 0.0
     while True:
         try:
-            msg = recv(0)
+            msgs = recv_many(budget - n_read)
         except Exception as exc:  # noqa: BLE001 - anything from the bus is evidence, not a crash
             n_errors += 1
             errors.append(error_text(exc))
             if len(errors) >= MAX_BUS_EXCEPTIONS_PER_CYCLE:
                 break
             continue
-        if msg is None:
+        if not msgs:
             if flush is not None and flush():
                 t_last = perf()
             if lockstep or book.n_got == book.n_sources:
@@ -110,16 +124,21 @@ def drain(
         if idle_since is not None:
             wait += t_rx - idle_since
             idle_since = None
-        n_read += 1
-        if log is not None:
-            log(msg)
-        if accept_data is None or msg.is_error_frame or not msg.is_rx:
-            if accept(msg, t_rx):
+        n_read += len(msgs)
+        if log_many is not None:
+            log_many(msgs)
+        elif log is not None:
+            for msg in msgs:
+                log(msg)
+        for msg in msgs:
+            if accept_data is None or msg.is_error_frame or not msg.is_rx:
+                if accept(msg, t_rx):
+                    t_last = perf()
+            elif accept_data(msg.arbitration_id, msg.data, t_rx):
                 t_last = perf()
-        elif accept_data(msg.arbitration_id, msg.data, t_rx):
-            t_last = perf()
         if n_read >= budget:
-            # a flood: what the bus cannot carry in a period is not read in this one
+            # a flood: what the bus cannot carry in a period is not read in this one (a batch
+            # never holds more than what is left of the budget)
             ev.frames_over_budget = n_read
             break
         if not lockstep and t_rx >= read_until:
@@ -135,3 +154,13 @@ def drain(
     out.receive_errors = n_errors
     out.frames_read = n_read
     return out
+
+
+def _one_at_a_time(recv: Callable[[float], Any]) -> Callable[[int], list[Any]]:
+    """A batch receive of at most one frame over ``recv(0)``: the transports without one."""
+
+    def many(max_frames: int) -> list[Any]:
+        msg = recv(0)
+        return [] if msg is None else [msg]
+
+    return many

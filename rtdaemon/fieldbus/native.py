@@ -31,9 +31,9 @@ import numpy as np
 from drivers import DriveStatus, FrameCodec, SpeedRequestLevel, make_message, next_counter
 from drivers.bustime import SPEED_REQUEST_MIN_INTERVAL_CYCLES
 from drivers.errors import FrameSetError
-from drivers.socketcan_batch import receive_function
+from drivers.socketcan_batch import receive_function, receive_many_function
 from rtdaemon.core.plausibility import PlausibilityBounds
-from rtdaemon.fieldbus.batch import BatchCollector
+from rtdaemon.fieldbus.batch import FLUSH_KERNEL, BatchCollector
 from rtdaemon.fieldbus.bus_errors import ReceiveDrops, error_frame_self_test
 from rtdaemon.fieldbus.collect import FrameCollector
 from rtdaemon.fieldbus.drain import DrainResult, drain, error_text
@@ -42,6 +42,7 @@ from rtdaemon.fieldbus.interface import (
     ReadWindow,
     StartReport,
 )
+from rtdaemon.kernels import load_kernel
 
 __all__ = [
     "BATCH_MIN_SOURCES",
@@ -54,7 +55,9 @@ __all__ = [
 
 _QUICK_STOP = int(DriveStatus.QUICK_STOP_ACTIVE)
 
-#: From this many sources (encoders + torque frames) up the batch check is the default. Below
+#: From this many sources (encoders + torque frames) up the batch check is the default where its
+#: compiled kernel is not built (with it, the batch is the default at every size: dcra7's 8
+#: frames cost ~2 µs a cycle in it, ~30 µs frame by frame; benchmarks/cycle_decode.py). Below
 #: it, the batch's ~30 numpy calls per cycle cost what the frames' CPython does: measured with
 #: ``python benchmarks/cycle_decode.py --calls 3000 --rounds 2 [--joints N]`` at load ~8, p50
 #: per cycle reference / batch: 8 sources (dcra7 FD) 42 / 44 µs, 10 (dcra7 classical) 59 / 60,
@@ -128,6 +131,8 @@ def local_frames_policy(bus: can.BusABC) -> tuple[bool, str]:
 class NativeFieldbus:
     """SYNC, STOP and heartbeat out, frames in, on one python-can bus; never raises.
 
+    ``log_frame``: the audit's raw log of one frame; ``log_frames``: of a list of them (the
+    drain's batches; None: ``log_frame`` per frame).
     ``motor_position_rad``, ``motor_velocity_rad_s``, ``torque_nm``: where the collector
     decodes the values (views of the θ→q estimator's input buffer), else its own arrays;
     ``plausibility``: the bounds the collector judges values by (None: not judged);
@@ -135,7 +140,8 @@ class NativeFieldbus:
     (:class:`~rtdaemon.fieldbus.batch.BatchCollector`); False: one by one by the reference
     :class:`~rtdaemon.fieldbus.collect.FrameCollector` (also kept for a frame set the batch
     cannot view: :attr:`batch_refused` says why); None (the default): the batch from
-    :data:`BATCH_MIN_SOURCES` sources up, where it is the faster one."""
+    :data:`BATCH_MIN_SOURCES` sources up, or at every size where the batch's compiled kernel
+    is chosen (``kernels``: ``auto``, ``compiled``, ``python``, :mod:`rtdaemon.kernels`)."""
 
     profile = "native"
 
@@ -146,16 +152,19 @@ class NativeFieldbus:
         *,
         fd: bool,
         log_frame: Callable[[can.Message], None] | None = None,
+        log_frames: Callable[[list[can.Message]], None] | None = None,
         motor_position_rad: np.ndarray | None = None,
         motor_velocity_rad_s: np.ndarray | None = None,
         torque_nm: np.ndarray | None = None,
         plausibility: PlausibilityBounds | None = None,
         batch: bool | None = None,
+        kernels: str = "auto",
     ) -> None:
         self.bus = bus
         self.codec = codec
         self.fd = fd
         self._log_frame = log_frame
+        self._log_frames = log_frames
         n = codec.n_joints
         values: dict[str, Any] = {
             "fd": fd,
@@ -169,10 +178,10 @@ class NativeFieldbus:
         collector: FrameCollector | None = None
         n_sources = n + (1 if fd else len(codec.torque_ids))
         if batch is None:
-            batch = n_sources >= BATCH_MIN_SOURCES
+            batch = n_sources >= BATCH_MIN_SOURCES or load_kernel(FLUSH_KERNEL, kernels) is not None
         if batch:
             try:
-                collector = BatchCollector(codec, n, **values)
+                collector = BatchCollector(codec, n, kernels=kernels, **values)
             except FrameSetError as exc:
                 self.batch_refused = str(exc)
         if collector is None:
@@ -205,6 +214,9 @@ class NativeFieldbus:
         # on SocketCAN, a cycle's frames in one recvmmsg (drivers.socketcan_batch); elsewhere
         # the bus's own recv
         self._recv = receive_function(bus)
+        # and a cycle's queued frames in one call where the transport hands them over so
+        # (rtdaemon.fieldbus.drain: one receive, clock reading and log call per batch)
+        self._recv_many = receive_many_function(self._recv, bus)
         self._send = bus.send
         self.channel = log_channel(bus)
         self._sync_counter = 0
@@ -265,6 +277,8 @@ class NativeFieldbus:
             self._drained,
             self._flush,
             self._accept_data,
+            self._recv_many,
+            self._log_frames,
         )
         self.receive_errors += r.receive_errors
         if r.frames_read > self._drops_check_above and self._kernel_drops.readable:

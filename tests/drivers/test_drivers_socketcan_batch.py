@@ -20,7 +20,12 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from drivers import open_bus
-from drivers.socketcan_batch import BatchedRecv, BatchReceiver, receive_function
+from drivers.socketcan_batch import (
+    BatchedRecv,
+    BatchReceiver,
+    receive_function,
+    receive_many_function,
+)
 
 SO_TIMESTAMPNS = 35
 CAN_EFF_FLAG = 0x80000000
@@ -110,6 +115,36 @@ def test_batched_frames_equal_python_cans_capture_message(batch):
         assert recv.frames == len(batch)
     finally:
         for s in (ref_tx, ref_rx, our_tx, our_rx):
+            s.close()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(frames(), min_size=0, max_size=150), st.integers(1, 100))
+def test_many_gives_the_frames_recv_gives_a_batch_at_a_time(batch, max_frames):
+    """``many(k)``: the same messages as ``recv(0)`` one by one, in order, at most ``k`` and
+    at most one ``recvmmsg`` batch per call (the drain looks at its clock between them)."""
+    one_tx, one_rx = _pair()
+    many_tx, many_rx = _pair()
+    try:
+        for raw in batch:
+            one_tx.send(raw)
+            many_tx.send(raw)
+        one = BatchedRecv(_PairBus(one_rx, "vcan0"), capacity=64)
+        many = BatchedRecv(_PairBus(many_rx, "vcan0"), capacity=64)
+        want = []
+        while (m := one(0)) is not None:
+            want.append(m)
+        got: list[can.Message] = []
+        while part := many.many(max_frames):
+            assert len(part) <= min(max_frames, 64)
+            got.extend(part)
+        assert len(got) == len(want) == len(batch)
+        for a, b in zip(got, want, strict=True):
+            _same(a, b)
+        assert many.frames == len(batch)
+        assert receive_many_function(many, _PairBus(many_rx, "vcan0")) == many.many
+    finally:
+        for s in (one_tx, one_rx, many_tx, many_rx):
             s.close()
 
 
