@@ -8,7 +8,9 @@ encoded once per counter value; a timed call is one cycle through a collector:
 ``begin_cycle``, every frame in, ``end_cycle``, with plausibility bounds from the config.
 ``reference``: :class:`rtdaemon.fieldbus.collect.FrameCollector`, ``accept`` per frame;
 ``batch``: :class:`rtdaemon.fieldbus.batch.BatchCollector`, ``gather`` per frame and the batch
-check in ``end_cycle``. The two alternate (reference, batch, reference, batch, ...) for
+check in ``end_cycle``, its numpy path (``kernels="python"``); ``batch-compiled``: the same with
+its compiled kernel (:mod:`rtdaemon.fieldbus._flush_kernel`). They alternate (reference,
+batch, batch-compiled, reference, ...) for
 ``--rounds`` rounds so both see the same load; each call is timed on its own
 (``rtdaemon.tools.bench.time_calls``, garbage collector off). ``--joints N`` uses a frame set
 generated for N joints like the config's first joint (``drivers.frameset_gen``). The load
@@ -94,15 +96,19 @@ def main() -> None:
             b.period_s,
         )
     cycles = _cycles(codec, fd)
-    results: dict[str, list] = {"reference": [], "batch": []}
+    results: dict[str, list] = {"reference": [], "batch": [], "batch-compiled": []}
     loads = []
     for _ in range(args.rounds):
-        for name in ("reference", "batch"):
-            cls = BatchCollector if name == "batch" else FrameCollector
-            collector = cls(codec, n, fd=fd, plausibility=bounds)
+        for name in results:
+            collector: FrameCollector
+            if name == "reference":
+                collector = FrameCollector(codec, n, fd=fd, plausibility=bounds)
+            else:
+                kernels = "compiled" if name == "batch-compiled" else "python"
+                collector = BatchCollector(codec, n, fd=fd, plausibility=bounds, kernels=kernels)
             loads.append(os.getloadavg()[0])
             results[name].append(
-                time_calls(_cycle_fn(collector, cycles, name == "batch"), args.calls)
+                time_calls(_cycle_fn(collector, cycles, name != "reference"), args.calls)
             )
             assert collector.accepted > 0 and not collector.rejected, collector.rejected
     n_frames = len(cycles[0])
@@ -111,10 +117,10 @@ def main() -> None:
         f"{'CAN FD' if fd else 'classical'}, {args.calls} cycles per run, runs alternated; "
         f"load average {min(loads):.1f}-{max(loads):.1f}; machine: {machine_info()}"
     )
-    print(f"{'path':10s} {'run':>3s} {'p50 us':>8s} {'p90 us':>8s} {'p99 us':>8s}")
+    print(f"{'path':14s} {'run':>3s} {'p50 us':>8s} {'p90 us':>8s} {'p99 us':>8s}")
     for name, runs in results.items():
         for k, p in enumerate(runs):
-            print(f"{name:10s} {k + 1:3d} {p['median']:8.1f} {p['p90']:8.1f} {p['p99']:8.1f}")
+            print(f"{name:14s} {k + 1:3d} {p['median']:8.1f} {p['p90']:8.1f} {p['p99']:8.1f}")
     if args.json:
         Path(args.json).write_text(
             json.dumps({"config": args.config, "joints": n, "fd": fd, "results": results}, indent=1)

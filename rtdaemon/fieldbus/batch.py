@@ -65,7 +65,10 @@ from rtdaemon.core.plausibility import PlausibilityBounds
 from rtdaemon.fieldbus.collect import FrameCollector, Rejection
 from rtdaemon.kernels import describe, load_kernel
 
-__all__ = ["BatchCollector"]
+__all__ = ["FLUSH_KERNEL", "BatchCollector"]
+
+#: the compiled kernel's module (rtdaemon.kernels.load_kernel)
+FLUSH_KERNEL = "rtdaemon.fieldbus._flush_kernel"
 
 #: payload types the batch copies; anything else goes to the reference (which says NOT_BYTES
 #: for what struct cannot unpack)
@@ -187,7 +190,7 @@ class BatchCollector(FrameCollector):
         self._nibble_tq = self._nibble[n:]
         self._one_torque_block = n_torques == n
         # --- the compiled clean case (the module docstring), built once on the objects above
-        module = load_kernel("rtdaemon.fieldbus._flush_kernel", kernels)
+        module = load_kernel(FLUSH_KERNEL, kernels)
         #: "compiled": the kernel does the clean case; "python": the numpy path does all
         self.kernel_path = describe(module)
         self._kernel: Any = None

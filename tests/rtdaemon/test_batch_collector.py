@@ -391,24 +391,27 @@ def test_a_clean_cycle_is_booked_without_the_reference(kernels: str) -> None:
 # ---------------------------------------------------------------- through the drain
 
 
-def _fieldbus(codec: FrameCodec, channel: str, batch: bool | None):
+def _fieldbus(codec: FrameCodec, channel: str, batch: bool | None, kernels: str = "auto"):
     from drivers.bus import open_bus
     from rtdaemon.fieldbus.native import NativeFieldbus
 
-    return NativeFieldbus(open_bus("inprocess", channel, fd=True), codec, fd=True, batch=batch)
+    return NativeFieldbus(
+        open_bus("inprocess", channel, fd=True), codec, fd=True, batch=batch, kernels=kernels
+    )
 
 
-def test_the_batch_is_the_default_from_BATCH_MIN_SOURCES_sources():
+def test_the_batch_is_the_default_from_BATCH_MIN_SOURCES_sources_without_the_kernel():
     from rtdaemon.fieldbus.native import BATCH_MIN_SOURCES
 
-    small = _fieldbus(default_codec(), "batch-default-7", None)
-    big = _fieldbus(_generated(16), "batch-default-16", None)
-    forced = _fieldbus(default_codec(), "batch-forced-7", True)
+    small = _fieldbus(default_codec(), "batch-default-7", None, "python")
+    big = _fieldbus(_generated(16), "batch-default-16", None, "python")
+    forced = _fieldbus(default_codec(), "batch-forced-7", True, "python")
     try:
         assert small.collector.n_sources < BATCH_MIN_SOURCES <= big.collector.n_sources
         assert type(small.collector) is FrameCollector
         assert small.describe()["frame_check"] == "per frame"
         assert isinstance(big.collector, BatchCollector)
+        assert big.collector.kernel_path == "python"
         assert isinstance(forced.collector, BatchCollector)
         assert forced.describe()["frame_check"] == "batch"
     finally:
@@ -416,8 +419,27 @@ def test_the_batch_is_the_default_from_BATCH_MIN_SOURCES_sources():
             fb.shutdown()
 
 
+@pytest.mark.parametrize("kernels", ["auto", "compiled"])
+def test_with_the_kernel_the_batch_is_the_default_at_every_size(kernels: str):
+    """The compiled clean case is cheaper than the per-frame path at any source count, so
+    where it is chosen the batch is the default (``batch=False`` still gives the reference)."""
+    small = _fieldbus(_generated(1), f"batch-kernel-1-{kernels}", None, kernels)
+    dcra7 = _fieldbus(default_codec(), f"batch-kernel-7-{kernels}", None, kernels)
+    refused = _fieldbus(default_codec(), f"batch-kernel-off-{kernels}", False, kernels)
+    try:
+        for fb in (small, dcra7):
+            assert isinstance(fb.collector, BatchCollector)
+            assert fb.collector.kernel_path == "compiled"
+            assert fb.describe()["frame_check"] == "batch"
+        assert type(refused.collector) is FrameCollector
+    finally:
+        for fb in (small, dcra7, refused):
+            fb.shutdown()
+
+
+@pytest.mark.parametrize("kernels", KERNELS)
 @pytest.mark.parametrize("lockstep", [True, False], ids=["lockstep", "deadline"])
-def test_read_through_the_drain_gives_the_reference_book(lockstep):
+def test_read_through_the_drain_gives_the_reference_book(lockstep, kernels):
     """NativeFieldbus.read with the batch (flushed by the drain at each empty queue) books
     what the per-frame read books, and a complete cycle ends the wait at once."""
     import time
@@ -429,7 +451,7 @@ def test_read_through_the_drain_gives_the_reference_book(lockstep):
     codec = default_codec()
     rng = random.Random(7)
     ref = _fieldbus(codec, "drain-ref", False)
-    bat = _fieldbus(codec, "drain-bat", True)
+    bat = _fieldbus(codec, "drain-bat", True, kernels)
     senders = [open_bus("inprocess", ch, fd=True) for ch in ("drain-ref", "drain-bat")]
     arm = _Arm(codec, True, rng)
     try:
