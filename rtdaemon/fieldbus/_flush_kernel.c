@@ -7,8 +7,9 @@
  * (rows, value fields, squared bounds) copied into memory allocated once.
  *
  * flush(): every pending row checked (CRC, alive counter, E2E transition), decoded and
- * plausibility-checked; when all of them pass, booked exactly as the numpy path books them, and
- * the result is 2 * rows booked + (a status nibble was not OK). When any row does not pass, the
+ * plausibility-checked; when all of them pass, booked exactly as the numpy path books them (the
+ * pending flags cleared, the order list emptied), and the result is 2 * rows booked + (a status
+ * nibble was not OK). When any row does not pass, the
  * kernel has changed nothing and returns -1: the collector's numpy path then runs as before, so
  * every rare case (a rejection and its reason, a duplicate) keeps one implementation.
  *
@@ -425,6 +426,16 @@ static PyObject *fk_flush(FlushKernel *k, PyObject *unused)
     for (Py_ssize_t r = 0; r < k->s; r++)
         if (pending[r] == Py_True)
             list_set(k->pending, r, Py_False);
+    /* the batch is done: the order list emptied in place, its capacity kept (list.clear()
+     * would free it, and the next cycle's first append allocate it again) */
+    PyListObject *order = (PyListObject *)k->order;
+    Py_ssize_t n_order = Py_SIZE(order);
+    Py_SET_SIZE(order, 0);
+    for (Py_ssize_t i = 0; i < n_order; i++) {
+        PyObject *item = order->ob_item[i];
+        order->ob_item[i] = NULL;
+        Py_DECREF(item);
+    }
     return PyLong_FromSsize_t(2 * count + alarm);
 }
 

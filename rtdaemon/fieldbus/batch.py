@@ -312,7 +312,8 @@ class BatchCollector(FrameCollector):
         if not order:
             return False
         if self._kernel is not None and not self._again:
-            booked = self._kernel.flush()  # 2 * rows booked + alarm; -1: nothing done
+            # 2 * rows booked + alarm, the batch done (order emptied); -1: nothing done
+            booked = self._kernel.flush()
             if booked >= 0:
                 n_acc = booked >> 1
                 if booked & 1:
@@ -320,11 +321,12 @@ class BatchCollector(FrameCollector):
                 self.n_got += n_acc
                 self.accepted += n_acc
                 if not self.all_ever_got:
+                    # the rows fresh this cycle: this flush's and earlier ones' (already ever)
                     ever = self.ever_got
-                    for row in order:
-                        ever[row] = True
+                    for row, got in enumerate(self._got):
+                        if got:
+                            ever[row] = True
                     self.all_ever_got = bool(ever.all())
-                order.clear()
                 return True
         batch = self.batch
         trailer = batch.trailer

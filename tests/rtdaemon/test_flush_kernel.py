@@ -121,3 +121,52 @@ def test_the_kernel_is_built_and_chosen() -> None:
     assert load_kernel("rtdaemon.fieldbus._flush_kernel", "python") is None
     with pytest.raises(KernelError):
         load_kernel("rtdaemon.fieldbus._no_such_kernel", "compiled")
+
+
+def test_a_clean_cycle_allocates_nothing_in_the_kernel() -> None:
+    """Gather, flush and end of a clean cycle on the compiled path: nothing kept, and at no
+    moment more than the few int objects of the Python counters (``accepted`` and the like)
+    beyond what was allocated before: no array, list or tuple made per cycle. The numpy path
+    peaks at several kB on the same cycles (numpy temporaries, scalars)."""
+    import gc
+    import tracemalloc
+
+    codec = default_codec()
+    n = codec.n_joints
+    bat = BatchCollector(codec, n, fd=True, kernels="compiled")
+    cycles = []
+    for counter in range(15):
+        frames = [
+            (codec.encoder_ids[j], bytearray(codec.encode_encoder(j, 0.1 * j, 0.0, 0, counter)))
+            for j in range(n)
+        ]
+        frames += [
+            (i, bytearray(d)) for i, d in codec.encode_torques([1.0] * n, 0, counter, fd=True)
+        ]
+        cycles.append(frames)
+    times = [float(k) for k in range(len(cycles[0]))]
+
+    def cycle(k: int) -> None:
+        bat.begin_cycle()
+        for (can_id, data), t in zip(cycles[k % 15], times, strict=True):
+            bat.gather(can_id, data, t)
+        bat.flush()
+        bat.end_cycle()
+
+    for k in range(300):
+        cycle(k)
+    gc.collect()
+    tracemalloc.start()
+    try:
+        for k in range(300, 315):
+            cycle(k)
+        tracemalloc.reset_peak()
+        start = tracemalloc.get_traced_memory()[0]
+        for k in range(315, 3315):
+            cycle(k)
+        now, peak = tracemalloc.get_traced_memory()
+    finally:
+        tracemalloc.stop()
+    assert bat.accepted == 3315 * len(times) and not bat.rejected
+    assert now - start <= 64, now - start
+    assert peak - start <= 512, peak - start
