@@ -16,6 +16,7 @@ from drivers.e2e_batch import (
     IN_NO_NEW_DATA,
     IN_NONE,
     IN_WRONG_CRC,
+    N_INPUTS,
     E2EP01Batch,
 )
 
@@ -85,3 +86,19 @@ def test_every_code_occurs_and_the_table_is_small():
         seen.add(int(batch.step(np.array([inp], dtype=np.intp))[0]))
     assert seen == {CODE_FRESH, CODE_NONE, CODE_REPEATED, CODE_WRONG_CRC, CODE_WRONG_SEQUENCE}
     assert len(batch._states) < 10_000
+
+
+def test_the_tables_a_compiled_step_reads_are_the_steps():
+    """tables() (what rtdaemon.fieldbus._flush_kernel reads: next state and result code at
+    state + input) gives, for every reachable state and input, what step() does."""
+    nxt, code = E2EP01Batch(1).tables()
+    assert nxt.dtype == np.intp and code.dtype == np.int8 and len(nxt) == len(code)
+    n_states = len(code) // N_INPUTS
+    batch = E2EP01Batch(n_states * N_INPUTS)
+    batch.state[:] = np.repeat(np.arange(n_states, dtype=np.intp) * N_INPUTS, N_INPUTS)
+    inputs = np.tile(np.arange(N_INPUTS, dtype=np.intp), n_states)
+    index = batch.state + inputs
+    codes = batch.step(inputs)
+    assert np.array_equal(codes, code[index])
+    assert np.array_equal(batch.state, nxt[index])
+    assert np.array_equal(batch.fresh, code[index] == CODE_FRESH)
