@@ -18,6 +18,7 @@ _FLAGS = ["-O2", "-std=c11", "-ffp-contract=off", "-Wall", "-Wextra", "-Wno-unus
 KERNELS = [
     ("rtdaemon.core._residual_kernel", "rtdaemon/core/_residual_kernel.c"),
     ("rtdaemon.fieldbus._flush_kernel", "rtdaemon/fieldbus/_flush_kernel.c"),
+    ("rtdaemon.audit._pack_kernel", "rtdaemon/audit/_pack_kernel.c"),
 ]
 
 setup(ext_modules=[Extension(m, [src], extra_compile_args=_FLAGS) for m, src in KERNELS])

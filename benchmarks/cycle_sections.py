@@ -94,13 +94,24 @@ def instrument(rig: Rig, s: Sections) -> None:
     s.wrap(fb, "read", "fieldbus.read", 1)
     if hasattr(native, "drain") and getattr(fb, "profile", "") == "native":
         s.wrap(native, "drain", "drain", 2)
-    for attr, name in (("_recv", "recv (sum)"), ("_log_frame", "frame log (sum)")):
+    for attr, name in (
+        ("_recv", "recv (sum)"),
+        ("_recv_many", "recv_many (sum)"),
+        ("_log_frame", "frame log (sum)"),
+        ("_log_frames", "frame log of a batch (sum)"),
+    ):
         if getattr(fb, attr, None) is not None:
             s.wrap(fb, attr, name, 3)
     if hasattr(fb, "_accept"):
         s.wrap(fb, "_accept", "fieldbus._accept (sum)", 3)
     book = fb.book
-    if hasattr(book, "accept"):
+    if hasattr(book, "gather") and getattr(fb, "_flush", None) is not None:
+        # the batch: the drain gathers each frame, flushes at an empty queue (the timed ones
+        # replace what the fieldbus hands the drain, so the batching is what it is unwrapped)
+        s.wrap(book, "gather", "collector.gather (sum)", 4)
+        fb._accept_data = book.gather
+        s.wrap(fb, "_flush", "collector.flush (sum)", 4)
+    elif hasattr(book, "accept"):
         s.wrap(book, "accept", "collector.accept (sum)", 4)
         if getattr(fb, "_accept_data", None) is not None:
             # the drain calls the collector's accept directly for ordinary frames: the timed one

@@ -135,7 +135,9 @@ class ProcessAuditTrail:
         segment_max_s: float = 600.0,
         retention: RetentionPolicy | None = None,
         start_timeout_s: float = 60.0,
+        kernels: str = "auto",
     ) -> None:
+        """``kernels``: how the frame ring packs a batch of frames (``cycle.kernels``)."""
         self.run_dir = run_dir
         self.trace_flush_s = float(trace_flush_s)
         self.lossless = lossless
@@ -166,7 +168,7 @@ class ProcessAuditTrail:
             self._flight_cycles * int(frames_per_cycle) + FRAME_HEADROOM,
         )
         self._frame_ring = FrameRing(
-            fr, lossless=lossless, wake=self._kick, writer_alive=self._alive
+            fr, lossless=lossless, wake=self._kick, writer_alive=self._alive, kernels=kernels
         )
         #: the loop's frame hook: straight into the shared ring
         self.frame: Callable[[can.Message], None] = self._frame_ring.append

@@ -299,6 +299,11 @@ class RecordStream:
 
     # ------------------------------------------------------------------ hot path (loop thread)
 
+    def staging(self) -> tuple[memoryview, bytes]:
+        """The staging row's memory (writable) and its defaults: what a packer fills in place
+        of :meth:`next_record` and the field views (:class:`rtdaemon.audit.rowpack.RowPacker`)."""
+        return self._stage_mv, self._template
+
     def next_record(self) -> Any:
         """The staging row, reset to defaults; fill its field views, then :meth:`commit`."""
         self._stage_mv[:] = self._template

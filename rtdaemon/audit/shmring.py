@@ -38,8 +38,11 @@ import can
 import numpy as np
 from can.util import channel2int
 
+from rtdaemon.kernels import describe, load_kernel
+
 from .framelog import BRS, ERROR, ESI, EXTENDED, FD, NO_CHANNEL, REMOTE, RX
 from .records import RecordFile, RecordStream
+from .rowpack import PACK_KERNEL
 
 HEADER_BYTES = 64
 #: counter slots of a ring's header
@@ -308,6 +311,7 @@ class FrameRing:
         lossless: bool = False,
         wake: Callable[[], None] | None = None,
         writer_alive: Callable[[], bool] | None = None,
+        kernels: str = "auto",
     ) -> None:
         self.shared = ring
         self._c = ring.counters
@@ -326,6 +330,23 @@ class FrameRing:
         self._wake_fn = wake
         self._writer_alive = writer_alive or (lambda: False)
         self._chans: dict[Any, int] = {None: NO_CHANNEL}
+        # a batch of frames packed in one call (rtdaemon.audit._pack_kernel), the channel
+        # codes from the same cache; None: append() per frame, the reference
+        kernel = load_kernel(PACK_KERNEL, kernels)
+        self.kernel_path = describe(kernel)
+        self._packer = (
+            None
+            if kernel is None
+            else kernel.FramePacker(
+                self._buf,
+                self.capacity,
+                self._isz,
+                self._width,
+                self._chans,
+                (EXTENDED, REMOTE, ERROR, FD, BRS, ESI, RX),
+                _CHECK_MASK,
+            )
+        )
 
     def _channel(self, ch: Any) -> int:
         c = channel2int(ch)
@@ -366,11 +387,31 @@ class FrameRing:
         self._c[COMMITTED] = n + 1
 
     def append_many(self, msgs: list[can.Message]) -> None:
-        """:meth:`append` for each of ``msgs``, in order (the drain's batches: the lookups
-        done once per batch)."""
-        append = self.append
-        for msg in msgs:
-            append(msg)
+        """:meth:`append` for each of ``msgs``, in order, in one kernel call where it is
+        built (the drain's batches). The kernel stops where the reference looks at the
+        writer's progress (every 64 frames) and at a channel it has no code for yet; both
+        are done here, as :meth:`append` does them, and it goes on."""
+        packer = self._packer
+        if packer is None:
+            for msg in msgs:
+                self.append(msg)
+            return
+        if msgs.__class__ is not list:
+            msgs = list(msgs)
+        k, end = 0, len(msgs)
+        checked = -1  # the frame number whose progress check is done
+        while k < end:
+            n = self._n
+            if n != checked and not n & _CHECK_MASK:
+                self._backlog(n)
+                checked = n
+            packed = packer.pack(msgs, k, n)
+            if packed:
+                self._n = n + packed
+                k += packed
+            else:  # a channel not seen before: its code into the cache, then packed
+                self._channel(msgs[k].channel)
+        self._c[COMMITTED] = self._n
 
     def _backlog(self, n: int) -> None:
         # Every 64th frame: half a ring behind wakes the writer; lossless, the next 64 slots

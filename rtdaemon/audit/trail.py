@@ -271,6 +271,8 @@ class AuditTrail:
         """
         kind = resolve_writer(cfg, writer)
         make: Callable[..., Any] = cls.create if kind == "thread" else WRITERS[kind]
+        # the process writer's frame ring packs batches in the compiled kernel (cycle.kernels)
+        own = {} if kind == "thread" else {"kernels": cfg.cycle.kernels}
         trail: AuditTrail = make(
             parent_dir if parent_dir is not None else cfg.audit.directory,
             run_name or cfg.robot.name,
@@ -287,6 +289,7 @@ class AuditTrail:
                 cfg.audit.retention_max_age_s,
                 cfg.audit.retention_trip_margin_s,
             ),
+            **own,
         )
         trail.open_trace(
             [j.name for j in cfg.joints],

@@ -54,12 +54,14 @@ from __future__ import annotations
 
 import dataclasses
 import time
+from collections.abc import Callable
 from typing import Any
 
 import can
 import numpy as np
 
 from drivers import FrameCodec, NmtState, StopReason
+from rtdaemon.audit.rowpack import RowPacker
 from rtdaemon.config import Config, check_frame_set, frame_codec
 from rtdaemon.core.joint_state import LinkStateEstimator
 from rtdaemon.core.payload import check_payload
@@ -105,6 +107,24 @@ TRACE_EXTRA_FIELDS = (
     ("work_us", "<f4"),
     ("cpu_us", "<f4"),
     ("level", "u1"),  # the pipeline's decision: 0 none, 1 contact, 2 collision
+)
+
+#: the trace's scalar fields, in the order _record passes them to the row packer
+TRACE_ROW_SCALARS = (
+    "cycle",
+    "t_cycle_s",
+    "t_sync_s",
+    "t_last_frame_s",
+    "t_compute_done_s",
+    "t_stop_sent_s",
+    "lateness_s",
+    "frames_ok",
+    "frames_bad",
+    "state",
+    "fault_code",
+    "work_us",
+    "cpu_us",
+    "level",
 )
 
 #: a contact episode ends after this many cycles at level 0 in a row (a contact that
@@ -327,6 +347,23 @@ class CycleLoop:
         dt = self.trace.dtype if self.trace is not None else None
         self._frames_max = int(np.iinfo(dt["frames_bad"]).max) if dt is not None else 0
         self._cycle_mask = int(np.iinfo(dt["cycle"]).max) if dt is not None else 0
+        # the trace row in one call (rtdaemon.audit.rowpack): the scalars _record passes, in
+        # this order, and the arrays read from the loop's own buffers
+        self._pack_row: Callable[..., Any] | None = None
+        if self.trace is not None:
+            arrays = [
+                ("residual_nm", self.primary.residual),
+                ("collision_threshold_nm", self.detector.thresholds_nm),
+                ("torque_nm", self.collector.torque_nm),
+                ("q_rad", self.estimator.q_rad),
+                ("qd_rad_s", self.estimator.qd_rad_s),
+            ]
+            if self.shadow is not None:
+                arrays.append(("shadow_residual_nm", self.shadow.residual))
+            self.row_packer = RowPacker(
+                self.trace, TRACE_ROW_SCALARS, arrays, kernels=cfg.cycle.kernels
+            )
+            self._pack_row = self.row_packer.pack
         #: wall time the last cycle spent in the clock's settle (in-process peers), s
         self.last_settle_s = 0.0
         #: wall time the last cycle polled an empty queue for frames still to come, s
@@ -879,33 +916,28 @@ class CycleLoop:
             self._stop_failed_said = False
             self._event("bus_send_recovered", cycle, failures=self.fieldbus.send_failures)
         trace = self.trace
-        if trace is None:
+        if trace is None or self._pack_row is None:
             return
         c = self.collector
         cap = self._frames_max
-        rec = trace.next_record()
-        rec.cycle[0] = cycle & self._cycle_mask
-        rec.t_cycle_s[0] = t_cycle
-        rec.t_sync_s[0] = t_sync
-        rec.t_last_frame_s[0] = t_last
-        rec.t_compute_done_s[0] = t_done
-        rec.t_stop_sent_s[0] = t_stop
-        rec.lateness_s[0] = lateness
-        rec.frames_ok[0] = c.n_got
         bad = c.rejected_this_cycle
-        rec.frames_bad[0] = bad if bad <= cap else cap
-        rec.state[0] = self.supervisor.state
-        rec.fault_code[0] = fault
-        rec.work_us[0] = work_s * 1e6
-        rec.cpu_us[0] = cpu_ns * 1e-3
-        rec.residual_nm[:] = self.primary.residual
-        rec.collision_threshold_nm[:] = self.detector.thresholds_nm
-        rec.level[0] = self.pipeline.level
-        if self.shadow is not None:
-            rec.shadow_residual_nm[:] = self.shadow.residual
-        rec.torque_nm[:] = c.torque_nm
-        rec.q_rad[:] = self.estimator.q_rad
-        rec.qd_rad_s[:] = self.estimator.qd_rad_s
+        # TRACE_ROW_SCALARS' order; the arrays come from the buffers named in __init__
+        self._pack_row(
+            cycle & self._cycle_mask,
+            t_cycle,
+            t_sync,
+            t_last,
+            t_done,
+            t_stop,
+            lateness,
+            c.n_got,
+            bad if bad <= cap else cap,
+            self.supervisor.state,
+            fault,
+            work_s * 1e6,
+            cpu_ns * 1e-3,
+            self.pipeline.level,
+        )
         trace.commit()
 
     def _event(self, kind: str, cycle: int | None = None, **fields: Any) -> None:

@@ -48,6 +48,7 @@ def open_fieldbus(
             fd=cfg.bus.fd,
             log_frame=log_frame,
             log_frames=log_frames,
+            kernels=cfg.cycle.kernels,
             motor_position_rad=motor_position_rad,
             motor_velocity_rad_s=motor_velocity_rad_s,
             torque_nm=torque_nm,
