@@ -121,7 +121,10 @@ def build_model(
         payload = Payload(float(payload_kg))
     last = model.njoints - 1
     flange = flange_frame_id(model)
-    placement = model.frames[flange].placement
+    # A copy: the binding's placement is a reference into model.frames, which the first
+    # addFrame below may reallocate; the payload frame then took its placement from freed
+    # memory (whatever the heap held: a payload composed about a wrong point, now and then).
+    placement = pin.SE3(model.frames[flange].placement)
     # Frames carry the two inertias set_payload needs; append_inertia=False: the joint's
     # inertia is written below, once, so a zero payload leaves it bit-identical to the URDF's.
     model.addFrame(
@@ -168,7 +171,7 @@ def _locked(
 
 def _write_last_inertia(model: pin.Model, payload: Payload) -> None:
     last = model.njoints - 1
-    link = model.frames[model.getFrameId(LINK_INERTIA_FRAME)].inertia
+    link = pin.Inertia(model.frames[model.getFrameId(LINK_INERTIA_FRAME)].inertia)  # a copy
     pay = model.frames[model.getFrameId(PAYLOAD_FRAME)]
     pay.inertia = payload_inertia(payload)
     model.frames[model.getFrameId(PAYLOAD_FRAME)] = pay
@@ -280,6 +283,25 @@ class RigidBodyModel:
         cls, cfg: Config, terms: Terms = Terms.MOMENTUM, *, inverse: str = "aba"
     ) -> RigidBodyModel:
         return cls(model_from_config(cfg), terms, inverse=inverse)
+
+    def compute_momentum_terms(self, q: np.ndarray, qd: np.ndarray) -> None:
+        """Pinocchio's part of a MOMENTUM step alone: ``M(q)``, ``C(q, qd)`` and ``g(q)`` into
+        :attr:`data` (``data.M``, ``data.C``, ``data.g``), for a caller that does the
+        arithmetic on them itself (the pipeline's compiled kernel). The copies Pinocchio's
+        bindings return are dropped: those three arrays of ``data`` are views of storage
+        ``Data`` allocates once, at ``createData``, with the model's size, and never again
+        (:meth:`momentum_term_views`; tests/rtdaemon/test_residual_kernel.py checks it)."""
+        m, d = self.model, self.data
+        _crba(m, d, q)
+        _coriolis(m, d, q, qd)
+        _gravity(m, d, q)
+
+    def momentum_term_views(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(data.M, data.C, data.g)``: numpy views of Pinocchio's own storage, filled by
+        :meth:`compute_momentum_terms` (M whole and symmetric, as crba's binding leaves it).
+        The views do not keep ``data`` alive: hold it while they are used."""
+        d = self.data
+        return d.M, d.C, d.g
 
     def step(self, q: np.ndarray, qd: np.ndarray, tau: np.ndarray) -> None:
         m, d = self.model, self.data

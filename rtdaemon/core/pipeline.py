@@ -30,11 +30,26 @@ The estimator of the link state (:class:`rtdaemon.core.joint_state.LinkStateEsti
 part of the pipeline: it is the decode side, fed by the frame collector.
 
 Every output is an array allocated once and overwritten in place; a step allocates nothing.
+
+Two implementations of a step, the same state (``kernels``, the config's ``cycle.kernels``,
+chosen by :func:`rtdaemon.kernels.load_kernel`; :attr:`ResidualPipeline.kernel_path` says which
+runs): the Python reference above, and the compiled kernel
+(``rtdaemon.core._residual_kernel.ResidualKernel``): the three Pinocchio calls stay here, and one
+C call does everything after them (the products with ``M`` and ``C^T``, friction, the
+observers, the levels, the decision) on the very arrays the reference reads and writes, so
+every other method (``step_missing``, ``reset``, ``change_model``) works unchanged on either,
+and the paths mix: a step with an observer not yet started (the first after a reset, which
+seeds its state) runs the reference, the next ones the kernel. The kernel covers GM and MESO
+(their inputs are ``p`` and ``tau_p``); ESO and RESO (``M^-1``) run the reference. The
+kernel's results are the reference's up to the last bits of its sums and of ``exp``/``tanh``
+(libm's, not numpy's): ``tests/rtdaemon/test_residual_kernel.py`` says where and bounds it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -42,8 +57,9 @@ from rtdaemon.config import Config
 from rtdaemon.core.detect import Detector
 from rtdaemon.core.dynamics import RigidBodyModel, Terms
 from rtdaemon.core.friction import FrictionModel
-from rtdaemon.core.observers import Observer, make_observer
+from rtdaemon.core.observers import GM, MESO, Observer, make_observer
 from rtdaemon.core.thresholds import StateThresholds
+from rtdaemon.kernels import describe, load_kernel
 
 __all__ = ["ResidualPipeline", "GAP_POLICIES", "LEVEL_NONE", "LEVEL_CONTACT", "LEVEL_COLLISION"]
 
@@ -53,6 +69,11 @@ LEVEL_COLLISION = 2
 
 #: what a cycle without a measurement does to the observers
 GAP_POLICIES = ("predict", "hold")
+
+#: the compiled kernel's module (built by setup.py)
+KERNEL_MODULE = "rtdaemon.core._residual_kernel"
+#: the observers the kernel runs (exact types: y = p, u = tau_p, residual = the estimate)
+_KERNEL_OBSERVERS = (GM, MESO)
 
 
 class ResidualPipeline:
@@ -68,7 +89,11 @@ class ResidualPipeline:
         *,
         isolation_fraction: float = 0.5,
         gap_policy: str = "predict",
+        kernels: str = "auto",
     ) -> None:
+        """``kernels``: ``auto`` | ``compiled`` | ``python`` (:func:`rtdaemon.kernels.load_kernel`);
+        with ``compiled`` or ``auto``, a pipeline the kernel does not cover (ESO, RESO) still
+        runs the reference, and :attr:`kernel_path` says so."""
         if gap_policy not in GAP_POLICIES:
             raise ValueError(f"gap_policy must be one of {GAP_POLICIES}, got {gap_policy!r}")
         n = dynamics.n
@@ -106,9 +131,52 @@ class ResidualPipeline:
         self._q_last = np.zeros(n)
         self._qd_last = np.zeros(n)
         self._stepped = False
+        self._kernel = self._build_kernel(load_kernel(KERNEL_MODULE, kernels))
+        #: what :meth:`step` runs: ``compiled`` (the C kernel) or ``python`` (the reference)
+        self.kernel_path = describe(self._kernel)
+
+    def _build_kernel(self, module: ModuleType | None) -> Any:
+        """The kernel over this pipeline's arrays, or None where it does not cover the
+        pipeline (then the reference runs). Built once: every array it holds is allocated at
+        construction and only ever overwritten in place."""
+        if module is None or self._inverse:
+            return None
+        if any(type(ob) not in _KERNEL_OBSERVERS for ob in self.observers):
+            return None
+        dyn, fr, th, det = self.dynamics, self.friction, self.thresholds, self.detector
+        if any(ob.residual is not ob._f_hat for ob in self.observers):
+            return None  # the kernel reads the residual where GM and MESO keep it
+        m_view, c_view, g_view = dyn.momentum_term_views()
+        friction = (
+            (fr._scales, fr.coulomb_nm, fr.stribeck_nm, fr.torque_nm) if self._compensate else None
+        )
+        return module.ResidualKernel(
+            self.n,
+            dyn.data,  # the views of data.M, data.C, data.g do not keep it alive
+            (m_view, c_view, g_view, dyn.p, dyn.tau_p, dyn._ctq),
+            friction,
+            tuple((ob._g, ob._s, ob._out, ob.order) for ob in self.observers),
+            (
+                th.fixed,
+                th.contact_fraction,
+                th.qdd_estimate_rad_s2,
+                th._qd_prev,
+                th._dyn,
+                th.collision_nm,
+                th.contact_nm,
+                th.static_nm,
+                th.velocity_gain_nms_rad,
+                th.acceleration_gain_nms2_rad,
+                th.acceleration_term_max_nm,
+            ),
+            (det.thresholds_nm, det.contact_nm, det._abs, det._over, det._over_contact),
+            (self._q_last, self._qd_last),
+        )
 
     @classmethod
-    def from_config(cls, cfg: Config, *, gap_policy: str = "predict") -> ResidualPipeline:
+    def from_config(
+        cls, cfg: Config, *, gap_policy: str = "predict", kernels: str = "auto"
+    ) -> ResidualPipeline:
         n, period = cfg.n_joints, cfg.cycle.period_s
         obs = cfg.observer
         kinds = [obs.primary] + ([obs.shadow] if obs.shadow else [])
@@ -134,10 +202,28 @@ class ResidualPipeline:
             StateThresholds.from_config(cfg),
             isolation_fraction=cfg.detection.isolation_fraction,
             gap_policy=gap_policy,
+            kernels=kernels,
         )
 
     def step(self, q_rad: np.ndarray, qd_rad_s: np.ndarray, torque_nm: np.ndarray) -> int:
         """One measured cycle; returns (and sets :attr:`level`) 0, 1 or 2."""
+        kernel = self._kernel
+        if kernel is not None:
+            for ob in self.observers:
+                if not ob._started:
+                    break  # its first step seeds its state: the reference does it
+            else:
+                self.dynamics.compute_momentum_terms(q_rad, qd_rad_s)
+                started, alpha, inv_dt = self.thresholds.begin_update()
+                self.level = level = kernel.step(q_rad, qd_rad_s, torque_nm, started, alpha, inv_dt)
+                self._stepped = True
+                return level
+        return self._step_reference(q_rad, qd_rad_s, torque_nm)
+
+    def _step_reference(
+        self, q_rad: np.ndarray, qd_rad_s: np.ndarray, torque_nm: np.ndarray
+    ) -> int:
+        """:meth:`step` in Python, one numpy call per operation: the reference."""
         dyn = self.dynamics
         dyn.step(q_rad, qd_rad_s, torque_nm)
         if self._compensate:

@@ -85,25 +85,28 @@ class StateThresholds:
         self.contact_nm = self.static_nm * self.contact_fraction
         #: the filtered acceleration estimate, rad/s^2
         self.qdd_estimate_rad_s2 = np.zeros(n)
-        # The per-cycle update runs on plain floats, joint by joint: IEEE double arithmetic, so
+        # The state between cycles lives in arrays allocated here and overwritten in place, so
+        # the compiled kernel (rtdaemon.core._residual_kernel, run by the pipeline) updates the
+        # same memory this reference reads: the acceleration estimate is
+        # ``qdd_estimate_rad_s2`` itself, the levels in force are ``collision_nm`` and
+        # ``contact_nm``.
+        self._qd_prev = np.zeros(n)
+        self._dyn = np.zeros(n)  # the state-dependent part in force
+        # The reference update runs on plain floats, joint by joint: IEEE double arithmetic, so
         # every sum, product, |.| and comparison is what numpy's elementwise call on the same
         # operands in the same order gives, bit for bit (tests/rtdaemon/test_thresholds.py
-        # holds the numpy formula as the reference), at ~4 µs a cycle against ~11 µs for its
-        # 19 numpy calls on 7 floats. The arrays above are written once at the end.
+        # holds the numpy formula as the reference), cheaper than its 19 numpy calls on 7
+        # floats. The state arrays are read with tolist() and written once at the end.
         self._joints = range(n)
         self._static = self.static_nm.tolist()
         self._kv = self.velocity_gain_nms_rad.tolist()
         self._ka = self.acceleration_gain_nms2_rad.tolist()
         self._cap = self.acceleration_term_max_nm.tolist()
-        self._qdd = [0.0] * n
-        self._qd_prev = [0.0] * n
-        self._dyn = [0.0] * n  # the state-dependent part in force
-        self._contact = self.contact_nm.tolist()  # the contact levels in force, as floats
-        self._collision = self.collision_nm.tolist()
         self._started = False
         self._gap_cycles = 0
         self._alpha_by_gap: list[float] = []
         self._raw_scale_by_gap: list[float] = []
+        self._coefficients(0)
 
     @classmethod
     def from_config(cls, cfg: Config) -> StateThresholds:
@@ -133,11 +136,26 @@ class StateThresholds:
         """A cycle without a measurement: the next difference spans the real elapsed time."""
         self._gap_cycles += 1
 
+    def begin_update(self) -> tuple[bool, float, float]:
+        """The bookkeeping of an update done elsewhere (the compiled kernel): (started,
+        low-pass weight, 1 / elapsed time) for this cycle's difference; afterwards the
+        thresholds count as started with no gap, as :meth:`update` leaves them."""
+        started, gap = self._started, self._gap_cycles
+        self._started = True
+        self._gap_cycles = 0
+        if not started:
+            return False, 0.0, 0.0
+        if gap < len(self._alpha_by_gap):
+            return True, self._alpha_by_gap[gap], self._raw_scale_by_gap[gap]
+        alpha, inv_dt = self._coefficients(gap)
+        return True, alpha, inv_dt
+
     def update(self, qd_rad_s: np.ndarray, residual_nm: np.ndarray) -> None:
         """This cycle's levels from its ``qd`` (and, for the guard, its residual)."""
         qd = qd_rad_s.tolist()
-        qdd, prev = self._qdd, self._qd_prev
         if self._started:
+            qdd = self.qdd_estimate_rad_s2.tolist()
+            prev = self._qd_prev.tolist()
             gap = self._gap_cycles
             if gap < len(self._alpha_by_gap):
                 alpha, inv_dt = self._alpha_by_gap[gap], self._raw_scale_by_gap[gap]
@@ -150,11 +168,13 @@ class StateThresholds:
             self.qdd_estimate_rad_s2[:] = qdd
         self._started = True
         self._gap_cycles = 0
-        self._qd_prev = qd
+        self._qd_prev[:] = qd_rad_s
         if self.fixed:
             return
+        qdd = self.qdd_estimate_rad_s2.tolist()
         res = residual_nm.tolist()
-        dyn, contact, collision = self._dyn, self._contact, self._collision
+        dyn, contact = self._dyn.tolist(), self.contact_nm.tolist()
+        collision = [0.0] * self.n
         static, kv, ka, cap = self._static, self._kv, self._ka, self._cap
         frac = self.contact_fraction
         for j in self._joints:
@@ -172,6 +192,7 @@ class StateThresholds:
             level = static[j] + new
             collision[j] = level
             contact[j] = level * frac
+        self._dyn[:] = dyn
         self.collision_nm[:] = collision
         self.contact_nm[:] = contact
 
@@ -179,11 +200,7 @@ class StateThresholds:
         """Back to the static levels and no acceleration history."""
         self._started = False
         self._gap_cycles = 0
-        n = self.n
-        self._qdd = [0.0] * n
-        self._dyn = [0.0] * n
+        self._dyn[:] = 0.0
         self.qdd_estimate_rad_s2[:] = 0.0
         self.collision_nm[:] = self.static_nm
         np.multiply(self.static_nm, self.contact_fraction, out=self.contact_nm)
-        self._collision = self.collision_nm.tolist()
-        self._contact = self.contact_nm.tolist()

@@ -50,8 +50,15 @@ def _cfg(**detection):
     return dataclasses.replace(CFG, detection=dataclasses.replace(CFG.detection, **detection))
 
 
-def test_with_defaults_it_is_the_chain_the_loop_ran_before():
-    pipe = ResidualPipeline.from_config(CFG)
+@pytest.mark.parametrize("kernels", ["python", "compiled"])
+def test_with_defaults_it_is_the_chain_the_loop_ran_before(kernels):
+    """The reference is that chain bit for bit; the compiled kernel within the rounding of its
+    sums (test_residual_kernel.py: 1e3 eps of the largest momentum or torque), every level the
+    same."""
+    if kernels == "compiled":
+        pytest.importorskip("rtdaemon.core._residual_kernel")
+    pipe = ResidualPipeline.from_config(CFG, kernels=kernels)
+    assert pipe.kernel_path == kernels
     # the loop's own construction before the pipeline (MESO + GM shadow, fixed thresholds)
     obs = CFG.observer
     old = [
@@ -68,7 +75,7 @@ def test_with_defaults_it_is_the_chain_the_loop_ran_before():
     dyn = RigidBodyModel.from_config(CFG, Terms.MOMENTUM)
     det = Detector(np.array(CFG.detection.thresholds_nm), CFG.detection.isolation_fraction)
     model, data = dyn.model, dyn.model.createData()
-    crossings = 0
+    crossings, scale = 0, 1.0
     for k in range(N_CYCLES):
         q, qd, tau = _torque(model, data, k)
         if 800 <= k < 900:
@@ -78,14 +85,23 @@ def test_with_defaults_it_is_the_chain_the_loop_ran_before():
         for ob in old:
             ob.step(dyn, q, qd)
         crossed = det.crossed(old[0].residual)
-        assert np.array_equal(pipe.residual_nm, old[0].residual)
-        assert np.array_equal(pipe.shadow_residual_nm, old[1].residual)
+        if kernels == "python":
+            assert np.array_equal(pipe.residual_nm, old[0].residual)
+            assert np.array_equal(pipe.shadow_residual_nm, old[1].residual)
+        else:
+            scale = max(scale, np.max(np.abs(dyn.p)), np.max(np.abs(dyn.tau_p)))
+            tol = 1e3 * np.finfo(float).eps * scale
+            assert np.max(np.abs(pipe.residual_nm - old[0].residual)) <= tol
+            assert np.max(np.abs(pipe.shadow_residual_nm - old[1].residual)) <= tol
         assert (level == 2) == crossed
         assert np.array_equal(pipe.collision_threshold_nm, det.thresholds_nm)
         crossings += crossed
         if crossed:
             assert pipe.detector.joint_mask() == det.joint_mask()
-            assert pipe.detector.isolate(pipe.residual_nm) == det.isolate(old[0].residual)
+            got, want = pipe.detector.isolate(pipe.residual_nm), det.isolate(old[0].residual)
+            if kernels == "compiled":  # its residual_nm: the floats above, within tol
+                got, want = (dataclasses.replace(i, residual_nm=()) for i in (got, want))
+            assert got == want
     assert crossings > 50
 
 
