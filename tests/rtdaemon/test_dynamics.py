@@ -110,3 +110,27 @@ def test_payload_adds_gravity_torque():
     extra = abs(loaded.gravity(q)[1]) - abs(bare.gravity(q)[1])
     # 7 kg at the flange frame, 1.2 m from the shoulder axis
     assert extra == pytest.approx(7 * 9.81 * 1.2, rel=1e-6)
+
+
+@pytest.mark.parametrize("name", ["planar2", "dcra7"])
+def test_payload_frame_sits_at_the_flange_whatever_the_heap_held(name, monkeypatch):
+    """The payload frame's placement is the flange's, read before ``addFrame`` grows
+    ``model.frames``: a reference into the old storage read after it is whatever the freed
+    memory then holds. The allocations here (every size up to 64 kB, filled, freed) overwrite
+    that memory between the two frames, so such a read is seen every time, not by chance."""
+    import rtdaemon.core.dynamics as dynamics
+
+    orig = dynamics.payload_inertia
+
+    def scribbling(payload):
+        junk = [bytearray(b"\xa5" * size) for size in range(64, 65536, 64)]
+        del junk
+        return orig(payload)
+
+    monkeypatch.setattr(dynamics, "payload_inertia", scribbling)
+    cfg = load_config(CONFIG_DIR / f"{name}.yaml")
+    for _ in range(3):
+        model = dynamics.model_from_config(cfg)
+        flange = model.frames[dynamics.flange_frame_id(model)].placement
+        payload = model.frames[model.getFrameId(dynamics.PAYLOAD_FRAME)].placement
+        assert np.array_equal(payload.homogeneous, flange.homogeneous)
