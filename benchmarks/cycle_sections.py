@@ -33,10 +33,9 @@ from typing import Any
 import numpy as np
 
 from rtdaemon.config import load_config, replace
-from rtdaemon.cycle.clock import LockstepClock
 from rtdaemon.tools.bench import held_drives, machine_info
 from rtdaemon.tools.bench_profiles import PROFILE_CONFIGS
-from rtdaemon.tools.rig import Rig
+from rtdaemon.tools.rig import Rig, default_clock
 
 _pc = time.perf_counter_ns
 
@@ -88,6 +87,7 @@ def instrument(rig: Rig, s: Sections) -> None:
     fb: Any = loop.fieldbus
     pipe = loop.pipeline
     s.wrap(loop, "_begin", "_begin (settle excluded below)", 0)
+    s.wrap(loop.clock, "wait_next_cycle", "clock wait (excluded)", 0)
     s.wrap(loop.clock, "settle", "settle (the drives: excluded)", 1)
     s.wrap(fb, "begin_cycle", "fieldbus.begin_cycle (SYNC)", 1)
     s.wrap(loop, "_collect", "_collect", 0)
@@ -139,10 +139,23 @@ def instrument(rig: Rig, s: Sections) -> None:
     s.wrap(loop, "_record", "_record (trace row)", 1)
 
 
-def run(profile: str, n_cycles: int, audit_writer: str | None = None) -> dict:
+def run(
+    profile: str,
+    n_cycles: int,
+    audit_writer: str | None = None,
+    realtime_period_s: float | None = None,
+    kernels: str | None = None,
+) -> dict:
     cfg = load_config(PROFILE_CONFIGS[profile])
     if audit_writer is not None:
         cfg = replace(cfg, audit=dataclasses.replace(cfg.audit, writer=audit_writer))
+    if kernels is not None:
+        cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, kernels=kernels))
+    if realtime_period_s is not None:
+        cfg = replace(
+            cfg,
+            cycle=dataclasses.replace(cfg.cycle, period_s=realtime_period_s, clock="realtime"),
+        )
     s = Sections(n_cycles)
     thread_ns = time.thread_time_ns
     cpu = np.zeros(n_cycles)
@@ -150,7 +163,7 @@ def run(profile: str, n_cycles: int, audit_writer: str | None = None) -> dict:
         tempfile.TemporaryDirectory() as tmp,
         Rig(
             cfg,
-            clock=lambda period_s, peers: LockstepClock(period_s, peers),
+            clock=default_clock(cfg),
             audit=True,
             audit_parent=tmp,
             run_name="sections",
@@ -162,6 +175,7 @@ def run(profile: str, n_cycles: int, audit_writer: str | None = None) -> dict:
         loop = rig.loop
         instrument(rig, s)
         settle = s.acc["settle (the drives: excluded)"]
+        waited = s.acc["clock wait (excluded)"]
         rig.start()
         for _ in range(500):
             loop.run_cycle()
@@ -175,8 +189,9 @@ def run(profile: str, n_cycles: int, audit_writer: str | None = None) -> dict:
                 c0 = thread_ns()
                 loop.run_cycle()
                 c1 = thread_ns()
-                # settle's wall time stands in for its CPU (the drives do not wait)
-                cpu[i] = c1 - c0 - settle[0]
+                # settle's wall time stands in for its CPU (the drives do not wait); the
+                # realtime clock's wait for the period (its sleep and spin) is not the cycle's
+                cpu[i] = c1 - c0 - settle[0] - waited[0]
                 s.take(i)
                 t0 = _pc()
                 timer[i] = _pc() - t0
@@ -206,6 +221,13 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=1, help="runs; the medians of their medians")
     ap.add_argument("--json", default=None, help="also write the figures here")
     ap.add_argument(
+        "--realtime-period-s",
+        type=float,
+        default=None,
+        help="on the realtime clock at this period (default: lockstep, cycles back to back)",
+    )
+    ap.add_argument("--kernels", default=None, choices=("auto", "compiled", "python"))
+    ap.add_argument(
         "--audit-writer",
         default=None,
         choices=("thread", "process"),
@@ -213,7 +235,10 @@ def main() -> None:
     )
     args = ap.parse_args()
     info = machine_info()
-    results = [run(args.profile, args.calls, args.audit_writer) for _ in range(args.rounds)]
+    results = [
+        run(args.profile, args.calls, args.audit_writer, args.realtime_period_s, args.kernels)
+        for _ in range(args.rounds)
+    ]
     first = results[0]
     print(f"machine: {info['cpu']}, load before {info['load_avg_1_5_15']}")
     print(

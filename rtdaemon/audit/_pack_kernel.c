@@ -196,9 +196,24 @@ static PyObject *FramePacker_pack(FramePacker *self, PyObject *const *args, Py_s
     return PyLong_FromSsize_t(packed);
 }
 
+/* pack_one(msg, n) -> 1 packed as record n, 0 its channel is not cached (nothing written). */
+static PyObject *FramePacker_pack_one(FramePacker *self, PyObject *const *args, Py_ssize_t nargs) {
+    if (nargs != 2) {
+        PyErr_SetString(PyExc_TypeError, "pack_one(msg, n: int)");
+        return NULL;
+    }
+    unsigned long long n = PyLong_AsUnsignedLongLong(args[1]);
+    if (PyErr_Occurred()) return NULL;
+    int r = pack_one(self, args[0], (uint64_t)n);
+    if (r < 0) return NULL;
+    return PyBool_FromLong(r);
+}
+
 static PyMethodDef FramePacker_methods[] = {
     {"pack", (PyCFunction)(void (*)(void))FramePacker_pack, METH_FASTCALL,
      "pack(msgs, start, n) -> records packed (see the C source)"},
+    {"pack_one", (PyCFunction)(void (*)(void))FramePacker_pack_one, METH_FASTCALL,
+     "pack_one(msg, n) -> True packed, False its channel has no code yet"},
     {NULL, NULL, 0, NULL},
 };
 

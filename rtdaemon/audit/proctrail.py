@@ -170,6 +170,8 @@ class ProcessAuditTrail:
         self._frame_ring = FrameRing(
             fr, lossless=lossless, wake=self._kick, writer_alive=self._alive, kernels=kernels
         )
+        #: the frame ring the loop packs into (its ``kernel_path``: compiled or python)
+        self.frame_ring = self._frame_ring
         #: the loop's frame hook: straight into the shared ring
         self.frame: Callable[[can.Message], None] = self._frame_ring.append
         self.frames: Callable[[list[can.Message]], None] = self._frame_ring.append_many

@@ -355,7 +355,23 @@ class FrameRing:
         return out
 
     def append(self, msg: can.Message) -> None:
-        """Loop side: one frame into the ring (a few attribute reads and one pack_into)."""
+        """Loop side: one frame into the ring (the daemon's own frames; a drain's batch goes
+        through :meth:`append_many`): in the kernel where it is built, else the reference."""
+        packer = self._packer
+        if packer is None:
+            self._append_reference(msg)
+            return
+        n = self._n
+        if not n & _CHECK_MASK:
+            self._backlog(n)
+        if not packer.pack_one(msg, n):
+            self._channel(msg.channel)  # its code into the cache, then packed
+            packer.pack_one(msg, n)
+        self._n = n + 1
+        self._c[COMMITTED] = n + 1
+
+    def _append_reference(self, msg: can.Message) -> None:
+        """The reference of :meth:`append`: a few attribute reads and one pack_into."""
         n = self._n
         if not n & _CHECK_MASK:  # the writer's progress, every 64 frames (see _backlog)
             self._backlog(n)
@@ -394,7 +410,7 @@ class FrameRing:
         packer = self._packer
         if packer is None:
             for msg in msgs:
-                self.append(msg)
+                self._append_reference(msg)
             return
         if msgs.__class__ is not list:
             msgs = list(msgs)

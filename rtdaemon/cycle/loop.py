@@ -446,6 +446,7 @@ class CycleLoop:
                 "why": report.why or None,
             },
             plausibility_bounds=self.plausibility.as_fields(),
+            kernels=self.kernel_paths(),
             fault_bounds=_bounds(self.cfg),
             start_latched=self.start_latched,
             latched_reason=(self.supervisor.latched_reason.name if self.start_latched else None),
@@ -699,6 +700,26 @@ class CycleLoop:
             return False
         self.observer_cycles += 1
         return True
+
+    def kernel_paths(self) -> dict[str, str]:
+        """Which of the hot path's steps run in a compiled kernel and which in the Python
+        reference (``cycle.kernels``, :mod:`rtdaemon.kernels`): said in the start event and by
+        the benchmarks. A step this run does not have (no trace, the thread writer's frame
+        log) is left out; the inputs' check is ``python`` where the profile has no kernel
+        for it (cia402, ethercat, the per-frame reference)."""
+        paths = {
+            "choice": self.cfg.cycle.kernels,
+            "frame_check": getattr(self.collector, "kernel_path", "python"),
+        }
+        for step, owner in (
+            ("pipeline", self.pipeline),
+            ("trace_row", getattr(self, "row_packer", None)),
+            ("frame_ring", getattr(self.trail, "frame_ring", None)),
+        ):
+            path = getattr(owner, "kernel_path", None)
+            if path is not None:
+                paths[step] = path
+        return paths
 
     def _contact_episode(self, cycle: int, level: int) -> None:
         """A contact episode opens at the first contact-level cycle while ARMED (event, count,

@@ -256,13 +256,7 @@ class NativeFieldbus:
             check = f"per frame (no batch: {self.batch_refused})"
         else:
             check = "per frame"
-        return {
-            "profile": self.profile,
-            "local_frames": self.local_policy,
-            "frame_check": check,
-            # the batch's clean case in the compiled kernel or in the Python reference
-            "frame_check_kernel": getattr(self.collector, "kernel_path", "python"),
-        }
+        return {"profile": self.profile, "local_frames": self.local_policy, "frame_check": check}
 
     # ------------------------------------------------------------------ receive
 

@@ -300,6 +300,7 @@ def cycle_us(
                 gc.enable()
         state = loop.state.name
         trips = [{"cycle": t.cycle, "reason": t.reason.name} for t in loop.trips]
+        kernels = loop.kernel_paths()
 
     return {
         "cpu": percentiles_us(cpu),
@@ -318,6 +319,7 @@ def cycle_us(
         "n_joints": cfg.n_joints,
         "transport": transport,
         "audit_writer": resolve_writer(cfg),
+        "kernels": kernels,
     }
 
 
@@ -387,7 +389,8 @@ def realtime_run(
         wall = time.monotonic() - t0
     trace, _ = read_trace(trail.run_dir)
     events, _ = read_events(trail.run_dir)
-    granted: object = next((e.get("granted_rt") for e in events if e["event"] == "start"), {})
+    start = next((e for e in events if e["event"] == "start"), {})
+    granted: object = start.get("granted_rt", {})
     # the counters are the run's own (its shutdown event, what `rtdaemon status` and the
     # report show): one definition of each, never recomputed here
     shutdown = next(e for e in events if e["event"] == "shutdown")
@@ -425,6 +428,7 @@ def realtime_run(
         }
         | {"max": float(work_us.max())},
         "raw_bus_log": raw_bus_log,
+        "kernels": start.get("kernels"),
         "audit_writer": resolve_writer(cfg),
         "profile": cfg.bus.profile,
         # the writer's own exact counts (shutdown event): committed but not on disk

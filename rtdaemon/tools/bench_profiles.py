@@ -34,6 +34,7 @@ from typing import Any, Literal
 import numpy as np
 
 from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, load_config
+from rtdaemon.kernels import KERNEL_CHOICES
 
 __all__ = [
     "PROFILES",
@@ -226,11 +227,21 @@ def veth_round_trip_us(master: str, sim: str, n: int = 2000, warmup: int = 200) 
             s.close()
 
 
+def profile_config(profile: str, kernels: str = "auto") -> Config:
+    """``profile``'s shipped config, its ``cycle.kernels`` set to ``kernels``."""
+    import dataclasses
+
+    from rtdaemon.config import replace
+
+    cfg = load_config(PROFILE_CONFIGS[profile])
+    return replace(cfg, cycle=dataclasses.replace(cfg.cycle, kernels=kernels))
+
+
 def _one_round(what: What, profile: str, options: dict[str, Any]) -> dict:
     """One round of ``profile`` in this process."""
     from rtdaemon.tools import bench
 
-    cfg = load_config(PROFILE_CONFIGS[profile])
+    cfg = profile_config(profile, str(options["kernels"]))
     if what == "cycle":
         out = bench.cycle_us(cfg, int(options["calls"]), transport=str(options["transport"]))
         if profile == "ethercat":
@@ -338,11 +349,13 @@ def side_by_side(
     period_s: float = 0.00025,
     duration_s: float = 5.0,
     no_frame_log: bool = False,
+    kernels: str = "auto",
     progress: Callable[[int, str], None] | None = None,
     reasons: dict[str, str | None] | None = None,
 ) -> dict:
     """``what`` for each of ``profiles``, alternated over ``rounds`` rounds; medians of the
     rounds per profile. ``reasons`` (default :func:`unavailable_reason`) says which cannot run.
+    ``kernels``: every profile's ``cycle.kernels`` (the compiled kernels or the reference).
 
     Returns ``{"what", "rounds", "order", "options", "load_before", "load_after", "profiles":
     {name: {"config", "available", "reason", "rounds": [...], "errors": [...], "median"}}}``;
@@ -359,6 +372,7 @@ def side_by_side(
         if what == "cycle"
         else {"period_s": period_s, "duration_s": duration_s, "no_frame_log": no_frame_log}
     )
+    options["kernels"] = kernels
     runnable = [p for p in profiles if reasons.get(p) is None]
     table: dict[str, dict] = {
         p: {
@@ -426,7 +440,8 @@ def format_cycle_table(result: dict) -> str:
     lines = [
         f"one full cycle per profile, lockstep, trace + frame log, {o['calls']} cycles x "
         f"{result['rounds']} rounds alternated ({' '.join(result['order'])}); medians of the "
-        f"rounds, µs; observer: the primary's update with its dynamics terms, alone",
+        f"rounds, µs; observer: the primary's update with its dynamics terms, alone; "
+        f"cycle.kernels {o.get('kernels', 'auto')}",
         _load_line(result),
         f"{'profile':9} {'cpu p50':>8} {'cpu p99':>8} {'wall p50':>8} {'wall p99':>8} "
         f"{'obs p50':>8} {'ratio':>6} {'wait p50':>8} {'wait p99':>8} {'xchg cpu':>8} "
@@ -446,6 +461,9 @@ def format_cycle_table(result: dict) -> str:
             f"{_f(m['mailbox_cpu_p50_us'], 8)} {_f(m['veth_round_trip_p50_us'], 8)}  "
             + " ".join(_state(r["cycle"]) for r in row["rounds"])
         )
+        ran = row["rounds"][0]["cycle"].get("kernels") if row["rounds"] else None
+        if ran:
+            lines.append(f"{'':9} kernels: " + ", ".join(f"{k} {v}" for k, v in ran.items()))
         for e in row["errors"]:
             lines.append(f"{'':9} round {e['round']} failed: {e['error']}")
     lines.append(
@@ -519,6 +537,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--period-s", type=float, default=0.00025)
     ap.add_argument("--duration-s", type=float, default=5.0)
     ap.add_argument("--no-frame-log", type=lambda s: s == "True", default=False)
+    ap.add_argument("--kernels", choices=KERNEL_CHOICES, default="auto")
     a = ap.parse_args(argv)
     options = {k: v for k, v in vars(a).items() if k not in ("what", "profile")}
     out = _one_round(a.what, a.profile, options)

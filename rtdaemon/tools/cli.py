@@ -16,6 +16,7 @@ from drivers import DriversError
 from rtdaemon.audit import AuditError
 from rtdaemon.config import SHIPPED_CONFIG_DIR, ConfigError
 from rtdaemon.core.dynamics import DynamicsError
+from rtdaemon.kernels import KernelError
 from rtdaemon.identity import software_version
 from rtdaemon.tools.output import (
     EXIT_BAD_INPUT,
@@ -64,7 +65,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.profiles is not None:
         return _bench_profiles(args, m)
     if args.what == "cycle":
-        cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"))
+        cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"), kernels=args.kernels)
         r = cycle_us(
             cfg,
             args.calls,
@@ -87,6 +88,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             )
             + f"; {args.calls} cycles"
         )
+        print("  kernels: " + ", ".join(f"{k} {v}" for k, v in r["kernels"].items()))
         for key, label in (("cpu", "loop thread CPU"), ("wall", "wall (incl. writer's GIL)")):
             p = r[key]
             print(
@@ -97,7 +99,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             write_json(args.json, {"machine": m, "cycle_us": r})
         return EXIT_OK
     if args.what == "realtime":
-        cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"))
+        cfg = _load(args.config or str(CONFIG_DIR / "dcra7.yaml"), kernels=args.kernels)
         from rtdaemon.tools.progress import Progress
 
         bar = Progress("realtime run", unit="cycles")
@@ -125,6 +127,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             f"start {r['decided_after_next_start']}; state {r['state_at_end']}; granted "
             f"{r['granted_rt']}"
         )
+        if r.get("kernels"):
+            print("  kernels: " + ", ".join(f"{k} {v}" for k, v in r["kernels"].items()))
         for key, label in (
             ("lateness_us", "wake-up lateness"),
             ("work_us", "own work, wall"),
@@ -207,6 +211,7 @@ def _bench_profiles(args: argparse.Namespace, machine: dict[str, Any]) -> int:
         period_s=args.period_s,
         duration_s=args.duration_s,
         no_frame_log=args.no_frame_log,
+        kernels=args.kernels or "auto",
         progress=tick,
     )
     fmt = bp.format_cycle_table if args.what == "cycle" else bp.format_realtime_table
@@ -237,14 +242,16 @@ def _bench_detection(args: argparse.Namespace) -> int:
     return int(importlib.import_module("detection_tradeoff").main(argv))
 
 
-def _load(path: str, period_s: float | None = None) -> Any:
+def _load(path: str, period_s: float | None = None, kernels: str | None = None) -> Any:
+    import dataclasses
+
     from rtdaemon.config import load_config, replace
 
     cfg = load_config(path)
     if period_s is not None:
-        import dataclasses
-
         cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, period_s=period_s))
+    if kernels is not None:
+        cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, kernels=kernels))
     return cfg
 
 
@@ -716,6 +723,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="cycle: without the audit trail at all (shows what it costs)",
     )
     bench.add_argument(
+        "--kernels",
+        choices=("auto", "compiled", "python"),
+        default=None,
+        help="cycle, realtime: the hot path's compiled kernels or the Python reference "
+        "(cycle.kernels; default: the config's, auto)",
+    )
+    bench.add_argument(
         "--profiles",
         nargs="?",
         const=",".join(("native", "cia402", "ethercat")),
@@ -971,7 +985,7 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as err:
         print(f"rtdaemon: config error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except (DriversError, DynamicsError) as err:
+    except (DriversError, DynamicsError, KernelError) as err:
         print(f"rtdaemon: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except AuditError as err:  # the audit directory cannot be created or written

@@ -76,20 +76,23 @@ def _ring(width: int, kernels: str) -> tuple[FrameRing, list[int]]:
 def test_append_many_writes_what_append_writes(width, start, data):
     batches = data.draw(st.lists(st.lists(messages(width), max_size=90), max_size=4))
     ours, our_checks = _ring(width, "compiled")
+    one, one_checks = _ring(width, "compiled")  # the kernel frame by frame (own frames)
     ref, ref_checks = _ring(width, "python")
     assert ours.kernel_path == "compiled" and ref.kernel_path == "python"
-    for ring in (ours, ref):
+    for ring in (ours, one, ref):
         ring._n = start  # anywhere in the ring's life: its wrap, its 64-frame checks
     for batch in batches:
         ours.append_many(batch)
         for msg in batch:
             ref.append(msg)
-    assert ours._n == ref._n == start + sum(map(len, batches))
+            one.append(msg)
+    assert ours._n == one._n == ref._n == start + sum(map(len, batches))
     if any(batches):
-        assert ours._c[COMMITTED] == ref._c[COMMITTED] == ref._n
+        assert ours._c[COMMITTED] == one._c[COMMITTED] == ref._c[COMMITTED] == ref._n
     assert bytes(ours.shared.buffer) == bytes(ref.shared.buffer)
-    assert ours._chans == ref._chans
-    assert our_checks == ref_checks
+    assert bytes(one.shared.buffer) == bytes(ref.shared.buffer)
+    assert ours._chans == one._chans == ref._chans
+    assert our_checks == one_checks == ref_checks
 
 
 def test_append_many_of_the_python_path_is_append_frame_by_frame():

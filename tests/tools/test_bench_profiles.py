@@ -103,7 +103,12 @@ def test_realtime_json_has_the_runs_counters_per_profile(tmp_path):
     argv = ["bench", "realtime", "--profiles", "native", "--period-s", "0.001"]
     assert main([*argv, "--duration-s", "0.3", "--rounds", "1", "--json", str(path)]) == 0
     data = json.loads(path.read_text())["profiles"]
-    assert data["options"] == {"period_s": 0.001, "duration_s": 0.3, "no_frame_log": False}
+    assert data["options"] == {
+        "period_s": 0.001,
+        "duration_s": 0.3,
+        "no_frame_log": False,
+        "kernels": "auto",
+    }
     row = data["profiles"]["native"]
     (r,) = row["rounds"]
     assert r["profile"] == "native" and r["raw_bus_log"] is True
