@@ -264,7 +264,7 @@ class CycleLoop:
         self._sending_failed = False
         self._failed_this_cycle = False
         self._stop_failed_said = False
-        self.pipeline = pipe = ResidualPipeline.from_config(cfg)
+        self.pipeline = pipe = ResidualPipeline.from_config(cfg, kernels=cfg.cycle.kernels)
         # the pipeline's parts under the names the loop's users (tests, replay) know
         self.observers = pipe.observers
         self.primary = pipe.primary
