@@ -208,14 +208,18 @@ def test_set_payload_goes_through_the_model_and_rebases():
     assert np.allclose(pipe.shadow._x[:7] - x_shadow, delta, rtol=0, atol=1e-12)
 
 
-def test_step_allocates_nothing():
+@pytest.mark.parametrize("kernels", ["python", "compiled"])
+def test_step_allocates_nothing(kernels):
+    if kernels == "compiled":
+        pytest.importorskip("rtdaemon.core._residual_kernel")
     data = yaml.safe_load((CONFIG_DIR / "dcra7.yaml").read_text())
     data["compensation"] = {"friction": FRICTION}
     data["detection"].update(
         velocity_gain_nms_rad=1.0, acceleration_gain_nms2_rad=0.1, acceleration_term_max_nm=3.0
     )
     cfg = config_from_mapping(data, source_path=str(CONFIG_DIR / "x.yaml"))
-    pipe = ResidualPipeline.from_config(cfg)
+    pipe = ResidualPipeline.from_config(cfg, kernels=kernels)
+    assert pipe.kernel_path == kernels
     model, pdata = pipe.dynamics.model, pipe.dynamics.model.createData()
     q, qd, tau = _torque(model, pdata, 300)
     assert net_bytes(lambda: pipe.step(q, qd, tau)) < 2_000

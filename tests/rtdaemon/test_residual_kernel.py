@@ -3,7 +3,8 @@ reference, side by side over random sequences of cycles.
 
 Two pipelines from the same config, one ``kernels="compiled"``, one ``kernels="python"``, fed
 the same steps (random q, qd and torque, large external torques that cross the levels), lost
-cycles, resets and payload changes, on dcra7 and planar2, with and without friction
+cycles, resets, payload changes and steps the kernel's pipeline takes on the reference path
+(the paths mixed), on dcra7 and planar2, with and without friction
 compensation, with fixed and state-dependent levels, MESO with a GM shadow, MESO alone and GM
 with a MESO shadow, at 1 and 4 kHz. What is compared, every cycle:
 
@@ -166,14 +167,14 @@ def _compare(fast, ref, q, qd, tau, *, synced, x_before, scale):
 _OBSERVERS = [("MESO", "GM"), ("MESO", None), ("GM", "MESO")]
 
 _ops = st.lists(
-    st.sampled_from(["step"] * 12 + ["hit"] * 4 + ["gap", "gap2", "reset", "payload"]),
+    st.sampled_from(["step"] * 12 + ["hit"] * 4 + ["gap", "gap2", "reset", "payload", "mixed"]),
     min_size=20,
     max_size=120,
 )
 
 
 @settings(
-    max_examples=60,
+    max_examples=100,
     deadline=None,
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
 )
@@ -225,12 +226,15 @@ def test_kernel_is_the_reference(
         qd[:] = rng.normal(0.0, 1.0, n) * rng.choice([0.005, 0.3, 2.0])
         tau[:] = pin.rnea(model, data, q, qd, rng.normal(0.0, 3.0, n))
         tau += rng.normal(0.0, 0.2, n)
-        if op == "hit":
+        if op in ("hit", "mixed"):
             tau += rng.normal(0.0, 1.0, n) * rng.choice([5.0, 15.0, 60.0])
         if sync:
             _sync(ref, fast)
         x_before = [ob._x.copy() if ob._started else None for ob in ref.observers]
-        level = fast.step(q, qd, tau)
+        if op == "mixed":  # the kernel's pipeline takes one step on the reference path
+            level = fast._step_reference(q, qd, tau)
+        else:
+            level = fast.step(q, qd, tau)
         assert level == ref.step(q, qd, tau) == fast.level
         scale = max(
             scale, float(np.max(np.abs(ref.dynamics.p))), float(np.max(np.abs(ref.dynamics.tau_p)))
