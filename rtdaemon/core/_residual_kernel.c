@@ -19,8 +19,9 @@
  * results can differ in the last bits (tests/rtdaemon/test_residual_kernel.py bounds them).
  *
  * Nothing is allocated per step: the only object made is the returned int (a small cached
- * one). The input arrays q, qd, tau are held by identity: the same arrays each cycle (the
- * estimator's and collector's) cost a pointer comparison, another array a fresh buffer view.
+ * one). The input arrays q, qd, tau (float64, any stride) are held by identity: the same
+ * arrays each cycle (the estimator's and collector's) cost a pointer comparison, another
+ * array a fresh buffer view.
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -80,6 +81,7 @@ typedef struct {
     PyObject *in_obj[3];
     Py_buffer in_buf[3];
     const double *in[3];
+    Py_ssize_t in_stride[3]; /* in elements: a row or a column of a recorded run is fine */
 } KernelObject;
 
 /* A buffer of obj: float64 (or bool) of the given shape; ndim 1 with shape0 n, or ndim 2. */
@@ -341,12 +343,10 @@ static int input(KernelObject *k, int i, PyObject *obj) {
     const char *f = b.format ? b.format : "B";
     if (f[0] == '<' || f[0] == '=' || f[0] == '@') f++;
     if (f[0] != 'd' || f[1] || b.ndim != 1 || b.shape[0] != k->n ||
-        b.strides[0] != (Py_ssize_t)sizeof(double)) {
+        b.strides[0] % (Py_ssize_t)sizeof(double)) {
         PyBuffer_Release(&b);
         PyErr_Format(PyExc_ValueError,
-                     "ResidualKernel.step: q, qd and tau must be contiguous float64 arrays "
-                     "of %zd",
-                     k->n);
+                     "ResidualKernel.step: q, qd and tau must be float64 arrays of %zd", k->n);
         return -1;
     }
     if (k->in_obj[i]) {
@@ -357,6 +357,7 @@ static int input(KernelObject *k, int i, PyObject *obj) {
     k->in_obj[i] = obj;
     k->in_buf[i] = b;
     k->in[i] = (const double *)b.buf;
+    k->in_stride[i] = b.strides[0] / (Py_ssize_t)sizeof(double);
     return 0;
 }
 
@@ -376,9 +377,17 @@ static PyObject *kernel_step(KernelObject *k, PyObject *const *args, Py_ssize_t 
     if (inv_dt == -1.0 && PyErr_Occurred()) return NULL;
 
     const Py_ssize_t n = k->n;
-    const double *q = k->in[0], *qd = k->in[1], *tau = k->in[2];
+    const double *q = k->in[0], *qd_in = k->in[1], *tau = k->in[2];
+    const Py_ssize_t q_s = k->in_stride[0], qd_s = k->in_stride[1], tau_s = k->in_stride[2];
     double *p = k->p, *tau_p = k->tau_p, *ctq = k->ctq;
     const Mat M = k->M, C = k->C;
+    /* the pipeline's last measured state, written first: qd_last is then this cycle's qd,
+       contiguous, for everything below */
+    for (Py_ssize_t j = 0; j < n; j++) {
+        k->q_last[j] = q[j * q_s];
+        k->qd_last[j] = qd_in[j * qd_s];
+    }
+    const double *qd = k->qd_last;
 
     /* p = M qd; ctq = C^T qd; tau_p = (tau + ctq) - g */
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -390,7 +399,7 @@ static PyObject *kernel_step(KernelObject *k, PyObject *const *args, Py_ssize_t 
         p[i] = sp;
         ctq[i] = sc;
     }
-    for (Py_ssize_t i = 0; i < n; i++) tau_p[i] = (tau[i] + ctq[i]) - k->g[i];
+    for (Py_ssize_t i = 0; i < n; i++) tau_p[i] = (tau[i * tau_s] + ctq[i]) - k->g[i];
 
     /* friction: (Fc + Fs exp((qd/vs) (qd (-1/vs)))) tanh(qd/eps) + qd Fv, as FrictionModel
        .torque orders it */
@@ -466,8 +475,6 @@ static PyObject *kernel_step(KernelObject *k, PyObject *const *args, Py_ssize_t 
         any_over |= ov;
         any_contact |= oc;
     }
-    memcpy(k->q_last, q, (size_t)n * sizeof(double));
-    memcpy(k->qd_last, qd, (size_t)n * sizeof(double));
     return PyLong_FromLong(any_over ? 2 : (any_contact ? 1 : 0));
 }
 

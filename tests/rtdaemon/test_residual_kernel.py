@@ -335,19 +335,28 @@ def test_pinocchio_terms_are_views_of_storage_never_reallocated():
     assert np.array_equal(g_view, dyn.gravity(q))
 
 
-def test_kernel_rejects_wrong_inputs():
+def test_kernel_takes_strided_inputs_and_refuses_others():
+    """A column of a recorded run is a strided view: the kernel reads it as the reference does.
+    What it cannot read (another length, another type) is refused before anything is written."""
     cfg = _config(
-        "planar2",
-        friction=False,
-        adaptive=False,
+        "dcra7",
+        friction=True,
+        adaptive=True,
         observers=("MESO", "GM"),
         period_s=0.001,
-        contact_fraction=1.0,
+        contact_fraction=0.8,
     )
-    pipe = ResidualPipeline.from_config(cfg, kernels="compiled")
-    pipe.step(np.zeros(2), np.zeros(2), np.zeros(2))
-    with pytest.raises(ValueError, match="contiguous float64"):
-        pipe.step(np.zeros(2), np.zeros(2), np.zeros(3))
-    with pytest.raises(ValueError, match="contiguous float64"):
-        pipe.step(np.zeros(2), np.zeros(2), np.zeros(4)[::2])
-    assert pipe.step(np.zeros(2), np.zeros(2), np.zeros(2)) == 0
+    fast, ref = _pair(cfg)
+    rng = np.random.default_rng(5)
+    run = np.asfortranarray(rng.normal(size=(3, 40, 7)))  # q, qd, tau per cycle: strided rows
+    for k in range(40):
+        q, qd, tau = run[0, k], run[1, k], run[2, k] * 30.0
+        assert not q.flags.c_contiguous
+        assert fast.step(q, qd, tau) == ref.step(q.copy(), qd.copy(), tau.copy())
+        _compare(fast, ref, q, qd, tau, synced=False, x_before=None, scale=100.0)
+    state = [ob._s.copy() for ob in fast.observers]
+    with pytest.raises(ValueError, match="float64 arrays of 7"):
+        fast.step(q, qd, np.zeros(8))
+    with pytest.raises(ValueError, match="float64 arrays of 7"):
+        fast.step(q, qd, np.zeros(7, dtype=np.float32))
+    assert all(np.array_equal(a, ob._s) for a, ob in zip(state, fast.observers, strict=True))
