@@ -29,11 +29,11 @@ import shutil
 import subprocess
 import sys
 from collections.abc import Callable
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 import numpy as np
 
-from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, load_config
+from rtdaemon.config import SHIPPED_CONFIG_DIR, Config, KernelChoice, load_config
 from rtdaemon.kernels import KERNEL_CHOICES
 
 __all__ = [
@@ -234,7 +234,8 @@ def profile_config(profile: str, kernels: str = "auto") -> Config:
     from rtdaemon.config import replace
 
     cfg = load_config(PROFILE_CONFIGS[profile])
-    return replace(cfg, cycle=dataclasses.replace(cfg.cycle, kernels=kernels))
+    choice = cast(KernelChoice, kernels)  # the CLI's choices are KERNEL_CHOICES
+    return replace(cfg, cycle=dataclasses.replace(cfg.cycle, kernels=choice))
 
 
 def _one_round(what: What, profile: str, options: dict[str, Any]) -> dict:
@@ -242,8 +243,11 @@ def _one_round(what: What, profile: str, options: dict[str, Any]) -> dict:
     from rtdaemon.tools import bench
 
     cfg = profile_config(profile, str(options["kernels"]))
+    writer = options.get("audit_writer")
     if what == "cycle":
-        out = bench.cycle_us(cfg, int(options["calls"]), transport=str(options["transport"]))
+        out = bench.cycle_us(
+            cfg, int(options["calls"]), transport=str(options["transport"]), audit_writer=writer
+        )
         if profile == "ethercat":
             # after the run: the line's child is gone, the pair is quiet
             out["veth_round_trip"] = veth_round_trip_us(cfg.bus.channel, cfg.ethercat.sim_channel)
@@ -253,6 +257,7 @@ def _one_round(what: What, profile: str, options: dict[str, Any]) -> dict:
         float(options["period_s"]),
         float(options["duration_s"]),
         raw_bus_log=not options["no_frame_log"],
+        audit_writer=writer,
     )
 
 
@@ -350,12 +355,14 @@ def side_by_side(
     duration_s: float = 5.0,
     no_frame_log: bool = False,
     kernels: str = "auto",
+    audit_writer: str | None = None,
     progress: Callable[[int, str], None] | None = None,
     reasons: dict[str, str | None] | None = None,
 ) -> dict:
     """``what`` for each of ``profiles``, alternated over ``rounds`` rounds; medians of the
     rounds per profile. ``reasons`` (default :func:`unavailable_reason`) says which cannot run.
-    ``kernels``: every profile's ``cycle.kernels`` (the compiled kernels or the reference).
+    ``kernels``: every profile's ``cycle.kernels`` (the compiled kernels or the reference);
+    ``audit_writer``: ``thread`` or ``process`` for every profile (None: each config's).
 
     Returns ``{"what", "rounds", "order", "options", "load_before", "load_after", "profiles":
     {name: {"config", "available", "reason", "rounds": [...], "errors": [...], "median"}}}``;
@@ -373,6 +380,8 @@ def side_by_side(
         else {"period_s": period_s, "duration_s": duration_s, "no_frame_log": no_frame_log}
     )
     options["kernels"] = kernels
+    if audit_writer is not None:
+        options["audit_writer"] = audit_writer
     runnable = [p for p in profiles if reasons.get(p) is None]
     table: dict[str, dict] = {
         p: {
@@ -441,7 +450,8 @@ def format_cycle_table(result: dict) -> str:
         f"one full cycle per profile, lockstep, trace + frame log, {o['calls']} cycles x "
         f"{result['rounds']} rounds alternated ({' '.join(result['order'])}); medians of the "
         f"rounds, µs; observer: the primary's update with its dynamics terms, alone; "
-        f"cycle.kernels {o.get('kernels', 'auto')}",
+        f"cycle.kernels {o.get('kernels', 'auto')}, audit writer "
+        f"{o.get('audit_writer') or 'as configured'}",
         _load_line(result),
         f"{'profile':9} {'cpu p50':>8} {'cpu p99':>8} {'wall p50':>8} {'wall p99':>8} "
         f"{'obs p50':>8} {'ratio':>6} {'wait p50':>8} {'wait p99':>8} {'xchg cpu':>8} "
@@ -485,7 +495,8 @@ def format_realtime_table(result: dict) -> str:
     lines = [
         f"realtime runs per profile at {1 / o['period_s']:g} Hz for {o['duration_s']:g} s x "
         f"{result['rounds']} rounds alternated ({' '.join(result['order'])}), frame log "
-        f"{'off' if o['no_frame_log'] else 'on'}; medians of the rounds",
+        f"{'off' if o['no_frame_log'] else 'on'}; medians of the rounds; cycle.kernels "
+        f"{o.get('kernels', 'auto')}, audit writer {o.get('audit_writer') or 'as configured'}",
         _load_line(result),
         f"{'profile':9} {'run':>7} {'due':>7} {'skipped':>7} {'misses':>7} {'miss %':>6} "
         f"{'run miss %':>10} "
@@ -509,6 +520,9 @@ def format_realtime_table(result: dict) -> str:
         trips = [t["reason"] for r in row["rounds"] for t in r["trips"][:1]]
         if trips:
             lines.append(f"{'':9} first trip per round: {', '.join(trips)}")
+        ran = row["rounds"][0].get("kernels") if row["rounds"] else None
+        if ran:
+            lines.append(f"{'':9} kernels: " + ", ".join(f"{k} {v}" for k, v in ran.items()))
         for e in row["errors"]:
             lines.append(f"{'':9} round {e['round']} failed: {e['error']}")
     lines.append(
@@ -538,6 +552,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration-s", type=float, default=5.0)
     ap.add_argument("--no-frame-log", type=lambda s: s == "True", default=False)
     ap.add_argument("--kernels", choices=KERNEL_CHOICES, default="auto")
+    ap.add_argument("--audit-writer", choices=("thread", "process"), default=None)
     a = ap.parse_args(argv)
     options = {k: v for k, v in vars(a).items() if k not in ("what", "profile")}
     out = _one_round(a.what, a.profile, options)

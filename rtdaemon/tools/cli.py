@@ -10,14 +10,14 @@ import contextlib
 import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, cast
 
 from drivers import DriversError
 from rtdaemon.audit import AuditError
 from rtdaemon.config import SHIPPED_CONFIG_DIR, ConfigError
 from rtdaemon.core.dynamics import DynamicsError
-from rtdaemon.kernels import KernelError
 from rtdaemon.identity import software_version
+from rtdaemon.kernels import KernelError
 from rtdaemon.tools.output import (
     EXIT_BAD_INPUT,
     EXIT_CHECK_FAILED,
@@ -181,7 +181,6 @@ def _bench_profiles(args: argparse.Namespace, machine: dict[str, Any]) -> int:
             ("--config", args.config is not None),
             ("--no-audit", args.no_audit),
             ("--no-shadow", args.no_shadow),
-            ("--audit-writer", args.audit_writer is not None),
             ("--audit-dir", args.audit_dir is not None),
             ("--no-frame-log", args.no_frame_log and args.what == "cycle"),
         )
@@ -212,6 +211,7 @@ def _bench_profiles(args: argparse.Namespace, machine: dict[str, Any]) -> int:
         duration_s=args.duration_s,
         no_frame_log=args.no_frame_log,
         kernels=args.kernels or "auto",
+        audit_writer=args.audit_writer,
         progress=tick,
     )
     fmt = bp.format_cycle_table if args.what == "cycle" else bp.format_realtime_table
@@ -245,13 +245,14 @@ def _bench_detection(args: argparse.Namespace) -> int:
 def _load(path: str, period_s: float | None = None, kernels: str | None = None) -> Any:
     import dataclasses
 
-    from rtdaemon.config import load_config, replace
+    from rtdaemon.config import KernelChoice, load_config, replace
 
     cfg = load_config(path)
     if period_s is not None:
         cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, period_s=period_s))
     if kernels is not None:
-        cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, kernels=kernels))
+        choice = cast(KernelChoice, kernels)  # argparse's choices are KERNEL_CHOICES
+        cfg = replace(cfg, cycle=dataclasses.replace(cfg.cycle, kernels=choice))
     return cfg
 
 
