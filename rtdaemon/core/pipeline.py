@@ -143,15 +143,20 @@ class ResidualPipeline:
             return None
         if any(type(ob) not in _KERNEL_OBSERVERS for ob in self.observers):
             return None
-        dyn, fr, th, det = self.dynamics, self.friction, self.thresholds, self.detector
         if any(ob.residual is not ob._f_hat for ob in self.observers):
             return None  # the kernel reads the residual where GM and MESO keep it
+        return module.ResidualKernel(self.n, *self._kernel_args())
+
+    def _kernel_args(self) -> tuple[Any, ...]:
+        """What the kernel holds (after ``n``): Pinocchio's data and, in its groups, every
+        array a step reads or writes. None of them is ever rebound, only overwritten
+        (tests/rtdaemon/test_residual_kernel.py checks it across every method)."""
+        dyn, fr, th, det = self.dynamics, self.friction, self.thresholds, self.detector
         m_view, c_view, g_view = dyn.momentum_term_views()
         friction = (
             (fr._scales, fr.coulomb_nm, fr.stribeck_nm, fr.torque_nm) if self._compensate else None
         )
-        return module.ResidualKernel(
-            self.n,
+        return (
             dyn.data,  # the views of data.M, data.C, data.g do not keep it alive
             (m_view, c_view, g_view, dyn.p, dyn.tau_p, dyn._ctq),
             friction,

@@ -360,3 +360,54 @@ def test_kernel_takes_strided_inputs_and_refuses_others():
     with pytest.raises(ValueError, match="float64 arrays of 7"):
         fast.step(q, qd, np.zeros(7, dtype=np.float32))
     assert all(np.array_equal(a, ob._s) for a, ob in zip(state, fast.observers, strict=True))
+
+
+def _leaves(args):
+    if isinstance(args, tuple):
+        for a in args:
+            yield from _leaves(a)
+    elif isinstance(args, np.ndarray):
+        yield args
+
+
+def test_no_method_rebinds_an_array_the_kernel_holds():
+    """The kernel holds the arrays once, at construction: every method of the pipeline and its
+    parts must keep writing those very arrays (and the views of Pinocchio's storage stay put)."""
+    cfg = _config(
+        "dcra7",
+        friction=True,
+        adaptive=True,
+        observers=("MESO", "GM"),
+        period_s=0.00025,
+        contact_fraction=0.8,
+    )
+    pipe = ResidualPipeline.from_config(cfg, kernels="compiled")
+
+    def held():
+        arrays = list(_leaves(pipe._kernel_args()))
+        # arrays[:3] are data.M, data.C, data.g: a new view object each time, the same memory
+        return [id(a) for a in arrays[3:]], [a.__array_interface__["data"][0] for a in arrays]
+
+    before = held()
+    rng = np.random.default_rng(2)
+    q, qd, tau = np.zeros(7), np.zeros(7), np.zeros(7)
+    for k in range(60):
+        q[:], qd[:], tau[:] = rng.normal(size=7), rng.normal(size=7), rng.normal(size=7) * 20
+        pipe.step(q, qd, tau)
+        pipe._step_reference(q, qd, tau)
+        if k % 7 == 3:
+            pipe.step_missing()
+        if k % 11 == 5:
+            pipe.set_payload(float(k % 3), (0.0, 0.0, 0.05), (0.003, 0.003, 0.001))
+        if k % 13 == 7:
+            pipe.reset()
+        pipe.thresholds.update(qd, pipe.residual_nm)
+        pipe.thresholds.skip()
+        pipe.friction.torque(qd)
+        pipe.detector.level(pipe.residual_nm)
+        pipe.detector.crossed(pipe.residual_nm)
+        for ob in pipe.observers:
+            ob.predict(pipe.dynamics)
+            ob.rebase_momentum(np.full(7, 1e-3))
+    pipe.dynamics.step(q, qd, tau)
+    assert held() == before
