@@ -48,7 +48,7 @@ CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 EPS = np.finfo(float).eps
 #: the drift of an unsynchronised run, in eps of the largest momentum or torque seen so far:
 #: the observers' gains and poles carry each cycle's few-ulp difference on (measured: up to
-#: ~60 eps over 8 x 60 random runs of up to 120 cycles; a filter, so it does not grow on)
+#: ~90 eps over 32 x 100 random runs of up to 120 cycles; a filter, so it does not grow on)
 DRIFT_EPS = 1e3
 
 pytest.importorskip("rtdaemon.core._residual_kernel", reason="the compiled kernel is not built")
