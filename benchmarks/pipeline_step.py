@@ -6,8 +6,10 @@ Per round, interleaved on the same recorded-looking inputs (a 7-joint sinusoid, 
 inverse dynamics): the old chain (``RigidBodyModel.step``, MESO and GM ``step``,
 ``Detector.crossed``), ``ResidualPipeline.step`` with the config's defaults (friction off,
 fixed thresholds), and ``ResidualPipeline.step`` with friction compensation and velocity and
-acceleration terms on. Prints the median and p99 per round and the median of the round
-medians. Not a test: no pass/fail, a figure (the machine is shared: read it with its load).
+acceleration terms on, each pipeline on its Python reference and on the compiled kernel
+(``rtdaemon/core/_residual_kernel.c``; left out where it is not built). Prints the median
+and p99 per round and the median of the round medians. Not a test: no pass/fail, a figure
+(the machine is shared: read it with its load).
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from rtdaemon.config import config_from_mapping, load_config
 from rtdaemon.core.detect import Detector
 from rtdaemon.core.dynamics import RigidBodyModel, Terms
 from rtdaemon.core.observers import make_observer
-from rtdaemon.core.pipeline import ResidualPipeline
+from rtdaemon.core.pipeline import KERNEL_MODULE, ResidualPipeline
+from rtdaemon.kernels import load_kernel
 from rtdaemon.tools.bench import machine_info, time_calls
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,11 +87,15 @@ def main() -> int:
         velocity_gain_nms_rad=2.0, acceleration_gain_nms2_rad=0.1, acceleration_term_max_nm=3.0
     )
     cfg_on = config_from_mapping(raw, source_path=args.config)
-    variants = {
-        "old chain": old_chain,
-        "pipeline, defaults": lambda: ResidualPipeline.from_config(cfg).step,
-        "pipeline, friction + state thresholds": lambda: ResidualPipeline.from_config(cfg_on).step,
-    }
+    paths = ["python"] + (["compiled"] if load_kernel(KERNEL_MODULE) is not None else [])
+    variants = {"old chain": old_chain}
+    for path in paths:
+        variants[f"pipeline, defaults, {path}"] = lambda p=path: (
+            ResidualPipeline.from_config(cfg, kernels=p).step
+        )
+        variants[f"pipeline, friction + state thresholds, {path}"] = lambda p=path: (
+            ResidualPipeline.from_config(cfg_on, kernels=p).step
+        )
     inputs = _inputs(RigidBodyModel.from_config(cfg).model, 2000, period)
     m = machine_info()
     print(
@@ -105,9 +112,9 @@ def main() -> int:
             step = make()
             res = time_calls(lambda i, step=step: step(*inputs[i % len(inputs)]), args.calls)
             medians[name].append(res["median"])
-            print(f"  round {r + 1}  {name:40s} median {res['median']:7.2f}  p99 {res['p99']:7.2f}")
+            print(f"  round {r + 1}  {name:50s} median {res['median']:7.2f}  p99 {res['p99']:7.2f}")
     for name, meds in medians.items():
-        print(f"median of {args.rounds} round medians  {name:40s} {np.median(meds):7.2f}")
+        print(f"median of {args.rounds} round medians  {name:50s} {np.median(meds):7.2f}")
     return 0
 
 
