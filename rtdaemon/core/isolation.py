@@ -158,11 +158,12 @@ class ContactIdentifier:
     def record(self, t_s: float, q: np.ndarray, qd: np.ndarray, residual: np.ndarray) -> None:
         """One computed cycle's state (allocation-free: copies into the ring)."""
         row = self._count % self.capacity
+        # row assignment, not copyto into row views: no view objects (~1 µs a cycle less)
         self._t[row] = t_s
-        np.copyto(self._q[row], q)
-        np.copyto(self._qd[row], qd)
-        np.copyto(self._r[row], residual)
-        np.copyto(self._thr[row], self.thresholds_nm)
+        self._q[row] = q
+        self._qd[row] = qd
+        self._r[row] = residual
+        self._thr[row] = self.thresholds_nm
         self._count += 1
 
     def trip(self) -> None:

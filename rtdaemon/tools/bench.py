@@ -178,6 +178,7 @@ def cycle_us(
     audit: bool = True,
     transport: str = "inprocess",
     audit_writer: Literal["thread", "process"] | None = None,
+    pause_s: float = 0.0,
 ) -> dict:
     """One full daemon cycle in lockstep against drives holding the arm still, on ``transport``:
     ``inprocess`` (:mod:`drivers.inprocess`, the default: what is measured is the daemon) or
@@ -195,6 +196,11 @@ def cycle_us(
 
     ``audit_writer``: ``thread`` or ``process`` (:mod:`rtdaemon.audit.proctrail`, the writer
     off the loop's GIL); None: the config's ``audit.writer``.
+
+    ``pause_s``: a sleep between cycles, outside the timing (0: back to back). A daemon on the
+    realtime clock sleeps most of each period, and its next cycle starts with caches others
+    have used meanwhile: back to back, every cycle finds the last one's code and data still
+    there, which no real rate gives. The pause shows what that costs, in lockstep.
 
     The drives are :func:`held_drives` for ``cfg``'s profile. Also per cycle: ``wait``, the
     wall time the cycle waited for its frames (the profile's ``last_wait_s``: on ethercat the
@@ -286,6 +292,8 @@ def cycle_us(
         gc.disable()
         try:
             for i in range(n_cycles):
+                if pause_s:
+                    time.sleep(pause_s)
                 settle_cpu[0] = 0
                 exchange_ns[0] = exchange_ns[1] = exchange_ns[2] = 0
                 t0, c0 = clk(), thread_ns()
@@ -320,6 +328,7 @@ def cycle_us(
         "transport": transport,
         "audit_writer": resolve_writer(cfg),
         "kernels": kernels,
+        "pause_s": pause_s,
     }
 
 

@@ -74,6 +74,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             audit=not args.no_audit,
             transport=args.transport,
             audit_writer=args.audit_writer,
+            pause_s=args.pause_s,
         )
         print(
             f"one full cycle, {cfg.n_joints} joints, {'CAN FD' if cfg.bus.fd else 'classical'}"
@@ -87,6 +88,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 + f", audit writer {r['audit_writer']}"
             )
             + f"; {args.calls} cycles"
+            + (f", {args.pause_s * 1e6:g} µs asleep between them" if args.pause_s else "")
         )
         print("  kernels: " + ", ".join(f"{k} {v}" for k, v in r["kernels"].items()))
         for key, label in (("cpu", "loop thread CPU"), ("wall", "wall (incl. writer's GIL)")):
@@ -722,6 +724,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--no-audit",
         action="store_true",
         help="cycle: without the audit trail at all (shows what it costs)",
+    )
+    bench.add_argument(
+        "--pause-s",
+        type=float,
+        default=0.0,
+        help="cycle: sleep this long between cycles, outside the timing (a realtime period's "
+        "idle part: the caches the next cycle finds; default 0, back to back)",
     )
     bench.add_argument(
         "--kernels",
