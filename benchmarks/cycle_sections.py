@@ -122,12 +122,25 @@ def instrument(rig: Rig, s: Sections) -> None:
     s.wrap(loop, "_compute", "_compute", 0)
     s.wrap(loop.estimator, "update", "estimator.update (θ→q)", 1)
     s.wrap(pipe, "step", "pipeline.step", 1)
-    s.wrap(pipe.dynamics, "step", "dynamics.step", 2)
-    s.wrap(pipe.friction, "torque", "friction.torque", 2)
-    for k, ob in enumerate(pipe.observers):
-        s.wrap(ob, "step", f"observer {ob.name} step" + (" (shadow)" if k else ""), 2)
-    s.wrap(pipe.thresholds, "update", "thresholds.update", 2)
-    s.wrap(pipe.detector, "level", "detector.level", 2)
+    if getattr(pipe, "_kernel", None) is not None:
+        # the compiled pipeline: Pinocchio's three calls, then one kernel call (a C method
+        # cannot be wrapped in place: a stand-in object carries the timed one)
+        s.wrap(pipe.dynamics, "compute_momentum_terms", "Pinocchio (M, C, g)", 2)
+        s.wrap(pipe.thresholds, "begin_update", "thresholds.begin_update", 2)
+
+        class _Kernel:
+            step = pipe._kernel.step
+
+        stand_in = _Kernel()
+        s.wrap(stand_in, "step", "the kernel's step (p, tau_p ... level)", 2)
+        pipe._kernel = stand_in
+    else:
+        s.wrap(pipe.dynamics, "step", "dynamics.step", 2)
+        s.wrap(pipe.friction, "torque", "friction.torque", 2)
+        for k, ob in enumerate(pipe.observers):
+            s.wrap(ob, "step", f"observer {ob.name} step" + (" (shadow)" if k else ""), 2)
+        s.wrap(pipe.thresholds, "update", "thresholds.update", 2)
+        s.wrap(pipe.detector, "level", "detector.level", 2)
     s.wrap(loop, "_decide", "_decide", 0)
     s.wrap(loop.faults, "check", "faults.check (the judge)", 1)
     s.wrap(loop.supervisor, "decide", "supervisor.decide", 1)
