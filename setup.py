@@ -8,6 +8,11 @@ property test proving both give the same results.
 ``-ffp-contract=off``: no fused multiply-add, so every product and sum is rounded as Python and
 numpy round it; the kernels' floating-point results are then the reference's bit for bit where
 the operations and their order are the same.
+
+``optional``: where no C compiler is found the install goes on without the kernels (setuptools
+says so) and the daemon runs the Python reference (``cycle.kernels: auto``; the start event
+says which ran, ``compiled`` refuses to start). ``tests/loop/test_loop_kernels.py`` fails on an
+install that lacks one: a broken kernel is not hidden by the fallback.
 """
 
 from setuptools import Extension, setup
@@ -21,4 +26,8 @@ KERNELS = [
     ("rtdaemon.audit._pack_kernel", "rtdaemon/audit/_pack_kernel.c"),
 ]
 
-setup(ext_modules=[Extension(m, [src], extra_compile_args=_FLAGS) for m, src in KERNELS])
+setup(
+    ext_modules=[
+        Extension(m, [src], extra_compile_args=_FLAGS, optional=True) for m, src in KERNELS
+    ]
+)

@@ -67,14 +67,18 @@ def _cycle(cfg: Any, writer: str, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _loop_side(cfg: Any, writer: str, args: argparse.Namespace) -> dict[str, Any]:
-    """The loop's audit calls alone, one cycle's worth (a trace row and 8 frames) timed per
-    cycle, paced at ``--period-s`` so the writer runs beside them as in the daemon."""
+    """The loop's audit calls alone, one cycle's worth timed per cycle, paced at
+    ``--period-s`` so the writer runs beside them as in the daemon: the calls the loop makes
+    (the trace row through its :class:`~rtdaemon.audit.rowpack.RowPacker`, the drain's batch
+    of 8 frames in one ``frames`` call, the SYNC's own frame by ``frame``)."""
     import tempfile
 
     import can
     import numpy as np
 
     from rtdaemon.audit import AuditTrail, ProcessAuditTrail
+    from rtdaemon.audit.rowpack import RowPacker
+    from rtdaemon.cycle.loop import TRACE_EXTRA_FIELDS, TRACE_ROW_SCALARS
     from rtdaemon.tools.bench import percentiles_us
 
     make = ProcessAuditTrail.create if writer == "process" else AuditTrail.create
@@ -83,22 +87,28 @@ def _loop_side(cfg: Any, writer: str, args: argparse.Namespace) -> dict[str, Any
         can.Message(timestamp=1.7e9, arbitration_id=0x100 + i, data=bytes(64), is_fd=True)
         for i in range(8)
     ]
-    r = np.arange(7.0)
+    sync = can.Message(timestamp=1.7e9, arbitration_id=0x080, data=bytes(4), is_rx=False)
+    arrays = [
+        (name, np.arange(7.0))
+        for name in ("residual_nm", "collision_threshold_nm", "torque_nm", "q_rad", "qd_rad_s")
+    ]
+    values = (0, 0.1, 0.1, 0.1, 0.1, float("nan"), 0.0, 8, 0, 1, 0, 50.0, 50.0, 0)
     dt = np.empty(n)
     with tempfile.TemporaryDirectory() as tmp:
         trail = make(tmp, "loopside", frame_data_bytes=64)
-        tr = trail.open_trace([f"j{i}" for i in range(7)], [1.0] * 7, args.period_s)
-        frame = trail.frame
+        tr = trail.open_trace(
+            [f"j{i}" for i in range(7)], [1.0] * 7, args.period_s, extra_fields=TRACE_EXTRA_FIELDS
+        )
+        pack = RowPacker(tr, TRACE_ROW_SCALARS, arrays).pack
+        frame, frames = trail.frame, trail.frames
         clk = time.perf_counter_ns
         t_next = time.monotonic()
         for k in range(n):
             t0 = clk()
-            rec = tr.next_record()
-            rec.cycle[0] = k
-            rec.residual_nm[:] = r
+            frame(sync)
+            frames(msgs)
+            pack(k, *values[1:])
             tr.commit()
-            for m in msgs:
-                frame(m)
             dt[k] = clk() - t0
             t_next += args.period_s
             while time.monotonic() < t_next:
