@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import can
 import numpy as np
@@ -172,3 +173,32 @@ class FaultRig(Rig):
         """Frames the daemon got onto the bus after ``cycle``."""
         assert self.tap is not None
         return sum(1 for c, _ in self.tap.sent if c > cycle)
+
+
+def raise_in_residual_step(rig: Any, when: Any, error: BaseException) -> None:
+    """From when ``when()`` is true, the residual pipeline's step raises ``error`` inside
+    the computation that runs: the primary observer's step on the Python reference, the
+    kernel's step where the compiled kernel runs (it does not call the observer's Python
+    step; a C method cannot be replaced in place, so a stand-in object carries it)."""
+    pipe = rig.loop.pipeline
+    kernel = getattr(pipe, "_kernel", None)
+    if kernel is None:
+        ob = rig.loop.primary
+        orig = ob.step
+
+        def step(*a: Any) -> Any:
+            if when():
+                raise error
+            return orig(*a)
+
+        ob.step = step
+        return
+    kernel_step = kernel.step
+
+    class _Kernel:
+        def step(self, *a: Any) -> Any:
+            if when():
+                raise error
+            return kernel_step(*a)
+
+    pipe._kernel = _Kernel()

@@ -23,6 +23,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # faultrig, also as a script
 
+from faultrig import raise_in_residual_step  # noqa: E402
+
 from drivers import DaqStatus, DriveStatus, StopReason, default_codec, make_message  # noqa: E402
 from rtdaemon.audit import read_events  # noqa: E402
 from rtdaemon.config import load_config  # noqa: E402
@@ -219,7 +221,7 @@ MATRIX: list[tuple[str, str, str, str, int | None, str]] = [
     (
         "internal_error",
         "INTERNAL_ERROR",
-        "the primary observer's step raises at N",
+        "the primary observer's step (the kernel's, compiled) raises at N",
         "INTERNAL_ERROR",
         0,
         "fault {error: FloatingPointError}, flight dump",
@@ -476,15 +478,9 @@ class SkipClock(LockstepClock):
 
 
 def _raise_in_observer(rig: Any) -> None:
-    ob = rig.loop.primary
-    orig = ob.step
-
-    def step(*a: Any) -> None:
-        if rig.clock.cycle >= N:
-            raise FloatingPointError("injected: observer step")
-        orig(*a)
-
-    ob.step = step
+    raise_in_residual_step(
+        rig, lambda: rig.clock.cycle >= N, FloatingPointError("injected: observer step")
+    )
 
 
 def _stale_cfg() -> Any:

@@ -13,6 +13,8 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+from faultrig import raise_in_residual_step  # noqa: E402
+
 from drivers import DaqStatus, DriveStatus, default_codec  # noqa: E402
 from rtdaemon.audit import read_events  # noqa: E402
 from rtdaemon.cycle.clock import LockstepClock  # noqa: E402
@@ -100,15 +102,9 @@ def _setup(cause: str, sw: _Switch) -> dict[str, Any]:
     if cause == "INTERNAL_ERROR":
 
         def setup(rig: Any) -> None:
-            ob = rig.loop.primary
-            orig = ob.step
-
-            def step(*a: Any) -> None:
-                if sw.on and rig.clock.cycle > 20:
-                    raise ZeroDivisionError("injected")
-                orig(*a)
-
-            ob.step = step
+            raise_in_residual_step(
+                rig, lambda: sw.on and rig.clock.cycle > 20, ZeroDivisionError("injected")
+            )
 
         return {"setup": setup}
     if cause == "BUS_ERROR_SELF_TEST":
