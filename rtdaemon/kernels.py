@@ -20,9 +20,17 @@ from typing import get_args
 
 from rtdaemon.config import KernelChoice
 
-__all__ = ["KERNEL_CHOICES", "KernelError", "load_kernel", "describe"]
+__all__ = ["KERNEL_CHOICES", "KERNEL_MODULES", "KernelError", "load_kernel", "describe", "built"]
 
 KERNEL_CHOICES: tuple[str, ...] = get_args(KernelChoice)
+
+#: the kernels ``setup.py`` builds, by the step they do (each user names its module beside
+#: its reference; ``tests/loop/test_loop_kernels.py`` holds the three lists equal)
+KERNEL_MODULES: dict[str, str] = {
+    "frame check": "rtdaemon.fieldbus._flush_kernel",
+    "residual pipeline": "rtdaemon.core._residual_kernel",
+    "audit packing": "rtdaemon.audit._pack_kernel",
+}
 
 
 class KernelError(RuntimeError):
@@ -49,3 +57,15 @@ def load_kernel(module: str, choice: str = "auto") -> ModuleType | None:
 def describe(kernel: ModuleType | None) -> str:
     """``compiled`` or ``python``: what a step runs, for logs and benchmark headers."""
     return "python" if kernel is None else "compiled"
+
+
+def built() -> dict[str, bool]:
+    """Each kernel of :data:`KERNEL_MODULES`: importable here (``rtdaemon check-config``)."""
+    out = {}
+    for step, module in KERNEL_MODULES.items():
+        try:
+            importlib.import_module(module)
+            out[step] = True
+        except ImportError:
+            out[step] = False
+    return out

@@ -18,6 +18,7 @@ from rtdaemon.config import SHIPPED_CONFIG_DIR, ConfigError
 from rtdaemon.core.dynamics import DynamicsError
 from rtdaemon.identity import software_version
 from rtdaemon.kernels import KernelError
+from rtdaemon.kernels import built as kernels_built
 from rtdaemon.tools.output import (
     EXIT_BAD_INPUT,
     EXIT_CHECK_FAILED,
@@ -270,6 +271,21 @@ def cmd_check_config(args: argparse.Namespace) -> int:
         f"{cfg.cycle.period_s * 1e3:g} ms cycle, sha256 {cfg.sha256[:16]})"
     )
     print(budget.describe())
+    built = kernels_built()
+    missing = [step for step, ok in built.items() if not ok]
+    choice = cfg.cycle.kernels
+    if choice == "python":
+        print("kernels: cycle.kernels python: the Python reference runs every step")
+    elif not missing:
+        print(f"kernels: cycle.kernels {choice}: compiled, built: {', '.join(built)}")
+    else:
+        runs = "refuses to start" if choice == "compiled" else "runs their Python reference"
+        print(
+            f"kernels: cycle.kernels {choice}: NOT built: {', '.join(missing)}; the daemon "
+            f"{runs} (pip install builds them with a C compiler)"
+        )
+        if choice == "compiled":
+            return EXIT_CHECK_FAILED
     return EXIT_OK if (budget.fits or not budget.applies) else EXIT_CHECK_FAILED
 
 

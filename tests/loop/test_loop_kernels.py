@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import re
 from pathlib import Path
 
 import numpy as np
@@ -18,19 +19,15 @@ import pytest
 
 import rtdaemon.kernels
 from rtdaemon.audit import read_events, read_trace
+from rtdaemon.audit.rowpack import PACK_KERNEL
 from rtdaemon.config import ConfigError, load_config, replace
-from rtdaemon.kernels import KERNEL_CHOICES, KernelError, load_kernel
+from rtdaemon.core.pipeline import KERNEL_MODULE
+from rtdaemon.fieldbus.batch import FLUSH_KERNEL
+from rtdaemon.kernels import KERNEL_CHOICES, KERNEL_MODULES, KernelError, load_kernel
 from rtdaemon.tools.cli import main
 from sim_bus.responder import torque_offset
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
-
-#: every compiled kernel the package builds (setup.py's KERNELS)
-KERNEL_MODULES = (
-    "rtdaemon.core._residual_kernel",
-    "rtdaemon.fieldbus._flush_kernel",
-    "rtdaemon.audit._pack_kernel",
-)
 
 
 def _cfg(kernels: str, writer: str = "thread"):
@@ -42,14 +39,19 @@ def _cfg(kernels: str, writer: str = "thread"):
     )
 
 
-def test_the_package_builds_every_kernel_it_names():
+def test_the_package_builds_every_kernel_it_names(capsys):
     """``pip install`` compiles them (setup.py): a kernel missing here is a broken build,
-    not a reason to run the reference quietly."""
+    not a reason to run the reference quietly. setup.py, rtdaemon.kernels and each kernel's
+    user name the same modules; check-config says they are built."""
     setup_text = (Path(__file__).resolve().parents[2] / "setup.py").read_text()
-    for module in KERNEL_MODULES:
-        assert f'"{module}"' in setup_text
+    named = re.findall(r'\("(rtdaemon\.[\w.]+)", "', setup_text)
+    assert sorted(named) == sorted(KERNEL_MODULES.values())
+    assert {FLUSH_KERNEL, KERNEL_MODULE, PACK_KERNEL} == set(KERNEL_MODULES.values())
+    for module in KERNEL_MODULES.values():
         assert load_kernel(module, "compiled") is not None
     assert KERNEL_CHOICES == ("auto", "compiled", "python")
+    assert main(["check-config", str(CONFIG_DIR / "dcra7.yaml")]) == 0
+    assert "kernels: cycle.kernels auto: compiled, built: frame check" in capsys.readouterr().out
 
 
 @pytest.mark.parametrize("writer", ["thread", "process"])
@@ -92,7 +94,7 @@ def _hide_kernels(monkeypatch):
     real = importlib.import_module
 
     def fake(name, *args, **kwargs):
-        if name in KERNEL_MODULES:
+        if name in KERNEL_MODULES.values():
             raise ImportError(f"No module named {name!r} (hidden by the test)")
         return real(name, *args, **kwargs)
 
@@ -115,6 +117,9 @@ def test_compiled_where_not_built_refuses_to_start_and_auto_runs_the_reference(
     assert code == 2
     assert "is not built" in err and "cycle.kernels: python" in err
     assert "Traceback" not in err
+    # check-config says it before a start: auto runs the reference, compiled fails the check
+    assert main(["check-config", str(CONFIG_DIR / "dcra7.yaml")]) == 0
+    assert "NOT built: frame check, residual pipeline, audit packing" in capsys.readouterr().out
 
 
 def test_a_bad_choice_is_a_config_error(tmp_path):
@@ -126,3 +131,19 @@ def test_a_bad_choice_is_a_config_error(tmp_path):
     cfg.write_text(text.replace("\ncycle:\n", "\ncycle:\n  kernels: fast\n", 1))
     with pytest.raises(ConfigError, match="kernels"):
         load_config(cfg)
+
+
+def test_check_config_fails_compiled_where_the_kernels_are_not_built(tmp_path, monkeypatch, capsys):
+    text = (CONFIG_DIR / "dcra7.yaml").read_text()
+    for f in CONFIG_DIR.iterdir():
+        if f.suffix in (".urdf", ".dbc"):
+            (tmp_path / f.name).write_bytes(f.read_bytes())
+    cfg = tmp_path / "dcra7.yaml"
+    cfg.write_text(text.replace("\ncycle:\n", "\ncycle:\n  kernels: compiled\n", 1))
+    assert main(["check-config", str(cfg)]) == 0
+    assert "cycle.kernels compiled: compiled, built" in capsys.readouterr().out
+    _hide_kernels(monkeypatch)
+    assert main(["check-config", str(cfg)]) == 1
+    out = capsys.readouterr().out
+    assert "NOT built: frame check, residual pipeline, audit packing" in out
+    assert "refuses to start" in out
