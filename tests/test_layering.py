@@ -64,7 +64,9 @@ def test_nothing_on_the_cycles_path_imports_a_tool(room):
 
 def test_rtdaemon_is_grouped_into_rooms():
     flat = sorted(p.name for p in (ROOT / "rtdaemon").glob("*.py"))
-    assert flat == ["__init__.py", "config.py", "identity.py", "jsonsafe.py"]
+    # beside the rooms only what every room uses: the config, the software's identity, the
+    # JSON conversion and the choice of compiled kernel or reference (core, fieldbus, audit)
+    assert flat == ["__init__.py", "config.py", "identity.py", "jsonsafe.py", "kernels.py"]
     for room in ROOMS:
         assert (ROOT / "rtdaemon" / room / "__init__.py").exists()
 

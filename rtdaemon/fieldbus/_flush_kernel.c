@@ -17,6 +17,11 @@
  * its row neither pending nor delivered this cycle) copied into its row; anything else goes to
  * the collector's Python gather, whose result is returned.
  *
+ * gather_many(msgs, start, t_rx_s): gather() for msgs[start:] (a drain batch: python-can
+ * messages), reading each one's id and data here, until the end or the first error frame or
+ * frame of this host (is_rx false), which the drain hands to the profile's accept; returns
+ * 2 * the index it stopped at + (a gather brought fresh values).
+ *
  * Nothing is allocated per call: the rows' ints are the interpreter's cached small ints (and a
  * tuple of them made at construction), the list items written are existing objects.
  */
@@ -441,12 +446,76 @@ static PyObject *fk_flush(FlushKernel *k, PyObject *unused)
 
 /* ------------------------------------------------------------------ the common frame */
 
+static PyObject *gather_one(FlushKernel *k, PyObject *const *args);
+
 static PyObject *fk_gather(FlushKernel *k, PyObject *const *args, Py_ssize_t nargs)
 {
     if (nargs != 3) {
         PyErr_SetString(PyExc_TypeError, "gather(can_id, data, t_rx_s)");
         return NULL;
     }
+    return gather_one(k, args);
+}
+
+static PyObject *s_is_error_frame, *s_is_rx, *s_arbitration_id, *s_data;
+
+/* truth of msg.<name>, -1 on error */
+static int msg_truth(PyObject *msg, PyObject *name)
+{
+    PyObject *v = PyObject_GetAttr(msg, name);
+    if (v == NULL)
+        return -1;
+    int t = PyObject_IsTrue(v);
+    Py_DECREF(v);
+    return t;
+}
+
+static PyObject *fk_gather_many(FlushKernel *k, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (nargs != 3 || !PyList_Check(args[0])) {
+        PyErr_SetString(PyExc_TypeError, "gather_many(msgs: list, start: int, t_rx_s)");
+        return NULL;
+    }
+    PyObject *msgs = args[0];
+    Py_ssize_t i = PyLong_AsSsize_t(args[1]);
+    if (i == -1 && PyErr_Occurred())
+        return NULL;
+    int fresh = 0;
+    for (; i < PyList_GET_SIZE(msgs); i++) {
+        PyObject *msg = PyList_GET_ITEM(msgs, i);
+        int err = msg_truth(msg, s_is_error_frame);
+        if (err < 0)
+            return NULL;
+        int rx = err ? 0 : msg_truth(msg, s_is_rx);
+        if (rx < 0)
+            return NULL;
+        if (err || !rx)
+            break; /* the profile's accept: error frames, this host's own */
+        PyObject *call[3] = {PyObject_GetAttr(msg, s_arbitration_id), NULL, args[2]};
+        if (call[0] == NULL)
+            return NULL;
+        call[1] = PyObject_GetAttr(msg, s_data);
+        if (call[1] == NULL) {
+            Py_DECREF(call[0]);
+            return NULL;
+        }
+        PyObject *r = gather_one(k, call);
+        Py_DECREF(call[0]);
+        Py_DECREF(call[1]);
+        if (r == NULL)
+            return NULL;
+        int t = PyObject_IsTrue(r);
+        Py_DECREF(r);
+        if (t < 0)
+            return NULL;
+        fresh |= t;
+    }
+    return PyLong_FromSsize_t(2 * i + fresh);
+}
+
+/* gather() of one (can_id, data, t_rx_s) */
+static PyObject *gather_one(FlushKernel *k, PyObject *const *args)
+{
     PyObject *data = args[1];
     PyObject *row_obj = PyDict_GetItemWithError(k->row_of_id, args[0]);
     if (row_obj != NULL && (PyBytes_CheckExact(data) || PyByteArray_CheckExact(data))) {
@@ -523,6 +592,8 @@ static PyMethodDef fk_methods[] = {
      "flush() -> 2 * rows booked + alarm, or -1: not the clean case, nothing changed"},
     {"gather", (PyCFunction)(void (*)(void))fk_gather, METH_FASTCALL,
      "gather(can_id, data, t_rx_s) -> fresh: the common frame here, the rest by slow_gather"},
+    {"gather_many", (PyCFunction)(void (*)(void))fk_gather_many, METH_FASTCALL,
+     "gather_many(msgs, start, t_rx_s) -> 2 * stopped at + fresh (see the module comment)"},
     {"crc_ok", (PyCFunction)fk_crc_ok, METH_O, "crc_ok(row) -> the row's E2E CRC holds (tests)"},
     {"values", (PyCFunction)fk_values, METH_NOARGS,
      "values() -> every row's decoded values in value-vector order (tests)"},
@@ -551,6 +622,11 @@ static struct PyModuleDef mod = {
 
 PyMODINIT_FUNC PyInit__flush_kernel(void)
 {
+    if (!(s_is_error_frame = PyUnicode_InternFromString("is_error_frame")) ||
+        !(s_is_rx = PyUnicode_InternFromString("is_rx")) ||
+        !(s_arbitration_id = PyUnicode_InternFromString("arbitration_id")) ||
+        !(s_data = PyUnicode_InternFromString("data")))
+        return NULL;
     if (PyType_Ready(&FlushKernelType) < 0)
         return NULL;
     PyObject *m = PyModule_Create(&mod);

@@ -40,6 +40,9 @@ class FlushKernel:
         changed."""
     def gather(self, can_id: int, data: Any, t_rx_s: float) -> bool:
         """The common frame copied into its row (False); any other through ``slow_gather``."""
+    def gather_many(self, msgs: list[Any], start: int, t_rx_s: float) -> int:
+        """:meth:`gather` of ``msgs[start:]`` up to the first error or own frame: 2 * the
+        index it stopped at + (any brought fresh values)."""
     def crc_ok(self, row: int) -> bool:
         """Row ``row``'s E2E CRC holds (tests)."""
     def values(self) -> list[float | None]:

@@ -194,11 +194,14 @@ class BatchCollector(FrameCollector):
         #: "compiled": the kernel does the clean case; "python": the numpy path does all
         self.kernel_path = describe(module)
         self._kernel: Any = None
+        #: the kernel's gather of a whole drain batch (rtdaemon.fieldbus.drain), None without it
+        self.gather_many: Any = None
         if module is not None:
             self._kernel = self._build_kernel(module, batch, rows, n)
             # the drain calls gather per frame: the kernel's own, which hands what it does not
             # take to the Python one below
             self.gather = self._kernel.gather  # type: ignore[method-assign]
+            self.gather_many = self._kernel.gather_many
 
     def _build_kernel(self, module: Any, batch: SourceBatch, rows: list[range], n: int) -> Any:
         """The kernel object: views of this collector's buffers, its lists, and the plan (per

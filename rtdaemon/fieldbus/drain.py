@@ -78,6 +78,7 @@ def drain(
     accept_data: Callable[[int, Any, float], bool] | None = None,
     recv_many: Callable[[int], list[Any]] | None = None,
     log_many: Callable[[list[Any]], None] | None = None,
+    accept_many: Callable[[list[Any], int, float], int] | None = None,
 ) -> DrainResult:
     """Read the queue behind ``recv`` into ``accept`` within the cycle's bounds (see the
     module docstring); every frame read is handed to ``log`` first (the audit's raw log).
@@ -86,7 +87,10 @@ def drain(
     neither an error frame nor a local one (``is_rx``), called for those instead of it: one
     Python call fewer per frame (~0.3 µs); error and local frames still go to ``accept``.
     ``recv_many`` (with ``log_many``, the log of a batch): the transport's batch receive, used
-    instead of ``recv`` (see the module docstring)."""
+    instead of ``recv`` (see the module docstring). ``accept_many(msgs, start, t_rx_s)``:
+    ``accept_data`` over ``msgs[start:]`` in one call, up to the first error or local frame
+    (which goes to ``accept``), returning 2 * where it stopped + (any was fresh): the batch
+    collector's compiled gather."""
     if recv_many is None:
         recv_many = _one_at_a_time(recv)
     now = window.now
@@ -130,12 +134,24 @@ def drain(
         elif log is not None:
             for msg in msgs:
                 log(msg)
-        for msg in msgs:
-            if accept_data is None or msg.is_error_frame or not msg.is_rx:
-                if accept(msg, t_rx):
+        if accept_many is not None:
+            i, end = 0, len(msgs)
+            while i < end:
+                r = accept_many(msgs, i, t_rx)
+                if r & 1:
                     t_last = perf()
-            elif accept_data(msg.arbitration_id, msg.data, t_rx):
-                t_last = perf()
+                i = r >> 1
+                if i < end:  # an error frame or one of this host's: the profile's accept
+                    if accept(msgs[i], t_rx):
+                        t_last = perf()
+                    i += 1
+        else:
+            for msg in msgs:
+                if accept_data is None or msg.is_error_frame or not msg.is_rx:
+                    if accept(msg, t_rx):
+                        t_last = perf()
+                elif accept_data(msg.arbitration_id, msg.data, t_rx):
+                    t_last = perf()
         if n_read >= budget:
             # a flood: what the bus cannot carry in a period is not read in this one (a batch
             # never holds more than what is left of the budget)

@@ -194,6 +194,8 @@ class NativeFieldbus:
         self._accept_data = (
             collector.gather if isinstance(collector, BatchCollector) else collector.accept
         )
+        # and a whole drain batch of them in one call: the batch's compiled gather
+        self._accept_many = getattr(collector, "gather_many", None)
         #: the CANopen nodes whose heartbeats are consumed: the drives and the DAQ
         self.node_ids: tuple[int, ...] = tuple(range(1, n + 1)) + (codec.daq_node_id,)
         self.frame_budget = frame_budget_per_cycle(self.book.n_sources)
@@ -279,6 +281,7 @@ class NativeFieldbus:
             self._accept_data,
             self._recv_many,
             self._log_frames,
+            self._accept_many,
         )
         self.receive_errors += r.receive_errors
         if r.frames_read > self._drops_check_above and self._kernel_drops.readable:

@@ -2,6 +2,8 @@
 STOPPED saying why (and a re-arm tries the start again), a fault only a profile can see
 (``book.profile_fault``) trips with the code and detail the profile names."""
 
+import time
+
 from drivers import StopReason
 from rtdaemon.audit import read_events
 from rtdaemon.cycle.faults import FaultCode
@@ -10,9 +12,17 @@ from rtdaemon.fieldbus.interface import Fieldbus, StartReport
 from rtdaemon.fieldbus.native import NativeFieldbus
 
 
-def _events(rig, kind):
-    events, _ = read_events(rig.trail.run_dir)
-    return [e for e in events if e["event"] == kind]
+def _events(rig, kind, timeout_s=10.0):
+    """The run's ``kind`` events on disk, waiting for the first one up to ``timeout_s``: the
+    writer writes events at its next tick, not in the cycle (a few hundred lockstep cycles can
+    take less than a tick)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        events, _ = read_events(rig.trail.run_dir)
+        found = [e for e in events if e["event"] == kind]
+        if found or time.monotonic() > deadline:
+            return found
+        time.sleep(0.01)
 
 
 def test_the_native_profile_is_a_fieldbus(rig):

@@ -566,3 +566,70 @@ def test_compiled_hands_the_rare_frame_to_python(monkeypatch) -> None:
     bat.end_cycle()
     assert bat.complete and bat.accepted == bat.n_sources
     assert python_gathers[0] == 0x555 and len(python_gathers) == 1 + len(frames)
+
+
+def test_the_compiled_gather_of_a_batch_books_what_the_gather_per_frame_books():
+    """The drain hands a batch to the kernel's ``gather_many`` (up to the first error frame or
+    frame of this host, which the profile's accept takes) or frame by frame to its ``gather``:
+    the same book, the same rejections, the same error-frame and own-frame counts, over cycles
+    with error frames and this host's frames among the sources'."""
+    import time
+
+    from drivers.bus import open_bus
+    from rtdaemon.cycle.faults import CycleEvidence
+    from rtdaemon.fieldbus.interface import ReadWindow
+
+    codec = default_codec()
+    rng = random.Random(11)
+    many = _fieldbus(codec, "many-batch", True, "compiled")
+    one = _fieldbus(codec, "many-frame", True, "compiled")
+    assert many._accept_many is not None
+    one._accept_many = None  # the drain's loop over the kernel's gather, frame by frame
+    senders = [open_bus("inprocess", ch, fd=True) for ch in ("many-batch", "many-frame")]
+    arm = _Arm(codec, True, rng)
+    try:
+        for cycle in range(80):
+            events = [e for e in _cycle_events(rng, codec, True, arm) if e[0] == "frame"]
+            sent = [
+                (can_id, bytes(data))
+                for _, can_id, data in events
+                if isinstance(data, (bytes, bytearray, memoryview))
+            ]
+            kinds = [rng.choice(("rx",) * 8 + ("error", "own")) for _ in sent]
+            for bus in senders:
+                for (can_id, data), kind in zip(sent, kinds, strict=True):
+                    msg = codec_message(can_id, data)
+                    msg.is_error_frame = kind == "error"
+                    bus.send(msg)
+            for fb in (many, one):
+                # this host's frames: is_rx False on the receiver's copy, as on SocketCAN
+                for m, kind in zip(fb.bus._queue, kinds, strict=True):
+                    m.is_rx = kind != "own"
+                window = ReadWindow(time.monotonic)
+                window.lockstep = True
+                window.deadline_s = time.monotonic() + 0.02
+                window.read_until_s = window.deadline_s + 60.0
+                fb.read(CycleEvidence(), window)
+            a, b = many.collector, one.collector
+            for name in ("motor_position_rad", "motor_velocity_rad_s", "torque_nm"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), (cycle, name)
+            assert list(a.rejected.items()) == list(b.rejected.items()), cycle
+            assert (a.n_got, a.accepted, a.last_rejection) == (
+                b.n_got,
+                b.accepted,
+                b.last_rejection,
+            ), cycle
+            assert (a.error_frames, a.error_classes, a.own_echoes) == (
+                b.error_frames,
+                b.error_classes,
+                b.own_echoes,
+            ), cycle
+            assert math.isnan(many.t_last_fresh) == math.isnan(one.t_last_fresh), cycle
+        assert a.error_frames and a.accepted  # error frames and sources were there
+        if many._drop_local:  # and this host's frames, refused as OWN_FRAME
+            assert any("OWN" in str(reason).upper() for reason in a.rejected)
+    finally:
+        for x in (many, one):
+            x.shutdown()
+        for bus in senders:
+            bus.shutdown()
