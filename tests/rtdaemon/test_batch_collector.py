@@ -442,11 +442,8 @@ def test_with_the_kernel_the_batch_is_the_default_at_every_size(kernels: str):
 def test_read_through_the_drain_gives_the_reference_book(lockstep, kernels):
     """NativeFieldbus.read with the batch (flushed by the drain at each empty queue) books
     what the per-frame read books, and a complete cycle ends the wait at once."""
-    import time
 
     from drivers.bus import open_bus
-    from rtdaemon.cycle.faults import CycleEvidence
-    from rtdaemon.fieldbus.interface import ReadWindow
 
     codec = default_codec()
     rng = random.Random(7)
@@ -466,34 +463,49 @@ def test_read_through_the_drain_gives_the_reference_book(lockstep, kernels):
                 for can_id, data in sent:
                     bus.send(codec_message(can_id, data))
             for fb in (ref, bat):
-                window = ReadWindow(time.monotonic)
-                window.lockstep = lockstep
-                window.deadline_s = time.monotonic() + 0.02
-                # every frame is queued before the read: it must read them all, whatever a
-                # host pause does to the clock (a read cut at read_until by a pause left the
-                # two books a cycle apart under load)
-                window.read_until_s = window.deadline_s + 60.0
-                fb.read(CycleEvidence(), window)
+                _read_cycle(fb, lockstep)
                 if not lockstep and fb.collector.complete:
                     # a complete cycle ends the wait at once: no time spent polling an empty
                     # queue for frames still to come (the drain counts it, not the clock)
                     assert fb._drained.wait_s == 0.0
-            c_ref, c_bat = ref.collector, bat.collector
-            assert isinstance(c_bat, BatchCollector)
-            for name in ("motor_position_rad", "motor_velocity_rad_s", "torque_nm"):
-                assert np.array_equal(getattr(c_ref, name), getattr(c_bat, name)), (cycle, name)
-            assert list(c_ref.rejected.items()) == list(c_bat.rejected.items()), cycle
-            assert (c_ref.n_got, c_ref.accepted, c_ref.last_rejection) == (
-                c_bat.n_got,
-                c_bat.accepted,
-                c_bat.last_rejection,
-            ), cycle
-            assert math.isnan(bat.t_last_fresh) == math.isnan(ref.t_last_fresh), cycle
+            assert isinstance(bat.collector, BatchCollector)
+            _assert_same_book(ref, bat, cycle)
     finally:
         for x in (ref, bat):
             x.shutdown()
         for b in senders:
             b.shutdown()
+
+
+def _read_cycle(fb, lockstep: bool) -> None:
+    """One NativeFieldbus.read of what is queued."""
+    import time
+
+    from rtdaemon.cycle.faults import CycleEvidence
+    from rtdaemon.fieldbus.interface import ReadWindow
+
+    window = ReadWindow(time.monotonic)
+    window.lockstep = lockstep
+    window.deadline_s = time.monotonic() + 0.02
+    # every frame is queued before the read: it must read them all, whatever a host pause
+    # does to the clock (a read cut at read_until by a pause left the two books a cycle
+    # apart under load)
+    window.read_until_s = window.deadline_s + 60.0
+    fb.read(CycleEvidence(), window)
+
+
+def _assert_same_book(fb_a, fb_b, cycle: int) -> None:
+    """The two fieldbuses' books agree: values, rejections, counts, freshness."""
+    a, b = fb_a.collector, fb_b.collector
+    for name in ("motor_position_rad", "motor_velocity_rad_s", "torque_nm"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), (cycle, name)
+    assert list(a.rejected.items()) == list(b.rejected.items()), cycle
+    assert (a.n_got, a.accepted, a.last_rejection) == (
+        b.n_got,
+        b.accepted,
+        b.last_rejection,
+    ), cycle
+    assert math.isnan(fb_a.t_last_fresh) == math.isnan(fb_b.t_last_fresh), cycle
 
 
 def codec_message(can_id: int, data: bytes):
@@ -573,11 +585,8 @@ def test_the_compiled_gather_of_a_batch_books_what_the_gather_per_frame_books():
     frame of this host, which the profile's accept takes) or frame by frame to its ``gather``:
     the same book, the same rejections, the same error-frame and own-frame counts, over cycles
     with error frames and this host's frames among the sources'."""
-    import time
 
     from drivers.bus import open_bus
-    from rtdaemon.cycle.faults import CycleEvidence
-    from rtdaemon.fieldbus.interface import ReadWindow
 
     codec = default_codec()
     rng = random.Random(11)
@@ -605,26 +614,14 @@ def test_the_compiled_gather_of_a_batch_books_what_the_gather_per_frame_books():
                 # this host's frames: is_rx False on the receiver's copy, as on SocketCAN
                 for m, kind in zip(fb.bus._queue, kinds, strict=True):
                     m.is_rx = kind != "own"
-                window = ReadWindow(time.monotonic)
-                window.lockstep = True
-                window.deadline_s = time.monotonic() + 0.02
-                window.read_until_s = window.deadline_s + 60.0
-                fb.read(CycleEvidence(), window)
+                _read_cycle(fb, lockstep=True)
+            _assert_same_book(many, one, cycle)
             a, b = many.collector, one.collector
-            for name in ("motor_position_rad", "motor_velocity_rad_s", "torque_nm"):
-                assert np.array_equal(getattr(a, name), getattr(b, name)), (cycle, name)
-            assert list(a.rejected.items()) == list(b.rejected.items()), cycle
-            assert (a.n_got, a.accepted, a.last_rejection) == (
-                b.n_got,
-                b.accepted,
-                b.last_rejection,
-            ), cycle
             assert (a.error_frames, a.error_classes, a.own_echoes) == (
                 b.error_frames,
                 b.error_classes,
                 b.own_echoes,
             ), cycle
-            assert math.isnan(many.t_last_fresh) == math.isnan(one.t_last_fresh), cycle
         assert a.error_frames and a.accepted  # error frames and sources were there
         if many._drop_local:  # and this host's frames, refused as OWN_FRAME
             assert any("OWN" in str(reason).upper() for reason in a.rejected)
