@@ -25,8 +25,10 @@ with Rig(cfg, hold_q=q, audit=False) as r:
     r.start()
     r.run(300)
     out = {"state": r.loop.state.name, "trips": [t.reason.name for t in r.loop.trips],
-           "cycles": r.loop.cycles_run}
-Path(os.environ["OUT"], "hold.json").write_text(json.dumps(out))
+           "cycles": r.loop.cycles_run,
+           # what a trip said (a failure's message names it)
+           "trip_fields": [{"cycle": t.cycle, **t.fields} for t in r.loop.trips]}
+Path(os.environ["OUT"], "hold.json").write_text(json.dumps(out, default=str))
 PY
 """
 
